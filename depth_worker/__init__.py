@@ -1,0 +1,1 @@
+"""Depth worker: a Zenoh queryable running a monocular depth model with ONNX Runtime."""

@@ -1,0 +1,1 @@
+"""coplanar peer: the AR device process — localization, plane estimation, coordination, rendering."""

@@ -1,0 +1,1 @@
+"""Recording tools: record, replay, inspect and export MCAP logs of coplanar sessions."""
