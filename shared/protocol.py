@@ -1,0 +1,695 @@
+"""The coplanar wire protocol, version 1 (docs/PROTOCOL.md): typed messages, key expressions, validation.
+
+Every message is a msgpack map with string keys and `v: 1`. Decoding validates exactly
+what the protocol says — required keys, types, finite numbers, unit quaternions,
+positions within 1e4, polygons of at most 4096 points, a size limit per type — and
+raises `ProtocolError`, and nothing else, for anything it rejects, so a caller can count
+rejections with a single `except`. Unknown keys are ignored (forward compatibility).
+
+Encoding is deterministic (fixed key order, floats always as float64), which is what
+lets `tests/golden/` hold byte vectors a C# or C++ client can test against.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+
+VERSION = 1
+
+_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+MAX_POLYGON_POINTS = 4096
+MAX_POSITION = 1e4
+QUATERNION_NORM_TOLERANCE = 1e-3
+MAX_DEPTH_POINTS = 65536
+MAX_IMAGE_SIDE = 8192
+UINT64_MAX = 2**64 - 1
+
+STATES = ("init", "ok", "lost")
+MODES = ("classroom", "collaboration")
+IMAGE_ENCODINGS = ("jpeg", "png")
+DEPTH_KINDS = ("inverse_relative", "metric")
+DEPTH_DTYPES = ("f16",)
+
+# Size limits per message type (bytes on the wire). A Pose is ~150 bytes; a 4096-point
+# polygon ~80 KiB; a 640x480 f16 depth map 600 KiB and a 4K PNG request a few MiB.
+MAX_BYTES: dict[str, int] = {
+    "Pose": 1024,
+    "Hull": 128 * 1024,
+    "Status": 1024,
+    "Seats": 64 * 1024,
+    "Intersection": 128 * 1024,
+    "DepthRequest": 16 * 1024 * 1024,
+    "DepthReply": 40 * 1024 * 1024,
+    "DepthError": 4096,
+}
+
+
+class ProtocolError(ValueError):
+    """A message that does not follow PROTOCOL.md; the one error decoding raises."""
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _require(m: dict, key: str) -> Any:
+    if key not in m:
+        raise ProtocolError(f"missing required key {key!r}")
+    return m[key]
+
+
+def _int(m: dict, key: str, lo: int = -(2**63), hi: int = UINT64_MAX) -> int:
+    value = _require(m, key)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ProtocolError(f"{key!r} must be an integer")
+    if not lo <= value <= hi:
+        raise ProtocolError(f"{key!r} out of range [{lo}, {hi}]")
+    return value
+
+
+def _opt_int(m: dict, key: str, lo: int, hi: int) -> int | None:
+    if m.get(key) is None:
+        return None
+    return _int(m, key, lo, hi)
+
+
+def _finite(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ProtocolError(f"{what} must be a number")
+    f = float(value)
+    if not math.isfinite(f):
+        raise ProtocolError(f"{what} must be finite")
+    return f
+
+
+def _float(m: dict, key: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    f = _finite(_require(m, key), repr(key))
+    if not lo <= f <= hi:
+        raise ProtocolError(f"{key!r} out of range [{lo}, {hi}]")
+    return f
+
+
+def _opt_float(m: dict, key: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
+    if m.get(key) is None:
+        return None
+    return _float(m, key, lo, hi)
+
+
+def _bool(m: dict, key: str) -> bool:
+    value = _require(m, key)
+    if not isinstance(value, bool):
+        raise ProtocolError(f"{key!r} must be a boolean")
+    return value
+
+
+def _str(m: dict, key: str, max_len: int = 256) -> str:
+    value = _require(m, key)
+    if not isinstance(value, str):
+        raise ProtocolError(f"{key!r} must be a string")
+    if len(value) > max_len:
+        raise ProtocolError(f"{key!r} longer than {max_len} characters")
+    return value
+
+
+def _enum(m: dict, key: str, allowed: tuple[str, ...]) -> str:
+    value = _str(m, key)
+    if value not in allowed:
+        raise ProtocolError(f"{key!r} must be one of {allowed}, got {value!r}")
+    return value
+
+
+def _ident(value: Any, what: str) -> str:
+    if not isinstance(value, str) or not _ID_RE.match(value):
+        raise ProtocolError(f"{what} must match [A-Za-z0-9_-]{{1,64}}")
+    return value
+
+
+def _bytes(m: dict, key: str) -> bytes:
+    value = _require(m, key)
+    if not isinstance(value, (bytes, bytearray)):
+        raise ProtocolError(f"{key!r} must be binary")
+    return bytes(value)
+
+
+def _vector(m: dict, key: str, n: int, limit: float = math.inf) -> tuple[float, ...]:
+    value = _require(m, key)
+    if not isinstance(value, list) or len(value) != n:
+        raise ProtocolError(f"{key!r} must be a list of {n} numbers")
+    out = tuple(_finite(x, f"{key!r} element") for x in value)
+    if any(abs(x) > limit for x in out):
+        raise ProtocolError(f"{key!r} beyond {limit:g}")
+    return out
+
+
+def _quaternion(m: dict, key: str) -> tuple[float, float, float, float]:
+    q = _vector(m, key, 4)
+    norm = math.sqrt(sum(x * x for x in q))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise ProtocolError(f"{key!r} is not a unit quaternion (norm {norm:.6f})")
+    return q  # type: ignore[return-value]
+
+
+def _points(m: dict, key: str, dim: int, max_points: int, limit: float) -> tuple[tuple[float, ...], ...]:
+    value = _require(m, key)
+    if not isinstance(value, list):
+        raise ProtocolError(f"{key!r} must be a list of points")
+    if len(value) > max_points:
+        raise ProtocolError(f"{key!r} has {len(value)} points, more than {max_points}")
+    out = []
+    for pt in value:
+        if not isinstance(pt, list) or len(pt) != dim:
+            raise ProtocolError(f"{key!r} points must be lists of {dim} numbers")
+        coords = tuple(_finite(x, f"{key!r} coordinate") for x in pt)
+        if any(abs(x) > limit for x in coords):
+            raise ProtocolError(f"{key!r} coordinate beyond {limit:g}")
+        out.append(coords)
+    return tuple(out)
+
+
+def _polygon(m: dict, key: str, allow_empty: bool) -> tuple[tuple[float, float], ...]:
+    """A convex CCW polygon in (x, z), as the protocol requires of hulls and intersections."""
+    pts = _points(m, key, 2, MAX_POLYGON_POINTS, MAX_POSITION)
+    if not pts and allow_empty:
+        return pts  # type: ignore[return-value]
+    if len(pts) < 3:
+        raise ProtocolError(f"{key!r} needs at least 3 points")
+    n = len(pts)
+    area2 = sum(pts[i][0] * pts[(i + 1) % n][1] - pts[(i + 1) % n][0] * pts[i][1] for i in range(n))
+    if not area2 > 0.0:
+        raise ProtocolError(f"{key!r} is not counter-clockwise (shoelace area must be positive)")
+    # Convexity: every turn is a left turn, up to rounding relative to the polygon's size.
+    scale = max(max(abs(x), abs(z)) for x, z in pts) or 1.0
+    eps = 1e-9 * scale * scale
+    for i in range(n):
+        (ax, az), (bx, bz), (cx, cz) = pts[i], pts[(i + 1) % n], pts[(i + 2) % n]
+        if (bx - ax) * (cz - bz) - (bz - az) * (cx - bx) < -eps:
+            raise ProtocolError(f"{key!r} is not convex")
+    return pts  # type: ignore[return-value]
+
+
+def _unpack(data: bytes, type_name: str) -> dict:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError(f"{type_name} payload must be bytes")
+    if len(data) > MAX_BYTES[type_name]:
+        raise ProtocolError(f"{type_name} payload of {len(data)} bytes exceeds {MAX_BYTES[type_name]}")
+    try:
+        m = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several types for hostile input; all mean "malformed"
+        raise ProtocolError(f"{type_name} payload is not valid msgpack ({type(exc).__name__})") from None
+    if not isinstance(m, dict):
+        raise ProtocolError(f"{type_name} payload must be a msgpack map")
+    v = m.get("v")
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ProtocolError("missing or non-integer protocol version 'v'")
+    if v != VERSION:
+        raise ProtocolError(f"unsupported protocol version {v} (this build speaks {VERSION})")
+    return m
+
+
+def _pack(m: dict) -> bytes:
+    return msgpack.packb(m, use_bin_type=True, use_single_float=False)
+
+
+def _fl(xs) -> list[float]:
+    return [float(x) for x in xs]
+
+
+# ----------------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """The camera of `peer` in the shared frame P', every tracked frame."""
+
+    TYPE: ClassVar[str] = "Pose"
+    peer: str
+    seq: int
+    t: float
+    state: str
+    p: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+    scaled: bool
+    mode: str
+    seat: int | None
+
+    def encode(self) -> bytes:
+        return _pack({
+            "v": VERSION, "peer": self.peer, "seq": int(self.seq), "t": float(self.t), "state": self.state,
+            "p": _fl(self.p), "q": _fl(self.q), "scaled": bool(self.scaled), "mode": self.mode,
+            "seat": None if self.seat is None else int(self.seat),
+        })
+
+    @classmethod
+    def decode(cls, data: bytes) -> Pose:
+        m = _unpack(data, cls.TYPE)
+        return cls(
+            peer=_ident(_require(m, "peer"), "'peer'"),
+            seq=_int(m, "seq", 0),
+            t=_float(m, "t"),
+            state=_enum(m, "state", STATES),
+            p=_vector(m, "p", 3, MAX_POSITION),  # type: ignore[arg-type]
+            q=_quaternion(m, "q"),
+            scaled=_bool(m, "scaled"),
+            mode=_enum(m, "mode", MODES),
+            seat=_opt_int(m, "seat", 0, MAX_POLYGON_POINTS),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Hull:
+    """The table of `peer` as a convex CCW polygon in P' (x, z)."""
+
+    TYPE: ClassVar[str] = "Hull"
+    peer: str
+    seq: int
+    t: float
+    pts: tuple[tuple[float, float], ...]
+    inliers: int
+    rms: float
+    scaled: bool
+
+    def encode(self) -> bytes:
+        return _pack({
+            "v": VERSION, "peer": self.peer, "seq": int(self.seq), "t": float(self.t),
+            "pts": [_fl(p) for p in self.pts], "inliers": int(self.inliers), "rms": float(self.rms),
+            "scaled": bool(self.scaled),
+        })
+
+    @classmethod
+    def decode(cls, data: bytes) -> Hull:
+        m = _unpack(data, cls.TYPE)
+        return cls(
+            peer=_ident(_require(m, "peer"), "'peer'"),
+            seq=_int(m, "seq", 0),
+            t=_float(m, "t"),
+            pts=_polygon(m, "pts", allow_empty=False),
+            inliers=_int(m, "inliers", 0),
+            rms=_float(m, "rms", 0.0),
+            scaled=_bool(m, "scaled"),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Status:
+    """About once a second: how `peer` is doing and whom it believes leads."""
+
+    TYPE: ClassVar[str] = "Status"
+    peer: str
+    t: float
+    state: str
+    fps: float
+    scaled: bool
+    scale: float | None
+    leader: str | None
+    rejected: int
+
+    def encode(self) -> bytes:
+        return _pack({
+            "v": VERSION, "peer": self.peer, "t": float(self.t), "state": self.state, "fps": float(self.fps),
+            "scaled": bool(self.scaled), "scale": None if self.scale is None else float(self.scale),
+            "leader": self.leader, "rejected": int(self.rejected),
+        })
+
+    @classmethod
+    def decode(cls, data: bytes) -> Status:
+        m = _unpack(data, cls.TYPE)
+        leader = m.get("leader")
+        return cls(
+            peer=_ident(_require(m, "peer"), "'peer'"),
+            t=_float(m, "t"),
+            state=_enum(m, "state", STATES),
+            fps=_float(m, "fps", 0.0, 1e6),
+            scaled=_bool(m, "scaled"),
+            scale=_opt_float(m, "scale", 0.0, 1e9),
+            leader=None if leader is None else _ident(leader, "'leader'"),
+            rejected=_int(m, "rejected", 0),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Seats:
+    """The leader's seat assignment: peer id -> seat index in 0..n-1.
+
+    `t` is an optional extension (ignored by v1 decoders that do not know it): the
+    leader's send time, so recordings can give Seats a real publish_time.
+    """
+
+    TYPE: ClassVar[str] = "Seats"
+    leader: str
+    epoch: int
+    n: int
+    seats: dict[str, int] = field(default_factory=dict)
+    t: float | None = None
+
+    def encode(self) -> bytes:
+        m: dict[str, Any] = {
+            "v": VERSION, "leader": self.leader, "epoch": int(self.epoch), "n": int(self.n),
+            "seats": {k: int(self.seats[k]) for k in sorted(self.seats)},
+        }
+        if self.t is not None:
+            m["t"] = float(self.t)
+        return _pack(m)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Seats:
+        m = _unpack(data, cls.TYPE)
+        n = _int(m, "n", 0, MAX_POLYGON_POINTS)
+        raw = _require(m, "seats")
+        if not isinstance(raw, dict):
+            raise ProtocolError("'seats' must be a map of peer id to seat index")
+        seats: dict[str, int] = {}
+        for peer, idx in raw.items():
+            _ident(peer, "seat peer id")
+            if isinstance(idx, bool) or not isinstance(idx, int) or not 0 <= idx < n:
+                raise ProtocolError(f"seat index of {peer!r} must be an integer in [0, {n})")
+            seats[peer] = idx
+        if len(set(seats.values())) != len(seats):
+            raise ProtocolError("two peers share one seat")
+        return cls(
+            leader=_ident(_require(m, "leader"), "'leader'"),
+            epoch=_int(m, "epoch", 0),
+            n=n,
+            seats=seats,
+            t=_opt_float(m, "t"),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Intersection:
+    """The leader's intersection of all members' hulls in P'; empty when they do not overlap."""
+
+    TYPE: ClassVar[str] = "Intersection"
+    leader: str
+    epoch: int
+    t: float
+    members: tuple[str, ...]
+    pts: tuple[tuple[float, float], ...]
+    area: float
+
+    def encode(self) -> bytes:
+        return _pack({
+            "v": VERSION, "leader": self.leader, "epoch": int(self.epoch), "t": float(self.t),
+            "members": list(self.members), "pts": [_fl(p) for p in self.pts], "area": float(self.area),
+        })
+
+    @classmethod
+    def decode(cls, data: bytes) -> Intersection:
+        m = _unpack(data, cls.TYPE)
+        members = _require(m, "members")
+        if not isinstance(members, list) or len(members) > MAX_POLYGON_POINTS:
+            raise ProtocolError("'members' must be a list of peer ids")
+        return cls(
+            leader=_ident(_require(m, "leader"), "'leader'"),
+            epoch=_int(m, "epoch", 0),
+            t=_float(m, "t"),
+            members=tuple(_ident(x, "member id") for x in members),
+            pts=_polygon(m, "pts", allow_empty=True),
+            area=_float(m, "area", 0.0, MAX_POSITION**2),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class DepthRequest:
+    """A camera frame sent to a depth worker, with optional sparse metric depths (u, v, z)."""
+
+    TYPE: ClassVar[str] = "DepthRequest"
+    peer: str
+    frame: int
+    t: float
+    enc: str
+    img: bytes
+    points: tuple[tuple[float, float, float], ...] | None = None
+
+    def encode(self) -> bytes:
+        m: dict[str, Any] = {
+            "v": VERSION, "peer": self.peer, "frame": int(self.frame), "t": float(self.t), "enc": self.enc,
+            "img": bytes(self.img),
+        }
+        if self.points is not None:
+            m["points"] = [_fl(p) for p in self.points]
+        return _pack(m)
+
+    @classmethod
+    def decode(cls, data: bytes) -> DepthRequest:
+        m = _unpack(data, cls.TYPE)
+        points = None
+        if m.get("points") is not None:
+            points = _points(m, "points", 3, MAX_DEPTH_POINTS, 1e6)
+        return cls(
+            peer=_ident(_require(m, "peer"), "'peer'"),
+            frame=_int(m, "frame"),
+            t=_float(m, "t"),
+            enc=_enum(m, "enc", IMAGE_ENCODINGS),
+            img=_bytes(m, "img"),
+            points=points,  # type: ignore[arg-type]
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class DepthReply:
+    """A depth map for one request: f16, row-major h×w, metric after alignment."""
+
+    TYPE: ClassVar[str] = "DepthReply"
+    model: str
+    frame: int
+    w: int
+    h: int
+    kind: str
+    dtype: str
+    data: bytes
+    scale: float | None
+    shift: float | None
+    infer_ms: float
+    total_ms: float
+
+    def encode(self) -> bytes:
+        return _pack({
+            "v": VERSION, "model": self.model, "frame": int(self.frame), "w": int(self.w), "h": int(self.h),
+            "kind": self.kind, "dtype": self.dtype, "data": bytes(self.data),
+            "scale": None if self.scale is None else float(self.scale),
+            "shift": None if self.shift is None else float(self.shift),
+            "infer_ms": float(self.infer_ms), "total_ms": float(self.total_ms),
+        })
+
+    @classmethod
+    def decode(cls, data: bytes) -> DepthReply:
+        m = _unpack(data, cls.TYPE)
+        return cls._from_map(m)
+
+    @classmethod
+    def _from_map(cls, m: dict) -> DepthReply:
+        w = _int(m, "w", 1, MAX_IMAGE_SIDE)
+        h = _int(m, "h", 1, MAX_IMAGE_SIDE)
+        payload = _bytes(m, "data")
+        if len(payload) != w * h * 2:
+            raise ProtocolError(f"'data' holds {len(payload)} bytes, expected {w}x{h} f16 = {w * h * 2}")
+        return cls(
+            model=_ident(_require(m, "model"), "'model'"),
+            frame=_int(m, "frame"),
+            w=w,
+            h=h,
+            kind=_enum(m, "kind", DEPTH_KINDS),
+            dtype=_enum(m, "dtype", DEPTH_DTYPES),
+            data=payload,
+            scale=_opt_float(m, "scale"),
+            shift=_opt_float(m, "shift"),
+            infer_ms=_float(m, "infer_ms", 0.0),
+            total_ms=_float(m, "total_ms", 0.0),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class DepthError:
+    """The failure form of DepthReply: `v, error`."""
+
+    TYPE: ClassVar[str] = "DepthError"
+    error: str
+
+    def encode(self) -> bytes:
+        return _pack({"v": VERSION, "error": self.error[:1024]})
+
+    @classmethod
+    def decode(cls, data: bytes) -> DepthError:
+        m = _unpack(data, cls.TYPE)
+        return cls(error=_str(m, "error", 1024))
+
+
+def decode_depth_reply(data: bytes) -> DepthReply | DepthError:
+    """A worker answers either a DepthReply or, on failure, `{v, error}`."""
+    m = _unpack(data, "DepthReply")
+    if "error" in m:
+        if len(data) > MAX_BYTES["DepthError"]:
+            raise ProtocolError("DepthError payload too large")
+        return DepthError(error=_str(m, "error", 1024))
+    return DepthReply._from_map(m)
+
+
+# ----------------------------------------------------------------------------- key expressions
+
+PREFIX = "coplanar"
+TOPICS = ("alive", "pose", "hull", "status", "seats", "intersection", "depth")
+MESSAGE_CLASSES: dict[str, type] = {
+    "pose": Pose,
+    "hull": Hull,
+    "status": Status,
+    "seats": Seats,
+    "intersection": Intersection,
+}
+
+
+def check_id(value: str, what: str = "id") -> str:
+    """Validate a room, peer or model id for key building; ValueError with the rule otherwise."""
+    if not isinstance(value, str) or not _ID_RE.match(value):
+        raise ValueError(f"{what} {value!r} must be 1-64 characters of A-Z, a-z, 0-9, '_' or '-'")
+    return value
+
+
+def key_alive(room: str, peer: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/alive/{check_id(peer, 'peer id')}"
+
+
+def key_alive_all(room: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/alive/*"
+
+
+def key_pose(room: str, peer: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/peer/{check_id(peer, 'peer id')}/pose"
+
+
+def key_hull(room: str, peer: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/peer/{check_id(peer, 'peer id')}/hull"
+
+
+def key_status(room: str, peer: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/peer/{check_id(peer, 'peer id')}/status"
+
+
+def key_peer_all(room: str, topic: str) -> str:
+    if topic not in ("pose", "hull", "status"):
+        raise ValueError(f"per-peer topic must be pose, hull or status, not {topic!r}")
+    return f"{PREFIX}/{check_id(room, 'room')}/peer/*/{topic}"
+
+
+def key_seats(room: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/seats"
+
+
+def key_intersection(room: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/intersection"
+
+
+def key_room_all(room: str) -> str:
+    return f"{PREFIX}/{check_id(room, 'room')}/**"
+
+
+def key_depth(model: str) -> str:
+    return f"{PREFIX}/depth/{check_id(model, 'model name')}"
+
+
+@dataclass(frozen=True, slots=True)
+class ParsedKey:
+    room: str | None  # None for depth keys, which are not per room
+    peer: str | None  # the peer the key belongs to (alive/pose/hull/status); the model for depth
+    topic: str
+
+
+def parse_key(key: str) -> ParsedKey:
+    """Split a coplanar key expression; ProtocolError for anything that is not one."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != PREFIX:
+        raise ProtocolError(f"not a coplanar key: {key!r}")
+    if parts[1] == "depth" and len(parts) == 3 and _ID_RE.match(parts[2]):
+        return ParsedKey(None, parts[2], "depth")
+    room = parts[1]
+    if not _ID_RE.match(room):
+        raise ProtocolError(f"bad room in key {key!r}")
+    if len(parts) == 3 and parts[2] in ("seats", "intersection"):
+        return ParsedKey(room, None, parts[2])
+    if len(parts) == 4 and parts[2] == "alive" and _ID_RE.match(parts[3]):
+        return ParsedKey(room, parts[3], "alive")
+    if len(parts) == 5 and parts[2] == "peer" and _ID_RE.match(parts[3]) and parts[4] in ("pose", "hull", "status"):
+        return ParsedKey(room, parts[3], parts[4])
+    raise ProtocolError(f"not a coplanar key: {key!r}")
+
+
+def decode_for_key(key: str, payload: bytes):
+    """Decode a publication by its key, rejecting a sender that is not the key's peer (spoofing)."""
+    parsed = parse_key(key)
+    cls = MESSAGE_CLASSES.get(parsed.topic)
+    if cls is None:
+        raise ProtocolError(f"key {key!r} carries no publication payload")
+    msg = cls.decode(payload)
+    if parsed.peer is not None and msg.peer != parsed.peer:
+        raise ProtocolError(f"sender {msg.peer!r} published on {parsed.peer!r}'s key")
+    return msg
+
+
+# ----------------------------------------------------------------------------- schemas (MCAP)
+
+
+def _schema(title: str, props: dict, required: list[str]) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": f"coplanar protocol v{VERSION} {title.split('.')[-1]}, msgpack-encoded on the wire",
+        "type": "object",
+        "properties": {"v": {"const": VERSION}, **props},
+        "required": ["v", *required],
+    }
+
+
+_ID = {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$"}
+_NUM = {"type": "number"}
+_UINT = {"type": "integer", "minimum": 0}
+_PT2 = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
+_POLY = {"type": "array", "items": _PT2, "maxItems": MAX_POLYGON_POINTS}
+_OPT_NUM = {"type": ["number", "null"]}
+
+SCHEMAS: dict[str, dict] = {
+    "coplanar.Pose": _schema("coplanar.Pose", {
+        "peer": _ID, "seq": _UINT, "t": _NUM, "state": {"enum": list(STATES)},
+        "p": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
+        "q": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
+        "scaled": {"type": "boolean"}, "mode": {"enum": list(MODES)},
+        "seat": {"type": ["integer", "null"], "minimum": 0},
+    }, ["peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat"]),
+    "coplanar.Hull": _schema("coplanar.Hull", {
+        "peer": _ID, "seq": _UINT, "t": _NUM, "pts": _POLY, "inliers": _UINT, "rms": _NUM,
+        "scaled": {"type": "boolean"},
+    }, ["peer", "seq", "t", "pts", "inliers", "rms", "scaled"]),
+    "coplanar.Status": _schema("coplanar.Status", {
+        "peer": _ID, "t": _NUM, "state": {"enum": list(STATES)}, "fps": _NUM, "scaled": {"type": "boolean"},
+        "scale": _OPT_NUM, "leader": {"type": ["string", "null"]}, "rejected": _UINT,
+    }, ["peer", "t", "state", "fps", "scaled", "scale", "leader", "rejected"]),
+    "coplanar.Seats": _schema("coplanar.Seats", {
+        "leader": _ID, "epoch": _UINT, "n": _UINT,
+        "seats": {"type": "object", "additionalProperties": _UINT}, "t": _NUM,
+    }, ["leader", "epoch", "n", "seats"]),
+    "coplanar.Intersection": _schema("coplanar.Intersection", {
+        "leader": _ID, "epoch": _UINT, "t": _NUM, "members": {"type": "array", "items": _ID},
+        "pts": _POLY, "area": _NUM,
+    }, ["leader", "epoch", "t", "members", "pts", "area"]),
+    "coplanar.DepthRequest": _schema("coplanar.DepthRequest", {
+        "peer": _ID, "frame": {"type": "integer"}, "t": _NUM, "enc": {"enum": list(IMAGE_ENCODINGS)},
+        "img": {"type": "string", "contentEncoding": "base64", "description": "msgpack bin"},
+        "points": {"type": "array", "items": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}},
+    }, ["peer", "frame", "t", "enc", "img"]),
+    "coplanar.DepthReply": _schema("coplanar.DepthReply", {
+        "model": _ID, "frame": {"type": "integer"}, "w": _UINT, "h": _UINT,
+        "kind": {"enum": list(DEPTH_KINDS)}, "dtype": {"enum": list(DEPTH_DTYPES)},
+        "data": {"type": "string", "contentEncoding": "base64", "description": "msgpack bin, f16 h*w"},
+        "scale": _OPT_NUM, "shift": _OPT_NUM, "infer_ms": _NUM, "total_ms": _NUM, "error": {"type": "string"},
+    }, []),
+}
+
+TOPIC_SCHEMA: dict[str, str] = {
+    "pose": "coplanar.Pose",
+    "hull": "coplanar.Hull",
+    "status": "coplanar.Status",
+    "seats": "coplanar.Seats",
+    "intersection": "coplanar.Intersection",
+}

@@ -1,0 +1,192 @@
+"""The wire protocol: round trips, golden bytes, every validation rule, and decoding fuzz."""
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from shared import protocol as P
+from tests.golden_messages import GOLDEN, GOLDEN_DIR
+
+DECODERS = [P.Pose, P.Hull, P.Status, P.Seats, P.Intersection, P.DepthRequest, P.DepthReply, P.DepthError]
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN))
+def test_golden_bytes_match_encoder_and_decoder(name):
+    msg = GOLDEN[name]
+    golden = (GOLDEN_DIR / f"{name}.msgpack").read_bytes()
+    assert msg.encode() == golden, f"{name} encoding drifted from the golden vector"
+    assert type(msg).decode(golden) == msg
+
+
+def test_every_message_carries_version_one():
+    for msg in GOLDEN.values():
+        assert msgpack.unpackb(msg.encode())["v"] == 1
+
+
+def _raw(name):
+    return msgpack.unpackb(GOLDEN[name].encode(), raw=False)
+
+
+def _pack(m):
+    return msgpack.packb(m, use_bin_type=True)
+
+
+def _rejects(cls, m):
+    with pytest.raises(P.ProtocolError):
+        cls.decode(_pack(m))
+
+
+def test_unknown_keys_are_ignored():
+    m = _raw("Pose")
+    m["future_field"] = {"anything": [1, 2, 3]}
+    assert P.Pose.decode(_pack(m)) == GOLDEN["Pose"]
+
+
+@pytest.mark.parametrize("name", ["Pose", "Hull", "Status", "Seats", "Intersection", "DepthRequest", "DepthReply"])
+def test_missing_required_key_is_rejected(name):
+    cls = getattr(P, name)
+    optional = {"points", "t"} if name in ("DepthRequest", "Seats") else set()
+    optional |= {"scale", "shift"} if name == "DepthReply" else set()
+    optional |= {"seat"} if name == "Pose" else set()
+    optional |= {"scale", "leader"} if name == "Status" else set()
+    for key in _raw(name):
+        if key in optional:
+            continue
+        m = _raw(name)
+        del m[key]
+        _rejects(cls, m)
+
+
+@pytest.mark.parametrize("key,bad", [
+    ("seq", -1), ("seq", 1.5), ("seq", True), ("t", "now"), ("t", math.nan), ("t", math.inf),
+    ("state", "flying"), ("mode", "party"), ("scaled", 1), ("peer", "no spaces"), ("peer", "x" * 65),
+    ("p", [0.0, 0.0]), ("p", [0.0, math.nan, 0.0]), ("p", [1e4 + 1, 0.0, 0.0]),
+    ("q", [0.0, 0.0, 0.0, 1.01]), ("q", [0.0, 0.0, 0.0]), ("seat", -1), ("v", 2), ("v", "1"),
+])
+def test_pose_field_rules(key, bad):
+    m = _raw("Pose")
+    m[key] = bad
+    _rejects(P.Pose, m)
+
+
+def test_quaternion_tolerance_is_1e3():
+    m = _raw("Pose")
+    m["q"] = [0.0, 0.0, 0.0, 1.0009]
+    assert P.Pose.decode(_pack(m)).q[3] == pytest.approx(1.0009)
+
+
+def test_polygon_rules():
+    m = _raw("Hull")
+    m["pts"] = m["pts"][::-1]  # clockwise
+    _rejects(P.Hull, m)
+    m["pts"] = [[0.0, 0.0], [1.0, 0.0], [0.2, 0.2], [0.0, 1.0]]  # not convex
+    _rejects(P.Hull, m)
+    m["pts"] = [[0.0, 0.0], [1.0, 0.0]]
+    _rejects(P.Hull, m)
+    m["pts"] = [[math.cos(a), math.sin(a)] for a in [2 * math.pi * i / 4097 for i in range(4097)]]
+    _rejects(P.Hull, m)
+    m["pts"] = [[math.cos(a), math.sin(a)] for a in [2 * math.pi * i / 4096 for i in range(4096)]]
+    assert len(P.Hull.decode(_pack(m)).pts) == 4096
+    inter = _raw("Intersection")
+    inter["pts"] = []
+    inter["area"] = 0.0
+    assert P.Intersection.decode(_pack(inter)).pts == ()
+
+
+def test_oversized_payload_is_rejected_before_parsing():
+    m = _raw("Pose")
+    m["padding"] = "x" * 2000
+    _rejects(P.Pose, m)
+
+
+def test_seats_rules():
+    m = _raw("Seats")
+    m["seats"] = {"alice": 0, "bob": 0}
+    _rejects(P.Seats, m)
+    m["seats"] = {"alice": 3}
+    _rejects(P.Seats, m)
+    m["seats"] = {"bad id!": 0}
+    _rejects(P.Seats, m)
+
+
+def test_depth_reply_data_length_must_match_shape():
+    m = _raw("DepthReply")
+    m["w"] = 3
+    _rejects(P.DepthReply, m)
+
+
+def test_depth_reply_or_error():
+    assert isinstance(P.decode_depth_reply(GOLDEN["DepthReply"].encode()), P.DepthReply)
+    err = P.decode_depth_reply(GOLDEN["DepthError"].encode())
+    assert isinstance(err, P.DepthError) and "decoded" in err.error
+
+
+def test_keys_build_and_parse():
+    assert P.key_pose("lab", "alice") == "coplanar/lab/peer/alice/pose"
+    assert P.parse_key("coplanar/lab/peer/alice/hull") == P.ParsedKey("lab", "alice", "hull")
+    assert P.parse_key("coplanar/lab/alive/bob") == P.ParsedKey("lab", "bob", "alive")
+    assert P.parse_key("coplanar/lab/seats") == P.ParsedKey("lab", None, "seats")
+    assert P.parse_key(P.key_depth("dpt_hybrid_384")) == P.ParsedKey(None, "dpt_hybrid_384", "depth")
+    assert P.key_room_all("lab") == "coplanar/lab/**"
+    for bad in ["other/lab/seats", "coplanar/lab/peer/alice", "coplanar/l a b/seats", "coplanar/lab/peer/a/x"]:
+        with pytest.raises(P.ProtocolError):
+            P.parse_key(bad)
+    with pytest.raises(ValueError):
+        P.key_pose("lab", "a/b")
+
+
+def test_spoofed_sender_is_rejected():
+    payload = GOLDEN["Pose"].encode()  # peer "alice"
+    assert P.decode_for_key("coplanar/lab/peer/alice/pose", payload) == GOLDEN["Pose"]
+    with pytest.raises(P.ProtocolError, match="spoof|published on"):
+        P.decode_for_key("coplanar/lab/peer/bob/pose", payload)
+
+
+def test_schemas_cover_every_topic():
+    for topic, name in P.TOPIC_SCHEMA.items():
+        schema = P.SCHEMAS[name]
+        assert schema["title"] == name
+        assert set(schema["required"]) <= set(schema["properties"])
+        assert P.MESSAGE_CLASSES[topic].TYPE == name.split(".")[1]
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.binary(max_size=512), cls=st.sampled_from(DECODERS))
+def test_random_bytes_only_raise_protocol_error(data, cls):
+    try:
+        cls.decode(data)
+    except P.ProtocolError:
+        pass
+
+
+_json_leaf = st.one_of(
+    st.none(), st.booleans(), st.integers(min_value=-(2**64), max_value=2**64), st.floats(allow_nan=True),
+    st.text(max_size=8), st.binary(max_size=8),
+)
+_values = st.recursive(_json_leaf, lambda c: st.one_of(st.lists(c, max_size=5),
+                                                        st.dictionaries(st.text(max_size=5), c, max_size=5)),
+                       max_leaves=20)
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(name=st.sampled_from(sorted(GOLDEN)), key_choice=st.integers(0, 100), value=_values,
+       flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=4))
+def test_mutated_messages_only_raise_protocol_error(name, key_choice, value, flips):
+    cls = type(GOLDEN[name])
+    m = _raw(name)
+    keys = sorted(m)
+    m[keys[key_choice % len(keys)]] = value
+    try:
+        payload = bytearray(_pack(m))
+    except (OverflowError, ValueError, TypeError):
+        return  # the value itself cannot be msgpack-encoded; nothing reaches the wire
+    for pos, byte in flips:
+        payload[pos % len(payload)] = byte
+    for decode in (cls.decode, P.decode_depth_reply, lambda b: P.decode_for_key("coplanar/r/peer/alice/pose", b)):
+        try:
+            decode(bytes(payload))
+        except P.ProtocolError:
+            pass
