@@ -86,7 +86,9 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise UserError(f"could not open a zenoh session ({exc}); check --listen/--connect endpoints and ports") from exc
+        raise UserError(
+            f"could not open a zenoh session ({exc}); check the --listen/--connect endpoints and that ports are free"
+        ) from exc
 
 
 def loopback_config(port: int, connect_ports: list[int] | tuple[int, ...] = ()) -> zenoh.Config:
