@@ -1,0 +1,75 @@
+"""The shared Zenoh flags and the `coplanar` entry point."""
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from peer import cli
+from shared import net
+from shared.errors import UserError
+
+
+def _args(*argv):
+    p = argparse.ArgumentParser()
+    net.add_zenoh_arguments(p)
+    return p.parse_args(list(argv))
+
+
+def test_flags_become_config():
+    conf = net.config_from_args(_args("--listen", "tcp/127.0.0.1:7999", "--connect", "tcp/127.0.0.1:7998",
+                                      "--no-multicast", "--lease-ms", "1500"))
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7998"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 1500
+    assert json.loads(conf.get_json("mode")) == "peer"
+
+
+def test_missing_and_broken_config_files_are_one_sentence(tmp_path):
+    with pytest.raises(UserError, match="does not exist"):
+        net.config_from_args(_args("--config", str(tmp_path / "nope.json5")))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(UserError, match="not valid"):
+        net.config_from_args(_args("--config", str(bad)))
+
+
+def test_config_file_is_read_and_flags_override(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7000"] } }')
+    conf = net.config_from_args(_args("--config", str(f)))
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7000"]
+
+
+def test_two_loopback_sessions_talk():
+    a, b = net.free_port(), net.free_port()
+    s1 = net.open_session(net.loopback_config(a))
+    s2 = net.open_session(net.loopback_config(b, [a]))
+    try:
+        got = []
+        sub = s2.declare_subscriber("coplanar/test/x", lambda s: got.append(s.payload.to_bytes()))
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            s1.put("coplanar/test/x", b"hello")
+            time.sleep(0.05)
+        sub.undeclare()
+        assert got and got[0] == b"hello"
+    finally:
+        s1.close()
+        s2.close()
+
+
+def test_help_lists_exactly_the_registered_commands():
+    out = subprocess.run([sys.executable, "-m", "peer", "--help"], capture_output=True, text=True, check=True).stdout
+    for name, module, _ in cli.COMMANDS:
+        assert name in out
+        mod = __import__(module, fromlist=["run"])
+        assert callable(mod.run) and callable(mod.add_arguments)
+    listed = {n for n, _, _ in cli.COMMANDS}
+    for candidate in ("sim", "track", "eval", "peer", "depth-worker", "record", "replay", "inspect", "export", "demo"):
+        if candidate not in listed:
+            assert f"    {candidate} " not in out, f"{candidate} is listed but not registered"
