@@ -1,0 +1,259 @@
+"""Plane estimation over time (paper, section "Plane Estimation"): estimate, lock, refine.
+
+Each frame's 3-D points (SLAM map points seen in the frame, or rendered depth
+back-projected with `--tracker groundtruth`) go through RANSAC + least squares
+(`fit_plane`). The table frame T_SP is locked only once several consecutive estimates
+agree, and after that it is the reference every other peer aligns to, so it must not
+jitter: small disagreements are ignored; only a large change that persists over many
+estimates (the map was re-scaled, the first lock caught the wrong plane) or a forced
+re-estimate moves it.
+
+The hull is the whole table, not one frame's view of it: the inliers of every frame are
+accumulated in the locked table frame on a grid of cells, and the hull is taken over the
+largest connected group of cells, so it grows as the camera sees more of the table while
+stray coplanar points (where a wall crosses the table's height) stay out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from shared.geometry import PlaneFit, convex_hull, fit_plane, plane_pose, points_to_table, polygon_area
+
+
+@dataclass(frozen=True)
+class PlaneConfig:
+    threshold: float = 0.01  # RANSAC inlier distance (metres once scaled)
+    min_points: int = 30  # fewer points in a frame: no estimate from it
+    stable_estimates: int = 4  # consecutive agreeing estimates before the frame locks
+    agree_deg: float = 2.0  # two estimates agree when their normals are this close ...
+    agree_offset: float = 0.02  # ... and their planes this close along the normal
+    relock_deg: float = 6.0  # after lock, a change this large ...
+    relock_offset: float = 0.05  # ... or this far along the normal ...
+    relock_estimates: int = 12  # ... sustained over this many estimates re-locks the frame
+    check_every: int = 5  # after lock, run RANSAC (for the re-lock test) every this many frames
+    cell: float = 0.02  # accumulation grid cell (table frame, x-z)
+    link_cells: int = 1  # cells this close count as connected (raise for sparse map points)
+    max_extent: float = 10.0  # ignore accumulated points farther than this from the origin
+    hull_change_area: float = 0.005  # publish a new hull when its area changes by this fraction ...
+    hull_change_dist: float = 0.005  # ... or its bounding box by this much
+
+
+@dataclass(frozen=True)
+class PlaneUpdate:
+    """What one frame changed: the frame locked/re-locked, the hull changed, or nothing."""
+
+    locked: bool  # the table frame is locked (after this frame)
+    frame_changed: bool  # T_SP was (re)locked this frame
+    hull_changed: bool  # the hull differs enough from the last one reported
+
+
+def _oriented(fit: PlaneFit, camera_center: np.ndarray) -> tuple[np.ndarray, float]:
+    """Normal and offset with the normal pointing to the camera's side (as the table frame's y)."""
+    n = np.asarray(fit.normal, dtype=float)
+    d = float(fit.offset)
+    if float(n @ camera_center) + d < 0.0:
+        n, d = -n, -d
+    return n, d
+
+
+def _planes_agree(n1, d1, n2, d2, deg: float, offset: float, at: np.ndarray) -> bool:
+    """Normals within `deg` and planes within `offset` of each other near the point `at`."""
+    angle = math.degrees(math.acos(float(np.clip(n1 @ n2, -1.0, 1.0))))
+    gap = abs(float(n1 @ at) + d1 - (float(n2 @ at) + d2))
+    return angle <= deg and gap <= offset
+
+
+class PlaneEstimator:
+    """Estimate → lock → refine the table plane of one peer, and grow its hull."""
+
+    def __init__(self, config: PlaneConfig | None = None, rng: np.random.Generator | None = None) -> None:
+        self.config = config or PlaneConfig()
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the plane: the next frames estimate and lock a new one (a forced re-estimate)."""
+        self.T_SP: np.ndarray | None = None
+        self.normal: np.ndarray | None = None  # locked plane in S: normal·x + offset = 0
+        self.offset = 0.0
+        self.rms = 0.0
+        self.estimates = 0  # RANSAC estimates so far (for stats)
+        self.relocks = 0
+        self._candidates: list[tuple[np.ndarray, float, np.ndarray]] = []
+        self._disagree = 0
+        self._frames_since_check = 0
+        self._cells: dict[tuple[int, int], list[float]] = {}  # cell -> [sum x, sum z, hits]
+        self._sq_sum = 0.0
+        self._hits = 0
+        self.hull = np.zeros((0, 2))  # (M,2) x-z in the table frame, CCW
+        self._reported_hull = np.zeros((0, 2))
+
+    @property
+    def locked(self) -> bool:
+        return self.T_SP is not None
+
+    @property
+    def inliers(self) -> int:
+        """Accumulated inlier points behind the hull."""
+        return self._hits
+
+    def update(self, points_S: np.ndarray, camera_center_S: np.ndarray) -> PlaneUpdate:
+        """Feed one frame's 3-D points (SLAM frame) and camera centre; returns what changed."""
+        cfg = self.config
+        pts = np.asarray(points_S, dtype=float).reshape(-1, 3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        cam = np.asarray(camera_center_S, dtype=float).reshape(3)
+        if len(pts) < cfg.min_points:
+            return PlaneUpdate(self.locked, False, False)
+        if not self.locked:
+            return self._try_lock(pts, cam)
+        frame_changed = False
+        self._frames_since_check += 1
+        if self._frames_since_check >= cfg.check_every:
+            self._frames_since_check = 0
+            frame_changed = self._check_relock(pts, cam)
+        hull_changed = self._accumulate(pts) or frame_changed
+        return PlaneUpdate(True, frame_changed, hull_changed)
+
+    # --- estimate and lock ---------------------------------------------------------------
+    def _estimate(self, pts: np.ndarray, cam: np.ndarray) -> tuple[PlaneFit, np.ndarray, float] | None:
+        try:
+            fit = fit_plane(pts, threshold=self.config.threshold, rng=self.rng)
+        except ValueError:
+            return None
+        if int(np.count_nonzero(fit.inliers)) < self.config.min_points:
+            return None
+        self.estimates += 1
+        n, d = _oriented(fit, cam)
+        return fit, n, d
+
+    def _try_lock(self, pts: np.ndarray, cam: np.ndarray) -> PlaneUpdate:
+        cfg = self.config
+        est = self._estimate(pts, cam)
+        if est is None:
+            return PlaneUpdate(False, False, False)
+        fit, n, d = est
+        centroid = pts[fit.inliers].mean(axis=0)
+        if self._candidates:
+            ln, ld, _ = self._candidates[-1]
+            if not _planes_agree(n, d, ln, ld, cfg.agree_deg, cfg.agree_offset, centroid):
+                self._candidates.clear()
+        self._candidates.append((n, d, centroid))
+        if len(self._candidates) < cfg.stable_estimates:
+            return PlaneUpdate(False, False, False)
+        self._lock(fit, pts, cam, n, d)
+        self._accumulate(pts)
+        return PlaneUpdate(True, True, True)
+
+    def _lock(self, fit: PlaneFit, pts: np.ndarray, cam: np.ndarray, n: np.ndarray, d: float) -> None:
+        self.T_SP = np.asarray(plane_pose(fit, pts, cam), dtype=float)
+        # The frame's y axis is the normal toward the camera; keep the plane equation consistent with it.
+        self.normal = self.T_SP[:3, 1].copy()
+        self.offset = -float(self.normal @ self.T_SP[:3, 3])
+        self.rms = float(fit.rms)
+        self._candidates.clear()
+        self._disagree = 0
+        self._frames_since_check = 0
+        self._cells.clear()
+        self._sq_sum = 0.0
+        self._hits = 0
+        self.hull = np.zeros((0, 2))
+        self._reported_hull = np.zeros((0, 2))
+
+    def _check_relock(self, pts: np.ndarray, cam: np.ndarray) -> bool:
+        cfg = self.config
+        est = self._estimate(pts, cam)
+        if est is None:
+            return False
+        fit, n, d = est
+        centroid = pts[fit.inliers].mean(axis=0)
+        if _planes_agree(n, d, self.normal, self.offset, cfg.relock_deg, cfg.relock_offset, centroid):
+            self._disagree = 0
+            return False
+        self._disagree += 1
+        if self._disagree < cfg.relock_estimates:
+            return False
+        self._lock(fit, pts, cam, n, d)
+        self.relocks += 1
+        return True
+
+    # --- hull ----------------------------------------------------------------------------
+    def _accumulate(self, pts: np.ndarray) -> bool:
+        cfg = self.config
+        dist = pts @ self.normal + self.offset
+        mask = np.abs(dist) <= cfg.threshold
+        if not np.any(mask):
+            return False
+        local = points_to_table(self.T_SP, pts[mask])
+        xz = local[:, [0, 2]]
+        near = np.all(np.abs(xz) <= cfg.max_extent, axis=1)
+        xz = xz[near]
+        self._sq_sum += float(np.sum(dist[mask][near] ** 2))
+        cells, inverse = np.unique(np.floor(xz / cfg.cell).astype(np.int64), axis=0, return_inverse=True)
+        sums = np.zeros((len(cells), 3))
+        np.add.at(sums, inverse.reshape(-1), np.column_stack([xz, np.ones(len(xz))]))
+        for (i, j), (sx, sz, hits) in zip(map(tuple, cells), sums, strict=True):
+            c = self._cells.get((i, j))
+            if c is None:
+                self._cells[(i, j)] = [sx, sz, hits]
+            else:
+                c[0] += sx
+                c[1] += sz
+                c[2] += hits
+        self._hits += len(xz)
+        if self._hits:
+            self.rms = math.sqrt(self._sq_sum / self._hits)
+        self.hull = self._table_hull()
+        if self._hull_differs(self.hull, self._reported_hull):
+            self._reported_hull = self.hull.copy()
+            return True
+        return False
+
+    def _table_hull(self) -> np.ndarray:
+        """Convex hull of the largest connected group of occupied cells (cell means as points)."""
+        if not self._cells:
+            return np.zeros((0, 2))
+        keys = np.array(list(self._cells.keys()), dtype=np.int64)
+        vals = np.array(list(self._cells.values()), dtype=float)
+        lo = keys.min(axis=0)
+        idx = keys - lo
+        grid = np.zeros(tuple(idx.max(axis=0) + 1), dtype=bool)
+        grid[idx[:, 0], idx[:, 1]] = True
+        linked = grid
+        if self.config.link_cells > 0:
+            linked = ndimage.binary_dilation(grid, structure=np.ones((3, 3), bool),
+                                             iterations=self.config.link_cells)
+        labels, count = ndimage.label(linked, structure=np.ones((3, 3), bool))
+        cell_label = labels[idx[:, 0], idx[:, 1]]
+        if count > 1:
+            weight = np.bincount(cell_label, weights=vals[:, 2], minlength=count + 1)
+            weight[0] = 0.0
+            keep = cell_label == int(np.argmax(weight))
+        else:
+            keep = np.ones(len(keys), dtype=bool)
+        means = vals[keep, :2] / vals[keep, 2:3]
+        if len(means) < 3:
+            return np.zeros((0, 2))
+        try:
+            hull = np.asarray(convex_hull(means), dtype=float).reshape(-1, 2)
+        except ValueError:
+            return np.zeros((0, 2))
+        if len(hull) < 3 or polygon_area(hull) <= 0.0:
+            return np.zeros((0, 2))
+        return hull
+
+    def _hull_differs(self, a: np.ndarray, b: np.ndarray) -> bool:
+        if len(a) < 3:
+            return False
+        if len(b) < 3:
+            return True
+        area_a, area_b = polygon_area(a), polygon_area(b)
+        if abs(area_a - area_b) > self.config.hull_change_area * max(area_b, 1e-12):
+            return True
+        box = np.concatenate([a.min(axis=0) - b.min(axis=0), a.max(axis=0) - b.max(axis=0)])
+        return bool(np.max(np.abs(box)) > self.config.hull_change_dist)

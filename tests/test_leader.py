@@ -1,0 +1,104 @@
+"""Pure coordination logic: election, stable seats, the shared area, epochs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from peer.leader import Coordination, assign_seats, compute_intersection, elect_leader, seat_count
+from shared.protocol import Intersection, Seats
+
+
+def rect(cx, cz, w, d):
+    return np.array([[cx - w / 2, cz - d / 2], [cx + w / 2, cz - d / 2], [cx + w / 2, cz + d / 2],
+                     [cx - w / 2, cz + d / 2]])
+
+
+def test_smallest_live_id_leads():
+    assert elect_leader(["carol", "alice", "bob"]) == "alice"
+    assert elect_leader([]) is None
+
+
+def test_seats_first_assignment_in_id_order():
+    assert assign_seats({}, ["c", "a", "b"]) == {"a": 0, "b": 1, "c": 2}
+
+
+def test_seats_leave_keeps_others_and_n():
+    seats = assign_seats({}, ["a", "b", "c"])
+    after = assign_seats(seats, ["a", "c"])
+    assert after == {"a": 0, "c": 2}
+    assert seat_count(after) == 3  # c's angle does not move when b leaves
+
+
+def test_seats_join_fills_hole_then_grows():
+    seats = {"a": 0, "c": 2}
+    after = assign_seats(seats, ["a", "c", "d"])
+    assert after == {"a": 0, "c": 2, "d": 1}
+    grown = assign_seats(after, ["a", "c", "d", "b"])
+    assert grown["b"] == 3 and {k: grown[k] for k in ("a", "c", "d")} == after
+    assert seat_count(grown) == 4
+
+
+def test_seats_duplicate_claim_goes_to_smaller_id():
+    assert assign_seats({"a": 0, "b": 0}, ["a", "b"]) == {"a": 0, "b": 1}
+
+
+def test_intersection_matches_shapely():
+    hulls = {"a": rect(0, 0, 1.2, 0.8), "b": rect(0.1, 0.05, 0.9, 0.9), "c": rect(-0.05, 0, 1.6, 0.6)}
+    pts, area, members = compute_intersection(hulls)
+    expected = Polygon(hulls["a"]).intersection(Polygon(hulls["b"])).intersection(Polygon(hulls["c"]))
+    assert members == ["a", "b", "c"]
+    assert area == pytest.approx(expected.area, rel=1e-9)
+    assert Polygon(pts).symmetric_difference(expected).area < 1e-9
+
+
+def test_intersection_skips_degenerate_and_handles_disjoint():
+    pts, area, members = compute_intersection({"a": rect(0, 0, 1, 1), "b": np.zeros((0, 2)),
+                                               "c": np.array([[0, 0], [1, 1]])})
+    assert members == ["a"] and area == pytest.approx(1.0)
+    pts, area, members = compute_intersection({"a": rect(0, 0, 1, 1), "b": rect(5, 5, 1, 1)})
+    assert area == 0.0 and len(pts) == 0 and members == ["a", "b"]
+    assert compute_intersection({})[2] == []
+
+
+def test_leader_publishes_increasing_epochs_only_on_change():
+    c = Coordination("a")
+    c.set_live(["a", "b"])
+    s1 = c.leader_seats(1.0)
+    assert s1 is not None and s1.seats == {"a": 0, "b": 1} and s1.n == 2
+    assert c.leader_seats(1.1) is None  # nothing changed
+    c.set_hull("a", rect(0, 0, 1, 1))
+    c.set_hull("b", rect(0.5, 0, 1, 1))
+    i1 = c.leader_intersection(1.2)
+    assert i1 is not None and i1.epoch > s1.epoch and i1.area == pytest.approx(0.5)
+    assert c.leader_intersection(1.3) is None
+    c.set_live(["a", "b", "c"])
+    s2 = c.leader_seats(1.4)
+    assert s2 is not None and s2.epoch > i1.epoch and s2.seats["c"] == 2
+
+
+def test_follower_keeps_newest_from_current_leader_and_new_leader_goes_above():
+    c = Coordination("b")
+    c.set_live(["a", "b", "c"])
+    assert c.leader == "a" and not c.is_leader
+    assert c.accept_seats(Seats(leader="a", epoch=7, n=3, seats={"a": 0, "b": 1, "c": 2}))
+    assert not c.accept_seats(Seats(leader="a", epoch=6, n=3, seats={"a": 0, "b": 2, "c": 1}))
+    assert c.seat_of("b") == 1
+    assert not c.accept_intersection(Intersection(leader="c", epoch=99, t=0.0, members=(), pts=(), area=0.0))
+    assert c.accept_intersection(Intersection(leader="a", epoch=8, t=0.0, members=(), pts=(), area=0.0))
+    assert not c.accept_intersection(Intersection(leader="a", epoch=8, t=0.0, members=(), pts=(), area=0.0))
+    # The leader dies: b takes over, keeps the seats, and starts above every epoch it saw (99).
+    assert c.set_live(["b", "c"])
+    assert c.is_leader
+    s = c.leader_seats(2.0)
+    assert s is not None and s.epoch > 99 and s.seats == {"b": 1, "c": 2} and s.n == 3
+
+
+def test_collaboration_angles_unchanged_by_leave():
+    seats = assign_seats({}, ["a", "b", "c"])
+    after = assign_seats(seats, ["a", "c"])
+    theta = 2 * math.pi * after["c"] / seat_count(after)
+    assert theta == pytest.approx(2 * math.pi * 2 / 3)

@@ -1,0 +1,104 @@
+"""Plane estimation over time: lock only when stable, no jitter after lock, growing hull, re-lock."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from peer.plane import PlaneConfig, PlaneEstimator
+from shared.geometry import rotation_about, se3
+
+# A tilted table in an arbitrary SLAM frame: T_S_table maps table coords (x, y up, z) to S.
+R_TABLE = rotation_about(np.array([1.0, 0.3, -0.2]), 0.7)
+T_TABLE = se3(R_TABLE, np.array([0.4, -0.2, 1.5]))
+CENTRE = T_TABLE[:3, 3]
+CAMERA = (T_TABLE @ np.array([0.0, 1.0, -1.2, 1.0]))[:3]
+
+
+def table_points(rng, x_range, z_range, n=400, noise=0.002, clutter=100):
+    """Points on part of the table, plus clutter off the plane and a far coplanar strip."""
+    x = rng.uniform(*x_range, n)
+    z = rng.uniform(*z_range, n)
+    y = rng.normal(0.0, noise, n)
+    local = [np.column_stack([x, y, z])]
+    local.append(np.column_stack([rng.uniform(-1, 1, clutter), rng.uniform(0.05, 0.6, clutter),
+                                  rng.uniform(-1, 1, clutter)]))
+    # A wall crossing the table's height 3 m away: coplanar but not the table.
+    local.append(np.column_stack([rng.uniform(-1, 1, 40), rng.normal(0, noise, 40), np.full(40, 3.0)]))
+    pts = np.concatenate(local)
+    return (T_TABLE[:3, :3] @ pts.T).T + T_TABLE[:3, 3]
+
+
+def to_table(est, pts_S):
+    T = np.linalg.inv(est.T_SP)
+    return (T[:3, :3] @ pts_S.T).T + T[:3, 3]
+
+
+def test_locks_after_stable_estimates_and_hull_grows_to_whole_table():
+    rng = np.random.default_rng(1)
+    est = PlaneEstimator(PlaneConfig(stable_estimates=4, check_every=2))
+    updates = [est.update(table_points(rng, (-0.6, 0.0), (-0.4, 0.4)), CAMERA) for _ in range(4)]
+    assert [u.locked for u in updates] == [False, False, False, True]
+    assert updates[-1].frame_changed and updates[-1].hull_changed
+    normal_S = T_TABLE[:3, 1]
+    assert np.degrees(np.arccos(abs(est.T_SP[:3, 1] @ normal_S))) < 0.5
+    assert est.T_SP[:3, 1] @ (CAMERA - est.T_SP[:3, 3]) > 0  # y toward the camera
+    half = Polygon(est.hull).area
+    T_locked = est.T_SP.copy()
+    grew = False
+    for _ in range(20):  # the camera now sees the other half of the table
+        u = est.update(table_points(rng, (0.0, 0.6), (-0.4, 0.4)), CAMERA)
+        grew |= u.hull_changed
+        assert not u.frame_changed
+    assert grew
+    np.testing.assert_array_equal(est.T_SP, T_locked)  # no jitter
+    # The hull is the whole 1.2 x 0.8 table, in the locked table frame, and not the wall strip.
+    corners_S = (T_TABLE[:3, :3] @ np.array([[-0.6, 0, -0.4], [0.6, 0, -0.4], [0.6, 0, 0.4],
+                                               [-0.6, 0, 0.4]]).T).T + T_TABLE[:3, 3]
+    true_xz = to_table(est, corners_S)[:, [0, 2]]
+    true_poly = Polygon(true_xz).convex_hull
+    hull_poly = Polygon(est.hull)
+    iou = hull_poly.intersection(true_poly).area / hull_poly.union(true_poly).area
+    assert iou > 0.93 and hull_poly.area > 1.8 * half
+
+
+def test_unstable_estimates_do_not_lock():
+    rng = np.random.default_rng(2)
+    est = PlaneEstimator(PlaneConfig(stable_estimates=3))
+    for k in range(6):
+        R = rotation_about(np.array([0.0, 0.0, 1.0]), 0.2 * (k % 2))  # alternates by 11°
+        pts = table_points(rng, (-0.5, 0.5), (-0.4, 0.4), clutter=0)
+        pts = (R @ (pts - CAMERA).T).T + CAMERA
+        assert not est.update(pts, CAMERA).locked
+
+
+def test_small_changes_ignored_large_sustained_change_relocks_and_reset_forces():
+    rng = np.random.default_rng(3)
+    cfg = PlaneConfig(stable_estimates=2, check_every=1, relock_estimates=5, relock_deg=6.0)
+    est = PlaneEstimator(cfg)
+    for _ in range(2):
+        est.update(table_points(rng, (-0.5, 0.5), (-0.4, 0.4)), CAMERA)
+    T0 = est.T_SP.copy()
+    # Tilts about the table's centre: the wobble of a re-fitted plane, not a camera motion.
+    small = rotation_about(T_TABLE[:3, 0], np.radians(2.0))
+    for _ in range(10):  # a 2° wobble: below the re-lock threshold, the frame stays
+        pts = table_points(rng, (-0.5, 0.5), (-0.4, 0.4))
+        assert not est.update((small @ (pts - CENTRE).T).T + CENTRE, CAMERA).frame_changed
+    np.testing.assert_array_equal(est.T_SP, T0)
+    big = rotation_about(T_TABLE[:3, 0], np.radians(15.0))
+    changed = []
+    for _ in range(6):  # a 15° change held over several estimates moves the frame once
+        pts = table_points(rng, (-0.5, 0.5), (-0.4, 0.4))
+        changed.append(est.update((big @ (pts - CENTRE).T).T + CENTRE, CAMERA).frame_changed)
+    assert changed == [False, False, False, False, True, False]
+    assert est.relocks == 1
+    assert np.degrees(np.arccos(np.clip(est.T_SP[:3, 1] @ T0[:3, 1], -1, 1))) == pytest.approx(15.0, abs=1.0)
+    est.reset()
+    assert not est.locked and len(est.hull) == 0
+
+
+def test_too_few_points_is_not_an_estimate():
+    est = PlaneEstimator()
+    u = est.update(np.zeros((5, 3)), CAMERA)
+    assert not u.locked and est.estimates == 0
