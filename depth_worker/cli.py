@@ -1,0 +1,92 @@
+"""`coplanar depth-worker`: serve a monocular depth model on `coplanar/depth/<model>`.
+
+Without --model it serves the project's test model (blurred luminance, not a depth
+estimator), so a demo runs end to end on any machine; it says so when it starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+import signal
+import sys
+import threading
+import time
+
+from depth_worker.model import DEVICES, DepthModel
+from depth_worker.presets import PRESETS
+from depth_worker.server import DepthServer
+from depth_worker.testmodel import TEST_MODEL_PATH
+from shared.errors import UserError
+from shared.net import add_zenoh_arguments, config_from_args, open_session
+from shared.protocol import check_id, key_depth
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default=None, metavar="PATH.onnx",
+                        help="ONNX depth model (default: the project's test model, blurred luminance)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="model family: preprocessing and output meaning (default: from the model "
+                             "file's metadata or name)")
+    parser.add_argument("--device", choices=DEVICES, default="auto",
+                        help="auto: TensorRT/CUDA when this ONNX Runtime has them, else CPU (default auto)")
+    parser.add_argument("--name", default=None, metavar="MODEL_KEY",
+                        help="model name in the key coplanar/depth/<name> (default: the file name)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="ONNX Runtime intra-op threads on CPU (default 0: ONNX Runtime decides)")
+    parser.add_argument("--metric-scale-fit", action="store_true",
+                        help="for metric models: also fit a scale to the request's sparse points")
+    parser.add_argument("--status-every", type=float, default=10.0, metavar="SECONDS",
+                        help="print a status line this often (0: never; default 10)")
+    add_zenoh_arguments(parser)
+
+
+def model_key_name(model_path: str, name: str | None) -> str:
+    if name is not None:
+        try:
+            return check_id(name, "--name")
+        except ValueError as exc:
+            raise UserError(f"{exc}; pick another --name") from None
+    stem = re.sub(r"[^A-Za-z0-9_-]+", "-", model_path.rsplit("/", 1)[-1].rsplit(".", 1)[0]).strip("-")
+    return stem[:64] or "model"
+
+
+def run(args: argparse.Namespace) -> int:
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    model_path = args.model or str(TEST_MODEL_PATH)
+    if args.model is None:
+        print(f"depth-worker: no --model given; serving the test model {TEST_MODEL_PATH.name} "
+              "(blurred luminance, not a depth estimator)", file=sys.stderr, flush=True)
+    if args.threads < 0:
+        raise UserError(f"--threads {args.threads} is negative; pass 0 (automatic) or a thread count")
+    name = model_key_name(model_path, args.name)
+    model = DepthModel(model_path, preset=args.preset, device=args.device, threads=args.threads)
+    warm_ms = model.warm_up()
+    print(f"depth-worker: {model.describe()}", file=sys.stderr, flush=True)
+    print(f"depth-worker: provider {model.provider} (available: {', '.join(model.providers)}); "
+          f"warm-up {warm_ms:.0f} ms", file=sys.stderr, flush=True)
+
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    session = open_session(config_from_args(args))
+    try:
+        server = DepthServer(session, model, name, metric_scale_fit=args.metric_scale_fit)
+        try:
+            print(f"depth-worker: serving {key_depth(name)} as zenoh id {session.info.zid()}; Ctrl-C stops",
+                  file=sys.stderr, flush=True)
+            last = time.monotonic()
+            while not stop.wait(0.2):
+                if args.status_every > 0 and time.monotonic() - last >= args.status_every:
+                    last = time.monotonic()
+                    print(f"depth-worker {name}: {server.summary()}", file=sys.stderr, flush=True)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            server.close()
+            print(f"depth-worker {name}: stopped; {server.summary()}", file=sys.stderr, flush=True)
+    finally:
+        session.close()
+        signal.signal(signal.SIGTERM, previous)
+    return 0

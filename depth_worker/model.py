@@ -1,0 +1,163 @@
+"""One ONNX Runtime session running a monocular depth model, with its preset's pre/post-processing.
+
+Execution providers in the order FACTS.md gives: TensorRT, CUDA, CPU. `onnxruntime-gpu`
+brings the first two and replaces `onnxruntime` (install one, never both: the `gpu`
+extra of this package). The input size comes from the model: a fixed-size export is fed
+exactly its size, a dynamic one gets the preset's size rules applied to each image.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from depth_worker.presets import Preset, resolve_preset
+from shared.errors import UserError
+
+DEVICES = ("auto", "cuda", "cpu")
+TRT_CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coplanar" / "tensorrt"
+GPU_INSTALL_HINT = (
+    "install the GPU build of ONNX Runtime in place of the CPU one "
+    "(pip uninstall onnxruntime && pip install 'coplanar[gpu]'; never both)"
+)
+
+
+@dataclass(frozen=True)
+class StageTimes:
+    preprocess_ms: float
+    infer_ms: float
+    postprocess_ms: float
+
+
+def providers_for(device: str, available: list[str] | None = None) -> list:
+    """The provider list to ask ONNX Runtime for, best first."""
+    if device not in DEVICES:
+        raise UserError(f"unknown --device {device!r}; use one of: {', '.join(DEVICES)}")
+    available = list(ort.get_available_providers() if available is None else available)
+    if device == "cpu":
+        return ["CPUExecutionProvider"]
+    chosen: list = []
+    if "TensorrtExecutionProvider" in available:
+        TRT_CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        # Building an engine takes minutes; the cache makes the second start fast.
+        chosen.append(("TensorrtExecutionProvider", {
+            "trt_engine_cache_enable": True,
+            "trt_engine_cache_path": str(TRT_CACHE_DIR),
+        }))
+    if "CUDAExecutionProvider" in available:
+        chosen.append("CUDAExecutionProvider")
+    if device == "cuda" and not chosen:
+        raise UserError(f"--device cuda was asked for but this ONNX Runtime has no CUDA provider; {GPU_INSTALL_HINT}")
+    chosen.append("CPUExecutionProvider")
+    return chosen
+
+
+class DepthModel:
+    """A loaded model: `predict(image_bgr)` returns its raw output resized to the image, float32."""
+
+    def __init__(self, path: Path | str, preset: str | None = None, device: str = "auto",
+                 threads: int = 0) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise UserError(f"depth model file {self.path} does not exist; pass an .onnx file to --model")
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = int(threads)
+        options.log_severity_level = 3
+        providers = providers_for(device)
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=options, providers=providers)
+        except Exception as exc:  # ORT raises several error types (InvalidProtobuf, Fail, ...) with a message
+            raise UserError(
+                f"ONNX Runtime could not load {self.path} ({str(exc).splitlines()[0]}); pass a valid .onnx model"
+            ) from exc
+        self.providers = self.session.get_providers()
+        self.provider = self.providers[0]
+        if device == "cuda" and self.provider not in ("CUDAExecutionProvider", "TensorrtExecutionProvider"):
+            raise UserError(
+                f"ONNX Runtime fell back to {self.provider} for {self.path.name} although --device cuda was asked "
+                f"for (CUDA or cuDNN libraries missing?); fix the CUDA install or use --device cpu"
+            )
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.metadata = dict(meta)
+        self.preset: Preset = resolve_preset(self.path, preset, meta.get("coplanar.preset"))
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1 or len(inputs[0].shape) != 4:
+            raise UserError(
+                f"{self.path.name} takes {len(inputs)} input(s) of shape "
+                f"{[i.shape for i in inputs]}; a depth model takes one N×3×H×W image"
+            )
+        inp = inputs[0]
+        self.input_name = inp.name
+        self.output_name = self.session.get_outputs()[0].name
+        self.input_dtype = np.float16 if inp.type == "tensor(float16)" else np.float32
+        channels = inp.shape[1]
+        if isinstance(channels, int) and channels != 3:
+            raise UserError(f"{self.path.name} takes {channels} channels; a depth model takes 3 (RGB)")
+        h, w = inp.shape[2], inp.shape[3]
+        self.fixed_size: tuple[int, int] | None = (h, w) if isinstance(h, int) and isinstance(w, int) else None
+        self.input_shape = inp.shape
+        self.kind = self.preset.kind
+        self._mean = np.asarray(self.preset.mean, dtype=np.float32) * 255.0
+        self._inv_std = 1.0 / (np.asarray(self.preset.std, dtype=np.float32) * 255.0)
+
+    @property
+    def is_gpu(self) -> bool:
+        return self.provider in ("CUDAExecutionProvider", "TensorrtExecutionProvider")
+
+    def describe(self) -> str:
+        size = "x".join(str(d) for d in self.input_shape)
+        what = self.metadata.get("coplanar.what")
+        text = (f"{self.path.name}: preprocessing preset {self.preset.name} ({self.preset.description}), "
+                f"input {self.input_name} {size}, output {self.kind}, provider {self.provider}")
+        return f"{text}; {what}" if what else text
+
+    def network_size(self, height: int, width: int) -> tuple[int, int]:
+        if self.fixed_size is not None:
+            return self.fixed_size
+        return self.preset.network_size(height, width)
+
+    def preprocess(self, image_bgr: np.ndarray) -> np.ndarray:
+        h, w = image_bgr.shape[:2]
+        net_h, net_w = self.network_size(h, w)
+        resized = cv2.resize(image_bgr, (net_w, net_h), interpolation=cv2.INTER_CUBIC)
+        rgb = resized[:, :, ::-1].astype(np.float32)
+        x = (rgb - self._mean) * self._inv_std
+        return np.ascontiguousarray(x.transpose(2, 0, 1)[None], dtype=self.input_dtype)
+
+    def infer(self, x: np.ndarray) -> np.ndarray:
+        out = self.session.run([self.output_name], {self.input_name: x})[0]
+        out = np.asarray(out, dtype=np.float32)
+        while out.ndim > 2:
+            out = out[0]
+        return out
+
+    @staticmethod
+    def postprocess(pred: np.ndarray, height: int, width: int) -> np.ndarray:
+        if pred.shape == (height, width):
+            return pred
+        return cv2.resize(pred, (width, height), interpolation=cv2.INTER_CUBIC)
+
+    def predict(self, image_bgr: np.ndarray) -> tuple[np.ndarray, StageTimes]:
+        t0 = time.perf_counter()
+        x = self.preprocess(image_bgr)
+        t1 = time.perf_counter()
+        pred = self.infer(x)
+        t2 = time.perf_counter()
+        out = self.postprocess(pred, image_bgr.shape[0], image_bgr.shape[1])
+        t3 = time.perf_counter()
+        return out, StageTimes((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3)
+
+    def warm_up(self, height: int = 480, width: int = 640, runs: int = 2) -> float:
+        """Run the model on a blank image so the first real request does not pay for allocation/engine build."""
+        blank = np.full((height, width, 3), 127, dtype=np.uint8)
+        t0 = time.perf_counter()
+        for _ in range(runs):
+            self.predict(blank)
+        return (time.perf_counter() - t0) * 1e3

@@ -1,0 +1,254 @@
+"""The depth worker's queryable: DepthRequest in, DepthReply (or DepthError) out.
+
+The Zenoh callback only decodes and validates the request and hands the query to a
+bounded queue; one serving thread decodes the image, runs the model, aligns to metric
+and replies. A malformed, oversized or undecodable request gets a `DepthError` reply and
+is counted; nothing a client sends stops the worker.
+
+Several workers may serve the same key: each declares its queryable `complete`, so a
+peer's BEST_MATCHING query is routed to exactly one of them, and when one dies Zenoh
+routes the next query to a survivor.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import zenoh
+
+from depth_worker.align import (
+    Alignment,
+    AlignmentError,
+    fit_depth_scale,
+    fit_inverse_depth,
+    inverse_to_metric,
+    scale_depth,
+)
+from depth_worker.model import DepthModel
+from depth_worker.presets import INVERSE_RELATIVE, METRIC
+from shared.protocol import MAX_BYTES, DepthError, DepthReply, DepthRequest, ProtocolError, key_depth
+
+log = logging.getLogger("coplanar.depth_worker")
+
+MAX_SIDE = 4096
+QUEUE_SIZE = 16
+WARN_INTERVAL_S = 60.0
+
+
+@dataclass
+class _Job:
+    query: zenoh.Query
+    received: float
+    request: DepthRequest | None
+    error: str | None
+
+
+@dataclass
+class ServerStats:
+    replies: int = 0
+    errors: Counter = field(default_factory=Counter)  # reason -> count
+    aligned: int = 0
+    alignment_failures: int = 0
+    last_alignment: Alignment | None = None
+    stage_ms: dict[str, deque] = field(default_factory=lambda: {
+        k: deque(maxlen=512) for k in ("decode", "preprocess", "infer", "postprocess", "align", "encode", "total")
+    })
+
+    @property
+    def error_count(self) -> int:
+        return sum(self.errors.values())
+
+    def median_ms(self, stage: str) -> float:
+        values = self.stage_ms[stage]
+        return float(np.median(values)) if values else float("nan")
+
+
+class DepthServer:
+    """Serves `coplanar/depth/<name>` with one model until `close()`."""
+
+    def __init__(self, session: zenoh.Session, model: DepthModel, name: str, *,
+                 metric_scale_fit: bool = False, queue_size: int = QUEUE_SIZE) -> None:
+        self.session = session
+        self.model = model
+        self.name = name
+        self.key = key_depth(name)
+        self.metric_scale_fit = metric_scale_fit
+        self.stats = ServerStats()
+        self._queue: queue.Queue[_Job] = queue.Queue(maxsize=queue_size)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._warned: dict[str, float] = {}
+        self._thread = threading.Thread(target=self._serve, name=f"depth-{name}", daemon=True)
+        self._thread.start()
+        self._queryable = session.declare_queryable(self.key, self._on_query, complete=True)
+
+    # Zenoh thread: decode, validate, hand over.
+    def _on_query(self, query: zenoh.Query) -> None:
+        received = time.perf_counter()
+        payload = query.payload
+        request: DepthRequest | None = None
+        error: str | None = None
+        if payload is None:
+            error = "empty query: a DepthRequest payload is required"
+        else:
+            data = payload.to_bytes()
+            if len(data) > MAX_BYTES["DepthRequest"]:
+                error = f"DepthRequest of {len(data)} bytes exceeds the {MAX_BYTES['DepthRequest']}-byte limit"
+            else:
+                try:
+                    request = DepthRequest.decode(data)
+                except ProtocolError as exc:
+                    error = f"malformed DepthRequest: {exc}"
+        try:
+            self._queue.put_nowait(_Job(query, received, request, error))
+        except queue.Full:
+            # Replying here is one small encode; blocking Zenoh's thread on a full queue would be worse.
+            self._reply_error(query, f"depth worker {self.name} is busy ({self._queue.maxsize} requests queued)",
+                              "busy")
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                job = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                if job.error is not None:
+                    self._reply_error(job.query, job.error, "malformed")
+                else:
+                    self._handle(job)
+            except Exception as exc:  # a bug on one request must not stop the worker; say it, count it
+                log.exception("depth worker failed on a request")
+                self._reply_error(job.query, f"depth worker internal error: {type(exc).__name__}: {exc}", "internal")
+            finally:
+                job.query.drop()
+
+    def _handle(self, job: _Job) -> None:
+        req = job.request
+        assert req is not None
+        t0 = time.perf_counter()
+        image = cv2.imdecode(np.frombuffer(req.img, dtype=np.uint8), cv2.IMREAD_COLOR) if req.img else None
+        if image is None:
+            self._reply_error(job.query, f"frame {req.frame}: img is not a decodable {req.enc} image", "image")
+            return
+        h, w = image.shape[:2]
+        if h > MAX_SIDE or w > MAX_SIDE:
+            self._reply_error(job.query, f"frame {req.frame}: image {w}x{h} exceeds {MAX_SIDE} pixels a side",
+                              "image")
+            return
+        t1 = time.perf_counter()
+        pred, stages = self.model.predict(image)
+        t2 = time.perf_counter()
+        out, kind, scale, shift = self._to_metric(pred, req)
+        t3 = time.perf_counter()
+        data = out.astype("<f2").tobytes()
+        total_ms = (time.perf_counter() - job.received) * 1e3
+        reply = DepthReply(model=self.name, frame=req.frame, w=w, h=h, kind=kind, dtype="f16", data=data,
+                           scale=scale, shift=shift, infer_ms=stages.infer_ms, total_ms=total_ms)
+        encoded = reply.encode()
+        t4 = time.perf_counter()
+        job.query.reply(job.query.key_expr, encoded)
+        with self._lock:
+            self.stats.replies += 1
+            s = self.stats.stage_ms
+            s["decode"].append((t1 - t0) * 1e3)
+            s["preprocess"].append(stages.preprocess_ms)
+            s["infer"].append(stages.infer_ms)
+            s["postprocess"].append(stages.postprocess_ms)
+            s["align"].append((t3 - t2) * 1e3)
+            s["encode"].append((t4 - t3) * 1e3)
+            s["total"].append((time.perf_counter() - job.received) * 1e3)
+
+    def _to_metric(self, pred: np.ndarray, req: DepthRequest):
+        """(depth or raw prediction, kind, scale, shift) as the reply carries them."""
+        points = req.points
+        if self.model.kind == METRIC:
+            if self.metric_scale_fit and points:
+                try:
+                    a = fit_depth_scale(pred, points)
+                except AlignmentError as exc:
+                    self._alignment_failed(req, exc)
+                else:
+                    self._aligned(a)
+                    return scale_depth(pred, a), METRIC, a.scale, None
+            return pred, METRIC, None, None
+        if points:
+            try:
+                a = fit_inverse_depth(pred, points)
+            except AlignmentError as exc:
+                self._alignment_failed(req, exc)
+            else:
+                self._aligned(a)
+                return inverse_to_metric(pred, a), METRIC, a.scale, a.shift
+        return pred, INVERSE_RELATIVE, None, None
+
+    def _aligned(self, a: Alignment) -> None:
+        with self._lock:
+            self.stats.aligned += 1
+            self.stats.last_alignment = a
+
+    def _alignment_failed(self, req: DepthRequest, exc: AlignmentError) -> None:
+        with self._lock:
+            self.stats.alignment_failures += 1
+        self._warn_once(f"align:{req.peer}",
+                        f"frame {req.frame} from {req.peer}: metric alignment failed ({exc}); "
+                        f"replying relative inverse depth")
+
+    def _reply_error(self, query: zenoh.Query, message: str, reason: str) -> None:
+        with self._lock:
+            self.stats.errors[reason] += 1
+        self._warn_once(reason, f"rejected a request: {message}")
+        try:
+            query.reply(query.key_expr, DepthError(message).encode())
+        except Exception as exc:  # the querier may have gone away meanwhile; nothing else to do for it
+            log.debug("could not send the error reply: %s", exc)
+
+    def _warn_once(self, topic: str, message: str) -> None:
+        # PROTOCOL.md: rejections are counted and logged at most once per minute per kind.
+        now = time.monotonic()
+        if now - self._warned.get(topic, -WARN_INTERVAL_S) >= WARN_INTERVAL_S:
+            self._warned[topic] = now
+            log.warning("%s (more within a minute are counted, not logged)", message)
+
+    def summary(self) -> str:
+        with self._lock:
+            s = self.stats
+            errors = ", ".join(f"{k} {v}" for k, v in sorted(s.errors.items())) or "none"
+            text = (f"{s.replies} replies, errors: {errors}; median infer {s.median_ms('infer'):.1f} ms, "
+                    f"total {s.median_ms('total'):.1f} ms")
+            if s.last_alignment is not None:
+                a = s.last_alignment
+                text += (f"; aligned {s.aligned} (failed {s.alignment_failures}), last fit residual "
+                         f"{a.residual:.3f} on {a.n_inliers}/{a.n_points} points")
+            return text
+
+    def close(self) -> None:
+        """Stop serving: undeclare, then answer what is still queued with an error."""
+        if self._stop.is_set():
+            return
+        try:
+            self._queryable.undeclare()
+        except Exception as exc:  # the session may already be closed at interpreter shutdown
+            log.debug("undeclare failed: %s", exc)
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        while True:
+            try:
+                job = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            self._reply_error(job.query, f"depth worker {self.name} is shutting down", "shutdown")
+            job.query.drop()
+
+    def __enter__(self) -> DepthServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
