@@ -1,0 +1,192 @@
+"""`coplanar replay --offline`: re-run the leader's logic over a recording and compare.
+
+The leader's decisions are pure functions in `peer/leader.py` (`elect_leader`,
+`assign_seats`, `compute_intersection`, which calls `shared.geometry.intersect_convex`), so
+re-running them over the recorded inputs must give the recorded outputs bit for bit:
+- at each recorded Intersection: the members' hulls as recorded (the newest each member
+  published before the Intersection was received) intersected again; `pts` and `area` must
+  be equal exactly, and the members must be exactly the live peers that had a usable hull;
+- at each recorded Seats: `assign_seats(previous seats, the peers it seats)` and `n` must
+  give the recorded assignment (a Seats lists exactly the peers its leader saw live, so the
+  leader's input is in the message), and the leader must be the smallest of them.
+
+The recorder receives a hull, a liveliness change and the leader's reaction over separate
+links, so a hull published a few milliseconds before an Intersection may reach the recorder
+after it or the other way round; the check therefore also accepts, for each member, the
+hull published just before the newest one, and says when it had to.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from peer.leader import assign_seats, compute_intersection, elect_leader, seat_count
+from shared.protocol import Hull, Intersection, ProtocolError, Seats, decode_for_key, parse_key
+from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
+
+# Per member, how many of its latest hulls may stand in for the one the leader had.
+HULL_CANDIDATES = 2
+MAX_COMBINATIONS = 256
+# A peer whose first hull, join or leave reached the recorder this shortly before an
+# Intersection may not have reached the leader yet: a membership difference then is a race.
+RACE_WINDOW_NS = 500_000_000
+
+
+@dataclass
+class OfflineReport:
+    intersections: int = 0
+    intersections_exact: int = 0
+    intersections_exact_with_earlier_hull: int = 0
+    membership_differs: int = 0
+    seats: int = 0
+    seats_equal: int = 0
+    seats_from_other_view: int = 0  # the leader saw another live set than the recorder (startup, races)
+    leader_differs: int = 0
+    undecodable: int = 0
+    differences: list[dict] = field(default_factory=list)
+    damage: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        exact = self.intersections_exact + self.intersections_exact_with_earlier_hull
+        return exact == self.intersections and self.seats_equal == self.seats and self.membership_differs == 0 \
+            and self.leader_differs == 0
+
+    def as_dict(self) -> dict:
+        return {
+            "intersections": self.intersections,
+            "intersections_exact": self.intersections_exact,
+            "intersections_exact_with_earlier_hull": self.intersections_exact_with_earlier_hull,
+            "membership_differs": self.membership_differs,
+            "seats": self.seats,
+            "seats_equal": self.seats_equal,
+            "seats_from_other_view": self.seats_from_other_view,
+            "leader_differs": self.leader_differs,
+            "undecodable": self.undecodable,
+            "ok": self.ok,
+            "differences": self.differences,
+            "damage": self.damage,
+        }
+
+
+def _same(pts_a: np.ndarray, area_a: float, msg: Intersection) -> bool:
+    b = np.asarray(msg.pts, dtype=float).reshape(-1, 2)
+    a = np.asarray(pts_a, dtype=float).reshape(-1, 2)
+    return a.shape == b.shape and bool(np.array_equal(a, b)) and float(area_a) == float(msg.area)
+
+
+def check_recording(recording: Recording) -> OfflineReport:
+    """Walk the recording once in receive order, re-deciding every Seats and Intersection."""
+    report = OfflineReport()
+    live: set[str] = set()
+    saw_liveliness = False
+    hulls: dict[str, list[Hull]] = {}  # per peer, newest last
+    changed_at: dict[str, int] = {}  # log time of each peer's last join, leave or first hull
+    seats_before: dict[str, int] = {}
+    seats_by_leader: dict[str, dict[str, int]] = {}
+    for msg in recording.messages():
+        if msg.kind == KIND_LIVELINESS:
+            m = decode_map(msg.data)
+            if m is None or not isinstance(m.get("peer"), str):
+                report.undecodable += 1
+                continue
+            saw_liveliness = True
+            changed_at[m["peer"]] = msg.log_time_ns
+            if m.get("alive"):
+                live.add(m["peer"])
+            else:
+                live.discard(m["peer"])
+            continue
+        if msg.kind != KIND_PUBLICATION:
+            continue
+        try:
+            topic = parse_key(msg.topic).topic
+            if topic not in ("hull", "seats", "intersection"):
+                continue
+            decoded = decode_for_key(msg.topic, msg.data)
+        except ProtocolError:
+            report.undecodable += 1
+            continue
+        t_s = msg.log_time_ns / 1e9
+        if isinstance(decoded, Hull):
+            if decoded.peer not in hulls:
+                changed_at[decoded.peer] = msg.log_time_ns
+            hulls.setdefault(decoded.peer, []).append(decoded)
+            del hulls[decoded.peer][:-HULL_CANDIDATES]
+            if not saw_liveliness:
+                live.add(decoded.peer)
+        elif isinstance(decoded, Seats):
+            _check_seats(report, decoded, seats_before, seats_by_leader, live if saw_liveliness else None, t_s)
+            seats_before = dict(decoded.seats)
+            seats_by_leader[decoded.leader] = dict(decoded.seats)
+        elif isinstance(decoded, Intersection):
+            racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
+            _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s)
+    report.damage = recording.damage
+    return report
+
+
+def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int], last_by_leader: dict[str, dict],
+                 live: set[str] | None, t_s: float) -> None:
+    """Seats name exactly the peers their leader saw live, so its logic can be re-run from them.
+
+    The previous assignment the leader started from is its own last Seats, or the last one
+    it heard from another leader (a new leader seeds from the old one), or none at all.
+    """
+    report.seats += 1
+    seen_live = set(msg.seats)
+    leader = elect_leader(seen_live | {msg.leader})
+    if msg.leader != leader:
+        report.leader_differs += 1
+        report.differences.append({"what": "seats leader", "log_time_s": t_s, "recorded": msg.leader,
+                                   "recomputed": leader})
+    if live is not None and seen_live != live:
+        report.seats_from_other_view += 1
+    candidates = [last_by_leader.get(msg.leader), last_any, {}]
+    for previous in candidates:
+        if previous is None:
+            continue
+        expected = assign_seats(previous, seen_live)
+        if expected == dict(msg.seats) and seat_count(expected) == msg.n:
+            report.seats_equal += 1
+            return
+    expected = assign_seats(last_by_leader.get(msg.leader) or last_any, seen_live)
+    report.differences.append({"what": "seats", "log_time_s": t_s, "epoch": msg.epoch,
+                               "recorded": {"n": msg.n, "seats": dict(msg.seats)},
+                               "recomputed": {"n": seat_count(expected), "seats": expected}})
+
+
+def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
+                        live: set[str] | None, racing: set[str], t_s: float) -> None:
+    report.intersections += 1
+    usable = sorted(p for p in hulls if live is None or p in live)
+    if live is not None and not set(msg.members) ^ set(usable) <= racing:
+        report.membership_differs += 1
+        report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
+                                   "recorded": list(msg.members), "recomputed": usable})
+    missing = [m for m in msg.members if m not in hulls]
+    if missing:
+        report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
+                                   "error": f"no recorded hull of {missing}"})
+        return
+    # Newest hulls first; then combinations that use an earlier hull of some members.
+    choices = [list(reversed(hulls[m])) for m in msg.members]
+    first = True
+    for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
+        polygons = {m: np.asarray(h.pts, dtype=float) for m, h in zip(msg.members, combo, strict=True)}
+        pts, area, _ = compute_intersection(polygons)
+        if _same(pts, area, msg):
+            if first:
+                report.intersections_exact += 1
+            else:
+                report.intersections_exact_with_earlier_hull += 1
+            return
+        first = False
+    newest = {m: np.asarray(hulls[m][-1].pts, dtype=float) for m in msg.members}
+    pts, area, _ = compute_intersection(newest)
+    report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
+                               "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
+                               "recomputed": {"area": area, "pts": pts.tolist()}})
