@@ -1,0 +1,418 @@
+"""The AR compositor: virtual house, avatars and shared area, z-buffered, then occluded by real depth.
+
+Paper, "Occlusion Rendering Module": Unity draws the virtual content with the virtual
+camera at the SLAM pose, and a fragment shader keeps the real image wherever the depth
+map says a real surface is nearer than the virtual one. Here the same happens in numpy:
+
+1. every mesh is moved into the camera frame (T_CS · T_SO), clipped against the near
+   plane and rasterised triangle by triangle with a z-buffer (vectorised barycentric
+   fill over each triangle's bounding box, depth interpolated perspective-correctly);
+2. per pixel the virtual colour wins only where its depth is smaller than the real
+   metric depth (no depth map: no occlusion, as in a plain AR overlay).
+
+Geometry is in the table frame P of PROTOCOL.md (y = table normal toward the camera,
+x toward the camera at plane estimation): the house stands on y = 0 at the table origin
+with its door facing +x. Pinhole projection without lens distortion (render on
+undistorted frames).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+ORACLE_LABEL = "oracle depth"
+# Overlays lying on the real table would fight with its measured depth; they are hidden only
+# by things clearly above the table.
+AREA_OCCLUSION_BIAS_M = 0.03
+AREA_ALPHA = 0.35
+LOST_COLOR = (150, 150, 150)
+
+
+@dataclass
+class Mesh:
+    """Triangles with one colour each; vertices in the mesh's own frame."""
+
+    vertices: np.ndarray          # (N, 3)
+    faces: np.ndarray             # (M, 3) int
+    colors: np.ndarray            # (M, 3) uint8 BGR
+    normals: np.ndarray           # (M, 3) outward unit normals (for shading)
+    shade: bool = True
+
+    @staticmethod
+    def merge(parts: list[Mesh]) -> Mesh:
+        verts, faces, colors, normals = [], [], [], []
+        offset = 0
+        for p in parts:
+            verts.append(p.vertices)
+            faces.append(p.faces + offset)
+            colors.append(p.colors)
+            normals.append(p.normals)
+            offset += len(p.vertices)
+        return Mesh(np.concatenate(verts), np.concatenate(faces), np.concatenate(colors),
+                    np.concatenate(normals), parts[0].shade if parts else True)
+
+
+def _part(vertices, faces, color, centre=None, shade: bool = True) -> Mesh:
+    """A convex part: normals point away from its centre, so winding does not matter."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    c = v.mean(axis=0) if centre is None else np.asarray(centre, dtype=np.float64)
+    a, b, d = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = np.cross(b - a, d - a)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    flip = np.einsum("ij,ij->i", n, (a + b + d) / 3.0 - c) < 0
+    n[flip] *= -1
+    colors = np.tile(np.asarray(color, dtype=np.uint8), (len(f), 1))
+    return Mesh(v, f, colors, n, shade)
+
+
+def _quad(p0, p1, p2, p3, color, centre) -> Mesh:
+    return _part([p0, p1, p2, p3], [[0, 1, 2], [0, 2, 3]], color, centre)
+
+
+def box_mesh(lo, hi, color, shade: bool = True) -> Mesh:
+    x0, y0, z0 = lo
+    x1, y1, z1 = hi
+    v = [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
+         [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]]
+    f = [[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6], [0, 4, 5], [0, 5, 1],
+         [3, 2, 6], [3, 6, 7], [0, 3, 7], [0, 7, 4], [1, 5, 6], [1, 6, 2]]
+    return _part(v, f, color, shade=shade)
+
+
+def house_mesh(width: float = 0.16, length: float = 0.20, wall_height: float = 0.11,
+               roof_height: float = 0.07, overhang: float = 0.02) -> Mesh:
+    """A small house on y = 0, centred at the origin, front gable and door facing +x.
+
+    width along x (front to back), length along z; the roof ridge runs along x.
+    """
+    hx, hz, h = width / 2, length / 2, wall_height
+    walls = (205, 225, 240)
+    roof = (45, 50, 170)
+    parts = [box_mesh((-hx, 0.0, -hz), (hx, h, hz), walls)]
+    # Roof prism: eaves at y = h beyond the side walls, ridge at y = h + roof_height over z = 0.
+    rx, rz, top = hx + overhang, hz + overhang, h + roof_height
+    centre = (0.0, h + roof_height / 3, 0.0)
+    parts += [
+        _quad((-rx, h, -rz), (rx, h, -rz), (rx, top, 0.0), (-rx, top, 0.0), roof, centre),
+        _quad((-rx, h, rz), (rx, h, rz), (rx, top, 0.0), (-rx, top, 0.0), roof, centre),
+        _part([(rx, h, -rz), (rx, h, rz), (rx, top, 0.0)], [[0, 1, 2]], walls, centre),
+        _part([(-rx, h, -rz), (-rx, h, rz), (-rx, top, 0.0)], [[0, 1, 2]], walls, centre),
+        _quad((-rx, h, -rz), (rx, h, -rz), (rx, h, rz), (-rx, h, rz), roof, (0.0, h + 1.0, 0.0)),
+    ]
+    eps = 0.002  # decals sit just outside the wall they belong to
+    door_w, door_h = 0.05, 0.075
+    parts.append(_quad((hx + eps, 0.0, -door_w / 2), (hx + eps, 0.0, door_w / 2),
+                       (hx + eps, door_h, door_w / 2), (hx + eps, door_h, -door_w / 2), (35, 70, 120),
+                       (0.0, door_h / 2, 0.0)))
+    win = (235, 205, 130)
+    for side in (-1.0, 1.0):
+        z = side * (hz + eps)
+        for x in (-hx / 2, hx / 2):
+            parts.append(_quad((x - 0.02, 0.05, z), (x + 0.02, 0.05, z), (x + 0.02, 0.085, z),
+                               (x - 0.02, 0.085, z), win, (x, 0.0675, 0.0)))
+    back = -hx - eps
+    parts.append(_quad((back, 0.05, -0.025), (back, 0.05, 0.025), (back, 0.085, 0.025), (back, 0.085, -0.025),
+                       win, (0.0, 0.0675, 0.0)))
+    return Mesh.merge(parts)
+
+
+def avatar_mesh(color, head: float = 0.14, frustum_depth: float = 0.18, aspect: float = 4 / 3) -> Mesh:
+    """A peer's camera: a head box around the camera centre and a viewing pyramid along +z (camera frame)."""
+    h = head / 2
+    parts = [box_mesh((-h, -h, -head * 0.9), (h, h, head * 0.1), color)]
+    light = tuple(int(min(255, c * 0.6 + 100)) for c in color)
+    fz = head * 0.1 + frustum_depth
+    fx, fy = frustum_depth * 0.5 * aspect, frustum_depth * 0.5
+    apex = (0.0, 0.0, head * 0.1)
+    corners = [(-fx, -fy, fz), (fx, -fy, fz), (fx, fy, fz), (-fx, fy, fz)]
+    v = [apex, *corners]
+    f = [[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 2, 3], [1, 3, 4]]
+    parts.append(_part(v, f, light))
+    return Mesh.merge(parts)
+
+
+def polygon_mesh(pts_xz, y: float, color, band: float = 0.0) -> Mesh:
+    """A convex polygon (x, z) lying at height y in the table frame, fan-triangulated; `band` > 0: its outline."""
+    p = np.asarray(pts_xz, dtype=np.float64).reshape(-1, 2)
+    n = len(p)
+    if band <= 0.0:
+        v = np.column_stack([p[:, 0], np.full(n, y), p[:, 1]])
+        f = [[0, i, i + 1] for i in range(1, n - 1)]
+    else:
+        c = p.mean(axis=0)
+        d = p - c
+        r = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        inner = p - d / r * band
+        v = np.concatenate([np.column_stack([p[:, 0], np.full(n, y), p[:, 1]]),
+                            np.column_stack([inner[:, 0], np.full(n, y), inner[:, 1]])])
+        f = []
+        for i in range(n):
+            j = (i + 1) % n
+            f += [[i, j, n + j], [i, n + j, n + i]]
+    faces = np.asarray(f, dtype=np.int64).reshape(-1, 3)
+    normals = np.tile([0.0, 1.0, 0.0], (len(faces), 1))
+    colors = np.tile(np.asarray(color, dtype=np.uint8), (len(faces), 1))
+    return Mesh(v, faces, colors, normals, shade=False)
+
+
+def peer_color(peer: str) -> tuple[int, int, int]:
+    """A stable, saturated BGR colour per peer id."""
+    hue = zlib.crc32(peer.encode()) % 180
+    hsv = np.uint8([[[hue, 200, 235]]])
+    b, g, r = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0]
+    return int(b), int(g), int(r)
+
+
+@dataclass(frozen=True)
+class Avatar:
+    """Another user's camera, already expressed in this peer's SLAM frame (geometry.avatar_in_slam)."""
+
+    peer: str
+    T_SC: np.ndarray
+    lost: bool = False
+    label: str | None = None
+
+
+@dataclass
+class Layer:
+    """A rasterised layer: colour, depth (inf where empty) and, for overlays, per-pixel alpha."""
+
+    color: np.ndarray             # (H, W, 3) uint8
+    depth: np.ndarray             # (H, W) float32, camera z in metres (inf: nothing)
+    alpha: np.ndarray | None = None
+
+    @property
+    def mask(self) -> np.ndarray:
+        return np.isfinite(self.depth)
+
+
+@dataclass
+class RenderResult:
+    image: np.ndarray             # the composited frame (BGR uint8)
+    virtual_depth: np.ndarray     # opaque virtual content's depth in metres, inf where none
+    virtual_mask: np.ndarray      # pixels covered by opaque virtual content
+    visible_mask: np.ndarray      # of those, pixels shown after the occlusion test
+    labels: list[str] = field(default_factory=list)
+
+    @property
+    def occluded_mask(self) -> np.ndarray:
+        return self.virtual_mask & ~self.visible_mask
+
+
+class Rasterizer:
+    """Z-buffered triangle rasteriser for a pinhole camera; pixel centres at integer coordinates."""
+
+    def __init__(self, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
+                 near: float = 0.02) -> None:
+        self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
+        self.width, self.height = int(width), int(height)
+        self.near = float(near)
+
+    def new_layer(self, with_alpha: bool = False) -> Layer:
+        h, w = self.height, self.width
+        return Layer(np.zeros((h, w, 3), np.uint8), np.full((h, w), np.inf, np.float32),
+                     np.zeros((h, w), np.float32) if with_alpha else None)
+
+    def clip_near(self, tri: np.ndarray) -> list[np.ndarray]:
+        """Sutherland–Hodgman against z = near: 0, 1 or 2 triangles (camera frame)."""
+        poly = []
+        for i in range(3):
+            a, b = tri[i], tri[(i + 1) % 3]
+            a_in, b_in = a[2] >= self.near, b[2] >= self.near
+            if a_in:
+                poly.append(a)
+            if a_in != b_in:
+                s = (self.near - a[2]) / (b[2] - a[2])
+                poly.append(a + s * (b - a))
+        if len(poly) < 3:
+            return []
+        return [np.array([poly[0], poly[k], poly[k + 1]]) for k in range(1, len(poly) - 1)]
+
+    def draw(self, layer: Layer, tris_c: np.ndarray, colors: np.ndarray, alpha: float | None = None) -> None:
+        """Rasterise (M, 3, 3) camera-frame triangles with (M, 3) colours into the layer."""
+        z = tris_c[:, :, 2]
+        inside = (z >= self.near).all(axis=1)
+        partial = ~inside & (z >= self.near).any(axis=1)
+        todo = [(t, c) for t, c in zip(tris_c[inside], colors[inside], strict=True)]
+        for t, c in zip(tris_c[partial], colors[partial], strict=True):
+            todo += [(piece, c) for piece in self.clip_near(t)]
+        for tri, color in todo:
+            self._fill(layer, tri, color, alpha)
+
+    def _fill(self, layer: Layer, tri: np.ndarray, color, alpha: float | None) -> None:
+        zs = tri[:, 2]
+        us = self.fx * tri[:, 0] / zs + self.cx
+        vs = self.fy * tri[:, 1] / zs + self.cy
+        x0 = max(int(np.ceil(us.min())), 0)
+        x1 = min(int(np.floor(us.max())), self.width - 1)
+        y0 = max(int(np.ceil(vs.min())), 0)
+        y1 = min(int(np.floor(vs.max())), self.height - 1)
+        if x0 > x1 or y0 > y1:
+            return
+        area = (us[1] - us[0]) * (vs[2] - vs[0]) - (us[2] - us[0]) * (vs[1] - vs[0])
+        if abs(area) < 1e-12:
+            return
+        px = np.arange(x0, x1 + 1, dtype=np.float64)[None, :]
+        py = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
+        # Barycentric weights from the edge functions, normalised by the signed area.
+        w0 = ((us[1] - px) * (vs[2] - py) - (us[2] - px) * (vs[1] - py)) / area
+        w1 = ((us[2] - px) * (vs[0] - py) - (us[0] - px) * (vs[2] - py)) / area
+        w2 = 1.0 - w0 - w1
+        eps = -1e-9
+        cover = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
+        if not cover.any():
+            return
+        # 1/z is affine in screen space: interpolate it, not z.
+        inv_z = w0 / zs[0] + w1 / zs[1] + w2 / zs[2]
+        depth = np.where(cover, 1.0 / np.where(cover, inv_z, 1.0), np.inf).astype(np.float32)
+        zbuf = layer.depth[y0:y1 + 1, x0:x1 + 1]
+        win = depth < zbuf
+        if not win.any():
+            return
+        zbuf[win] = depth[win]
+        layer.color[y0:y1 + 1, x0:x1 + 1][win] = color
+        if layer.alpha is not None:
+            layer.alpha[y0:y1 + 1, x0:x1 + 1][win] = 1.0 if alpha is None else alpha
+
+
+def _transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+class ARRenderer:
+    """Draws the shared virtual scene over a camera frame with the paper's depth-based occlusion.
+
+    `render(image, T_SC, T_SP, avatars, area_xz, depth, depth_label)`:
+    - T_SC: this camera in its SLAM frame; T_SP: the table frame in the same SLAM frame;
+    - avatars: other users' cameras in this SLAM frame (`Avatar`);
+    - area_xz: the shared area, a convex (x, z) polygon in the table frame, or None;
+    - depth: metric depth (H, W) in metres for the occlusion test, or None (no occlusion);
+    - depth_label: what the depth is ("oracle depth", a model name, ...), drawn on the frame.
+    """
+
+    def __init__(self, intrinsics, *, near: float = 0.02, house: Mesh | None = None,
+                 light_dir=(0.35, 1.0, 0.55), scale: float = 1.0) -> None:
+        self.intrinsics = intrinsics
+        self.raster = Rasterizer(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
+                                 intrinsics.width, intrinsics.height, near)
+        self.house = house if house is not None else house_mesh()
+        l = np.asarray(light_dir, dtype=np.float64)
+        self.light_P = l / np.linalg.norm(l)  # light direction in the table frame (from above, front-left)
+        # SLAM units per metre: meshes are sized in metres, a peer not yet scale-calibrated passes its scale.
+        self.scale = float(scale)
+        self._avatar_meshes: dict[tuple[int, int, int], Mesh] = {}
+
+    # ------------------------------------------------------------------ virtual layers
+
+    def _shade(self, mesh: Mesh, R_SO: np.ndarray, R_SP: np.ndarray) -> np.ndarray:
+        if not mesh.shade:
+            return mesh.colors
+        light_O = R_SO.T @ (R_SP @ self.light_P)
+        k = 0.45 + 0.55 * np.clip(mesh.normals @ light_O, 0.0, 1.0)
+        return np.clip(mesh.colors.astype(np.float64) * k[:, None], 0, 255).astype(np.uint8)
+
+    def _draw_mesh(self, layer: Layer, mesh: Mesh, T_CO: np.ndarray, colors: np.ndarray,
+                   alpha: float | None = None) -> None:
+        v = _transform(T_CO, mesh.vertices * self.scale)
+        self.raster.draw(layer, v[mesh.faces], colors, alpha)
+
+    def _avatar_mesh(self, color) -> Mesh:
+        key = tuple(int(c) for c in color)
+        if key not in self._avatar_meshes:
+            self._avatar_meshes[key] = avatar_mesh(key)
+        return self._avatar_meshes[key]
+
+    def render_layers(self, T_SC, T_SP, avatars=(), area_xz=None) -> tuple[Layer, Layer | None]:
+        """(opaque layer: house + avatars, overlay layer: shared area or None)."""
+        T_SC = np.asarray(T_SC, dtype=np.float64)
+        T_SP = np.asarray(T_SP, dtype=np.float64)
+        T_CS = np.linalg.inv(T_SC)
+        T_CP = T_CS @ T_SP
+        opaque = self.raster.new_layer()
+        self._draw_mesh(opaque, self.house, T_CP, self._shade(self.house, T_SP[:3, :3], T_SP[:3, :3]))
+        for av in avatars:
+            T_SA = np.asarray(av.T_SC, dtype=np.float64)
+            mesh = self._avatar_mesh(LOST_COLOR if av.lost else peer_color(av.peer))
+            self._draw_mesh(opaque, mesh, T_CS @ T_SA, self._shade(mesh, T_SA[:3, :3], T_SP[:3, :3]))
+        overlay = None
+        if area_xz is not None and len(area_xz) >= 3:
+            overlay = self.raster.new_layer(with_alpha=True)
+            pts = np.asarray(area_xz, dtype=np.float64)
+            outline = polygon_mesh(pts, 0.003, (60, 230, 90), band=0.008)
+            fill = polygon_mesh(pts, 0.002, (60, 200, 60))
+            self._draw_mesh(overlay, outline, T_CP, outline.colors, alpha=0.85)
+            self._draw_mesh(overlay, fill, T_CP, fill.colors, alpha=AREA_ALPHA)
+        return opaque, overlay
+
+    # ------------------------------------------------------------------ occlusion + composite
+
+    @staticmethod
+    def visible(virtual_depth: np.ndarray, real_depth: np.ndarray | None, bias: float = 0.0) -> np.ndarray:
+        """The fragment test: virtual pixels nearer than the real surface (invalid real depth: far)."""
+        mask = np.isfinite(virtual_depth)
+        if real_depth is None:
+            return mask
+        real = np.where(np.isfinite(real_depth) & (real_depth > 0), real_depth, np.inf)
+        return mask & (virtual_depth < real + bias)
+
+    def _fit_depth(self, depth: np.ndarray | None) -> np.ndarray | None:
+        if depth is None:
+            return None
+        d = np.asarray(depth, dtype=np.float32)
+        h, w = self.raster.height, self.raster.width
+        if d.shape != (h, w):
+            d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+        return d
+
+    def render(self, image: np.ndarray, T_SC, T_SP, avatars=(), area_xz=None, depth: np.ndarray | None = None,
+               depth_label: str | None = None) -> RenderResult:
+        real = self._fit_depth(depth)
+        opaque, overlay = self.render_layers(T_SC, T_SP, avatars, area_xz)
+        # The z-buffers hold SLAM units; the depth map holds metres.
+        opaque_m = opaque.depth / np.float32(self.scale)
+        out = np.array(image, dtype=np.uint8, copy=True)
+        if overlay is not None:
+            overlay_m = overlay.depth / np.float32(self.scale)
+            shown = self.visible(overlay_m, real, AREA_OCCLUSION_BIAS_M) & (overlay_m < opaque_m)
+            a = overlay.alpha[shown][:, None]
+            out[shown] = (out[shown] * (1.0 - a) + overlay.color[shown] * a).astype(np.uint8)
+        vis = self.visible(opaque_m, real)
+        out[vis] = opaque.color[vis]
+        labels = self._draw_labels(out, T_SC, avatars)
+        if depth_label:
+            status = f"depth: {depth_label}"
+        else:
+            status = "depth: none (no occlusion)" if real is None else "depth: metric"
+        _text(out, status, (8, out.shape[0] - 10), (255, 255, 255))
+        labels.append(status)
+        return RenderResult(out, opaque_m, opaque.mask, vis, labels)
+
+    def _draw_labels(self, out: np.ndarray, T_SC, avatars) -> list[str]:
+        labels = []
+        T_CS = np.linalg.inv(np.asarray(T_SC, dtype=np.float64))
+        r = self.raster
+        for av in avatars:
+            text = av.label or (f"{av.peer} (lost)" if av.lost else av.peer)
+            # Anchor above the head box (camera -y is up for an upright peer).
+            top = _transform(T_CS @ np.asarray(av.T_SC, dtype=np.float64), np.array([[0.0, -0.1 * self.scale, 0.0]]))
+            x, y, z = top[0]
+            if z <= r.near:
+                continue
+            u, v = r.fx * x / z + r.cx, r.fy * y / z + r.cy
+            if not (-40 <= u < r.width + 40 and -r.height <= v < r.height + 60):
+                continue
+            color = LOST_COLOR if av.lost else peer_color(av.peer)
+            org = (int(np.clip(u - 4 * len(text), 2, r.width - 8 * len(text))), int(np.clip(v - 6, 14, r.height - 24)))
+            _text(out, text, org, color)
+            labels.append(text)
+        return labels
+
+
+def _text(img: np.ndarray, text: str, org: tuple[int, int], color) -> None:
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, tuple(int(c) for c in color), 1, cv2.LINE_AA)

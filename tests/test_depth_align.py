@@ -1,0 +1,112 @@
+"""Metric alignment: recover a known scale/shift from noisy inverse depth with outliers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from depth_worker.align import (
+    MAX_DEPTH_M,
+    AlignmentError,
+    fit_depth_scale,
+    fit_inverse_depth,
+    inverse_to_metric,
+    sample_bilinear,
+)
+
+H, W = 240, 320
+
+
+def scene_depth() -> np.ndarray:
+    v, u = np.mgrid[0:H, 0:W]
+    z = 0.8 + 3.0 * v / H + 0.4 * np.sin(u / 25.0)
+    z[60:120, 100:180] = 0.6  # a box in front
+    return z
+
+
+def sparse_points(z, rng, n=300, noise=0.01, outliers=0.2):
+    u = rng.uniform(0, W - 1, n)
+    v = rng.uniform(0, H - 1, n)
+    zm = sample_bilinear(z, u, v) * (1 + noise * rng.standard_normal(n))
+    bad = rng.random(n) < outliers
+    zm[bad] = rng.uniform(0.3, 8.0, bad.sum())
+    return np.stack([u, v, zm], axis=1)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_recovers_scale_and_shift_within_one_percent(seed):
+    rng = np.random.default_rng(seed)
+    z = scene_depth()
+    s, t = 0.37, 0.12
+    pred = (1.0 / z - t) / s
+    pred_noisy = pred * (1 + 0.005 * rng.standard_normal(pred.shape))
+    a = fit_inverse_depth(pred_noisy, sparse_points(z, rng), rng=rng)
+    assert abs(a.scale - s) / s < 0.01
+    assert abs(a.shift - t) / t < 0.01
+    assert a.n_inliers >= 0.7 * a.n_points
+    assert a.residual < 0.03 and a.median_rel_error < 0.02
+    depth = inverse_to_metric(pred, a)
+    assert np.median(np.abs(depth - z) / z) < 0.01
+
+
+@settings(max_examples=25, deadline=None)
+@given(s=st.floats(0.01, 100.0), t=st.floats(-0.2, 0.5), seed=st.integers(0, 2**16))
+def test_recovers_any_positive_scale(s, t, seed):
+    rng = np.random.default_rng(seed)
+    z = scene_depth()
+    pred = (1.0 / z - t) / s
+    a = fit_inverse_depth(pred, sparse_points(z, rng, noise=0.005, outliers=0.1), rng=rng)
+    assert abs(a.scale - s) / s < 0.02
+    assert abs(a.shift - t) < 0.02 * (1.0 / z.min())
+
+
+def test_guards_against_too_few_points_flat_prediction_and_negative_scale():
+    rng = np.random.default_rng(0)
+    z = scene_depth()
+    pred = 1.0 / z
+    with pytest.raises(AlignmentError, match="only 2"):
+        fit_inverse_depth(pred, [[10, 10, 1.0], [20, 20, 2.0]])
+    pts = sparse_points(z, rng, outliers=0.0)
+    pts_outside = pts.copy()
+    pts_outside[:, 0] += 10 * W
+    with pytest.raises(AlignmentError):
+        fit_inverse_depth(pred, pts_outside)
+    with pytest.raises(AlignmentError, match="flat"):
+        fit_inverse_depth(np.ones_like(z), pts)
+    # Prediction that grows with depth (a depth map sent as if it were inverse depth): no positive scale fits.
+    with pytest.raises(AlignmentError):
+        fit_inverse_depth(z, pts)
+    bad_z = pts.copy()
+    bad_z[:, 2] = np.where(np.arange(len(pts)) % 2 == 0, -1.0, np.nan)
+    with pytest.raises(AlignmentError):
+        fit_inverse_depth(pred, bad_z)
+
+
+def test_near_zero_and_negative_disparities_become_far_not_infinite():
+    from depth_worker.align import Alignment
+
+    a = Alignment(scale=1.0, shift=-0.5, residual=0.0, median_rel_error=0.0, n_points=10, n_inliers=10,
+                  space="disparity")
+    pred = np.array([[0.5, 0.50001, 0.0, 2.5]], dtype=np.float32)
+    depth = inverse_to_metric(pred, a)
+    assert np.all(np.isfinite(depth))
+    assert depth[0, 0] == MAX_DEPTH_M and depth[0, 2] == MAX_DEPTH_M
+    assert depth[0, 3] == pytest.approx(0.5)
+    assert np.isfinite(depth.astype(np.float16)).all()
+
+
+def test_scale_only_fit_for_metric_models():
+    rng = np.random.default_rng(4)
+    z = scene_depth()
+    pred = z / 1.7
+    a = fit_depth_scale(pred, sparse_points(z, rng))
+    assert abs(a.scale - 1.7) / 1.7 < 0.01 and a.shift == 0.0 and a.space == "depth"
+
+
+def test_bilinear_sampling():
+    img = np.arange(12, dtype=np.float64).reshape(3, 4)
+    assert sample_bilinear(img, np.array([1.5]), np.array([1.0]))[0] == pytest.approx(5.5)
+    assert np.isnan(sample_bilinear(img, np.array([-0.1]), np.array([0.0]))[0])
+    assert sample_bilinear(img, np.array([3.0]), np.array([2.0]))[0] == pytest.approx(11.0)
