@@ -15,6 +15,7 @@ from shared.errors import UserError
 
 # (name, module, one-line help). Add a line here when a tool is built, never before.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("sim", "shared.sim.cli", "render a synthetic tabletop room as a TUM RGB-D sequence"),
 )
 
 

@@ -1,0 +1,243 @@
+"""A tabletop room as planar textured quads, with its ground truth geometry.
+
+World frame: z up, floor at z = 0, table centred at the origin with edges along x / y,
+table top at `table_height`. Units are metres. Every quad is `origin + s·u + t·v` for
+(s, t) in [0, 1]², with texture pixel (0, 0) at `origin`, texture x along `u` and texture
+y along `v`. As in an image seen by a camera (x right, y down, z forward), u × v points
+away from the viewer, so the visible side is −(u × v) and textures never appear mirrored;
+back faces are culled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from shared.sim import textures
+
+TABLE_THICKNESS = 0.04
+LEG_SIZE = 0.05
+WALL_HEIGHT = 2.6
+MARKER_PX = (640, 480)
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """An object standing on the table: centre of its footprint on the table top, size, yaw."""
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    yaw: float
+
+
+@dataclasses.dataclass(frozen=True)
+class RoomSpec:
+    """Everything that determines a rendered sequence; equal specs give identical files."""
+    name: str
+    table: tuple[float, float]
+    room: tuple[float, float, float, float]       # x_min, x_max, y_min, y_max of the walls
+    marker_xy: tuple[float, float]                # marker centre as a fraction of the table half sizes
+    marker_yaw: float                             # radians, about world z
+    marker_width: float
+    boxes: tuple[tuple[float, float, float, float, float, float], ...]  # fx, fy, sx, sy, sz, yaw
+    floor_boxes: tuple[tuple[float, float, float, float, float, float], ...]  # x, y, sx, sy, sz, yaw
+    trajectory: str = "orbit"
+    frames: int = 300
+    fps: float = 30.0
+    seed: int = 0
+    width: int = 640
+    height: int = 480
+    fx: float = 525.0
+    fy: float = 525.0
+    distortion: tuple[float, float] = (0.0, 0.0)
+    noise: bool = False
+    blur: bool = False
+    exposure_drift: bool = False
+    table_height: float = 0.75
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS: dict[str, RoomSpec] = {
+    "room-a": RoomSpec(
+        name="room-a", table=(1.2, 0.8), room=(-2.4, 2.6, -3.1, 1.9),
+        marker_xy=(0.30, -0.55), marker_yaw=math.radians(8.0), marker_width=0.20,
+        boxes=((-0.62, 0.45, 0.18, 0.12, 0.20, 0.3), (0.70, 0.55, 0.09, 0.09, 0.24, -0.2),
+               (-0.15, 0.62, 0.22, 0.10, 0.08, 0.05)),
+        floor_boxes=((2.1, 1.2, 0.6, 0.45, 0.9, 0.0), (-2.0, -1.5, 0.5, 0.8, 0.7, 0.1)),
+        seed=1,
+    ),
+    "room-b": RoomSpec(
+        name="room-b", table=(1.6, 0.9), room=(-3.0, 3.0, -3.3, 2.2),
+        marker_xy=(-0.25, -0.50), marker_yaw=math.radians(-12.0), marker_width=0.20,
+        boxes=((0.55, 0.40, 0.16, 0.16, 0.28, 0.6), (-0.70, 0.50, 0.24, 0.14, 0.12, -0.1),
+               (0.10, 0.60, 0.10, 0.10, 0.18, 0.0), (0.80, -0.45, 0.12, 0.08, 0.10, 0.9)),
+        floor_boxes=((2.5, 1.6, 0.8, 0.5, 1.1, 0.0), (-2.4, 1.5, 0.5, 0.5, 0.5, 0.4),
+                     (2.3, -2.2, 0.6, 0.6, 0.75, 0.2)),
+        seed=2,
+    ),
+    "room-c": RoomSpec(
+        name="room-c", table=(1.0, 1.0), room=(-2.2, 2.5, -3.0, 1.7),
+        marker_xy=(0.10, -0.52), marker_yaw=math.radians(3.0), marker_width=0.20,
+        boxes=((-0.55, 0.55, 0.14, 0.14, 0.22, 0.4), (0.60, 0.35, 0.20, 0.12, 0.10, -0.5)),
+        floor_boxes=((-1.8, 1.1, 0.7, 0.5, 0.8, 0.0),),
+        seed=3,
+    ),
+}
+
+
+@dataclasses.dataclass
+class Quad:
+    name: str
+    origin: np.ndarray     # (3,)
+    u: np.ndarray          # (3,) world vector spanning texture width
+    v: np.ndarray          # (3,) world vector spanning texture height
+    levels: list[np.ndarray]   # texture pyramid, level 0 first
+    decal: bool = False    # coplanar with, and drawn over, an earlier quad
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Unit normal of the visible side."""
+        return _visible_normal(self.u, self.v)
+
+
+def _visible_normal(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    n = -np.cross(u, v)
+    return n / np.linalg.norm(n)
+
+
+@dataclasses.dataclass
+class Scene:
+    spec: RoomSpec
+    quads: list[Quad]
+    marker: np.ndarray                 # the exact marker image used as texture
+    T_world_marker: np.ndarray         # (4, 4)
+    marker_corners: np.ndarray         # (4, 3) world corners of image pixels (0,0), (W,0), (W,H), (0,H)
+    table_corners: np.ndarray          # (4, 3) CCW seen from above
+    boxes: list[Box]
+
+    def description(self) -> dict:
+        s = self.spec
+        mw = s.marker_width
+        return {
+            "name": s.name,
+            "table": {
+                "size": list(s.table),
+                "height": s.table_height,
+                "plane": {"normal": [0.0, 0.0, 1.0], "offset": -s.table_height},
+                "corners": self.table_corners.tolist(),
+            },
+            "marker": {
+                "T_world_marker": self.T_world_marker.tolist(),
+                "corners": self.marker_corners.tolist(),
+                "width_m": mw,
+                "height_m": mw * MARKER_PX[1] / MARKER_PX[0],
+                "width_px": MARKER_PX[0],
+                "height_px": MARKER_PX[1],
+                "image": "marker.png",
+            },
+            "boxes": [{"center": list(b.center), "size": list(b.size), "yaw": b.yaw} for b in self.boxes],
+            "room": {"x_min": s.room[0], "x_max": s.room[1], "y_min": s.room[2], "y_max": s.room[3],
+                     "wall_height": WALL_HEIGHT},
+        }
+
+
+def _tex_size(extent_m: float, px_per_m: float, cap: int) -> int:
+    """Texture side in pixels: a multiple of 64 so the pyramid halves exactly."""
+    return int(min(cap, max(64, 64 * math.ceil(extent_m * px_per_m / 64))))
+
+
+def _quad(name: str, origin, u, v, img: np.ndarray, decal: bool = False) -> Quad:
+    return Quad(name, np.asarray(origin, float), np.asarray(u, float), np.asarray(v, float),
+                textures.pyramid(img), decal)
+
+
+def _textured(rng: np.random.Generator, w_m: float, h_m: float, px_per_m: float, kind: str,
+              cap: int = 2048) -> np.ndarray:
+    return textures.surface(_tex_size(h_m, px_per_m, cap), _tex_size(w_m, px_per_m, cap), rng, px_per_m, kind)
+
+
+def _box_quads(name: str, center_xy, z0: float, size, yaw: float, rng: np.random.Generator,
+               px_per_m: float, kind: str, top: bool = True) -> list[Quad]:
+    """The visible faces of an upright box: four sides (outward normals) and the top."""
+    sx, sy, sz = size
+    c, s = math.cos(yaw), math.sin(yaw)
+    ex = np.array([c, s, 0.0]) * sx
+    ey = np.array([-s, c, 0.0]) * sy
+    ez = np.array([0.0, 0.0, sz])
+    base = np.array([center_xy[0], center_xy[1], z0]) - ex / 2 - ey / 2
+    p000, p100, p110, p010 = base, base + ex, base + ex + ey, base + ey
+    faces = [(p000 + ez, ex, -ez, sx), (p100 + ez, ey, -ez, sy), (p110 + ez, -ex, -ez, sx),
+             (p010 + ez, -ey, -ez, sy)]
+    box_c = np.array([center_xy[0], center_xy[1], z0 + sz / 2])
+    quads = []
+    for i, (o, u, v, w_m) in enumerate(faces):
+        if np.dot(_visible_normal(u, v), o + u / 2 + v / 2 - box_c) < 0:   # seen from outside
+            o, u = o + u, -u
+        quads.append(_quad(f"{name}.side{i}", o, u, v, _textured(rng, w_m, sz, px_per_m, kind, 1024)))
+    if top:
+        quads.append(_quad(f"{name}.top", p010 + ez, ex, -ey, _textured(rng, sx, sy, px_per_m, kind, 1024)))
+    return quads
+
+
+def build_scene(spec: RoomSpec) -> Scene:
+    """Generate all textures and quads of a room (deterministic from `spec.seed`)."""
+    root = np.random.SeedSequence([spec.seed, 0xC0])
+    streams = iter(np.random.default_rng(s) for s in root.spawn(64))
+    W, D = spec.table
+    H = spec.table_height
+    x0, x1, y0, y1 = spec.room
+    quads: list[Quad] = []
+
+    # Room: floor, walls (seen from inside), ceiling.
+    quads.append(_quad("floor", (x0, y1, 0.0), (x1 - x0, 0, 0), (0, y0 - y1, 0),
+                       _textured(next(streams), x1 - x0, y1 - y0, 350, "floor")))
+    # Clockwise seen from above, so each wall's visible side faces into the room.
+    walls = [((x1, y0), (x0, y0)), ((x0, y0), (x0, y1)), ((x0, y1), (x1, y1)), ((x1, y1), (x1, y0))]
+    for i, (a, b) in enumerate(walls):
+        a3 = np.array([a[0], a[1], WALL_HEIGHT])
+        u = np.array([b[0] - a[0], b[1] - a[1], 0.0])
+        quads.append(_quad(f"wall{i}", a3, u, (0, 0, -WALL_HEIGHT),
+                           _textured(next(streams), float(np.linalg.norm(u)), WALL_HEIGHT, 260, "wall")))
+    quads.append(_quad("ceiling", (x0, y0, WALL_HEIGHT), (x1 - x0, 0, 0), (0, y1 - y0, 0),
+                       _textured(next(streams), x1 - x0, y1 - y0, 120, "ceiling")))
+
+    # Table: legs, the four edges of the slab, then the top (texture x along world x, y along -y).
+    top_px = 1100.0
+    for i, (sx, sy) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
+        cxy = (sx * (W / 2 - LEG_SIZE), sy * (D / 2 - LEG_SIZE))
+        quads += _box_quads(f"leg{i}", cxy, 0.0, (LEG_SIZE, LEG_SIZE, H - TABLE_THICKNESS), 0.0,
+                            next(streams), 400, "leg", top=False)
+    quads += _box_quads("table", (0.0, 0.0), H - TABLE_THICKNESS, (W, D, TABLE_THICKNESS), 0.0,
+                        next(streams), 600, "side", top=False)
+    top_img = textures.table_top(_tex_size(D, top_px, 2048), _tex_size(W, top_px, 2048), next(streams), top_px)
+    quads.append(_quad("table.top", (-W / 2, D / 2, H), (W, 0, 0), (0, -D, 0), top_img))
+    table_corners = np.array([[-W / 2, -D / 2, H], [W / 2, -D / 2, H], [W / 2, D / 2, H], [-W / 2, D / 2, H]])
+
+    # Marker: flat on the table, face up. Frame: origin at its centre, x along image width,
+    # y toward the image's top edge, z out of the face (world up), as Vuforia/ArUco do.
+    marker = textures.marker_image(next(streams), *MARKER_PX)
+    mw = spec.marker_width
+    mh = mw * MARKER_PX[1] / MARKER_PX[0]
+    mc = np.array([spec.marker_xy[0] * W / 2, spec.marker_xy[1] * D / 2, H])
+    c, s = math.cos(spec.marker_yaw), math.sin(spec.marker_yaw)
+    ax = np.array([c, s, 0.0])
+    ay = np.array([-s, c, 0.0])
+    T_wm = np.eye(4)
+    T_wm[:3, 0], T_wm[:3, 1], T_wm[:3, 2], T_wm[:3, 3] = ax, ay, (0, 0, 1), mc
+    tl = mc - ax * mw / 2 + ay * mh / 2
+    marker_corners = np.array([tl, tl + ax * mw, tl + ax * mw - ay * mh, tl - ay * mh])
+    quads.append(_quad("marker", tl, ax * mw, -ay * mh, marker, decal=True))
+
+    # Objects on the table and furniture on the floor.
+    boxes = []
+    for i, (fx, fy, bx, by, bz, yaw) in enumerate(spec.boxes):
+        ctr = (fx * W / 2, fy * D / 2)
+        boxes.append(Box((ctr[0], ctr[1], H), (bx, by, bz), yaw))
+        quads += _box_quads(f"box{i}", ctr, H, (bx, by, bz), yaw, next(streams), 900, "box")
+    for i, (px, py, bx, by, bz, yaw) in enumerate(spec.floor_boxes):
+        quads += _box_quads(f"furniture{i}", (px, py), 0.0, (bx, by, bz), yaw, next(streams), 300, "box")
+
+    return Scene(spec, quads, marker, T_wm, marker_corners, table_corners, boxes)

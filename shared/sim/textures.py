@@ -1,0 +1,255 @@
+"""Procedural textures rich enough for ORB at many scales, deterministic from a seed.
+
+Every surface gets its own generator and random stream, so no two surfaces share a
+pattern and nothing repeats periodically: ORB needs distinct corners at every pyramid
+level, and a repeated pattern would give SLAM false matches. The ingredients are
+multi-octave value noise (structure at all scales), random shapes and lines (corners),
+and printed text (dense, high-frequency corners like a real desk covered in papers).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_FONTS = (
+    cv2.FONT_HERSHEY_SIMPLEX,
+    cv2.FONT_HERSHEY_PLAIN,
+    cv2.FONT_HERSHEY_DUPLEX,
+    cv2.FONT_HERSHEY_COMPLEX,
+    cv2.FONT_HERSHEY_TRIPLEX,
+    cv2.FONT_HERSHEY_SCRIPT_SIMPLEX,
+)
+_LETTERS = np.array(list("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789#%&+=?"))
+
+
+def value_noise(h: int, w: int, rng: np.random.Generator, base_cell: float, octaves: int = 5,
+                persistence: float = 0.55, aniso: float = 1.0) -> np.ndarray:
+    """Sum of bicubically upsampled random grids, (h, w) float32 in about [0, 1].
+
+    `aniso` > 1 stretches the features along x (wood grain, brushed metal)."""
+    out = np.zeros((h, w), np.float32)
+    amp, total = 1.0, 0.0
+    cell = float(base_cell)
+    for _ in range(octaves):
+        cx = max(cell * aniso, 1.0)
+        cy = max(cell, 1.0)
+        gw = int(np.ceil(w / cx)) + 2
+        gh = int(np.ceil(h / cy)) + 2
+        grid = rng.random((gh, gw), dtype=np.float32)
+        up = cv2.resize(grid, (int(gw * cx), int(gh * cy)), interpolation=cv2.INTER_CUBIC)
+        out += amp * up[:h, :w]
+        total += amp
+        amp *= persistence
+        cell /= 2.0
+        if cell < 1.0:
+            break
+    out /= total
+    lo, hi = np.percentile(out, (1, 99))
+    return np.clip((out - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+
+
+def colorize(field: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    """Map a [0, 1] field through a piecewise-linear palette of BGR colours → float32 image."""
+    stops = np.linspace(0.0, 1.0, len(colors))
+    out = np.empty(field.shape + (3,), np.float32)
+    for c in range(3):
+        out[..., c] = np.interp(field, stops, colors[:, c])
+    return out
+
+
+def random_palette(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
+    base = rng.uniform(lo, hi, 3)
+    cols = [np.clip(base + rng.normal(0, 45, 3), 0, 255) for _ in range(n)]
+    cols.sort(key=lambda c: float(c.sum()))
+    return np.array(cols, np.float32)
+
+
+def random_word(rng: np.random.Generator, lo: int = 3, hi: int = 9) -> str:
+    return "".join(rng.choice(_LETTERS, rng.integers(lo, hi + 1)))
+
+
+def scatter_shapes(img: np.ndarray, rng: np.random.Generator, count: int, size_px: tuple[float, float],
+                   alpha_fill: bool = True) -> None:
+    """Random filled/outlined circles, rectangles, polygons and lines, in place."""
+    h, w = img.shape[:2]
+    for _ in range(count):
+        kind = rng.integers(0, 5)
+        col = tuple(int(c) for c in rng.integers(0, 256, 3))
+        size = float(np.exp(rng.uniform(np.log(size_px[0]), np.log(size_px[1]))))
+        cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
+        thick = -1 if (alpha_fill and rng.random() < 0.5) else int(rng.integers(1, max(2, int(size / 8) + 2)))
+        if kind == 0:
+            cv2.circle(img, (cx, cy), max(1, int(size / 2)), col, thick, cv2.LINE_AA)
+        elif kind == 1:
+            d = rng.uniform(0.3, 1.0, 2) * size
+            cv2.rectangle(img, (cx, cy), (int(cx + d[0]), int(cy + d[1])), col, thick, cv2.LINE_AA)
+        elif kind == 2:
+            n = int(rng.integers(3, 7))
+            pts = (np.array([cx, cy]) + rng.uniform(-size / 2, size / 2, (n, 2))).astype(np.int32)
+            if thick < 0:
+                cv2.fillPoly(img, [pts], col, cv2.LINE_AA)
+            else:
+                cv2.polylines(img, [pts], True, col, thick, cv2.LINE_AA)
+        elif kind == 3:
+            ang = rng.uniform(0, np.pi)
+            dx, dy = np.cos(ang) * size, np.sin(ang) * size
+            cv2.line(img, (int(cx - dx), int(cy - dy)), (int(cx + dx), int(cy + dy)), col,
+                     int(rng.integers(1, 4)), cv2.LINE_AA)
+        else:
+            axes = (max(1, int(size / 2)), max(1, int(size * rng.uniform(0.15, 0.5))))
+            cv2.ellipse(img, (cx, cy), axes, float(rng.uniform(0, 180)), 0, 360, col, thick, cv2.LINE_AA)
+
+
+def scatter_text(img: np.ndarray, rng: np.random.Generator, count: int, height_px: tuple[float, float],
+                 dark: bool | None = None) -> None:
+    h, w = img.shape[:2]
+    for _ in range(count):
+        font = int(rng.choice(_FONTS))
+        target = float(np.exp(rng.uniform(np.log(height_px[0]), np.log(height_px[1]))))
+        scale = target / 22.0
+        if dark is None:
+            col = tuple(int(c) for c in rng.integers(0, 256, 3))
+        elif dark:
+            col = tuple(int(c) for c in rng.integers(0, 90, 3))
+        else:
+            col = tuple(int(c) for c in rng.integers(170, 256, 3))
+        thick = max(1, int(round(scale * rng.uniform(1.0, 2.5))))
+        org = (int(rng.integers(-20, w)), int(rng.integers(0, h + 20)))
+        cv2.putText(img, random_word(rng), org, font, scale, col, thick, cv2.LINE_AA)
+
+
+def paper_patch(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
+    """A printed sheet: off-white page, lines of text, a figure or two."""
+    base = rng.uniform(215, 250)
+    page = np.full((h, w, 3), base, np.float32) + rng.normal(0, 3, 3).astype(np.float32)
+    page = np.clip(page, 0, 255).astype(np.uint8)
+    line_h = rng.uniform(0.035, 0.07) * h
+    y = int(0.08 * h + line_h)
+    margin = int(0.08 * w)
+    while y < 0.92 * h:
+        if rng.random() < 0.12:
+            fh = int(rng.uniform(3, 6) * line_h)
+            x0 = int(rng.integers(margin, max(margin + 1, w // 2)))
+            fig = page[y - int(line_h):y - int(line_h) + fh, x0:x0 + int(w * 0.4)]
+            if fig.size:
+                scatter_shapes(fig, rng, 8, (4, max(6, fh / 2)))
+            y += fh
+            continue
+        x = margin
+        while x < w - margin:
+            word = random_word(rng, 2, 8)
+            scale = line_h / 30.0
+            cv2.putText(page, word, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                        (int(rng.integers(0, 60)),) * 3, max(1, int(scale * 1.6)), cv2.LINE_AA)
+            (tw, _), _ = cv2.getTextSize(word, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+            x += tw + int(line_h * 0.5)
+        y += int(line_h * 1.5)
+    return page
+
+
+def paste_rotated(dst: np.ndarray, patch: np.ndarray, center: tuple[float, float], angle_deg: float) -> None:
+    """Composite `patch` rotated by `angle_deg` around `center` (dst pixels), in place."""
+    ph, pw = patch.shape[:2]
+    M = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle_deg, 1.0)
+    M[:, 2] += np.array(center) - np.array([pw / 2, ph / 2])
+    h, w = dst.shape[:2]
+    warped = cv2.warpAffine(patch, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    mask = cv2.warpAffine(np.full((ph, pw), 255, np.uint8), M, (w, h), flags=cv2.INTER_LINEAR)
+    a = (mask.astype(np.float32) / 255.0)[..., None]
+    np.copyto(dst, (dst * (1 - a) + warped * a).astype(np.uint8), where=mask[..., None] > 0)
+
+
+def finish(img_f: np.ndarray, rng: np.random.Generator, grain: float = 6.0) -> np.ndarray:
+    """Add fine per-texel grain (texture at the finest ORB level) and convert to uint8."""
+    img_f = img_f + rng.normal(0, grain, img_f.shape[:2]).astype(np.float32)[..., None]
+    return np.clip(img_f, 0, 255).astype(np.uint8)
+
+
+def wood(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
+    """Wood-grain-like field: long streaks warped by low-frequency noise, plus knots."""
+    warp = value_noise(h, w, rng, base_cell=h / 3, octaves=3)
+    streak = value_noise(h, w, rng, base_cell=max(h / 90, 2), octaves=4, aniso=12.0)
+    ys = np.arange(h, dtype=np.float32)[:, None] / h
+    rings = 0.5 + 0.5 * np.sin(2 * np.pi * (ys * rng.uniform(9, 15) + 3.0 * warp))
+    field = np.clip(0.45 * rings + 0.55 * streak, 0, 1)
+    img = colorize(field, random_palette(rng, 3, 70, 170))
+    out = finish(img, rng, 5.0)
+    for _ in range(int(rng.integers(3, 8))):
+        c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        r = int(rng.uniform(0.01, 0.03) * h) + 2
+        for k in range(4):
+            cv2.ellipse(out, c, (r * (k + 1) * 2, r * (k + 1)), 0, 0, 360,
+                        tuple(int(x) for x in rng.integers(30, 110, 3)), 1, cv2.LINE_AA)
+    return out
+
+
+def surface(h: int, w: int, rng: np.random.Generator, px_per_m: float, kind: str) -> np.ndarray:
+    """A texture for one kind of surface ("floor", "wall", "ceiling", "box", "leg", "side")."""
+    if kind == "floor":
+        field = value_noise(h, w, rng, base_cell=0.6 * px_per_m, octaves=7)
+        img = finish(colorize(field, random_palette(rng, 4, 60, 160)), rng, 8.0)
+        scatter_shapes(img, rng, int(h * w / (0.05 * px_per_m ** 2)), (0.02 * px_per_m, 0.3 * px_per_m))
+        scatter_text(img, rng, int(h * w / (0.4 * px_per_m ** 2)), (0.03 * px_per_m, 0.15 * px_per_m))
+    elif kind == "wall":
+        field = value_noise(h, w, rng, base_cell=0.8 * px_per_m, octaves=7)
+        img = finish(colorize(field, random_palette(rng, 3, 110, 210)), rng, 7.0)
+        scatter_shapes(img, rng, int(h * w / (0.06 * px_per_m ** 2)), (0.03 * px_per_m, 0.4 * px_per_m))
+        scatter_text(img, rng, int(h * w / (0.3 * px_per_m ** 2)), (0.04 * px_per_m, 0.25 * px_per_m))
+        for _ in range(max(1, int(w / px_per_m / 1.5))):
+            pw, ph = (rng.uniform(0.3, 0.8, 2) * px_per_m).astype(int) + 8
+            poster = paper_patch(rng, int(pw), int(ph))
+            scatter_shapes(poster, rng, 25, (4, pw / 3))
+            paste_rotated(img, poster, (rng.uniform(0, w), rng.uniform(0.2 * h, 0.7 * h)), rng.normal(0, 4))
+    elif kind == "ceiling":
+        field = value_noise(h, w, rng, base_cell=0.5 * px_per_m, octaves=6)
+        img = finish(colorize(field, random_palette(rng, 2, 170, 235)), rng, 5.0)
+        scatter_shapes(img, rng, int(h * w / (0.2 * px_per_m ** 2)), (0.03 * px_per_m, 0.3 * px_per_m))
+    else:
+        field = value_noise(h, w, rng, base_cell=max(0.1 * px_per_m, 4), octaves=6)
+        img = finish(colorize(field, random_palette(rng, 3, 40, 220)), rng, 6.0)
+        scatter_shapes(img, rng, int(h * w / (0.004 * px_per_m ** 2)) + 6, (0.01 * px_per_m, 0.08 * px_per_m))
+        scatter_text(img, rng, int(h * w / (0.01 * px_per_m ** 2)) + 3, (0.01 * px_per_m, 0.05 * px_per_m))
+    return img
+
+
+def table_top(h: int, w: int, rng: np.random.Generator, px_per_m: float) -> np.ndarray:
+    """Wood grain covered with scattered printed papers, notes and doodles."""
+    img = wood(h, w, rng)
+    scatter_shapes(img, rng, int(h * w / (0.004 * px_per_m ** 2)), (0.005 * px_per_m, 0.05 * px_per_m))
+    area_m2 = h * w / px_per_m ** 2
+    for _ in range(int(6 * area_m2) + 3):
+        pw = int(rng.uniform(0.10, 0.21) * px_per_m)
+        ph = int(pw * rng.uniform(1.0, 1.45))
+        paste_rotated(img, paper_patch(rng, pw, ph), (rng.uniform(0, w), rng.uniform(0, h)), rng.uniform(0, 360))
+    for _ in range(int(12 * area_m2) + 4):
+        s = int(rng.uniform(0.04, 0.08) * px_per_m)
+        note = np.empty((s, s, 3), np.uint8)
+        note[:] = rng.integers(120, 256, 3)
+        scatter_text(note, rng, 4, (s / 8, s / 4), dark=True)
+        paste_rotated(img, note, (rng.uniform(0, w), rng.uniform(0, h)), rng.uniform(0, 360))
+    scatter_text(img, rng, int(60 * area_m2), (0.008 * px_per_m, 0.03 * px_per_m))
+    return img
+
+
+def marker_image(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndarray:
+    """The calibration marker: a dense, non-symmetric image of shapes, text and noise."""
+    field = value_noise(h, w, rng, base_cell=h / 4, octaves=7)
+    img = finish(colorize(field, random_palette(rng, 4, 30, 230)), rng, 10.0)
+    scatter_shapes(img, rng, 160, (6, 120))
+    scatter_text(img, rng, 40, (8, 50))
+    cv2.putText(img, "COPLANAR", (int(0.06 * w), int(0.2 * h)), cv2.FONT_HERSHEY_DUPLEX, w / 480,
+                (20, 20, 20), max(2, w // 160), cv2.LINE_AA)
+    # A thick asymmetric frame makes the outline itself a strong feature and the orientation unique.
+    cv2.rectangle(img, (0, 0), (w - 1, h - 1), (0, 0, 0), max(4, w // 40))
+    cv2.rectangle(img, (0, 0), (w // 5, h // 5), (0, 0, 255), -1)
+    return img
+
+
+def pyramid(img: np.ndarray, min_size: int = 8) -> list[np.ndarray]:
+    """Image pyramid (level 0 = full size) used to pick an alias-free level per screen scale."""
+    levels = [img]
+    while min(levels[-1].shape[:2]) >= 2 * min_size and levels[-1].shape[0] % 2 == 0 \
+            and levels[-1].shape[1] % 2 == 0:
+        levels.append(cv2.pyrDown(levels[-1]))
+    return levels
