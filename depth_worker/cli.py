@@ -76,11 +76,14 @@ def run(args: argparse.Namespace) -> int:
         try:
             print(f"depth-worker: serving {key_depth(name)} as zenoh id {session.info.zid()}; Ctrl-C stops",
                   file=sys.stderr, flush=True)
-            last = time.monotonic()
+            last, last_text = time.monotonic(), ""
             while not stop.wait(0.2):
                 if args.status_every > 0 and time.monotonic() - last >= args.status_every:
                     last = time.monotonic()
-                    print(f"depth-worker {name}: {server.summary()}", file=sys.stderr, flush=True)
+                    text = server.summary()
+                    if text != last_text:  # an idle worker stays quiet
+                        print(f"depth-worker {name}: {text}", file=sys.stderr, flush=True)
+                        last_text = text
         except KeyboardInterrupt:
             pass
         finally:

@@ -16,6 +16,11 @@ from shared.errors import UserError
 # (name, module, one-line help). Add a line here when a tool is built, never before.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("sim", "shared.sim.cli", "render a synthetic tabletop room as a TUM RGB-D sequence"),
+    ("depth-worker", "depth_worker.cli", "serve a monocular depth model (ONNX Runtime) on coplanar/depth/<model>"),
+    ("record", "recorder.record", "record a room's Zenoh traffic to MCAP (wire bytes, schemas, rotation)"),
+    ("replay", "recorder.replay", "republish an MCAP recording with its timing, or re-run the leader offline"),
+    ("inspect", "recorder.inspect", "per-channel and per-peer statistics of a recording; plot it from above"),
+    ("export", "recorder.export", "convert a recording to Foxglove JSON schemas"),
 )
 
 
