@@ -1,0 +1,1 @@
+"""Foxglove JSON schemas (published definitions, see README.md), shipped as package data."""
