@@ -20,9 +20,7 @@ from shapely.geometry import MultiPoint, Polygon
 from shared import geometry as g
 
 AREA_TOL = 1e-9
-PROPERTY = settings(
-    max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True
-)
+PROPERTY = settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
 
 
 # ---------------------------------------------------------------------------------------------
