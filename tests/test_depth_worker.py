@@ -1,0 +1,299 @@
+"""The depth worker over real Zenoh on loopback: round trip, bad requests, failover, the peer's client."""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from depth_worker.model import DepthModel
+from depth_worker.server import DepthServer
+from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
+from peer.cli import main as coplanar_main
+from peer.depth_client import DepthClient
+from shared.net import free_port, loopback_config, open_session
+from shared.protocol import MAX_BYTES, DepthError, DepthReply, DepthRequest, decode_depth_reply, key_depth
+
+pytestmark = pytest.mark.timeout(90)
+MODEL = TEST_MODEL_NAME
+
+
+def wait_for(pred, timeout=10.0, step=0.02):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = pred()
+        if value:
+            return value
+        time.sleep(step)
+    return pred()
+
+
+def ramp_image(h=480, w=640, seed=0) -> np.ndarray:
+    """Left-to-right brightness ramp with texture: the test model's output varies across it."""
+    rng = np.random.default_rng(seed)
+    ramp = np.linspace(30, 225, w)[None, :, None] * np.ones((h, 1, 3))
+    return np.clip(ramp + rng.normal(0, 3, (h, w, 3)), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return DepthModel(TEST_MODEL_PATH, device="cpu")
+
+
+@pytest.fixture
+def network(model):
+    """A worker session serving the test model and a peer session connected to it."""
+    pw, pp = free_port(), free_port()
+    worker = open_session(loopback_config(pw))
+    peer = open_session(loopback_config(pp, [pw]))
+    server = DepthServer(worker, model, MODEL)
+    try:
+        assert wait_for(lambda: _answers(peer), 10.0), "worker never became reachable"
+        yield worker, peer, server
+    finally:
+        server.close()
+        peer.close()
+        worker.close()
+
+
+def _answers(session) -> bool:
+    return _query(session, DepthRequest("probe", 0, time.time(), "png", _png(np.zeros((8, 8, 3), np.uint8))).encode(),
+                  timeout=1.0) is not None
+
+
+def _png(img) -> bytes:
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+def _query(session, payload: bytes, timeout: float = 5.0):
+    for reply in session.get(key_depth(MODEL), payload=payload, timeout=timeout):
+        if reply.ok is not None:
+            return decode_depth_reply(reply.ok.payload.to_bytes())
+    return None
+
+
+def test_round_trip_returns_the_model_output_at_request_size(network, model):
+    _, peer, server = network
+    img = ramp_image()
+    ans = _query(peer, DepthRequest("alice", 42, time.time(), "png", _png(img)).encode())
+    assert isinstance(ans, DepthReply)
+    assert (ans.model, ans.frame, ans.w, ans.h, ans.kind, ans.dtype) == (MODEL, 42, 640, 480, "inverse_relative", "f16")
+    assert ans.scale is None and ans.shift is None
+    assert 0 < ans.infer_ms <= ans.total_ms
+    got = np.frombuffer(ans.data, "<f2").reshape(480, 640).astype(np.float32)
+    expected, _ = model.predict(img)
+    np.testing.assert_allclose(got, expected, atol=2e-3)  # f16 on values in [0, 1]
+    assert got[:, 600:].mean() > got[:, :40].mean() + 0.5
+
+
+def test_sparse_points_give_a_metric_reply(network, model):
+    """Points consistent with 1/z = s·pred + t: the worker's alignment must recover metric depth."""
+    _, peer, _ = network
+    img = ramp_image()
+    pred, _ = model.predict(img)
+    s, t = 2.0, 0.25
+    rng = np.random.default_rng(1)
+    u, v = rng.uniform(20, 620, 200), rng.uniform(20, 460, 200)
+    z = 1.0 / (s * pred[v.astype(int), u.astype(int)] + t)
+    pts = np.stack([np.floor(u), np.floor(v), z], axis=1)
+    request = DepthRequest("alice", 7, time.time(), "png", _png(img), tuple(map(tuple, pts.tolist())))
+    ans = _query(peer, request.encode())
+    assert isinstance(ans, DepthReply) and ans.kind == "metric"
+    assert ans.scale == pytest.approx(s, rel=0.01) and ans.shift == pytest.approx(t, rel=0.02)
+    depth = np.frombuffer(ans.data, "<f2").reshape(480, 640).astype(np.float32)
+    np.testing.assert_allclose(depth, 1.0 / (s * pred + t), rtol=0.01)
+
+
+def test_malformed_and_oversized_requests_get_an_error_reply_and_the_worker_lives(network):
+    _, peer, server = network
+    good = DepthRequest("alice", 1, time.time(), "png", _png(ramp_image(60, 80))).encode()
+    bad = {
+        "not msgpack": b"\xc1\xc1\xc1 garbage",
+        "wrong version": msgpack.packb({"v": 2, "peer": "a", "frame": 1, "t": 0.0, "enc": "png", "img": b""}),
+        "missing image": msgpack.packb({"v": 1, "peer": "a", "frame": 1, "t": 0.0, "enc": "png"}),
+        "bad encoding name": msgpack.packb({"v": 1, "peer": "a", "frame": 1, "t": 0.0, "enc": "bmp", "img": b"x"}),
+        "not an image": DepthRequest("alice", 2, time.time(), "jpeg", b"\xff\xd8 definitely not a jpeg").encode(),
+        "oversized": b"\x00" * (MAX_BYTES["DepthRequest"] + 1),
+    }
+    for what, payload in bad.items():
+        ans = _query(peer, payload)
+        assert isinstance(ans, DepthError), what
+        assert ans.error, what
+    assert server.stats.errors["malformed"] == 5 and server.stats.errors["image"] == 1
+    assert "exceeds" in _query(peer, bad["oversized"]).error
+    # An empty query (no payload at all) is an error too.
+    empty = [decode_depth_reply(r.ok.payload.to_bytes()) for r in peer.get(key_depth(MODEL), timeout=5.0) if r.ok]
+    assert len(empty) == 1 and isinstance(empty[0], DepthError)
+    ans = _query(peer, good)
+    assert isinstance(ans, DepthReply) and ans.frame == 1
+
+
+def test_client_keeps_the_last_depth_when_the_worker_goes_and_resumes_when_one_answers(model, caplog):
+    pw, pp = free_port(), free_port()
+    worker = open_session(loopback_config(pw))
+    peer = open_session(loopback_config(pp, [pw]))
+    caplog.set_level(logging.INFO, logger="coplanar.depth_client")
+    server = DepthServer(worker, model, MODEL)
+    client = DepthClient(peer, MODEL, deadline_ms=300)
+    try:
+        img = ramp_image(120, 160)
+        i = 0
+
+        def pump(until, timeout=10.0):
+            nonlocal i
+            end = time.monotonic() + timeout
+            while time.monotonic() < end and not until():
+                i += 1
+                client.submit(i, img)
+                time.sleep(0.03)
+            return until()
+
+        assert pump(lambda: client.latest() is not None)
+        first = client.latest()
+        assert first.depth.shape == (120, 160) and client.answering
+        server.close()  # the worker's queryable goes away: requests now find nobody
+        assert pump(lambda: client.stats.timeouts >= 3)
+        assert client.latest() is first  # kept, not cleared
+        assert client.answering is False
+        misses = [r for r in caplog.records if "no depth worker" in r.getMessage()]
+        assert len(misses) == 1, "the miss is reported once, not per frame"
+        server = DepthServer(worker, model, MODEL)
+        assert pump(lambda: client.latest() is not first and client.answering)
+        assert client.latest().frame > first.frame
+        assert any("answers again" in r.getMessage() for r in caplog.records)
+    finally:
+        client.close()
+        server.close()
+        peer.close()
+        worker.close()
+
+
+def test_client_submit_never_waits_and_the_newest_frame_wins(network):
+    _, peer, _ = network
+    client = DepthClient(peer, MODEL, deadline_ms=1000)
+    try:
+        img = ramp_image()
+        t0 = time.perf_counter()
+        for k in range(30):
+            client.submit(k, img)
+        elapsed = time.perf_counter() - t0
+        # 30 submissions while at most one request is in flight: they must not each wait for a reply.
+        assert elapsed < 0.5
+        assert wait_for(lambda: client.latest() is not None and client.latest().frame == 29 and not client.busy)
+        st = client.stats
+        assert st.submitted == 30 and st.superseded >= 25 and st.sent == st.replies <= 5
+    finally:
+        client.close()
+
+
+def _spawn_worker(listen: int, connect: int) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(
+        [sys.executable, "-m", "peer.cli", "depth-worker", "--model", str(TEST_MODEL_PATH), "--device", "cpu",
+         "--threads", "1", "--status-every", "0", "--no-multicast", "--listen", f"tcp/127.0.0.1:{listen}",
+         "--connect", f"tcp/127.0.0.1:{connect}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
+    )
+
+
+def _read_zid(proc: subprocess.Popen, lines: list[str], timeout: float = 30.0) -> str:
+    found = threading.Event()
+    zid: list[str] = []
+
+    def reader():
+        for line in proc.stderr:
+            lines.append(line)
+            m = re.search(r"as zenoh id ([0-9a-f]+)", line)
+            if m and not zid:
+                zid.append(m.group(1))
+                found.set()
+
+    threading.Thread(target=reader, daemon=True).start()
+    assert found.wait(timeout), f"worker did not start: {''.join(lines)}"
+    return zid[0]
+
+
+def test_two_workers_one_killed_mid_run_the_other_answers():
+    pp = free_port()
+    peer = open_session(loopback_config(pp))
+    procs, logs = [], [[], []]
+    try:
+        procs = [_spawn_worker(free_port(), pp) for _ in range(2)]
+        zids = [_read_zid(p, lg) for p, lg in zip(procs, logs, strict=True)]
+        client = DepthClient(peer, MODEL, deadline_ms=500)
+        img = ramp_image(240, 320)
+        answered_by: list[tuple[int, str]] = []
+        frame = 0
+
+        def pump_until(cond, timeout):
+            nonlocal frame
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                frame += 1
+                client.submit(frame, img)
+                r = client.latest()
+                if r is not None and (not answered_by or answered_by[-1][0] != r.frame):
+                    answered_by.append((r.frame, r.worker))
+                if cond():
+                    return True
+                time.sleep(0.02)
+            return cond()
+
+        assert pump_until(lambda: len(answered_by) >= 10, 30.0)
+        serving = answered_by[-1][1]
+        assert serving in zids
+        victim = procs[zids.index(serving)]
+        survivor = zids[1 - zids.index(serving)]
+        victim.send_signal(signal.SIGKILL)  # mid-run: requests keep coming
+        victim.wait(timeout=10)
+        killed_at = len(answered_by)
+        assert pump_until(lambda: any(w == survivor for _, w in answered_by[killed_at:]), 20.0)
+        n = len(answered_by)
+        pump_until(lambda: False, 1.0)
+        assert len(answered_by) > n and all(w == survivor for _, w in answered_by[n:])
+        assert procs[zids.index(survivor)].poll() is None
+        frames = [f for f, _ in answered_by]
+        assert frames == sorted(frames)
+        client.close()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        peer.close()
+
+
+def test_cli_bad_model_is_one_sentence(tmp_path, capsys):
+    assert coplanar_main(["depth-worker", "--model", str(tmp_path / "none.onnx"), "--no-multicast"]) == 2
+    err = capsys.readouterr().err
+    assert "does not exist" in err and "Traceback" not in err
+    junk = tmp_path / "weights.onnx"
+    junk.write_bytes(b"junk")
+    assert coplanar_main(["depth-worker", "--model", str(junk), "--no-multicast"]) == 2
+    assert "could not load" in capsys.readouterr().err
+    assert coplanar_main(["depth-worker", "--name", "bad/name", "--no-multicast"]) == 2
+    assert "--name" in capsys.readouterr().err
+
+
+def test_worker_replies_use_the_reply_key_and_zenoh_query_target(network):
+    """A foreign client using plain BEST_MATCHING with default consolidation gets exactly one answer."""
+    _, peer, _ = network
+    payload = DepthRequest("bob", 3, time.time(), "png", _png(ramp_image(48, 64))).encode()
+    replies = [r for r in peer.get(key_depth(MODEL), payload=payload, target=zenoh.QueryTarget.BEST_MATCHING,
+                                   timeout=5.0) if r.ok is not None]
+    assert len(replies) == 1
+    assert str(replies[0].ok.key_expr) == key_depth(MODEL)
