@@ -1,0 +1,147 @@
+"""Map initialisation from two views (ORB-SLAM2's Initializer).
+
+A homography and an essential matrix are fitted in parallel; the score ratio
+R_H = S_H / (S_H + S_F) picks the model (a planar or low-parallax scene favours H), its
+motion hypotheses are triangulated, and one wins only if it is clearly best, has enough
+parallax and puts points in front of both cameras.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+CHI2_1DOF = 3.841
+CHI2_2DOF = 5.991
+
+
+@dataclass
+class TwoViewResult:
+    R: np.ndarray  # rotation of view 2 (T_C2C1)
+    t: np.ndarray
+    points: np.ndarray  # (N,3) in view-1 coordinates
+    match_idx: np.ndarray  # indices into the match arrays of the triangulated points
+    model: str  # "H" or "F"
+    parallax_deg: float
+
+
+def _score_h(H: np.ndarray, p1: np.ndarray, p2: np.ndarray, sigma: float = 1.0) -> tuple[float, np.ndarray]:
+    inv_s2 = 1.0 / (sigma * sigma)
+    Hinv = np.linalg.inv(H)
+
+    def transfer(M, a, b):
+        ah = np.c_[a, np.ones(len(a))] @ M.T
+        proj = ah[:, :2] / ah[:, 2:3]
+        return np.sum((proj - b) ** 2, axis=1) * inv_s2
+
+    c1 = transfer(H, p1, p2)
+    c2 = transfer(Hinv, p2, p1)
+    ok = (c1 < CHI2_2DOF) & (c2 < CHI2_2DOF)
+    score = np.where(c1 < CHI2_2DOF, CHI2_2DOF - c1, 0).sum() + np.where(c2 < CHI2_2DOF, CHI2_2DOF - c2, 0).sum()
+    return float(score), ok
+
+
+def _score_f(F: np.ndarray, p1: np.ndarray, p2: np.ndarray, sigma: float = 1.0) -> tuple[float, np.ndarray]:
+    inv_s2 = 1.0 / (sigma * sigma)
+    h1 = np.c_[p1, np.ones(len(p1))]
+    h2 = np.c_[p2, np.ones(len(p2))]
+    l2 = h1 @ F.T  # epipolar lines in image 2
+    l1 = h2 @ F  # epipolar lines in image 1
+    d2 = np.sum(l2 * h2, axis=1) ** 2 / (l2[:, 0] ** 2 + l2[:, 1] ** 2) * inv_s2
+    d1 = np.sum(l1 * h1, axis=1) ** 2 / (l1[:, 0] ** 2 + l1[:, 1] ** 2) * inv_s2
+    ok = (d1 < CHI2_1DOF) & (d2 < CHI2_1DOF)
+    # The F score uses the 2-dof threshold so it is comparable with the homography's.
+    score = np.where(d1 < CHI2_1DOF, CHI2_2DOF - d1, 0).sum() + np.where(d2 < CHI2_1DOF, CHI2_2DOF - d2, 0).sum()
+    return float(score), ok
+
+
+def triangulate(P1: np.ndarray, P2: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    X = cv2.triangulatePoints(P1, P2, p1.T.astype(np.float64), p2.T.astype(np.float64))
+    w = X[3]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    return (X[:3] / w).T
+
+
+def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
+    """Triangulate the inliers for one motion; return (good mask, points, parallax of the 50th best)."""
+    P1 = K @ np.c_[np.eye(3), np.zeros(3)]
+    P2 = K @ np.c_[R, t]
+    X = triangulate(P1, P2, p1, p2)
+    X2 = X @ R.T + t
+    c2 = -R.T @ t
+    n1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+    v2 = X - c2
+    n2 = v2 / np.linalg.norm(v2, axis=1, keepdims=True)
+    cos_par = np.sum(n1 * n2, axis=1)
+    finite = np.all(np.isfinite(X), axis=1)
+    front = (X[:, 2] > 0) & (X2[:, 2] > 0)
+    u1 = X @ K.T
+    u2 = X2 @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        e1 = np.sum((u1[:, :2] / u1[:, 2:3] - p1) ** 2, axis=1)
+        e2 = np.sum((u2[:, :2] / u2[:, 2:3] - p2) ** 2, axis=1)
+    # Points with almost no parallax may lie at infinity; ORB-SLAM2 accepts them only in front.
+    good = inliers & finite & front & (e1 < th2) & (e2 < th2)
+    good_par = good & (cos_par < 0.99998)
+    if good_par.sum() == 0:
+        return good_par, X, 0.0
+    cs = np.sort(cos_par[good_par])
+    idx = min(50, len(cs) - 1)
+    return good_par, X, float(np.degrees(np.arccos(np.clip(cs[idx], -1, 1))))
+
+
+class Initializer:
+    def __init__(self, K: np.ndarray, min_parallax_deg: float = 1.0, min_triangulated: int = 50):
+        self.K = K
+        self.min_parallax = min_parallax_deg
+        self.min_triangulated = min_triangulated
+
+    def initialize(self, p1: np.ndarray, p2: np.ndarray) -> TwoViewResult | None:
+        K = self.K
+        if len(p1) < 8:
+            return None
+        H, _ = cv2.findHomography(p1, p2, cv2.RANSAC, 2.0, maxIters=500, confidence=0.99)
+        E, _ = cv2.findEssentialMat(p1, p2, K, cv2.RANSAC, 0.999, 1.0)
+        sh, inl_h = _score_h(H, p1, p2) if H is not None else (0.0, None)
+        if E is not None and E.shape == (3, 3):
+            Kinv = np.linalg.inv(K)
+            F = Kinv.T @ E @ Kinv
+            sf, inl_f = _score_f(F, p1, p2)
+        else:
+            sf, inl_f = 0.0, None
+        if sh + sf <= 0:
+            return None
+        rh = sh / (sh + sf)
+        if rh > 0.40 and H is not None:
+            return self._from_h(H, p1, p2, inl_h)
+        if inl_f is not None:
+            return self._from_e(E, p1, p2, inl_f)
+        return None
+
+    def _select(self, candidates, p1, p2, inliers, model, second_ratio):
+        results = []
+        for R, t in candidates:
+            good, X, par = check_rt(R, t.ravel(), p1, p2, inliers, self.K)
+            results.append((int(good.sum()), par, R, t.ravel(), good, X))
+        results.sort(key=lambda r: -r[0])
+        best = results[0]
+        n_inl = int(inliers.sum())
+        min_good = max(int(0.9 * n_inl), self.min_triangulated)
+        if best[0] < min_good or best[1] < self.min_parallax:
+            return None
+        if len(results) > 1 and results[1][0] > second_ratio * best[0]:
+            return None
+        idx = np.flatnonzero(best[4])
+        return TwoViewResult(best[2], best[3], best[5][idx], idx, model, best[1])
+
+    def _from_h(self, H, p1, p2, inliers):
+        n, Rs, ts, _normals = cv2.decomposeHomographyMat(H, self.K)
+        cands = [(Rs[i], ts[i]) for i in range(n)]
+        return self._select(cands, p1, p2, inliers, "H", 0.75)
+
+    def _from_e(self, E, p1, p2, inliers):
+        R1, R2, t = cv2.decomposeEssentialMat(E)
+        cands = [(R1, t), (R1, -t), (R2, t), (R2, -t)]
+        return self._select(cands, p1, p2, inliers, "F", 0.7)

@@ -1,0 +1,233 @@
+"""The map: keyframes and map points.
+
+Map points live in column arrays (position, descriptor, viewing normal, scale-invariance
+distances, counters) so tracking can project the whole local map at once; each point's
+observations are a small dict keyframe id → keypoint index. One lock guards it all; it is
+held briefly by whoever reads or writes.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+
+import numpy as np
+
+from .matcher import KeypointIndex, hamming_matrix
+
+
+class KeyFrame:
+    __slots__ = (
+        "id", "frame_id", "t", "T_CW", "kps", "kps_raw", "octave", "angle", "desc", "mp", "bad", "_index",
+    )
+
+    def __init__(self, kf_id: int, frame, T_CW: np.ndarray):
+        self.id = kf_id
+        self.frame_id = frame.id
+        self.t = frame.t
+        self.T_CW = T_CW.copy()
+        self.kps = frame.kps
+        self.kps_raw = frame.kps_raw
+        self.octave = frame.octave
+        self.angle = frame.angle
+        self.desc = frame.desc
+        self.mp = np.full(len(frame.kps), -1, np.int64)
+        self.bad = False
+        self._index = None
+
+    @property
+    def index(self) -> KeypointIndex:
+        if self._index is None:
+            self._index = KeypointIndex(self.kps)
+        return self._index
+
+    @property
+    def center(self) -> np.ndarray:
+        R, t = self.T_CW[:3, :3], self.T_CW[:3, 3]
+        return -R.T @ t
+
+
+class Map:
+    def __init__(self, scale_factor: float, n_levels: int, capacity: int = 4096):
+        self.lock = threading.RLock()
+        self.scale_factor = scale_factor
+        self.n_levels = n_levels
+        self.log_scale = np.log(scale_factor)
+        self.keyframes: dict[int, KeyFrame] = {}
+        self.next_kf_id = 0
+        self.n = 0
+        self._alloc(capacity)
+        self.obs: list[dict[int, int]] = []
+        self.ref_kf: list[int] = []
+        # Bumped when the whole map changes frame (scale calibration): results computed from
+        # an older snapshot are then discarded instead of written back.
+        self.epoch = 0
+
+    def _alloc(self, cap: int) -> None:
+        def grow(name, shape, dtype, fill):
+            new = np.full((cap, *shape), fill, dtype)
+            old = getattr(self, name, None)
+            if old is not None:
+                new[: len(old)] = old
+            setattr(self, name, new)
+
+        grow("pos", (3,), np.float64, 0.0)
+        grow("desc", (32,), np.uint8, 0)
+        grow("normal", (3,), np.float64, 0.0)
+        grow("min_d", (), np.float64, 0.0)
+        grow("max_d", (), np.float64, np.inf)
+        grow("visible", (), np.int64, 1)
+        grow("found", (), np.int64, 1)
+        grow("bad", (), bool, True)
+        grow("first_kf", (), np.int64, -1)
+        grow("replaced", (), np.int64, -1)
+        self.cap = cap
+
+    # -- keyframes -------------------------------------------------------------------------
+    def new_keyframe(self, frame, T_CW: np.ndarray) -> KeyFrame:
+        kf = KeyFrame(self.next_kf_id, frame, T_CW)
+        self.next_kf_id += 1
+        return kf
+
+    def add_keyframe(self, kf: KeyFrame) -> None:
+        self.keyframes[kf.id] = kf
+
+    def covisible(self, kf: KeyFrame, min_weight: int = 1) -> list[tuple[int, int]]:
+        """Keyframes sharing map points with `kf`, as (id, shared count), most shared first."""
+        count: Counter[int] = Counter()
+        for pid in kf.mp[kf.mp >= 0]:
+            count.update(self.obs[pid].keys())
+        count.pop(kf.id, None)
+        return [(k, w) for k, w in count.most_common() if w >= min_weight and k in self.keyframes]
+
+    def erase_keyframe(self, kf: KeyFrame) -> None:
+        for idx in np.flatnonzero(kf.mp >= 0):
+            self.erase_observation(int(kf.mp[idx]), kf.id)
+        kf.bad = True
+        self.keyframes.pop(kf.id, None)
+
+    # -- map points ------------------------------------------------------------------------
+    def add_point(self, pos: np.ndarray, kf: KeyFrame, kp_idx: int) -> int:
+        if self.n == self.cap:
+            self._alloc(self.cap * 2)
+        pid = self.n
+        self.n += 1
+        self.pos[pid] = pos
+        self.desc[pid] = kf.desc[kp_idx]
+        self.bad[pid] = False
+        self.visible[pid] = 1
+        self.found[pid] = 1
+        self.first_kf[pid] = kf.id
+        self.obs.append({})
+        self.ref_kf.append(kf.id)
+        self.add_observation(pid, kf, kp_idx)
+        return pid
+
+    def add_observation(self, pid: int, kf: KeyFrame, kp_idx: int) -> None:
+        self.obs[pid][kf.id] = int(kp_idx)
+        kf.mp[kp_idx] = pid
+
+    def erase_observation(self, pid: int, kf_id: int) -> None:
+        obs = self.obs[pid]
+        idx = obs.pop(kf_id, None)
+        kf = self.keyframes.get(kf_id)
+        if idx is not None and kf is not None and kf.mp[idx] == pid:
+            kf.mp[idx] = -1
+        if self.ref_kf[pid] == kf_id and obs:
+            self.ref_kf[pid] = next(iter(obs))
+        # A point seen by fewer than two keyframes is no longer triangulated: drop it.
+        if len(obs) <= 1:
+            self.set_bad(pid)
+
+    def set_bad(self, pid: int) -> None:
+        if self.bad[pid]:
+            return
+        self.bad[pid] = True
+        for kf_id, idx in list(self.obs[pid].items()):
+            kf = self.keyframes.get(kf_id)
+            if kf is not None and kf.mp[idx] == pid:
+                kf.mp[idx] = -1
+        self.obs[pid] = {}
+
+    def replace(self, pid: int, by: int) -> None:
+        """Fuse duplicate `pid` into `by` (observations move, `pid` turns bad)."""
+        if pid == by or self.bad[pid] or self.bad[by]:
+            return
+        for kf_id, idx in list(self.obs[pid].items()):
+            kf = self.keyframes.get(kf_id)
+            if kf is None:
+                continue
+            if kf_id in self.obs[by]:
+                kf.mp[idx] = -1
+            else:
+                self.add_observation(by, kf, idx)
+        self.visible[by] += self.visible[pid]
+        self.found[by] += self.found[pid]
+        self.obs[pid] = {}
+        self.bad[pid] = True
+        self.replaced[pid] = by
+        self.update_descriptor(by)
+        self.update_normal_depth(by)
+
+    def update_normal_depth(self, pid: int) -> None:
+        obs = self.obs[pid]
+        if not obs:
+            return
+        p = self.pos[pid]
+        normals = []
+        for kf_id in obs:
+            kf = self.keyframes.get(kf_id)
+            if kf is None:
+                continue
+            v = p - kf.center
+            normals.append(v / max(np.linalg.norm(v), 1e-12))
+        ref = self.keyframes.get(self.ref_kf[pid])
+        if ref is None or not normals:
+            return
+        n = np.mean(normals, axis=0)
+        self.normal[pid] = n / max(np.linalg.norm(n), 1e-12)
+        dist = np.linalg.norm(p - ref.center)
+        level = ref.octave[obs[ref.id]] if ref.id in obs else 0
+        self.max_d[pid] = dist * self.scale_factor**level
+        self.min_d[pid] = self.max_d[pid] / self.scale_factor ** (self.n_levels - 1)
+
+    def update_descriptor(self, pid: int) -> None:
+        """The observation descriptor with the least median distance to the others (ORB-SLAM2)."""
+        descs = [self.keyframes[k].desc[i] for k, i in self.obs[pid].items() if k in self.keyframes]
+        if len(descs) < 3:
+            if descs:
+                self.desc[pid] = descs[-1]
+            return
+        d = np.stack(descs)
+        D = hamming_matrix(d, d)
+        self.desc[pid] = d[int(np.argmin(np.median(D, axis=1)))]
+
+    def predict_level(self, pids: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        ratio = self.max_d[pids] / np.maximum(dist, 1e-12)
+        lv = np.ceil(np.log(np.maximum(ratio, 1e-12)) / self.log_scale)
+        return np.clip(lv, 0, self.n_levels - 1).astype(np.int32)
+
+    def good_points(self) -> np.ndarray:
+        return np.flatnonzero(~self.bad[: self.n])
+
+    def resolve(self, pids: np.ndarray) -> np.ndarray:
+        """Follow fusions to the surviving point; -1 where the point is gone."""
+        pids = pids.copy()
+        for _ in range(4):
+            rep = self.replaced[pids.clip(0)]
+            step = (pids >= 0) & self.bad[pids.clip(0)] & (rep >= 0)
+            if not step.any():
+                break
+            pids[step] = rep[step]
+        pids[(pids >= 0) & self.bad[pids.clip(0)]] = -1
+        return pids
+
+    def apply_scale(self, s: float) -> None:
+        with self.lock:
+            self.epoch += 1
+            self.pos[: self.n] *= s
+            self.min_d[: self.n] *= s
+            self.max_d[: self.n] *= s
+            for kf in self.keyframes.values():
+                kf.T_CW = kf.T_CW.copy()
+                kf.T_CW[:3, 3] *= s

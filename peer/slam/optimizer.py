@@ -1,0 +1,278 @@
+"""Pose-only optimisation (Gauss–Newton, Huber) and bundle adjustment (sparse least squares).
+
+Poses are T_CW (world to camera); errors are pixels weighted by the keypoint's pyramid
+level (σ² = scale_factor^(2·octave)), with ORB-SLAM2's χ² thresholds for 2-dof errors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+CHI2_MONO = 5.991
+HUBER_DELTA = float(np.sqrt(CHI2_MONO))
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def rodrigues(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N,3,3) from rotation vectors (N,3)."""
+    r = np.atleast_2d(r)
+    theta = np.linalg.norm(r, axis=1)
+    small = theta < 1e-12
+    k = r / np.where(small, 1.0, theta)[:, None]
+    Kx = np.zeros((len(r), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2] = -k[:, 2], k[:, 1]
+    Kx[:, 1, 0], Kx[:, 1, 2] = k[:, 2], -k[:, 0]
+    Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 1], k[:, 0]
+    s = np.sin(theta)[:, None, None]
+    c = (1 - np.cos(theta))[:, None, None]
+    return np.eye(3)[None] + s * Kx + c * (Kx @ Kx)
+
+
+def rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N,3) from rotation matrices (N,3,3)."""
+    R = np.asarray(R).reshape(-1, 3, 3)
+    tr = np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(tr)
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sin(theta)
+    out = np.zeros((len(R), 3))
+    regular = s > 1e-6
+    out[regular] = w[regular] * (theta[regular] / (2 * s[regular]))[:, None]
+    near_pi = (~regular) & (theta > 1.0)
+    for i in np.flatnonzero(near_pi):
+        # θ ≈ π: the axis is the column of R + I with the largest norm.
+        M = R[i] + np.eye(3)
+        j = int(np.argmax(np.linalg.norm(M, axis=0)))
+        axis = M[:, j] / np.linalg.norm(M[:, j])
+        out[i] = axis * theta[i]
+    return out
+
+
+def project(K: np.ndarray, Xc: np.ndarray) -> np.ndarray:
+    z = Xc[:, 2]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    return np.stack([K[0, 0] * Xc[:, 0] / z + K[0, 2], K[1, 1] * Xc[:, 1] / z + K[1, 2]], axis=1)
+
+
+def optimize_pose(
+    T_CW: np.ndarray,
+    X: np.ndarray,
+    uv: np.ndarray,
+    inv_sigma2: np.ndarray,
+    K: np.ndarray,
+    rounds: int = 4,
+    iterations: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Motion-only BA: returns (T_CW, inlier mask). Outliers are re-classified every round."""
+    fx, fy = K[0, 0], K[1, 1]
+    R, t = T_CW[:3, :3].copy(), T_CW[:3, 3].copy()
+    inlier = np.ones(len(X), bool)
+    if len(X) < 3:
+        return T_CW.copy(), np.zeros(len(X), bool)
+    for rnd in range(rounds):
+        robust = rnd < rounds - 2
+        for _ in range(iterations):
+            Xc = X @ R.T + t
+            z = Xc[:, 2]
+            ok = inlier & (z > 1e-6)
+            if ok.sum() < 3:
+                break
+            Xo, wo = Xc[ok], inv_sigma2[ok]
+            e = uv[ok] - project(K, Xo)
+            chi2 = wo * np.einsum("ij,ij->i", e, e)
+            w = wo.copy()
+            if robust:
+                r = np.sqrt(chi2)
+                big = r > HUBER_DELTA
+                w[big] *= HUBER_DELTA / r[big]
+            x, y, zz = Xo[:, 0], Xo[:, 1], Xo[:, 2]
+            iz, iz2 = 1.0 / zz, 1.0 / (zz * zz)
+            # de/dξ for the left increment (ω, v): e = uv − π(exp(ξ)·X_c).
+            J = np.empty((len(Xo), 2, 6))
+            J[:, 0, 0] = fx * x * y * iz2
+            J[:, 0, 1] = -fx * (1 + x * x * iz2)
+            J[:, 0, 2] = fx * y * iz
+            J[:, 0, 3] = -fx * iz
+            J[:, 0, 4] = 0
+            J[:, 0, 5] = fx * x * iz2
+            J[:, 1, 0] = fy * (1 + y * y * iz2)
+            J[:, 1, 1] = -fy * x * y * iz2
+            J[:, 1, 2] = -fy * x * iz
+            J[:, 1, 3] = 0
+            J[:, 1, 4] = -fy * iz
+            J[:, 1, 5] = fy * y * iz2
+            H = np.einsum("n,nki,nkj->ij", w, J, J)
+            g = np.einsum("n,nki,nk->i", w, J, e)
+            try:
+                dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                break
+            dR = rodrigues(dx[:3])[0]
+            R = dR @ R
+            t = dR @ t + dx[3:]
+            if np.linalg.norm(dx) < 1e-9:
+                break
+        Xc = X @ R.T + t
+        e = uv - project(K, Xc)
+        chi2 = inv_sigma2 * np.einsum("ij,ij->i", e, e)
+        inlier = (chi2 < CHI2_MONO) & (Xc[:, 2] > 0)
+        if inlier.sum() < 10:
+            break
+    T = np.eye(4)
+    U, _, Vt = np.linalg.svd(R)
+    T[:3, :3] = U @ Vt
+    T[:3, 3] = t
+    return T, inlier
+
+
+def _huber_cost(chi2: np.ndarray) -> float:
+    d2 = CHI2_MONO
+    return float(np.where(chi2 <= d2, chi2, 2 * HUBER_DELTA * np.sqrt(chi2) - d2).sum())
+
+
+def bundle_adjust(
+    poses: np.ndarray,
+    fixed: np.ndarray,
+    points: np.ndarray,
+    obs_kf: np.ndarray,
+    obs_pt: np.ndarray,
+    obs_uv: np.ndarray,
+    obs_inv_sigma2: np.ndarray,
+    K: np.ndarray,
+    iterations: int = 10,
+    robust: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg–Marquardt bundle adjustment with the Schur complement on the poses.
+
+    Poses T_CW (n,4,4) with `fixed` ones held constant (the gauge, the outer keyframes of a
+    local BA); points (P,3). IRLS Huber weights. Returns (poses, points, χ² per observation).
+    """
+    fx, fy = K[0, 0], K[1, 1]
+    n_kf, n_pt = len(poses), len(points)
+    R = poses[:, :3, :3].copy()
+    t = poses[:, :3, 3].copy()
+    X = points.copy()
+    free = ~fixed
+    slot = np.full(n_kf, -1)
+    slot[free] = np.arange(int(free.sum()))
+    nf = int(free.sum())
+    of = slot[obs_kf]
+    has_pose = of >= 0
+    fo = np.flatnonzero(has_pose)
+    # Pairs of free-pose observations of the same point: the Schur complement's coupling terms.
+    order = fo[np.argsort(obs_pt[fo], kind="stable")]
+    pt_sorted = obs_pt[order]
+    if len(order):
+        starts = np.r_[0, np.flatnonzero(np.diff(pt_sorted)) + 1]
+        counts = np.diff(np.r_[starts, len(order)])
+        grp = np.repeat(np.arange(len(starts)), counts)
+        rep = counts[grp]
+        A = np.repeat(np.arange(len(order)), rep)
+        offs = np.arange(len(A)) - np.repeat(np.cumsum(rep) - rep, rep)
+        B = starts[grp][A] + offs
+        pair_a, pair_b = order[A], order[B]
+        pair_cell = of[pair_a] * nf + of[pair_b]
+    else:
+        pair_a = pair_b = pair_cell = np.zeros(0, np.int64)
+
+    def evaluate(R, t, X):
+        Xc = np.einsum("nij,nj->ni", R[obs_kf], X[obs_pt]) + t[obs_kf]
+        e = project(K, Xc) - obs_uv
+        chi2 = obs_inv_sigma2 * np.einsum("ij,ij->i", e, e)
+        return Xc, e, chi2
+
+    Xc, e, chi2 = evaluate(R, t, X)
+    cost = _huber_cost(chi2) if robust else float(chi2.sum())
+    lam = 1e-3
+    for _ in range(iterations):
+        w = obs_inv_sigma2.copy()
+        if robust:
+            r = np.sqrt(chi2)
+            big = r > HUBER_DELTA
+            w[big] *= HUBER_DELTA / r[big]
+        w[Xc[:, 2] <= 1e-6] = 0.0
+        x, y, z = Xc[:, 0], Xc[:, 1], np.maximum(Xc[:, 2], 1e-6)
+        iz, iz2 = 1.0 / z, 1.0 / (z * z)
+        P = np.zeros((len(z), 2, 3))
+        P[:, 0, 0] = fx * iz
+        P[:, 0, 2] = -fx * x * iz2
+        P[:, 1, 1] = fy * iz
+        P[:, 1, 2] = -fy * y * iz2
+        Jl = P @ R[obs_kf]
+        H_ll = np.einsum("n,nki,nkj->nij", w, Jl, Jl)
+        g_l = np.einsum("n,nki,nk->ni", w, Jl, e)
+        Hll = np.zeros((n_pt, 3, 3))
+        gl = np.zeros((n_pt, 3))
+        np.add.at(Hll, obs_pt, H_ll)
+        np.add.at(gl, obs_pt, g_l)
+        if nf:
+            Jp = np.empty((len(fo), 2, 6))
+            S3 = np.zeros((len(fo), 3, 3))
+            xc = Xc[fo]
+            S3[:, 0, 1], S3[:, 0, 2] = xc[:, 2], -xc[:, 1]
+            S3[:, 1, 0], S3[:, 1, 2] = -xc[:, 2], xc[:, 0]
+            S3[:, 2, 0], S3[:, 2, 1] = xc[:, 1], -xc[:, 0]
+            Jp[:, :, :3] = P[fo] @ S3  # dXc/dω = −[Xc]× = S3
+            Jp[:, :, 3:] = P[fo]
+            wf = w[fo]
+            Hpp_o = np.einsum("n,nki,nkj->nij", wf, Jp, Jp)
+            gp_o = np.einsum("n,nki,nk->ni", wf, Jp, e[fo])
+            Hpl_full = np.zeros((len(obs_kf), 6, 3))
+            Hpl_full[fo] = np.einsum("n,nki,nkj->nij", wf, Jp, Jl[fo])
+            Hpp = np.zeros((nf, 6, 6))
+            gp = np.zeros((nf, 6))
+            np.add.at(Hpp, of[fo], Hpp_o)
+            np.add.at(gp, of[fo], gp_o)
+        while True:
+            Hll_d = Hll + lam * (Hll * np.eye(3)[None]) + 1e-9 * np.eye(3)[None]
+            Hll_inv = np.linalg.inv(Hll_d)
+            if nf:
+                Hpp_d = Hpp + lam * (Hpp * np.eye(6)[None]) + 1e-9 * np.eye(6)[None]
+                M = Hpl_full[pair_a] @ Hll_inv[obs_pt[pair_a]]
+                contrib = M @ np.transpose(Hpl_full[pair_b], (0, 2, 1))
+                S = np.bincount(
+                    (pair_cell[:, None] * 36 + np.arange(36)[None]).ravel(),
+                    weights=contrib.reshape(-1),
+                    minlength=nf * nf * 36,
+                ).reshape(nf, nf, 6, 6)
+                S = -S
+                S[np.arange(nf), np.arange(nf)] += Hpp_d
+                Sm = S.transpose(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
+                # b = −g_p + Σ H_pl H_ll⁻¹ g_l
+                hv = np.einsum("nij,nj->ni", Hpl_full[fo], np.einsum("nij,nj->ni", Hll_inv[obs_pt[fo]], gl[obs_pt[fo]]))
+                b = -gp.copy()
+                np.add.at(b, of[fo], hv)
+                try:
+                    dp = np.linalg.solve(Sm, b.ravel()).reshape(nf, 6)
+                except np.linalg.LinAlgError:
+                    dp = np.zeros((nf, 6))
+                rhs = -gl.copy()
+                np.add.at(rhs, obs_pt[fo], -np.einsum("nji,nj->ni", Hpl_full[fo], dp[of[fo]]))
+            else:
+                dp = np.zeros((0, 6))
+                rhs = -gl
+            dl = np.einsum("nij,nj->ni", Hll_inv, rhs)
+            Rn, tn = R.copy(), t.copy()
+            if nf:
+                dR = rodrigues(dp[:, :3])
+                Rn[free] = dR @ R[free]
+                tn[free] = np.einsum("nij,nj->ni", dR, t[free]) + dp[:, 3:]
+            Xn = X + dl
+            Xc_n, e_n, chi2_n = evaluate(Rn, tn, Xn)
+            cost_n = _huber_cost(chi2_n) if robust else float(chi2_n.sum())
+            if cost_n < cost:
+                R, t, X, Xc, e, chi2, cost = Rn, tn, Xn, Xc_n, e_n, chi2_n, cost_n
+                lam = max(lam / 3.0, 1e-7)
+                break
+            lam *= 6.0
+            if lam > 1e6:
+                break
+        if lam > 1e6 or (len(dl) and np.abs(dl).max() < 1e-10 and (not nf or np.abs(dp).max() < 1e-10)):
+            break
+    out = poses.copy()
+    out[:, :3, :3] = R
+    out[:, :3, 3] = t
+    return out, X, chi2

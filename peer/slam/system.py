@@ -1,0 +1,106 @@
+"""The SLAM system: one object the peer feeds frames to (ORB-SLAM2's System)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .frame import OrbExtractor, make_frame
+from .map import Map
+from .mapping import LocalMapping
+from .settings import Settings
+from .tracking import Tracker, inv_T
+
+
+@dataclass
+class TrackResult:
+    state: str  # "init" | "ok" | "lost"
+    T_SC: np.ndarray | None  # camera-to-SLAM-world (4,4)
+    points_S: np.ndarray  # (K,3) map points seen in this frame
+    keypoints: np.ndarray  # (K,2) their undistorted pixels
+    ms: float
+    descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))  # (K,32) ORB
+    point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (K,) map point ids
+    scaled: bool = False
+
+
+class System:
+    """Monocular keyframe SLAM: `track(image, t)` per frame, `apply_scale(s)` once, `close()`."""
+
+    def __init__(self, intrinsics, settings: Settings | None = None):
+        self.settings = settings or Settings()
+        self.intrinsics = intrinsics
+        self.K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1]], float)
+        dist = getattr(intrinsics, "dist", None)
+        self.dist = None if dist is None else np.asarray(dist, np.float64)
+        self.width, self.height = int(intrinsics.width), int(intrinsics.height)
+        fps = float(getattr(intrinsics, "fps", 30.0) or 30.0)
+        self.extractor = OrbExtractor(self.settings.extractor, self.width, self.height)
+        ex = self.settings.extractor
+        self.map = Map(ex.scale_factor, ex.n_levels)
+        self.mapper = LocalMapping(self.map, self.K, self.extractor.scale_factors, self.settings,
+                                   self.settings.threaded_mapping)
+        self.tracker = Tracker(self.K, (self.width, self.height), fps, self.extractor, self.map, self.mapper,
+                               self.settings)
+        self.frame_count = 0
+        self.scale: float | None = None
+
+    def track(self, image_bgr: np.ndarray, t: float) -> TrackResult:
+        if self.mapper.error is not None:
+            raise RuntimeError("local mapping thread failed") from self.mapper.error
+        h, w = image_bgr.shape[:2]
+        if (w, h) != (self.width, self.height):
+            raise ValueError(f"image is {w}x{h} but the camera is {self.width}x{self.height}")
+        t0 = time.perf_counter()
+        F = make_frame(self.frame_count, t, image_bgr, self.extractor, self.K, self.dist)
+        self.frame_count += 1
+        self.tracker.process(F)
+        state = self.tracker.state
+        if state == "ok" and F.T_CW is not None:
+            idx = np.flatnonzero(F.mp >= 0)
+            with self.map.lock:
+                pts = self.map.pos[F.mp[idx]].copy()
+            result = TrackResult("ok", inv_T(F.T_CW), pts, F.kps[idx].copy(), 0.0, F.desc[idx].copy(),
+                                 F.mp[idx].copy(), self.scale is not None)
+        else:
+            empty = np.zeros((0, 3))
+            result = TrackResult(state, None, empty, np.zeros((0, 2)), 0.0, scaled=self.scale is not None)
+        result.ms = (time.perf_counter() - t0) * 1000.0
+        return result
+
+    def apply_scale(self, s: float) -> None:
+        """Rescale the map and all later output by `s` (metric after marker calibration); once."""
+        if self.scale is not None:
+            raise RuntimeError("the scale has already been applied")
+        if not np.isfinite(s) or s <= 0:
+            raise ValueError(f"scale must be a positive number, got {s}")
+        with self.map.lock:
+            self.map.apply_scale(s)
+            tr = self.tracker
+            for frame in (tr.last, tr.init_ref):
+                if frame is not None and frame.T_CW is not None:
+                    frame.T_CW = frame.T_CW.copy()
+                    frame.T_CW[:3, 3] *= s
+            if tr.velocity is not None:
+                tr.velocity = tr.velocity.copy()
+                tr.velocity[:3, 3] *= s
+            self.scale = float(s)
+
+    @property
+    def n_keyframes(self) -> int:
+        return len(self.map.keyframes)
+
+    @property
+    def n_points(self) -> int:
+        return int((~self.map.bad[: self.map.n]).sum())
+
+    def close(self) -> None:
+        self.mapper.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

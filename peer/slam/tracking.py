@@ -1,0 +1,316 @@
+"""Tracking: the per-frame thread of the system (ORB-SLAM2's Tracking).
+
+init → two-view map; ok → motion model (or reference keyframe) → pose optimisation →
+local map → keyframe decision; lost → relocalisation into the same map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .frame import Frame, OrbExtractor
+from .initializer import Initializer
+from .map import KeyFrame, Map
+from .matcher import TH_HIGH, TH_LOW, KeypointIndex, knn_ratio, rotation_consistent, search_by_projection
+from .optimizer import CHI2_MONO, bundle_adjust, optimize_pose
+from .relocalization import relocalize
+from .settings import Settings
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    R = T[:3, :3]
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+class Tracker:
+    def __init__(self, K: np.ndarray, size: tuple[int, int], fps: float, extractor: OrbExtractor,
+                 slam_map: Map, mapper, settings: Settings):
+        self.K = K
+        self.width, self.height = size
+        self.fps = fps
+        self.ex = extractor
+        self.map = slam_map
+        self.mapper = mapper
+        self.s = settings
+        self.initializer = Initializer(K, settings.init_min_parallax_deg)
+        self.state = "init"
+        self.init_ref: Frame | None = None
+        self.last: Frame | None = None
+        self.velocity: np.ndarray | None = None
+        self.ref_kf: KeyFrame | None = None
+        self.last_kf_frame = -1
+        self.last_reloc_frame = -(10**9)
+        self.n_inliers = 0
+        self.frames_since_lost = 0
+
+    # -- public ------------------------------------------------------------------------------
+    def process(self, F: Frame) -> None:
+        if self.state == "init":
+            self._initialize(F)
+            return
+        if F.n < 15:
+            self._lose()
+            return
+        ok = False
+        if self.state == "ok":
+            if self.velocity is not None:
+                ok = self._track_motion_model(F)
+            if not ok:
+                ok = self._track_reference_kf(F)
+        else:
+            ok = relocalize(self, F)
+            if ok:
+                self.last_reloc_frame = F.id
+        if ok:
+            ok = self._track_local_map(F)
+        if not ok:
+            self._lose()
+            return
+        if self.last is not None and self.last.T_CW is not None and self.state == "ok":
+            self.velocity = F.T_CW @ inv_T(self.last.T_CW)
+        else:
+            self.velocity = None
+        self.state = "ok"
+        self.frames_since_lost = 0
+        if self._need_keyframe(F):
+            self._insert_keyframe(F)
+        self.last = F
+
+    def _lose(self) -> None:
+        self.state = "lost"
+        self.velocity = None
+        self.frames_since_lost += 1
+
+    # -- initialisation ----------------------------------------------------------------------
+    def _initialize(self, F: Frame) -> None:
+        s = self.s
+        if self.init_ref is None:
+            if F.n >= s.init_min_matches:
+                self.init_ref = F
+            return
+        ref = self.init_ref
+        i1, i2 = knn_ratio(ref.desc, F.desc, ratio=0.9, th=TH_LOW)
+        if len(i1):
+            near = np.linalg.norm(ref.kps[i1] - F.kps[i2], axis=1) < 100
+            i1, i2 = i1[near], i2[near]
+            rot = rotation_consistent(ref.angle[i1], F.angle[i2])
+            i1, i2 = i1[rot], i2[rot]
+        if len(i1) < s.init_min_matches:
+            self.init_ref = F if F.n >= s.init_min_matches else None
+            return
+        res = self.initializer.initialize(ref.kps[i1], F.kps[i2])
+        if res is None:
+            return
+        self._create_initial_map(ref, F, i1[res.match_idx], i2[res.match_idx], res.R, res.t, res.points)
+
+    def _create_initial_map(self, F1, F2, i1, i2, R, t, X) -> None:
+        m = self.map
+        T2 = np.eye(4)
+        T2[:3, :3], T2[:3, 3] = R, t
+        inv_s2 = self.ex.inv_level_sigma2
+        poses = np.stack([np.eye(4), T2])
+        n = len(X)
+        obs_kf = np.r_[np.zeros(n, np.int64), np.ones(n, np.int64)]
+        obs_pt = np.r_[np.arange(n), np.arange(n)]
+        obs_uv = np.vstack([F1.kps[i1], F2.kps[i2]])
+        obs_w = np.r_[inv_s2[F1.octave[i1]], inv_s2[F2.octave[i2]]]
+        fixed = np.array([True, False])
+        poses, X, chi2 = bundle_adjust(poses, fixed, X, obs_kf, obs_pt, obs_uv, obs_w, self.K, iterations=20)
+        good = (chi2[:n] < CHI2_MONO) & (chi2[n:] < CHI2_MONO) & (X[:, 2] > 0)
+        X2 = X @ poses[1, :3, :3].T + poses[1, :3, 3]
+        good &= X2[:, 2] > 0
+        if good.sum() < self.s.init_min_matches:
+            return
+        median_depth = float(np.median(X[good, 2]))
+        if median_depth <= 0:
+            return
+        inv_d = 1.0 / median_depth
+        X = X * inv_d
+        poses[1, :3, 3] *= inv_d
+        with m.lock:
+            kf1 = m.new_keyframe(F1, np.eye(4))
+            kf2 = m.new_keyframe(F2, poses[1])
+            m.add_keyframe(kf1)
+            m.add_keyframe(kf2)
+            for j in np.flatnonzero(good):
+                pid = m.add_point(X[j], kf1, int(i1[j]))
+                m.add_observation(pid, kf2, int(i2[j]))
+            for pid in np.unique(kf1.mp[kf1.mp >= 0]):
+                m.update_descriptor(int(pid))
+                m.update_normal_depth(int(pid))
+        F1.T_CW = np.eye(4)
+        F2.T_CW = poses[1].copy()
+        F2.mp[:] = kf2.mp
+        self.mapper.register_initial(kf1, kf2)
+        self.ref_kf = kf2
+        self.last = F2
+        self.last_kf_frame = F2.id
+        self.velocity = None
+        self.state = "ok"
+        self.init_ref = None
+        self.n_inliers = int(good.sum())
+
+    # -- tracking ----------------------------------------------------------------------------
+    def _index(self, F: Frame) -> KeypointIndex:
+        if not hasattr(self, "_idx_cache") or self._idx_cache[0] is not F:
+            self._idx_cache = (F, KeypointIndex(F.kps))
+        return self._idx_cache[1]
+
+    def _project(self, T_CW: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Xc = X @ T_CW[:3, :3].T + T_CW[:3, 3]
+        z = np.where(Xc[:, 2] > 1e-6, Xc[:, 2], 1e-6)
+        uv = np.stack([self.K[0, 0] * Xc[:, 0] / z + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / z + self.K[1, 2]], 1)
+        return uv, Xc[:, 2]
+
+    def _in_image(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+        return (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
+
+    def _optimize(self, F: Frame) -> int:
+        """Pose-only optimisation on F's matches; drops outliers; returns the inlier count."""
+        idx = np.flatnonzero(F.mp >= 0)
+        if len(idx) < 10:
+            return 0
+        with self.map.lock:
+            X = self.map.pos[F.mp[idx]].copy()
+        T, inl = optimize_pose(F.T_CW, X, F.kps[idx], self.ex.inv_level_sigma2[F.octave[idx]], self.K)
+        F.T_CW = T
+        F.mp[idx[~inl]] = -1
+        return int(inl.sum())
+
+    def _track_motion_model(self, F: Frame) -> bool:
+        last = self.last
+        F.T_CW = self.velocity @ last.T_CW
+        with self.map.lock:
+            li = np.flatnonzero(last.mp >= 0)
+            pids = self.map.resolve(last.mp[li])
+            keep = pids >= 0
+            li, pids = li[keep], pids[keep]
+            X = self.map.pos[pids].copy()
+            D = self.map.desc[pids].copy()
+        uv, z = self._project(F.T_CW, X)
+        vis = self._in_image(uv, z)
+        li, pids, uv, D = li[vis], pids[vis], uv[vis], D[vis]
+        level = last.octave[li]
+        index = self._index(F)
+        for factor in (1.0, 2.0):
+            F.mp[:] = -1
+            radius = factor * self.s.motion_search_px * self.ex.scale_factors[level]
+            q, kp, _ = search_by_projection(index, F.desc, F.octave, F.mp >= 0, uv, radius, level, D,
+                                            th=TH_HIGH, ratio=0.9, level_window=(-1, 1), k=16)
+            rot = rotation_consistent(last.angle[li[q]], F.angle[kp])
+            q, kp = q[rot], kp[rot]
+            F.mp[kp] = pids[q]
+            if len(kp) >= 20:
+                break
+        if (F.mp >= 0).sum() < 20:
+            return False
+        return self._optimize(F) >= 10
+
+    def _track_reference_kf(self, F: Frame) -> bool:
+        ref = self.ref_kf
+        if ref is None or ref.bad:
+            return False
+        with self.map.lock:
+            ki = np.flatnonzero(ref.mp >= 0)
+            pids = self.map.resolve(ref.mp[ki])
+        keep = pids >= 0
+        ki, pids = ki[keep], pids[keep]
+        a, b = knn_ratio(ref.desc[ki], F.desc, ratio=0.75, th=TH_LOW)
+        if len(a) < 15:
+            return False
+        rot = rotation_consistent(ref.angle[ki[a]], F.angle[b])
+        a, b = a[rot], b[rot]
+        F.mp[:] = -1
+        F.mp[b] = pids[a]
+        F.T_CW = (self.last.T_CW if self.last is not None and self.last.T_CW is not None else ref.T_CW).copy()
+        return len(b) >= 15 and self._optimize(F) >= 10
+
+    def local_keyframes(self, F: Frame) -> list[KeyFrame]:
+        """Keyframes that see F's matched points, then their best covisible neighbours."""
+        m = self.map
+        counts: dict[int, int] = {}
+        for pid in F.mp[F.mp >= 0]:
+            for k in m.obs[pid]:
+                counts[k] = counts.get(k, 0) + 1
+        ranked = sorted((c, k) for k, c in counts.items() if k in m.keyframes)[::-1]
+        if not ranked:
+            return []
+        self.ref_kf = m.keyframes[ranked[0][1]]
+        chosen = [k for _, k in ranked[: self.s.max_local_keyframes]]
+        seen = set(chosen)
+        for k in chosen[:10]:
+            if len(chosen) >= self.s.max_local_keyframes:
+                break
+            for nb, _w in m.covisible(m.keyframes[k])[:5]:
+                if nb not in seen:
+                    seen.add(nb)
+                    chosen.append(nb)
+        return [m.keyframes[k] for k in chosen]
+
+    def _track_local_map(self, F: Frame) -> bool:
+        m = self.map
+        with m.lock:
+            F.mp[F.mp >= 0] = m.resolve(F.mp[F.mp >= 0])
+            kfs = self.local_keyframes(F)
+            if not kfs:
+                return False
+            pids = np.unique(np.concatenate([kf.mp[kf.mp >= 0] for kf in kfs]))
+            pids = pids[~m.bad[pids]]
+            pids = pids[~np.isin(pids, F.mp[F.mp >= 0])]
+            X = m.pos[pids].copy()
+            D = m.desc[pids].copy()
+            normal = m.normal[pids].copy()
+            min_d, max_d = m.min_d[pids].copy(), m.max_d[pids].copy()
+        R, t = F.T_CW[:3, :3], F.T_CW[:3, 3]
+        Ow = -R.T @ t
+        uv, z = self._project(F.T_CW, X)
+        PO = X - Ow
+        dist = np.linalg.norm(PO, axis=1)
+        cos_view = np.einsum("ij,ij->i", PO, normal) / np.maximum(dist, 1e-12)
+        vis = self._in_image(uv, z) & (dist >= 0.8 * min_d) & (dist <= 1.2 * max_d) & (cos_view >= 0.5)
+        pids, uv, D, dist, cos_view = pids[vis], uv[vis], D[vis], dist[vis], cos_view[vis]
+        with m.lock:
+            m.visible[pids] += 1
+            level = m.predict_level(pids, dist)
+        th = 5.0 if F.id - self.last_reloc_frame < 2 else 1.0
+        radius = np.where(cos_view > 0.998, 2.5, 4.0) * th * self.ex.scale_factors[level]
+        q, kp, _ = search_by_projection(self._index(F), F.desc, F.octave, F.mp >= 0, uv, radius, level, D,
+                                        th=TH_HIGH, ratio=0.8, level_window=(-1, 0), k=8)
+        F.mp[kp] = pids[q]
+        n = self._optimize(F)
+        with m.lock:
+            matched = F.mp[F.mp >= 0]
+            m.found[matched] += 1
+        self.n_inliers = n
+        need = self.s.min_tracked_after_reloc if F.id - self.last_reloc_frame < self.fps else self.s.min_tracked_local
+        return n >= need
+
+    # -- keyframes ---------------------------------------------------------------------------
+    def _need_keyframe(self, F: Frame) -> bool:
+        if self.ref_kf is None:
+            return False
+        n_kfs = len(self.map.keyframes)
+        max_frames = int(round(self.fps))
+        if F.id - self.last_reloc_frame < max_frames and n_kfs > max_frames:
+            return False
+        with self.map.lock:
+            ref_pids = self.ref_kf.mp[self.ref_kf.mp >= 0]
+            min_obs = 2 if n_kfs <= 2 else 3
+            n_ref = sum(1 for p in ref_pids if len(self.map.obs[p]) >= min_obs)
+        idle = self.mapper.idle()
+        c1a = F.id >= self.last_kf_frame + max_frames
+        c1b = idle
+        c2 = self.n_inliers < 0.9 * n_ref and self.n_inliers > 15
+        # Too few points tracked: a keyframe is needed now even if mapping is busy.
+        urgent = self.n_inliers < 0.5 * n_ref and self.n_inliers > 15
+        return ((c1a or c1b) and c2 and idle) or (urgent and self.mapper.queue_size() < 2)
+
+    def _insert_keyframe(self, F: Frame) -> None:
+        with self.map.lock:
+            kf = self.map.new_keyframe(F, F.T_CW)
+        matches = np.flatnonzero(F.mp >= 0)
+        self.mapper.insert(kf, matches, F.mp[matches].copy())
+        self.last_kf_frame = F.id
