@@ -17,12 +17,14 @@ liveliness (recorder/offline.py) and reports any difference from what was record
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import signal
 import sys
 import threading
 import time
 from array import array
+from collections import deque
 from pathlib import Path
 
 import zenoh
@@ -94,20 +96,25 @@ class _Replayer:
         self.publishers: dict[str, object] = {}
         self.tokens: dict[str, zenoh.LivelinessToken] = {}
 
-    def publish(self, topic: str, data: bytes) -> None:
+    def declare(self, topic: str):
         pub = self.publishers.get(topic)
         if pub is None:
             try:
                 history = parse_key(topic).topic in HISTORY_TOPICS
             except ProtocolError:
                 history = False
+            # express: sent at once rather than batched, so replayed timing is not smeared.
             if history:
                 pub = zenoh.ext.declare_advanced_publisher(
-                    self.session, topic, cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True)
+                    self.session, topic, cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True,
+                    express=True)
             else:
-                pub = self.session.declare_publisher(topic)
+                pub = self.session.declare_publisher(topic, express=True)
             self.publishers[topic] = pub
-        pub.put(data)
+        return pub
+
+    def publish(self, topic: str, data: bytes) -> None:
+        self.declare(topic).put(data)
 
     def liveliness(self, data: bytes) -> None:
         m = decode_map(data)
@@ -141,6 +148,66 @@ def _percentile_ms(values: array, q: float) -> float:
     return 1e3 * ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
 
 
+# Reading ahead stops this long before the next message is due (one chunk's decompression).
+READ_MARGIN_S = 0.005
+READ_AHEAD_MAX = 20_000
+
+
+def _schedule(recording: Recording, args: argparse.Namespace):
+    """(offset from the replay start in ns, message) for every message to send, in file order.
+
+    --start and --end count from the recording's first message, whichever topics are chosen.
+    """
+    first_log: int | None = None
+    start_ns, end_ns = 0, None
+    for msg in recording.messages():
+        if first_log is None:
+            first_log = msg.log_time_ns
+            start_ns = first_log + int((args.start or 0.0) * 1e9)
+            end_ns = None if args.end is None else first_log + int(args.end * 1e9)
+        if msg.kind not in (KIND_PUBLICATION, KIND_LIVELINESS) or msg.log_time_ns < start_ns:
+            continue
+        if end_ns is not None and msg.log_time_ns > end_ns:
+            return
+        if args.topics and not any(fnmatch.fnmatchcase(msg.topic, g) for g in args.topics):
+            continue
+        yield msg.log_time_ns - start_ns, msg
+
+
+class _ReadAhead:
+    """A buffer in front of the recording, filled in the idle time between messages."""
+
+    def __init__(self, source) -> None:
+        self.source = source
+        self.buffer: deque = deque()
+        self.exhausted = False
+
+    def fill(self, until: float) -> None:
+        while not self.exhausted and len(self.buffer) < READ_AHEAD_MAX and time.monotonic() < until:
+            self._pull()
+
+    def next(self):
+        if not self.buffer and not self.exhausted:
+            self._pull()
+        return self.buffer.popleft() if self.buffer else None
+
+    def _pull(self) -> None:
+        try:
+            self.buffer.append(next(self.source))
+        except StopIteration:
+            self.exhausted = True
+
+
+def _wait_until(target: float, stop: threading.Event) -> bool:
+    """Sleep until the monotonic clock reaches `target`; True when asked to stop meanwhile.
+
+    Plain sleeping, no spinning: on a busy machine a spinning sender takes the CPU from
+    Zenoh's own threads, and measured timing at the subscriber got worse, not better.
+    """
+    wait = target - time.monotonic()
+    return stop.wait(wait) if wait > 0 else stop.is_set()
+
+
 def _run_live(recording: Recording, args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -152,27 +219,20 @@ def _run_live(recording: Recording, args: argparse.Namespace) -> int:
     sent = 0
     warned = False
     try:
+        # Declaring a publisher takes milliseconds: do it for every topic before the clock starts.
+        for topic in recording.topics(KIND_PUBLICATION, args.topics):
+            replayer.declare(topic)
         if stop.wait(max(0.0, args.delay)):
             return 130
         while not stop.is_set():
-            first_log: int | None = None
-            start_ns, end_ns, clock0 = 0, None, 0.0
-            for msg in recording.messages(topics=args.topics):
-                if msg.kind not in (KIND_PUBLICATION, KIND_LIVELINESS):
-                    continue
-                if first_log is None:
-                    # --start/--end count from the recording's first message, whatever the topics.
-                    first_log = msg.log_time_ns
-                    start_ns = first_log + int((args.start or 0.0) * 1e9)
-                    end_ns = None if args.end is None else first_log + int(args.end * 1e9)
-                    clock0 = time.monotonic()
-                if msg.log_time_ns < start_ns:
-                    continue
-                if end_ns is not None and msg.log_time_ns > end_ns:
-                    break
-                target = clock0 + (msg.log_time_ns - start_ns) / 1e9 / args.speed
-                wait = target - time.monotonic()
-                if wait > 0 and stop.wait(wait):
+            ahead = _ReadAhead(_schedule(recording, args))
+            clock0 = time.monotonic()
+            while (item := ahead.next()) is not None:
+                offset_ns, msg = item
+                target = clock0 + offset_ns / 1e9 / args.speed
+                # Read on while there is time, so no chunk is decompressed when a message is due.
+                ahead.fill(until=target - READ_MARGIN_S)
+                if _wait_until(target, stop):
                     break
                 if msg.kind == KIND_PUBLICATION:
                     replayer.publish(msg.topic, msg.data)

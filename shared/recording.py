@@ -44,6 +44,7 @@ from typing import Any, BinaryIO
 
 import msgpack
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
@@ -595,6 +596,27 @@ class Recording:
                         self.metadata[rec.name] = dict(rec.metadata)
                     elif isinstance(rec, Footer):
                         self.complete = True
+
+    def topics(self, kind: str | None = None, globs: Sequence[str] | None = None) -> list[str]:
+        """The channel topics (of one kind, matching the globs), from the summary when the file has one."""
+        channels: list[tuple[str, str]] | None = None
+        try:
+            with open(self.path, "rb") as f:
+                summary = make_reader(f).get_summary()
+            if summary is not None and summary.channels:
+                channels = [(c.topic, c.metadata.get("kind", KIND_PUBLICATION)) for c in summary.channels.values()]
+        except _DAMAGE_ERRORS:
+            channels = None  # no usable footer or summary: fall back to reading the file through
+        if channels is None:
+            for _ in self.messages():
+                pass
+            channels = [(c.topic, c.kind) for c in self.channels.values()]
+        out = []
+        for topic, k in channels:
+            if (kind is None or k == kind) and (globs is None or any(fnmatch.fnmatchcase(topic, g) for g in globs)):
+                if topic not in out:
+                    out.append(topic)
+        return out
 
     def _set_damage(self, offset: int, exc: BaseException) -> None:
         # A short read, or a record longer than the file, means the file simply stops there
