@@ -70,6 +70,8 @@ class DepthModel:
         if threads:
             options.intra_op_num_threads = int(threads)
         options.log_severity_level = 3
+        # ORT threads busy-wait after a run by default, starving the cv2 pre/post-processing that follows.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         providers = providers_for(device)
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=options, providers=providers)

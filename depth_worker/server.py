@@ -70,6 +70,72 @@ class ServerStats:
         return float(np.median(values)) if values else float("nan")
 
 
+@dataclass
+class PipelineResult:
+    reply: DepthReply | DepthError
+    payload: bytes                          # the encoded reply
+    stage_ms: dict[str, float]              # decode, preprocess, infer, postprocess, align, encode
+    reason: str | None = None               # why a DepthError (for counting)
+    alignment: Alignment | None = None
+    alignment_error: str | None = None
+
+
+class DepthPipeline:
+    """One request's way through the worker: image decode, model, metric alignment, f16 encode."""
+
+    def __init__(self, model: DepthModel, name: str, metric_scale_fit: bool = False) -> None:
+        self.model = model
+        self.name = name
+        self.metric_scale_fit = metric_scale_fit
+
+    def process(self, req: DepthRequest, received: float | None = None) -> PipelineResult:
+        """`received`: perf_counter() when the request arrived (total_ms counts from there)."""
+        t0 = time.perf_counter()
+        received = t0 if received is None else received
+        image = cv2.imdecode(np.frombuffer(req.img, dtype=np.uint8), cv2.IMREAD_COLOR) if req.img else None
+        if image is None:
+            return self._error(f"frame {req.frame}: img is not a decodable {req.enc} image", "image")
+        h, w = image.shape[:2]
+        if h > MAX_SIDE or w > MAX_SIDE:
+            return self._error(f"frame {req.frame}: image {w}x{h} exceeds {MAX_SIDE} pixels a side", "image")
+        t1 = time.perf_counter()
+        pred, stages = self.model.predict(image)
+        t2 = time.perf_counter()
+        out, kind, scale, shift, alignment, align_error = self._to_metric(pred, req.points)
+        t3 = time.perf_counter()
+        data = out.astype("<f2").tobytes()
+        total_ms = (time.perf_counter() - received) * 1e3
+        reply = DepthReply(model=self.name, frame=req.frame, w=w, h=h, kind=kind, dtype="f16", data=data,
+                           scale=scale, shift=shift, infer_ms=stages.infer_ms, total_ms=total_ms)
+        payload = reply.encode()
+        t4 = time.perf_counter()
+        stage_ms = {"decode": (t1 - t0) * 1e3, "preprocess": stages.preprocess_ms, "infer": stages.infer_ms,
+                    "postprocess": stages.postprocess_ms, "align": (t3 - t2) * 1e3, "encode": (t4 - t3) * 1e3}
+        return PipelineResult(reply, payload, stage_ms, None, alignment, align_error)
+
+    def _error(self, message: str, reason: str) -> PipelineResult:
+        err = DepthError(message)
+        return PipelineResult(err, err.encode(), {}, reason)
+
+    def _to_metric(self, pred: np.ndarray, points):
+        """(depth or raw prediction, kind, scale, shift, alignment, alignment error) for the reply."""
+        if self.model.kind == METRIC:
+            if self.metric_scale_fit and points:
+                try:
+                    a = fit_depth_scale(pred, points)
+                except AlignmentError as exc:
+                    return pred, METRIC, None, None, None, str(exc)
+                return scale_depth(pred, a), METRIC, a.scale, None, a, None
+            return pred, METRIC, None, None, None, None
+        if points:
+            try:
+                a = fit_inverse_depth(pred, points)
+            except AlignmentError as exc:
+                return pred, INVERSE_RELATIVE, None, None, None, str(exc)
+            return inverse_to_metric(pred, a), METRIC, a.scale, a.shift, a, None
+        return pred, INVERSE_RELATIVE, None, None, None, None
+
+
 class DepthServer:
     """Serves `coplanar/depth/<name>` with one model until `close()`."""
 
@@ -79,7 +145,7 @@ class DepthServer:
         self.model = model
         self.name = name
         self.key = key_depth(name)
-        self.metric_scale_fit = metric_scale_fit
+        self.pipeline = DepthPipeline(model, name, metric_scale_fit)
         self.stats = ServerStats()
         self._queue: queue.Queue[_Job] = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
@@ -131,75 +197,26 @@ class DepthServer:
                 job.query.drop()
 
     def _handle(self, job: _Job) -> None:
-        req = job.request
-        assert req is not None
-        t0 = time.perf_counter()
-        image = cv2.imdecode(np.frombuffer(req.img, dtype=np.uint8), cv2.IMREAD_COLOR) if req.img else None
-        if image is None:
-            self._reply_error(job.query, f"frame {req.frame}: img is not a decodable {req.enc} image", "image")
+        assert job.request is not None
+        result = self.pipeline.process(job.request, job.received)
+        if isinstance(result.reply, DepthError):
+            self._reply_error(job.query, result.reply.error, result.reason or "image")
             return
-        h, w = image.shape[:2]
-        if h > MAX_SIDE or w > MAX_SIDE:
-            self._reply_error(job.query, f"frame {req.frame}: image {w}x{h} exceeds {MAX_SIDE} pixels a side",
-                              "image")
-            return
-        t1 = time.perf_counter()
-        pred, stages = self.model.predict(image)
-        t2 = time.perf_counter()
-        out, kind, scale, shift = self._to_metric(pred, req)
-        t3 = time.perf_counter()
-        data = out.astype("<f2").tobytes()
-        total_ms = (time.perf_counter() - job.received) * 1e3
-        reply = DepthReply(model=self.name, frame=req.frame, w=w, h=h, kind=kind, dtype="f16", data=data,
-                           scale=scale, shift=shift, infer_ms=stages.infer_ms, total_ms=total_ms)
-        encoded = reply.encode()
-        t4 = time.perf_counter()
-        job.query.reply(job.query.key_expr, encoded)
+        job.query.reply(job.query.key_expr, result.payload)
         with self._lock:
             self.stats.replies += 1
-            s = self.stats.stage_ms
-            s["decode"].append((t1 - t0) * 1e3)
-            s["preprocess"].append(stages.preprocess_ms)
-            s["infer"].append(stages.infer_ms)
-            s["postprocess"].append(stages.postprocess_ms)
-            s["align"].append((t3 - t2) * 1e3)
-            s["encode"].append((t4 - t3) * 1e3)
-            s["total"].append((time.perf_counter() - job.received) * 1e3)
-
-    def _to_metric(self, pred: np.ndarray, req: DepthRequest):
-        """(depth or raw prediction, kind, scale, shift) as the reply carries them."""
-        points = req.points
-        if self.model.kind == METRIC:
-            if self.metric_scale_fit and points:
-                try:
-                    a = fit_depth_scale(pred, points)
-                except AlignmentError as exc:
-                    self._alignment_failed(req, exc)
-                else:
-                    self._aligned(a)
-                    return scale_depth(pred, a), METRIC, a.scale, None
-            return pred, METRIC, None, None
-        if points:
-            try:
-                a = fit_inverse_depth(pred, points)
-            except AlignmentError as exc:
-                self._alignment_failed(req, exc)
-            else:
-                self._aligned(a)
-                return inverse_to_metric(pred, a), METRIC, a.scale, a.shift
-        return pred, INVERSE_RELATIVE, None, None
-
-    def _aligned(self, a: Alignment) -> None:
-        with self._lock:
-            self.stats.aligned += 1
-            self.stats.last_alignment = a
-
-    def _alignment_failed(self, req: DepthRequest, exc: AlignmentError) -> None:
-        with self._lock:
-            self.stats.alignment_failures += 1
-        self._warn_once(f"align:{req.peer}",
-                        f"frame {req.frame} from {req.peer}: metric alignment failed ({exc}); "
-                        f"replying relative inverse depth")
+            for stage, ms in result.stage_ms.items():
+                self.stats.stage_ms[stage].append(ms)
+            self.stats.stage_ms["total"].append((time.perf_counter() - job.received) * 1e3)
+            if result.alignment is not None:
+                self.stats.aligned += 1
+                self.stats.last_alignment = result.alignment
+            if result.alignment_error is not None:
+                self.stats.alignment_failures += 1
+        if result.alignment_error is not None:
+            self._warn_once(f"align:{job.request.peer}",
+                            f"frame {job.request.frame} from {job.request.peer}: metric alignment failed "
+                            f"({result.alignment_error}); replying relative inverse depth")
 
     def _reply_error(self, query: zenoh.Query, message: str, reason: str) -> None:
         with self._lock:

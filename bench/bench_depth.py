@@ -1,0 +1,295 @@
+"""Depth service benchmark: per-stage times, transport overhead, fairness, CPU throughput, failover.
+
+    .venv/bin/python bench/bench_depth.py [--seconds 8] [--model PATH.onnx] [--threads 1]
+
+- stages: one 640×480 JPEG request through the worker's pipeline in this process
+  (decode, preprocess, infer, postprocess, align, encode), medians;
+- transport: a worker in its own process (`coplanar depth-worker`), one peer querying it
+  over Zenoh on loopback back to back; transport = round trip − worker total, overhead =
+  round trip − inference (the paper's "data transmission", 27 ms);
+- fairness: three peers (three sessions) sharing one worker, each with a DepthClient
+  submitting as fast as it gets answers; replies per peer vs. their mean (target ±10 %);
+- throughput: replies per second of one worker on this CPU with the test model;
+- failover: two workers, the serving one SIGKILLed, time until the other answers.
+
+Prints a table and writes bench/results/depth.json. Timings on a shared machine are
+inflated by the other processes: the JSON records the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from depth_worker.model import DepthModel  # noqa: E402
+from depth_worker.server import DepthPipeline  # noqa: E402
+from depth_worker.testmodel import TEST_MODEL_PATH  # noqa: E402
+from peer.depth_client import DepthClient  # noqa: E402
+from shared.net import free_port, loopback_config, open_session  # noqa: E402
+from shared.protocol import DepthReply, DepthRequest, decode_depth_reply, key_depth  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results" / "depth.json"
+
+
+def frame_640x480() -> np.ndarray:
+    """A rendered room frame when the simulator is there (realistic JPEG size), else textured noise."""
+    try:
+        from shared.sim import SequenceRenderer, room_spec
+
+        return SequenceRenderer(room_spec("room-a", frames=30)).render(15).image
+    except ImportError:
+        rng = np.random.default_rng(0)
+        return cv2.GaussianBlur((rng.random((480, 640, 3)) * 255).astype(np.uint8), (0, 0), 2)
+
+
+def stats(values) -> dict:
+    a = np.asarray(values, dtype=np.float64)
+    return {"n": int(a.size), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "mean": float(a.mean()), "min": float(a.min()), "max": float(a.max())}
+
+
+def spawn_worker(model: Path, name: str, listen: int, connect: list[int], threads: int) -> tuple[subprocess.Popen, str]:
+    cmd = [sys.executable, "-m", "peer.cli", "depth-worker", "--model", str(model), "--name", name,
+           "--device", "auto", "--threads", str(threads), "--status-every", "0", "--no-multicast",
+           "--listen", f"tcp/127.0.0.1:{listen}"]
+    for p in connect:
+        cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    zid: list[str] = []
+    ready = threading.Event()
+    provider: list[str] = []
+
+    def read():
+        for line in proc.stderr:
+            m = re.search(r"provider (\w+) \(available", line)
+            if m:
+                provider.append(m.group(1))
+            m = re.search(r"as zenoh id ([0-9a-f]+)", line)
+            if m:
+                zid.append(m.group(1))
+                ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if not ready.wait(60):
+        proc.kill()
+        raise RuntimeError("depth worker did not start")
+    proc.provider = provider[0] if provider else "?"  # type: ignore[attr-defined]
+    return proc, zid[0]
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def bench_stages(model_path: Path, jpeg: bytes, n: int) -> dict:
+    model = DepthModel(model_path, device="auto")
+    model.warm_up()
+    pipe = DepthPipeline(model, "bench")
+    req = DepthRequest("bench", 0, time.time(), "jpeg", jpeg)
+    acc: dict[str, list[float]] = {}
+    for _ in range(n):
+        r = pipe.process(req)
+        for k, v in r.stage_ms.items():
+            acc.setdefault(k, []).append(v)
+    return {"provider": model.provider, **{k: stats(v) for k, v in acc.items()}}
+
+
+def bench_transport(session, name: str, payload: bytes, seconds: float) -> dict:
+    rtt, transport, overhead, infer = [], [], [], []
+    querier = session.declare_querier(key_depth(name), timeout=5.0)
+    end = time.monotonic() + seconds
+    try:
+        while time.monotonic() < end:
+            t0 = time.perf_counter()
+            got = None
+            for reply in querier.get(payload=payload):
+                if reply.ok is not None:
+                    t1 = time.perf_counter()
+                    got = decode_depth_reply(reply.ok.payload.to_bytes())
+                    break
+            if not isinstance(got, DepthReply):
+                continue
+            ms = (t1 - t0) * 1e3
+            rtt.append(ms)
+            transport.append(ms - got.total_ms)
+            overhead.append(ms - got.infer_ms)
+            infer.append(got.infer_ms)
+    finally:
+        querier.undeclare()
+    return {"round_trip_ms": stats(rtt), "transport_ms": stats(transport),
+            "overhead_ms": stats(overhead), "worker_infer_ms": stats(infer),
+            "throughput_hz": len(rtt) / seconds}
+
+
+def bench_fairness(worker_port: int, name: str, image: np.ndarray, seconds: float, peers: int = 3) -> dict:
+    sessions = [open_session(loopback_config(free_port(), [worker_port])) for _ in range(peers)]
+    try:
+        time.sleep(1.0)
+        clients = [DepthClient(s, name, deadline_ms=2000, peer=f"peer{i}") for i, s in enumerate(sessions)]
+        stop_at = time.monotonic() + seconds
+        frame = 0
+        counts = [0] * peers
+        last = [None] * peers
+        while time.monotonic() < stop_at:
+            frame += 1
+            for i, c in enumerate(clients):
+                r = c.latest()
+                if r is not last[i]:
+                    counts[i] += 1
+                    last[i] = r
+                if not c.busy:
+                    c.submit(frame, image)
+            time.sleep(0.001)
+        rtts = [c.latest().rtt_ms for c in clients if c.latest() is not None]
+        for c in clients:
+            c.close()
+        mean = float(np.mean(counts))
+        return {"replies": counts, "share_vs_mean": [c / mean - 1.0 for c in counts] if mean else [],
+                "max_deviation": max(abs(c / mean - 1.0) for c in counts) if mean else None,
+                "total_hz": sum(counts) / seconds, "last_rtt_ms": rtts}
+    finally:
+        for s in sessions:
+            s.close()
+
+
+def bench_failover(model: Path, image: np.ndarray, threads: int) -> dict:
+    pp = free_port()
+    peer = open_session(loopback_config(pp))
+    procs = []
+    try:
+        workers = [spawn_worker(model, "bench-failover", free_port(), [pp], threads) for _ in range(2)]
+        procs = [p for p, _ in workers]
+        zids = [z for _, z in workers]
+        time.sleep(1.0)
+        client = DepthClient(peer, "bench-failover", deadline_ms=500)
+        frame = 0
+        serving = None
+        end = time.monotonic() + 20
+        while serving is None and time.monotonic() < end:
+            frame += 1
+            client.submit(frame, image)
+            time.sleep(0.02)
+            r = client.latest()
+            serving = r.worker if r is not None else None
+        victim = procs[zids.index(serving)]
+        other = zids[1 - zids.index(serving)]
+        killed = time.monotonic()
+        victim.send_signal(signal.SIGKILL)
+        recovered = None
+        while time.monotonic() - killed < 20:
+            frame += 1
+            client.submit(frame, image)
+            time.sleep(0.005)
+            r = client.latest()
+            if r is not None and r.worker == other:
+                recovered = r.received - killed
+                break
+        misses = client.stats.timeouts
+        client.close()
+        return {"recovered_s": recovered, "timeouts": misses}
+    finally:
+        for p in procs:
+            stop(p)
+        peer.close()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, default=TEST_MODEL_PATH)
+    ap.add_argument("--seconds", type=float, default=8.0, help="length of each network measurement")
+    ap.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads of the worker process")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args()
+
+    image = frame_640x480()
+    jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    print(f"request: 640x480 JPEG, {len(jpeg) / 1024:.0f} KiB; model {args.model.name}", file=sys.stderr)
+    result: dict = {"model": args.model.name, "jpeg_bytes": len(jpeg), "image": [640, 480],
+                    "host": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(),
+                             "python": platform.python_version()}}
+    result["stages_in_process"] = bench_stages(args.model, jpeg, 60)
+
+    name = "bench-depth"
+    wp = free_port()
+    worker, _ = spawn_worker(args.model, name, wp, [], args.threads)
+    try:
+        result["worker_provider"] = worker.provider  # type: ignore[attr-defined]
+        s = open_session(loopback_config(free_port(), [wp]))
+        try:
+            time.sleep(1.0)
+            payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
+            print("transport ...", file=sys.stderr)
+            result["transport"] = bench_transport(s, name, payload, args.seconds)
+            client = DepthClient(s, name, deadline_ms=1000)
+            rtts = []
+            for i in range(40):
+                client.submit(i, image)
+                t0 = time.monotonic()
+                while client.busy and time.monotonic() - t0 < 2:
+                    time.sleep(0.0005)
+                if client.latest() is not None and client.latest().frame == i:
+                    rtts.append(client.latest().rtt_ms)
+            client.close()
+            result["depth_client_round_trip_ms"] = stats(rtts)
+        finally:
+            s.close()
+        print("fairness ...", file=sys.stderr)
+        result["fairness_3_peers"] = bench_fairness(wp, name, image, args.seconds)
+    finally:
+        stop(worker)
+    print("failover ...", file=sys.stderr)
+    result["failover"] = bench_failover(args.model, image, args.threads)
+    result["host"]["load_avg_end"] = os.getloadavg()
+
+    st = result["stages_in_process"]
+    tr = result["transport"]
+    fa = result["fairness_3_peers"]
+    rows = [(k, f"{st[k]['median']:.2f}", f"{st[k]['p90']:.2f}")
+            for k in ("decode", "preprocess", "infer", "postprocess", "align", "encode")]
+    rows += [("transport (rtt - worker total)", f"{tr['transport_ms']['median']:.2f}",
+              f"{tr['transport_ms']['p90']:.2f}"),
+             ("overhead (rtt - inference)", f"{tr['overhead_ms']['median']:.2f}", f"{tr['overhead_ms']['p90']:.2f}"),
+             ("round trip (querier)", f"{tr['round_trip_ms']['median']:.2f}", f"{tr['round_trip_ms']['p90']:.2f}"),
+             ("round trip (DepthClient, incl. JPEG encode)",
+              f"{result['depth_client_round_trip_ms']['median']:.2f}",
+              f"{result['depth_client_round_trip_ms']['p90']:.2f}")]
+    print(f"\ndepth service, {args.model.name}, provider {st['provider']}, 640x480 JPEG "
+          f"({len(jpeg) // 1024} KiB), load avg {result['host']['load_avg_start'][0]:.1f}")
+    print(f"{'stage':46s} {'p50 ms':>8s} {'p90 ms':>8s}")
+    for name_, p50, p90 in rows:
+        print(f"{name_:46s} {p50:>8s} {p90:>8s}")
+    print(f"\nthroughput, one worker, one peer back to back: {tr['throughput_hz']:.1f} replies/s")
+    print(f"three peers sharing one worker: replies {fa['replies']}, max deviation from mean "
+          f"{100 * fa['max_deviation']:.1f} % (target 10 %), total {fa['total_hz']:.1f} replies/s")
+    fo = result["failover"]
+    rec = "never" if fo["recovered_s"] is None else f"{1e3 * fo['recovered_s']:.0f} ms"
+    print(f"failover: serving worker SIGKILLed, other worker answered after {rec} ({fo['timeouts']} timeouts)")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
