@@ -5,7 +5,8 @@ The leader's decisions are pure functions in `peer/leader.py` (`elect_leader`,
 re-running them over the recorded inputs must give the recorded outputs bit for bit:
 - at each recorded Intersection: the members' hulls as recorded (the newest each member
   published before the Intersection was received) intersected again; `pts` and `area` must
-  be equal exactly, and the members must be exactly the live peers that had a usable hull;
+  be equal exactly, and every member must be a live peer with a recorded hull (the leader
+  may lack a hull the recorder already has, which is counted but is no difference);
 - at each recorded Seats: `assign_seats(previous seats, the peers it seats)` and `n` must
   give the recorded assignment (a Seats lists exactly the peers its leader saw live, so the
   leader's input is in the message), and the leader must be the smallest of them.
@@ -30,8 +31,8 @@ from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decod
 # Per member, how many of its latest hulls may stand in for the one the leader had.
 HULL_CANDIDATES = 2
 MAX_COMBINATIONS = 256
-# A peer whose first hull, join or leave reached the recorder this shortly before an
-# Intersection may not have reached the leader yet: a membership difference then is a race.
+# A peer whose leave reached the recorder this shortly before an Intersection may still be
+# live for the leader: it being a member then is a race, not a difference.
 RACE_WINDOW_NS = 500_000_000
 
 
@@ -40,7 +41,8 @@ class OfflineReport:
     intersections: int = 0
     intersections_exact: int = 0
     intersections_exact_with_earlier_hull: int = 0
-    membership_differs: int = 0
+    membership_differs: int = 0  # a member the leader cannot have had: no hull, or long gone
+    members_from_other_view: int = 0  # the recorder had a hull the leader had not (yet): informational
     seats: int = 0
     seats_equal: int = 0
     seats_from_other_view: int = 0  # the leader saw another live set than the recorder (startup, races)
@@ -61,6 +63,7 @@ class OfflineReport:
             "intersections_exact": self.intersections_exact,
             "intersections_exact_with_earlier_hull": self.intersections_exact_with_earlier_hull,
             "membership_differs": self.membership_differs,
+            "members_from_other_view": self.members_from_other_view,
             "seats": self.seats,
             "seats_equal": self.seats_equal,
             "seats_from_other_view": self.seats_from_other_view,
@@ -163,7 +166,12 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
                         live: set[str] | None, racing: set[str], t_s: float) -> None:
     report.intersections += 1
     usable = sorted(p for p in hulls if live is None or p in live)
-    if live is not None and not set(msg.members) ^ set(usable) <= racing:
+    # A hull reaches the leader and the recorder over different links: the leader may not
+    # have one the recorder has (late-joiner history still on its way), which is no error.
+    # Using a hull the recorder never saw, or one of a peer gone for a while, is one.
+    if set(usable) - set(msg.members):
+        report.members_from_other_view += 1
+    if live is not None and not set(msg.members) - set(usable) <= racing:
         report.membership_differs += 1
         report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
                                    "recorded": list(msg.members), "recomputed": usable})

@@ -78,7 +78,8 @@ def _run_offline(recording: Recording, args: argparse.Namespace) -> int:
              if report.intersections_exact_with_earlier_hull else ""))
     print(f"seats: {report.seats} recorded, {report.seats_equal} reproduced "
           f"({report.seats_from_other_view} decided on another live set than the recorder saw); "
-          f"leader differs {report.leader_differs}, intersection members differ {report.membership_differs}")
+          f"leader differs {report.leader_differs}; intersection members differ {report.membership_differs} "
+          f"({report.members_from_other_view} decided before the leader had a hull the recorder had)")
     for diff in report.differences[:20]:
         print("difference: " + json.dumps(diff))
     if len(report.differences) > 20:
@@ -103,13 +104,15 @@ class _Replayer:
                 history = parse_key(topic).topic in HISTORY_TOPICS
             except ProtocolError:
                 history = False
-            # express: sent at once rather than batched, so replayed timing is not smeared.
+            # express: sent at once rather than batched, so replayed timing is not smeared;
+            # BLOCK: a replay must not drop a message when the link queue is momentarily full.
             if history:
                 pub = zenoh.ext.declare_advanced_publisher(
                     self.session, topic, cache=zenoh.ext.CacheConfig(max_samples=1), publisher_detection=True,
-                    express=True)
+                    express=True, congestion_control=zenoh.CongestionControl.BLOCK)
             else:
-                pub = self.session.declare_publisher(topic, express=True)
+                pub = self.session.declare_publisher(topic, express=True,
+                                                     congestion_control=zenoh.CongestionControl.BLOCK)
             self.publishers[topic] = pub
         return pub
 
