@@ -146,13 +146,15 @@ class DepthModel:
             return pred
         return cv2.resize(pred, (width, height), interpolation=cv2.INTER_CUBIC)
 
-    def predict(self, image_bgr: np.ndarray) -> tuple[np.ndarray, StageTimes]:
+    def predict(self, image_bgr: np.ndarray, out_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, StageTimes]:
+        """Raw model output resized to out_hw (default: the image's size)."""
         t0 = time.perf_counter()
         x = self.preprocess(image_bgr)
         t1 = time.perf_counter()
         pred = self.infer(x)
         t2 = time.perf_counter()
-        out = self.postprocess(pred, image_bgr.shape[0], image_bgr.shape[1])
+        h, w = out_hw if out_hw is not None else image_bgr.shape[:2]
+        out = self.postprocess(pred, h, w)
         t3 = time.perf_counter()
         return out, StageTimes((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3)
 

@@ -19,7 +19,6 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 import zenoh
 
@@ -31,6 +30,7 @@ from depth_worker.align import (
     inverse_to_metric,
     scale_depth,
 )
+from depth_worker.images import decode_image, header_size
 from depth_worker.model import DepthModel
 from depth_worker.presets import INVERSE_RELATIVE, METRIC
 from shared.protocol import MAX_BYTES, DepthError, DepthReply, DepthRequest, ProtocolError, key_depth
@@ -92,14 +92,18 @@ class DepthPipeline:
         """`received`: perf_counter() when the request arrived (total_ms counts from there)."""
         t0 = time.perf_counter()
         received = t0 if received is None else received
-        image = cv2.imdecode(np.frombuffer(req.img, dtype=np.uint8), cv2.IMREAD_COLOR) if req.img else None
-        if image is None:
+        size = header_size(req.img)
+        if size is not None and (size[0] > MAX_SIDE or size[1] > MAX_SIDE):
+            return self._error(f"frame {req.frame}: image {size[1]}x{size[0]} exceeds {MAX_SIDE} pixels a side",
+                               "image")
+        decoded = decode_image(req.img, self.model.network_size) if req.img else None
+        if decoded is None:
             return self._error(f"frame {req.frame}: img is not a decodable {req.enc} image", "image")
-        h, w = image.shape[:2]
+        image, (h, w) = decoded
         if h > MAX_SIDE or w > MAX_SIDE:
             return self._error(f"frame {req.frame}: image {w}x{h} exceeds {MAX_SIDE} pixels a side", "image")
         t1 = time.perf_counter()
-        pred, stages = self.model.predict(image)
+        pred, stages = self.model.predict(image, (h, w))
         t2 = time.perf_counter()
         out, kind, scale, shift, alignment, align_error = self._to_metric(pred, req.points)
         t3 = time.perf_counter()

@@ -1,0 +1,77 @@
+"""Request image decoding: read the size from the header, decode JPEG no larger than the network needs.
+
+A 640×480 JPEG takes a few milliseconds to decode, more than a small model takes to run.
+libjpeg can decode at 1/2, 1/4 or 1/8 scale for a fraction of the cost (the IDCT scaling
+is itself a proper downsampling filter), so when the network's input is at most that
+small, the worker decodes reduced and still answers at the request's full size. It never
+decodes below the network size, so the model sees no upsampled input.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# Start-of-frame markers carry the image size (baseline, progressive, lossless, arithmetic).
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_STANDALONE = {0x01, 0xD8, *range(0xD0, 0xD8)}
+_REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a PNG or JPEG header, or None when it cannot be read."""
+    if data[:8] == PNG_MAGIC and len(data) >= 24 and data[12:16] == b"IHDR":
+        return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+    if data[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _STANDALONE:
+            i += 2
+            continue
+        if marker == 0xDA:  # scan data before any frame header: not a usable JPEG
+            return None
+        seg = int.from_bytes(data[i + 2:i + 4], "big")
+        if marker in _SOF and i + 9 <= n:
+            return int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+        if seg < 2:
+            return None
+        i += 2 + seg
+    return None
+
+
+def reduction_for(size: tuple[int, int], network_hw: tuple[int, int]) -> int:
+    """The largest JPEG decode scale 1/r whose image still covers the network input."""
+    h, w = size
+    for r in (8, 4, 2):
+        if math.ceil(h / r) >= network_hw[0] and math.ceil(w / r) >= network_hw[1]:
+            return r
+    return 1
+
+
+def decode_image(data: bytes, network_size: Callable[[int, int], tuple[int, int]]
+                 ) -> tuple[np.ndarray, tuple[int, int]] | None:
+    """(image to feed the model, (height, width) to answer at), or None when undecodable."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    size = header_size(data)
+    if size is not None and data[:2] == b"\xff\xd8" and min(size) > 0:
+        r = reduction_for(size, network_size(*size))
+        if r > 1:
+            image = cv2.imdecode(buf, _REDUCED[r])
+            # An EXIF rotation would swap the sides: then decode in full and trust the pixels.
+            if image is not None and image.shape[:2] == (math.ceil(size[0] / r), math.ceil(size[1] / r)):
+                return image, size
+    image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if image is None:
+        return None
+    return image, image.shape[:2]
