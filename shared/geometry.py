@@ -231,10 +231,15 @@ def _rng(rng) -> np.random.Generator:
     return np.random.default_rng(0 if rng is None else rng)
 
 
-def _svd_plane(pts: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares plane through ``pts``: the right singular vector of the smallest singular value."""
+def _svd_plane(pts: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Least-squares plane through ``pts``: the right singular vector of the smallest singular value.
+
+    None when the points are collinear, where that vector is not determined.
+    """
     c = pts.mean(axis=0)
-    _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
+    _, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
+    if sv[0] == 0.0 or sv[1] <= 1e-10 * sv[0]:
+        return None
     n = vt[2]
     # A fixed sign (largest component positive) keeps the fit deterministic; plane_pose turns
     # the normal toward the camera anyway.
@@ -284,20 +289,22 @@ def fit_plane(
     # Work about the centroid so SLAM coordinates far from the origin do not cost precision.
     centre = pts.mean(axis=0)
     q = pts - centre
-    sv = np.linalg.svd(q, compute_uv=False)
-    if sv[0] == 0.0 or sv[1] <= 1e-10 * sv[0]:
+    if _svd_plane(q) is None:
         raise ValueError("the points are collinear (or identical) and do not define a plane")
     scale = float(np.max(np.linalg.norm(q, axis=1)))
     gen = _rng(rng)
 
     # Distances are computed for a whole batch of hypotheses at once: (N, B) floats, kept small.
-    batch_cap = int(max(16, min(512, 2_000_000 // n)))
+    batch_cap = int(max(4, min(512, 2_000_000 // n)))
     best_count, best_cost = -1, math.inf
     best_n, best_d = None, 0.0
-    needed = float(max_iterations)
+    needed = math.inf
     drawn = 0
     while drawn < min(needed, max_iterations):
-        b = int(min(batch_cap, max_iterations - drawn, max(16, math.ceil(min(needed, 1e9)) - drawn)))
+        # Until a consensus is known, batches of 64 triples: enough for 40 % outliers at 0.999
+        # confidence (28 needed), and cheap when the data are clean. Then what is still needed.
+        want = 64 if best_n is None else max(8, math.ceil(needed) - drawn)
+        b = int(min(batch_cap, max_iterations - drawn, want))
         idx = gen.integers(0, n, size=(b, 3))
         drawn += b
         a0, a1, a2 = q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]]
@@ -328,11 +335,10 @@ def fit_plane(
     for _ in range(20):
         if mask.sum() < 3:
             break
-        sel = q[mask]
-        s = np.linalg.svd(sel - sel.mean(axis=0), compute_uv=False)
-        if s[1] <= 1e-10 * s[0]:
+        fitted = _svd_plane(q[mask])
+        if fitted is None:
             break
-        n_new, d_new = _svd_plane(sel)
+        n_new, d_new = fitted
         mask_new = np.abs(q @ n_new + d_new) <= threshold
         if mask_new.sum() < 3:
             break
@@ -388,8 +394,42 @@ def plane_pose(fit: PlaneFit, points, camera_center) -> np.ndarray:
 # 2-D hulls and intersection (paper, "Virtual Plane Computation")
 
 
-def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+def _cross(o, a, b) -> float:
+    """Orientation of the triple (o, a, b): (a - o) × (b - o), positive for a left turn."""
+    return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+
+def _chain(seq: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Graham's stack scan over points in sorted order: keeps only strict left turns."""
+    stack: list[tuple[float, float]] = []
+    for pt in seq:
+        while len(stack) >= 2 and _cross(stack[-2], stack[-1], pt) <= 0.0:
+            stack.pop()
+        stack.append(pt)
+    return stack
+
+
+def _interior_mask(p: np.ndarray) -> np.ndarray:
+    """Points that cannot be hull vertices: strictly inside the octagon of 8 extreme points.
+
+    Akl–Toussaint's filter; it leaves the scan a few percent of a large cloud. The octagon's
+    corners are input points, so it lies inside the hull and its interior holds no hull vertex.
+    """
+    x, y = p[:, 0], p[:, 1]
+    keys = [x, x + y, y, y - x]
+    idx = {int(np.argmin(k)) for k in keys} | {int(np.argmax(k)) for k in keys}
+    ring = [(float(a), float(b)) for a, b in p[sorted(idx)]]
+    ring = ring[:1] if len(ring) == 1 else _chain(ring)[:-1] + _chain(ring[::-1])[:-1]
+    if len(ring) < 3:
+        return np.zeros(len(p), dtype=bool)
+    q = np.asarray(ring)
+    e = np.roll(q, -1, axis=0) - q
+    u = e / np.hypot(e[:, 0], e[:, 1])[:, None]
+    margin = 1e-9 * float(np.max(np.abs(p)))
+    inside = np.ones(len(p), dtype=bool)
+    for a, d in zip(q, u, strict=True):
+        inside &= d[0] * (y - a[1]) - d[1] * (x - a[0]) > margin
+    return inside
 
 
 def convex_hull(pts) -> np.ndarray:
@@ -407,20 +447,17 @@ def convex_hull(pts) -> np.ndarray:
     p = _array(pts, (None, 2), "points")
     if len(p) == 0:
         return np.zeros((0, 2))
-    p = np.unique(p, axis=0)  # sorted by x, then y
+    p = p[np.lexsort((p[:, 1], p[:, 0]))]  # sorted by x, then y; duplicates are now adjacent
+    p = p[np.r_[True, np.any(p[1:] != p[:-1], axis=1)]]
     if len(p) < 3:
         return p
-
-    def chain(seq: np.ndarray) -> list[np.ndarray]:
-        stack: list[np.ndarray] = []
-        for pt in seq:
-            while len(stack) >= 2 and _cross(stack[-2], stack[-1], pt) <= 0.0:
-                stack.pop()
-            stack.append(pt)
-        return stack
-
-    lower = chain(p)
-    upper = chain(p[::-1])
+    if len(p) > 64:
+        p = p[~_interior_mask(p)]
+    # Python floats: the scan is a loop, and scalar arithmetic on them is the same IEEE arithmetic
+    # as numpy's, several times faster per operation.
+    seq = [(float(a), float(b)) for a, b in p]
+    lower = _chain(seq)
+    upper = _chain(seq[::-1])
     # Each chain ends where the other starts; the joins are checked by _strictly_convex.
     return _strictly_convex(np.array(lower[:-1] + upper[:-1]))
 
@@ -434,12 +471,12 @@ def _strictly_convex(h: np.ndarray) -> np.ndarray:
     the other two goes, so a sliver keeps its extent.
     """
     while len(h) >= 3:
-        a, c = np.roll(h, 1, axis=0), np.roll(h, -1, axis=0)
+        m = len(h)
+        a, c = h[np.arange(-1, m - 1)], h[np.arange(1, m + 1) % m]
         cr = (h[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (h[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
         bad = np.flatnonzero(cr <= 0.0)
         if len(bad) == 0:
             break
-        m = len(h)
         i = int(bad[0])
         tri = [(i - 1) % m, i, (i + 1) % m]
         # The pair farthest apart are the extremes; the vertex opposite that pair is dropped.
@@ -457,7 +494,7 @@ def polygon_area(pts) -> float:
     # Shoelace about the first vertex: the same sum, without cancellation far from the origin.
     x = x - x[0]
     y = y - y[0]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    return 0.5 * float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))
 
 
 def _edges(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -466,7 +503,7 @@ def _edges(h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros((0, 2)), np.zeros((0, 2))
     if len(h) == 2:
         return h[:1], h[1:] - h[:1]
-    return h, np.roll(h, -1, axis=0) - h
+    return h, np.concatenate([h[1:], h[:1]]) - h
 
 
 def _inside(p: np.ndarray, h: np.ndarray, tol: float) -> np.ndarray:

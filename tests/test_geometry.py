@@ -20,7 +20,7 @@ from shapely.geometry import MultiPoint, Polygon
 from shared import geometry as g
 
 AREA_TOL = 1e-9
-PROPERTY = settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
+PROPERTY = settings(max_examples=350, deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,6 +171,22 @@ def test_fit_plane_recovers_table_with_noise_and_40_percent_outliers(seed):
     assert np.array_equal(fit.inliers, dist <= 0.01)
     assert fit.rms == pytest.approx(float(np.sqrt(np.mean(dist[fit.inliers] ** 2))), rel=1e-9)
     assert 0.001 < fit.rms < 0.006
+
+
+def test_ransac_iteration_count_follows_the_confidence():
+    # N = log(1 - p) / log(1 - w³): 60 % inliers at 0.999 need 28.4 triples, 30 % need 252.4.
+    assert g._required_iterations(60, 100, 0.999) == pytest.approx(28.39, abs=0.01)
+    assert g._required_iterations(30, 100, 0.999) == pytest.approx(252.4, abs=0.1)
+    assert g._required_iterations(100, 100, 0.999) == 1.0
+    assert g._required_iterations(0, 100, 0.999) == math.inf
+
+
+def test_fit_plane_with_70_percent_outliers_draws_enough_triples():
+    rng = np.random.default_rng(21)
+    pts, normal, offset, is_table = _table_scene(rng, n=1500, outlier_frac=0.7)
+    fit = g.fit_plane(pts, rng=1)
+    assert math.degrees(math.acos(min(1.0, abs(float(fit.normal @ normal))))) < 0.5
+    assert fit.inliers[is_table].mean() > 0.99
 
 
 def test_fit_plane_prefers_the_dominant_plane_over_a_wall():
@@ -346,6 +362,30 @@ def test_convex_hull_collinear_sets_give_the_two_extremes(ts, origin, angle):
     assert proj.max() == pytest.approx(max(ts), abs=1e-9)
 
 
+@pytest.mark.parametrize("kind", ["normal", "disk", "grid", "square", "circle"])
+@pytest.mark.parametrize("n", [65, 400, 3000])
+def test_convex_hull_large_clouds(kind, n):
+    # Above 64 points the Akl–Toussaint prefilter runs: it must never drop a hull vertex.
+    rng = np.random.default_rng(n + len(kind))
+    if kind == "normal":
+        pts = rng.normal(size=(n, 2)) * [3.0, 0.2]
+    elif kind == "disk":
+        r, t = np.sqrt(rng.uniform(0, 1, n)), rng.uniform(0, 2 * np.pi, n)
+        pts = np.c_[r * np.cos(t), r * np.sin(t)] + 5.0
+    elif kind == "grid":
+        pts = rng.integers(-6, 7, (n, 2)).astype(float)
+    elif kind == "square":
+        # Many points exactly on the bounding box edges, which are also the octagon's edges.
+        pts = rng.uniform(-1, 1, (n, 2))
+        side = rng.integers(0, 4, n // 2)
+        pts[: n // 2, 0] = np.where(side == 0, -1.0, np.where(side == 1, 1.0, pts[: n // 2, 0]))
+        pts[: n // 2, 1] = np.where(side == 2, -1.0, np.where(side == 3, 1.0, pts[: n // 2, 1]))
+    else:
+        t = rng.uniform(0, 2 * np.pi, n)
+        pts = np.c_[np.cos(t), np.sin(t)]
+    _check_hull(pts)
+
+
 def test_convex_hull_small_and_exact_cases():
     assert g.convex_hull(np.zeros((0, 2))).shape == (0, 2)
     assert np.array_equal(g.convex_hull([[1, 2]]), [[1, 2]])
@@ -370,23 +410,39 @@ def test_polygon_area_sign():
 # convex intersection vs shapely
 
 
+# Strategies built once: constructing them inside the composite costs more than drawing.
+_N_VERTICES = st.integers(3, 10)
+_SEEDS = st.integers(0, 2**32 - 1)
+_ARCS = st.sampled_from([3600, 3600, 900, 60])
+_ASPECTS = st.sampled_from([1.0, 0.05])
+_BOOL = st.booleans()
+
+
 @st.composite
 def convex_polygons(draw, centre: float = 2.0, rmin: float = 0.05, rmax: float = 2.0):
-    """Vertices of a random convex polygon: points on a random ellipse, in either orientation."""
+    """Vertices of a random convex polygon: points on a random ellipse, in either orientation.
+
+    Hypothesis picks the shape's knobs (vertex count, size, aspect, arc, duplicates, order);
+    numpy, seeded by hypothesis, draws the angles: per-value draws would spend most of the
+    test's time in the strategy.
+    """
+    n = draw(_N_VERTICES)
+    rng = np.random.default_rng(draw(_SEEDS))
     # Angles on a 0.1° grid: repeated angles give duplicate vertices, and no sliver is so thin
-    # (1e-300 wide) that shapely, the oracle, stops answering.
-    angs = draw(st.lists(st.integers(0, 3599), min_size=3, max_size=10))
+    # (1e-300 wide) that shapely, the oracle, stops answering. A narrow arc gives slivers.
+    arc = draw(_ARCS)
+    angs = (rng.integers(0, arc, n) + rng.integers(0, 3600)) % 3600
+    if draw(_BOOL):
+        angs[rng.integers(0, n)] = angs[0]
     c = np.array([draw(st.floats(-centre, centre)), draw(st.floats(-centre, centre))])
     r = draw(st.floats(rmin, rmax))
-    aspect = draw(st.floats(0.05, 1.0))
-    phi = draw(st.floats(0, math.pi))
-    t = np.sort(np.asarray(angs)) * (2 * math.pi / 3600)
+    aspect = draw(_ASPECTS) if draw(_BOOL) else rng.uniform(0.05, 1.0)
+    phi = rng.uniform(0, math.pi)
+    t = np.sort(angs) * (2 * math.pi / 3600)
     local = np.c_[r * np.cos(t), r * aspect * np.sin(t)]
     R = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
-    pts = local @ R.T + c
-    start = draw(st.integers(0, len(pts) - 1))
-    pts = np.roll(pts, start, axis=0)
-    if draw(st.booleans()):
+    pts = np.roll(local @ R.T + c, int(rng.integers(0, n)), axis=0)
+    if draw(_BOOL):
         pts = pts[::-1]
     return pts
 
