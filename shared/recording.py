@@ -143,7 +143,13 @@ def sender_time_ns(payload: bytes) -> int | None:
     t = m.get("t")
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or not 0 < t < 1e11:
         return None
-    return int(round(t * 1e9))
+    return seconds_to_ns(t)
+
+
+def seconds_to_ns(t: float) -> int:
+    """Seconds since the epoch (a float) to integer ns, without float64's 256 ns rounding at 1e18."""
+    whole = math.floor(t)
+    return int(whole) * 1_000_000_000 + int(round((t - whole) * 1e9))
 
 
 def encode_liveliness(key: str, alive: bool) -> bytes:
@@ -256,7 +262,11 @@ class SessionWriter:
         self._messages = 0
         self._payload_bytes = 0
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"cannot create the folder {self.path.parent} for the recording ({exc.strerror}); "
+                            "pick a writable path") from None
         self._open_part()  # in the caller's thread, so a bad path fails here as a UserError
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -275,7 +285,7 @@ class SessionWriter:
                     log_time_ns: int | None = None) -> bool:
         """One camera frame (JPEG) of `peer` taken at sender time `t` (s since the epoch)."""
         data = encode_frame(peer, frame_index, jpeg_bytes, t)
-        return self._put(KIND_FRAME, frame_topic(self.room, peer), data, log_time_ns, int(round(t * 1e9)))
+        return self._put(KIND_FRAME, frame_topic(self.room, peer), data, log_time_ns, seconds_to_ns(t))
 
     def write_depth_request(self, key: str, payload: bytes, log_time_ns: int | None = None) -> bool:
         """A DepthRequest this process sent as a query on `key` (coplanar/depth/<model>)."""

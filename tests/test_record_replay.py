@@ -47,7 +47,7 @@ from shared.protocol import (
     key_status,
     parse_key,
 )
-from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
+from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map, seconds_to_ns
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "rectest"
@@ -150,7 +150,7 @@ def test_recording_is_complete_with_schemas_metadata_and_wire_bytes(recording):
         if m.kind == KIND_PUBLICATION:
             decoded = decode_for_key(m.topic, m.data)  # the wire bytes, still valid protocol
             if isinstance(decoded, (Pose, Hull, Status)):
-                assert m.publish_time_ns == round(decoded.t * 1e9)
+                assert m.publish_time_ns == seconds_to_ns(decoded.t)
             assert 0 <= m.log_time_ns - m.publish_time_ns < 2e9  # received after it was sent, same clock
     for peer, seconds in PEERS.items():
         poses = [decode_for_key(m.topic, m.data) for m in by_topic[key_pose(ROOM, peer)]]
