@@ -150,6 +150,10 @@ def rot_to_quat(R) -> np.ndarray:
     loses all precision near 180° rotations).
     """
     R = _array(R, (3, 3), "R")
+    # Loose enough for float32 round trips, tight enough to catch a scaled (Sim3) or mirrored block,
+    # whose "quaternion" would silently be a different rotation.
+    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-3 or np.linalg.det(R) < 0:
+        raise ValueError("R is not a rotation matrix (not orthonormal with determinant +1)")
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     k = int(np.argmax([tr, R[0, 0], R[1, 1], R[2, 2]]))
     if k == 0:
@@ -164,8 +168,6 @@ def rot_to_quat(R) -> np.ndarray:
     else:
         s = 2.0 * math.sqrt(max(1.0 - R[0, 0] - R[1, 1] + R[2, 2], 0.0))
         q = np.array([(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s])
-    if s == 0.0:
-        raise ValueError("R is not a rotation matrix (all Shepperd terms vanish)")
     q /= np.linalg.norm(q)
     if q[3] < 0:
         q = -q

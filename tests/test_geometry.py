@@ -123,6 +123,13 @@ def test_se3_input_errors():
         g.from_pq([0, 0, math.nan], [0, 0, 0, 1])
     with pytest.raises(ValueError, match="shape"):
         g.to_pq(np.eye(4)[:3])
+    with pytest.raises(ValueError, match="not a rotation"):
+        g.rot_to_quat(2.0 * np.eye(3))
+    with pytest.raises(ValueError, match="not a rotation"):
+        g.rot_to_quat(np.diag([1.0, 1.0, -1.0]))
+    # A float32 round trip is still a rotation.
+    R = g.rotation_about([1, 2, 3], 0.7)
+    assert np.allclose(g.quat_to_rot(g.rot_to_quat(R.astype(np.float32))), R, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -419,7 +426,7 @@ _BOOL = st.booleans()
 
 
 @st.composite
-def convex_polygons(draw, centre: float = 2.0, rmin: float = 0.05, rmax: float = 2.0):
+def convex_polygons(draw, centre: float = 2.0, rmin: float = 0.05, rmax: float = 2.0, fat: bool = False):
     """Vertices of a random convex polygon: points on a random ellipse, in either orientation.
 
     Hypothesis picks the shape's knobs (vertex count, size, aspect, arc, duplicates, order);
@@ -430,13 +437,22 @@ def convex_polygons(draw, centre: float = 2.0, rmin: float = 0.05, rmax: float =
     rng = np.random.default_rng(draw(_SEEDS))
     # Angles on a 0.1° grid: repeated angles give duplicate vertices, and no sliver is so thin
     # (1e-300 wide) that shapely, the oracle, stops answering. A narrow arc gives slivers.
-    arc = draw(_ARCS)
-    angs = (rng.integers(0, arc, n) + rng.integers(0, 3600)) % 3600
+    if fat:
+        # Angles spread round the whole circle: a table-like polygon around its centre, so long
+        # chains of them still overlap.
+        base = np.arange(n) * (3600 // n)
+        angs = (base + rng.integers(0, 3600 // n, n) + rng.integers(0, 3600)) % 3600
+    else:
+        arc = draw(_ARCS)
+        angs = (rng.integers(0, arc, n) + rng.integers(0, 3600)) % 3600
     if draw(_BOOL):
         angs[rng.integers(0, n)] = angs[0]
     c = np.array([draw(st.floats(-centre, centre)), draw(st.floats(-centre, centre))])
     r = draw(st.floats(rmin, rmax))
-    aspect = draw(_ASPECTS) if draw(_BOOL) else rng.uniform(0.05, 1.0)
+    if fat:
+        aspect = rng.uniform(0.5, 1.0)
+    else:
+        aspect = draw(_ASPECTS) if draw(_BOOL) else rng.uniform(0.05, 1.0)
     phi = rng.uniform(0, math.pi)
     t = np.sort(angs) * (2 * math.pi / 3600)
     local = np.c_[r * np.cos(t), r * aspect * np.sin(t)]
@@ -562,8 +578,8 @@ def test_intersect_nested(a, s, first):
 
 @PROPERTY
 @given(
-    a=convex_polygons(),
-    b=convex_polygons(),
+    a=convex_polygons(centre=0.5),
+    b=convex_polygons(centre=0.5),
     ts=st.lists(st.floats(0, 1), min_size=1, max_size=8),
     dup=st.lists(st.integers(0, 9), max_size=6),
 )
@@ -579,7 +595,7 @@ def test_intersect_collinear_and_duplicate_points(a, b, ts, dup):
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(convex_polygons(centre=0.4, rmin=0.5), min_size=3, max_size=3))
+@given(st.lists(convex_polygons(centre=0.4, rmin=0.5, fat=True), min_size=3, max_size=3))
 def test_intersect_chain_of_three(polys):
     _, area = _check_intersection(polys)
     _, rev = g.intersect_convex(polys[::-1])
@@ -587,7 +603,7 @@ def test_intersect_chain_of_three(polys):
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(convex_polygons(centre=0.3, rmin=0.6), min_size=8, max_size=8))
+@given(st.lists(convex_polygons(centre=0.3, rmin=0.6, fat=True), min_size=8, max_size=8))
 def test_intersect_chain_of_eight(polys):
     _check_intersection(polys)
 
