@@ -493,6 +493,10 @@ def test_intersect_random_pairs(a, b):
     _, area = _check_intersection([a, b])
     _, area_ba = g.intersect_convex([b, a])
     assert area_ba == pytest.approx(area, abs=AREA_TOL)
+    # SLAM and table coordinates need not be near the origin: the tolerance scales with them.
+    shift = np.array([137.5, -250.25])
+    _, area_far = g.intersect_convex([a + shift, b + shift])
+    assert area_far == pytest.approx(area, abs=1e-9)
 
 
 @PROPERTY
@@ -627,6 +631,11 @@ def test_intersect_exact_cases():
     # A degenerate input (a segment crossing the square) gives the chord.
     pts, area = g.intersect_convex([sq, [[-1, 0.5], [2, 0.5]]])
     assert area == 0.0 and np.allclose(pts, [[0, 0.5], [1, 0.5]])
+    # A single point inside is its own intersection; outside, there is none.
+    pts, area = g.intersect_convex([sq, [[0.25, 0.5]]])
+    assert area == 0.0 and np.array_equal(pts, [[0.25, 0.5]])
+    pts, area = g.intersect_convex([[[0.25, 1.5]], sq])
+    assert area == 0.0 and pts.shape == (0, 2)
     # The empty result stops the fold early and stays empty.
     pts, area = g.intersect_convex([sq, sq + 5, sq])
     assert pts.shape == (0, 2) and area == 0.0
