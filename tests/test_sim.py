@@ -168,3 +168,27 @@ def test_cli_rejects_bad_input_in_one_sentence(tmp_path, capsys):
     assert "--table" in capsys.readouterr().err
     assert cli.main(["sim", "room-a", str(tmp_path / "x"), "--marker-width", "2"]) == 2
     assert "does not fit" in capsys.readouterr().err
+
+
+def test_marker_is_found_by_orb_in_the_first_frame(room_a):
+    """Scale calibration matches ORB features of marker.png against the frame: the rendered
+    marker must be found with many homography inliers, at the right place."""
+    meta = json.loads((room_a / "scene.json").read_text())
+    marker = cv2.imread(str(room_a / "marker.png"), cv2.IMREAD_GRAYSCALE)
+    frame = cv2.imread(str(room_a / "rgb" / "0.000000.png"), cv2.IMREAD_GRAYSCALE)
+    small = cv2.resize(marker, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    kpm, dm = cv2.ORB_create(500).detectAndCompute(small, None)
+    kpf, df = cv2.ORB_create(1500).detectAndCompute(frame, None)
+    knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dm, df, k=2)
+    good = [p[0] for p in knn if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+    src = np.float32([kpm[m.queryIdx].pt for m in good]) * 2.0
+    dst = np.float32([kpf[m.trainIdx].pt for m in good])
+    H, inl = cv2.findHomography(src, dst, cv2.RANSAC, 4.0)
+    assert H is not None and int(inl.sum()) >= 40
+    _, poses = datasets.read_groundtruth(room_a / "groundtruth.txt")
+    K = datasets.load_camera(room_a / "camera.yaml").K
+    Xc = (np.array(meta["marker"]["corners"]) - poses[0][:3, 3]) @ poses[0][:3, :3]
+    expect = (Xc @ K.T)[:, :2] / Xc[:, 2:3]
+    corners = np.float32([[0, 0], [640, 0], [640, 480], [0, 480]]).reshape(-1, 1, 2)
+    found = cv2.perspectiveTransform(corners, H).reshape(-1, 2)
+    assert np.max(np.linalg.norm(found - expect, axis=1)) < 6.0

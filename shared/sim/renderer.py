@@ -19,7 +19,7 @@ import numpy as np
 from shared.sim.scene import Quad, Scene
 
 NEAR = 0.05
-CELL_M = 0.6           # world size of a cell (levels and clipping are chosen per cell)
+CELL_M = 1.0           # world size of a cell (levels and clipping are chosen per cell)
 CELL_TEXELS = 512      # and at most this many level-0 texels across
 
 
@@ -39,15 +39,12 @@ class Camera:
 
 @dataclasses.dataclass
 class _Cell:
-    quad: Quad
-    s0: float
-    s1: float
-    t0: float
-    t1: float
-    corners: np.ndarray    # (4, 3) world corners in (s, t) order (s0,t0) (s1,t0) (s1,t1) (s0,t1)
+    quad: int              # index into the renderer's quads
+    st: np.ndarray         # (4, 2) (s, t) corners (s0,t0) (s1,t0) (s1,t1) (s0,t1)
+    corners: np.ndarray    # (4, 3) world corners
 
 
-def _cells(quad: Quad) -> list[_Cell]:
+def _cells(qi: int, quad: Quad) -> list[_Cell]:
     h0, w0 = quad.levels[0].shape[:2]
     lu, lv = float(np.linalg.norm(quad.u)), float(np.linalg.norm(quad.v))
     nu = max(1, math.ceil(max(lu / CELL_M, w0 / CELL_TEXELS)))
@@ -58,7 +55,7 @@ def _cells(quad: Quad) -> list[_Cell]:
             s0, s1, t0, t1 = i / nu, (i + 1) / nu, j / nv, (j + 1) / nv
             st = np.array([[s0, t0], [s1, t0], [s1, t1], [s0, t1]])
             corners = quad.origin + st[:, :1] * quad.u + st[:, 1:] * quad.v
-            out.append(_Cell(quad, s0, s1, t0, t1, corners))
+            out.append(_Cell(qi, st, corners))
     return out
 
 
@@ -77,33 +74,51 @@ def _clip_near(st: np.ndarray, z: np.ndarray, near: float) -> np.ndarray:
 
 
 class Renderer:
-    """Draws one `Scene` from any camera pose; built once, called per frame."""
+    """Draws one `Scene` from any camera pose; built once, called per frame.
+
+    The z-buffer holds inverse depth (0 = nothing yet): it is what is affine on a plane,
+    so no per-pixel division is needed until the final depth map."""
 
     def __init__(self, scene: Scene, camera: Camera):
         self.scene = scene
         self.camera = camera
-        self.cells = [c for q in scene.quads for c in _cells(q)]
+        quads = scene.quads
+        self.quads = quads
+        self.cells = [c for qi, q in enumerate(quads) for c in _cells(qi, q)]
+        self._cell_quad = np.array([c.quad for c in self.cells])
         self._corners = np.stack([c.corners for c in self.cells])            # (N, 4, 3)
-        self._normals = np.stack([c.quad.normal for c in self.cells])         # (N, 3)
-        self._centers = self._corners.mean(axis=1)
-        self._decal = np.array([c.quad.decal for c in self.cells])
-        w, h = camera.width, camera.height
-        self._u = np.arange(w, dtype=np.float32)
-        self._v = np.arange(h, dtype=np.float32)
+        self._q_normals = np.stack([q.normal for q in quads])                 # (Q, 3)
+        self._q_origin = np.stack([q.origin for q in quads])
+        self._q_u = np.stack([q.u for q in quads])
+        self._q_v = np.stack([q.v for q in quads])
+        self._decal = np.array([quads[c.quad].decal for c in self.cells])
+        self._u = np.arange(camera.width, dtype=np.float32)
+        self._v = np.arange(camera.height, dtype=np.float32)
+        self._ones4 = np.ones((4, 1))
 
     def render(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Image (H, W, 3) BGR uint8 and depth (H, W) float32 metres (0 where nothing) for a
         camera-to-world pose in the OpenCV convention."""
         cam = self.camera
         W, H = cam.width, cam.height
+        K = cam.K
         R_cw = T_wc[:3, :3].T
         C = T_wc[:3, 3]
         t_cw = -R_cw @ C
         image = np.zeros((H, W, 3), np.uint8)
-        zbuf = np.full((H, W), np.inf, np.float32)
+        ibuf = np.zeros((H, W), np.float32)
+
+        # Per quad: homography (s, t, 1) -> pixel, and the plane's inverse-depth coefficients.
+        Hs = np.einsum("ij,qjk->qik", K, np.stack([self._q_u @ R_cw.T, self._q_v @ R_cw.T,
+                                                   self._q_origin @ R_cw.T + t_cw], axis=2))
+        n_c = self._q_normals @ R_cw.T
+        d_c = -np.einsum("qk,qk->q", n_c, self._q_origin @ R_cw.T + t_cw)
+        facing_q = d_c > 1e-9           # camera on the visible side of the plane
+        with np.errstate(divide="ignore", invalid="ignore"):
+            coef = np.stack([-n_c[:, 0] / (cam.fx * d_c), -n_c[:, 1] / (cam.fy * d_c),
+                             -(n_c[:, 2] - n_c[:, 0] * cam.cx / cam.fx - n_c[:, 1] * cam.cy / cam.fy) / d_c], 1)
 
         # Vectorised culling: back faces, cells fully behind the near plane or off screen.
-        facing = np.einsum("nk,nk->n", self._normals, C - self._centers) > 1e-9
         pc = self._corners @ R_cw.T + t_cw                                   # (N, 4, 3)
         zc = pc[..., 2]
         ahead = (zc >= NEAR).any(axis=1)
@@ -112,25 +127,28 @@ class Renderer:
         py = cam.fy * pc[..., 1] / zsafe + cam.cy
         behind_any = (zc < NEAR).any(axis=1)
         off = ~behind_any & ((px.max(1) < -1) | (px.min(1) > W) | (py.max(1) < -1) | (py.min(1) > H))
-        draw = facing & ahead & ~off
-        K = cam.K
-        for idx in np.flatnonzero(draw):
-            self._draw_cell(self.cells[idx], zc[idx], R_cw, t_cw, K, image, zbuf)
-        zbuf[~np.isfinite(zbuf)] = 0.0
-        return image, zbuf
+        draw = facing_q[self._cell_quad] & ahead & ~off
+        # Near to far, so hidden cells are found hidden before they are warped; decals last,
+        # since they must land on the surface they lie on.
+        idx = np.flatnonzero(draw)
+        dist = np.linalg.norm(self._corners[idx].mean(axis=1) - C, axis=1)
+        idx = idx[np.lexsort((dist, self._decal[idx]))]
+        for i in idx:
+            qi = self._cell_quad[i]
+            self._draw_cell(self.cells[i], self.quads[qi], zc[i], Hs[qi], coef[qi], image, ibuf)
+        with np.errstate(divide="ignore"):
+            depth = np.where(ibuf > 0, 1.0 / ibuf, 0.0).astype(np.float32)
+        return image, depth
 
-    def _draw_cell(self, cell: _Cell, z: np.ndarray, R_cw, t_cw, K, image, zbuf) -> None:
-        cam = self.camera
-        W, H = cam.width, cam.height
-        q = cell.quad
-        st = np.array([[cell.s0, cell.t0], [cell.s1, cell.t0], [cell.s1, cell.t1], [cell.s0, cell.t1]])
+    def _draw_cell(self, cell: _Cell, q: Quad, z: np.ndarray, Hst: np.ndarray, coef: np.ndarray,
+                   image: np.ndarray, ibuf: np.ndarray) -> None:
+        W, H = self.camera.width, self.camera.height
+        st = cell.st
         if (z < NEAR).any():
             st = _clip_near(st, z, NEAR)
             if len(st) < 3:
                 return
-        # Homography from (s, t, 1) of the quad to pixels.
-        Hst = K @ np.column_stack([R_cw @ q.u, R_cw @ q.v, R_cw @ q.origin + t_cw])
-        ph = (Hst @ np.column_stack([st, np.ones(len(st))]).T).T
+        ph = np.c_[st, np.ones(len(st))] @ Hst.T
         pix = ph[:, :2] / ph[:, 2:3]
         bx0 = max(0, int(math.floor(pix[:, 0].min())))
         by0 = max(0, int(math.floor(pix[:, 1].min())))
@@ -138,52 +156,52 @@ class Renderer:
         by1 = min(H, int(math.ceil(pix[:, 1].max())) + 1)
         if bx1 <= bx0 or by1 <= by0:
             return
+        a, b, c = (float(x) for x in coef)
+        ibroi = ibuf[by0:by1, bx0:bx1]
+        # Hidden already (inverse depth is affine, so its largest value is at a vertex)?
+        inv_vertices = a * pix[:, 0] + b * pix[:, 1] + c
+        if not q.decal and ibroi.min() > inv_vertices.max():
+            return
 
-        # Pyramid level: the largest texel-per-pixel stretch at the cell's centre.
+        # Pyramid level from the texels per pixel at the cell's centre, by area: the largest
+        # stretch would blur oblique surfaces (the marker seen from a chair) far more than a
+        # camera does, the smallest would alias.
         h0, w0 = q.levels[0].shape[:2]
         sc, tc = st.mean(axis=0)
         pc = Hst @ np.array([sc, tc, 1.0])
         J = (Hst[:2, :2] - np.outer(pc[:2] / pc[2], Hst[2, :2])) / pc[2]     # d pixel / d (s, t)
-        J = J / np.array([w0, h0])                                           # d pixel / d texel
-        smin = np.linalg.svd(J, compute_uv=False)[-1]
-        level = 0 if smin >= 1.0 else min(len(q.levels) - 1, int(math.log2(1.0 / max(smin, 1e-9))))
+        px_per_texel2 = abs(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]) / (w0 * h0)
+        level = 0 if px_per_texel2 >= 1.0 else \
+            min(len(q.levels) - 1, int(0.5 * math.log2(1.0 / max(px_per_texel2, 1e-18))))
         tex = q.levels[level]
         hl, wl = tex.shape[:2]
         margin = 2
-        ox = max(0, int(math.floor(cell.s0 * wl)) - margin)
-        oy = max(0, int(math.floor(cell.t0 * hl)) - margin)
-        ex = min(wl, int(math.ceil(cell.s1 * wl)) + margin)
-        ey = min(hl, int(math.ceil(cell.t1 * hl)) + margin)
-        crop = tex[oy:ey, ox:ex]
-        # crop pixel (x, y) has centre at s = (x + ox + 0.5) / wl, t = (y + oy + 0.5) / hl.
+        s0, t0 = cell.st[0]
+        s1, t1 = cell.st[2]
+        ox = max(0, int(math.floor(s0 * wl)) - margin)
+        oy = max(0, int(math.floor(t0 * hl)) - margin)
+        ex = min(wl, int(math.ceil(s1 * wl)) + margin)
+        ey = min(hl, int(math.ceil(t1 * hl)) + margin)
+        # crop pixel (x, y) has its centre at s = (x + ox + 0.5) / wl, t = (y + oy + 0.5) / hl.
         A = np.array([[1.0 / wl, 0, (ox + 0.5) / wl], [0, 1.0 / hl, (oy + 0.5) / hl], [0, 0, 1.0]])
         Tb = np.array([[1.0, 0, -bx0], [0, 1.0, -by0], [0, 0, 1.0]])
-        M = Tb @ Hst @ A
         bw, bh = bx1 - bx0, by1 - by0
-        warped = cv2.warpPerspective(crop, M, (bw, bh), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        warped = cv2.warpPerspective(tex[oy:ey, ox:ex], Tb @ Hst @ A, (bw, bh), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE)
 
         mask = np.zeros((bh, bw), np.uint8)
         shift = 4
         poly = np.round((pix - [bx0, by0]) * (1 << shift)).astype(np.int32)
-        cv2.fillConvexPoly(mask, poly, 1, cv2.LINE_8, shift)
-
-        # Inverse depth of the plane n·X + d = 0 (camera frame) along the ray K⁻¹ [u, v, 1].
-        n_c = R_cw @ q.normal
-        d_c = -float(n_c @ (R_cw @ q.origin + t_cw))
-        a = -n_c[0] / (cam.fx * d_c)
-        b = -n_c[1] / (cam.fy * d_c)
-        c = -(n_c[2] - n_c[0] * cam.cx / cam.fx - n_c[1] * cam.cy / cam.fy) / d_c
-        inv_z = (a * self._u[bx0:bx1])[None, :] + (b * self._v[by0:by1] + c)[:, None]
-        zroi = zbuf[by0:by1, bx0:bx1]
-        with np.errstate(divide="ignore"):
-            zz = 1.0 / inv_z
+        cv2.fillConvexPoly(mask, poly, 255, cv2.LINE_8, shift)
+        inv = (a * self._u[bx0:bx1])[None, :] + (b * self._v[by0:by1] + c)[:, None]
         if q.decal:
             # Decals lie exactly on an earlier quad: win ties, within float noise.
-            ok = (mask > 0) & (zz <= zroi * (1.0 + 1e-5)) & (zz > 0)
+            ok = cv2.compare(inv, ibroi * np.float32(1.0 - 1e-5), cv2.CMP_GE)
         else:
-            ok = (mask > 0) & (zz < zroi) & (zz > 0)
-        np.copyto(image[by0:by1, bx0:bx1], warped, where=ok[..., None])
-        np.copyto(zroi, zz, where=ok)
+            ok = cv2.compare(inv, ibroi, cv2.CMP_GT)
+        cv2.bitwise_and(ok, mask, dst=ok)
+        cv2.copyTo(warped, ok, image[by0:by1, bx0:bx1])
+        cv2.copyTo(inv, ok, ibroi)
 
 
 def distortion_maps(camera: Camera, k1: float, k2: float) -> tuple[Camera, np.ndarray, np.ndarray]:

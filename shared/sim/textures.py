@@ -69,13 +69,22 @@ def random_word(rng: np.random.Generator, lo: int = 3, hi: int = 9) -> str:
     return "".join(rng.choice(_LETTERS, rng.integers(lo, hi + 1)))
 
 
+def _color(rng: np.random.Generator, contrast: bool) -> tuple[int, int, int]:
+    """A random BGR colour; with `contrast`, pushed to very dark or very bright, because ORB
+    sees only intensity and equal-luminance colours are invisible to it."""
+    c = rng.integers(0, 256, 3).astype(float)
+    if contrast:
+        c = c * 0.25 if rng.random() < 0.5 else 255 - (255 - c) * 0.25
+    return tuple(int(x) for x in c)
+
+
 def scatter_shapes(img: np.ndarray, rng: np.random.Generator, count: int, size_px: tuple[float, float],
-                   alpha_fill: bool = True) -> None:
+                   alpha_fill: bool = True, contrast: bool = False) -> None:
     """Random filled/outlined circles, rectangles, polygons and lines, in place."""
     h, w = img.shape[:2]
     for _ in range(count):
         kind = rng.integers(0, 5)
-        col = tuple(int(c) for c in rng.integers(0, 256, 3))
+        col = _color(rng, contrast)
         size = float(np.exp(rng.uniform(np.log(size_px[0]), np.log(size_px[1]))))
         cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
         thick = -1 if (alpha_fill and rng.random() < 0.5) else int(rng.integers(1, max(2, int(size / 8) + 2)))
@@ -102,14 +111,14 @@ def scatter_shapes(img: np.ndarray, rng: np.random.Generator, count: int, size_p
 
 
 def scatter_text(img: np.ndarray, rng: np.random.Generator, count: int, height_px: tuple[float, float],
-                 dark: bool | None = None) -> None:
+                 dark: bool | None = None, contrast: bool = False) -> None:
     h, w = img.shape[:2]
     for _ in range(count):
         font = int(rng.choice(_FONTS))
         target = float(np.exp(rng.uniform(np.log(height_px[0]), np.log(height_px[1]))))
         scale = target / 22.0
         if dark is None:
-            col = tuple(int(c) for c in rng.integers(0, 256, 3))
+            col = _color(rng, contrast)
         elif dark:
             col = tuple(int(c) for c in rng.integers(0, 90, 3))
         else:
@@ -233,16 +242,20 @@ def table_top(h: int, w: int, rng: np.random.Generator, px_per_m: float) -> np.n
 
 
 def marker_image(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndarray:
-    """The calibration marker: a dense, non-symmetric image of shapes, text and noise."""
-    field = value_noise(h, w, rng, base_cell=h / 4, octaves=7)
-    img = finish(colorize(field, random_palette(rng, 4, 30, 230)), rng, 10.0)
-    scatter_shapes(img, rng, 160, (6, 120))
-    scatter_text(img, rng, 40, (8, 50))
-    cv2.putText(img, "COPLANAR", (int(0.06 * w), int(0.2 * h)), cv2.FONT_HERSHEY_DUPLEX, w / 480,
-                (20, 20, 20), max(2, w // 160), cv2.LINE_AA)
-    # A thick asymmetric frame makes the outline itself a strong feature and the orientation unique.
-    cv2.rectangle(img, (0, 0), (w - 1, h - 1), (0, 0, 0), max(4, w // 40))
-    cv2.rectangle(img, (0, 0), (w // 5, h // 5), (0, 0, 255), -1)
+    """The calibration marker: a dense, non-symmetric, high-contrast image of shapes and text.
+
+    Its features are sized for how it is seen (a 20 cm marker about half a metre away is
+    ~200 px wide, so a third of this image's resolution): mostly large, contrasty shapes
+    and letters that survive that downscaling, and that out-rank the desk's print."""
+    field = value_noise(h, w, rng, base_cell=h / 3, octaves=4)
+    img = finish(colorize(field, random_palette(rng, 4, 20, 235)), rng, 3.0)
+    scatter_shapes(img, rng, 70, (25, 160), contrast=True)
+    scatter_text(img, rng, 22, (28, 80), contrast=True)
+    scatter_shapes(img, rng, 60, (8, 30), contrast=True)
+    cv2.putText(img, "COPLANAR", (int(0.25 * w), int(0.16 * h)), cv2.FONT_HERSHEY_DUPLEX, w / 400,
+                (15, 15, 15), max(3, w // 110), cv2.LINE_AA)
+    # An orientation block: the marker is not symmetric under any rotation or flip.
+    cv2.rectangle(img, (0, 0), (w // 6, h // 6), (0, 0, 230), -1)
     return img
 
 

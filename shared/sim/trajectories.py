@@ -17,6 +17,9 @@ from shared.sim.scene import RoomSpec
 TRAJECTORIES = ("orbit", "handheld", "walk-in")
 EYE_ABOVE_TABLE = 0.42
 MAX_SPEED = 0.25          # m/s while seated (orbit, handheld)
+LEAN_BACK = 0.28          # horizontal distance from the marker when leaning over it, m
+LEAN_UP = 0.40            # eye height above the table when leaning over the marker, m
+LEAN_HOLD = 1.0           # s spent leaning over the marker before a seated trajectory moves on
 
 
 def look_at(C: np.ndarray, L: np.ndarray, roll: np.ndarray) -> np.ndarray:
@@ -75,12 +78,15 @@ def poses(spec: RoomSpec) -> tuple[np.ndarray, np.ndarray]:
     if spec.trajectory == "orbit":
         a, b = W / 2 + 0.5, D / 2 + 0.5
         omega = MAX_SPEED / max(a, b)
-        phi = side * np.pi / 2 + omega * _ease(t, 1.5)
+        # Start on the ellipse behind the marker, so leaning over it is a short move.
+        phi0 = math.atan2(marker[1] / b, marker[0] / a)
+        # The orbit begins when the lean over the marker (below) starts to end.
+        phi = phi0 + omega * _ease(np.maximum(t - LEAN_HOLD, 0.0), 3.0)
         r = 1.0 + _wiggle(t, rng, 0.04, (0.05, 0.15))
         C = np.stack([a * r * np.cos(phi), b * r * np.sin(phi),
                       eye_z + _wiggle(t, rng, 0.05, (0.05, 0.2))], axis=1)
         # Look at the marker first (scale calibration), then drift to the table centre.
-        w = _smoothstep((t - 1.5) / 3.0)[:, None]
+        w = _smoothstep((t - 1.5) / 5.0)[:, None]
         L = (1 - w) * marker + w * centre
         L = L + np.stack([_wiggle(t, rng, 0.08 * W, (0.03, 0.1)), _wiggle(t, rng, 0.08 * D, (0.03, 0.1)),
                           np.zeros_like(t)], axis=1) * w
@@ -93,16 +99,16 @@ def poses(spec: RoomSpec) -> tuple[np.ndarray, np.ndarray]:
         ], axis=1)
         # Hand tremor: millimetres at a few hertz.
         C += np.stack([_wiggle(t, rng, 0.003, (2.0, 5.0)) for _ in range(3)], axis=1)
-        w = _smoothstep((t - 1.5) / 3.0)[:, None]
+        w = _smoothstep((t - 1.5) / 5.0)[:, None]
         wander = np.stack([_wiggle(t, rng, 0.3 * W, (0.03, 0.08)), _wiggle(t, rng, 0.25 * D, (0.03, 0.08)),
                            np.zeros_like(t)], axis=1)
         L = (1 - w) * marker + w * (centre + wander)
         L = L + np.stack([_wiggle(t, rng, 0.004, (2.0, 5.0)) for _ in range(3)], axis=1)
         roll = _wiggle(t, rng, math.radians(4.0), (0.05, 0.3)) + _wiggle(t, rng, math.radians(0.2), (2.0, 5.0))
     elif spec.trajectory == "walk-in":
+        T_walk = 8.0
         start = np.array([0.5 * W, side * (D / 2 + 2.0), 1.6])
         seat = np.array([0.0, side * (D / 2 + 0.5), eye_z])
-        T_walk = 8.0
         s = _smoothstep(t / T_walk)[:, None]
         C = (1 - s) * start + s * seat
         # Gait bob while walking, fading out as the person sits down.
@@ -116,4 +122,17 @@ def poses(spec: RoomSpec) -> tuple[np.ndarray, np.ndarray]:
         roll = _wiggle(t, rng, math.radians(3.0), (0.05, 0.3))
     else:
         raise ValueError(f"unknown trajectory {spec.trajectory!r}; choose one of {', '.join(TRAJECTORIES)}")
+    # Scale calibration: the person leans over the marker (about half a metre away, looking
+    # well down) at the start — seated trajectories — or once seated after walking in.
+    # A slow sway while leaning gives the monocular initialiser its parallax.
+    lean_pos = marker + np.array([0.0, side * LEAN_BACK, LEAN_UP]) + np.stack(
+        [_wiggle(t, rng, 0.04, (0.15, 0.3)), _wiggle(t, rng, 0.02, (0.15, 0.3)), _wiggle(t, rng, 0.02, (0.1, 0.3))],
+        axis=1)
+    if spec.trajectory == "walk-in":
+        lean = _smoothstep((t - T_walk + 1.0) / 2.5) - _smoothstep((t - T_walk - 3.0) / 2.5)
+    else:
+        lean = 1.0 - _smoothstep((t - LEAN_HOLD) / 5.0)
+    lean = lean[:, None]
+    C = (1 - lean) * C + lean * lean_pos
+    L = (1 - lean) * L + lean * marker
     return t, look_at(C, L, roll)
