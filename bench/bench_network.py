@@ -1,0 +1,155 @@
+"""Pose latency and CPU of the peer network part alone, N = 2, 3, 8, 16 peers at 30 Hz on loopback.
+
+Each peer is a separate process running exactly the peer's network code (peer/network.py:
+PeerNetwork + the coordination thread that turns every received Pose into an avatar) with
+a synthetic camera publishing a Pose every 1/30 s; no SLAM, no rendering. Latency is the
+sender's `t` to the avatar computed at the receiver (one clock: same machine). CPU is the
+process CPU time per second of wall time while publishing.
+
+    .venv/bin/python bench/bench_network.py [--peers 2 3 8 16] [--seconds 5]
+
+Prints a table and writes bench/results/network.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from peer.avatars import percentiles_ms  # noqa: E402
+from peer.network import CoordinationLoop, LocalState, PeerNetwork, prepare_config  # noqa: E402
+from shared.geometry import rot_y, se3, to_pq  # noqa: E402
+from shared.net import free_port, make_config, open_session  # noqa: E402
+from shared.protocol import Pose  # noqa: E402
+
+RATE_HZ = 30.0
+
+
+def worker(args: argparse.Namespace) -> None:
+    conf = make_config(listen=[f"tcp/127.0.0.1:{args.port}"],
+                       connect=[f"tcp/127.0.0.1:{p}" for p in args.connect], multicast=False)
+    session = open_session(prepare_config(conf))
+    events: queue.SimpleQueue = queue.SimpleQueue()
+    net = PeerNetwork(session, "bench", args.id, events)
+    coord = CoordinationLoop(net, "collaboration", keep_avatars=False)
+    T_SP = se3(rot_y(0.3), np.array([0.1, -0.2, 1.0]))
+    coord.set_local(LocalState(T_SP=T_SP, hull_xz=np.array([[-0.5, -0.4], [0.5, -0.4], [0.5, 0.4], [-0.5, 0.4]]),
+                               hull_inliers=100, hull_rms=0.001, hull_version=1, state="ok", fps=RATE_HZ,
+                               scaled=True, scale=1.0))
+    coord.start()
+    while time.time() < args.start_at:
+        time.sleep(0.01)
+    period = 1.0 / RATE_HZ
+    cpu0, wall0 = time.process_time(), time.time()
+    seq = 0
+    next_t = time.monotonic()
+    end = wall0 + args.seconds
+    while time.time() < end:
+        seq += 1
+        phase = seq * period
+        T = se3(rot_y(0.2 * math.sin(phase)), np.array([0.8 * math.cos(phase), 0.5, 0.8 * math.sin(phase)]))
+        p, q = to_pq(T)
+        net.put_pose(Pose(peer=args.id, seq=seq, t=time.time(), state="ok", p=tuple(map(float, p)),
+                          q=tuple(map(float, q)), scaled=True, mode="collaboration",
+                          seat=coord.shared_frame.seat))
+        next_t += period
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    cpu = time.process_time() - cpu0
+    wall = time.time() - wall0
+    # Let the last poses of the others arrive before measuring stops.
+    time.sleep(0.3)
+    coord.stop()
+    coord.join(timeout=2.0)
+    lat = [x for v in coord.stats.latency_s.values() for x in v]
+    inter = [x for v in coord.stats.interval_s.values() for x in v]
+    out = {"id": args.id, "latency_s": lat, "interval_s": inter, "cpu_s": cpu, "wall_s": wall, "sent": seq,
+           "received": coord.stats.poses_received, "senders": sorted(coord.stats.latency_s)}
+    net.close()
+    session.close()
+    Path(args.out).write_text(json.dumps(out))
+
+
+def run_n(n: int, seconds: float, tmp: Path) -> dict:
+    ports = [free_port() for _ in range(n)]
+    start_at = time.time() + 1.5 + 0.15 * n  # every session up and meshed before the first pose
+    procs = []
+    for i in range(n):
+        out = tmp / f"n{n}_p{i}.json"
+        cmd = [sys.executable, __file__, "--worker", "--id", f"p{i:02d}", "--port", str(ports[i]),
+               "--seconds", str(seconds), "--start-at", str(start_at), "--out", str(out),
+               "--connect", *map(str, ports[:i])]
+        procs.append((subprocess.Popen(cmd, cwd=ROOT), out))
+    results = []
+    for proc, out in procs:
+        proc.wait(timeout=seconds + 60)
+        if proc.returncode != 0 or not out.is_file():
+            raise SystemExit(f"bench worker failed with status {proc.returncode}")
+        results.append(json.loads(out.read_text()))
+    lat = [x for r in results for x in r["latency_s"]]
+    inter = [x for r in results for x in r["interval_s"]]
+    expected = sum(r["sent"] for r in results) * (n - 1)
+    received = sum(r["received"] for r in results)
+    cpu = [r["cpu_s"] / r["wall_s"] for r in results]
+    return {
+        "peers": n,
+        "latency_ms": percentiles_ms(lat),
+        "interval_ms": percentiles_ms(inter),
+        "delivered": received / expected if expected else 0.0,
+        "cpu_per_peer_percent_median": 100.0 * float(np.median(cpu)),
+        "cpu_per_peer_percent_max": 100.0 * float(np.max(cpu)),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--peers", type=int, nargs="+", default=[2, 3, 8, 16])
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "network.json")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--id", help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--connect", type=int, nargs="*", default=[], help=argparse.SUPPRESS)
+    ap.add_argument("--start-at", type=float, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        worker(args)
+        return 0
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.peers:
+            print(f"bench_network: {n} peers, {args.seconds:g} s at {RATE_HZ:g} Hz ...", file=sys.stderr, flush=True)
+            rows.append(run_n(n, args.seconds, Path(tmp)))
+    print(f"{'peers':>5} {'lat p50':>8} {'lat p90':>8} {'lat p99':>8} {'interval p50':>12} {'interval p99':>12} "
+          f"{'delivered':>9} {'cpu/peer':>8}")
+    for r in rows:
+        lat, iv = r["latency_ms"], r["interval_ms"]
+        print(f"{r['peers']:>5} {lat['p50']:>7.3f}m {lat['p90']:>7.3f}m {lat['p99']:>7.3f}m {iv['p50']:>11.2f}m "
+              f"{iv['p99']:>11.2f}m {100 * r['delivered']:>8.1f}% {r['cpu_per_peer_percent_median']:>7.1f}%")
+    base = rows[0]["latency_ms"]["p50"] if rows else float("nan")
+    result = {
+        "rate_hz": RATE_HZ, "seconds": args.seconds, "cpus": os.cpu_count(),
+        "note": "latency = sender Pose.t to avatar computed at the receiver; ms; loopback, one machine",
+        "rows": rows,
+        "p50_growth_vs_first": [r["latency_ms"]["p50"] / base for r in rows],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

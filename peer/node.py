@@ -1,0 +1,430 @@
+"""`coplanar peer`: one AR device as a Zenoh peer — one frame's way from source to publish.
+
+    source ─▶ tracker ─▶ plane ─▶ pose in P' ─▶ Zenoh        (this module, the frame loop)
+                                   ▲ seat θ          │
+              coordination thread ─┴─ avatars ◀──────┘        (peer/network.py)
+
+The frame loop reads a frame, tracks it (`--tracker slam`: monocular SLAM with marker
+scale; `--tracker groundtruth`: the dataset's groundtruth.txt, so the network can be
+tested apart from SLAM quality), feeds the frame's 3-D points to the plane estimator,
+publishes its camera in the shared frame P' every frame, and draws the other users'
+avatars and the shared table area into its AR view.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from peer.avatars import draw_overlay
+from peer.network import CoordinationLoop, LocalState, PeerNetwork, prepare_config
+from peer.plane import PlaneConfig, PlaneEstimator
+from shared.datasets import Intrinsics, open_source, read_groundtruth
+from shared.errors import UserError
+from shared.geometry import camera_in_shared, inv_se3, to_pq
+from shared.net import add_zenoh_arguments, config_from_args, open_session
+from shared.protocol import Pose, check_id
+
+log = logging.getLogger("coplanar.peer")
+
+# Pixels sampled from rendered depth for the plane (groundtruth tracker): every STRIDE-th
+# pixel; until the plane locks only the central part of the image, where the table is.
+DEPTH_STRIDE = 8
+CENTRE_FRACTION = 0.6
+
+
+@dataclass
+class Tracked:
+    """One tracked frame: state, camera in S (or None), the frame's 3-D points in S and their pixels."""
+
+    state: str
+    T_SC: np.ndarray | None
+    points_S: np.ndarray
+    pixels: np.ndarray
+
+
+class GroundTruthTracker:
+    """The dataset's true camera poses, with S = the first camera's frame (as a SLAM would start).
+
+    The plane is still estimated from measurements: the rendered depth back-projected at
+    sampled pixels, so the table frame carries a real (small) estimation error.
+    """
+
+    name = "groundtruth"
+    scaled = True
+
+    def __init__(self, root: Path, intrinsics: Intrinsics) -> None:
+        gt = root / "groundtruth.txt"
+        if not gt.is_file():
+            raise UserError(f"--tracker groundtruth needs {gt}; use a TUM folder with ground truth or --tracker slam")
+        self.t, T_WC = read_groundtruth(gt)
+        self.T_WS = T_WC[0].copy()
+        self.T_SC_all = np.einsum("ij,njk->nik", inv_se3(self.T_WS), T_WC)
+        self.K_inv = np.linalg.inv(intrinsics.K)
+        self.scale: float | None = 1.0
+        self.plane_centre_only = True
+
+    def track(self, frame) -> Tracked:
+        i = int(np.argmin(np.abs(self.t - frame.t)))
+        if abs(self.t[i] - frame.t) > 0.02:
+            return Tracked("lost", None, np.zeros((0, 3)), np.zeros((0, 2)))
+        T_SC = self.T_SC_all[i]
+        if frame.depth is None:
+            return Tracked("ok", T_SC, np.zeros((0, 3)), np.zeros((0, 2)))
+        h, w = frame.depth.shape
+        if self.plane_centre_only:
+            m = (1.0 - CENTRE_FRACTION) / 2
+            vs = np.arange(int(h * m), int(h * (1 - m)), DEPTH_STRIDE)
+            us = np.arange(int(w * m), int(w * (1 - m)), DEPTH_STRIDE)
+        else:
+            vs = np.arange(DEPTH_STRIDE // 2, h, DEPTH_STRIDE)
+            us = np.arange(DEPTH_STRIDE // 2, w, DEPTH_STRIDE)
+        uu, vv = np.meshgrid(us, vs)
+        z = frame.depth[vv, uu].astype(float).ravel()
+        uv = np.column_stack([uu.ravel(), vv.ravel()]).astype(float)
+        ok = z > 0
+        uv, z = uv[ok], z[ok]
+        rays = (self.K_inv @ np.column_stack([uv, np.ones(len(uv))]).T).T
+        pts_C = rays * z[:, None]
+        pts_S = pts_C @ T_SC[:3, :3].T + T_SC[:3, 3]
+        return Tracked("ok", T_SC, pts_S, uv)
+
+
+class SlamTracker:
+    """Monocular SLAM (peer/slam) with the paper's one-off marker scale calibration."""
+
+    name = "slam"
+
+    def __init__(self, intrinsics: Intrinsics, marker: Path | None, marker_width: float | None) -> None:
+        from peer.slam import System  # the SLAM stack is heavy; the groundtruth tracker never loads it
+
+        self.intrinsics = intrinsics
+        self.system = System(intrinsics)
+        self.scale: float | None = None
+        self.scaled = False
+        self.plane_centre_only = False
+        self._estimates: list[float] = []
+        self.calibrator = None
+        if marker is not None:
+            if marker_width is None or not marker_width > 0:
+                raise UserError("--marker needs --marker-width (the printed marker's width in metres, e.g. 0.20)")
+            from peer.calibration import MarkerCalibrator
+
+            image = cv2.imread(str(marker), cv2.IMREAD_COLOR)
+            if image is None:
+                raise UserError(f"marker image {marker} is missing or unreadable; pass the marker's PNG/JPEG")
+            self.calibrator = MarkerCalibrator(image, float(marker_width))
+
+    def track(self, frame) -> Tracked:
+        res = self.system.track(frame.image, frame.t)
+        if self.calibrator is not None and not self.scaled and res.state == "ok":
+            est = self.calibrator.estimate(frame.image, res, self.intrinsics)
+            value = getattr(est, "robust", None) if est is not None else None
+            if value is not None and math.isfinite(value) and value > 0:
+                self._estimates.append(float(value))
+            # The paper calibrates once; a median of a few frames' estimates resists one bad match.
+            if len(self._estimates) >= 5:
+                self.scale = float(np.median(self._estimates))
+                self.system.apply_scale(self.scale)
+                self.scaled = True
+                return Tracked("rescaled", None, np.zeros((0, 3)), np.zeros((0, 2)))
+        if res.state != "ok" or res.T_SC is None:
+            return Tracked(res.state, None, np.zeros((0, 3)), np.zeros((0, 2)))
+        pts = np.asarray(res.points_S, dtype=float).reshape(-1, 3)
+        px = np.asarray(res.keypoints, dtype=float).reshape(-1, 2)
+        return Tracked("ok", np.asarray(res.T_SC, dtype=float), pts, px)
+
+
+def plane_config_for(tracker_name: str) -> PlaneConfig:
+    if tracker_name == "slam":
+        # Map points are sparse and noisier than rendered depth: wider inlier band, linked cells.
+        return PlaneConfig(threshold=0.015, min_points=25, stable_estimates=4, cell=0.03, link_cells=2,
+                           check_every=3)
+    return PlaneConfig()
+
+
+class PeerProcess:
+    """The frame loop of one peer (see the module docstring); `run()` returns when the source ends."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.peer_id = check_id(args.id, "peer id")
+        self.room = check_id(args.room, "room")
+        self.source = open_source(args.source, args.camera)
+        self.intrinsics = self.source.intrinsics
+        root = Path(args.source)
+        if args.tracker == "groundtruth":
+            if not root.is_dir():
+                raise UserError("--tracker groundtruth needs a TUM folder as --source (with groundtruth.txt)")
+            self.tracker = GroundTruthTracker(root, self.intrinsics)
+        else:
+            marker = args.marker
+            width = args.marker_width
+            if marker is None and root.is_dir() and (root / "marker.png").is_file() and (root / "scene.json").is_file():
+                # A rendered room says which marker lies on its table and how wide it is.
+                marker = root / "marker.png"
+                width = width or json.loads((root / "scene.json").read_text()).get("marker", {}).get("width_m")
+            self.tracker = SlamTracker(self.intrinsics, marker, width)
+        self.plane = PlaneEstimator(plane_config_for(self.tracker.name))
+        self.hull_version = 0
+        self.stop_event = threading.Event()
+        self.records: list[dict] = []
+        self.states = {"init": 0, "ok": 0, "lost": 0}
+        self.frames_done = 0
+        self.frames_dropped = 0
+        self.t_lock: float | None = None
+
+    def run(self) -> int:
+        args = self.args
+        session = open_session(prepare_config(config_from_args(zenoh_namespace(args))))
+        events: queue.SimpleQueue = queue.SimpleQueue()
+        recorder = None
+        try:
+            net = PeerNetwork(session, self.room, self.peer_id, events)
+            coord = CoordinationLoop(net, args.mode_ar)
+            if args.record is not None:
+                recorder = _start_recorder(session, self.room, args.record, self.peer_id)
+            coord.start()
+            try:
+                self._loop(net, coord)
+            finally:
+                coord.stop()
+                coord.join(timeout=2.0)
+                if args.stats_json is not None:
+                    self._write_stats(args.stats_json, coord)
+                net.close()
+        finally:
+            if recorder is not None:
+                recorder[1].undeclare()
+                recorder[2].undeclare()
+                recorder[0].close()
+            session.close()
+            self.source.close()
+        return 0
+
+    # --- the frame loop --------------------------------------------------------------------
+    def _frames(self):
+        """Frames of the source, looped with --loop, paced at the source's fps with --realtime."""
+        args = self.args
+        fps = self.intrinsics.fps if self.intrinsics.fps and self.intrinsics.fps > 0 else 30.0
+        period = 1.0 / fps
+        wall0 = time.monotonic()
+        offset = 0.0
+        while True:
+            first_t = None
+            last_t = 0.0
+            for frame in self.source:
+                if first_t is None:
+                    first_t = frame.t
+                rel = offset + frame.t - first_t
+                last_t = rel
+                if args.realtime:
+                    due = wall0 + rel
+                    lag = time.monotonic() - due
+                    if lag > period:
+                        # A live camera would have moved on: drop frames we are too late for.
+                        self.frames_dropped += 1
+                        continue
+                    if lag < 0:
+                        if self.stop_event.wait(-lag):
+                            return
+                yield frame
+                if self.stop_event.is_set():
+                    return
+            if not args.loop or first_t is None:
+                return
+            offset = last_t + period
+
+    def _loop(self, net: PeerNetwork, coord: CoordinationLoop) -> None:
+        args = self.args
+        video = None
+        t_start = time.monotonic()
+        seq = 0
+        fps_window: list[float] = []
+        try:
+            for frame in self._frames():
+                if args.frames is not None and self.frames_done >= args.frames:
+                    break
+                if args.duration is not None and time.monotonic() - t_start >= args.duration:
+                    break
+                tr = self.tracker.track(frame)
+                if tr.state == "rescaled":
+                    # The map changed units: the locked table is in old units, estimate it again.
+                    self.plane.reset()
+                    self.hull_version += 1
+                    tr = Tracked("init", None, np.zeros((0, 3)), np.zeros((0, 2)))
+                state = tr.state if tr.state in self.states else "init"
+                self.states[state] += 1
+                if state == "ok" and (self.tracker.scaled or args.tracker == "slam"):
+                    upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3])
+                    if upd.frame_changed or upd.hull_changed:
+                        self.hull_version += 1
+                    if upd.frame_changed and self.t_lock is None:
+                        self.t_lock = time.time()
+                    if self.plane.locked:
+                        self.tracker.plane_centre_only = False
+                now_m = time.monotonic()
+                fps_window = [t for t in fps_window if now_m - t < 2.0] + [now_m]
+                fps = (len(fps_window) - 1) / max(fps_window[-1] - fps_window[0], 1e-6) if len(fps_window) > 1 else 0.0
+                T_SP = self.plane.T_SP
+                coord.set_local(LocalState(
+                    T_SP=None if T_SP is None else T_SP.copy(), hull_xz=self.plane.hull.copy(),
+                    hull_inliers=self.plane.inliers, hull_rms=self.plane.rms, hull_version=self.hull_version,
+                    state=state, fps=fps, scaled=bool(self.tracker.scaled), scale=self.tracker.scale))
+                sf = coord.shared_frame
+                seq += 1
+                if state == "ok" and T_SP is not None:
+                    p, q = to_pq(camera_in_shared(T_SP, tr.T_SC, sf.theta))
+                    wire_state = "ok"
+                else:
+                    p, q = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+                    wire_state = "init" if state == "ok" else state
+                t_send = time.time()
+                net.put_pose(Pose(peer=self.peer_id, seq=seq, t=t_send, state=wire_state,
+                                  p=tuple(float(x) for x in p), q=tuple(float(x) for x in q),
+                                  scaled=bool(self.tracker.scaled), mode=args.mode_ar, seat=sf.seat))
+                self.frames_done += 1
+                self.records.append({"seq": seq, "t": t_send, "frame": frame.index, "frame_t": frame.t,
+                                     "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
+                                     "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
+                if args.ar_video is not None:
+                    if video is None:
+                        video = _open_video(args.ar_video, frame.image.shape[1], frame.image.shape[0],
+                                            self.intrinsics.fps or 30.0)
+                    video.write(self._ar_frame(frame.image, tr, coord))
+        finally:
+            if video is not None:
+                video.release()
+
+    def _ar_frame(self, image: np.ndarray, tr: Tracked, coord: CoordinationLoop) -> np.ndarray:
+        out = image.copy()
+        if tr.T_SC is None or self.plane.T_SP is None:
+            cv2.putText(out, f"{self.peer_id}: {'tracking' if tr.T_SC is not None else tr.state}, no table yet",
+                        (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2)
+            return out
+        return draw_overlay(out, self.intrinsics.K, tr.T_SC, self.plane.T_SP, self.plane.hull,
+                            coord.intersection_in_table(), coord.avatars, time.time(), self.peer_id)
+
+    # --- stats -------------------------------------------------------------------------------
+    def _write_stats(self, path: Path, coord: CoordinationLoop) -> None:
+        T_SP = self.plane.T_SP
+        stats = {
+            "id": self.peer_id, "room": self.room, "mode": self.args.mode_ar, "tracker": self.tracker.name,
+            "source": str(self.args.source),
+            "intrinsics": {"fx": self.intrinsics.fx, "fy": self.intrinsics.fy, "cx": self.intrinsics.cx,
+                           "cy": self.intrinsics.cy, "width": self.intrinsics.width,
+                           "height": self.intrinsics.height, "fps": self.intrinsics.fps},
+            "frames": self.frames_done, "dropped": self.frames_dropped, "states": self.states,
+            "scaled": bool(self.tracker.scaled), "scale": self.tracker.scale,
+            "plane": {
+                "locked": T_SP is not None, "T_SP": None if T_SP is None else T_SP.tolist(),
+                "hull_xz": self.plane.hull.tolist(), "inliers": self.plane.inliers, "rms": self.plane.rms,
+                "estimates": self.plane.estimates, "relocks": self.plane.relocks, "t_lock": self.t_lock,
+            },
+            "network": coord.summary(),
+            "poses": self.records,
+        }
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(stats))
+        tmp.replace(path)
+
+
+def _open_video(path: Path, w: int, h: int, fps: float):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    if not video.isOpened():
+        raise UserError(f"cannot write the AR video {path}; choose a writable .mp4 path")
+    return video
+
+
+def _start_recorder(session, room: str, path: Path, peer_id: str):
+    """Record everything this peer sees in its room (wire bytes, liveliness) to MCAP."""
+    from shared.protocol import key_alive_all, key_room_all
+    from shared.recording import SessionWriter
+
+    writer = SessionWriter(path, room, {"recorder": f"coplanar peer {peer_id}"})
+    sub = session.declare_subscriber(
+        key_room_all(room), lambda s: writer.write(str(s.key_expr), s.payload.to_bytes()))
+    import zenoh
+
+    live = session.liveliness().declare_subscriber(
+        key_alive_all(room), lambda s: writer.write_liveliness(str(s.key_expr), s.kind == zenoh.SampleKind.PUT),
+        history=True)
+    return writer, sub, live
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--id", required=True, help="this peer's id (A-Z a-z 0-9 _ -, at most 64)")
+    parser.add_argument("--source", required=True,
+                        help="TUM RGB-D folder, image folder, video file or camera index")
+    parser.add_argument("--camera", type=Path, help="camera intrinsics yaml (ORB-SLAM2 or OpenCV format)")
+    parser.add_argument("--marker", type=Path, help="marker image for the one-off scale calibration")
+    parser.add_argument("--marker-width", type=float, help="printed marker width in metres")
+    parser.add_argument("--room", default="default", help="room id: peers in one room see each other")
+    parser.add_argument("--tracker", choices=("slam", "groundtruth"), default="slam",
+                        help="slam (default) or the dataset's groundtruth.txt (tests the network apart from SLAM)")
+    parser.add_argument("--realtime", action="store_true", help="pace a file source at its fps (drop late frames)")
+    parser.add_argument("--loop", action="store_true", help="restart a file source when it ends")
+    parser.add_argument("--frames", type=int, help="stop after this many frames")
+    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--ar-video", type=Path, help="write the AR view (avatars, shared area) to this .mp4")
+    parser.add_argument("--record", type=Path, help="record this peer's room traffic to this .mcap")
+    parser.add_argument("--stats-json", type=Path, help="write timings, poses, avatars and plane to this JSON")
+    parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    add_zenoh_arguments(parser)
+    # The paper's interaction mode is this command's --mode (as the issue names it); the Zenoh
+    # session mode it displaces from the shared flags moves to --zenoh-mode.
+    # argparse has no public way to replace an option on a parser it did not create: switch the
+    # parser and its groups to conflict resolution, so the later --mode wins.
+    parser.conflict_handler = "resolve"
+    for group in parser._action_groups:
+        group.conflict_handler = "resolve"
+    parser.add_argument("--mode", dest="mode_ar", choices=("classroom", "collaboration"), default="collaboration",
+                        help="classroom: everyone on one side; collaboration: seats around the table (default)")
+    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                        help="zenoh session mode (default: peer)")
+
+
+def zenoh_namespace(args: argparse.Namespace) -> argparse.Namespace:
+    """The shared Zenoh flags with --mode meaning the Zenoh mode again (the peer's --mode is the AR mode)."""
+    ns = argparse.Namespace(**vars(args))
+    ns.mode = args.zenoh_mode
+    return ns
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    try:
+        check_id(args.id, "peer id")
+        check_id(args.room, "room")
+    except ValueError as exc:
+        raise UserError(f"{exc}; choose another --id/--room") from None
+    proc = PeerProcess(args)
+    _install_stop_handlers(proc.stop_event)
+    return proc.run()
+
+
+def _install_stop_handlers(stop: threading.Event) -> None:
+    def handler(signum, _frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
