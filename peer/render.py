@@ -28,7 +28,12 @@ ORACLE_LABEL = "oracle depth"
 # Overlays lying on the real table would fight with its measured depth; they are hidden only
 # by things clearly above the table.
 AREA_OCCLUSION_BIAS_M = 0.03
+AREA_LIFT_M = 0.002          # drawn this far above the table plane
 AREA_ALPHA = 0.35
+AREA_EDGE_ALPHA = 0.85
+AREA_EDGE_PX = 3
+AREA_FILL_COLOR = (60, 200, 60)
+AREA_EDGE_COLOR = (60, 230, 90)
 LOST_COLOR = (150, 150, 150)
 
 
@@ -136,30 +141,6 @@ def avatar_mesh(color, head: float = 0.14, frustum_depth: float = 0.18, aspect: 
     return Mesh.merge(parts)
 
 
-def polygon_mesh(pts_xz, y: float, color, band: float = 0.0) -> Mesh:
-    """A convex polygon (x, z) lying at height y in the table frame, fan-triangulated; `band` > 0: its outline."""
-    p = np.asarray(pts_xz, dtype=np.float64).reshape(-1, 2)
-    n = len(p)
-    if band <= 0.0:
-        v = np.column_stack([p[:, 0], np.full(n, y), p[:, 1]])
-        f = [[0, i, i + 1] for i in range(1, n - 1)]
-    else:
-        c = p.mean(axis=0)
-        d = p - c
-        r = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-        inner = p - d / r * band
-        v = np.concatenate([np.column_stack([p[:, 0], np.full(n, y), p[:, 1]]),
-                            np.column_stack([inner[:, 0], np.full(n, y), inner[:, 1]])])
-        f = []
-        for i in range(n):
-            j = (i + 1) % n
-            f += [[i, j, n + j], [i, n + j, n + i]]
-    faces = np.asarray(f, dtype=np.int64).reshape(-1, 3)
-    normals = np.tile([0.0, 1.0, 0.0], (len(faces), 1))
-    colors = np.tile(np.asarray(color, dtype=np.uint8), (len(faces), 1))
-    return Mesh(v, faces, colors, normals, shade=False)
-
-
 def peer_color(peer: str) -> tuple[int, int, int]:
     """A stable, saturated BGR colour per peer id."""
     hue = zlib.crc32(peer.encode()) % 180
@@ -183,8 +164,9 @@ class Layer:
     """A rasterised layer: colour, depth (inf where empty) and, for overlays, per-pixel alpha."""
 
     color: np.ndarray             # (H, W, 3) uint8
-    depth: np.ndarray             # (H, W) float32, camera z in metres (inf: nothing)
+    depth: np.ndarray             # (H, W) float32, camera z in SLAM units (inf: nothing)
     alpha: np.ndarray | None = None
+    window: tuple[slice, slice] | None = None   # where anything was drawn (None: anywhere)
 
     @property
     def mask(self) -> np.ndarray:
@@ -218,17 +200,23 @@ class Rasterizer:
         return Layer(np.zeros((h, w, 3), np.uint8), np.full((h, w), np.inf, np.float32),
                      np.zeros((h, w), np.float32) if with_alpha else None)
 
-    def clip_near(self, tri: np.ndarray) -> list[np.ndarray]:
-        """Sutherland–Hodgman against z = near: 0, 1 or 2 triangles (camera frame)."""
-        poly = []
-        for i in range(3):
-            a, b = tri[i], tri[(i + 1) % 3]
+    def clip_polygon_near(self, poly: np.ndarray) -> np.ndarray:
+        """A convex camera-frame polygon (K, 3) cut to z >= near (Sutherland–Hodgman)."""
+        out = []
+        k = len(poly)
+        for i in range(k):
+            a, b = poly[i], poly[(i + 1) % k]
             a_in, b_in = a[2] >= self.near, b[2] >= self.near
             if a_in:
-                poly.append(a)
+                out.append(a)
             if a_in != b_in:
                 s = (self.near - a[2]) / (b[2] - a[2])
-                poly.append(a + s * (b - a))
+                out.append(a + s * (b - a))
+        return np.array(out).reshape(-1, 3)
+
+    def clip_near(self, tri: np.ndarray) -> list[np.ndarray]:
+        """A camera-frame triangle cut to z >= near: 0, 1 or 2 triangles."""
+        poly = self.clip_polygon_near(tri)
         if len(poly) < 3:
             return []
         return [np.array([poly[0], poly[k], poly[k + 1]]) for k in range(1, len(poly) - 1)]
@@ -341,13 +329,49 @@ class ARRenderer:
             self._draw_mesh(opaque, mesh, T_CS @ T_SA, self._shade(mesh, T_SA[:3, :3], T_SP[:3, :3]))
         overlay = None
         if area_xz is not None and len(area_xz) >= 3:
-            overlay = self.raster.new_layer(with_alpha=True)
-            pts = np.asarray(area_xz, dtype=np.float64)
-            outline = polygon_mesh(pts, 0.003, (60, 230, 90), band=0.008)
-            fill = polygon_mesh(pts, 0.002, (60, 200, 60))
-            self._draw_mesh(overlay, outline, T_CP, outline.colors, alpha=0.85)
-            self._draw_mesh(overlay, fill, T_CP, fill.colors, alpha=AREA_ALPHA)
+            overlay = self._area_layer(T_CP, area_xz)
         return opaque, overlay
+
+    def _area_layer(self, T_CP: np.ndarray, area_xz) -> Layer | None:
+        """The shared area as a translucent layer with an outline.
+
+        It lies in the table plane, so OpenCV fills its projection and each pixel's depth
+        comes from the plane equation: exact, and far cheaper than rasterising a polygon
+        that covers half the image triangle by triangle."""
+        r = self.raster
+        pts = np.asarray(area_xz, dtype=np.float64).reshape(-1, 2)
+        lift = AREA_LIFT_M * self.scale
+        P = np.column_stack([pts[:, 0], np.full(len(pts), lift), pts[:, 1]])
+        poly = r.clip_polygon_near(_transform(T_CP, P))
+        if len(poly) < 3:
+            return None
+        uv = np.column_stack([r.fx * poly[:, 0] / poly[:, 2] + r.cx, r.fy * poly[:, 1] / poly[:, 2] + r.cy])
+        # 4 fractional bits, as cv2 draws with `shift`; clamp so far-off vertices stay in int32.
+        fixed = np.round(np.clip(uv, -4e6, 4e6) * 16).astype(np.int32).reshape(-1, 1, 2)
+        fill = np.zeros((r.height, r.width), np.uint8)
+        cv2.fillPoly(fill, [fixed], 1, cv2.LINE_8, 4)
+        edge = np.zeros_like(fill)
+        cv2.polylines(edge, [fixed], True, 1, AREA_EDGE_PX, cv2.LINE_8, 4)
+        x, y, w, h = cv2.boundingRect(fill | edge)
+        if w == 0 or h == 0:
+            return None
+        win = (slice(y, y + h), slice(x, x + w))
+        n = T_CP[:3, :3] @ np.array([0.0, 1.0, 0.0])
+        offset = float(n @ (T_CP[:3, :3] @ np.array([0.0, lift, 0.0]) + T_CP[:3, 3]))
+        # Ray of pixel (u, v) is ((u − cx)/fx, (v − cy)/fy, 1); it meets the plane n·X = offset at z = offset / (n·ray).
+        ru = ((np.arange(x, x + w, dtype=np.float32) - r.cx) / r.fx)[None, :]
+        rv = ((np.arange(y, y + h, dtype=np.float32) - r.cy) / r.fy)[:, None]
+        denom = np.float32(n[0]) * ru + np.float32(n[1]) * rv + np.float32(n[2])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.float32(offset) / denom
+        on = ((fill[win] | edge[win]) > 0) & np.isfinite(z) & (z >= r.near)
+        on_edge = on & (edge[win] > 0)
+        layer = r.new_layer(with_alpha=True)
+        layer.depth[win] = np.where(on, z, np.float32(np.inf))
+        layer.color[win] = np.where(on_edge[:, :, None], np.uint8(AREA_EDGE_COLOR), np.uint8(AREA_FILL_COLOR))
+        layer.alpha[win] = np.where(on_edge, np.float32(AREA_EDGE_ALPHA), np.where(on, np.float32(AREA_ALPHA), 0))
+        layer.window = win
+        return layer
 
     # ------------------------------------------------------------------ occlusion + composite
 
@@ -377,10 +401,13 @@ class ARRenderer:
         opaque_m = opaque.depth / np.float32(self.scale)
         out = np.array(image, dtype=np.uint8, copy=True)
         if overlay is not None:
-            overlay_m = overlay.depth / np.float32(self.scale)
-            shown = self.visible(overlay_m, real, AREA_OCCLUSION_BIAS_M) & (overlay_m < opaque_m)
-            a = overlay.alpha[shown][:, None]
-            out[shown] = (out[shown] * (1.0 - a) + overlay.color[shown] * a).astype(np.uint8)
+            win = overlay.window if overlay.window is not None else (slice(None), slice(None))
+            overlay_m = overlay.depth[win] / np.float32(self.scale)
+            shown = self.visible(overlay_m, None if real is None else real[win], AREA_OCCLUSION_BIAS_M)
+            shown &= overlay_m < opaque_m[win]
+            a = np.where(shown, overlay.alpha[win], np.float32(0.0))[:, :, None]
+            base = out[win].astype(np.float32)
+            out[win] = (base + (overlay.color[win] - base) * a + np.float32(0.5)).astype(np.uint8)
         vis = self.visible(opaque_m, real)
         out[vis] = opaque.color[vis]
         labels = self._draw_labels(out, T_SC, avatars)

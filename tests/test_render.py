@@ -200,38 +200,41 @@ def room():
     from shared.sim import SequenceRenderer, room_spec
     from shared.sim.sequence import intrinsics
 
-    seq = SequenceRenderer(room_spec("room-a", frames=90))
+    seq = SequenceRenderer(room_spec("room-a", frames=2))
     return seq, intrinsics(seq.spec)
 
 
-def table_pose_behind(box, camera_center, table_z, distance) -> np.ndarray:
-    """T_SP (world = SLAM frame here): origin `distance` beyond the box as seen from the camera, y up, x toward it."""
+def view_past_box(box, table_z, behind, cam_distance, cam_height):
+    """A camera outside the table looking over `box` at a house `behind` metres beyond it (negative: before it).
+
+    Returns (T_wc, T_SP), world = SLAM frame: the table frame has y up and x toward the camera."""
     c = np.array(box.center[:2])
-    away = c - camera_center[:2]
-    away /= np.linalg.norm(away)
-    origin = np.array([*(c + distance * away), table_z])
+    out = c / np.linalg.norm(c)  # from the table centre through the box, toward the table edge
+    cam = np.array([*(c + cam_distance * out), table_z + cam_height])
+    origin = np.array([*(c - behind * out), table_z])
+    T_wc = look_at(cam, origin + [0.0, 0.0, 0.08], up=(0.0, 0.0, 1.0))
+    x = np.array([*out, 0.0])
     y = np.array([0.0, 0.0, 1.0])
-    x = np.array([*(camera_center[:2] - origin[:2]), 0.0])
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, np.cross(x, y)], axis=1)
-    T[:3, 3] = origin
-    return T
+    T_SP = np.eye(4)
+    T_SP[:3, :3] = np.stack([x, y, np.cross(x, y)], axis=1)
+    T_SP[:3, 3] = origin
+    return T_wc, T_SP
 
 
-@pytest.mark.parametrize("frame,box,distance", [(10, 2, 0.25), (45, 1, 0.2), (80, 2, 0.2), (30, 0, -0.3)])
-def test_occlusion_mask_from_true_depth_matches_the_reference(room, frame, box, distance):
+@pytest.mark.parametrize("box,behind,distance,height", [
+    (0, 0.25, 0.9, 0.5), (1, 0.2, 0.8, 0.3), (2, 0.22, 1.0, 0.25), (0, 0.3, 0.7, 0.5), (1, -0.3, 0.9, 0.35),
+])
+def test_occlusion_mask_from_true_depth_matches_the_reference(room, box, behind, distance, height):
     seq, k = room
-    f = seq.render(frame)
-    b = seq.scene.boxes[box]
-    T_SP = table_pose_behind(b, f.T_wc[:3, 3], seq.spec.table_height, distance)
+    T_wc, T_SP = view_past_box(seq.scene.boxes[box], seq.spec.table_height, behind, distance, height)
+    image, true_depth = seq.renderer.render(T_wc)
     ren = ARRenderer(k)
-    res = ren.render(f.image, f.T_wc, T_SP, depth=f.depth, depth_label=ORACLE_LABEL)
+    res = ren.render(image, T_wc, T_SP, depth=true_depth, depth_label=ORACLE_LABEL)
 
-    T_CP = np.linalg.inv(f.T_wc) @ T_SP
+    T_CP = np.linalg.inv(T_wc) @ T_SP
     verts_c = ren.house.vertices @ T_CP[:3, :3].T + T_CP[:3, 3]
     z_virtual = ray_cast_depth(verts_c, ren.house.faces, k)
-    real = np.where(f.depth > 0, f.depth, np.inf)
+    real = np.where(true_depth > 0, true_depth, np.inf)
     reference = np.isfinite(z_virtual) & (z_virtual < real)
 
     covered = np.isfinite(z_virtual)
@@ -240,8 +243,8 @@ def test_occlusion_mask_from_true_depth_matches_the_reference(room, frame, box, 
     iou = (res.visible_mask & reference).sum() / (res.visible_mask | reference).sum()
     assert iou >= 0.98
     hidden = (covered & ~reference).sum() / covered.sum()
-    if distance > 0:
-        assert 0.1 < hidden < 0.95, "the box must hide part, not all, of the house"
+    if behind > 0:
+        assert 0.1 < hidden < 0.9, "the box must hide part, not all, of the house"
     else:
         assert hidden < 0.02, "in front of the box the house is not hidden"
     assert f"depth: {ORACLE_LABEL}" in res.labels
