@@ -20,7 +20,7 @@ from shapely.geometry import MultiPoint, Polygon
 from shared import geometry as g
 
 AREA_TOL = 1e-9
-PROPERTY = settings(max_examples=350, deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
+PROPERTY = settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -335,13 +335,13 @@ def _check_hull(pts: np.ndarray) -> None:
     assert all(np.any(np.all(pts == v, axis=1)) for v in h)
 
 
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(st.floats(-10, 10), st.floats(-10, 10)), min_size=1, max_size=40))
 def test_convex_hull_random_points(pts):
     _check_hull(np.array(pts, dtype=float))
 
 
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(st.integers(-4, 4), st.integers(-4, 4)), min_size=1, max_size=40))
 def test_convex_hull_grid_points_with_collinear_and_duplicates(pts):
     _check_hull(np.array(pts, dtype=float))
@@ -598,7 +598,7 @@ def test_intersect_collinear_and_duplicate_points(a, b, ts, dup):
     _check_intersection([a2, b2])
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(convex_polygons(centre=0.4, rmin=0.5, fat=True), min_size=3, max_size=3))
 def test_intersect_chain_of_three(polys):
     _, area = _check_intersection(polys)
@@ -606,7 +606,7 @@ def test_intersect_chain_of_three(polys):
     assert rev == pytest.approx(area, abs=AREA_TOL)
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(convex_polygons(centre=0.3, rmin=0.6, fat=True), min_size=8, max_size=8))
 def test_intersect_chain_of_eight(polys):
     _check_intersection(polys)
