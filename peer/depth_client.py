@@ -19,12 +19,15 @@ import cv2
 import numpy as np
 import zenoh
 
+from peer.render import ORACLE_LABEL
+from shared.errors import UserError
 from shared.protocol import DepthError, DepthRequest, ProtocolError, decode_depth_reply, key_depth
 
 log = logging.getLogger("coplanar.depth_client")
 
 DEFAULT_DEADLINE_MS = 150.0
 JPEG_QUALITY = 90
+ORACLE_WORKER = "oracle"
 
 
 @dataclass(frozen=True)
@@ -41,10 +44,38 @@ class DepthResult:
     received: float          # time.monotonic() when the reply was decoded
     worker: str              # zenoh id of the worker that answered
     fit_error: float | None  # median |depth − z| / z at the sparse points sent (metric replies only)
+    reply_wh: tuple[int, int] = (0, 0)  # the worker's map size before resizing to the submitted frame
 
     @property
     def is_metric(self) -> bool:
         return self.kind == "metric"
+
+    @property
+    def label(self) -> str:
+        """What this depth is, for every frame, log line and file that uses it."""
+        if self.worker == ORACLE_WORKER:
+            return ORACLE_LABEL
+        return f"{self.model} ({self.kind}, frame {self.frame})"
+
+
+def oracle_depth(frame_index: int, depth: np.ndarray | None) -> DepthResult:
+    """A rendered dataset's true depth in place of a model's: labelled "oracle depth" wherever it shows."""
+    if depth is None:
+        raise UserError("this source has no true depth for --oracle-depth; use a rendered dataset "
+                        "(coplanar sim writes depth/ and depth.txt) or a depth worker")
+    d = np.asarray(depth, dtype=np.float32)
+    return DepthResult(frame=int(frame_index), depth=d, kind="metric", model=ORACLE_LABEL, scale=None, shift=None,
+                       infer_ms=0.0, total_ms=0.0, rtt_ms=0.0, received=time.monotonic(), worker=ORACLE_WORKER,
+                       fit_error=None, reply_wh=(d.shape[1], d.shape[0]))
+
+
+def depth_for_render(result: DepthResult | None) -> tuple[np.ndarray | None, str]:
+    """(metric depth for the occlusion test or None, label to draw): relative depth cannot occlude."""
+    if result is None:
+        return None, "none yet (no occlusion)"
+    if not result.is_metric:
+        return None, f"{result.label}: relative only, no occlusion (send map points for metric alignment)"
+    return result.depth, result.label
 
 
 @dataclass
@@ -206,7 +237,7 @@ class DepthClient:
             frame=answer.frame, depth=depth, kind=answer.kind, model=answer.model, scale=answer.scale,
             shift=answer.shift, infer_ms=answer.infer_ms, total_ms=answer.total_ms,
             rtt_ms=(time.perf_counter() - t0) * 1e3, received=time.monotonic(), worker=worker,
-            fit_error=fit_error,
+            fit_error=fit_error, reply_wh=(answer.w, answer.h),
         )
         with self._cond:
             self.stats.replies += 1

@@ -21,7 +21,7 @@ from depth_worker.model import DepthModel
 from depth_worker.server import DepthServer
 from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
 from peer.cli import main as coplanar_main
-from peer.depth_client import DepthClient
+from peer.depth_client import DepthClient, DepthResult
 from shared.net import free_port, loopback_config, open_session
 from shared.protocol import MAX_BYTES, DepthError, DepthReply, DepthRequest, decode_depth_reply, key_depth
 
@@ -297,3 +297,36 @@ def test_worker_replies_use_the_reply_key_and_zenoh_query_target(network):
                                    timeout=5.0) if r.ok is not None]
     assert len(replies) == 1
     assert str(replies[0].ok.key_expr) == key_depth(MODEL)
+
+
+def test_client_downscales_on_request_and_answers_at_the_submitted_size(network):
+    _, peer, server = network
+    client = DepthClient(peer, MODEL, deadline_ms=2000, max_side=320)
+    try:
+        img = ramp_image()
+        client.submit(1, img, np.array([[320.0, 240.0, 1.0]] * 3))
+        assert wait_for(lambda: client.latest() is not None)
+        r = client.latest()
+        assert r.depth.shape == (480, 640) and r.reply_wh == (320, 240)
+        assert r.depth[:, 600:].mean() > r.depth[:, :40].mean() + 0.5
+    finally:
+        client.close()
+
+
+def test_depth_for_render_labels_oracle_relative_and_missing_depth():
+    from peer.depth_client import depth_for_render, oracle_depth
+    from peer.render import ORACLE_LABEL
+    from shared.errors import UserError
+
+    depth, label = depth_for_render(None)
+    assert depth is None and "no occlusion" in label
+    truth = np.full((4, 4), 2.0, np.float32)
+    oracle = oracle_depth(3, truth)
+    depth, label = depth_for_render(oracle)
+    assert label == ORACLE_LABEL and depth is not None and oracle.is_metric
+    relative = DepthResult(frame=1, depth=truth, kind="inverse_relative", model=MODEL, scale=None, shift=None,
+                           infer_ms=1.0, total_ms=2.0, rtt_ms=3.0, received=0.0, worker="w", fit_error=None)
+    depth, label = depth_for_render(relative)
+    assert depth is None and "relative only" in label and MODEL in label
+    with pytest.raises(UserError, match="no true depth"):
+        oracle_depth(0, None)
