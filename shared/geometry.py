@@ -31,7 +31,7 @@ A camera that sat on the +x axis of its own table (where the table frame puts it
 is estimated) therefore appears in ``P'`` at azimuth θ, where the azimuth of a point is
 ``atan2(-z, x)``, the angle of a right-handed turn about +y away from +x. Peer j maps a pose out of
 ``P'`` with ``inv(table_to_shared(θ_j))``, so peer i's camera shows up around j's table at
-``θ_i - θ_j = 360°/N · (i - j)``: opposite sides for N = 2, as in the paper's Fig. of
+``θ_i - θ_j = 360°/N · (i - j)``: opposite sides for N = 2, as in the paper's figure of
 Collaboration Mode. Hulls travel as (x, z) pairs of the points (x, 0, z);
 ``hull_to_shared`` applies the same rotation to them, which keeps their counter-clockwise order
 (a rotation has determinant +1).
