@@ -203,6 +203,54 @@ def test_replay_is_byte_identical_in_order_with_original_timing(recording):
         assert (key_alive(ROOM, peer), True) in tokens and (key_alive(ROOM, peer), False) in tokens
 
 
+def _replay_into_subscriber(recording: Path, *flags: str, stop_after: float | None = None):
+    """Run `coplanar replay` against a fresh subscriber; (received [(key, bytes, t_ns)], stderr)."""
+    port = _ports(1)[0]
+    received: list[tuple[str, bytes, int]] = []
+    session = zenoh.open(loopback_config(port))
+    sub = session.declare_subscriber(
+        key_room_all(ROOM), lambda s: received.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic_ns())))
+    try:
+        proc = _coplanar("replay", recording, "--no-multicast", "--connect", f"tcp/127.0.0.1:{port}", *flags,
+                         stderr=subprocess.PIPE, text=True)
+        try:
+            if stop_after is not None:
+                time.sleep(stop_after)
+                proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        time.sleep(0.2)
+    finally:
+        sub.undeclare()
+        session.close()
+    assert proc.returncode == 0, err
+    return received, err
+
+
+def test_replay_window_topics_and_speed(recording):
+    msgs = list(Recording(recording).messages())
+    t0 = msgs[0].log_time_ns
+    wanted = [m for m in msgs if m.topic.startswith(f"coplanar/{ROOM}/peer/pb/") and m.kind == KIND_PUBLICATION
+              and t0 + 1e9 <= m.log_time_ns <= t0 + 3e9]
+    received, _ = _replay_into_subscriber(recording, "--topics", f"coplanar/{ROOM}/peer/pb/*", "--start", "1",
+                                          "--end", "3", "--speed", "2", "--delay", "1.0")
+    assert [d for _, d, _ in received] == [m.data for m in wanted]
+    span_s = (received[-1][2] - received[0][2]) / 1e9
+    recorded_span_s = (wanted[-1].log_time_ns - wanted[0].log_time_ns) / 1e9
+    assert abs(span_s - recorded_span_s / 2) < 0.1  # twice as fast
+
+
+def test_replay_loops_until_interrupted(recording):
+    msgs = list(Recording(recording).messages())
+    one_pass = [m for m in msgs if m.kind == KIND_PUBLICATION and m.log_time_ns <= msgs[0].log_time_ns + 0.5e9]
+    received, err = _replay_into_subscriber(recording, "--loop", "--end", "0.5", "--delay", "0.5", stop_after=5.0)
+    assert len(received) >= 2 * len(one_pass) > 0
+    assert [d for _, d, _ in received[:2 * len(one_pass)]] == [m.data for m in one_pass] * 2
+    assert "replayed" in err
+
+
 def test_offline_rerun_reproduces_recorded_intersections_and_seats(recording, tmp_path):
     report_path = tmp_path / "offline.json"
     result = _run_coplanar("replay", recording, "--offline", "--json", report_path)
