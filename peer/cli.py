@@ -22,6 +22,7 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("replay", "recorder.replay", "republish an MCAP recording with its timing, or re-run the leader offline"),
     ("inspect", "recorder.inspect", "per-channel and per-peer statistics of a recording; plot it from above"),
     ("export", "recorder.export", "convert a recording to Foxglove JSON schemas"),
+    ("peer", "peer.node", "run one AR device as a Zenoh peer: track, estimate the table, share poses, show avatars"),
 )
 
 

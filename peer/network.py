@@ -87,7 +87,7 @@ class LocalState:
 class NetStats:
     """Everything the coordination thread measured, for --stats-json and the tests."""
 
-    t_open: float = 0.0
+    t_open: float = 0.0  # when the session was open (the late-joiner clock starts here)
     latency_s: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     interval_s: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     avatars: list[dict] = field(default_factory=list)
@@ -209,7 +209,8 @@ class PeerNetwork:
 class CoordinationLoop(threading.Thread):
     """Owner of the network state: drains the event queue; see the module docstring."""
 
-    def __init__(self, net: PeerNetwork, mode: str, *, keep_avatars: bool = True) -> None:
+    def __init__(self, net: PeerNetwork, mode: str, *, keep_avatars: bool = True,
+                 t_open: float | None = None) -> None:
         super().__init__(name=f"coordination-{net.peer_id}", daemon=True)
         self.net = net
         self.peer_id = net.peer_id
@@ -217,7 +218,7 @@ class CoordinationLoop(threading.Thread):
         self.keep_avatars = keep_avatars
         self.events = net.events
         self.coord = Coordination(net.peer_id)
-        self.stats = NetStats(t_open=time.time())
+        self.stats = NetStats(t_open=time.time() if t_open is None else t_open)
         self.shared_frame = SharedFrame(seat=None, n=0, theta=0.0, leader=net.peer_id)
         self.avatars: dict[str, Avatar] = {}
         self.local: LocalState | None = None
@@ -303,7 +304,7 @@ class CoordinationLoop(threading.Thread):
         self.avatars = avatars  # one reference swap: the frame loop reads a consistent dict
         if self.keep_avatars:
             self.stats.avatars.append({"peer": msg.peer, "t_sent": msg.t, "t_recv": now, "seq": msg.seq,
-                                       "T_SC": avatar.T_SC.tolist()})
+                                       "theta": self.shared_frame.theta, "T_SC": avatar.T_SC.tolist()})
 
     def _on_alive(self, peer: str, alive: bool, t_recv: float) -> None:
         live = set(self.coord.live)

@@ -185,15 +185,17 @@ class PeerProcess:
         self.frames_done = 0
         self.frames_dropped = 0
         self.t_lock: float | None = None
+        self.wall_s = 0.0
 
     def run(self) -> int:
         args = self.args
         session = open_session(prepare_config(config_from_args(zenoh_namespace(args))))
+        t_open = time.time()
         events: queue.SimpleQueue = queue.SimpleQueue()
         recorder = None
         try:
             net = PeerNetwork(session, self.room, self.peer_id, events)
-            coord = CoordinationLoop(net, args.mode_ar)
+            coord = CoordinationLoop(net, args.mode_ar, t_open=t_open)
             if args.record is not None:
                 recorder = _start_recorder(session, self.room, args.record, self.peer_id)
             coord.start()
@@ -305,6 +307,7 @@ class PeerProcess:
                                             self.intrinsics.fps or 30.0)
                     video.write(self._ar_frame(frame.image, tr, coord))
         finally:
+            self.wall_s = time.monotonic() - t_start
             if video is not None:
                 video.release()
 
@@ -327,6 +330,7 @@ class PeerProcess:
                            "cy": self.intrinsics.cy, "width": self.intrinsics.width,
                            "height": self.intrinsics.height, "fps": self.intrinsics.fps},
             "frames": self.frames_done, "dropped": self.frames_dropped, "states": self.states,
+            "wall_s": self.wall_s, "fps": self.frames_done / self.wall_s if self.wall_s > 0 else 0.0,
             "scaled": bool(self.tracker.scaled), "scale": self.tracker.scale,
             "plane": {
                 "locked": T_SP is not None, "T_SP": None if T_SP is None else T_SP.tolist(),

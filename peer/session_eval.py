@@ -1,0 +1,216 @@
+"""Scoring a multi-peer session against the rendered rooms' ground truth (the demo table, the tests).
+
+Inputs are what each `coplanar peer --stats-json` wrote (its poses with seq and frame
+time, its locked table frame T_SP and hull, the avatars it computed, its network timings)
+and each room's `groundtruth.txt` + `scene.json`.
+
+Each peer's SLAM frame S is tied to the world by an alignment A_WS (a similarity): the
+first camera pose for `--tracker groundtruth` (S is the first camera's frame), an Umeyama
+Sim(3) fit of its tracked camera centres to the true ones for `--tracker slam`.
+
+A table frame's origin and x axis are conventions each peer picks when it locks (the
+inlier centroid, toward the camera), so only the plane itself has a truth: the *true*
+table frame of a peer is its own frame moved onto the true table plane (origin projected
+onto it, y = the true normal, x projected). Avatar truth then follows eq. 5 with true
+camera poses and true table frames; the true intersection intersects the true table
+rectangles mapped through each peer's (true) table frame and seat into P'.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from shapely.geometry import Polygon
+
+from shared.datasets import read_groundtruth
+from shared.geometry import hull_to_shared, rot_y
+from shared.metrics import umeyama
+
+
+@dataclass
+class RoomTruth:
+    t: np.ndarray  # (N,) groundtruth timestamps
+    T_WC: np.ndarray  # (N,4,4)
+    corners_W: np.ndarray  # (4,3) table top corners
+    normal_W: np.ndarray  # (3,) table normal (up)
+    offset_W: float  # plane: normal·x + offset = 0
+
+
+def load_truth(room_dir: Path) -> RoomTruth:
+    room_dir = Path(room_dir)
+    t, T = read_groundtruth(room_dir / "groundtruth.txt")
+    scene = json.loads((room_dir / "scene.json").read_text())
+    table = scene["table"]
+    n = np.asarray(table["plane"]["normal"], dtype=float)
+    return RoomTruth(t=t, T_WC=T, corners_W=np.asarray(table["corners"], dtype=float),
+                     normal_W=n / np.linalg.norm(n), offset_W=float(table["plane"]["offset"]))
+
+
+def _gt_at(truth: RoomTruth, frame_t: float) -> np.ndarray | None:
+    i = int(np.argmin(np.abs(truth.t - frame_t)))
+    return truth.T_WC[i] if abs(truth.t[i] - frame_t) <= 0.02 else None
+
+
+def alignment(stats: dict, truth: RoomTruth) -> tuple[np.ndarray, float] | None:
+    """A_WS as (4x4 with rotation R and translation t, scale s): x_W = s·R·x_S + t."""
+    poses = [p for p in stats["poses"] if p["T_SC"] is not None]
+    if stats["tracker"] == "groundtruth":
+        return truth.T_WC[0].copy(), 1.0
+    est, ref = [], []
+    for p in poses:
+        gt = _gt_at(truth, p["frame_t"])
+        if gt is not None:
+            est.append(np.asarray(p["T_SC"])[:3, 3])
+            ref.append(gt[:3, 3])
+    if len(est) < 10:
+        return None
+    R, t, s = umeyama(np.asarray(est), np.asarray(ref), with_scale=True)
+    A = np.eye(4)
+    A[:3, :3] = R
+    A[:3, 3] = t
+    return A, float(s)
+
+
+def _to_world(A: np.ndarray, s: float, T_S: np.ndarray) -> np.ndarray:
+    """A pose in S as a rigid pose in W (the similarity's scale applies to the translation)."""
+    out = np.eye(4)
+    out[:3, :3] = A[:3, :3] @ T_S[:3, :3]
+    out[:3, 3] = s * A[:3, :3] @ T_S[:3, 3] + A[:3, 3]
+    return out
+
+
+def _ry(theta: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rot_y(theta)
+    return T
+
+
+def true_table_frame(T_WP_est: np.ndarray, truth: RoomTruth) -> np.ndarray:
+    """The peer's table frame moved onto the true plane (see the module docstring)."""
+    y = truth.normal_W
+    if y @ T_WP_est[:3, 1] < 0:
+        y = -y
+    o = T_WP_est[:3, 3]
+    o = o - (truth.normal_W @ o + truth.offset_W) * truth.normal_W
+    x = T_WP_est[:3, 0] - (T_WP_est[:3, 0] @ y) * y
+    x /= np.linalg.norm(x)
+    z = np.cross(x, y)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, z])
+    T[:3, 3] = o
+    return T
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float | None:
+    if len(a) < 3 or len(b) < 3:
+        return None
+    pa, pb = Polygon(a).buffer(0), Polygon(b).buffer(0)
+    union = pa.union(pb).area
+    return float(pa.intersection(pb).area / union) if union > 0 else None
+
+
+@dataclass
+class PeerEval:
+    id: str
+    A_WS: np.ndarray | None
+    s: float
+    T_WP_est: np.ndarray | None
+    T_WP_true: np.ndarray | None
+    true_table_xz: np.ndarray  # true table in this peer's estimated table frame (x, z)
+    theta: float
+
+
+def evaluate_peer(stats: dict, truth: RoomTruth) -> tuple[PeerEval, dict]:
+    """Per-peer numbers: tracking, scale error, plane normal error, hull IoU vs the true table."""
+    frames = max(1, stats["frames"])
+    row = {"id": stats["id"], "tracker": stats["tracker"], "frames": stats["frames"],
+           "ok_fraction": stats["states"].get("ok", 0) / frames, "dropped": stats.get("dropped", 0),
+           "fps": stats.get("fps"), "scaled": stats["scaled"], "scale": stats["scale"]}
+    al = alignment(stats, truth)
+    T_SP = stats["plane"]["T_SP"]
+    theta = float(stats["network"].get("theta") or 0.0)
+    ev = PeerEval(stats["id"], None, 1.0, None, None, np.zeros((0, 2)), theta)
+    if al is None or T_SP is None:
+        return ev, row
+    A, s = al
+    ev.A_WS, ev.s = A, s
+    # With the map in metres, the Sim(3) alignment's scale is the remaining scale error.
+    row["scale_error"] = abs(s - 1.0) if stats["scaled"] else None
+    T_WP = _to_world(A, s, np.asarray(T_SP))
+    ev.T_WP_est = T_WP
+    ev.T_WP_true = true_table_frame(T_WP, truth)
+    row["normal_error_deg"] = math.degrees(math.acos(float(np.clip(abs(T_WP[:3, 1] @ truth.normal_W), -1, 1))))
+    inv = np.linalg.inv(T_WP)
+    local = truth.corners_W @ inv[:3, :3].T + inv[:3, 3]
+    ev.true_table_xz = local[:, [0, 2]]
+    hull = np.asarray(stats["plane"]["hull_xz"], dtype=float).reshape(-1, 2) * s
+    row["hull_iou"] = _iou(hull, Polygon(ev.true_table_xz).convex_hull.exterior.coords[:-1])
+    row["hull_area"] = float(Polygon(hull).area) if len(hull) >= 3 else 0.0
+    row["table_area"] = float(Polygon(ev.true_table_xz).convex_hull.area)
+    return ev, row
+
+
+def true_intersection(evals: list[PeerEval]) -> np.ndarray:
+    """The true tables in P' (each through its peer's table frame and seat), intersected."""
+    poly = None
+    for ev in evals:
+        if len(ev.true_table_xz) < 3:
+            continue
+        p = Polygon(hull_to_shared(ev.true_table_xz, ev.theta)).convex_hull
+        poly = p if poly is None else poly.intersection(p)
+    if poly is None or poly.is_empty or poly.area <= 0:
+        return np.zeros((0, 2))
+    return np.asarray(poly.exterior.coords[:-1])
+
+
+def intersection_iou(stats: dict, truth_inter: np.ndarray) -> float | None:
+    inter = stats["network"].get("intersection")
+    if not inter:
+        return None
+    return _iou(np.asarray(inter["pts"], dtype=float).reshape(-1, 2), truth_inter)
+
+
+def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, PeerEval, RoomTruth]],
+                  skip_s: float = 0.0) -> dict[str, dict]:
+    """Position (cm) and rotation (°) error of every avatar `receiver` computed, per sender.
+
+    Truth (in the receiver's world): T_WPr_true · R_y(θr)⁻¹ · R_y(θs) · T_WPs_true⁻¹ · T_WCs(true),
+    with the θs each side actually used for that pose; the estimate is the avatar mapped to
+    the receiver's world through its alignment. Avatars in the first `skip_s` seconds after
+    the receiver's session opened are skipped (seats still settling).
+    """
+    out: dict[str, dict] = {}
+    if rev.A_WS is None or rev.T_WP_true is None:
+        return out
+    t0 = receiver["network"]["t_open"] + skip_s
+    for peer, (sstats, sev, struth) in senders.items():
+        if sev.T_WP_true is None:
+            continue
+        by_seq = {p["seq"]: p for p in sstats["poses"]}
+        pos, rot = [], []
+        for av in receiver["network"]["avatars"]:
+            if av["peer"] != peer or av["t_recv"] < t0:
+                continue
+            sent = by_seq.get(av["seq"])
+            if sent is None or sent["state"] != "ok":
+                continue
+            gt = _gt_at(struth, sent["frame_t"])
+            if gt is None:
+                continue
+            T_true = (rev.T_WP_true @ _ry(-av["theta"]) @ _ry(sent["theta"]) @ np.linalg.inv(sev.T_WP_true) @ gt)
+            T_est = _to_world(rev.A_WS, rev.s, np.asarray(av["T_SC"]))
+            pos.append(float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
+            rot.append(_angle_deg(T_est[:3, :3].T @ T_true[:3, :3]))
+        if pos:
+            out[peer] = {"n": len(pos), "pos_cm_median": 100 * float(np.median(pos)),
+                         "pos_cm_p95": 100 * float(np.percentile(pos, 95)),
+                         "rot_deg_median": float(np.median(rot)), "rot_deg_p95": float(np.percentile(rot, 95))}
+    return out
