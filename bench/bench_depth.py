@@ -246,8 +246,8 @@ def main() -> int:
             for i in range(40):
                 client.submit(i, image)
                 t0 = time.monotonic()
-                while client.busy and time.monotonic() - t0 < 2:
-                    time.sleep(0.0005)
+                while time.monotonic() - t0 < 2 and (client.latest() is None or client.latest().frame != i):
+                    time.sleep(0.001)
                 if client.latest() is not None and client.latest().frame == i:
                     rtts.append(client.latest().rtt_ms)
             client.close()

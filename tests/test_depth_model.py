@@ -110,3 +110,15 @@ def test_bad_model_files_are_user_errors(tmp_path):
     assert providers_for("auto", ["CUDAExecutionProvider", "CPUExecutionProvider"]) == [
         "CUDAExecutionProvider", "CPUExecutionProvider"]
     assert providers_for("cpu", ["CUDAExecutionProvider", "CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+
+
+def test_preprocessing_is_rgb_normalised_nchw():
+    m = DepthModel(TEST_MODEL_PATH)
+    img = np.random.default_rng(5).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    x = m.preprocess(img)
+    assert x.shape == (1, 3, 256, 256) and x.dtype == np.float32 and x.flags["C_CONTIGUOUS"]
+    import cv2
+
+    rgb = cv2.resize(img, (256, 256), interpolation=cv2.INTER_CUBIC)[:, :, ::-1].astype(np.float64) / 255.0
+    expected = ((rgb - np.array(m.preset.mean)) / np.array(m.preset.std)).transpose(2, 0, 1)[None]
+    np.testing.assert_allclose(x, expected, atol=1e-4)
