@@ -16,7 +16,7 @@ import time
 
 from depth_worker.model import DEVICES, DepthModel
 from depth_worker.presets import PRESETS
-from depth_worker.server import DepthServer
+from depth_worker.server import MAX_WAIT_MS, DepthServer
 from depth_worker.testmodel import TEST_MODEL_PATH
 from shared.errors import UserError
 from shared.net import add_zenoh_arguments, config_from_args, open_session
@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ONNX Runtime intra-op threads on CPU (default 0: ONNX Runtime decides)")
     parser.add_argument("--metric-scale-fit", action="store_true",
                         help="for metric models: also fit a scale to the request's sparse points")
+    parser.add_argument("--max-wait-ms", type=float, default=MAX_WAIT_MS, metavar="MS",
+                        help=f"drop requests that waited longer in the queue (default {MAX_WAIT_MS:.0f})")
     parser.add_argument("--status-every", type=float, default=10.0, metavar="SECONDS",
                         help="print a status line this often (0: never; default 10)")
     add_zenoh_arguments(parser)
@@ -61,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
               "(blurred luminance, not a depth estimator)", file=sys.stderr, flush=True)
     if args.threads < 0:
         raise UserError(f"--threads {args.threads} is negative; pass 0 (automatic) or a thread count")
+    if not args.max_wait_ms > 0:
+        raise UserError(f"--max-wait-ms {args.max_wait_ms} must be positive")
     name = model_key_name(model_path, args.name)
     model = DepthModel(model_path, preset=args.preset, device=args.device, threads=args.threads)
     warm_ms = model.warm_up()
@@ -72,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     session = open_session(config_from_args(args))
     try:
-        server = DepthServer(session, model, name, metric_scale_fit=args.metric_scale_fit)
+        server = DepthServer(session, model, name, metric_scale_fit=args.metric_scale_fit,
+                             max_wait_ms=args.max_wait_ms)
         try:
             print(f"depth-worker: serving {key_depth(name)} as zenoh id {session.info.zid()}; Ctrl-C stops",
                   file=sys.stderr, flush=True)

@@ -39,6 +39,7 @@ log = logging.getLogger("coplanar.depth_worker")
 
 MAX_SIDE = 4096
 QUEUE_SIZE = 16
+MAX_WAIT_MS = 1000.0
 WARN_INTERVAL_S = 60.0
 
 
@@ -144,12 +145,14 @@ class DepthServer:
     """Serves `coplanar/depth/<name>` with one model until `close()`."""
 
     def __init__(self, session: zenoh.Session, model: DepthModel, name: str, *,
-                 metric_scale_fit: bool = False, queue_size: int = QUEUE_SIZE) -> None:
+                 metric_scale_fit: bool = False, queue_size: int = QUEUE_SIZE,
+                 max_wait_ms: float = MAX_WAIT_MS) -> None:
         self.session = session
         self.model = model
         self.name = name
         self.key = key_depth(name)
         self.pipeline = DepthPipeline(model, name, metric_scale_fit)
+        self.max_wait_ms = float(max_wait_ms)
         self.stats = ServerStats()
         self._queue: queue.Queue[_Job] = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
@@ -190,8 +193,13 @@ class DepthServer:
             except queue.Empty:
                 continue
             try:
+                waited_ms = (time.perf_counter() - job.received) * 1e3
                 if job.error is not None:
                     self._reply_error(job.query, job.error, "malformed")
+                elif waited_ms > self.max_wait_ms:
+                    # Its querier has most likely given up (peers wait ~150 ms); spend the model on newer frames.
+                    self._reply_error(job.query, f"frame {job.request.frame} waited {waited_ms:.0f} ms in the queue "
+                                      f"of depth worker {self.name}; dropped", "stale")
                 else:
                     self._handle(job)
             except Exception as exc:  # a bug on one request must not stop the worker; say it, count it

@@ -330,3 +330,19 @@ def test_depth_for_render_labels_oracle_relative_and_missing_depth():
     assert depth is None and "relative only" in label and MODEL in label
     with pytest.raises(UserError, match="no true depth"):
         oracle_depth(0, None)
+
+
+def test_requests_that_waited_too_long_are_dropped_with_an_error(model):
+    pw, pp = free_port(), free_port()
+    worker = open_session(loopback_config(pw))
+    peer = open_session(loopback_config(pp, [pw]))
+    server = DepthServer(worker, model, MODEL, max_wait_ms=1e-6)
+    try:
+        payload = DepthRequest("alice", 9, time.time(), "png", _png(ramp_image(32, 32))).encode()
+        ans = wait_for(lambda: _query(peer, payload, timeout=1.0), 10.0)
+        assert isinstance(ans, DepthError) and "dropped" in ans.error
+        assert server.stats.errors["stale"] >= 1 and server.stats.replies == 0
+    finally:
+        server.close()
+        peer.close()
+        worker.close()
