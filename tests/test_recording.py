@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -15,6 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from shared.errors import UserError
+from shared.net import free_port
 from shared.protocol import (
     SCHEMAS,
     Hull,
@@ -243,3 +245,22 @@ def test_cli_tools_answer_bad_input_with_one_sentence(tmp_path):
         result = run(*argv)
         assert result.returncode == 2, argv
         assert "Traceback" not in result.stderr and result.stderr.count("\n") == 1, result.stderr
+
+
+def test_record_stops_cleanly_on_sigterm_and_closes_the_file(tmp_path):
+    out = tmp_path / "term.mcap"
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "peer", "record", str(out), "--room", ROOM, "--no-multicast",
+                             "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while "recording room" not in (proc.stderr.readline() or "") and time.monotonic() < deadline:
+            pass
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "recorded 0 messages" in err
+    rec = Recording(out)
+    assert list(rec.messages()) == [] and rec.complete and rec.metadata["coplanar"]["room"] == ROOM
