@@ -112,6 +112,7 @@ class DepthClient:
         self._in_flight = False
         self._answering: bool | None = None   # None until the first outcome
         self._stop = False
+        self._last_refusal_log = -1e9
         self._thread = threading.Thread(target=self._run, name=f"depth-client-{model}", daemon=True)
         self._thread.start()
 
@@ -224,7 +225,12 @@ class DepthClient:
         if isinstance(answer, DepthError):
             with self._cond:
                 self.stats.errors += 1
-            log.warning("depth worker refused frame %d: %s", frame, answer.error)
+            now = time.monotonic()
+            if now - self._last_refusal_log >= 60.0:
+                # A worker refusing every frame would otherwise log at the frame rate.
+                self._last_refusal_log = now
+                log.warning("depth worker refused frame %d: %s (further refusals within a minute are only counted)",
+                            frame, answer.error)
             self._answered()
             return
         depth = np.frombuffer(answer.data, dtype="<f2").reshape(answer.h, answer.w).astype(np.float32)
