@@ -265,6 +265,12 @@ def test_two_workers_one_killed_mid_run_the_other_answers():
         assert procs[zids.index(survivor)].poll() is None
         frames = [f for f, _ in answered_by]
         assert frames == sorted(frames)
+        # The survivor shuts down cleanly on SIGTERM and says what it served.
+        survivor_proc = procs[zids.index(survivor)]
+        survivor_proc.send_signal(signal.SIGTERM)
+        assert survivor_proc.wait(timeout=15) == 0
+        log = logs[zids.index(survivor)]
+        assert wait_for(lambda: any("stopped;" in line for line in log), 5.0), "".join(log)
         client.close()
     finally:
         for p in procs:
