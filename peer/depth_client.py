@@ -58,12 +58,12 @@ class DepthResult:
         return f"{self.model} ({self.kind}, frame {self.frame})"
 
 
-def oracle_depth(frame_index: int, depth: np.ndarray | None) -> DepthResult:
-    """A rendered dataset's true depth in place of a model's: labelled "oracle depth" wherever it shows."""
+def oracle_depth(frame_index: int, depth: np.ndarray | None, slam_units_per_metre: float = 1.0) -> DepthResult:
+    """A rendered dataset's true depth (metres) in place of a model's, in SLAM units: labelled "oracle depth"."""
     if depth is None:
         raise UserError("this source has no true depth for --oracle-depth; use a rendered dataset "
                         "(coplanar sim writes depth/ and depth.txt) or a depth worker")
-    d = np.asarray(depth, dtype=np.float32)
+    d = np.asarray(depth, dtype=np.float32) * np.float32(slam_units_per_metre)
     return DepthResult(frame=int(frame_index), depth=d, kind="metric", model=ORACLE_LABEL, scale=None, shift=None,
                        infer_ms=0.0, total_ms=0.0, rtt_ms=0.0, received=time.monotonic(), worker=ORACLE_WORKER,
                        fit_error=None, reply_wh=(d.shape[1], d.shape[0]))

@@ -176,7 +176,7 @@ class Layer:
 @dataclass
 class RenderResult:
     image: np.ndarray             # the composited frame (BGR uint8)
-    virtual_depth: np.ndarray     # opaque virtual content's depth in metres, inf where none
+    virtual_depth: np.ndarray     # opaque virtual content's camera depth (SLAM units), inf where none
     virtual_mask: np.ndarray      # pixels covered by opaque virtual content
     visible_mask: np.ndarray      # of those, pixels shown after the occlusion test
     labels: list[str] = field(default_factory=list)
@@ -279,7 +279,9 @@ class ARRenderer:
     - T_SC: this camera in its SLAM frame; T_SP: the table frame in the same SLAM frame;
     - avatars: other users' cameras in this SLAM frame (`Avatar`);
     - area_xz: the shared area, a convex (x, z) polygon in the table frame, or None;
-    - depth: metric depth (H, W) in metres for the occlusion test, or None (no occlusion);
+    - depth: metric depth (H, W) for the occlusion test in the SLAM frame's units (metres once the
+      peer is scale-calibrated; a depth worker aligned to this peer's map points answers in them),
+      or None (no occlusion);
     - depth_label: what the depth is ("oracle depth", a model name, ...), drawn on the frame.
     """
 
@@ -291,7 +293,7 @@ class ARRenderer:
         self.house = house if house is not None else house_mesh()
         l = np.asarray(light_dir, dtype=np.float64)
         self.light_P = l / np.linalg.norm(l)  # light direction in the table frame (from above, front-left)
-        # SLAM units per metre: meshes are sized in metres, a peer not yet scale-calibrated passes its scale.
+        # SLAM units per metre: meshes are sized in metres; a peer not yet scale-calibrated passes its estimate.
         self.scale = float(scale)
         self._avatar_meshes: dict[tuple[int, int, int], Mesh] = {}
 
@@ -397,18 +399,16 @@ class ARRenderer:
                depth_label: str | None = None) -> RenderResult:
         real = self._fit_depth(depth)
         opaque, overlay = self.render_layers(T_SC, T_SP, avatars, area_xz)
-        # The z-buffers hold SLAM units; the depth map holds metres.
-        opaque_m = opaque.depth / np.float32(self.scale)
         out = np.array(image, dtype=np.uint8, copy=True)
         if overlay is not None:
             win = overlay.window if overlay.window is not None else (slice(None), slice(None))
-            overlay_m = overlay.depth[win] / np.float32(self.scale)
-            shown = self.visible(overlay_m, None if real is None else real[win], AREA_OCCLUSION_BIAS_M)
-            shown &= overlay_m < opaque_m[win]
+            shown = self.visible(overlay.depth[win], None if real is None else real[win],
+                                 AREA_OCCLUSION_BIAS_M * self.scale)
+            shown &= overlay.depth[win] < opaque.depth[win]
             a = np.where(shown, overlay.alpha[win], np.float32(0.0))[:, :, None]
             base = out[win].astype(np.float32)
             out[win] = (base + (overlay.color[win] - base) * a + np.float32(0.5)).astype(np.uint8)
-        vis = self.visible(opaque_m, real)
+        vis = self.visible(opaque.depth, real)
         out[vis] = opaque.color[vis]
         labels = self._draw_labels(out, T_SC, avatars)
         if depth_label:
@@ -417,7 +417,7 @@ class ARRenderer:
             status = "depth: none (no occlusion)" if real is None else "depth: metric"
         _text(out, status, (8, out.shape[0] - 10), (255, 255, 255))
         labels.append(status)
-        return RenderResult(out, opaque_m, opaque.mask, vis, labels)
+        return RenderResult(out, opaque.depth, opaque.mask, vis, labels)
 
     def _draw_labels(self, out: np.ndarray, T_SC, avatars) -> list[str]:
         labels = []

@@ -248,3 +248,16 @@ def test_occlusion_mask_from_true_depth_matches_the_reference(room, box, behind,
     else:
         assert hidden < 0.02, "in front of the box the house is not hidden"
     assert f"depth: {ORACLE_LABEL}" in res.labels
+
+
+def test_unscaled_slam_units_give_the_same_picture():
+    """A map at 2 SLAM units per metre: house twice as large in SLAM units, camera twice as far, same image."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    area = [(-0.3, 0.3), (0.3, 0.3), (0.3, -0.3), (-0.3, -0.3)][::-1]
+    one = ARRenderer(K).render(img, look_at((0.7, 0.4, 0.2), (0, 0.06, 0)), np.eye(4), area_xz=area)
+    two = ARRenderer(K, scale=2.0).render(img, look_at((1.4, 0.8, 0.4), (0, 0.12, 0)), np.eye(4),
+                                           area_xz=[(2 * x, 2 * z) for x, z in area])
+    assert (one.virtual_mask == two.virtual_mask).all()
+    np.testing.assert_allclose(two.virtual_depth[one.virtual_mask], 2 * one.virtual_depth[one.virtual_mask],
+                               rtol=1e-5)
+    assert np.abs(one.image.astype(int) - two.image.astype(int)).max() <= 2
