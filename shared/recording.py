@@ -380,6 +380,10 @@ class SessionWriter:
             self.error = f"could not write the recording {self.path} ({exc}); free disk space or pick another path"
             self._abandon_part()
             self._drain_flush_markers()
+        except Exception as exc:  # the writer thread must never die silently: the owner polls .error
+            self.error = f"the recording writer for {self.path} failed ({type(exc).__name__}: {exc})"
+            self._abandon_part()
+            self._drain_flush_markers()
 
     def _drain_flush_markers(self) -> None:
         while True:

@@ -83,16 +83,17 @@ def _run_coplanar(*args: str | Path, timeout: float = 60.0) -> subprocess.Comple
                           text=True, timeout=timeout)
 
 
-def _start_peers(recorder_port: int, durations: dict[str, float]) -> list[subprocess.Popen]:
+def _start_peers(recorder_port: int | None, durations: dict[str, float]) -> tuple[list[subprocess.Popen], list[int]]:
+    """The peer processes and the ports they listen on."""
     ports = _ports(len(durations))
     procs = []
     for i, (peer, seconds) in enumerate(durations.items()):
         # Each peer connects to the recorder and to the peers started before it: a full mesh.
-        connect = [recorder_port, *ports[:i]]
+        connect = ([] if recorder_port is None else [recorder_port]) + ports[:i]
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "tests.test_record_replay", peer, ROOM, str(ports[i]), str(seconds),
              *map(str, connect)], cwd=ROOT))
-    return procs
+    return procs, ports
 
 
 def _wait_all(procs: list[subprocess.Popen], timeout: float = 60.0) -> None:
@@ -109,7 +110,7 @@ def recording(tmp_path_factory) -> Path:
                     stderr=subprocess.PIPE, text=True)
     try:
         _wait_listening(port)
-        _wait_all(_start_peers(port, PEERS))
+        _wait_all(_start_peers(port, PEERS)[0])
         time.sleep(0.3)
         rec.send_signal(signal.SIGINT)
         _, err = rec.communicate(timeout=20)
@@ -338,6 +339,30 @@ def test_foxglove_export_validates_against_the_published_schemas(recording, tmp_
     assert counts["/coplanar/shared_area"] == len(recorded[key_intersection(ROOM)])
 
 
+def test_a_late_recorder_gets_the_last_hull_seats_and_intersection_from_history(tmp_path):
+    out = tmp_path / "late.mcap"
+    rec = None
+    peers, ports = _start_peers(None, {"pa": 10.0, "pb": 10.0})  # their hulls change at 5 s
+    try:
+        time.sleep(2.5)  # the hulls, seats and intersection are published by now, before the recorder exists
+        started_ns = time.time_ns()
+        connect = [arg for p in ports for arg in ("--connect", f"tcp/127.0.0.1:{p}")]
+        rec = _coplanar("record", out, "--room", ROOM, "--no-multicast", *connect, "--duration", "3.0",
+                        stderr=subprocess.DEVNULL)
+        assert rec.wait(timeout=30) == 0
+    finally:
+        for p in [*peers, *([rec] if rec else [])]:
+            if p.poll() is None:
+                p.kill()
+    channels = _by_channel(out)
+    for peer in ("pa", "pb"):
+        first = channels[key_hull(ROOM, peer)][0]
+        # The hull each peer published when it started, long before the recorder: from the cache.
+        assert decode_for_key(first.topic, first.data).seq == 0 and first.publish_time_ns < started_ns
+    assert channels[key_seats(ROOM)] and channels[key_intersection(ROOM)]
+    assert {decode_map(m.data)["peer"] for m in channels[key_alive(ROOM, "pa")]} == {"pa"}
+
+
 def test_sigkilled_recorder_leaves_a_readable_file_missing_at_most_one_second(tmp_path):
     out = tmp_path / "killed.mcap"
     (port,) = _ports(1)
@@ -346,7 +371,7 @@ def test_sigkilled_recorder_leaves_a_readable_file_missing_at_most_one_second(tm
     peers = []
     try:
         _wait_listening(port)
-        peers = _start_peers(port, {"pa": 4.0, "pb": 4.0})
+        peers, _ = _start_peers(port, {"pa": 4.0, "pb": 4.0})
         time.sleep(2.5)
         killed_at = time.time_ns()
         os.kill(rec.pid, signal.SIGKILL)
