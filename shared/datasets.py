@@ -61,17 +61,21 @@ def _read_storage(path: Path) -> cv2.FileStorage:
         text = "%YAML:1.0\n" + text
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-    except cv2.error as exc:
-        raise UserError(f"camera file {path} is not valid OpenCV YAML ({_first_line(exc)}); {CAMERA_HINT}") \
+    except (cv2.error, SystemError) as exc:
+        # The OpenCV 5 binding reports parse errors as a SystemError chained to a cv2.error.
+        cause = exc.__cause__ or exc.__context__ or exc
+        raise UserError(f"camera file {path} is not valid OpenCV YAML ({_first_line(cause)}); {CAMERA_HINT}") \
             from None
     if not fs.isOpened():
         raise UserError(f"camera file {path} could not be parsed as YAML; {CAMERA_HINT}")
     return fs
 
 
-def _first_line(exc: Exception) -> str:
+def _first_line(exc: BaseException) -> str:
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    return lines[-1] if lines else type(exc).__name__
+    text = lines[-1] if lines else type(exc).__name__
+    # "OpenCV(5.1.0) /path/persistence_yml.cpp:684: error: (-212:Parsing error) ..." → the part a user needs
+    return text.split("error:", 1)[1].strip() if "error:" in text else text
 
 
 def _real(fs: cv2.FileStorage, key: str) -> float | None:

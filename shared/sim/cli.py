@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         out = render_room(spec, args.out_dir, progress=progress, force=args.force)
     except OSError as exc:
-        raise UserError(f"cannot write to {args.out_dir} ({exc.strerror}); choose a writable OUT_DIR") from None
+        raise UserError(f"cannot write to {args.out_dir} ({exc.strerror or exc}); choose a writable OUT_DIR") \
+            from None
     print(out)
     return 0

@@ -19,8 +19,8 @@ import numpy as np
 from shared.sim.scene import Quad, Scene
 
 NEAR = 0.05
-CELL_M = 1.0           # world size of a cell (levels and clipping are chosen per cell)
-CELL_TEXELS = 512      # and at most this many level-0 texels across
+CELL_M = 1.5           # world size of a cell (levels and clipping are chosen per cell)
+CELL_TEXELS = 768      # and at most this many level-0 texels across
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,6 +11,7 @@ back faces are culled.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -183,7 +184,21 @@ def _box_quads(name: str, center_xy, z0: float, size, yaw: float, rng: np.random
 
 
 def build_scene(spec: RoomSpec) -> Scene:
-    """Generate all textures and quads of a room (deterministic from `spec.seed`)."""
+    """All textures and quads of a room (deterministic from `spec.seed`).
+
+    Cached per room geometry and seed: texture synthesis costs seconds, and a demo renders
+    the same room along several trajectories. Scenes are never modified after building."""
+    camera_only = {f.name: f.default for f in dataclasses.fields(RoomSpec)
+                   if f.name not in _SCENE_FIELDS}
+    return _build_scene(dataclasses.replace(spec, **camera_only))
+
+
+_SCENE_FIELDS = ("name", "table", "room", "marker_xy", "marker_yaw", "marker_width", "boxes", "floor_boxes",
+                 "seed", "table_height")
+
+
+@functools.lru_cache(maxsize=4)
+def _build_scene(spec: RoomSpec) -> Scene:
     root = np.random.SeedSequence([spec.seed, 0xC0])
     streams = iter(np.random.default_rng(s) for s in root.spawn(64))
     W, D = spec.table

@@ -9,6 +9,8 @@ scene.json is a complete render of the same spec and is reused as it is.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import dataclasses
 import hashlib
 import json
@@ -184,6 +186,11 @@ def _is_cached(out: Path, spec: RoomSpec) -> bool:
     return all((out / f).is_file() for f in ("rgb.txt", "depth.txt", "groundtruth.txt", "camera.yaml", "marker.png"))
 
 
+def _write_png(path: Path, img: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise OSError(f"could not write {path}")
+
+
 def render_room(spec: RoomSpec, out_dir: str | Path, progress: Callable[[int, int, float], None] | None = None,
                 force: bool = False) -> Path:
     """Render `spec` into `out_dir` as a TUM RGB-D folder and return its path.
@@ -202,20 +209,27 @@ def render_room(spec: RoomSpec, out_dir: str | Path, progress: Callable[[int, in
     cv2.imwrite(str(out / "marker.png"), seq.scene.marker)
     datasets.write_camera_yaml(out / "camera.yaml", intrinsics(spec), DEPTH_FACTOR)
     datasets.write_tum(out / "groundtruth.txt", seq.stamps, seq.poses)
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
     rgb_lines = ["# color images", f"# file: '{spec.name}'", "# timestamp filename"]
     depth_lines = ["# depth maps", f"# file: '{spec.name}'", "# timestamp filename"]
     t0 = time.perf_counter()
     n = len(seq.stamps)
-    for fr in seq.frames():
-        name = f"{fr.t:.6f}.png"
-        cv2.imwrite(str(out / "rgb" / name), fr.image, png)
-        d16 = np.clip(np.round(fr.depth * DEPTH_FACTOR), 0, 65535).astype(np.uint16)
-        cv2.imwrite(str(out / "depth" / name), d16, png)
-        rgb_lines.append(f"{fr.t:.6f} rgb/{name}")
-        depth_lines.append(f"{fr.t:.6f} depth/{name}")
-        if progress is not None:
-            progress(fr.index + 1, n, (fr.index + 1) / max(time.perf_counter() - t0, 1e-9))
+    # PNG encoding costs more than rendering; cv2 releases the GIL while encoding, so a
+    # small pool overlaps it with the next frames (bounded, to keep memory flat).
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        pending: collections.deque = collections.deque()
+        for fr in seq.frames():
+            name = f"{fr.t:.6f}.png"
+            d16 = np.clip(np.round(fr.depth * DEPTH_FACTOR), 0, 65535).astype(np.uint16)
+            pending.append(pool.submit(_write_png, out / "rgb" / name, fr.image))
+            pending.append(pool.submit(_write_png, out / "depth" / name, d16))
+            while len(pending) > 8:
+                pending.popleft().result()
+            rgb_lines.append(f"{fr.t:.6f} rgb/{name}")
+            depth_lines.append(f"{fr.t:.6f} depth/{name}")
+            if progress is not None:
+                progress(fr.index + 1, n, (fr.index + 1) / max(time.perf_counter() - t0, 1e-9))
+        for f in pending:
+            f.result()
     (out / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
     (out / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (out / "scene.json").write_text(json.dumps(seq.description(), indent=1))

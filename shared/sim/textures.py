@@ -160,13 +160,20 @@ def paper_patch(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
 def paste_rotated(dst: np.ndarray, patch: np.ndarray, center: tuple[float, float], angle_deg: float) -> None:
     """Composite `patch` rotated by `angle_deg` around `center` (dst pixels), in place."""
     ph, pw = patch.shape[:2]
-    M = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle_deg, 1.0)
-    M[:, 2] += np.array(center) - np.array([pw / 2, ph / 2])
     h, w = dst.shape[:2]
-    warped = cv2.warpAffine(patch, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    mask = cv2.warpAffine(np.full((ph, pw), 255, np.uint8), M, (w, h), flags=cv2.INTER_LINEAR)
+    r = 0.5 * float(np.hypot(pw, ph)) + 2
+    x0, y0 = max(0, int(center[0] - r)), max(0, int(center[1] - r))
+    x1, y1 = min(w, int(center[0] + r) + 1), min(h, int(center[1] + r) + 1)
+    if x1 <= x0 or y1 <= y0:
+        return
+    M = cv2.getRotationMatrix2D((pw / 2, ph / 2), angle_deg, 1.0)
+    M[:, 2] += np.array(center) - np.array([pw / 2, ph / 2]) - np.array([x0, y0])
+    size = (x1 - x0, y1 - y0)
+    warped = cv2.warpAffine(patch, M, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    mask = cv2.warpAffine(np.full((ph, pw), 255, np.uint8), M, size, flags=cv2.INTER_LINEAR)
+    roi = dst[y0:y1, x0:x1]
     a = (mask.astype(np.float32) / 255.0)[..., None]
-    np.copyto(dst, (dst * (1 - a) + warped * a).astype(np.uint8), where=mask[..., None] > 0)
+    roi[:] = (roi * (1 - a) + warped * a + 0.5).astype(np.uint8)
 
 
 def finish(img_f: np.ndarray, rng: np.random.Generator, grain: float = 6.0) -> np.ndarray:

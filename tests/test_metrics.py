@@ -1,0 +1,112 @@
+"""The numpy core of `coplanar eval`: association as TUM's associate.py, Umeyama, ATE/RPE."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from shared import metrics
+
+
+def _associate_py(first, second, offset, max_difference):
+    """TUM associate.py, written out as it is (quadratic), to pin our vectorised version."""
+    potential = [(abs(a - (b + offset)), a, b) for a in first for b in second if abs(a - (b + offset)) < max_difference]
+    potential.sort()
+    fk, sk, out = list(first), list(second), []
+    for _, a, b in potential:
+        if a in fk and b in sk:
+            fk.remove(a)
+            sk.remove(b)
+            out.append((a, b))
+    out.sort()
+    return out
+
+
+stamps = st.lists(st.floats(0, 5, allow_nan=False).map(lambda x: round(x, 3)), min_size=0, max_size=40, unique=True)
+
+
+@settings(max_examples=200, deadline=None)
+@given(stamps, stamps, st.sampled_from([0.0, 0.01, -0.02]), st.sampled_from([0.02, 0.05, 0.2]))
+def test_associate_is_tums_associate_py(a, b, offset, maxd):
+    a, b = sorted(a), sorted(b)
+    ours = metrics.associate(np.array(a), np.array(b), offset=offset, max_difference=maxd)
+    theirs = _associate_py(a, b, offset, maxd)
+    assert [(a[i], b[j]) for i, j in ours] == theirs
+
+
+def _random_poses(n, rng):
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.random(n, random_state=int(rng.integers(1 << 30))).as_matrix()
+    T[:, :3, 3] = rng.normal(size=(n, 3))
+    return T
+
+
+@pytest.mark.parametrize("with_scale", [False, True])
+def test_umeyama_recovers_a_known_similarity(with_scale):
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(50, 3))
+    R = Rotation.from_rotvec([0.3, -1.2, 2.0]).as_matrix()
+    s = 2.7 if with_scale else 1.0
+    t = np.array([1.0, -2.0, 0.5])
+    y = s * x @ R.T + t
+    R2, t2, s2 = metrics.umeyama(x, y, with_scale)
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, t, atol=1e-12)
+    assert s2 == pytest.approx(s)
+    # A mirror image is not a rotation: the best proper rotation is returned.
+    R3, _, _ = metrics.umeyama(x, y * [1, 1, -1], False)
+    assert np.linalg.det(R3) == pytest.approx(1.0)
+
+
+def test_umeyama_rejects_degenerate_input():
+    with pytest.raises(metrics.MetricsError, match="at least 3"):
+        metrics.umeyama(np.zeros((2, 3)), np.zeros((2, 3)), False)
+    line = np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)]
+    with pytest.raises(metrics.MetricsError, match="collinear"):
+        metrics.umeyama(line, line, True)
+
+
+def test_rpe_and_ate_of_known_errors():
+    rng = np.random.default_rng(4)
+    ref = _random_poses(30, rng)
+    # A constant body-frame offset on every pose: RPE rotation is 0 only if the offset is
+    # a pure translation; ATE equals the offset length.
+    off = np.eye(4)
+    off[:3, 3] = [0.03, 0.0, 0.04]
+    est = ref @ off
+    assert metrics.ate(ref, est) == pytest.approx(np.full(30, 0.05))
+    tr, rot = metrics.rpe(ref, est, metrics.pairs_by_frames(30, 1))
+    assert np.all(rot < 1e-6)
+    # A single rotation of 2 degrees about z inserted into the estimate's motion at step 10.
+    est2 = ref.copy()
+    bump = np.eye(4)
+    bump[:3, :3] = Rotation.from_euler("z", 2.0, degrees=True).as_matrix()
+    est2[10:] = ref[9] @ bump @ np.linalg.inv(ref[9]) @ ref[10:]
+    tr, rot = metrics.rpe(ref, est2, metrics.pairs_by_frames(30, 1))
+    assert rot[9] == pytest.approx(2.0, abs=1e-9)
+    assert np.all(np.delete(rot, 9) < 1e-6)
+
+
+def test_rotation_angle_is_accurate_for_tiny_and_large_angles():
+    for ang in (1e-9, 1e-5, 0.3, 3.0, np.pi - 1e-6):
+        R = Rotation.from_rotvec(np.array([0.2, -0.5, 0.84]) / np.linalg.norm([0.2, -0.5, 0.84]) * ang).as_matrix()
+        assert metrics.rotation_angle(R) == pytest.approx(ang, rel=1e-6, abs=1e-12)
+
+
+def test_pairs():
+    np.testing.assert_array_equal(metrics.pairs_by_frames(7, 3), [[0, 3], [3, 6]])
+    np.testing.assert_array_equal(metrics.pairs_by_frames(5, 2, all_pairs=True), [[0, 2], [1, 3], [2, 4]])
+    t = np.array([0.0, 0.4, 0.98, 1.02, 1.5, 2.1])
+    np.testing.assert_array_equal(metrics.pairs_by_seconds(t, 1.0), [[0, 2], [1, 4], [2, 5], [3, 5]])
+
+
+def test_stats_table():
+    s = metrics.Stats.of(np.array([1.0, 2.0, 3.0, 10.0]))
+    assert (s.mean, s.median, s.max, s.min, s.n) == (4.0, 2.5, 10.0, 1.0, 4)
+    assert s.rmse == pytest.approx(np.sqrt(114 / 4))
+    assert s.std == pytest.approx(np.std([1, 2, 3, 10]))
+    with pytest.raises(metrics.MetricsError):
+        metrics.Stats.of(np.array([]))
