@@ -35,6 +35,7 @@ AREA_EDGE_PX = 3
 AREA_FILL_COLOR = (60, 200, 60)
 AREA_EDGE_COLOR = (60, 230, 90)
 LOST_COLOR = (150, 150, 150)
+SMALL_TRIANGLE_PX = 4096     # bounding boxes up to this many pixels are filled together
 
 
 @dataclass
@@ -226,11 +227,73 @@ class Rasterizer:
         z = tris_c[:, :, 2]
         inside = (z >= self.near).all(axis=1)
         partial = ~inside & (z >= self.near).any(axis=1)
-        todo = [(t, c) for t, c in zip(tris_c[inside], colors[inside], strict=True)]
+        tris = [tris_c[inside]]
+        cols = [colors[inside]]
         for t, c in zip(tris_c[partial], colors[partial], strict=True):
-            todo += [(piece, c) for piece in self.clip_near(t)]
-        for tri, color in todo:
-            self._fill(layer, tri, color, alpha)
+            pieces = self.clip_near(t)
+            tris += [np.stack(pieces)] if pieces else []
+            cols += [np.tile(c, (len(pieces), 1))] if pieces else []
+        tris_all = np.concatenate(tris)
+        cols_all = np.concatenate(cols)
+        if len(tris_all) == 0:
+            return
+        zs = tris_all[:, :, 2]
+        us = self.fx * tris_all[:, :, 0] / zs + self.cx
+        vs = self.fy * tris_all[:, :, 1] / zs + self.cy
+        span = (np.ceil(us.max(axis=1)) - np.floor(us.min(axis=1)) + 1) * (
+            np.ceil(vs.max(axis=1)) - np.floor(vs.min(axis=1)) + 1)
+        # Small triangles in one vectorised pass (per-call numpy overhead dominates them); big ones alone.
+        small = span <= SMALL_TRIANGLE_PX
+        if small.any():
+            self._fill_many(layer, us[small], vs[small], zs[small], cols_all[small], alpha)
+        for i in np.flatnonzero(~small):
+            self._fill(layer, tris_all[i], cols_all[i], alpha)
+
+    def _fill_many(self, layer: Layer, us: np.ndarray, vs: np.ndarray, zs: np.ndarray, colors: np.ndarray,
+                   alpha: float | None) -> None:
+        """The same fill as `_fill` for (N, 3) projected triangles at once, z-resolved among themselves."""
+        x0 = np.maximum(np.ceil(us.min(axis=1)), 0).astype(np.int64)
+        x1 = np.minimum(np.floor(us.max(axis=1)), self.width - 1).astype(np.int64)
+        y0 = np.maximum(np.ceil(vs.min(axis=1)), 0).astype(np.int64)
+        y1 = np.minimum(np.floor(vs.max(axis=1)), self.height - 1).astype(np.int64)
+        area = (us[:, 1] - us[:, 0]) * (vs[:, 2] - vs[:, 0]) - (us[:, 2] - us[:, 0]) * (vs[:, 1] - vs[:, 0])
+        w = x1 - x0 + 1
+        h = y1 - y0 + 1
+        ok = (w > 0) & (h > 0) & (np.abs(area) >= 1e-12)
+        counts = np.where(ok, w * h, 0)
+        total = int(counts.sum())
+        if total == 0:
+            return
+        t = np.repeat(np.arange(len(us)), counts)
+        off = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+        px = x0[t] + off % w[t]
+        py = y0[t] + off // w[t]
+        fx, fy = px.astype(np.float64), py.astype(np.float64)
+        u, v, a = us[t], vs[t], area[t]
+        w0 = ((u[:, 1] - fx) * (v[:, 2] - fy) - (u[:, 2] - fx) * (v[:, 1] - fy)) / a
+        w1 = ((u[:, 2] - fx) * (v[:, 0] - fy) - (u[:, 0] - fx) * (v[:, 2] - fy)) / a
+        w2 = 1.0 - w0 - w1
+        eps = -1e-9
+        cover = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
+        if not cover.any():
+            return
+        z = zs[t[cover]]
+        depth = (1.0 / (w0[cover] / z[:, 0] + w1[cover] / z[:, 1] + w2[cover] / z[:, 2])).astype(np.float32)
+        pix = py[cover] * self.width + px[cover]
+        tri = t[cover]
+        # Nearest candidate per pixel (stable: an earlier triangle wins a tie, as in sequential drawing).
+        order = np.lexsort((depth, pix))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = pix[order][1:] != pix[order][:-1]
+        sel = order[first]
+        pix, depth, tri = pix[sel], depth[sel], tri[sel]
+        zflat = layer.depth.reshape(-1)
+        win = depth < zflat[pix]
+        pix, depth, tri = pix[win], depth[win], tri[win]
+        zflat[pix] = depth
+        layer.color.reshape(-1, 3)[pix] = colors[tri]
+        if layer.alpha is not None:
+            layer.alpha.reshape(-1)[pix] = 1.0 if alpha is None else alpha
 
     def _fill(self, layer: Layer, tri: np.ndarray, color, alpha: float | None) -> None:
         zs = tri[:, 2]
@@ -309,7 +372,10 @@ class ARRenderer:
     def _draw_mesh(self, layer: Layer, mesh: Mesh, T_CO: np.ndarray, colors: np.ndarray,
                    alpha: float | None = None) -> None:
         v = _transform(T_CO, mesh.vertices * self.scale)
-        self.raster.draw(layer, v[mesh.faces], colors, alpha)
+        tris = v[mesh.faces]
+        # Back faces of the closed, outward-oriented parts can never be seen: skip half the work.
+        facing = np.einsum("ij,ij->i", mesh.normals @ T_CO[:3, :3].T, tris.mean(axis=1)) < 0
+        self.raster.draw(layer, tris[facing], colors[facing], alpha)
 
     def _avatar_mesh(self, color) -> Mesh:
         key = tuple(int(c) for c in color)
