@@ -92,9 +92,12 @@ def run(args: argparse.Namespace) -> int:
         def on_token(sample: zenoh.Sample) -> None:
             writer.write_liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time_ns())
 
+        # No max_samples in the history config: on a wildcard key it bounded the whole history
+        # reply (only one of the cached keys came back when the publishers were already known);
+        # each publisher's cache holds one sample anyway.
         declared.append(zenoh.ext.declare_advanced_subscriber(
             session, key_room_all(room), on_sample,
-            history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1)))
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True)))
         declared.append(session.liveliness().declare_subscriber(key_alive_all(room), on_token, history=True))
         if args.depth:
             declared.append(session.declare_subscriber(DEPTH_ALL, on_sample))

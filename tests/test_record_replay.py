@@ -425,9 +425,10 @@ def run_peer(peer: str, room: str, port: int, duration: float, connect_ports: li
     live_sub = session.liveliness().declare_subscriber(
         key_alive_all(room), lambda s: inbox.put(("live", str(s.key_expr), s.kind == zenoh.SampleKind.PUT)),
         history=True)
+    # No max_samples: on a wildcard key it bounds the whole history reply, not one per peer.
     hull_sub = zenoh.ext.declare_advanced_subscriber(
         session, key_peer_all(room, "hull"), lambda s: inbox.put(("hull", str(s.key_expr), s.payload.to_bytes())),
-        history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=1))
+        history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
     token = session.liveliness().declare_token(key_alive(room, peer))
     live = {peer}
 
