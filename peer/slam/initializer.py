@@ -102,8 +102,14 @@ class Initializer:
         K = self.K
         if len(p1) < 8:
             return None
-        H, _ = cv2.findHomography(p1, p2, cv2.RANSAC, 2.0, maxIters=500, confidence=0.99)
-        E, _ = cv2.findEssentialMat(p1, p2, K, cv2.RANSAC, 0.999, 1.0)
+        # Without image motion there is nothing to triangulate (and the solvers degenerate).
+        if np.median(np.linalg.norm(p2 - p1, axis=1)) < 1.0:
+            return None
+        try:
+            H, _ = cv2.findHomography(p1, p2, cv2.RANSAC, 2.0, maxIters=500, confidence=0.99)
+            E, _ = cv2.findEssentialMat(p1, p2, K, cv2.RANSAC, 0.999, 1.0)
+        except cv2.error:
+            return None
         sh, inl_h = _score_h(H, p1, p2) if H is not None else (0.0, None)
         if E is not None and E.shape == (3, 3):
             Kinv = np.linalg.inv(K)

@@ -18,7 +18,8 @@ from .matcher import KeypointIndex, hamming_matrix
 
 class KeyFrame:
     __slots__ = (
-        "id", "frame_id", "t", "T_CW", "kps", "kps_raw", "octave", "angle", "desc", "mp", "bad", "_index",
+        "id", "frame_id", "t", "_T", "center", "kps", "kps_raw", "octave", "angle", "desc", "mp", "bad",
+        "_index", "neighbours",
     )
 
     def __init__(self, kf_id: int, frame, T_CW: np.ndarray):
@@ -34,6 +35,9 @@ class KeyFrame:
         self.mp = np.full(len(frame.kps), -1, np.int64)
         self.bad = False
         self._index = None
+        # Covisible keyframes (id, shared points), best first; refreshed by local mapping so
+        # tracking reads it without recounting.
+        self.neighbours: list[tuple[int, int]] = []
 
     @property
     def index(self) -> KeypointIndex:
@@ -42,9 +46,13 @@ class KeyFrame:
         return self._index
 
     @property
-    def center(self) -> np.ndarray:
-        R, t = self.T_CW[:3, :3], self.T_CW[:3, 3]
-        return -R.T @ t
+    def T_CW(self) -> np.ndarray:
+        return self._T
+
+    @T_CW.setter
+    def T_CW(self, T: np.ndarray) -> None:
+        self._T = np.array(T, dtype=np.float64)
+        self.center = -self._T[:3, :3].T @ self._T[:3, 3]
 
 
 class Map:
@@ -99,6 +107,14 @@ class Map:
             count.update(self.obs[pid].keys())
         count.pop(kf.id, None)
         return [(k, w) for k, w in count.most_common() if w >= min_weight and k in self.keyframes]
+
+    def update_connections(self, kf: KeyFrame) -> None:
+        """Refresh the covisibility lists of `kf` and of its neighbours."""
+        kf.neighbours = self.covisible(kf)
+        for k, _ in kf.neighbours[:20]:
+            nb = self.keyframes.get(k)
+            if nb is not None:
+                nb.neighbours = self.covisible(nb)
 
     def erase_keyframe(self, kf: KeyFrame) -> None:
         for idx in np.flatnonzero(kf.mp >= 0):
@@ -191,6 +207,44 @@ class Map:
         self.max_d[pid] = dist * self.scale_factor**level
         self.min_d[pid] = self.max_d[pid] / self.scale_factor ** (self.n_levels - 1)
 
+    def update_normal_depth_many(self, pids: np.ndarray) -> None:
+        """Vectorised `update_normal_depth` for many points (after bundle adjustment)."""
+        if len(pids) == 0:
+            return
+        n_ids = self.next_kf_id
+        centers = np.zeros((n_ids, 3))
+        alive = np.zeros(n_ids, bool)
+        for k, kf in self.keyframes.items():
+            centers[k] = kf.center
+            alive[k] = True
+        o_pt, o_kf = [], []
+        ref_level = np.zeros(len(pids), np.int64)
+        ref_id = np.zeros(len(pids), np.int64)
+        for j, p in enumerate(pids):
+            obs = self.obs[p]
+            for k in obs:
+                o_pt.append(j)
+                o_kf.append(k)
+            r = self.ref_kf[p]
+            ref_id[j] = r
+            kf = self.keyframes.get(r)
+            if kf is not None and r in obs:
+                ref_level[j] = kf.octave[obs[r]]
+        o_pt = np.asarray(o_pt, np.int64)
+        o_kf = np.asarray(o_kf, np.int64)
+        keep = alive[o_kf]
+        o_pt, o_kf = o_pt[keep], o_kf[keep]
+        P = self.pos[pids]
+        v = P[o_pt] - centers[o_kf]
+        v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        nsum = np.stack([np.bincount(o_pt, weights=v[:, c], minlength=len(pids)) for c in range(3)], axis=1)
+        norm = np.linalg.norm(nsum, axis=1)
+        ok = (norm > 1e-12) & alive[ref_id]
+        self.normal[pids[ok]] = nsum[ok] / norm[ok, None]
+        dist = np.linalg.norm(P - centers[ref_id], axis=1)
+        self.max_d[pids[ok]] = dist[ok] * self.scale_factor ** ref_level[ok]
+        self.min_d[pids[ok]] = self.max_d[pids[ok]] / self.scale_factor ** (self.n_levels - 1)
+
     def update_descriptor(self, pid: int) -> None:
         """The observation descriptor with the least median distance to the others (ORB-SLAM2)."""
         descs = [self.keyframes[k].desc[i] for k, i in self.obs[pid].items() if k in self.keyframes]
@@ -229,5 +283,6 @@ class Map:
             self.min_d[: self.n] *= s
             self.max_d[: self.n] *= s
             for kf in self.keyframes.values():
-                kf.T_CW = kf.T_CW.copy()
-                kf.T_CW[:3, 3] *= s
+                T = kf.T_CW.copy()
+                T[:3, 3] *= s
+                kf.T_CW = T

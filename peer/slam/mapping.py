@@ -42,6 +42,9 @@ class LocalMapping:
 
     # -- interface for tracking --------------------------------------------------------------
     def register_initial(self, kf1: KeyFrame, kf2: KeyFrame) -> None:
+        with self.map.lock:
+            self.map.update_connections(kf1)
+            self.map.update_connections(kf2)
         self.recent.extend(int(p) for p in kf2.mp[kf2.mp >= 0])
 
     def insert(self, kf: KeyFrame, kp_idx: np.ndarray, pids: np.ndarray) -> None:
@@ -105,8 +108,10 @@ class LocalMapping:
                 if p < 0 or kf.id in m.obs[p]:
                     continue
                 m.add_observation(int(p), kf, int(i))
-                m.update_normal_depth(int(p))
                 m.update_descriptor(int(p))
+            pts = kf.mp[kf.mp >= 0]
+            m.update_normal_depth_many(pts)
+            m.update_connections(kf)
 
     def _cull_points(self, kf: KeyFrame) -> None:
         m = self.map
@@ -260,10 +265,12 @@ class LocalMapping:
                 pids = pids[pids >= 0]
                 pids = pids[~m.bad[pids]]
                 self._fuse(kf, pids)
-            for p in np.unique(kf.mp[kf.mp >= 0]):
-                if not m.bad[p]:
-                    m.update_descriptor(int(p))
-                    m.update_normal_depth(int(p))
+            pts = np.unique(kf.mp[kf.mp >= 0])
+            pts = pts[~m.bad[pts]]
+            for p in pts:
+                m.update_descriptor(int(p))
+            m.update_normal_depth_many(pts)
+            m.update_connections(kf)
 
     def _fuse(self, kf: KeyFrame, pids: np.ndarray, th: float = 3.0) -> None:
         """Project points into `kf`; merge each with the keypoint's point or add the observation."""
@@ -379,14 +386,13 @@ class LocalMapping:
                 k = kf_ids[o_kf[j]]
                 if not m.bad[p] and m.obs[p].get(k) == o_idx[j]:
                     m.erase_observation(p, k)
-            for p in pids[alive]:
-                if not m.bad[p]:
-                    m.update_normal_depth(int(p))
+            alive = pids[~m.bad[pids]]
+            m.update_normal_depth_many(alive)
 
     def _cull_keyframes(self, kf: KeyFrame) -> None:
         m = self.map
         with m.lock:
-            for k, _ in m.covisible(kf):
+            for k, _ in kf.neighbours[: self.s.local_ba_keyframes]:
                 if k == 0 or k == kf.id:
                     continue
                 cand = m.keyframes.get(k)
@@ -413,4 +419,7 @@ class LocalMapping:
                                 redundant += 1
                                 break
                 if redundant > 0.9 * len(idx):
+                    neighbours = [m.keyframes[n] for n, _ in cand.neighbours if n in m.keyframes]
                     m.erase_keyframe(cand)
+                    for nb in neighbours[:10]:
+                        nb.neighbours = m.covisible(nb)

@@ -104,8 +104,11 @@ def optimize_pose(
             J[:, 1, 3] = 0
             J[:, 1, 4] = -fy * iz
             J[:, 1, 5] = fy * y * iz2
-            H = np.einsum("n,nki,nkj->ij", w, J, J)
-            g = np.einsum("n,nki,nk->i", w, J, e)
+            Jf = J.reshape(-1, 6)
+            wf = np.repeat(w, 2)
+            Jw = Jf * wf[:, None]
+            H = Jw.T @ Jf
+            g = Jw.T @ e.ravel()
             try:
                 dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
             except np.linalg.LinAlgError:
@@ -113,7 +116,7 @@ def optimize_pose(
             dR = rodrigues(dx[:3])[0]
             R = dR @ R
             t = dR @ t + dx[3:]
-            if np.linalg.norm(dx) < 1e-9:
+            if np.linalg.norm(dx) < 1e-7:
                 break
         Xc = X @ R.T + t
         e = uv - project(K, Xc)
@@ -126,6 +129,36 @@ def optimize_pose(
     T[:3, :3] = U @ Vt
     T[:3, 3] = t
     return T, inlier
+
+
+def _mv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Batched matrix-vector product (N,i,j)·(N,j) → (N,i)."""
+    return (A @ v[:, :, None])[:, :, 0]
+
+
+def _inv3(A: np.ndarray) -> np.ndarray:
+    """Batched inverse of 3×3 matrices by the adjugate (np.linalg.inv is slow for tiny blocks)."""
+    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 0], A[:, 1, 1], A[:, 1, 2]
+    g, h, i = A[:, 2, 0], A[:, 2, 1], A[:, 2, 2]
+    co = np.empty_like(A)
+    co[:, 0, 0], co[:, 0, 1], co[:, 0, 2] = e * i - f * h, c * h - b * i, b * f - c * e
+    co[:, 1, 0], co[:, 1, 1], co[:, 1, 2] = f * g - d * i, a * i - c * g, c * d - a * f
+    co[:, 2, 0], co[:, 2, 1], co[:, 2, 2] = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * co[:, 0, 0] + b * co[:, 1, 0] + c * co[:, 2, 0]
+    det = np.where(np.abs(det) < 1e-300, 1e-300, det)
+    return co / det[:, None, None]
+
+
+def _scatter(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of `values` (N, ...) into n bins by `index` (faster than np.add.at)."""
+    shape = values.shape[1:]
+    m = int(np.prod(shape)) if shape else 1
+    flat = values.reshape(len(values), m)
+    out = np.empty((n, m))
+    for j in range(m):
+        out[:, j] = np.bincount(index, weights=flat[:, j], minlength=n)
+    return out.reshape((n, *shape))
 
 
 def _huber_cost(chi2: np.ndarray) -> float:
@@ -179,7 +212,7 @@ def bundle_adjust(
         pair_a = pair_b = pair_cell = np.zeros(0, np.int64)
 
     def evaluate(R, t, X):
-        Xc = np.einsum("nij,nj->ni", R[obs_kf], X[obs_pt]) + t[obs_kf]
+        Xc = _mv(R[obs_kf], X[obs_pt]) + t[obs_kf]
         e = project(K, Xc) - obs_uv
         chi2 = obs_inv_sigma2 * np.einsum("ij,ij->i", e, e)
         return Xc, e, chi2
@@ -202,12 +235,9 @@ def bundle_adjust(
         P[:, 1, 1] = fy * iz
         P[:, 1, 2] = -fy * y * iz2
         Jl = P @ R[obs_kf]
-        H_ll = np.einsum("n,nki,nkj->nij", w, Jl, Jl)
-        g_l = np.einsum("n,nki,nk->ni", w, Jl, e)
-        Hll = np.zeros((n_pt, 3, 3))
-        gl = np.zeros((n_pt, 3))
-        np.add.at(Hll, obs_pt, H_ll)
-        np.add.at(gl, obs_pt, g_l)
+        JlT = np.transpose(Jl, (0, 2, 1)) * w[:, None, None]
+        Hll = _scatter(obs_pt, JlT @ Jl, n_pt)
+        gl = _scatter(obs_pt, (JlT @ e[:, :, None])[:, :, 0], n_pt)
         if nf:
             Jp = np.empty((len(fo), 2, 6))
             S3 = np.zeros((len(fo), 3, 3))
@@ -218,17 +248,14 @@ def bundle_adjust(
             Jp[:, :, :3] = P[fo] @ S3  # dXc/dω = −[Xc]× = S3
             Jp[:, :, 3:] = P[fo]
             wf = w[fo]
-            Hpp_o = np.einsum("n,nki,nkj->nij", wf, Jp, Jp)
-            gp_o = np.einsum("n,nki,nk->ni", wf, Jp, e[fo])
+            JpT = np.transpose(Jp, (0, 2, 1)) * wf[:, None, None]
             Hpl_full = np.zeros((len(obs_kf), 6, 3))
-            Hpl_full[fo] = np.einsum("n,nki,nkj->nij", wf, Jp, Jl[fo])
-            Hpp = np.zeros((nf, 6, 6))
-            gp = np.zeros((nf, 6))
-            np.add.at(Hpp, of[fo], Hpp_o)
-            np.add.at(gp, of[fo], gp_o)
+            Hpl_full[fo] = JpT @ Jl[fo]
+            Hpp = _scatter(of[fo], JpT @ Jp, nf)
+            gp = _scatter(of[fo], (JpT @ e[fo][:, :, None])[:, :, 0], nf)
         while True:
             Hll_d = Hll + lam * (Hll * np.eye(3)[None]) + 1e-9 * np.eye(3)[None]
-            Hll_inv = np.linalg.inv(Hll_d)
+            Hll_inv = _inv3(Hll_d)
             if nf:
                 Hpp_d = Hpp + lam * (Hpp * np.eye(6)[None]) + 1e-9 * np.eye(6)[None]
                 M = Hpl_full[pair_a] @ Hll_inv[obs_pt[pair_a]]
@@ -242,24 +269,22 @@ def bundle_adjust(
                 S[np.arange(nf), np.arange(nf)] += Hpp_d
                 Sm = S.transpose(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
                 # b = −g_p + Σ H_pl H_ll⁻¹ g_l
-                hv = np.einsum("nij,nj->ni", Hpl_full[fo], np.einsum("nij,nj->ni", Hll_inv[obs_pt[fo]], gl[obs_pt[fo]]))
-                b = -gp.copy()
-                np.add.at(b, of[fo], hv)
+                hv = _mv(Hpl_full[fo], _mv(Hll_inv[obs_pt[fo]], gl[obs_pt[fo]]))
+                b = -gp + _scatter(of[fo], hv, nf)
                 try:
                     dp = np.linalg.solve(Sm, b.ravel()).reshape(nf, 6)
                 except np.linalg.LinAlgError:
                     dp = np.zeros((nf, 6))
-                rhs = -gl.copy()
-                np.add.at(rhs, obs_pt[fo], -np.einsum("nji,nj->ni", Hpl_full[fo], dp[of[fo]]))
+                rhs = -gl - _scatter(obs_pt[fo], _mv(np.transpose(Hpl_full[fo], (0, 2, 1)), dp[of[fo]]), n_pt)
             else:
                 dp = np.zeros((0, 6))
                 rhs = -gl
-            dl = np.einsum("nij,nj->ni", Hll_inv, rhs)
+            dl = _mv(Hll_inv, rhs)
             Rn, tn = R.copy(), t.copy()
             if nf:
                 dR = rodrigues(dp[:, :3])
                 Rn[free] = dR @ R[free]
-                tn[free] = np.einsum("nij,nj->ni", dR, t[free]) + dp[:, 3:]
+                tn[free] = _mv(dR, t[free]) + dp[:, 3:]
             Xn = X + dl
             Xc_n, e_n, chi2_n = evaluate(Rn, tn, Xn)
             cost_n = _huber_cost(chi2_n) if robust else float(chi2_n.sum())

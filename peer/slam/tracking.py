@@ -199,7 +199,7 @@ class Tracker:
             F.mp[:] = -1
             radius = factor * self.s.motion_search_px * self.ex.scale_factors[level]
             q, kp, _ = search_by_projection(index, F.desc, F.octave, F.mp >= 0, uv, radius, level, D,
-                                            th=TH_HIGH, ratio=0.9, level_window=(-1, 1), k=16)
+                                            th=TH_HIGH, ratio=0.9, level_window=(-1, 1), k=8 * int(factor))
             rot = rotation_consistent(last.angle[li[q]], F.angle[kp])
             q, kp = q[rot], kp[rot]
             F.mp[kp] = pids[q]
@@ -244,7 +244,9 @@ class Tracker:
         for k in chosen[:10]:
             if len(chosen) >= self.s.max_local_keyframes:
                 break
-            for nb, _w in m.covisible(m.keyframes[k])[:5]:
+            if k not in m.keyframes:
+                continue
+            for nb, _w in m.keyframes[k].neighbours[:5]:
                 if nb not in seen:
                     seen.add(nb)
                     chosen.append(nb)
