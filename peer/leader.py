@@ -111,8 +111,6 @@ class Coordination:
     def set_live(self, live: Iterable[str]) -> bool:
         """Replace the live set (always including self); True when the leader changed."""
         self.live = set(live) | {self.self_id}
-        for gone in [p for p in self.hulls if p not in self.live]:
-            del self.hulls[gone]
         leader = elect_leader(self.live)
         changed = leader != self.leader
         self.leader = leader
@@ -152,6 +150,10 @@ class Coordination:
             return False
         self.intersection = msg
         return True
+
+    def forget(self, peer: str) -> None:
+        """A peer left: its hull no longer counts (its seat is freed by the next leader_seats)."""
+        self.hulls.pop(peer, None)
 
     def set_hull(self, peer: str, pts_shared: np.ndarray) -> None:
         self.hulls[peer] = np.asarray(pts_shared, dtype=float).reshape(-1, 2)

@@ -272,7 +272,9 @@ class CoordinationLoop(threading.Thread):
             if msg.peer != self.peer_id:
                 self._on_pose(msg, t_recv)
         elif isinstance(msg, Hull):
-            if msg.peer != self.peer_id and msg.peer in self.coord.live:
+            # A hull may arrive (history) before its sender's liveliness token; the leader only
+            # intersects the hulls of live peers, so keep it either way.
+            if msg.peer != self.peer_id:
                 self.coord.set_hull(msg.peer, np.asarray(msg.pts, dtype=float))
                 self.stats.events.append({"t": t_recv, "kind": "hull", "peer": msg.peer, "seq": msg.seq})
         elif isinstance(msg, Seats):
@@ -312,6 +314,7 @@ class CoordinationLoop(threading.Thread):
             live.add(peer)
         else:
             live.discard(peer)
+            self.coord.forget(peer)
             self.avatars = {p: a for p, a in self.avatars.items() if p != peer}
         if self.coord.set_live(live):
             self.stats.events.append({"t": t_recv, "kind": "leader", "leader": self.coord.leader})

@@ -41,8 +41,9 @@ log = logging.getLogger("coplanar.peer")
 
 # Pixels sampled from rendered depth for the plane (groundtruth tracker): every STRIDE-th
 # pixel; until the plane locks only the central part of the image, where the table is.
-DEPTH_STRIDE = 8
+DEPTH_STRIDE = 10
 CENTRE_FRACTION = 0.6
+MAX_DROPS_IN_ROW = 4
 
 
 @dataclass
@@ -224,6 +225,7 @@ class PeerProcess:
         period = 1.0 / fps
         wall0 = time.monotonic()
         offset = 0.0
+        dropped_in_row = 0
         while True:
             first_t = None
             last_t = 0.0
@@ -232,13 +234,18 @@ class PeerProcess:
                     first_t = frame.t
                 rel = offset + frame.t - first_t
                 last_t = rel
+                if self.stop_event.is_set():
+                    return
                 if args.realtime:
                     due = wall0 + rel
                     lag = time.monotonic() - due
-                    if lag > period:
-                        # A live camera would have moved on: drop frames we are too late for.
+                    # A live camera would have moved on: drop frames we are too late for, but
+                    # never all of them (reading a frame may itself take longer than a period).
+                    if lag > period and dropped_in_row < MAX_DROPS_IN_ROW:
                         self.frames_dropped += 1
+                        dropped_in_row += 1
                         continue
+                    dropped_in_row = 0
                     if lag < 0:
                         if self.stop_event.wait(-lag):
                             return

@@ -38,7 +38,7 @@ class PlaneConfig:
     check_every: int = 5  # after lock, run RANSAC (for the re-lock test) every this many frames
     cell: float = 0.02  # accumulation grid cell (table frame, x-z)
     link_cells: int = 1  # cells this close count as connected (raise for sparse map points)
-    max_extent: float = 10.0  # ignore accumulated points farther than this from the origin
+    max_extent: float = 4.0  # ignore accumulated points farther than this from the origin
     hull_change_area: float = 0.005  # publish a new hull when its area changes by this fraction ...
     hull_change_dist: float = 0.005  # ... or its bounding box by this much
 
@@ -87,7 +87,10 @@ class PlaneEstimator:
         self._candidates: list[tuple[np.ndarray, float, np.ndarray]] = []
         self._disagree = 0
         self._frames_since_check = 0
-        self._cells: dict[tuple[int, int], list[float]] = {}  # cell -> [sum x, sum z, hits]
+        # Accumulation grid over [-max_extent, max_extent]² of the table frame: per cell sum x, sum z, hits.
+        self._half = int(math.ceil(self.config.max_extent / self.config.cell))
+        self._size = 2 * self._half
+        self._sums = np.zeros((self._size * self._size, 3))
         self._sq_sum = 0.0
         self._hits = 0
         self.hull = np.zeros((0, 2))  # (M,2) x-z in the table frame, CCW
@@ -159,7 +162,7 @@ class PlaneEstimator:
         self._candidates.clear()
         self._disagree = 0
         self._frames_since_check = 0
-        self._cells.clear()
+        self._sums[:] = 0.0
         self._sq_sum = 0.0
         self._hits = 0
         self.hull = np.zeros((0, 2))
@@ -191,23 +194,16 @@ class PlaneEstimator:
             return False
         local = points_to_table(self.T_SP, pts[mask])
         xz = local[:, [0, 2]]
-        near = np.all(np.abs(xz) <= cfg.max_extent, axis=1)
-        xz = xz[near]
+        cells = np.floor(xz / cfg.cell).astype(np.int64) + self._half
+        near = np.all((cells >= 0) & (cells < self._size), axis=1)
+        xz, cells = xz[near], cells[near]
+        if not len(xz):
+            return False
         self._sq_sum += float(np.sum(dist[mask][near] ** 2))
-        cells, inverse = np.unique(np.floor(xz / cfg.cell).astype(np.int64), axis=0, return_inverse=True)
-        sums = np.zeros((len(cells), 3))
-        np.add.at(sums, inverse.reshape(-1), np.column_stack([xz, np.ones(len(xz))]))
-        for (i, j), (sx, sz, hits) in zip(map(tuple, cells), sums, strict=True):
-            c = self._cells.get((i, j))
-            if c is None:
-                self._cells[(i, j)] = [sx, sz, hits]
-            else:
-                c[0] += sx
-                c[1] += sz
-                c[2] += hits
+        flat = cells[:, 0] * self._size + cells[:, 1]
+        np.add.at(self._sums, flat, np.column_stack([xz, np.ones(len(xz))]))
         self._hits += len(xz)
-        if self._hits:
-            self.rms = math.sqrt(self._sq_sum / self._hits)
+        self.rms = math.sqrt(self._sq_sum / self._hits)
         self.hull = self._table_hull()
         if self._hull_differs(self.hull, self._reported_hull):
             self._reported_hull = self.hull.copy()
@@ -216,33 +212,34 @@ class PlaneEstimator:
 
     def _table_hull(self) -> np.ndarray:
         """Convex hull of the largest connected group of occupied cells (cell means as points)."""
-        if not self._cells:
+        sums = self._sums.reshape(self._size, self._size, 3)
+        occupied = sums[:, :, 2] > 0
+        rows = np.flatnonzero(occupied.any(axis=1))
+        cols = np.flatnonzero(occupied.any(axis=0))
+        if not len(rows):
             return np.zeros((0, 2))
-        keys = np.array(list(self._cells.keys()), dtype=np.int64)
-        vals = np.array(list(self._cells.values()), dtype=float)
-        lo = keys.min(axis=0)
-        idx = keys - lo
-        grid = np.zeros(tuple(idx.max(axis=0) + 1), dtype=bool)
-        grid[idx[:, 0], idx[:, 1]] = True
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        grid = occupied[box]
+        vals = sums[box]
         linked = grid
         if self.config.link_cells > 0:
-            linked = ndimage.binary_dilation(grid, structure=np.ones((3, 3), bool),
+            linked = ndimage.binary_dilation(np.pad(grid, self.config.link_cells), structure=np.ones((3, 3), bool),
                                              iterations=self.config.link_cells)
+            k = self.config.link_cells
+            linked = linked[k:-k, k:-k]
         labels, count = ndimage.label(linked, structure=np.ones((3, 3), bool))
-        cell_label = labels[idx[:, 0], idx[:, 1]]
+        labels = np.where(grid, labels, 0)
         if count > 1:
-            weight = np.bincount(cell_label, weights=vals[:, 2], minlength=count + 1)
+            weight = np.bincount(labels.ravel(), weights=vals[:, :, 2].ravel(), minlength=count + 1)
             weight[0] = 0.0
-            keep = cell_label == int(np.argmax(weight))
+            keep = labels == int(np.argmax(weight))
         else:
-            keep = np.ones(len(keys), dtype=bool)
-        means = vals[keep, :2] / vals[keep, 2:3]
+            keep = grid
+        kept = vals[keep]
+        means = kept[:, :2] / kept[:, 2:3]
         if len(means) < 3:
             return np.zeros((0, 2))
-        try:
-            hull = np.asarray(convex_hull(means), dtype=float).reshape(-1, 2)
-        except ValueError:
-            return np.zeros((0, 2))
+        hull = np.asarray(convex_hull(means), dtype=float).reshape(-1, 2)
         if len(hull) < 3 or polygon_area(hull) <= 0.0:
             return np.zeros((0, 2))
         return hull
