@@ -62,10 +62,6 @@ class ServerStats:
         k: deque(maxlen=512) for k in ("decode", "preprocess", "infer", "postprocess", "align", "encode", "total")
     })
 
-    @property
-    def error_count(self) -> int:
-        return sum(self.errors.values())
-
     def median_ms(self, stage: str) -> float:
         values = self.stage_ms[stage]
         return float(np.median(values)) if values else float("nan")
@@ -185,6 +181,7 @@ class DepthServer:
             # Replying here is one small encode; blocking Zenoh's thread on a full queue would be worse.
             self._reply_error(query, f"depth worker {self.name} is busy ({self._queue.maxsize} requests queued)",
                               "busy")
+            query.drop()
 
     def _serve(self) -> None:
         while not self._stop.is_set():

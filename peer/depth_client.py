@@ -21,7 +21,7 @@ import zenoh
 
 from peer.render import ORACLE_LABEL
 from shared.errors import UserError
-from shared.protocol import DepthError, DepthRequest, ProtocolError, decode_depth_reply, key_depth
+from shared.protocol import DepthError, DepthRequest, ProtocolError, check_id, decode_depth_reply, key_depth
 
 log = logging.getLogger("coplanar.depth_client")
 
@@ -97,6 +97,7 @@ class DepthClient:
                  max_side: int | None = None) -> None:
         if enc not in ("jpeg", "png"):
             raise ValueError(f"enc must be 'jpeg' or 'png', not {enc!r}")
+        check_id(peer, "peer id")  # a bad id would have every request refused by the worker
         self.session = session
         self.model = model
         self.key = key_depth(model)
