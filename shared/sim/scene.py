@@ -150,9 +150,17 @@ def _tex_size(extent_m: float, px_per_m: float, cap: int) -> int:
     return int(min(cap, max(64, 64 * math.ceil(extent_m * px_per_m / 64))))
 
 
+LIGHT = np.array([0.4, -0.3, 1.0]) / np.linalg.norm([0.4, -0.3, 1.0])   # towards a window high to one side
+
+
 def _quad(name: str, origin, u, v, img: np.ndarray, decal: bool = False) -> Quad:
-    return Quad(name, np.asarray(origin, float), np.asarray(u, float), np.asarray(v, float),
-                textures.pyramid(img), decal)
+    """A quad with its texture lit once by a distant light (flat shading is exact for a
+    plane): faces of one box differ in brightness, which reads as 3D to people and depth
+    networks alike. Decals take the light of the surface they lie on."""
+    u, v = np.asarray(u, float), np.asarray(v, float)
+    shade = 0.62 + 0.38 * max(0.0, float(_visible_normal(u, v) @ LIGHT))
+    lit = np.clip(img.astype(np.float32) * shade + 0.5, 0, 255).astype(np.uint8)
+    return Quad(name, np.asarray(origin, float), u, v, textures.pyramid(lit), decal)
 
 
 def _textured(rng: np.random.Generator, w_m: float, h_m: float, px_per_m: float, kind: str,

@@ -182,57 +182,181 @@ def finish(img_f: np.ndarray, rng: np.random.Generator, grain: float = 6.0) -> n
     return np.clip(img_f, 0, 255).astype(np.uint8)
 
 
-def wood(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
+WOOD_TONES = np.array([[40, 62, 96], [62, 98, 146], [92, 140, 190], [120, 170, 215]], np.float32)   # BGR
+FLOOR_TONES = {"wood": WOOD_TONES, "stone": np.array([[95, 100, 105], [140, 145, 150], [175, 178, 182]], np.float32),
+               "carpet": np.array([[70, 60, 50], [105, 90, 80], [130, 120, 110]], np.float32)}
+WALL_TONES = np.array([[200, 214, 226], [214, 222, 228], [190, 205, 215], [222, 226, 222], [180, 200, 205]],
+                      np.float32)
+
+
+def _tones(rng: np.random.Generator, tones: np.ndarray, n: int, spread: float) -> np.ndarray:
+    """`n` sorted colours near a randomly chosen natural tone (no garish hues)."""
+    base = tones[rng.integers(0, len(tones))]
+    cols = np.clip(base + rng.normal(0, spread, (n, 3)) + rng.normal(0, spread * 0.5, (n, 1)), 0, 255)
+    return cols[np.argsort(cols.sum(1))].astype(np.float32)
+
+
+def wood(h: int, w: int, rng: np.random.Generator, grain_px: float | None = None) -> np.ndarray:
     """Wood-grain-like field: long streaks warped by low-frequency noise, plus knots."""
-    warp = value_noise(h, w, rng, base_cell=h / 3, octaves=3)
-    streak = value_noise(h, w, rng, base_cell=max(h / 90, 2), octaves=4, aniso=12.0)
-    ys = np.arange(h, dtype=np.float32)[:, None] / h
-    rings = 0.5 + 0.5 * np.sin(2 * np.pi * (ys * rng.uniform(9, 15) + 3.0 * warp))
+    grain_px = grain_px or max(h / 90, 2)
+    warp = value_noise(h, w, rng, base_cell=max(h, w) / 3, octaves=3)
+    streak = value_noise(h, w, rng, base_cell=grain_px, octaves=4, aniso=12.0)
+    ys = np.arange(h, dtype=np.float32)[:, None] / max(grain_px * 40, 1)
+    rings = 0.5 + 0.5 * np.sin(2 * np.pi * (ys * rng.uniform(0.8, 1.4) + 3.0 * warp))
     field = np.clip(0.45 * rings + 0.55 * streak, 0, 1)
-    img = colorize(field, random_palette(rng, 3, 70, 170))
-    out = finish(img, rng, 5.0)
+    out = finish(colorize(field, _tones(rng, WOOD_TONES, 3, 25)), rng, 4.0)
     for _ in range(int(rng.integers(3, 8))):
         c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
-        r = int(rng.uniform(0.01, 0.03) * h) + 2
+        r = int(rng.uniform(0.3, 1.0) * grain_px * 3) + 2
         for k in range(4):
             cv2.ellipse(out, c, (r * (k + 1) * 2, r * (k + 1)), 0, 0, 360,
-                        tuple(int(x) for x in rng.integers(30, 110, 3)), 1, cv2.LINE_AA)
+                        tuple(int(x) for x in rng.integers(25, 80, 3)), 1, cv2.LINE_AA)
     return out
+
+
+def _frame_picture(rng: np.random.Generator, w: int, h: int) -> np.ndarray:
+    """A framed picture: a small noisy 'painting' of shapes inside a dark or light border."""
+    field = value_noise(h, w, rng, base_cell=max(h / 4, 2), octaves=5)
+    pic = finish(colorize(field, random_palette(rng, 4, 40, 220)), rng, 4.0)
+    scatter_shapes(pic, rng, 12, (max(3, w / 12), max(4, w / 3)), contrast=True)
+    b = max(2, min(w, h) // 12)
+    col = tuple(int(x) for x in (rng.integers(10, 50, 3) if rng.random() < 0.6 else rng.integers(200, 245, 3)))
+    cv2.rectangle(pic, (0, 0), (w - 1, h - 1), col, b)
+    return pic
 
 
 def surface(h: int, w: int, rng: np.random.Generator, px_per_m: float, kind: str) -> np.ndarray:
     """A texture for one kind of surface ("floor", "wall", "ceiling", "box", "leg", "side")."""
+    area = h * w / px_per_m ** 2
     if kind == "floor":
-        field = value_noise(h, w, rng, base_cell=0.6 * px_per_m, octaves=7)
-        img = finish(colorize(field, random_palette(rng, 4, 60, 160)), rng, 8.0)
-        scatter_shapes(img, rng, int(h * w / (0.05 * px_per_m ** 2)), (0.02 * px_per_m, 0.3 * px_per_m))
-        scatter_text(img, rng, int(h * w / (0.4 * px_per_m ** 2)), (0.03 * px_per_m, 0.15 * px_per_m))
+        style = ("wood", "stone", "carpet")[int(rng.integers(0, 3))]
+        if style == "wood":
+            img = wood(h, w, rng, grain_px=0.004 * px_per_m + 1)
+            # Planks of random lengths and widths: seams everywhere, but nothing repeats.
+            y = 0.0
+            while y < h:
+                ph = rng.uniform(0.12, 0.2) * px_per_m
+                x = -rng.uniform(0, 1.5) * px_per_m
+                while x < w:
+                    pl = rng.uniform(0.6, 1.8) * px_per_m
+                    x0, y0, x1, y1 = int(max(x, 0)), int(y), int(min(x + pl, w)), int(min(y + ph, h))
+                    img[y0:y1, x0:x1] = np.clip(img[y0:y1, x0:x1] * rng.uniform(0.8, 1.2), 0, 255).astype(np.uint8)
+                    cv2.line(img, (int(x), y0), (int(x), y1), (30, 40, 55), 2, cv2.LINE_AA)
+                    x += pl
+                cv2.line(img, (0, int(y)), (w, int(y)), (30, 40, 55), 2, cv2.LINE_AA)
+                y += ph
+        else:
+            field = value_noise(h, w, rng, base_cell=0.5 * px_per_m, octaves=8, persistence=0.65)
+            img = finish(colorize(field, _tones(rng, FLOOR_TONES[style], 4, 30)), rng, 9.0)
+            if style == "stone":
+                y = 0.0
+                while y < h:
+                    th = rng.uniform(0.3, 0.6) * px_per_m
+                    x = -rng.uniform(0, 0.6) * px_per_m
+                    while x < w:
+                        tw = rng.uniform(0.3, 0.7) * px_per_m
+                        cv2.rectangle(img, (int(x), int(y)), (int(x + tw), int(y + th)), (70, 72, 75), 2, cv2.LINE_AA)
+                        x += tw
+                    y += th
+        # Clutter: a rug, cables, stains, scraps of paper.
+        for _ in range(int(rng.integers(1, 3))):
+            rw, rh = (rng.uniform(0.8, 1.6, 2) * px_per_m).astype(int) + 8
+            rug = finish(colorize(value_noise(int(rh), int(rw), rng, 0.15 * px_per_m, 6),
+                                  random_palette(rng, 4, 50, 190)), rng, 6.0)
+            scatter_shapes(rug, rng, 40, (0.03 * px_per_m, 0.2 * px_per_m), contrast=True)
+            cv2.rectangle(rug, (0, 0), (int(rw) - 1, int(rh) - 1), tuple(int(c) for c in rng.integers(20, 90, 3)),
+                          max(3, int(0.04 * px_per_m)))
+            paste_rotated(img, rug, (rng.uniform(0, w), rng.uniform(0, h)), rng.uniform(0, 180))
+        scatter_shapes(img, rng, int(6 * area), (0.02 * px_per_m, 0.2 * px_per_m))
+        for _ in range(int(1.5 * area)):
+            pw = int(rng.uniform(0.1, 0.3) * px_per_m) + 8
+            paste_rotated(img, paper_patch(rng, pw, int(pw * 1.4)), (rng.uniform(0, w), rng.uniform(0, h)),
+                          rng.uniform(0, 360))
     elif kind == "wall":
-        field = value_noise(h, w, rng, base_cell=0.8 * px_per_m, octaves=7)
-        img = finish(colorize(field, random_palette(rng, 3, 110, 210)), rng, 7.0)
-        scatter_shapes(img, rng, int(h * w / (0.06 * px_per_m ** 2)), (0.03 * px_per_m, 0.4 * px_per_m))
-        scatter_text(img, rng, int(h * w / (0.3 * px_per_m ** 2)), (0.04 * px_per_m, 0.25 * px_per_m))
-        for _ in range(max(1, int(w / px_per_m / 1.5))):
-            pw, ph = (rng.uniform(0.3, 0.8, 2) * px_per_m).astype(int) + 8
-            poster = paper_patch(rng, int(pw), int(ph))
-            scatter_shapes(poster, rng, 25, (4, pw / 3))
-            paste_rotated(img, poster, (rng.uniform(0, w), rng.uniform(0.2 * h, 0.7 * h)), rng.normal(0, 4))
+        field = value_noise(h, w, rng, base_cell=0.8 * px_per_m, octaves=8, persistence=0.6)
+        img = finish(colorize(field, _tones(rng, WALL_TONES, 3, 12)), rng, 5.0)
+        # Skirting board along the floor (texture y grows downward, the wall's bottom is y = h).
+        sk = int(0.1 * px_per_m)
+        img[h - sk:] = np.clip(img[h - sk:].astype(np.float32) * 0.55, 0, 255).astype(np.uint8)
+        cv2.line(img, (0, h - sk), (w, h - sk), (40, 45, 50), 2, cv2.LINE_AA)
+        for _ in range(max(2, int(1.2 * w / px_per_m))):
+            pw, ph = (rng.uniform(0.25, 0.9, 2) * px_per_m).astype(int) + 8
+            if rng.random() < 0.5:
+                item = paper_patch(rng, int(pw), int(ph))
+                scatter_shapes(item, rng, 20, (4, pw / 3), contrast=True)
+                scatter_text(item, rng, 3, (ph / 12, ph / 6), contrast=True)
+            else:
+                item = _frame_picture(rng, int(pw), int(ph))
+            paste_rotated(img, item, (rng.uniform(0, w), rng.uniform(0.15 * h, 0.6 * h)), rng.normal(0, 2))
+        # A window or a whiteboard, shelves with books: large structures with many corners.
+        for _ in range(max(1, int(w / px_per_m / 2.5))):
+            ww, wh = int(rng.uniform(0.8, 1.4) * px_per_m), int(rng.uniform(0.6, 1.0) * px_per_m)
+            x, y = int(rng.uniform(0, max(1, w - ww))), int(rng.uniform(0.1 * h, max(0.1 * h + 1, 0.5 * h - wh / 2)))
+            if rng.random() < 0.5:      # window: bright panes, dark frame and mullions
+                panes = finish(colorize(value_noise(wh, ww, rng, wh / 2, 4), _tones(rng, WALL_TONES, 2, 10)) * 1.1,
+                               rng, 3.0)
+                img[y:y + wh, x:x + ww] = panes[: h - y, : w - x]
+                nx, ny = int(rng.integers(2, 4)), int(rng.integers(2, 4))
+                for k in range(nx + 1):
+                    cv2.line(img, (x + k * (ww - 1) // nx, y), (x + k * (ww - 1) // nx, y + wh), (50, 55, 60), 6)
+                for k in range(ny + 1):
+                    cv2.line(img, (x, y + k * (wh - 1) // ny), (x + ww, y + k * (wh - 1) // ny), (50, 55, 60), 6)
+            else:                       # whiteboard with writing
+                board = np.full((wh, ww, 3), 238, np.uint8)
+                scatter_text(board, rng, 14, (wh / 20, wh / 8), contrast=True)
+                scatter_shapes(board, rng, 8, (wh / 12, wh / 3), alpha_fill=False, contrast=True)
+                cv2.rectangle(board, (0, 0), (ww - 1, wh - 1), (140, 140, 145), 8)
+                img[y:y + wh, x:x + ww] = board[: h - y, : w - x]
+        for _ in range(int(rng.integers(1, 3))):
+            sw = int(rng.uniform(0.6, 1.2) * px_per_m)
+            x, y = int(rng.uniform(0, max(1, w - sw))), int(rng.uniform(0.3 * h, 0.7 * h))
+            bx = x
+            while bx < x + sw:          # a row of books standing on a shelf board
+                bw_, bh_ = int(rng.uniform(0.02, 0.05) * px_per_m) + 2, int(rng.uniform(0.15, 0.28) * px_per_m)
+                col = tuple(int(c) for c in rng.integers(20, 220, 3))
+                cv2.rectangle(img, (bx, y - bh_), (bx + bw_, y), col, -1)
+                cv2.rectangle(img, (bx, y - bh_), (bx + bw_, y), (20, 20, 20), 1)
+                bx += bw_ + int(rng.integers(0, 3))
+            cv2.rectangle(img, (x - 5, y), (x + sw + 5, y + int(0.025 * px_per_m)), (60, 90, 120), -1)
+        # A few sockets and switches near the floor and by the door height.
+        for _ in range(int(rng.integers(1, 4))):
+            x, y = int(rng.uniform(0, w)), int(rng.uniform(0.55 * h, 0.85 * h))
+            s_ = int(0.08 * px_per_m)
+            cv2.rectangle(img, (x, y), (x + s_, y + s_), (235, 238, 240), -1)
+            cv2.rectangle(img, (x, y), (x + s_, y + s_), (120, 125, 130), 1, cv2.LINE_AA)
     elif kind == "ceiling":
         field = value_noise(h, w, rng, base_cell=0.5 * px_per_m, octaves=6)
-        img = finish(colorize(field, random_palette(rng, 2, 170, 235)), rng, 5.0)
-        scatter_shapes(img, rng, int(h * w / (0.2 * px_per_m ** 2)), (0.03 * px_per_m, 0.3 * px_per_m))
-    else:
-        field = value_noise(h, w, rng, base_cell=max(0.1 * px_per_m, 4), octaves=6)
-        img = finish(colorize(field, random_palette(rng, 3, 40, 220)), rng, 6.0)
-        scatter_shapes(img, rng, int(h * w / (0.004 * px_per_m ** 2)) + 6, (0.01 * px_per_m, 0.08 * px_per_m))
-        scatter_text(img, rng, int(h * w / (0.01 * px_per_m ** 2)) + 3, (0.01 * px_per_m, 0.05 * px_per_m))
+        img = finish(colorize(field, _tones(rng, WALL_TONES, 2, 8)), rng, 4.0)
+        for _ in range(int(rng.integers(2, 5))):
+            c = (int(rng.uniform(0, w)), int(rng.uniform(0, h)))
+            r = int(rng.uniform(0.12, 0.25) * px_per_m)
+            cv2.circle(img, c, r, (250, 252, 252), -1, cv2.LINE_AA)
+            cv2.circle(img, c, r, (150, 150, 150), 2, cv2.LINE_AA)
+    elif kind in ("leg", "side"):
+        img = wood(h, w, rng, grain_px=0.003 * px_per_m + 1)
+        scatter_shapes(img, rng, int(200 * area) + 4, (0.005 * px_per_m, 0.03 * px_per_m))
+    else:   # "box": a printed product box, a book or a tin
+        field = value_noise(h, w, rng, base_cell=max(0.08 * px_per_m, 4), octaves=6)
+        img = finish(colorize(field, random_palette(rng, 3, 50, 210)), rng, 5.0)
+        for _ in range(int(rng.integers(1, 3))):
+            lw, lh = int(rng.uniform(0.3, 0.8) * w) + 4, int(rng.uniform(0.15, 0.4) * h) + 4
+            label = np.full((lh, lw, 3), rng.integers(215, 250), np.uint8)
+            scatter_text(label, rng, 5, (lh / 8, lh / 3), dark=True)
+            img_y, img_x = int(rng.uniform(0, max(1, h - lh))), int(rng.uniform(0, max(1, w - lw)))
+            img[img_y:img_y + lh, img_x:img_x + lw] = label[: h - img_y, : w - img_x]
+        scatter_shapes(img, rng, int(h * w / (0.004 * px_per_m ** 2)) + 6, (0.01 * px_per_m, 0.06 * px_per_m),
+                       contrast=True)
+        scatter_text(img, rng, int(h * w / (0.01 * px_per_m ** 2)) + 3, (0.01 * px_per_m, 0.05 * px_per_m),
+                     contrast=True)
     return img
 
 
 def table_top(h: int, w: int, rng: np.random.Generator, px_per_m: float) -> np.ndarray:
     """Wood grain covered with scattered printed papers, notes and doodles."""
-    img = wood(h, w, rng)
-    scatter_shapes(img, rng, int(h * w / (0.004 * px_per_m ** 2)), (0.005 * px_per_m, 0.05 * px_per_m))
+    img = wood(h, w, rng, grain_px=0.003 * px_per_m + 1)
+    # Desk clutter: pens, coins, clips, scribbles — corners between the papers.
+    scatter_shapes(img, rng, int(h * w / (0.012 * px_per_m ** 2)), (0.008 * px_per_m, 0.06 * px_per_m),
+                   contrast=True)
     area_m2 = h * w / px_per_m ** 2
     for _ in range(int(6 * area_m2) + 3):
         pw = int(rng.uniform(0.10, 0.21) * px_per_m)
