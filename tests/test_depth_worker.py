@@ -352,3 +352,32 @@ def test_requests_that_waited_too_long_are_dropped_with_an_error(model):
         server.close()
         peer.close()
         worker.close()
+
+
+def test_a_full_queue_answers_busy_at_once(model):
+    pw, pp = free_port(), free_port()
+    worker = open_session(loopback_config(pw))
+    peer = open_session(loopback_config(pp, [pw]))
+    server = DepthServer(worker, model, MODEL, queue_size=1)
+    try:
+        assert wait_for(lambda: _answers(peer), 10.0)
+        answers: list = []
+        lock = threading.Lock()
+
+        def on_reply(reply):
+            if reply.ok is not None:
+                with lock:
+                    answers.append(decode_depth_reply(reply.ok.payload.to_bytes()))
+
+        payload = DepthRequest("alice", 1, time.time(), "png", _png(ramp_image(240, 320))).encode()
+        for _ in range(20):  # all at once, without waiting for replies
+            peer.get(key_depth(MODEL), on_reply, payload=payload, timeout=10.0)
+        assert wait_for(lambda: len(answers) == 20, 20.0)
+        busy = [a for a in answers if isinstance(a, DepthError)]
+        assert busy and all("busy" in a.error for a in busy)
+        assert any(isinstance(a, DepthReply) for a in answers)
+        assert server.stats.errors["busy"] == len(busy)
+    finally:
+        server.close()
+        peer.close()
+        worker.close()
