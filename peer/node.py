@@ -28,9 +28,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from peer.avatars import draw_overlay
 from peer.network import CoordinationLoop, LocalState, PeerNetwork, prepare_config
 from peer.plane import PlaneConfig, PlaneEstimator
+from peer.render import ORACLE_LABEL, ARRenderer
+from peer.render import Avatar as RenderAvatar
 from shared.datasets import Intrinsics, open_source, read_groundtruth
 from shared.errors import UserError
 from shared.geometry import camera_in_shared, inv_se3, to_pq
@@ -187,6 +188,7 @@ class PeerProcess:
         self.frames_dropped = 0
         self.t_lock: float | None = None
         self.wall_s = 0.0
+        self.renderer: ARRenderer | None = None
 
     def run(self) -> int:
         args = self.args
@@ -312,20 +314,33 @@ class PeerProcess:
                     if video is None:
                         video = _open_video(args.ar_video, frame.image.shape[1], frame.image.shape[0],
                                             self.intrinsics.fps or 30.0)
-                    video.write(self._ar_frame(frame.image, tr, coord))
+                    video.write(self._ar_frame(frame, tr, coord))
         finally:
             self.wall_s = time.monotonic() - t_start
             if video is not None:
                 video.release()
 
-    def _ar_frame(self, image: np.ndarray, tr: Tracked, coord: CoordinationLoop) -> np.ndarray:
-        out = image.copy()
+    def _ar_frame(self, frame, tr: Tracked, coord: CoordinationLoop) -> np.ndarray:
+        """The AR view: house on the shared area, the others' avatars, occluded by real depth."""
+        if self.renderer is None:
+            self.renderer = ARRenderer(self.intrinsics)
         if tr.T_SC is None or self.plane.T_SP is None:
+            out = frame.image.copy()
             cv2.putText(out, f"{self.peer_id}: {'tracking' if tr.T_SC is not None else tr.state}, no table yet",
                         (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2)
             return out
-        return draw_overlay(out, self.intrinsics.K, tr.T_SC, self.plane.T_SP, self.plane.hull,
-                            coord.intersection_in_table(), coord.avatars, time.time(), self.peer_id)
+        now = time.time()
+        avatars = [RenderAvatar(peer=a.peer, T_SC=a.T_SC, lost=a.lost(now)) for a in coord.avatars.values()]
+        area = coord.intersection_in_table()
+        if len(area) < 3:
+            area = self.plane.hull
+        # The rendered rooms carry their true depth: the occlusion test's oracle (a depth worker's
+        # model replaces it with --depth-model in the depth helper's pipeline).
+        depth = frame.depth if self.tracker.scaled else None
+        result = self.renderer.render(frame.image, tr.T_SC, self.plane.T_SP, avatars,
+                                      area if len(area) >= 3 else None, depth=depth,
+                                      depth_label=ORACLE_LABEL if depth is not None else None)
+        return result.image
 
     # --- stats -------------------------------------------------------------------------------
     def _write_stats(self, path: Path, coord: CoordinationLoop) -> None:
