@@ -95,6 +95,10 @@ PRESETS: dict[str, Preset] = {
                INVERSE_RELATIVE, "Depth Anything V2 small (ViT-S), 518, relative disparity",
                ("depth_anything_v2_vits", "depth_anything_v2_small", "depth-anything-v2-small",
                 "depth_anything_v2", "depth-anything-v2", "depthanythingv2")),
+        Preset("depth_anything_v2_metric_small", 518, True, "lower_bound", 14, IMAGENET_MEAN, IMAGENET_STD,
+               METRIC, "Depth Anything V2 metric (Hypersim indoor / VKITTI outdoor) small, 518, metres",
+               ("depth_anything_v2_metric", "depth-anything-v2-metric", "metric_hypersim_vits",
+                "metric_vkitti_vits", "depth_anything_v2_metric_hypersim", "depth_anything_v2_metric_vkitti")),
     )
 }
 

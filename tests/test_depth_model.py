@@ -122,3 +122,28 @@ def test_preprocessing_is_rgb_normalised_nchw():
     rgb = cv2.resize(img, (256, 256), interpolation=cv2.INTER_CUBIC)[:, :, ::-1].astype(np.float64) / 255.0
     expected = ((rgb - np.array(m.preset.mean)) / np.array(m.preset.std)).transpose(2, 0, 1)[None]
     np.testing.assert_allclose(x, expected, atol=1e-4)
+
+
+def test_metric_models_pass_through_or_get_a_scale_fit(tmp_path):
+    import time
+
+    import cv2
+
+    from depth_worker.server import DepthPipeline
+    from shared.protocol import DepthReply, DepthRequest
+
+    path = write_test_model(tmp_path / "luma-metric.onnx", size=None, name="luma-metric",
+                            preset="depth_anything_v2_metric_small")
+    model = DepthModel(path)
+    assert model.kind == "metric"
+    ramp = np.linspace(40, 220, 320)[None, :, None] * np.ones((240, 1, 3))
+    img = np.clip(ramp, 0, 255).astype(np.uint8)
+    pred, _ = model.predict(img)
+    rng = np.random.default_rng(2)
+    u, v = rng.integers(10, 310, 100), rng.integers(10, 230, 100)
+    pts = tuple((float(a), float(b), 2.0 * float(pred[b, a])) for a, b in zip(u, v, strict=True))
+    req = DepthRequest("a", 1, time.time(), "png", cv2.imencode(".png", img)[1].tobytes(), pts)
+    plain = DepthPipeline(model, "luma-metric").process(req).reply
+    assert isinstance(plain, DepthReply) and plain.kind == "metric" and plain.scale is None
+    fitted = DepthPipeline(model, "luma-metric", metric_scale_fit=True).process(req).reply
+    assert fitted.kind == "metric" and fitted.scale == pytest.approx(2.0, rel=0.01) and fitted.shift is None
