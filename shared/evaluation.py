@@ -35,10 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plane of the top view (default xy: the sim's world is z up)")
 
 
-def format_tables(ev: metrics.Evaluation, unit_note: str = "") -> str:
-    cols = [("ATE (m)", ev.ate), (f"RPE trans (m){unit_note}", ev.rpe_trans), ("RPE rot (deg)", ev.rpe_rot)]
+def format_tables(ev: metrics.Evaluation, step: str = "1f") -> str:
+    """The paper's Tables 1-2 side by side: rows RMSE … S.D., one column per error kind
+    (RPE over `step`, frames, and over one second)."""
+    cols = [("ATE (m)", ev.ate), (f"RPE trans {step} (m)", ev.rpe_trans), (f"RPE rot {step} (deg)", ev.rpe_rot)]
     if ev.rpe_trans_per_second is not None:
-        cols += [("RPE trans (m/s)", ev.rpe_trans_per_second), ("RPE rot (deg/s)", ev.rpe_rot_per_second)]
+        cols += [("RPE trans 1s (m)", ev.rpe_trans_per_second), ("RPE rot 1s (deg)", ev.rpe_rot_per_second)]
     width = max(len(c[0]) for c in cols) + 2
     lines = ["".ljust(8) + "".join(name.rjust(width) for name, _ in cols)]
     for label, key in ROWS:
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     except metrics.MetricsError as exc:
         raise UserError(f"cannot evaluate {args.est} against {args.gt}: {exc}") from None
     print(f"{args.est} vs {args.gt}: {ev.pairs} matched poses, alignment {args.align} (scale {ev.scale:.4f})")
-    print(format_tables(ev, f" Δ{args.delta_frames}f" if args.delta_frames != 1 else ""))
+    print(format_tables(ev, f"{args.delta_frames}f"))
     if args.json:
         out = ev.as_dict()
         out.update({"est": str(args.est), "gt": str(args.gt), "delta_frames": args.delta_frames})

@@ -202,8 +202,8 @@ class Evaluation:
         return {"align": self.align, "scale": self.scale, "pairs": self.pairs,
                 "alignment": self.S.tolist(),
                 "ate_m": st(self.ate), "rpe_trans_m": st(self.rpe_trans), "rpe_rot_deg": st(self.rpe_rot),
-                "rpe_trans_m_per_s": st(self.rpe_trans_per_second),
-                "rpe_rot_deg_per_s": st(self.rpe_rot_per_second)}
+                "rpe_trans_m_1s": st(self.rpe_trans_per_second),
+                "rpe_rot_deg_1s": st(self.rpe_rot_per_second)}
 
 
 def evaluate(ref_t: np.ndarray, ref: np.ndarray, est_t: np.ndarray, est: np.ndarray, align: str = "se3",
