@@ -10,6 +10,7 @@
 - fairness: three peers (three sessions) sharing one worker, each with a DepthClient
   submitting as fast as it gets answers; replies per peer vs. their mean (target ±10 %);
 - throughput: replies per second of one worker on this CPU with the test model;
+- sharing: two workers on one key, six peer sessions: which worker serves each peer;
 - failover: two workers, the serving one SIGKILLed, time until the other answers.
 
 Prints a table and writes bench/results/depth.json. Timings on a shared machine are
@@ -173,6 +174,39 @@ def bench_fairness(worker_port: int, name: str, image: np.ndarray, seconds: floa
             s.close()
 
 
+def bench_sharing(model: Path, image: np.ndarray, threads: int, peers: int = 6) -> dict:
+    """Two workers on one key, `peers` peer sessions: which worker answers each peer."""
+    ports = [free_port(), free_port()]
+    workers = [spawn_worker(model, "bench-sharing", ports[0], [], threads),
+               spawn_worker(model, "bench-sharing", ports[1], [ports[0]], threads)]
+    zids = [z for _, z in workers]
+    served: list[list[str]] = []
+    try:
+        for i in range(peers):
+            s = open_session(loopback_config(free_port(), ports))
+            try:
+                time.sleep(0.5)
+                client = DepthClient(s, "bench-sharing", deadline_ms=1000, peer=f"peer{i}")
+                seen = []
+                for f in range(12):
+                    client.submit(f, image)
+                    t0 = time.monotonic()
+                    while time.monotonic() - t0 < 2 and (client.latest() is None or client.latest().frame != f):
+                        time.sleep(0.002)
+                    if client.latest() is not None:
+                        seen.append(zids.index(client.latest().worker))
+                client.close()
+                served.append(seen)
+            finally:
+                s.close()
+    finally:
+        for p, _ in workers:
+            stop(p)
+    per_worker = [sum(seen.count(w) for seen in served) for w in (0, 1)]
+    return {"peers": peers, "worker_of_each_reply": served, "replies_per_worker": per_worker,
+            "peers_pinned_to_one_worker": sum(1 for seen in served if len(set(seen)) == 1)}
+
+
 def bench_failover(model: Path, image: np.ndarray, threads: int) -> dict:
     pp = free_port()
     peer = open_session(loopback_config(pp))
@@ -258,6 +292,8 @@ def main() -> int:
         result["fairness_3_peers"] = bench_fairness(wp, name, image, args.seconds)
     finally:
         stop(worker)
+    print("sharing ...", file=sys.stderr)
+    result["sharing_2_workers"] = bench_sharing(args.model, image, args.threads)
     print("failover ...", file=sys.stderr)
     result["failover"] = bench_failover(args.model, image, args.threads)
     result["host"]["load_avg_end"] = os.getloadavg()
@@ -282,6 +318,9 @@ def main() -> int:
     print(f"\nthroughput, one worker, one peer back to back: {tr['throughput_hz']:.1f} replies/s")
     print(f"three peers sharing one worker: replies {fa['replies']}, max deviation from mean "
           f"{100 * fa['max_deviation']:.1f} % (target 10 %), total {fa['total_hz']:.1f} replies/s")
+    sh = result["sharing_2_workers"]
+    print(f"two workers, {sh['peers']} peers: replies per worker {sh['replies_per_worker']}, "
+          f"{sh['peers_pinned_to_one_worker']} of {sh['peers']} peers always served by the same worker")
     fo = result["failover"]
     rec = "never" if fo["recovered_s"] is None else f"{1e3 * fo['recovered_s']:.0f} ms"
     print(f"failover: serving worker SIGKILLed, other worker answered after {rec} ({fo['timeouts']} timeouts)")
