@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -161,6 +162,8 @@ def export_foxglove(recording: Recording, out: Path) -> dict[str, int]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # A table piped into `head` should end quietly, not with a BrokenPipeError traceback.
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     recording = Recording(args.input)
     if args.output.resolve() == recording.path.resolve():
         raise UserError(f"the export would overwrite its input {args.output}; pick another output path")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -270,6 +271,8 @@ def _plot(session: Session, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # A table piped into `head` should end quietly, not with a BrokenPipeError traceback.
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     recording = Recording(args.input)
     report, session = analyse(recording)
     _print_report(report)

@@ -62,7 +62,6 @@ KIND_LIVELINESS = "liveliness"
 KIND_FRAME = "frame"
 KIND_DEPTH_REQUEST = "depth_request"
 KIND_DEPTH_REPLY = "depth_reply"
-KINDS = (KIND_PUBLICATION, KIND_LIVELINESS, KIND_FRAME, KIND_DEPTH_REQUEST, KIND_DEPTH_REPLY)
 
 # A chunk reaches the file when it is full or this old, whichever comes first: a SIGKILL
 # then loses at most this interval plus the writer's lag (bounded loss, at most ~1 s).
@@ -642,7 +641,3 @@ class Recording:
             detail = str(exc) or type(exc).__name__
             self.damage = (f"{self.path} is damaged at byte {offset} of {self.size} ({detail}); read the "
                            f"{self.messages_read} messages before that point")
-
-
-def open_recording(path: str | Path) -> Recording:
-    return Recording(path)
