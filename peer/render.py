@@ -4,9 +4,11 @@ Paper, "Occlusion Rendering Module": Unity draws the virtual content with the vi
 camera at the SLAM pose, and a fragment shader keeps the real image wherever the depth
 map says a real surface is nearer than the virtual one. Here the same happens in numpy:
 
-1. every mesh is moved into the camera frame (T_CS · T_SO), clipped against the near
-   plane and rasterised triangle by triangle with a z-buffer (vectorised barycentric
-   fill over each triangle's bounding box, depth interpolated perspective-correctly);
+1. every mesh is moved into the camera frame (T_CS · T_SO), its back faces culled, the
+   rest clipped against the near plane and rasterised with a z-buffer: a vectorised
+   barycentric fill over each triangle's bounding box (small triangles all in one pass),
+   depth interpolated perspective-correctly; the shared area, flat on the table, is
+   filled by OpenCV with its depth from the plane equation;
 2. per pixel the virtual colour wins only where its depth is smaller than the real
    metric depth (no depth map: no occlusion, as in a plain AR overlay).
 
