@@ -168,6 +168,9 @@ def test_cli_rejects_bad_input_in_one_sentence(tmp_path, capsys):
     assert "--table" in capsys.readouterr().err
     assert cli.main(["sim", "room-a", str(tmp_path / "x"), "--marker-width", "2"]) == 2
     assert "does not fit" in capsys.readouterr().err
+    assert cli.main(["sim", "room-a", str(tmp_path / "x"), "--table", "3x2.5", "--trajectory", "walk-in"]) == 2
+    assert "would leave the room" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_marker_is_found_by_orb_in_the_first_frame(room_a):

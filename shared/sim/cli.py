@@ -12,7 +12,8 @@ from shared.sim.trajectories import TRAJECTORIES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("name", metavar="NAME", help=f"room preset: {', '.join(sorted(PRESETS))}")
+    presets = ", ".join(f"{k} (table {v.table[0]}x{v.table[1]})" for k, v in sorted(PRESETS.items()))
+    parser.add_argument("name", metavar="NAME", help=f"room preset: {presets}")
     parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write the TUM RGB-D sequence into")
     parser.add_argument("--table", metavar="WxD", help="table size in metres, e.g. 1.2x0.8 (default: preset's)")
     parser.add_argument("--marker-width", type=float, help="physical marker width in metres (default 0.20)")

@@ -5,6 +5,20 @@ rgb.txt, rgb/<t>.png, depth.txt, depth/<t>.png (uint16, metres × 5000), groundt
 (camera-to-world), camera.yaml (ORB-SLAM2 settings), marker.png and scene.json.
 scene.json is written last and carries a hash of the spec, so a folder with a matching
 scene.json is a complete render of the same spec and is reused as it is.
+
+scene.json (world frame: z up, floor z = 0, table centred at the origin, metres):
+    name, trajectory, seed, frames, depth_factor (5000), spec (every RoomSpec field),
+    spec_hash, render_version, effects {noise, blur, exposure_drift}
+    camera  {fx, fy, cx, cy, dist [k1 k2 p1 p2 k3], width, height, fps}
+    table   {size [W, D], height, plane {normal [0,0,1], offset -height} (n·x + offset = 0),
+             corners [4 × [x, y, z]] counter-clockwise seen from above}
+    marker  {T_world_marker 4×4 (origin at the centre, x along the image width, y toward
+             the image's top edge, z out of the face = world up), corners [4 × xyz] of
+             image pixels (0,0) (W,0) (W,H) (0,H), width_m, height_m, width_px, height_px,
+             image "marker.png"}
+    boxes   [{center [x, y, z] (footprint centre on the table top), size [sx, sy, sz], yaw}]
+    room    {x_min, x_max, y_min, y_max, wall_height}
+marker.png is the marker's texture as printed; in the frames it is lit like the table top.
 """
 
 from __future__ import annotations
@@ -28,7 +42,7 @@ from shared.sim.renderer import Camera, Renderer, distortion_maps
 from shared.sim.scene import PRESETS, RoomSpec, build_scene
 
 # Bump when the renderer's output changes, so caches made by older code are redone.
-RENDER_VERSION = 1
+RENDER_VERSION = 2
 DEPTH_FACTOR = 5000.0
 NOISE_SIGMA = 2.5
 EXPOSURE_FRACTION = 0.5     # of the frame interval the shutter is open (motion blur length)
@@ -49,6 +63,13 @@ def room_spec(name: str, **overrides) -> RoomSpec:
         raise ValueError("frames must be ≥ 1, fps > 0, table sides > 0.2 m and marker width > 0")
     if spec.marker_width > 0.9 * min(spec.table):
         raise ValueError(f"a {spec.marker_width} m marker does not fit on a {spec.table[0]}x{spec.table[1]} table")
+    x0, x1, y0, y1 = spec.room
+    C = trajectories.poses(dataclasses.replace(spec, frames=min(spec.frames, 3000)))[1][:, :3, 3]
+    margin = 0.25
+    if (C[:, 0].min() < x0 + margin or C[:, 0].max() > x1 - margin or C[:, 1].min() < y0 + margin
+            or C[:, 1].max() > y1 - margin):
+        raise ValueError(f"a {spec.table[0]}x{spec.table[1]} table is too big for {name} "
+                         f"({x1 - x0:.1f}x{y1 - y0:.1f} m): the {spec.trajectory} path would leave the room")
     return spec
 
 
