@@ -9,6 +9,7 @@ Every broken input is a `UserError` with one sentence naming the file and the fi
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import re
 import time
@@ -210,17 +211,19 @@ def write_tum(path: str | Path, timestamps: np.ndarray, T: np.ndarray) -> None:
 
 # ---------------------------------------------------------------------------- frame sources
 
-class FrameSource:
+class FrameSource(abc.ABC):
     """Iterable of `Frame`s with `.intrinsics`; `len()` where the count is known."""
 
     intrinsics: Intrinsics
     name: str
 
+    @abc.abstractmethod
     def __iter__(self) -> Iterator[Frame]:
-        raise TypeError(f"{type(self).__name__} must implement __iter__")
+        """Frames in order, from the first each time for files."""
 
     def close(self) -> None:
-        """Release a device or file handle; a no-op for file lists."""
+        """Release a device or file handle; file lists hold none."""
+        return None
 
     def __enter__(self):
         return self
