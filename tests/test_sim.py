@@ -93,7 +93,10 @@ def test_marker_is_visible_where_its_corners_project(room_a):
 
 def test_rendering_is_deterministic_and_cached(room_a, tmp_path):
     spec = room_spec("room-a", frames=4)
-    again = SequenceRenderer(spec).render(2)
+    seq = SequenceRenderer(spec)
+    again = seq.render(2)
+    marker_tex = next(q for q in seq.scene.quads if q.name == "marker").levels[0]
+    assert np.array_equal(marker_tex, cv2.imread(str(room_a / "marker.png"))), "marker.png is the exact texture"
     on_disk = cv2.imread(str(room_a / "rgb" / f"{2 / 30:.6f}.png"))
     assert np.array_equal(again.image, on_disk)
     stamp = (room_a / "scene.json").stat().st_mtime_ns

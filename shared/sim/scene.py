@@ -151,16 +151,19 @@ def _tex_size(extent_m: float, px_per_m: float, cap: int) -> int:
 
 
 LIGHT = np.array([0.4, -0.3, 1.0]) / np.linalg.norm([0.4, -0.3, 1.0])   # towards a window high to one side
+AMBIENT, DIFFUSE = 0.62, 0.38
 
 
 def _quad(name: str, origin, u, v, img: np.ndarray, decal: bool = False) -> Quad:
     """A quad with its texture lit once by a distant light (flat shading is exact for a
     plane): faces of one box differ in brightness, which reads as 3D to people and depth
-    networks alike. Decals take the light of the surface they lie on."""
+    networks alike. Normalised so upward faces (floor, table top, the marker) keep their
+    texture exactly: marker.png is byte for byte what the camera sees, before effects."""
     u, v = np.asarray(u, float), np.asarray(v, float)
-    shade = 0.62 + 0.38 * max(0.0, float(_visible_normal(u, v) @ LIGHT))
-    lit = np.clip(img.astype(np.float32) * shade + 0.5, 0, 255).astype(np.uint8)
-    return Quad(name, np.asarray(origin, float), u, v, textures.pyramid(lit), decal)
+    shade = (AMBIENT + DIFFUSE * max(0.0, float(_visible_normal(u, v) @ LIGHT))) / (AMBIENT + DIFFUSE * LIGHT[2])
+    if abs(shade - 1.0) > 1e-9:
+        img = np.clip(img.astype(np.float32) * min(shade, 1.0) + 0.5, 0, 255).astype(np.uint8)
+    return Quad(name, np.asarray(origin, float), u, v, textures.pyramid(img), decal)
 
 
 def _textured(rng: np.random.Generator, w_m: float, h_m: float, px_per_m: float, kind: str,

@@ -18,7 +18,7 @@ scene.json (world frame: z up, floor z = 0, table centred at the origin, metres)
              image "marker.png"}
     boxes   [{center [x, y, z] (footprint centre on the table top), size [sx, sy, sz], yaw}]
     room    {x_min, x_max, y_min, y_max, wall_height}
-marker.png is the marker's texture as printed; in the frames it is lit like the table top.
+marker.png is exactly the marker's texture (upward faces are not darkened by the light).
 """
 
 from __future__ import annotations
