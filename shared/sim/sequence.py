@@ -42,7 +42,7 @@ from shared.sim.renderer import Camera, Renderer, distortion_maps
 from shared.sim.scene import PRESETS, RoomSpec, build_scene
 
 # Bump when the renderer's output changes, so caches made by older code are redone.
-RENDER_VERSION = 2
+RENDER_VERSION = 3
 DEPTH_FACTOR = 5000.0
 NOISE_SIGMA = 2.5
 EXPOSURE_FRACTION = 0.5     # of the frame interval the shutter is open (motion blur length)
