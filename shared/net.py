@@ -24,8 +24,8 @@ DEFAULT_LEASE_MS = 3000
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=("peer", "client"), default="peer",
-                   help="zenoh session mode (default: peer)")
+    g.add_argument("--mode", choices=("peer", "client"), default=None,
+                   help="zenoh session mode (default: peer, or what --config says)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -34,30 +34,35 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
                    help="zenoh json5 configuration file; the flags above override it")
     g.add_argument("--no-multicast", action="store_true",
                    help="disable multicast scouting (use with --connect/--listen)")
-    g.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS,
-                   help=f"link lease: how fast a silently lost peer is noticed (default {DEFAULT_LEASE_MS})")
+    g.add_argument("--lease-ms", type=int, default=None,
+                   help=f"link lease: how fast a silently lost peer is noticed (default {DEFAULT_LEASE_MS}, "
+                        "or what --config says)")
 
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return make_config(
-        mode=getattr(args, "mode", "peer"),
+        mode=getattr(args, "mode", None),
         connect=getattr(args, "connect", []) or [],
         listen=getattr(args, "listen", []) or [],
         config_file=getattr(args, "config", None),
         multicast=not getattr(args, "no_multicast", False),
-        lease_ms=getattr(args, "lease_ms", DEFAULT_LEASE_MS),
+        lease_ms=getattr(args, "lease_ms", None),
     )
 
 
 def make_config(
     *,
-    mode: str = "peer",
+    mode: str | None = None,
     connect: list[str] | tuple[str, ...] = (),
     listen: list[str] | tuple[str, ...] = (),
     config_file: Path | None = None,
     multicast: bool = True,
-    lease_ms: int = DEFAULT_LEASE_MS,
+    lease_ms: int | None = None,
 ) -> zenoh.Config:
+    """Flags over the config file over coplanar's defaults (peer mode, 3 s lease, timestamps on).
+
+    `mode` and `lease_ms` left as None keep what the file says, or the defaults without a file.
+    """
     if config_file is not None:
         path = Path(config_file)
         if not path.is_file():
@@ -68,17 +73,29 @@ def make_config(
             raise UserError(f"zenoh config file {path} is not valid json5 zenoh config ({exc}); fix the file") from exc
     else:
         conf = zenoh.Config()
-    try:
-        conf.insert_json5("mode", json.dumps(mode))
-        if connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        if not multicast:
-            conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
-    except Exception as exc:
-        raise UserError(f"zenoh rejected the connection flags ({exc}); check --connect/--listen endpoints") from exc
+    if mode is None and config_file is None:
+        mode = "peer"
+    if lease_ms is None and config_file is None:
+        lease_ms = DEFAULT_LEASE_MS
+    settings: list[tuple[str, str, str]] = [
+        # zenoh.ext advanced publishers (history for late joiners) refuse to start without timestamps.
+        ("timestamping/enabled", "true", "timestamping"),
+    ]
+    if mode is not None:
+        settings.append(("mode", json.dumps(mode), "--mode"))
+    if connect:
+        settings.append(("connect/endpoints", json.dumps(list(connect)), "--connect"))
+    if listen:
+        settings.append(("listen/endpoints", json.dumps(list(listen)), "--listen"))
+    if not multicast:
+        settings.append(("scouting/multicast/enabled", "false", "--no-multicast"))
+    if lease_ms is not None:
+        settings.append(("transport/link/tx/lease", str(int(lease_ms)), "--lease-ms"))
+    for path, value, flag in settings:
+        try:
+            conf.insert_json5(path, value)
+        except Exception as exc:
+            raise UserError(f"zenoh rejected {flag} {value} ({exc}); fix that flag or the config file") from exc
     return conf
 
 

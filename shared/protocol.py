@@ -72,7 +72,8 @@ def _int(m: dict, key: str, lo: int = -(2**63), hi: int = UINT64_MAX) -> int:
 
 
 def _opt_int(m: dict, key: str, lo: int, hi: int) -> int | None:
-    if m.get(key) is None:
+    """A key that must be present but may be nil."""
+    if _require(m, key) is None:
         return None
     return _int(m, key, lo, hi)
 
@@ -94,7 +95,8 @@ def _float(m: dict, key: str, lo: float = -math.inf, hi: float = math.inf) -> fl
 
 
 def _opt_float(m: dict, key: str, lo: float = -math.inf, hi: float = math.inf) -> float | None:
-    if m.get(key) is None:
+    """A key that must be present but may be nil."""
+    if _require(m, key) is None:
         return None
     return _float(m, key, lo, hi)
 
@@ -184,24 +186,76 @@ def _polygon(m: dict, key: str, allow_empty: bool) -> tuple[tuple[float, float],
     # Convexity: every turn is a left turn, up to rounding relative to the polygon's size.
     scale = max(max(abs(x), abs(z)) for x, z in pts) or 1.0
     eps = 1e-9 * scale * scale
+    turning = 0.0
     for i in range(n):
         (ax, az), (bx, bz), (cx, cz) = pts[i], pts[(i + 1) % n], pts[(i + 2) % n]
-        if (bx - ax) * (cz - bz) - (bz - az) * (cx - bx) < -eps:
+        cross = (bx - ax) * (cz - bz) - (bz - az) * (cx - bx)
+        if cross < -eps:
             raise ProtocolError(f"{key!r} is not convex")
+        turning += math.atan2(cross, (bx - ax) * (cx - bx) + (bz - az) * (cz - bz))
+    # Left turns alone admit a star that winds twice; a simple convex polygon turns once.
+    if abs(turning - 2.0 * math.pi) > 1e-6:
+        raise ProtocolError(f"{key!r} winds more than once (not a simple convex polygon)")
     return pts  # type: ignore[return-value]
+
+
+# Keys each message type reads; everything else is skipped without being built, so a
+# small hostile payload cannot make the decoder allocate millions of objects.
+FIELDS: dict[str, frozenset[str]] = {
+    "Pose": frozenset({"v", "peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat"}),
+    "Hull": frozenset({"v", "peer", "seq", "t", "pts", "inliers", "rms", "scaled"}),
+    "Status": frozenset({"v", "peer", "t", "state", "fps", "scaled", "scale", "leader", "rejected"}),
+    "Seats": frozenset({"v", "leader", "epoch", "n", "seats", "t"}),
+    "Intersection": frozenset({"v", "leader", "epoch", "t", "members", "pts", "area"}),
+    "DepthRequest": frozenset({"v", "peer", "frame", "t", "enc", "img", "points"}),
+    "DepthReply": frozenset({"v", "model", "frame", "w", "h", "kind", "dtype", "data", "scale", "shift",
+                             "infer_ms", "total_ms", "error"}),
+    "DepthError": frozenset({"v", "error"}),
+}
+# Bytes one field may span on the wire. Only binary blobs and point lists are big; the
+# rest of a depth message is a few scalars, whatever its total size limit.
+_FIELD_BUDGET_DEFAULT = 4096
+_FIELD_BUDGET: dict[str, int] = {
+    "img": MAX_BYTES["DepthRequest"],
+    "data": MAX_BYTES["DepthReply"],
+    "points": 32 * MAX_DEPTH_POINTS,
+    "pts": MAX_BYTES["Hull"],
+    "seats": MAX_BYTES["Seats"],
+    "members": MAX_BYTES["Intersection"],
+}
 
 
 def _unpack(data: bytes, type_name: str) -> dict:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"{type_name} payload must be bytes")
+    data = bytes(data)
     if len(data) > MAX_BYTES[type_name]:
         raise ProtocolError(f"{type_name} payload of {len(data)} bytes exceeds {MAX_BYTES[type_name]}")
+    known = FIELDS[type_name]
+    m: dict[str, Any] = {}
     try:
-        m = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+        up = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=max(len(data), 1))
+        up.feed(data)
+        for _ in range(up.read_map_header()):
+            start = up.tell()
+            up.skip()
+            if up.tell() - start > 70:  # a key is a short string; anything longer is not ours
+                up.skip()
+                continue
+            key = msgpack.unpackb(data[start:up.tell()], raw=False)
+            start = up.tell()
+            up.skip()
+            if not isinstance(key, str) or key not in known:
+                continue
+            if up.tell() - start > _FIELD_BUDGET.get(key, _FIELD_BUDGET_DEFAULT):
+                raise ProtocolError(f"{type_name} field {key!r} is larger than its limit")
+            m[key] = msgpack.unpackb(data[start:up.tell()], raw=False, strict_map_key=True)
+        if up.tell() != len(data):
+            raise ProtocolError(f"{type_name} payload has trailing bytes after the map")
+    except ProtocolError:
+        raise
     except Exception as exc:  # msgpack raises several types for hostile input; all mean "malformed"
-        raise ProtocolError(f"{type_name} payload is not valid msgpack ({type(exc).__name__})") from None
-    if not isinstance(m, dict):
-        raise ProtocolError(f"{type_name} payload must be a msgpack map")
+        raise ProtocolError(f"{type_name} payload is not a valid msgpack map ({type(exc).__name__})") from None
     v = m.get("v")
     if isinstance(v, bool) or not isinstance(v, int):
         raise ProtocolError("missing or non-integer protocol version 'v'")
@@ -317,7 +371,7 @@ class Status:
     @classmethod
     def decode(cls, data: bytes) -> Status:
         m = _unpack(data, cls.TYPE)
-        leader = m.get("leader")
+        leader = _require(m, "leader")
         return cls(
             peer=_ident(_require(m, "peer"), "'peer'"),
             t=_float(m, "t"),
@@ -374,7 +428,7 @@ class Seats:
             epoch=_int(m, "epoch", 0),
             n=n,
             seats=seats,
-            t=_opt_float(m, "t"),
+            t=None if m.get("t") is None else _float(m, "t"),
         )
 
 
@@ -408,7 +462,7 @@ class Intersection:
             t=_float(m, "t"),
             members=tuple(_ident(x, "member id") for x in members),
             pts=_polygon(m, "pts", allow_empty=True),
-            area=_float(m, "area", 0.0, MAX_POSITION**2),
+            area=_float(m, "area", 0.0, (2 * MAX_POSITION) ** 2),
         )
 
 
@@ -510,7 +564,9 @@ class DepthError:
     error: str
 
     def encode(self) -> bytes:
-        return _pack({"v": VERSION, "error": self.error[:1024]})
+        # Truncate by UTF-8 bytes, not characters, so the result always fits MAX_BYTES["DepthError"].
+        text = self.error.encode("utf-8")[:1024].decode("utf-8", errors="ignore")
+        return _pack({"v": VERSION, "error": text})
 
     @classmethod
     def decode(cls, data: bytes) -> DepthError:
@@ -541,10 +597,15 @@ MESSAGE_CLASSES: dict[str, type] = {
 }
 
 
+RESERVED_ROOMS = frozenset({"depth"})  # coplanar/depth/<model> is the depth service, not a room
+
+
 def check_id(value: str, what: str = "id") -> str:
     """Validate a room, peer or model id for key building; ValueError with the rule otherwise."""
     if not isinstance(value, str) or not _ID_RE.match(value):
         raise ValueError(f"{what} {value!r} must be 1-64 characters of A-Z, a-z, 0-9, '_' or '-'")
+    if what == "room" and value in RESERVED_ROOMS:
+        raise ValueError(f"room {value!r} is reserved for the depth service; choose another room name")
     return value
 
 

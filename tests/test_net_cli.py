@@ -38,11 +38,24 @@ def test_missing_and_broken_config_files_are_one_sentence(tmp_path):
         net.config_from_args(_args("--config", str(bad)))
 
 
-def test_config_file_is_read_and_flags_override(tmp_path):
+def test_config_file_is_kept_unless_a_flag_overrides_it(tmp_path):
     f = tmp_path / "z.json5"
-    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7000"] } }')
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7000"] }, '
+                 'transport: { link: { tx: { lease: 9000 } } } }')
     conf = net.config_from_args(_args("--config", str(f)))
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7000"]
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 9000
+    conf = net.config_from_args(_args("--config", str(f), "--mode", "peer", "--lease-ms", "2000"))
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 2000
+
+
+def test_defaults_without_a_file():
+    conf = net.config_from_args(_args())
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == net.DEFAULT_LEASE_MS
+    assert json.loads(conf.get_json("timestamping/enabled")) is True
 
 
 def test_two_loopback_sessions_talk():
@@ -63,13 +76,15 @@ def test_two_loopback_sessions_talk():
         s2.close()
 
 
-def test_help_lists_exactly_the_registered_commands():
+def test_every_registered_command_answers_help():
     out = subprocess.run([sys.executable, "-m", "peer", "--help"], capture_output=True, text=True, check=True).stdout
-    for name, module, _ in cli.COMMANDS:
+    for name, _, _ in cli.COMMANDS:
         assert name in out
-        mod = __import__(module, fromlist=["run"])
-        assert callable(mod.run) and callable(mod.add_arguments)
-    listed = {n for n, _, _ in cli.COMMANDS}
-    for candidate in ("sim", "track", "eval", "peer", "depth-worker", "record", "replay", "inspect", "export", "demo"):
-        if candidate not in listed:
-            assert f"    {candidate} " not in out, f"{candidate} is listed but not registered"
+        sub = subprocess.run([sys.executable, "-m", "peer", name, "--help"], capture_output=True, text=True)
+        assert sub.returncode == 0, f"coplanar {name} --help failed: {sub.stderr[-500:]}"
+        assert "usage: coplanar " + name in sub.stdout
+
+
+def test_unknown_command_is_a_usage_error():
+    r = subprocess.run([sys.executable, "-m", "peer", "teleport"], capture_output=True, text=True)
+    assert r.returncode == 2 and "invalid choice" in r.stderr

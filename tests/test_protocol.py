@@ -47,17 +47,20 @@ def test_unknown_keys_are_ignored():
 
 @pytest.mark.parametrize("name", ["Pose", "Hull", "Status", "Seats", "Intersection", "DepthRequest", "DepthReply"])
 def test_missing_required_key_is_rejected(name):
+    # Nullable keys (Pose.seat, Status.scale/leader, DepthReply.scale/shift) are still required;
+    # only DepthRequest.points and the Seats.t extension may be absent.
     cls = getattr(P, name)
-    optional = {"points", "t"} if name in ("DepthRequest", "Seats") else set()
-    optional |= {"scale", "shift"} if name == "DepthReply" else set()
-    optional |= {"seat"} if name == "Pose" else set()
-    optional |= {"scale", "leader"} if name == "Status" else set()
+    optional = {"DepthRequest": {"points"}, "Seats": {"t"}}.get(name, set())
     for key in _raw(name):
         if key in optional:
             continue
         m = _raw(name)
         del m[key]
         _rejects(cls, m)
+    for key in optional:
+        m = _raw(name)
+        del m[key]
+        assert getattr(cls.decode(_pack(m)), key) is None
 
 
 @pytest.mark.parametrize("key,bad", [
@@ -96,10 +99,64 @@ def test_polygon_rules():
     assert P.Intersection.decode(_pack(inter)).pts == ()
 
 
-def test_oversized_payload_is_rejected_before_parsing():
+def test_oversized_payload_is_rejected():
     m = _raw("Pose")
     m["padding"] = "x" * 2000
     _rejects(P.Pose, m)
+
+
+def test_unknown_values_are_skipped_not_built():
+    # 1 MiB of empty maps under an unknown key would be a million Python dicts if unpacked.
+    m = _raw("DepthRequest")
+    m["junk"] = [{}] * (1 << 20)
+    payload = _pack(m)
+    assert P.DepthRequest.decode(payload) == GOLDEN["DepthRequest"]
+    m = _raw("DepthRequest")
+    m["peer"] = [{}] * 10_000  # a known scalar field far beyond its budget
+    _rejects(P.DepthRequest, m)
+
+
+def test_trailing_bytes_are_rejected():
+    with pytest.raises(P.ProtocolError, match="trailing"):
+        P.Pose.decode(GOLDEN["Pose"].encode() + b"\x00")
+
+
+@pytest.mark.parametrize("name,key,bad", [
+    ("Hull", "seq", -3), ("Hull", "inliers", 1.0), ("Hull", "rms", math.nan), ("Hull", "scaled", "yes"),
+    ("Hull", "pts", [[0.0, 0.0], [2e4, 0.0], [0.0, 1.0]]), ("Hull", "t", None),
+    ("Status", "fps", -1.0), ("Status", "scale", math.inf), ("Status", "rejected", -1), ("Status", "leader", 5),
+    ("Status", "state", "OK"),
+    ("Intersection", "members", ["ok", "not ok"]), ("Intersection", "area", -1.0), ("Intersection", "epoch", -1),
+    ("Seats", "n", 1.5), ("Seats", "seats", [["alice", 0]]), ("Seats", "leader", ""),
+    ("DepthRequest", "enc", "gif"), ("DepthRequest", "img", "not bytes"),
+    ("DepthRequest", "points", [[1.0, 2.0, math.nan]]), ("DepthRequest", "frame", "7"),
+    ("DepthReply", "kind", "absolute"), ("DepthReply", "dtype", "f32"), ("DepthReply", "h", 0),
+])
+def test_field_rules_of_every_message(name, key, bad):
+    m = _raw(name)
+    m[key] = bad
+    _rejects(getattr(P, name), m)
+
+
+def test_star_polygon_that_winds_twice_is_rejected():
+    star = [[math.cos(math.radians(a)), math.sin(math.radians(a))] for a in (0, 144, 288, 72, 216)]
+    m = _raw("Hull")
+    m["pts"] = star
+    _rejects(P.Hull, m)
+
+
+def test_large_but_valid_intersection_and_long_errors():
+    m = _raw("Intersection")
+    m["pts"] = [[-1e4, -1e4], [1e4, -1e4], [1e4, 1e4], [-1e4, 1e4]]
+    m["area"] = 4e8
+    assert P.Intersection.decode(_pack(m)).area == 4e8
+    err = P.DepthError(error="\N{GRINNING FACE}" * 2000)
+    assert isinstance(P.decode_depth_reply(err.encode()), P.DepthError)
+
+
+def test_room_named_depth_is_reserved():
+    with pytest.raises(ValueError, match="reserved"):
+        P.key_seats("depth")
 
 
 def test_seats_rules():
@@ -138,11 +195,12 @@ def test_keys_build_and_parse():
         P.key_pose("lab", "a/b")
 
 
-def test_spoofed_sender_is_rejected():
-    payload = GOLDEN["Pose"].encode()  # peer "alice"
-    assert P.decode_for_key("coplanar/lab/peer/alice/pose", payload) == GOLDEN["Pose"]
-    with pytest.raises(P.ProtocolError, match="spoof|published on"):
-        P.decode_for_key("coplanar/lab/peer/bob/pose", payload)
+@pytest.mark.parametrize("name,topic", [("Pose", "pose"), ("Hull", "hull"), ("Status", "status")])
+def test_spoofed_sender_is_rejected(name, topic):
+    payload = GOLDEN[name].encode()  # peer "alice"
+    assert P.decode_for_key(f"coplanar/lab/peer/alice/{topic}", payload) == GOLDEN[name]
+    with pytest.raises(P.ProtocolError, match="published on"):
+        P.decode_for_key(f"coplanar/lab/peer/bob/{topic}", payload)
 
 
 def test_schemas_cover_every_topic():
