@@ -2,7 +2,7 @@
 
 A plane maps to the image by a homography, so each quad is drawn by warping its texture
 with `cv2.warpPerspective` into the quad's bounding box, from the pyramid level whose
-texel size matches the on-screen pixel size (no aliasing, no blur). Depth is exact: on a
+texel area matches the on-screen pixel area (what a camera's pixel integrates). Depth is exact: on a
 plane 1/z is affine in pixel coordinates. Quads are split into cells so each cell can
 pick its own level (a floor seen at a grazing angle needs several) and is clipped
 against the near plane in its own (s, t) parameters before projection.
@@ -80,7 +80,6 @@ class Renderer:
     so no per-pixel division is needed until the final depth map."""
 
     def __init__(self, scene: Scene, camera: Camera):
-        self.scene = scene
         self.camera = camera
         quads = scene.quads
         self.quads = quads
@@ -94,7 +93,6 @@ class Renderer:
         self._decal = np.array([quads[c.quad].decal for c in self.cells])
         self._u = np.arange(camera.width, dtype=np.float32)
         self._v = np.arange(camera.height, dtype=np.float32)
-        self._ones4 = np.ones((4, 1))
 
     def render(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Image (H, W, 3) BGR uint8 and depth (H, W) float32 metres (0 where nothing) for a
