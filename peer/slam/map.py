@@ -67,6 +67,8 @@ class Map:
         self._alloc(capacity)
         self.obs: list[dict[int, int]] = []
         self.ref_kf: list[int] = []
+        # Covisibility weights (shared map points) kept up to date on every observation change.
+        self.covis: dict[int, Counter[int]] = {}
         # Bumped when the whole map changes frame (scale calibration): results computed from
         # an older snapshot are then discarded instead of written back.
         self.epoch = 0
@@ -99,17 +101,17 @@ class Map:
 
     def add_keyframe(self, kf: KeyFrame) -> None:
         self.keyframes[kf.id] = kf
+        self.covis.setdefault(kf.id, Counter())
 
     def covisible(self, kf: KeyFrame, min_weight: int = 1) -> list[tuple[int, int]]:
         """Keyframes sharing map points with `kf`, as (id, shared count), most shared first."""
-        count: Counter[int] = Counter()
-        for pid in kf.mp[kf.mp >= 0]:
-            count.update(self.obs[pid].keys())
-        count.pop(kf.id, None)
-        return [(k, w) for k, w in count.most_common() if w >= min_weight and k in self.keyframes]
+        count = self.covis.get(kf.id)
+        if not count:
+            return []
+        return [(k, w) for k, w in count.most_common() if w >= max(min_weight, 1) and k in self.keyframes]
 
     def update_connections(self, kf: KeyFrame) -> None:
-        """Refresh the covisibility lists of `kf` and of its neighbours."""
+        """Refresh the ordered covisibility lists of `kf` and of its neighbours."""
         kf.neighbours = self.covisible(kf)
         for k, _ in kf.neighbours[:20]:
             nb = self.keyframes.get(k)
@@ -121,6 +123,9 @@ class Map:
             self.erase_observation(int(kf.mp[idx]), kf.id)
         kf.bad = True
         self.keyframes.pop(kf.id, None)
+        for other in self.covis.pop(kf.id, Counter()):
+            if other in self.covis:
+                self.covis[other].pop(kf.id, None)
 
     # -- map points ------------------------------------------------------------------------
     def add_point(self, pos: np.ndarray, kf: KeyFrame, kp_idx: int) -> int:
@@ -139,12 +144,24 @@ class Map:
         self.add_observation(pid, kf, kp_idx)
         return pid
 
+    def _link(self, pid: int, kf_id: int, delta: int) -> None:
+        mine = self.covis.setdefault(kf_id, Counter())
+        for k in self.obs[pid]:
+            if k != kf_id:
+                mine[k] += delta
+                self.covis.setdefault(k, Counter())[kf_id] += delta
+
     def add_observation(self, pid: int, kf: KeyFrame, kp_idx: int) -> None:
-        self.obs[pid][kf.id] = int(kp_idx)
+        obs = self.obs[pid]
+        if kf.id not in obs:
+            self._link(pid, kf.id, +1)
+        obs[kf.id] = int(kp_idx)
         kf.mp[kp_idx] = pid
 
     def erase_observation(self, pid: int, kf_id: int) -> None:
         obs = self.obs[pid]
+        if kf_id in obs:
+            self._link(pid, kf_id, -1)
         idx = obs.pop(kf_id, None)
         kf = self.keyframes.get(kf_id)
         if idx is not None and kf is not None and kf.mp[idx] == pid:
@@ -159,27 +176,29 @@ class Map:
         if self.bad[pid]:
             return
         self.bad[pid] = True
+        self._drop_all(pid)
+
+    def _drop_all(self, pid: int) -> None:
+        """Remove every observation of `pid` (keyframe slots and covisibility weights)."""
         for kf_id, idx in list(self.obs[pid].items()):
+            self.obs[pid].pop(kf_id)
+            self._link(pid, kf_id, -1)
             kf = self.keyframes.get(kf_id)
             if kf is not None and kf.mp[idx] == pid:
                 kf.mp[idx] = -1
-        self.obs[pid] = {}
 
     def replace(self, pid: int, by: int) -> None:
         """Fuse duplicate `pid` into `by` (observations move, `pid` turns bad)."""
         if pid == by or self.bad[pid] or self.bad[by]:
             return
-        for kf_id, idx in list(self.obs[pid].items()):
+        moved = list(self.obs[pid].items())
+        self._drop_all(pid)
+        for kf_id, idx in moved:
             kf = self.keyframes.get(kf_id)
-            if kf is None:
-                continue
-            if kf_id in self.obs[by]:
-                kf.mp[idx] = -1
-            else:
+            if kf is not None and kf_id not in self.obs[by]:
                 self.add_observation(by, kf, idx)
         self.visible[by] += self.visible[pid]
         self.found[by] += self.found[pid]
-        self.obs[pid] = {}
         self.bad[pid] = True
         self.replaced[pid] = by
         self.update_descriptor(by)
@@ -253,8 +272,8 @@ class Map:
                 self.desc[pid] = descs[-1]
             return
         d = np.stack(descs)
-        D = hamming_matrix(d, d)
-        self.desc[pid] = d[int(np.argmin(np.median(D, axis=1)))]
+        D = np.sort(hamming_matrix(d, d), axis=1)
+        self.desc[pid] = d[int(np.argmin(D[:, (len(d) - 1) // 2]))]
 
     def predict_level(self, pids: np.ndarray, dist: np.ndarray) -> np.ndarray:
         ratio = self.max_d[pids] / np.maximum(dist, 1e-12)

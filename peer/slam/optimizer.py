@@ -195,21 +195,11 @@ def bundle_adjust(
     of = slot[obs_kf]
     has_pose = of >= 0
     fo = np.flatnonzero(has_pose)
-    # Pairs of free-pose observations of the same point: the Schur complement's coupling terms.
-    order = fo[np.argsort(obs_pt[fo], kind="stable")]
-    pt_sorted = obs_pt[order]
-    if len(order):
-        starts = np.r_[0, np.flatnonzero(np.diff(pt_sorted)) + 1]
-        counts = np.diff(np.r_[starts, len(order)])
-        grp = np.repeat(np.arange(len(starts)), counts)
-        rep = counts[grp]
-        A = np.repeat(np.arange(len(order)), rep)
-        offs = np.arange(len(A)) - np.repeat(np.cumsum(rep) - rep, rep)
-        B = starts[grp][A] + offs
-        pair_a, pair_b = order[A], order[B]
-        pair_cell = of[pair_a] * nf + of[pair_b]
-    else:
-        pair_a = pair_b = pair_cell = np.zeros(0, np.int64)
+    # Dense placement of the pose-point coupling blocks: W is (6·nf, 3·P), so the Schur
+    # complement is one matrix product instead of a sum over pairs of observations.
+    w_rows = (6 * of[fo])[:, None, None] + np.arange(6)[None, :, None]
+    w_cols = (3 * obs_pt[fo])[:, None, None] + np.arange(3)[None, None, :]
+    w_rows, w_cols = np.broadcast_arrays(w_rows, w_cols)
 
     def evaluate(R, t, X):
         Xc = _mv(R[obs_kf], X[obs_pt]) + t[obs_kf]
@@ -249,33 +239,28 @@ def bundle_adjust(
             Jp[:, :, 3:] = P[fo]
             wf = w[fo]
             JpT = np.transpose(Jp, (0, 2, 1)) * wf[:, None, None]
-            Hpl_full = np.zeros((len(obs_kf), 6, 3))
-            Hpl_full[fo] = JpT @ Jl[fo]
             Hpp = _scatter(of[fo], JpT @ Jp, nf)
             gp = _scatter(of[fo], (JpT @ e[fo][:, :, None])[:, :, 0], nf)
+        if nf:
+            Hpl = JpT @ Jl[fo]
+            W = np.zeros((6 * nf, 3 * n_pt))
+            W[w_rows, w_cols] = Hpl
         while True:
             Hll_d = Hll + lam * (Hll * np.eye(3)[None]) + 1e-9 * np.eye(3)[None]
             Hll_inv = _inv3(Hll_d)
             if nf:
                 Hpp_d = Hpp + lam * (Hpp * np.eye(6)[None]) + 1e-9 * np.eye(6)[None]
-                M = Hpl_full[pair_a] @ Hll_inv[obs_pt[pair_a]]
-                contrib = M @ np.transpose(Hpl_full[pair_b], (0, 2, 1))
-                S = np.bincount(
-                    (pair_cell[:, None] * 36 + np.arange(36)[None]).ravel(),
-                    weights=contrib.reshape(-1),
-                    minlength=nf * nf * 36,
-                ).reshape(nf, nf, 6, 6)
-                S = -S
-                S[np.arange(nf), np.arange(nf)] += Hpp_d
-                Sm = S.transpose(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
-                # b = −g_p + Σ H_pl H_ll⁻¹ g_l
-                hv = _mv(Hpl_full[fo], _mv(Hll_inv[obs_pt[fo]], gl[obs_pt[fo]]))
-                b = -gp + _scatter(of[fo], hv, nf)
+                V = np.zeros((6 * nf, 3 * n_pt))
+                V[w_rows, w_cols] = Hpl @ Hll_inv[obs_pt[fo]]
+                Sm = -(V @ W.T)
+                for f in range(nf):
+                    Sm[6 * f:6 * f + 6, 6 * f:6 * f + 6] += Hpp_d[f]
+                b = -gp.ravel() + V @ gl.ravel()
                 try:
-                    dp = np.linalg.solve(Sm, b.ravel()).reshape(nf, 6)
+                    dp = np.linalg.solve(Sm, b).reshape(nf, 6)
                 except np.linalg.LinAlgError:
                     dp = np.zeros((nf, 6))
-                rhs = -gl - _scatter(obs_pt[fo], _mv(np.transpose(Hpl_full[fo], (0, 2, 1)), dp[of[fo]]), n_pt)
+                rhs = -gl - (W.T @ dp.ravel()).reshape(n_pt, 3)
             else:
                 dp = np.zeros((0, 6))
                 rhs = -gl

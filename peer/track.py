@@ -1,0 +1,232 @@
+"""`coplanar track`: monocular SLAM over a recorded sequence, with marker scale calibration.
+
+Writes the camera-to-SLAM-world trajectory (TUM format, metric once the marker was seen)
+and a JSON summary beside it; `--viz` writes a video with the tracked keypoints drawn.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from peer.calibration import MarkerCalibrator
+from peer.slam import Settings, System
+from shared.datasets import load_camera, open_source, write_tum
+from shared.errors import UserError
+
+# Calibrate from several frames and take the median, so one frame's noise does not decide
+# the scale for the whole session.
+CALIBRATION_FRAMES = 7
+CALIBRATION_MIN_POINTS = 15
+CALIBRATION_EVERY = 5
+# A young map (just initialised, not yet refined by local BA) has a scale that still moves.
+CALIBRATION_MIN_KEYFRAMES = 6
+
+
+@dataclass
+class SequenceRun:
+    timestamps: list[float] = field(default_factory=list)
+    poses: list[np.ndarray | None] = field(default_factory=list)  # T_SC as output (before/after scale)
+    states: list[str] = field(default_factory=list)
+    ms: list[float] = field(default_factory=list)
+    scale: float | None = None
+    scale_paper: float | None = None
+    scale_robust: float | None = None
+    scale_frame: int | None = None
+    scale_estimates: list[dict] = field(default_factory=list)
+    n_keyframes: int = 0
+    n_points: int = 0
+
+    def metric_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tracked poses with those from before calibration brought to the same (metric) scale."""
+        ts, Ts = [], []
+        for i, (t, T) in enumerate(zip(self.timestamps, self.poses, strict=True)):
+            if T is None:
+                continue
+            T = T.copy()
+            if self.scale is not None and (self.scale_frame is None or i < self.scale_frame):
+                T[:3, 3] *= self.scale
+            ts.append(t)
+            Ts.append(T)
+        return np.asarray(ts), (np.stack(Ts) if Ts else np.zeros((0, 4, 4)))
+
+    def summary(self) -> dict:
+        counts = Counter(self.states)
+        n = len(self.states)
+        ms = np.asarray(self.ms) if self.ms else np.zeros(1)
+        return {
+            "frames": n,
+            "tracked_fraction": counts.get("ok", 0) / n if n else 0.0,
+            "states": dict(counts),
+            "scale": self.scale,
+            "scale_paper": self.scale_paper,
+            "scale_robust": self.scale_robust,
+            "scale_frame": self.scale_frame,
+            "scale_estimates": self.scale_estimates,
+            "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)),
+            "keyframes": self.n_keyframes,
+            "map_points": self.n_points,
+            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        }
+
+
+def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrator | None, intrinsics,
+                   total: int | None = None, progress: bool = False, viz=None) -> SequenceRun:
+    """Track `(t, image)` pairs; calibrate the scale once from the marker when one is given."""
+    run = SequenceRun()
+    collected: list = []
+    t_start = time.perf_counter()
+    for i, (t, image) in enumerate(frames):
+        r = system.track(image, t)
+        run.timestamps.append(t)
+        run.poses.append(r.T_SC)
+        run.states.append(r.state)
+        run.ms.append(r.ms)
+        if (calibrator is not None and run.scale is None and r.state == "ok" and i % CALIBRATION_EVERY == 0
+                and system.n_keyframes >= CALIBRATION_MIN_KEYFRAMES):
+            est = calibrator.estimate(image, r, intrinsics)
+            if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
+                collected.append(est)
+                run.scale_estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
+                                            "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
+            if len(collected) >= CALIBRATION_FRAMES:
+                robust = float(np.median([e.robust for e in collected]))
+                papers = [e.paper for e in collected if e.paper is not None]
+                run.scale_robust = robust
+                run.scale_paper = float(np.median(papers)) if papers else None
+                run.scale = robust
+                run.scale_frame = i + 1
+                system.apply_scale(robust)
+        if viz is not None:
+            viz.write(draw(image, r, run.scale))
+        if progress and (i % 10 == 0 or (total is not None and i + 1 == total)):
+            done = i + 1
+            ok = run.states.count("ok") / done
+            rate = done / max(time.perf_counter() - t_start, 1e-9)
+            of = f"/{total}" if total else ""
+            scale = f"  scale {run.scale:.4f}" if run.scale else ""
+            print(f"\rtrack: {done}{of} frames  {r.state:4s}  tracked {ok:.0%}  {rate:.1f} fps  "
+                  f"median {np.median(run.ms):.1f} ms{scale}   ", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    system.mapper.wait_idle()
+    run.n_keyframes = system.n_keyframes
+    run.n_points = system.n_points
+    return run
+
+
+def draw(image: np.ndarray, r, scale: float | None) -> np.ndarray:
+    out = image.copy()
+    for u, v in np.asarray(r.keypoints):
+        cv2.circle(out, (int(round(u)), int(round(v))), 3, (0, 255, 0), 1, cv2.LINE_AA)
+    label = f"{r.state}  {len(r.keypoints)} map points  {r.ms:.0f} ms" + (f"  scale {scale:.4f}" if scale else "")
+    cv2.putText(out, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def load_marker(path: Path, width: float | None) -> MarkerCalibrator:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise UserError(f"marker image {path} cannot be read; pass a PNG or JPEG with --marker")
+    if width is None:
+        raise UserError(f"the physical width of marker {path} is unknown; pass --marker-width METRES")
+    try:
+        return MarkerCalibrator(image, width)
+    except ValueError as exc:
+        raise UserError(f"marker {path}: {exc}") from None
+
+
+def marker_width_from_scene(dataset: Path) -> float | None:
+    scene = dataset / "scene.json"
+    if not scene.is_file():
+        return None
+    try:
+        return float(json.loads(scene.read_text())["marker"]["width_m"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", help="TUM RGB-D folder, image folder or video")
+    parser.add_argument("--camera", help="camera yaml (default: DATASET/camera.yaml)")
+    parser.add_argument("--marker", help="marker image for scale calibration (default: DATASET/marker.png)")
+    parser.add_argument("--marker-width", type=float, help="physical marker width in metres "
+                        "(default: from DATASET/scene.json)")
+    parser.add_argument("--no-calibration", action="store_true", help="keep the SLAM scale")
+    parser.add_argument("--frames", type=int, help="track only the first N frames")
+    parser.add_argument("--out", required=True, help="TUM trajectory to write; the summary goes beside it (.json)")
+    parser.add_argument("--viz", help="write a video with the tracked keypoints (e.g. out.mp4)")
+    parser.add_argument("--inline-mapping", action="store_true",
+                        help="run local mapping after each keyframe on the tracking thread (reproducible)")
+
+
+def run(args: argparse.Namespace) -> int:
+    dataset = Path(args.dataset)
+    if not dataset.exists():
+        raise UserError(f"dataset {dataset} does not exist; give a TUM RGB-D folder, image folder or video")
+    camera = Path(args.camera) if args.camera else (dataset / "camera.yaml" if dataset.is_dir() else None)
+    if camera is None or not camera.is_file():
+        raise UserError(f"camera file {camera or 'camera.yaml'} not found; pass --camera camera.yaml")
+    intrinsics = load_camera(camera)
+    calibrator = None
+    if not args.no_calibration:
+        marker = Path(args.marker) if args.marker else (dataset / "marker.png" if dataset.is_dir() else None)
+        if args.marker and not marker.is_file():
+            raise UserError(f"marker image {marker} does not exist; pass an existing file with --marker")
+        if marker is not None and marker.is_file():
+            width = args.marker_width if args.marker_width is not None else marker_width_from_scene(dataset)
+            calibrator = load_marker(marker, width)
+    source = open_source(dataset, camera)
+    total = len(source) if hasattr(source, "__len__") else None
+    if args.frames is not None:
+        total = min(total, args.frames) if total is not None else args.frames
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    writer = None
+    if args.viz:
+        writer = cv2.VideoWriter(args.viz, cv2.VideoWriter_fourcc(*"mp4v"), float(intrinsics.fps),
+                                 (intrinsics.width, intrinsics.height))
+        if not writer.isOpened():
+            raise UserError(f"cannot write video {args.viz}; use an .mp4 path in a writable folder")
+
+    def frames():
+        for i, fr in enumerate(source):
+            if args.frames is not None and i >= args.frames:
+                return
+            h, w = fr.image.shape[:2]
+            if (w, h) != (intrinsics.width, intrinsics.height):
+                raise UserError(f"frame {i} of {dataset} is {w}x{h} but camera {camera} says "
+                                f"{intrinsics.width}x{intrinsics.height}; pass the matching --camera")
+            yield fr.t, fr.image
+
+    system = System(intrinsics, Settings(threaded_mapping=not args.inline_mapping))
+    try:
+        result = track_sequence(frames(), system, calibrator, intrinsics, total=total, progress=True, viz=writer)
+    finally:
+        system.close()
+        source.close()
+        if writer is not None:
+            writer.release()
+    ts, Ts = result.metric_poses()
+    write_tum(out, ts, Ts)
+    summary = result.summary()
+    summary.update({"dataset": str(dataset), "camera": str(camera), "trajectory": str(out),
+                    "marker": None if calibrator is None else str(args.marker or dataset / "marker.png")})
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    s = summary
+    scale = f"scale {s['scale']:.5f} (paper {s['scale_paper']})" if s["scale"] else "scale not calibrated"
+    print(f"{s['frames']} frames, tracked {s['tracked_fraction']:.1%}, {scale}, median {s['median_ms']:.1f} ms, "
+          f"p95 {s['p95_ms']:.1f} ms → {out}", file=sys.stderr)
+    return 0
