@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import queue
 import signal
 import sys
@@ -45,6 +44,8 @@ log = logging.getLogger("coplanar.peer")
 DEPTH_STRIDE = 10
 CENTRE_FRACTION = 0.6
 MAX_DROPS_IN_ROW = 4
+PEER_CALIBRATION_FRAMES = 3
+PEER_CALIBRATION_KEYFRAMES = 4
 
 
 @dataclass
@@ -77,6 +78,10 @@ class GroundTruthTracker:
         self.K_inv = np.linalg.inv(intrinsics.K)
         self.scale: float | None = 1.0
         self.plane_centre_only = True
+        self.ready_for_plane = True
+
+    def close(self) -> None:
+        """Nothing to release: the poses are an array."""
 
     def track(self, frame) -> Tracked:
         i = int(np.argmin(np.abs(self.t - frame.t)))
@@ -105,12 +110,20 @@ class GroundTruthTracker:
 
 
 class SlamTracker:
-    """Monocular SLAM (peer/slam) with the paper's one-off marker scale calibration."""
+    """Monocular SLAM (peer/slam) with the paper's one-off marker scale calibration.
+
+    Calibration follows `coplanar track` (every few tracked frames once the map has settled,
+    the median of several frames' robust estimates, applied once), from a younger map and
+    fewer frames: a device has the marker in view only for its first seconds, and it cannot
+    share its table before it knows metres.
+    """
 
     name = "slam"
 
     def __init__(self, intrinsics: Intrinsics, marker: Path | None, marker_width: float | None) -> None:
-        from peer.slam import System  # the SLAM stack is heavy; the groundtruth tracker never loads it
+        # The SLAM stack is heavy; the groundtruth tracker never loads it.
+        from peer.slam import System
+        from peer.track import load_marker
 
         self.intrinsics = intrinsics
         self.system = System(intrinsics)
@@ -118,26 +131,26 @@ class SlamTracker:
         self.scaled = False
         self.plane_centre_only = False
         self._estimates: list[float] = []
-        self.calibrator = None
-        if marker is not None:
-            if marker_width is None or not marker_width > 0:
-                raise UserError("--marker needs --marker-width (the printed marker's width in metres, e.g. 0.20)")
-            from peer.calibration import MarkerCalibrator
+        self._ok_frames = 0
+        self.calibrator = None if marker is None else load_marker(Path(marker), marker_width)
 
-            image = cv2.imread(str(marker), cv2.IMREAD_COLOR)
-            if image is None:
-                raise UserError(f"marker image {marker} is missing or unreadable; pass the marker's PNG/JPEG")
-            self.calibrator = MarkerCalibrator(image, float(marker_width))
+    @property
+    def ready_for_plane(self) -> bool:
+        # A plane locked in SLAM units would be thrown away at calibration: wait for metres.
+        return self.scaled or self.calibrator is None
 
     def track(self, frame) -> Tracked:
+        from peer.track import CALIBRATION_EVERY, CALIBRATION_MIN_POINTS
+
         res = self.system.track(frame.image, frame.t)
-        if self.calibrator is not None and not self.scaled and res.state == "ok":
+        if res.state == "ok":
+            self._ok_frames += 1
+        if (self.calibrator is not None and not self.scaled and res.state == "ok"
+                and self._ok_frames % CALIBRATION_EVERY == 0 and self.system.n_keyframes >= PEER_CALIBRATION_KEYFRAMES):
             est = self.calibrator.estimate(frame.image, res, self.intrinsics)
-            value = getattr(est, "robust", None) if est is not None else None
-            if value is not None and math.isfinite(value) and value > 0:
-                self._estimates.append(float(value))
-            # The paper calibrates once; a median of a few frames' estimates resists one bad match.
-            if len(self._estimates) >= 5:
+            if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
+                self._estimates.append(float(est.robust))
+            if len(self._estimates) >= PEER_CALIBRATION_FRAMES:
                 self.scale = float(np.median(self._estimates))
                 self.system.apply_scale(self.scale)
                 self.scaled = True
@@ -147,6 +160,9 @@ class SlamTracker:
         pts = np.asarray(res.points_S, dtype=float).reshape(-1, 3)
         px = np.asarray(res.keypoints, dtype=float).reshape(-1, 2)
         return Tracked("ok", np.asarray(res.T_SC, dtype=float), pts, px)
+
+    def close(self) -> None:
+        self.system.close()
 
 
 def plane_config_for(tracker_name: str) -> PlaneConfig:
@@ -189,6 +205,7 @@ class PeerProcess:
         self.t_lock: float | None = None
         self.wall_s = 0.0
         self.renderer: ARRenderer | None = None
+        self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
 
     def run(self) -> int:
         args = self.args
@@ -217,6 +234,7 @@ class PeerProcess:
                 recorder[0].close()
             session.close()
             self.source.close()
+            self.tracker.close()
         return 0
 
     # --- the frame loop --------------------------------------------------------------------
@@ -275,15 +293,18 @@ class PeerProcess:
                     # The map changed units: the locked table is in old units, estimate it again.
                     self.plane.reset()
                     self.hull_version += 1
+                    self.plane_history.append({"t": time.time(), "T_SP": None})
                     tr = Tracked("init", None, np.zeros((0, 3)), np.zeros((0, 2)))
                 state = tr.state if tr.state in self.states else "init"
                 self.states[state] += 1
-                if state == "ok" and (self.tracker.scaled or args.tracker == "slam"):
+                if state == "ok" and self.tracker.ready_for_plane:
                     upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3])
                     if upd.frame_changed or upd.hull_changed:
                         self.hull_version += 1
-                    if upd.frame_changed and self.t_lock is None:
-                        self.t_lock = time.time()
+                    if upd.frame_changed:
+                        self.plane_history.append({"t": time.time(), "T_SP": self.plane.T_SP.tolist()})
+                        if self.t_lock is None:
+                            self.t_lock = time.time()
                     if self.plane.locked:
                         self.tracker.plane_centre_only = False
                 now_m = time.monotonic()
@@ -309,6 +330,7 @@ class PeerProcess:
                 self.frames_done += 1
                 self.records.append({"seq": seq, "t": t_send, "frame": frame.index, "frame_t": frame.t,
                                      "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
+                                     "scaled": bool(self.tracker.scaled),
                                      "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
                 if args.ar_video is not None:
                     if video is None:
@@ -358,6 +380,7 @@ class PeerProcess:
                 "locked": T_SP is not None, "T_SP": None if T_SP is None else T_SP.tolist(),
                 "hull_xz": self.plane.hull.tolist(), "inliers": self.plane.inliers, "rms": self.plane.rms,
                 "estimates": self.plane.estimates, "relocks": self.plane.relocks, "t_lock": self.t_lock,
+                "history": self.plane_history,
             },
             "network": coord.summary(),
             "poses": self.records,

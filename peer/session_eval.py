@@ -24,10 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from shapely.geometry import Polygon
 
 from shared.datasets import read_groundtruth
-from shared.geometry import hull_to_shared, rot_y
+from shared.geometry import convex_hull, hull_to_shared, intersect_convex, polygon_area, rot_y
 from shared.metrics import umeyama
 
 
@@ -57,9 +56,10 @@ def _gt_at(truth: RoomTruth, frame_t: float) -> np.ndarray | None:
 
 def alignment(stats: dict, truth: RoomTruth) -> tuple[np.ndarray, float] | None:
     """A_WS as (4x4 with rotation R and translation t, scale s): x_W = s·R·x_S + t."""
-    poses = [p for p in stats["poses"] if p["T_SC"] is not None]
     if stats["tracker"] == "groundtruth":
         return truth.T_WC[0].copy(), 1.0
+    # Poses from before the scale calibration are in other units: align the metric ones.
+    poses = [p for p in stats["poses"] if p["T_SC"] is not None and p.get("scaled", True) == stats["scaled"]]
     est, ref = [], []
     for p in poses:
         gt = _gt_at(truth, p["frame_t"])
@@ -110,11 +110,13 @@ def _angle_deg(R: np.ndarray) -> float:
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Intersection over union of two convex polygons (x, z); None when either is empty."""
     if len(a) < 3 or len(b) < 3:
         return None
-    pa, pb = Polygon(a).buffer(0), Polygon(b).buffer(0)
-    union = pa.union(pb).area
-    return float(pa.intersection(pb).area / union) if union > 0 else None
+    a, b = convex_hull(np.asarray(a, dtype=float)), convex_hull(np.asarray(b, dtype=float))
+    _, inter = intersect_convex([a, b])
+    union = polygon_area(a) + polygon_area(b) - inter
+    return float(inter / union) if union > 0 else None
 
 
 @dataclass
@@ -128,15 +130,33 @@ class PeerEval:
     theta: float
 
 
-def evaluate_peer(stats: dict, truth: RoomTruth) -> tuple[PeerEval, dict]:
-    """Per-peer numbers: tracking, scale error, plane normal error, hull IoU vs the true table."""
+def state_at(stats: dict, at: float | None) -> tuple[list | None, float]:
+    """The table frame T_SP and seat angle θ the peer had at wall time `at` (None: at the end)."""
+    T_SP = stats["plane"]["T_SP"]
+    theta = float(stats["network"].get("theta") or 0.0)
+    if at is None:
+        return T_SP, theta
+    history = [h for h in stats["plane"].get("history", []) if h["t"] <= at]
+    if history:
+        T_SP = history[-1]["T_SP"]
+    before = [p for p in stats["poses"] if p["t"] <= at]
+    if before:
+        theta = float(before[-1]["theta"])
+    return T_SP, theta
+
+
+def evaluate_peer(stats: dict, truth: RoomTruth, at: float | None = None) -> tuple[PeerEval, dict]:
+    """Per-peer numbers: tracking, scale error, plane normal error, hull IoU vs the true table.
+
+    `at` (wall time) picks the table frame and seat the peer had then, e.g. while everyone
+    was still in the session; None takes the peer's final state.
+    """
     frames = max(1, stats["frames"])
     row = {"id": stats["id"], "tracker": stats["tracker"], "frames": stats["frames"],
            "ok_fraction": stats["states"].get("ok", 0) / frames, "dropped": stats.get("dropped", 0),
            "fps": stats.get("fps"), "scaled": stats["scaled"], "scale": stats["scale"]}
     al = alignment(stats, truth)
-    T_SP = stats["plane"]["T_SP"]
-    theta = float(stats["network"].get("theta") or 0.0)
+    T_SP, theta = state_at(stats, at)
     ev = PeerEval(stats["id"], None, 1.0, None, None, np.zeros((0, 2)), theta)
     if al is None or T_SP is None:
         return ev, row
@@ -152,40 +172,44 @@ def evaluate_peer(stats: dict, truth: RoomTruth) -> tuple[PeerEval, dict]:
     local = truth.corners_W @ inv[:3, :3].T + inv[:3, 3]
     ev.true_table_xz = local[:, [0, 2]]
     hull = np.asarray(stats["plane"]["hull_xz"], dtype=float).reshape(-1, 2) * s
-    row["hull_iou"] = _iou(hull, Polygon(ev.true_table_xz).convex_hull.exterior.coords[:-1])
-    row["hull_area"] = float(Polygon(hull).area) if len(hull) >= 3 else 0.0
-    row["table_area"] = float(Polygon(ev.true_table_xz).convex_hull.area)
+    row["hull_iou"] = _iou(hull, ev.true_table_xz)
+    row["hull_area"] = polygon_area(convex_hull(hull)) if len(hull) >= 3 else 0.0
+    row["table_area"] = polygon_area(convex_hull(ev.true_table_xz))
     return ev, row
 
 
 def true_intersection(evals: list[PeerEval]) -> np.ndarray:
     """The true tables in P' (each through its peer's table frame and seat), intersected."""
-    poly = None
-    for ev in evals:
-        if len(ev.true_table_xz) < 3:
-            continue
-        p = Polygon(hull_to_shared(ev.true_table_xz, ev.theta)).convex_hull
-        poly = p if poly is None else poly.intersection(p)
-    if poly is None or poly.is_empty or poly.area <= 0:
+    tables = [hull_to_shared(ev.true_table_xz, ev.theta) for ev in evals if len(ev.true_table_xz) >= 3]
+    if not tables:
         return np.zeros((0, 2))
-    return np.asarray(poly.exterior.coords[:-1])
+    pts, area = intersect_convex(tables)
+    return pts if area > 0 else np.zeros((0, 2))
 
 
-def intersection_iou(stats: dict, truth_inter: np.ndarray) -> float | None:
-    inter = stats["network"].get("intersection")
+def intersection_at(stats: dict, at: float | None = None) -> dict | None:
+    """The intersection the peer held at wall time `at` (None: its final one)."""
+    if at is None:
+        return stats["network"].get("intersection")
+    held = [e for e in stats["network"]["events"] if e["kind"] == "intersection" and e["t"] <= at]
+    return held[-1] if held else None
+
+
+def intersection_iou(stats: dict, truth_inter: np.ndarray, at: float | None = None) -> float | None:
+    inter = intersection_at(stats, at)
     if not inter:
         return None
     return _iou(np.asarray(inter["pts"], dtype=float).reshape(-1, 2), truth_inter)
 
 
 def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, PeerEval, RoomTruth]],
-                  skip_s: float = 0.0) -> dict[str, dict]:
+                  skip_s: float = 0.0, until: float | None = None) -> dict[str, dict]:
     """Position (cm) and rotation (°) error of every avatar `receiver` computed, per sender.
 
     Truth (in the receiver's world): T_WPr_true · R_y(θr)⁻¹ · R_y(θs) · T_WPs_true⁻¹ · T_WCs(true),
     with the θs each side actually used for that pose; the estimate is the avatar mapped to
     the receiver's world through its alignment. Avatars in the first `skip_s` seconds after
-    the receiver's session opened are skipped (seats still settling).
+    the receiver's session opened are skipped (seats still settling), and any after `until`.
     """
     out: dict[str, dict] = {}
     if rev.A_WS is None or rev.T_WP_true is None:
@@ -197,7 +221,7 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
         by_seq = {p["seq"]: p for p in sstats["poses"]}
         pos, rot = [], []
         for av in receiver["network"]["avatars"]:
-            if av["peer"] != peer or av["t_recv"] < t0:
+            if av["peer"] != peer or av["t_recv"] < t0 or (until is not None and av["t_recv"] > until):
                 continue
             sent = by_seq.get(av["seq"])
             if sent is None or sent["state"] != "ok":

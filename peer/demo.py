@@ -1,0 +1,383 @@
+"""`coplanar demo`: three users in three rooms share one virtual table — end to end, on this machine.
+
+Renders (once, cached) three rooms whose tables differ in size, starts three
+`coplanar peer` processes on loopback Zenoh (explicit endpoints, no multicast) in
+collaboration mode, lets them run, then scores the session against the rooms' ground
+truth (peer/session_eval.py) and writes, under --out:
+
+    report.json                 every number of the table below, per user
+    <user>_ar.mp4               each user's AR view: the others' avatars, the shared area, the house
+                                (drawn after the session from what each peer recorded, at 10 fps)
+    topdown.png                 tables, hulls, intersection and users in the shared frame P'
+    <user>.json                 each peer's own stats (poses, avatars, timings, plane)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shared.errors import UserError
+from shared.net import free_port, loopback_config, open_session
+from shared.protocol import ProtocolError, Status, key_peer_all
+
+USERS = (("alice", "room-a"), ("bob", "room-b"), ("carol", "room-c"))
+DEMO_ROOM = "demo"
+FPS = 30.0
+# The demo stops every peer itself at the same moment; --duration is only a safety net.
+STOP_GRACE_S = 60.0
+VIDEO_FPS = 10.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    parser.add_argument("--seconds", type=float, default=20.0, help="how long the peers run (default 20)")
+    parser.add_argument("--tracker", choices=("slam", "groundtruth"), default="slam",
+                        help="slam (default) or the rooms' ground truth poses (network and plane only)")
+    parser.add_argument("--mode", choices=("collaboration", "classroom"), default="collaboration",
+                        help="seats around the table (default) or everyone on one side")
+    parser.add_argument("--cache", type=Path, default=Path(".cache/coplanar/rooms"),
+                        help="where rendered rooms are kept between runs (default .cache/coplanar/rooms)")
+    parser.add_argument("--frames", type=int, help="frames per room (default: enough for --seconds at 30 fps)")
+    parser.add_argument("--no-video", action="store_true", help="skip the AR videos (faster)")
+
+
+def _progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def render_rooms(cache: Path, frames: int) -> dict[str, Path]:
+    """Render (or reuse) the three rooms; returns user -> TUM folder."""
+    from shared.sim import render_room, room_spec
+
+    out = {}
+    for user, name in USERS:
+        d = cache / f"{name}-{frames}"
+        started = time.monotonic()
+        last = [0.0]
+
+        def progress(i: int, n: int, _eta: float, name=name, last=last) -> None:
+            now = time.monotonic()
+            if now - last[0] >= 2.0 or i == n:
+                last[0] = now
+                _progress(f"demo: rendering {name}: frame {i}/{n}")
+
+        render_room(room_spec(name, frames=frames), d, progress=progress)
+        if time.monotonic() - started > 1.0:
+            _progress(f"demo: {name} rendered in {time.monotonic() - started:.0f} s ({d})")
+        out[user] = d
+    return out
+
+
+class StatusBoard:
+    """The demo's own Zenoh session: prints what the peers report in their 1 Hz Status."""
+
+    def __init__(self, session) -> None:
+        self.lock = threading.Lock()
+        self.latest: dict[str, Status] = {}
+        self.sub = session.declare_subscriber(key_peer_all(DEMO_ROOM, "status"), self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            st = Status.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        with self.lock:
+            self.latest[st.peer] = st
+
+    def line(self) -> str:
+        with self.lock:
+            parts = [f"{p} {s.state} {s.fps:4.1f} fps" for p, s in sorted(self.latest.items())]
+            leaders = {s.leader for s in self.latest.values()}
+        lead = f" | leader {leaders.pop()}" if len(leaders) == 1 else ""
+        return " · ".join(parts) + lead if parts else "waiting for the peers' status"
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subprocess.Popen], list[int]]:
+    ports = [free_port() for _ in USERS]
+    procs = {}
+    for i, (user, _) in enumerate(USERS):
+        cmd = [sys.executable, "-m", "peer", "peer", "--id", user, "--source", str(rooms[user]),
+               "--tracker", args.tracker, "--mode", args.mode, "--room", DEMO_ROOM,
+               "--duration", str(args.seconds + STOP_GRACE_S), "--no-multicast",
+               "--listen", f"tcp/127.0.0.1:{ports[i]}", "--stats-json", str(out / f"{user}.json")]
+        for p in ports[:i]:
+            cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
+        if args.tracker == "groundtruth":
+            # Ground truth keeps up with the camera's pace. SLAM on a few shared cores does not:
+            # paced, it would drop most frames and lose track, so it takes every frame instead.
+            cmd.append("--realtime")
+        log = open(out / f"{user}.log", "w")
+        procs[user] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                       env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        log.close()
+    return procs, ports
+
+
+def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict], float]:
+    """Run the peers for --seconds, stop them together; (stats per user, wall time of the stop)."""
+    procs, ports = start_peers(args, rooms, out)
+    session = open_session(loopback_config(free_port(), ports))
+    board = StatusBoard(session)
+    t0 = time.monotonic()
+    t_stop = time.time()
+    try:
+        while time.monotonic() - t0 < args.seconds:
+            dead = [u for u, p in procs.items() if p.poll() is not None]
+            if dead:
+                break
+            time.sleep(min(2.0, max(0.0, args.seconds - (time.monotonic() - t0))))
+            _progress(f"demo: [{time.monotonic() - t0:5.1f} s] {board.line()}")
+        t_stop = time.time()
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        board.close()
+        session.close()
+    failed = [u for u, p in procs.items() if p.returncode != 0]
+    if failed:
+        tail = (out / f"{failed[0]}.log").read_text(errors="replace").strip().splitlines()[-3:]
+        raise UserError(f"peer {failed[0]} failed ({' / '.join(tail)}); see {out / (failed[0] + '.log')}")
+    return {u: json.loads((out / f"{u}.json").read_text()) for u, _ in USERS}, t_stop
+
+
+def score(stats: dict[str, dict], rooms: dict[str, Path], at: float) -> dict:
+    """The demo table, scored at wall time `at` (all users still in the session)."""
+    from peer.session_eval import (
+        avatar_errors,
+        evaluate_peer,
+        intersection_at,
+        intersection_iou,
+        load_truth,
+        true_intersection,
+    )
+
+    truths = {u: load_truth(rooms[u]) for u in stats}
+    evals, rows = {}, {}
+    for u, st in stats.items():
+        evals[u], rows[u] = evaluate_peer(st, truths[u], at=at)
+    truth_inter = true_intersection([evals[u] for u in stats])
+    for u, st in stats.items():
+        row = rows[u]
+        row["intersection_iou"] = intersection_iou(st, truth_inter, at=at)
+        others = {s: (stats[s], evals[s], truths[s]) for s in stats if s != u}
+        row["avatars"] = avatar_errors(st, evals[u], others, skip_s=1.0, until=at)
+        net = st["network"]
+        row["latency_ms"] = net["latency_ms_all"]
+        row["interval_ms"] = {p: v for p, v in net["interval_ms"].items()}
+        row["leader"] = net["leader"]
+        row["seat"] = net["seat"]
+        row["rejected"] = net["rejected"]
+        held = intersection_at(st, at)
+        if held:
+            row["intersection_area"] = held["area"]
+            row["intersection_members"] = held["members"]
+    return {"rows": rows, "true_intersection": truth_inter.tolist(),
+            "true_intersection_area": _area(truth_inter), "evals": evals}
+
+
+def _area(pts: np.ndarray) -> float:
+    if len(pts) < 3:
+        return 0.0
+    x, z = pts[:, 0], pts[:, 1]
+    return 0.5 * float(abs(np.dot(x, np.roll(z, -1)) - np.dot(np.roll(x, -1), z)))
+
+
+def _fmt(v, spec: str, none: str = "—") -> str:
+    return none if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def print_table(result: dict) -> None:
+    rows = result["rows"]
+    print(f"{'user':<6} {'track ok':>8} {'fps':>5} {'scale err':>9} {'normal°':>7} {'hull IoU':>8} {'∩ IoU':>6} "
+          f"{'latency p50/p99 ms':>18} {'interval p50 ms':>15}")
+    for u, r in rows.items():
+        lat = r["latency_ms"]
+        iv = [v["p50"] for v in r["interval_ms"].values() if v.get("n")]
+        print(f"{u:<6} {100 * r['ok_fraction']:>7.0f}% {_fmt(r.get('fps'), '5.1f'):>5} "
+              f"{_fmt(r.get('scale_error'), '9.3f'):>9} {_fmt(r.get('normal_error_deg'), '7.2f'):>7} "
+              f"{_fmt(r.get('hull_iou'), '8.2f'):>8} {_fmt(r.get('intersection_iou'), '6.2f'):>6} "
+              f"{_fmt(lat.get('p50'), '.2f') + ' / ' + _fmt(lat.get('p99'), '.2f'):>18} "
+              f"{_fmt(float(np.median(iv)) if iv else None, '15.1f'):>15}")
+    print()
+    print("avatar error of every other user (median / p95), pose inter-arrival vs the sender's frame period:")
+    for u, r in rows.items():
+        for other, e in r["avatars"].items():
+            iv = r["interval_ms"].get(other, {})
+            period = 1e3 / rows[other]["fps"] if rows[other].get("fps") else None
+            print(f"  {u:<6} sees {other:<6} {e['pos_cm_median']:6.3f} / {e['pos_cm_p95']:6.3f} cm   "
+                  f"{e['rot_deg_median']:6.3f} / {e['rot_deg_p95']:6.3f} °   ({e['n']} poses)   "
+                  f"interval p50 {_fmt(iv.get('p50'), '.1f')} ms (frame period {_fmt(period, '.1f')} ms)")
+        if not r["avatars"]:
+            print(f"  {u}: no avatars scored (no table frame or no poses from the others)")
+    print()
+    print(f"true intersection area {result['true_intersection_area']:.3f} m²; "
+          + ", ".join(f"{u}: {_fmt(r.get('intersection_area'), '.3f')} m²" for u, r in rows.items()))
+
+
+def plot_topdown(stats: dict[str, dict], result: dict, path: Path, at: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from shared.geometry import camera_in_shared, hull_to_shared
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    colors = {"alice": "tab:blue", "bob": "tab:orange", "carol": "tab:purple"}
+    for u, st in stats.items():
+        ev = result["evals"][u]
+        c = colors.get(u, "k")
+        theta = ev.theta
+        if len(ev.true_table_xz) >= 3:
+            t = hull_to_shared(ev.true_table_xz, theta)
+            ax.fill(t[:, 0], t[:, 1], fill=False, ls="--", ec=c, lw=1, label=f"{u}: true table")
+        hull = np.asarray(st["plane"]["hull_xz"], dtype=float).reshape(-1, 2)
+        if len(hull) >= 3:
+            h = hull_to_shared(hull, theta)
+            ax.fill(h[:, 0], h[:, 1], fill=False, ec=c, lw=2, label=f"{u}: hull")
+        T_SP = st["plane"]["T_SP"]
+        last = [p for p in st["poses"] if p["state"] == "ok" and p["T_SC"] is not None and p["t"] <= at]
+        if T_SP is not None and last:
+            T = camera_in_shared(np.asarray(T_SP), np.asarray(last[-1]["T_SC"]), last[-1]["theta"])
+            pos, fwd = T[:3, 3], T[:3, 2]
+            ax.plot(pos[0], pos[2], "o", color=c, ms=9)
+            ax.arrow(pos[0], pos[2], 0.25 * fwd[0], 0.25 * fwd[2], color=c, width=0.008)
+            ax.annotate(u, (pos[0], pos[2]), textcoords="offset points", xytext=(8, 8), color=c)
+    from peer.session_eval import intersection_at
+
+    inter = next((i for i in (intersection_at(s, at) for s in stats.values()) if i), None)
+    if inter and len(inter["pts"]) >= 3:
+        p = np.asarray(inter["pts"])
+        ax.fill(p[:, 0], p[:, 1], color="tab:green", alpha=0.35, label="shared area (leader)")
+    ti = np.asarray(result["true_intersection"]).reshape(-1, 2)
+    if len(ti) >= 3:
+        ax.fill(ti[:, 0], ti[:, 1], fill=False, ec="k", ls=":", lw=1.5, label="true intersection")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, shared frame P')")
+    ax.set_ylabel("z (m, shared frame P')")
+    ax.set_title("coplanar demo: tables, shared area and users in P'")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def render_ar_videos(stats: dict[str, dict], rooms: dict[str, Path], out: Path, until: float) -> list[Path]:
+    """Each user's AR view, rendered after the session from what that peer had at each frame.
+
+    The peers run at the camera's pace on this machine's few cores, so they record (poses,
+    table frames, received avatars, accepted intersections) and the views are drawn here:
+    the frame image, the user's camera pose, the avatars it had computed by then (lost after
+    1 s without a pose), the shared area it held, occluded by the room's rendered depth.
+    """
+    import cv2
+
+    from peer.avatars import STALE_S
+    from peer.render import ORACLE_LABEL, ARRenderer
+    from peer.render import Avatar as RenderAvatar
+    from shared.datasets import open_source
+    from shared.geometry import hull_from_shared
+
+    written = []
+    for user, st in stats.items():
+        src = open_source(rooms[user])
+        renderer = ARRenderer(src.intrinsics)
+        path = out / f"{user}_ar.mp4"
+        video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS,
+                                (src.intrinsics.width, src.intrinsics.height))
+        if not video.isOpened():
+            raise UserError(f"cannot write the AR video {path}; check that {out} is writable")
+        history = st["plane"].get("history", [])
+        avatars = sorted(st["network"]["avatars"], key=lambda a: a["t_recv"])
+        inters = [e for e in st["network"]["events"] if e["kind"] == "intersection"]
+        chosen, last_t = [], -math.inf
+        for rec in st["poses"]:
+            if rec["t"] <= until and rec["t"] - last_t >= 1.0 / VIDEO_FPS:
+                chosen.append(rec)
+                last_t = rec["t"]
+        latest: dict[str, dict] = {}
+        ai = 0
+        for k, rec in enumerate(chosen):
+            if k % 20 == 0:
+                _progress(f"demo: AR view of {user}: frame {k + 1}/{len(chosen)}")
+            image = cv2.imread(str(src.root / src.rgb[rec["frame"]][1]), cv2.IMREAD_COLOR)
+            depth = None
+            if rec["frame"] in src.depth_for:
+                raw = cv2.imread(str(src.root / src.depth_for[rec["frame"]]), cv2.IMREAD_UNCHANGED)
+                depth = raw.astype(np.float32) / src.depth_factor if raw is not None else None
+            while ai < len(avatars) and avatars[ai]["t_recv"] <= rec["t"]:
+                latest[avatars[ai]["peer"]] = avatars[ai]
+                ai += 1
+            planes = [h for h in history if h["t"] <= rec["t"]]
+            T_SP = planes[-1]["T_SP"] if planes else None
+            if rec["T_SC"] is None or T_SP is None:
+                cv2.putText(image, f"{user}: {rec['state']}, no table yet", (10, 24), cv2.FONT_HERSHEY_SIMPLEX,
+                            0.6, (0, 255, 255), 2)
+                video.write(image)
+                continue
+            held = [e for e in inters if e["t"] <= rec["t"]]
+            area = None
+            if held and len(held[-1]["pts"]) >= 3:
+                area = hull_from_shared(np.asarray(held[-1]["pts"], dtype=float), rec["theta"])
+            avs = [RenderAvatar(peer=p, T_SC=np.asarray(a["T_SC"]), lost=rec["t"] - a["t_recv"] > STALE_S)
+                   for p, a in sorted(latest.items())]
+            res = renderer.render(image, np.asarray(rec["T_SC"]), np.asarray(T_SP), avs, area, depth=depth,
+                                  depth_label=ORACLE_LABEL if depth is not None else None)
+            video.write(res.image)
+        video.release()
+        written.append(path)
+    return written
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.seconds <= 0:
+        raise UserError(f"--seconds must be positive, got {args.seconds}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    frames = args.frames or int(math.ceil(args.seconds * FPS)) + 30
+    _progress(f"demo: rooms ({frames} frames each) in {args.cache}")
+    rooms = render_rooms(Path(args.cache), frames)
+    _progress(f"demo: starting {len(USERS)} peers ({args.tracker} tracker, {args.mode} mode) for {args.seconds:g} s")
+    stats, t_stop = run_session(args, rooms, out)
+    # Scored just before the first peer stopped publishing (the demo's stop, or a source that
+    # ran out): every user still in the session, seats unchanged.
+    last_pose = min(max((p["t"] for p in st["poses"]), default=t_stop) for st in stats.values())
+    at = min(t_stop, last_pose) - 0.2
+    result = score(stats, rooms, at)
+    print_table(result)
+    report = {"tracker": args.tracker, "mode": args.mode, "seconds": args.seconds, "frames": frames,
+              "rows": result["rows"], "true_intersection": result["true_intersection"],
+              "true_intersection_area": result["true_intersection_area"]}
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    plot_topdown(stats, result, out / "topdown.png", at)
+    written = [out / "report.json", out / "topdown.png"]
+    if not args.no_video:
+        written += render_ar_videos(stats, rooms, out, at)
+    _progress(f"demo: wrote {', '.join(str(w) for w in written)}")
+    return 0
