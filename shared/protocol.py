@@ -1,6 +1,8 @@
-"""The coplanar wire protocol, version 1 (docs/PROTOCOL.md): typed messages, key expressions, validation.
+"""The coplanar wire protocol, version 2 (docs/PROTOCOL.md): typed messages, key expressions, validation.
 
-Every message is a msgpack map with string keys and `v: 1`. Decoding validates exactly
+Every message is a msgpack map with string keys and `v: 2`. Version 2 is version 1 plus
+`theta` on Pose and Hull — the seat rotation the sender applied, so a receiver knows
+which P' a message is in while seats change — and a reserved room name `depth`. Decoding validates exactly
 what the protocol says — required keys, types, finite numbers, unit quaternions,
 positions within 1e4, polygons of at most 4096 points, a size limit per type — and
 raises `ProtocolError`, and nothing else, for anything it rejects, so a caller can count
@@ -19,15 +21,18 @@ from typing import Any, ClassVar
 
 import msgpack
 
-VERSION = 1
+VERSION = 2
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 MAX_POLYGON_POINTS = 4096
+MAX_SEATS = 4096
+MAX_MEMBERS = 4096
 MAX_POSITION = 1e4
 QUATERNION_NORM_TOLERANCE = 1e-3
 MAX_DEPTH_POINTS = 65536
 MAX_IMAGE_SIDE = 8192
 UINT64_MAX = 2**64 - 1
+MAX_THETA = 2.0 * math.pi + 1e-9  # seat angles are 2π·seat/n, in [0, 2π)
 
 STATES = ("init", "ok", "lost")
 MODES = ("classroom", "collaboration")
@@ -202,8 +207,8 @@ def _polygon(m: dict, key: str, allow_empty: bool) -> tuple[tuple[float, float],
 # Keys each message type reads; everything else is skipped without being built, so a
 # small hostile payload cannot make the decoder allocate millions of objects.
 FIELDS: dict[str, frozenset[str]] = {
-    "Pose": frozenset({"v", "peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat"}),
-    "Hull": frozenset({"v", "peer", "seq", "t", "pts", "inliers", "rms", "scaled"}),
+    "Pose": frozenset({"v", "peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat", "theta"}),
+    "Hull": frozenset({"v", "peer", "seq", "t", "pts", "inliers", "rms", "scaled", "theta"}),
     "Status": frozenset({"v", "peer", "t", "state", "fps", "scaled", "scale", "leader", "rejected"}),
     "Seats": frozenset({"v", "leader", "epoch", "n", "seats", "t"}),
     "Intersection": frozenset({"v", "leader", "epoch", "t", "members", "pts", "area"}),
@@ -289,12 +294,13 @@ class Pose:
     scaled: bool
     mode: str
     seat: int | None
+    theta: float = 0.0  # radians: P' = R_y(theta) · P, the sender's seat rotation (0 in classroom mode)
 
     def encode(self) -> bytes:
         return _pack({
             "v": VERSION, "peer": self.peer, "seq": int(self.seq), "t": float(self.t), "state": self.state,
             "p": _fl(self.p), "q": _fl(self.q), "scaled": bool(self.scaled), "mode": self.mode,
-            "seat": None if self.seat is None else int(self.seat),
+            "seat": None if self.seat is None else int(self.seat), "theta": float(self.theta),
         })
 
     @classmethod
@@ -309,7 +315,8 @@ class Pose:
             q=_quaternion(m, "q"),
             scaled=_bool(m, "scaled"),
             mode=_enum(m, "mode", MODES),
-            seat=_opt_int(m, "seat", 0, MAX_POLYGON_POINTS),
+            seat=_opt_int(m, "seat", 0, MAX_SEATS - 1),
+            theta=_float(m, "theta", -MAX_THETA, MAX_THETA),
         )
 
 
@@ -325,12 +332,13 @@ class Hull:
     inliers: int
     rms: float
     scaled: bool
+    theta: float = 0.0  # radians: the seat rotation that took the table-frame hull into P'
 
     def encode(self) -> bytes:
         return _pack({
             "v": VERSION, "peer": self.peer, "seq": int(self.seq), "t": float(self.t),
             "pts": [_fl(p) for p in self.pts], "inliers": int(self.inliers), "rms": float(self.rms),
-            "scaled": bool(self.scaled),
+            "scaled": bool(self.scaled), "theta": float(self.theta),
         })
 
     @classmethod
@@ -344,6 +352,7 @@ class Hull:
             inliers=_int(m, "inliers", 0),
             rms=_float(m, "rms", 0.0),
             scaled=_bool(m, "scaled"),
+            theta=_float(m, "theta", -MAX_THETA, MAX_THETA),
         )
 
 
@@ -388,8 +397,8 @@ class Status:
 class Seats:
     """The leader's seat assignment: peer id -> seat index in 0..n-1.
 
-    `t` is an optional extension (ignored by v1 decoders that do not know it): the
-    leader's send time, so recordings can give Seats a real publish_time.
+    `t` is optional: the leader's send time, so recordings can give Seats a real
+    publish_time (this implementation always sends it).
     """
 
     TYPE: ClassVar[str] = "Seats"
@@ -411,7 +420,7 @@ class Seats:
     @classmethod
     def decode(cls, data: bytes) -> Seats:
         m = _unpack(data, cls.TYPE)
-        n = _int(m, "n", 0, MAX_POLYGON_POINTS)
+        n = _int(m, "n", 0, MAX_SEATS)
         raw = _require(m, "seats")
         if not isinstance(raw, dict):
             raise ProtocolError("'seats' must be a map of peer id to seat index")
@@ -454,7 +463,7 @@ class Intersection:
     def decode(cls, data: bytes) -> Intersection:
         m = _unpack(data, cls.TYPE)
         members = _require(m, "members")
-        if not isinstance(members, list) or len(members) > MAX_POLYGON_POINTS:
+        if not isinstance(members, list) or len(members) > MAX_MEMBERS:
             raise ProtocolError("'members' must be a list of peer ids")
         return cls(
             leader=_ident(_require(m, "leader"), "'leader'"),
@@ -716,19 +725,19 @@ SCHEMAS: dict[str, dict] = {
         "p": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
         "q": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
         "scaled": {"type": "boolean"}, "mode": {"enum": list(MODES)},
-        "seat": {"type": ["integer", "null"], "minimum": 0},
-    }, ["peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat"]),
+        "seat": {"type": ["integer", "null"], "minimum": 0}, "theta": _NUM,
+    }, ["peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat", "theta"]),
     "coplanar.Hull": _schema("coplanar.Hull", {
         "peer": _ID, "seq": _UINT, "t": _NUM, "pts": _POLY, "inliers": _UINT, "rms": _NUM,
-        "scaled": {"type": "boolean"},
-    }, ["peer", "seq", "t", "pts", "inliers", "rms", "scaled"]),
+        "scaled": {"type": "boolean"}, "theta": _NUM,
+    }, ["peer", "seq", "t", "pts", "inliers", "rms", "scaled", "theta"]),
     "coplanar.Status": _schema("coplanar.Status", {
         "peer": _ID, "t": _NUM, "state": {"enum": list(STATES)}, "fps": _NUM, "scaled": {"type": "boolean"},
-        "scale": _OPT_NUM, "leader": {"type": ["string", "null"]}, "rejected": _UINT,
+        "scale": _OPT_NUM, "leader": {"anyOf": [_ID, {"type": "null"}]}, "rejected": _UINT,
     }, ["peer", "t", "state", "fps", "scaled", "scale", "leader", "rejected"]),
     "coplanar.Seats": _schema("coplanar.Seats", {
         "leader": _ID, "epoch": _UINT, "n": _UINT,
-        "seats": {"type": "object", "additionalProperties": _UINT}, "t": _NUM,
+        "seats": {"type": "object", "propertyNames": _ID, "additionalProperties": _UINT}, "t": _NUM,
     }, ["leader", "epoch", "n", "seats"]),
     "coplanar.Intersection": _schema("coplanar.Intersection", {
         "leader": _ID, "epoch": _UINT, "t": _NUM, "members": {"type": "array", "items": _ID},

@@ -2,7 +2,8 @@
 
 A foreign client (C# MessagePack, C++ msgpack-c) decodes each golden file and must get
 these values, and encodes these values and must get the same bytes. Regenerate the files
-with `python -m tests.golden_messages` only together with a protocol version bump.
+with `python -m tests.golden_messages` only together with a protocol version bump
+(these are version 2).
 """
 
 from pathlib import Path
@@ -23,9 +24,9 @@ GOLDEN_DIR = Path(__file__).parent / "golden"
 GOLDEN = {
     "Pose": Pose(peer="alice", seq=42, t=1765600000.125, state="ok", p=(0.5, 0.4, -0.25),
                  q=(0.0, 0.7071067811865476, 0.0, 0.7071067811865476), scaled=True,
-                 mode="collaboration", seat=1),
+                 mode="collaboration", seat=1, theta=2.0943951023931953),
     "Hull": Hull(peer="alice", seq=3, t=1765600000.5, pts=((-0.6, -0.4), (0.6, -0.4), (0.6, 0.4), (-0.6, 0.4)),
-                 inliers=812, rms=0.0021, scaled=True),
+                 inliers=812, rms=0.0021, scaled=True, theta=2.0943951023931953),
     "Status": Status(peer="alice", t=1765600001.0, state="ok", fps=29.97, scaled=True, scale=0.2543,
                      leader="alice", rejected=0),
     "Seats": Seats(leader="alice", epoch=7, n=3, seats={"alice": 0, "bob": 1, "carol": 2}, t=1765600001.25),

@@ -23,7 +23,15 @@ from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
 from peer.cli import main as coplanar_main
 from peer.depth_client import DepthClient, DepthResult
 from shared.net import free_port, loopback_config, open_session
-from shared.protocol import MAX_BYTES, DepthError, DepthReply, DepthRequest, decode_depth_reply, key_depth
+from shared.protocol import (
+    MAX_BYTES,
+    VERSION,
+    DepthError,
+    DepthReply,
+    DepthRequest,
+    decode_depth_reply,
+    key_depth,
+)
 
 pytestmark = pytest.mark.timeout(90)
 MODEL = TEST_MODEL_NAME
@@ -120,9 +128,11 @@ def test_malformed_and_oversized_requests_get_an_error_reply_and_the_worker_live
     good = DepthRequest("alice", 1, time.time(), "png", _png(ramp_image(60, 80))).encode()
     bad = {
         "not msgpack": b"\xc1\xc1\xc1 garbage",
-        "wrong version": msgpack.packb({"v": 2, "peer": "a", "frame": 1, "t": 0.0, "enc": "png", "img": b""}),
-        "missing image": msgpack.packb({"v": 1, "peer": "a", "frame": 1, "t": 0.0, "enc": "png"}),
-        "bad encoding name": msgpack.packb({"v": 1, "peer": "a", "frame": 1, "t": 0.0, "enc": "bmp", "img": b"x"}),
+        "wrong version": msgpack.packb({"v": 99, "peer": "a", "frame": 1, "t": 0.0, "enc": "png", "img": b""}),
+        "missing image": msgpack.packb({"v": VERSION, "peer": "a", "frame": 1, "t": 0.0, "enc": "png"}),
+        "bad encoding name": msgpack.packb(
+            {"v": VERSION, "peer": "a", "frame": 1, "t": 0.0, "enc": "bmp", "img": b"x"}
+        ),
         "not an image": DepthRequest("alice", 2, time.time(), "jpeg", b"\xff\xd8 definitely not a jpeg").encode(),
         "oversized": b"\x00" * (MAX_BYTES["DepthRequest"] + 1),
     }

@@ -21,9 +21,16 @@ def test_golden_bytes_match_encoder_and_decoder(name):
     assert type(msg).decode(golden) == msg
 
 
-def test_every_message_carries_version_one():
+def test_every_message_carries_the_version():
     for msg in GOLDEN.values():
-        assert msgpack.unpackb(msg.encode())["v"] == 1
+        assert msgpack.unpackb(msg.encode())["v"] == P.VERSION == 2
+
+
+def test_version_1_messages_are_rejected():
+    m = _raw("Pose")
+    m["v"] = 1
+    with pytest.raises(P.ProtocolError, match="unsupported protocol version 1"):
+        P.Pose.decode(_pack(m))
 
 
 def _raw(name):
@@ -67,7 +74,8 @@ def test_missing_required_key_is_rejected(name):
     ("seq", -1), ("seq", 1.5), ("seq", True), ("t", "now"), ("t", math.nan), ("t", math.inf),
     ("state", "flying"), ("mode", "party"), ("scaled", 1), ("peer", "no spaces"), ("peer", "x" * 65),
     ("p", [0.0, 0.0]), ("p", [0.0, math.nan, 0.0]), ("p", [1e4 + 1, 0.0, 0.0]),
-    ("q", [0.0, 0.0, 0.0, 1.01]), ("q", [0.0, 0.0, 0.0]), ("seat", -1), ("v", 2), ("v", "1"),
+    ("q", [0.0, 0.0, 0.0, 1.01]), ("q", [0.0, 0.0, 0.0]), ("seat", -1), ("v", 3), ("v", "2"),
+    ("theta", 7.0), ("theta", math.nan), ("theta", None),
 ])
 def test_pose_field_rules(key, bad):
     m = _raw("Pose")

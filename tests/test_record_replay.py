@@ -31,6 +31,7 @@ import zenoh.ext
 from peer.leader import Coordination
 from shared.net import free_port, loopback_config
 from shared.protocol import (
+    VERSION,
     Hull,
     Pose,
     ProtocolError,
@@ -134,7 +135,7 @@ def test_recording_is_complete_with_schemas_metadata_and_wire_bytes(recording):
     msgs = list(rec.messages())
     assert rec.complete and rec.damage is None
     meta = rec.metadata["coplanar"]
-    assert meta["protocol_version"] == "1" and meta["room"] == ROOM
+    assert meta["protocol_version"] == str(VERSION) and meta["room"] == ROOM
     assert json.loads(meta["config"])["tool"] == "coplanar record"
     channels = {c.topic: c for c in rec.channels.values()}
     for peer in PEERS:

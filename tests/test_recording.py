@@ -19,6 +19,7 @@ from shared.errors import UserError
 from shared.net import free_port
 from shared.protocol import (
     SCHEMAS,
+    VERSION,
     Hull,
     Pose,
     Seats,
@@ -84,9 +85,9 @@ def test_round_trip_keeps_wire_bytes_order_schemas_times_and_metadata(tmp_path):
     frame = decode_map(msgs[5].data)
     assert frame["img"] == b"\xff\xd8\xff fake jpeg" and frame["frame"] == 7
     assert msgs[5].publish_time_ns == msgs[0].publish_time_ns
-    assert decode_map(msgs[4].data) == {"v": 1, "key": key_alive(ROOM, "a"), "peer": "a", "alive": True}
+    assert decode_map(msgs[4].data) == {"v": VERSION, "key": key_alive(ROOM, "a"), "peer": "a", "alive": True}
     meta = rec.metadata["coplanar"]
-    assert meta["protocol_version"] == "1" and meta["room"] == ROOM
+    assert meta["protocol_version"] == str(VERSION) and meta["room"] == ROOM
     assert json.loads(meta["config"])["who"] == "unit test"
     # Interop: the mcap library's seeking reader sees the same file, schemas and encodings.
     with open(path, "rb") as f:
