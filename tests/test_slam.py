@@ -1,0 +1,195 @@
+"""Monocular SLAM on short rendered sequences: initialisation, tracking, local BA,
+relocalisation after a blackout, scale application, and the `track` command's errors."""
+
+import argparse
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from peer import track as track_cmd
+from peer.slam import Settings, System
+from shared.datasets import open_source, read_groundtruth
+from shared.errors import UserError
+from shared.metrics import evaluate
+from shared.sim import render_room, room_spec
+
+N_BEFORE = 60  # frames tracked before the blackout
+N_BLACK = 30  # one second of black frames
+N_AFTER = 30  # frames after the picture returns (the camera kept moving meanwhile)
+
+
+@pytest.fixture(scope="module")
+def orbit(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "orbit"
+    spec = room_spec("room-a", trajectory="orbit", frames=N_BEFORE + N_BLACK + N_AFTER, seed=1)
+    return render_room(spec, out)
+
+
+@pytest.fixture(scope="module")
+def run(orbit):
+    """One pass: 60 frames, 30 black frames, then the sequence resumes where the camera is."""
+    src = open_source(orbit)
+    frames = list(src)
+    system = System(src.intrinsics, Settings(threaded_mapping=False))
+    black = np.zeros_like(frames[0].image)
+    results, stamps = [], []
+    try:
+        for i, fr in enumerate(frames):
+            image = black if N_BEFORE <= i < N_BEFORE + N_BLACK else fr.image
+            results.append(system.track(image, fr.t))
+            stamps.append(fr.t)
+    finally:
+        system.close()
+    gt_t, gt = read_groundtruth(orbit / "groundtruth.txt")
+    return {"system": system, "results": results, "t": np.asarray(stamps), "gt_t": gt_t, "gt": gt,
+            "frames": frames}
+
+
+def tracked(run, lo, hi):
+    res = run["results"][lo:hi]
+    keep = [i for i, r in enumerate(res) if r.state == "ok"]
+    return run["t"][lo:hi][keep], np.stack([res[i].T_SC for i in keep])
+
+
+def test_initialises_quickly_and_never_loses_a_textured_orbit(run):
+    states = [r.state for r in run["results"][:N_BEFORE]]
+    first_ok = states.index("ok")
+    assert first_ok < 20
+    assert set(states[:first_ok]) == {"init"}
+    assert all(s == "ok" for s in states[first_ok:])
+
+
+def test_tracking_error_after_sim3_alignment(run):
+    t, T = tracked(run, 0, N_BEFORE)
+    ev = evaluate(run["gt_t"], run["gt"], t, T, align="sim3")
+    assert ev.ate.rmse < 0.01  # metres, after Sim(3) alignment
+    assert ev.rpe_rot.rmse < 0.3  # degrees per frame
+    assert ev.rpe_trans.rmse < 0.003  # metres per frame
+
+
+def test_local_mapping_adds_keyframes_and_runs_bundle_adjustment(run):
+    system = run["system"]
+    assert system.n_keyframes >= 4
+    assert system.mapper.ba_runs >= 2
+    assert system.n_points > 500
+
+
+def test_track_result_pairs_points_with_their_keypoints(run, orbit):
+    r = run["results"][N_BEFORE - 1]
+    assert r.points_S.shape == (len(r.keypoints), 3) and len(r.keypoints) > 100
+    assert r.descriptors.shape == (len(r.keypoints), 32)
+    # Each map point projects onto its keypoint with the frame's pose.
+    T_CS = np.linalg.inv(r.T_SC)
+    Xc = r.points_S @ T_CS[:3, :3].T + T_CS[:3, 3]
+    K = run["system"].K
+    uv = (Xc @ K.T)[:, :2] / Xc[:, 2:3]
+    assert np.median(np.linalg.norm(uv - r.keypoints, axis=1)) < 1.5
+
+
+def test_black_frames_are_lost_then_relocalised_into_the_same_map(run):
+    res = run["results"]
+    assert all(r.state == "lost" and r.T_SC is None for r in res[N_BEFORE:N_BEFORE + N_BLACK])
+    after = [r.state for r in res[N_BEFORE + N_BLACK:]]
+    assert "ok" in after[:10], after[:10]
+    back = N_BEFORE + N_BLACK + after.index("ok")
+    assert all(s == "ok" for s in after[after.index("ok"):])
+    # Same map, same frame: one similarity aligns the poses from before and after the blackout.
+    t0, T0 = tracked(run, 0, N_BEFORE)
+    t1, T1 = tracked(run, back, len(res))
+    ev = evaluate(run["gt_t"], run["gt"], np.r_[t0, t1], np.concatenate([T0, T1]), align="sim3")
+    assert ev.ate.rmse < 0.01
+
+
+def test_apply_scale_rescales_map_and_later_poses(orbit):
+    src = open_source(orbit)
+    frames = list(src)[:40]
+    system = System(src.intrinsics, Settings(threaded_mapping=False))
+    try:
+        for fr in frames[:30]:
+            before = system.track(fr.image, fr.t)
+        assert before.state == "ok"
+        ids = set(before.point_ids.tolist())
+        system.apply_scale(2.5)
+        after = system.track(frames[30].image, frames[30].t)
+        assert after.state == "ok" and after.scaled
+        common = [i for i, p in enumerate(after.point_ids) if p in ids]
+        assert len(common) > 50
+        pos_before = {p: x for p, x in zip(before.point_ids, before.points_S, strict=True)}
+        ratio = [np.linalg.norm(after.points_S[i]) / np.linalg.norm(pos_before[after.point_ids[i]])
+                 for i in common]
+        assert abs(np.median(ratio) - 2.5) < 0.05
+        # The camera moved one frame: its position scaled too.
+        assert abs(np.linalg.norm(after.T_SC[:3, 3]) / np.linalg.norm(before.T_SC[:3, 3]) - 2.5) < 0.1
+        with pytest.raises(RuntimeError):
+            system.apply_scale(1.1)
+    finally:
+        system.close()
+
+
+def test_threaded_mapping_tracks_and_closes(orbit):
+    src = open_source(orbit)
+    system = System(src.intrinsics)
+    states = []
+    for i, fr in enumerate(src):
+        if i >= 40:
+            break
+        states.append(system.track(fr.image, fr.t).state)
+    system.close()
+    assert not system.mapper._thread.is_alive()
+    assert states[-1] == "ok" and "lost" not in states
+
+
+# ---------------------------------------------------------------------------- the CLI
+
+
+def parse(argv):
+    p = argparse.ArgumentParser()
+    track_cmd.add_arguments(p)
+    return p.parse_args(argv)
+
+
+def small_copy(orbit, dst, n=25):
+    shutil.copytree(orbit, dst)
+    lines = (dst / "rgb.txt").read_text().splitlines()
+    (dst / "rgb.txt").write_text("\n".join(lines[: n + 3]) + "\n")
+    return dst
+
+
+def test_track_command_writes_trajectory_and_summary(orbit, tmp_path):
+    out = tmp_path / "traj.txt"
+    assert track_cmd.run(parse([str(orbit), "--frames", "30", "--out", str(out), "--inline-mapping"])) == 0
+    t, T = read_groundtruth(out)
+    assert len(t) > 15
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["frames"] == 30
+    assert 0.5 < summary["tracked_fraction"] <= 1.0
+    assert summary["median_ms"] > 0 and summary["peak_rss_mib"] > 0
+
+
+def test_missing_camera_file_is_a_user_error(orbit, tmp_path):
+    with pytest.raises(UserError, match="camera"):
+        track_cmd.run(parse([str(orbit), "--camera", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "t.txt")]))
+
+
+def test_wrong_image_size_is_a_user_error(orbit, tmp_path):
+    ds = small_copy(orbit, tmp_path / "ds")
+    cam = (ds / "camera.yaml").read_text().replace("Camera.width: 640", "Camera.width: 800")
+    (ds / "camera.yaml").write_text(cam.replace("Camera.cx: 319.5", "Camera.cx: 399.5"))
+    with pytest.raises(UserError, match="640x480"):
+        track_cmd.run(parse([str(ds), "--out", str(tmp_path / "t.txt")]))
+
+
+def test_unreadable_marker_is_a_user_error(orbit, tmp_path):
+    bad = tmp_path / "marker.png"
+    bad.write_bytes(b"not an image")
+    with pytest.raises(UserError, match="marker"):
+        track_cmd.run(parse([str(orbit), "--marker", str(bad), "--marker-width", "0.2",
+                             "--out", str(tmp_path / "t.txt")]))
+    flat = tmp_path / "flat.png"
+    cv2.imwrite(str(flat), np.full((200, 300, 3), 128, np.uint8))
+    with pytest.raises(UserError, match="features"):
+        track_cmd.run(parse([str(orbit), "--marker", str(flat), "--marker-width", "0.2",
+                             "--out", str(tmp_path / "t.txt")]))

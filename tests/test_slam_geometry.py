@@ -1,0 +1,112 @@
+"""SLAM building blocks on synthetic geometry: random 3D points seen by known cameras."""
+
+import numpy as np
+import pytest
+
+from peer.slam.initializer import Initializer
+from peer.slam.matcher import hamming_matrix, hamming_pairs, rotation_consistent
+from peer.slam.optimizer import bundle_adjust, optimize_pose, project, rodrigues, rotvec
+
+K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+
+
+def pose(rv, t):
+    T = np.eye(4)
+    T[:3, :3] = rodrigues(np.asarray(rv, float))[0]
+    T[:3, 3] = t
+    return T
+
+
+def observe(T, X, rng, noise=0.5):
+    return project(K, X @ T[:3, :3].T + T[:3, 3]) + rng.normal(0, noise, (len(X), 2))
+
+
+def rot_err_deg(Ra, Rb):
+    return float(np.degrees(np.linalg.norm(rotvec(Ra.T @ Rb))))
+
+
+def test_rotvec_inverts_rodrigues():
+    r = np.array([[0.1, -0.2, 0.3], [2.9, 0.2, -0.1], [0.0, 0.0, 1e-14]])
+    assert np.allclose(rotvec(rodrigues(r)), r, atol=1e-9)
+
+
+def test_hamming_matches_bit_count():
+    rng = np.random.default_rng(1)
+    a = rng.integers(0, 256, (7, 32), dtype=np.uint8)
+    b = rng.integers(0, 256, (5, 32), dtype=np.uint8)
+    ref = np.array([[np.unpackbits(x ^ y).sum() for y in b] for x in a])
+    assert np.array_equal(hamming_matrix(a, b), ref)
+    assert np.array_equal(hamming_pairs(a[:5], b), np.diag(ref[:5]))
+
+
+def test_rotation_consistency_drops_odd_rotations():
+    a = np.zeros(50)
+    b = np.r_[np.full(47, 3.0), np.full(3, 180.0)]
+    keep = rotation_consistent(a, b)
+    assert keep[:47].all() and not keep[47:].any()
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_initializer_recovers_two_view_motion(planar):
+    rng = np.random.default_rng(3)
+    n = 400
+    if planar:
+        X = np.c_[rng.uniform(-1.5, 1.5, (n, 2)), np.full(n, 3.0)]
+        X = X @ rodrigues(np.array([0.4, 0.0, 0.0]))[0].T
+        X[:, 2] += 0.5
+    else:
+        X = rng.uniform([-1.5, -1.0, 2.0], [1.5, 1.0, 5.0], (n, 3))
+    T2 = pose([0.02, -0.08, 0.01], [-0.25, 0.02, 0.03])
+    p1 = observe(np.eye(4), X, rng)
+    p2 = observe(T2, X, rng)
+    res = Initializer(K).initialize(p1, p2)
+    assert res is not None
+    assert res.model == ("H" if planar else "F")
+    assert rot_err_deg(res.R, T2[:3, :3]) < 0.3
+    t_true = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
+    assert np.dot(res.t / np.linalg.norm(res.t), t_true) > 0.99
+    assert len(res.points) > 0.8 * n
+    # Structure is right up to the unknown monocular scale.
+    s = np.median(np.linalg.norm(X[res.match_idx], axis=1) / np.linalg.norm(res.points, axis=1))
+    assert np.median(np.linalg.norm(res.points * s - X[res.match_idx], axis=1)) < 0.05
+
+
+def test_initializer_refuses_pure_rotation():
+    rng = np.random.default_rng(4)
+    X = rng.uniform([-1.5, -1.0, 2.0], [1.5, 1.0, 5.0], (300, 3))
+    T2 = pose([0.0, 0.05, 0.0], [0.0, 0.0, 0.0])
+    assert Initializer(K).initialize(observe(np.eye(4), X, rng), observe(T2, X, rng)) is None
+
+
+def test_pose_optimisation_rejects_outliers():
+    rng = np.random.default_rng(5)
+    X = rng.uniform([-1, -1, 2], [1, 1, 4], (300, 3))
+    T = pose([0.05, -0.1, 0.02], [0.1, 0.0, -0.05])
+    uv = observe(T, X, rng)
+    uv[:40] += rng.uniform(20, 60, (40, 2)) * rng.choice([-1, 1], (40, 2))
+    start = pose([0.0, -0.08, 0.0], [0.08, 0.02, 0.0])
+    est, inlier = optimize_pose(start, X, uv, np.ones(len(X)), K)
+    assert not inlier[:40].any()
+    assert inlier[40:].mean() > 0.95
+    assert np.linalg.norm(est[:3, 3] - T[:3, 3]) < 2e-3
+    assert rot_err_deg(est[:3, :3], T[:3, :3]) < 0.05
+
+
+def test_bundle_adjustment_refines_poses_and_points():
+    rng = np.random.default_rng(6)
+    n_kf, n_pt = 6, 500
+    truth = np.stack([pose(rng.normal(0, 0.03, 3), [0.15 * i, 0.02 * i, 0.0]) for i in range(n_kf)])
+    X = rng.uniform([-1, -1, 2], [1.5, 1, 4], (n_pt, 3))
+    obs_kf = np.repeat(np.arange(n_kf), n_pt)
+    obs_pt = np.tile(np.arange(n_pt), n_kf)
+    uv = np.vstack([observe(truth[k], X, rng) for k in range(n_kf)])
+    uv[:25] += 40.0  # a few gross outliers, absorbed by the Huber loss
+    noisy = truth.copy()
+    noisy[2:, :3, 3] += rng.normal(0, 0.02, (n_kf - 2, 3))
+    X0 = X + rng.normal(0, 0.03, X.shape)
+    fixed = np.array([True, True] + [False] * (n_kf - 2))
+    poses, Xo, chi2 = bundle_adjust(noisy, fixed, X0, obs_kf, obs_pt, uv, np.full(len(uv), 4.0), K, iterations=10)
+    assert np.abs(poses[:, :3, 3] - truth[:, :3, 3]).max() < 3e-3
+    assert np.median(np.linalg.norm(Xo - X, axis=1)) < np.median(np.linalg.norm(X0 - X, axis=1)) / 2
+    assert np.median(chi2[25:]) < 3.0
+    assert np.array_equal(poses[:2], noisy[:2])
