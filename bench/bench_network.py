@@ -18,6 +18,7 @@ import json
 import math
 import os
 import queue
+import struct
 import subprocess
 import sys
 import tempfile
@@ -50,8 +51,10 @@ def worker(args: argparse.Namespace) -> None:
                                hull_inliers=100, hull_rms=0.001, hull_version=1, state="ok", fps=RATE_HZ,
                                scaled=True, scale=1.0))
     coord.start()
-    while time.time() < args.start_at:
-        time.sleep(0.01)
+    # Ready once every other peer's liveliness token is seen: then no pose is sent into the void.
+    while len(coord.coord.live) < args.n:
+        time.sleep(0.02)
+    _wait_for_go(args)
     period = 1.0 / RATE_HZ
     cpu0, wall0 = time.process_time(), time.time()
     seq = 0
@@ -82,16 +85,80 @@ def worker(args: argparse.Namespace) -> None:
     Path(args.out).write_text(json.dumps(out))
 
 
-def run_n(n: int, seconds: float, tmp: Path) -> dict:
+def _alive(session) -> list:
+    return [r for r in session.liveliness().get("bench/alive/*", timeout=1.0) if r.ok is not None]
+
+
+def _wait_for_go(args: argparse.Namespace) -> None:
+    """Tell the parent this worker is meshed, then wait for the common start time it writes."""
+    Path(args.out + ".ready").write_text("ready")
+    go = Path(args.go)
+    while not go.is_file():
+        time.sleep(0.01)
+    start_at = float(go.read_text())
+    while time.time() < start_at:
+        time.sleep(0.002)
+
+
+def bare_worker(args: argparse.Namespace) -> None:
+    """The floor: zenoh-python pub/sub alone, the subscriber callback taking `now - t` from 8 bytes."""
+    conf = make_config(listen=[f"tcp/127.0.0.1:{args.port}"],
+                       connect=[f"tcp/127.0.0.1:{p}" for p in args.connect], multicast=False)
+    session = open_session(conf)
+    lat: list[float] = []
+
+    own = f"bench/bare/{args.id}"
+
+    def on_sample(sample) -> None:
+        if str(sample.key_expr) != own:
+            (t,) = struct.unpack("<d", sample.payload.to_bytes()[:8])
+            lat.append(time.time() - t)
+
+    sub = session.declare_subscriber("bench/bare/*", on_sample)
+    pub = session.declare_publisher(own, express=True)
+    token = session.liveliness().declare_token(f"bench/alive/{args.id}")
+    while len(_alive(session)) < args.n:
+        time.sleep(0.05)
+    _wait_for_go(args)
+    period = 1.0 / RATE_HZ
+    cpu0, wall0 = time.process_time(), time.time()
+    next_t, seq = time.monotonic(), 0
+    while time.time() < wall0 + args.seconds:
+        seq += 1
+        pub.put(struct.pack("<d", time.time()))
+        next_t += period
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    cpu, wall = time.process_time() - cpu0, time.time() - wall0
+    time.sleep(0.3)
+    sub.undeclare()
+    pub.undeclare()
+    token.undeclare()
+    session.close()
+    Path(args.out).write_text(json.dumps({"id": args.id, "latency_s": lat[:], "interval_s": [], "cpu_s": cpu,
+                                          "wall_s": wall, "sent": seq, "received": len(lat),
+                                          "senders": []}))
+
+
+def run_n(n: int, seconds: float, tmp: Path, bare: bool = False) -> dict:
     ports = [free_port() for _ in range(n)]
-    start_at = time.time() + 1.5 + 0.15 * n  # every session up and meshed before the first pose
+    kind = "bare" if bare else "net"
+    go = tmp / f"{kind}{n}.go"
     procs = []
     for i in range(n):
-        out = tmp / f"n{n}_p{i}.json"
-        cmd = [sys.executable, __file__, "--worker", "--id", f"p{i:02d}", "--port", str(ports[i]),
-               "--seconds", str(seconds), "--start-at", str(start_at), "--out", str(out),
+        out = tmp / f"{kind}{n}_p{i}.json"
+        cmd = [sys.executable, __file__, "--bare-worker" if bare else "--worker", "--id", f"p{i:02d}",
+               "--port", str(ports[i]),
+               "--seconds", str(seconds), "--n", str(n), "--go", str(go), "--out", str(out),
                "--connect", *map(str, ports[:i])]
         procs.append((subprocess.Popen(cmd, cwd=ROOT), out))
+    deadline = time.time() + 60.0 + 3.0 * n
+    while not all(Path(str(out) + ".ready").is_file() for _, out in procs):
+        if time.time() > deadline or any(p.poll() is not None for p, _ in procs):
+            for p, _ in procs:
+                p.kill()
+            raise SystemExit(f"bench workers for N={n} did not all connect")
+        time.sleep(0.05)
+    go.write_text(repr(time.time() + 0.5))
     results = []
     for proc, out in procs:
         proc.wait(timeout=seconds + 60)
@@ -105,6 +172,7 @@ def run_n(n: int, seconds: float, tmp: Path) -> dict:
     cpu = [r["cpu_s"] / r["wall_s"] for r in results]
     return {
         "peers": n,
+        "kind": "bare zenoh-python pub/sub" if bare else "coplanar peer network",
         "latency_ms": percentiles_ms(lat),
         "interval_ms": percentiles_ms(inter),
         "delivered": received / expected if expected else 0.0,
@@ -117,36 +185,49 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--peers", type=int, nargs="+", default=[2, 3, 8, 16])
     ap.add_argument("--seconds", type=float, default=5.0)
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "network.json")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "network.json"))
+    ap.add_argument("--no-bare", action="store_true", help="skip the bare zenoh-python baseline rows")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--bare-worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--id", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--connect", type=int, nargs="*", default=[], help=argparse.SUPPRESS)
-    ap.add_argument("--start-at", type=float, help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--go", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         worker(args)
         return 0
-    rows = []
+    if args.bare_worker:
+        bare_worker(args)
+        return 0
+    rows, bare_rows = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.peers:
             print(f"bench_network: {n} peers, {args.seconds:g} s at {RATE_HZ:g} Hz ...", file=sys.stderr, flush=True)
             rows.append(run_n(n, args.seconds, Path(tmp)))
-    print(f"{'peers':>5} {'lat p50':>8} {'lat p90':>8} {'lat p99':>8} {'interval p50':>12} {'interval p99':>12} "
-          f"{'delivered':>9} {'cpu/peer':>8}")
-    for r in rows:
+            if not args.no_bare and n <= 3:
+                print(f"bench_network: bare zenoh-python, {n} peers ...", file=sys.stderr, flush=True)
+                bare_rows.append(run_n(n, args.seconds, Path(tmp), bare=True))
+    print("latency = sender t -> avatar computed at the receiver (bare: -> subscriber callback); ms")
+    print(f"{'what':<24} {'peers':>5} {'lat p50':>8} {'lat p90':>8} {'lat p99':>8} {'interval p50':>12} "
+          f"{'interval p99':>12} {'delivered':>9} {'cpu/peer':>8}")
+    for r in rows + bare_rows:
         lat, iv = r["latency_ms"], r["interval_ms"]
-        print(f"{r['peers']:>5} {lat['p50']:>7.3f}m {lat['p90']:>7.3f}m {lat['p99']:>7.3f}m {iv['p50']:>11.2f}m "
-              f"{iv['p99']:>11.2f}m {100 * r['delivered']:>8.1f}% {r['cpu_per_peer_percent_median']:>7.1f}%")
+        ivs = (f"{iv['p50']:>12.2f} {iv['p99']:>12.2f}" if iv.get("n") else f"{'-':>12} {'-':>12}")
+        what = "bare zenoh-python" if r["kind"].startswith("bare") else "coplanar network"
+        print(f"{what:<24} {r['peers']:>5} {lat['p50']:>8.3f} {lat['p90']:>8.3f} {lat['p99']:>8.3f} {ivs} "
+              f"{100 * r['delivered']:>8.1f}% {r['cpu_per_peer_percent_median']:>7.1f}%")
     base = rows[0]["latency_ms"]["p50"] if rows else float("nan")
     result = {
         "rate_hz": RATE_HZ, "seconds": args.seconds, "cpus": os.cpu_count(),
         "note": "latency = sender Pose.t to avatar computed at the receiver; ms; loopback, one machine",
         "rows": rows,
+        "bare_zenoh_rows": bare_rows,
         "p50_growth_vs_first": [r["latency_ms"]["p50"] / base for r in rows],
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -106,6 +106,10 @@ class Coordination:
         self.seats_epoch: tuple[str, int] | None = None  # (leader, epoch) of the seats we hold
         self.intersection = None  # the newest accepted Intersection message (or our own)
         self.hulls: dict[str, np.ndarray] = {}
+        # The newest Seats/Intersection of every sender, also those not (yet) our leader: a new
+        # leader's first message can arrive before the DELETE of the old leader's token does.
+        self._pending_seats: dict[str, Seats] = {}
+        self._pending_inter: dict[str, Intersection] = {}
 
     # --- membership -------------------------------------------------------------------
     def set_live(self, live: Iterable[str]) -> bool:
@@ -126,9 +130,28 @@ class Coordination:
         return self.max_epoch_seen
 
     # --- what a follower accepts --------------------------------------------------------
+    def adopt_pending(self) -> tuple[Seats | None, Intersection | None]:
+        """After a leader change: take what the new leader already sent; returns what was taken."""
+        if self.leader is None or self.leader == self.self_id:
+            return None, None
+        seats = self._pending_seats.get(self.leader)
+        inter = self._pending_inter.get(self.leader)
+        # Only what the new leader sent as leader: it starts above every epoch it has seen, so a
+        # message from an earlier spell (a lonely start-up) is older than what we hold.
+        if seats is not None and self.seats_epoch is not None and seats.epoch <= self.seats_epoch[1]:
+            seats = None
+        if inter is not None and self.intersection is not None and inter.epoch <= self.intersection.epoch:
+            inter = None
+        took_seats = seats if seats is not None and self.accept_seats(seats) else None
+        took_inter = inter if inter is not None and self.accept_intersection(inter) else None
+        return took_seats, took_inter
+
     def accept_seats(self, msg) -> bool:
         """Keep Seats from the current leader when newer than what we hold; True when taken."""
         self.max_epoch_seen = max(self.max_epoch_seen, int(msg.epoch))
+        held = self._pending_seats.get(msg.leader)
+        if held is None or msg.epoch > held.epoch:
+            self._pending_seats[msg.leader] = msg
         if msg.leader != self.leader:
             # A dead or superseded leader's seats still seed the next leader's assignment.
             if self.seats_epoch is None:
@@ -143,6 +166,9 @@ class Coordination:
     def accept_intersection(self, msg) -> bool:
         """Keep the newest (leader, epoch) intersection from the current leader; True when taken."""
         self.max_epoch_seen = max(self.max_epoch_seen, int(msg.epoch))
+        held = self._pending_inter.get(msg.leader)
+        if held is None or msg.epoch > held.epoch:
+            self._pending_inter[msg.leader] = msg
         if msg.leader != self.leader:
             return False
         cur = self.intersection
@@ -154,6 +180,8 @@ class Coordination:
     def forget(self, peer: str) -> None:
         """A peer left: its hull no longer counts (its seat is freed by the next leader_seats)."""
         self.hulls.pop(peer, None)
+        self._pending_seats.pop(peer, None)
+        self._pending_inter.pop(peer, None)
 
     def set_hull(self, peer: str, pts_shared: np.ndarray) -> None:
         self.hulls[peer] = np.asarray(pts_shared, dtype=float).reshape(-1, 2)

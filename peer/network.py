@@ -318,6 +318,12 @@ class CoordinationLoop(threading.Thread):
             self.avatars = {p: a for p, a in self.avatars.items() if p != peer}
         if self.coord.set_live(live):
             self.stats.events.append({"t": t_recv, "kind": "leader", "leader": self.coord.leader})
+            seats, inter = self.coord.adopt_pending()
+            if seats is not None:
+                self.stats.events.append({"t": t_recv, "kind": "seats", "leader": seats.leader,
+                                          "epoch": seats.epoch, "n": seats.n, "seats": dict(seats.seats)})
+            if inter is not None:
+                self._log_intersection(inter, t_recv)
         self.stats.events.append({"t": t_recv, "kind": "alive" if alive else "gone", "peer": peer})
         self._update_shared_frame()
 

@@ -102,3 +102,29 @@ def test_collaboration_angles_unchanged_by_leave():
     after = assign_seats(seats, ["a", "c"])
     theta = 2 * math.pi * after["c"] / seat_count(after)
     assert theta == pytest.approx(2 * math.pi * 2 / 3)
+
+
+def test_new_leaders_message_before_the_old_leaders_delete_is_kept():
+    c = Coordination("c")
+    c.set_live(["a", "b", "c"])
+    c.accept_seats(Seats(leader="a", epoch=5, n=3, seats={"a": 0, "b": 1, "c": 2}))
+    # b saw a's DELETE first and already published; c still believes a leads.
+    assert not c.accept_seats(Seats(leader="b", epoch=6, n=3, seats={"b": 1, "c": 2}))
+    assert not c.accept_intersection(Intersection(leader="b", epoch=7, t=0.0, members=("b", "c"),
+                                                  pts=((0, 0), (1, 0), (0, 1)), area=0.5))
+    assert c.set_live(["b", "c"])
+    seats, inter = c.adopt_pending()
+    assert seats is not None and c.seats == {"b": 1, "c": 2}
+    assert inter is not None and c.intersection.epoch == 7
+
+
+def test_stale_message_from_a_lonely_start_is_not_adopted():
+    c = Coordination("c")
+    c.set_live(["b", "c"])
+    # b started alone and led for a moment (epoch 1) before it saw a.
+    c.accept_seats(Seats(leader="b", epoch=1, n=1, seats={"b": 0}))
+    c.set_live(["a", "b", "c"])
+    assert c.accept_seats(Seats(leader="a", epoch=9, n=3, seats={"a": 0, "b": 1, "c": 2}))
+    c.set_live(["b", "c"])
+    seats, _ = c.adopt_pending()
+    assert seats is None and c.seats == {"a": 0, "b": 1, "c": 2}
