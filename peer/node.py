@@ -8,7 +8,8 @@ The frame loop reads a frame, tracks it (`--tracker slam`: monocular SLAM with m
 scale; `--tracker groundtruth`: the dataset's groundtruth.txt, so the network can be
 tested apart from SLAM quality), feeds the frame's 3-D points to the plane estimator,
 publishes its camera in the shared frame P' every frame, and draws the other users'
-avatars and the shared table area into its AR view.
+avatars and the shared table area into its AR view. SIGUSR1 forces a new table estimate;
+SIGTERM/SIGINT stop it cleanly (stats written, Zenoh session closed).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from peer.depth_client import depth_for_render
 from peer.network import CoordinationLoop, LocalState, PeerNetwork, prepare_config
 from peer.plane import PlaneConfig, PlaneEstimator
 from peer.render import ORACLE_LABEL, ARRenderer
@@ -205,6 +207,8 @@ class PeerProcess:
         self.t_lock: float | None = None
         self.wall_s = 0.0
         self.renderer: ARRenderer | None = None
+        self.depth = None  # DepthClient with --depth-model
+        self.reestimate = threading.Event()  # set by SIGUSR1: the user forces a new table estimate
         self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
 
     def run(self) -> int:
@@ -218,6 +222,10 @@ class PeerProcess:
             coord = CoordinationLoop(net, args.mode_ar, t_open=t_open)
             if args.record is not None:
                 recorder = _start_recorder(session, self.room, args.record, self.peer_id)
+            if args.depth_model is not None:
+                from peer.depth_client import DepthClient
+
+                self.depth = DepthClient(session, check_id(args.depth_model, "depth model"), peer=self.peer_id)
             coord.start()
             try:
                 self._loop(net, coord)
@@ -228,6 +236,8 @@ class PeerProcess:
                     self._write_stats(args.stats_json, coord)
                 net.close()
         finally:
+            if self.depth is not None:
+                self.depth.close()
             if recorder is not None:
                 recorder[1].undeclare()
                 recorder[2].undeclare()
@@ -295,6 +305,12 @@ class PeerProcess:
                     self.hull_version += 1
                     self.plane_history.append({"t": time.time(), "T_SP": None})
                     tr = Tracked("init", None, np.zeros((0, 3)), np.zeros((0, 2)))
+                if self.reestimate.is_set():
+                    self.reestimate.clear()
+                    self.plane.reset()
+                    self.hull_version += 1
+                    self.plane_history.append({"t": time.time(), "T_SP": None})
+                    log.warning("%s: table re-estimate forced (SIGUSR1)", self.peer_id)
                 state = tr.state if tr.state in self.states else "init"
                 self.states[state] += 1
                 if state == "ok" and self.tracker.ready_for_plane:
@@ -358,10 +374,19 @@ class PeerProcess:
             area = self.plane.hull
         # The rendered rooms carry their true depth: the occlusion test's oracle (a depth worker's
         # model replaces it with --depth-model in the depth helper's pipeline).
-        depth = frame.depth if self.tracker.scaled else None
+        if self.depth is not None:
+            # Sparse metric depths of this frame's points let the worker align its relative depth.
+            T_CS = inv_se3(tr.T_SC)
+            z = tr.points_S @ T_CS[2, :3] + T_CS[2, 3]
+            ok = z > 0
+            self.depth.submit(frame.index, frame.image, np.column_stack([tr.pixels[ok], z[ok]]) if self.tracker.scaled
+                              else None)
+            depth, label = depth_for_render(self.depth.latest())
+        else:
+            depth = frame.depth if self.tracker.scaled else None
+            label = ORACLE_LABEL if depth is not None else None
         result = self.renderer.render(frame.image, tr.T_SC, self.plane.T_SP, avatars,
-                                      area if len(area) >= 3 else None, depth=depth,
-                                      depth_label=ORACLE_LABEL if depth is not None else None)
+                                      area if len(area) >= 3 else None, depth=depth, depth_label=label)
         return result.image
 
     # --- stats -------------------------------------------------------------------------------
@@ -432,6 +457,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, help="stop after this many frames")
     parser.add_argument("--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--ar-video", type=Path, help="write the AR view (avatars, shared area) to this .mp4")
+    parser.add_argument("--depth-model", metavar="NAME",
+                        help="depth worker model for the AR view's occlusion (default: the source's own depth, "
+                             "if it has one)")
     parser.add_argument("--record", type=Path, help="record this peer's room traffic to this .mcap")
     parser.add_argument("--stats-json", type=Path, help="write timings, poses, avatars and plane to this JSON")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
@@ -465,15 +493,16 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(f"{exc}; choose another --id/--room") from None
     proc = PeerProcess(args)
-    _install_stop_handlers(proc.stop_event)
+    _install_stop_handlers(proc.stop_event, proc.reestimate)
     return proc.run()
 
 
-def _install_stop_handlers(stop: threading.Event) -> None:
+def _install_stop_handlers(stop: threading.Event, reestimate: threading.Event) -> None:
     def handler(signum, _frame):
         stop.set()
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGUSR1, lambda _s, _f: reestimate.set())
 
 
