@@ -7,9 +7,10 @@ estimates of the SLAM-to-metre scale are computed from one frame:
   D_physic = W_physic / W_pixel · ‖p1 − p2‖,  scale = D_physic / ‖P1 − P2‖.
 * robust — a homography (RANSAC) from the marker image to the frame; every tracked map
   point whose keypoint falls inside the marker is taken back to marker coordinates
-  (metres on the marker plane), and the scale is the median over point pairs of
-  metric distance / map distance. Many pairs and RANSAC make it insensitive to the odd
-  wrong match that can ruin the two-point formula.
+  (metres on the marker plane), and a similarity between those metric coordinates and
+  the map points, refitted without the points that disagree, gives the scale. Tens of
+  points and two rounds of outlier rejection make it insensitive to the odd wrong match
+  that can ruin the two-point formula.
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ from peer.slam.matcher import TH_LOW, knn_ratio
 @dataclass
 class ScaleEstimate:
     paper: float | None  # two best correspondences (the paper's formula)
-    robust: float | None  # homography inliers, median of pairwise ratios
-    n_pairs: int  # map points on the marker used by the robust estimate
+    robust: float | None  # homography inliers → marker-plane points, similarity fit
+    n_pairs: int  # marker-plane ↔ map point correspondences the robust estimate used
     n_matches: int = 0  # marker↔frame ORB matches
     n_inliers: int = 0  # homography inliers among them
 
@@ -127,28 +128,52 @@ class MarkerCalibrator:
         empty.n_pairs = n
         if n < self.min_points:
             return empty
-        i, j = np.triu_indices(n, k=1)
-        dq = np.linalg.norm(q[i] - q[j], axis=1)
-        dP = np.linalg.norm(P[i] - P[j], axis=1)
-        # Short baselines amplify the points' noise; use pairs at least a fifth of the marker apart.
-        far = (dq > 0.2 * self.width_m) & (dP > 0)
-        if far.sum() < self.min_points:
+        scale, used = fit_marker_scale(q, P)
+        empty.n_pairs = int(used.sum())
+        if scale is None or empty.n_pairs < self.min_points:
             return empty
-        ratios = dq[far] / dP[far]
-        med = float(np.median(ratios))
-        # One trimming pass: points whose pairs disagree with the median are wrong matches or
-        # off the marker plane (an object standing on it).
-        bad_pt = np.zeros(n)
-        cnt = np.zeros(n)
-        off = np.abs(ratios / med - 1) > 0.05
-        np.add.at(bad_pt, i[far], off)
-        np.add.at(bad_pt, j[far], off)
-        np.add.at(cnt, i[far], 1)
-        np.add.at(cnt, j[far], 1)
-        good = bad_pt <= 0.5 * np.maximum(cnt, 1)
-        keep = far & good[i] & good[j]
-        if keep.sum() >= self.min_points:
-            med = float(np.median(dq[keep] / dP[keep]))
-            empty.n_pairs = int(good.sum())
-        empty.robust = med
+        empty.robust = scale
         return empty
+
+
+def fit_marker_scale(q: np.ndarray, P: np.ndarray, rounds: int = 4) -> tuple[float | None, np.ndarray]:
+    """Metres per SLAM unit from marker-plane points q (N,2, metres) and their map points P (N,3).
+
+    A similarity P ≈ s·R·[q, 0] + t is fitted (Umeyama) and refitted on the points whose
+    residual is within three robust standard deviations, so points off the marker plane
+    or wrongly matched drop out; the scale is 1/s. Returns (scale or None, points used).
+    """
+    Q = np.c_[q, np.zeros(len(q))]
+    used = np.ones(len(q), bool)
+    s = None
+    for _ in range(rounds):
+        if used.sum() < 4:
+            return None, used
+        s, R, t = _umeyama(Q[used], P[used])
+        if s is None:
+            return None, used
+        r = np.linalg.norm(P - (s * Q @ R.T + t), axis=1)
+        sigma = 1.4826 * np.median(r[used])
+        new = r <= max(3.0 * sigma, 1e-12)
+        if np.array_equal(new, used):
+            break
+        used = new
+    return (1.0 / s if s else None), used
+
+
+def _umeyama(x: np.ndarray, y: np.ndarray):
+    """s, R, t minimising Σ‖y − (s R x + t)‖²; (None, None, None) when x is degenerate."""
+    mx, my = x.mean(0), y.mean(0)
+    xc, yc = x - mx, y - my
+    var_x = float(np.sum(xc**2)) / len(x)
+    if var_x <= 0:
+        return None, None, None
+    U, d, Vt = np.linalg.svd(yc.T @ xc / len(x))
+    if np.count_nonzero(d > 1e-12 * max(d[0], 1e-300)) < 2:
+        return None, None, None
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(d) @ S) / var_x)
+    return s, R, my - s * R @ mx

@@ -26,11 +26,11 @@ from shared.errors import UserError
 
 # Calibrate from several frames and take the median, so one frame's noise does not decide
 # the scale for the whole session.
-CALIBRATION_FRAMES = 7
+CALIBRATION_FRAMES = 5
 CALIBRATION_MIN_POINTS = 15
-CALIBRATION_EVERY = 5
+CALIBRATION_EVERY = 3
 # A young map (just initialised, not yet refined by local BA) has a scale that still moves.
-CALIBRATION_MIN_KEYFRAMES = 6
+CALIBRATION_MIN_KEYFRAMES = 5
 
 
 @dataclass
@@ -39,6 +39,7 @@ class SequenceRun:
     poses: list[np.ndarray | None] = field(default_factory=list)  # T_SC as output (before/after scale)
     states: list[str] = field(default_factory=list)
     ms: list[float] = field(default_factory=list)
+    cpu_ms: list[float] = field(default_factory=list)
     scale: float | None = None
     scale_paper: float | None = None
     scale_robust: float | None = None
@@ -75,6 +76,7 @@ class SequenceRun:
             "scale_estimates": self.scale_estimates,
             "median_ms": float(np.median(ms)),
             "p95_ms": float(np.percentile(ms, 95)),
+            "median_cpu_ms": float(np.median(self.cpu_ms)) if self.cpu_ms else 0.0,
             "keyframes": self.n_keyframes,
             "map_points": self.n_points,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -93,6 +95,7 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
         run.poses.append(r.T_SC)
         run.states.append(r.state)
         run.ms.append(r.ms)
+        run.cpu_ms.append(r.cpu_ms)
         if (calibrator is not None and run.scale is None and r.state == "ok" and i % CALIBRATION_EVERY == 0
                 and system.n_keyframes >= CALIBRATION_MIN_KEYFRAMES):
             est = calibrator.estimate(image, r, intrinsics)
@@ -101,13 +104,7 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
                 run.scale_estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
                                             "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
             if len(collected) >= CALIBRATION_FRAMES:
-                robust = float(np.median([e.robust for e in collected]))
-                papers = [e.paper for e in collected if e.paper is not None]
-                run.scale_robust = robust
-                run.scale_paper = float(np.median(papers)) if papers else None
-                run.scale = robust
-                run.scale_frame = i + 1
-                system.apply_scale(robust)
+                _calibrate(run, system, collected, i + 1)
         if viz is not None:
             viz.write(draw(image, r, run.scale))
         if progress and (i % 10 == 0 or (total is not None and i + 1 == total)):
@@ -120,10 +117,23 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
                   f"median {np.median(run.ms):.1f} ms{scale}   ", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
+    if run.scale is None and collected:
+        # The marker left the view before enough frames were collected: use those we have.
+        _calibrate(run, system, collected, len(run.states))
     system.mapper.wait_idle()
     run.n_keyframes = system.n_keyframes
     run.n_points = system.n_points
     return run
+
+
+def _calibrate(run: SequenceRun, system: System, collected: list, frame: int) -> None:
+    robust = float(np.median([e.robust for e in collected]))
+    papers = [e.paper for e in collected if e.paper is not None]
+    run.scale_robust = robust
+    run.scale_paper = float(np.median(papers)) if papers else None
+    run.scale = robust
+    run.scale_frame = frame
+    system.apply_scale(robust)
 
 
 def draw(image: np.ndarray, r, scale: float | None) -> np.ndarray:

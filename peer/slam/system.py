@@ -24,6 +24,7 @@ class TrackResult:
     descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))  # (K,32) ORB
     point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (K,) map point ids
     scaled: bool = False
+    cpu_ms: float = 0.0  # CPU time of the calling thread: the frame's cost without waiting for the CPU
 
 
 class System:
@@ -54,6 +55,7 @@ class System:
         if (w, h) != (self.width, self.height):
             raise ValueError(f"image is {w}x{h} but the camera is {self.width}x{self.height}")
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         F = make_frame(self.frame_count, t, image_bgr, self.extractor, self.K, self.dist)
         self.frame_count += 1
         self.tracker.process(F)
@@ -68,6 +70,7 @@ class System:
             empty = np.zeros((0, 3))
             result = TrackResult(state, None, empty, np.zeros((0, 2)), 0.0, scaled=self.scale is not None)
         result.ms = (time.perf_counter() - t0) * 1000.0
+        result.cpu_ms = (time.thread_time() - c0) * 1000.0
         return result
 
     def apply_scale(self, s: float) -> None:

@@ -1,0 +1,81 @@
+"""Marker scale calibration on a rendered marker view, against the depth maps' truth."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from peer.calibration import MarkerCalibrator
+from peer.slam import Settings, System
+from shared.datasets import open_source
+from shared.sim import render_room, room_spec
+
+
+@pytest.fixture(scope="module")
+def tracked(tmp_path_factory):
+    """Track the start of an orbit (the marker is in view) and keep the last tracked frames."""
+    out = render_room(room_spec("room-a", trajectory="orbit", frames=45, seed=1),
+                      tmp_path_factory.mktemp("sim") / "orbit")
+    src = open_source(out)
+    system = System(src.intrinsics, Settings(threaded_mapping=False))
+    kept = []
+    try:
+        for fr in src:
+            r = system.track(fr.image, fr.t)
+            if r.state == "ok" and fr.index >= 30:
+                kept.append((fr, r))
+    finally:
+        system.close()
+    scene = json.loads((out / "scene.json").read_text())
+    marker = cv2.imread(str(out / scene["marker"]["image"]))
+    return {"frames": kept[-12::3], "intrinsics": src.intrinsics, "marker": marker,
+            "width": scene["marker"]["width_m"], "K": system.K}
+
+
+def true_scale(fr, r, K):
+    """Metres per SLAM unit from the rendered depth at the tracked keypoints."""
+    T_CS = np.linalg.inv(r.T_SC)
+    z = (r.points_S @ T_CS[:3, :3].T + T_CS[:3, 3])[:, 2]
+    uv = np.round(r.keypoints).astype(int)
+    d = fr.depth[uv[:, 1].clip(0, fr.depth.shape[0] - 1), uv[:, 0].clip(0, fr.depth.shape[1] - 1)]
+    ok = (d > 0) & (z > 0)
+    return float(np.median(d[ok] / z[ok]))
+
+
+def test_robust_scale_within_two_percent(tracked):
+    assert tracked["frames"], "no tracked frames with a mature map"
+    cal = MarkerCalibrator(tracked["marker"], tracked["width"])
+    errors = []
+    for fr, r in tracked["frames"]:
+        est = cal.estimate(fr.image, r, tracked["intrinsics"])
+        assert est.robust is not None and est.n_pairs >= 15 and est.n_inliers >= 25
+        assert est.value == est.robust
+        assert est.paper is None or est.paper > 0
+        errors.append(est.robust / true_scale(fr, r, tracked["K"]) - 1)
+    assert np.max(np.abs(errors)) < 0.02, errors
+
+
+def test_any_resolution_of_the_marker_image_gives_the_same_scale(tracked):
+    fr, r = tracked["frames"][-1]
+    big = cv2.resize(tracked["marker"], None, fx=2.0, fy=2.0, interpolation=cv2.INTER_CUBIC)
+    a = MarkerCalibrator(tracked["marker"], tracked["width"]).estimate(fr.image, r, tracked["intrinsics"])
+    b = MarkerCalibrator(big, tracked["width"]).estimate(fr.image, r, tracked["intrinsics"])
+    assert abs(b.robust / a.robust - 1) < 0.01
+
+
+def test_without_the_marker_in_view_there_is_no_robust_estimate(tracked):
+    fr, r = tracked["frames"][-1]
+    other = np.random.default_rng(0).integers(0, 255, (300, 400, 3), dtype=np.uint8)
+    other = cv2.GaussianBlur(other, (5, 5), 0)
+    est = MarkerCalibrator(other, 0.2).estimate(fr.image, r, tracked["intrinsics"])
+    assert est.robust is None
+
+
+def test_bad_marker_inputs_are_rejected():
+    with pytest.raises(ValueError, match="features"):
+        MarkerCalibrator(np.full((100, 100, 3), 90, np.uint8), 0.2)
+    with pytest.raises(ValueError, match="width"):
+        MarkerCalibrator(np.zeros((10, 10, 3), np.uint8), -1.0)
+    with pytest.raises(ValueError, match="empty"):
+        MarkerCalibrator(np.zeros((0, 0, 3), np.uint8), 0.2)
