@@ -16,6 +16,7 @@ from shared.errors import UserError
 # (name, module, one-line help). Add a line here when a tool is built, never before.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("sim", "shared.sim.cli", "render a synthetic tabletop room as a TUM RGB-D sequence"),
+    ("track", "peer.track", "monocular SLAM over a sequence with marker scale calibration; writes a TUM trajectory"),
     ("eval", "shared.evaluation", "ATE/RPE tables (paper Tables 1-2) and top-view plot of a TUM trajectory vs GT"),
     ("depth-worker", "depth_worker.cli", "serve a monocular depth model (ONNX Runtime) on coplanar/depth/<model>"),
     ("record", "recorder.record", "record a room's Zenoh traffic to MCAP (wire bytes, schemas, rotation)"),
