@@ -1,0 +1,182 @@
+"""Benchmark of the localization module (issue 4) on rendered sequences.
+
+For each trajectory and seed: track with the real system (mapping on its own thread),
+calibrate the scale from the marker, and compare with the ground truth: the paper's
+Tables 1–2 (per-frame RPE before/after scaling), ATE after Sim(3) alignment and after
+calibration with SE(3) only, the scale error, tracked fraction, time per frame and peak
+RSS. A blackout run (one second of black frames) measures relocalisation.
+
+    .venv/bin/python bench/bench_slam.py            # 3 trajectories × 3 seeds × 600 frames
+    .venv/bin/python bench/bench_slam.py --quick    # 3 trajectories × 1 seed × 300 frames
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from peer.slam import Settings, System  # noqa: E402
+from peer.track import load_marker, marker_width_from_scene, track_sequence  # noqa: E402
+from shared.datasets import open_source, read_groundtruth  # noqa: E402
+from shared.metrics import evaluate  # noqa: E402
+from shared.sim import render_room, room_spec  # noqa: E402
+
+TRAJECTORIES = ("orbit", "handheld", "walk-in")
+ROOMS = {1: "room-a", 2: "room-b", 3: "room-c"}
+TARGETS = {"rpe_trans_m": 0.003, "rpe_rot_deg": 0.3, "ate_sim3_m": 0.01, "ate_se3_m": 0.02, "scale_err": 0.01,
+           "median_ms": 33.0, "reloc_frames": 10}
+
+
+def render(cache: Path, trajectory: str, seed: int, frames: int) -> Path:
+    room = ROOMS.get(seed, "room-a")
+    spec = room_spec(room, trajectory=trajectory, frames=frames, seed=seed)
+    out = cache / f"{room}-{trajectory}-s{seed}-{frames}"
+    t0 = time.perf_counter()
+    render_room(spec, out)
+    if time.perf_counter() - t0 > 1:
+        print(f"  rendered {out.name} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return out
+
+
+def run_one(path: Path, blackout: tuple[int, int] | None = None) -> dict:
+    src = open_source(path)
+    intr = src.intrinsics
+    calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
+    system = System(intr, Settings())
+
+    def frames():
+        for fr in src:
+            image = fr.image
+            if blackout and blackout[0] <= fr.index < blackout[0] + blackout[1]:
+                image = np.zeros_like(image)
+            yield fr.t, image
+
+    try:
+        run = track_sequence(frames(), system, None if blackout else calibrator, intr, total=len(src),
+                             progress=True)
+    finally:
+        system.close()
+    gt_t, gt = read_groundtruth(path / "groundtruth.txt")
+    summary = run.summary()
+    out = {"sequence": path.name, "frames": len(run.states), "summary": summary}
+    if blackout:
+        back = blackout[0] + blackout[1]
+        after = run.states[back:]
+        out["reloc_frames"] = after.index("ok") if "ok" in after else None
+        out["lost_outside_blackout"] = sum(
+            1 for i, s in enumerate(run.states) if s == "lost" and not blackout[0] <= i < back)
+        return out
+    ts, metric = run.metric_poses()
+    scale = run.scale
+    raw = metric.copy()
+    if scale:
+        raw[:, :3, 3] /= scale
+    sim3 = evaluate(gt_t, gt, ts, raw, align="sim3")
+    before = evaluate(gt_t, gt, ts, raw, align="se3")
+    out.update({"ate_sim3": sim3.ate.as_dict(), "true_scale": sim3.scale, "rpe_before": {
+        "trans_m": before.rpe_trans.as_dict(), "rot_deg": before.rpe_rot.as_dict()}})
+    if scale:
+        after = evaluate(gt_t, gt, ts, metric, align="se3")
+        out.update({"scale": scale, "scale_paper": run.scale_paper, "scale_err": scale / sim3.scale - 1,
+                    "scale_paper_err": (run.scale_paper / sim3.scale - 1) if run.scale_paper else None,
+                    "ate_se3": after.ate.as_dict(),
+                    "rpe_after": {"trans_m": after.rpe_trans.as_dict(), "rot_deg": after.rpe_rot.as_dict()}})
+    return out
+
+
+def table(title: str, rows: list[tuple[str, dict, dict | None]], unit: str, fmt: str) -> None:
+    print(f"\n{title}")
+    print(f"{'':28s} {'RMSE':>9s} {'Mean':>9s} {'Median':>9s} {'Max':>9s} {'S.D.':>9s}")
+    for name, st, _ in rows:
+        if st is None:
+            print(f"{name:28s} {'—':>9s}")
+            continue
+        vals = [st["rmse"], st["mean"], st["median"], st["max"], st["std"]]
+        print(f"{name:28s} " + " ".join(f"{v:{fmt}}" for v in vals) + f" {unit}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="one seed, 300 frames")
+    ap.add_argument("--frames", type=int, help="frames per sequence (default 600, quick 300)")
+    ap.add_argument("--seeds", type=int, nargs="+", help="seeds (default 1 2 3, quick 1)")
+    ap.add_argument("--trajectories", nargs="+", choices=TRAJECTORIES, default=list(TRAJECTORIES))
+    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "slam.json")
+    args = ap.parse_args()
+    frames = args.frames or (300 if args.quick else 600)
+    seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
+    args.cache.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()
+    results = []
+    for trajectory in args.trajectories:
+        for seed in seeds:
+            path = render(args.cache, trajectory, seed, frames)
+            print(f"{path.name}", file=sys.stderr)
+            results.append(run_one(path))
+    path = render(args.cache, "orbit", seeds[0], frames)
+    start = min(150, frames // 3)
+    print(f"{path.name} with a 1 s blackout at frame {start}", file=sys.stderr)
+    blackout = run_one(path, (start, 30))
+
+    print(f"\nlocalization module benchmark: {len(results)} sequences × {frames} frames; load average at start "
+          f"{load[0]:.1f} on {os.cpu_count()} cores (other work shares the CPU: times are inflated)")
+    for r in results:
+        name = r["sequence"]
+        table(f"Table 1 — translational RPE per frame, {name}",
+              [("before scaling (SLAM units)", r["rpe_before"]["trans_m"], None),
+               ("after scaling (m)", r.get("rpe_after", {}).get("trans_m"), None)], "", ".5f")
+        table(f"Table 2 — rotational RPE per frame, {name}",
+              [("before scaling", r["rpe_before"]["rot_deg"], None),
+               ("after scaling", r.get("rpe_after", {}).get("rot_deg"), None)], "°", ".4f")
+    print(f"\n{'sequence':28s} {'tracked':>8s} {'ATE sim3':>9s} {'ATE se3':>9s} {'RPE t':>9s} {'RPE r':>7s} "
+          f"{'scale err':>10s} {'paper err':>10s} {'med ms':>7s} {'p95 ms':>7s} {'cpu ms':>7s} {'RSS MiB':>8s}")
+    for r in results:
+        s = r["summary"]
+        se3 = r.get("ate_se3", {}).get("rmse")
+        rpe_t = r.get("rpe_after", r["rpe_before"])["trans_m"]["rmse"]
+        rpe_r = r["rpe_before"]["rot_deg"]["rmse"]
+        se = r.get("scale_err")
+        pe = r.get("scale_paper_err")
+        print(f"{r['sequence']:28s} {s['tracked_fraction']:8.1%} {r['ate_sim3']['rmse']:9.4f} "
+              f"{se3 if se3 is not None else float('nan'):9.4f} {rpe_t:9.5f} {rpe_r:7.3f} "
+              f"{se if se is not None else float('nan'):+10.2%} {pe if pe is not None else float('nan'):+10.2%} "
+              f"{s['median_ms']:7.1f} {s['p95_ms']:7.1f} {s['median_cpu_ms']:7.1f} {s['peak_rss_mib']:8.0f}")
+    print(f"\nblackout ({blackout['sequence']}, 30 black frames at {start}): relocalised "
+          f"{blackout['reloc_frames']} frames after the picture returned; lost frames outside the blackout: "
+          f"{blackout['lost_outside_blackout']}")
+    agg = {
+        "ate_sim3_m_max": max(r["ate_sim3"]["rmse"] for r in results),
+        "ate_se3_m_max": max((r["ate_se3"]["rmse"] for r in results if "ate_se3" in r), default=None),
+        "rpe_trans_m_max": max(r.get("rpe_after", r["rpe_before"])["trans_m"]["rmse"] for r in results),
+        "rpe_rot_deg_max": max(r["rpe_before"]["rot_deg"]["rmse"] for r in results),
+        "scale_err_abs_max": max((abs(r["scale_err"]) for r in results if "scale_err" in r), default=None),
+        "median_ms": float(np.median([r["summary"]["median_ms"] for r in results])),
+        "median_cpu_ms": float(np.median([r["summary"]["median_cpu_ms"] for r in results])),
+        "tracked_fraction_min": min(r["summary"]["tracked_fraction"] for r in results),
+        "uncalibrated": [r["sequence"] for r in results if "scale" not in r],
+        "reloc_frames": blackout["reloc_frames"],
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+    print("\nworst over sequences vs targets:")
+    for k, v in agg.items():
+        print(f"  {k:22s} {v}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"frames": frames, "seeds": seeds, "load_average": load, "targets": TARGETS,
+                                    "aggregate": agg, "sequences": results, "blackout": blackout}, indent=1))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
