@@ -71,10 +71,11 @@ def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
     X = triangulate(P1, P2, p1, p2)
     X2 = X @ R.T + t
     c2 = -R.T @ t
-    n1 = X / np.linalg.norm(X, axis=1, keepdims=True)
     v2 = X - c2
-    n2 = v2 / np.linalg.norm(v2, axis=1, keepdims=True)
-    cos_par = np.sum(n1 * n2, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        n1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+        n2 = v2 / np.linalg.norm(v2, axis=1, keepdims=True)
+        cos_par = np.nan_to_num(np.sum(n1 * n2, axis=1), nan=1.0)
     finite = np.all(np.isfinite(X), axis=1)
     front = (X[:, 2] > 0) & (X2[:, 2] > 0)
     u1 = X @ K.T

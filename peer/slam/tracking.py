@@ -247,10 +247,10 @@ class Tracker:
             if k not in m.keyframes:
                 continue
             for nb, _w in m.keyframes[k].neighbours[:5]:
-                if nb not in seen:
+                if nb not in seen and nb in m.keyframes:
                     seen.add(nb)
                     chosen.append(nb)
-        return [m.keyframes[k] for k in chosen]
+        return [m.keyframes[k] for k in chosen if k in m.keyframes]
 
     def _track_local_map(self, F: Frame) -> bool:
         m = self.map
