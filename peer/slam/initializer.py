@@ -65,7 +65,10 @@ def triangulate(P1: np.ndarray, P2: np.ndarray, p1: np.ndarray, p2: np.ndarray) 
 
 
 def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
-    """Triangulate the inliers for one motion; return (good mask, points, parallax of the 50th best)."""
+    """Triangulate the inliers for one motion.
+
+    Returns (consistent mask, triangulated mask, points, parallax of the 50th best point).
+    """
     P1 = K @ np.c_[np.eye(3), np.zeros(3)]
     P2 = K @ np.c_[R, t]
     X = triangulate(P1, P2, p1, p2)
@@ -83,14 +86,16 @@ def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
     with np.errstate(divide="ignore", invalid="ignore"):
         e1 = np.sum((u1[:, :2] / u1[:, 2:3] - p1) ** 2, axis=1)
         e2 = np.sum((u2[:, :2] / u2[:, 2:3] - p2) ** 2, axis=1)
-    # Points with almost no parallax may lie at infinity; ORB-SLAM2 accepts them only in front.
-    good = inliers & finite & front & (e1 < th2) & (e2 < th2)
-    good_par = good & (cos_par < 0.99998)
+    low_parallax = cos_par >= 0.99998
+    # As in ORB-SLAM2: a point far away (almost no parallax) may triangulate behind a camera
+    # and still count as consistent with the motion, but only points with parallax are kept.
+    consistent = inliers & finite & (front | low_parallax) & (e1 < th2) & (e2 < th2)
+    good_par = consistent & front & ~low_parallax
     if good_par.sum() == 0:
-        return good_par, X, 0.0
+        return consistent, good_par, X, 0.0
     cs = np.sort(cos_par[good_par])
     idx = min(50, len(cs) - 1)
-    return good_par, X, float(np.degrees(np.arccos(np.clip(cs[idx], -1, 1))))
+    return consistent, good_par, X, float(np.degrees(np.arccos(np.clip(cs[idx], -1, 1))))
 
 
 class Initializer:
@@ -130,13 +135,15 @@ class Initializer:
     def _select(self, candidates, p1, p2, inliers, model, second_ratio):
         results = []
         for R, t in candidates:
-            good, X, par = check_rt(R, t.ravel(), p1, p2, inliers, self.K)
-            results.append((int(good.sum()), par, R, t.ravel(), good, X))
+            consistent, good, X, par = check_rt(R, t.ravel(), p1, p2, inliers, self.K)
+            results.append((int(good.sum()), par, R, t.ravel(), good, X, int(consistent.sum())))
+        # The hypotheses compete on points triangulated in front with parallax; the winner
+        # must also explain almost all inliers (far points counted, as ORB-SLAM2 does).
         results.sort(key=lambda r: -r[0])
         best = results[0]
         n_inl = int(inliers.sum())
         min_good = max(int(0.9 * n_inl), self.min_triangulated)
-        if best[0] < min_good or best[1] < self.min_parallax:
+        if best[6] < min_good or best[1] < self.min_parallax or best[0] < self.min_triangulated:
             return None
         if len(results) > 1 and results[1][0] > second_ratio * best[0]:
             return None

@@ -390,6 +390,7 @@ class LocalMapping:
             m.update_normal_depth_many(alive)
 
     def _cull_keyframes(self, kf: KeyFrame) -> None:
+        """Erase neighbours whose points are 90 % seen by three other keyframes at the same or a finer scale."""
         m = self.map
         with m.lock:
             for k, _ in kf.neighbours[: self.s.local_ba_keyframes]:
@@ -398,28 +399,28 @@ class LocalMapping:
                 cand = m.keyframes.get(k)
                 if cand is None:
                     continue
-                idx = np.flatnonzero(cand.mp >= 0)
-                if len(idx) == 0:
-                    continue
-                redundant = 0
-                for i in idx:
-                    p = int(cand.mp[i])
-                    obs = m.obs[p]
-                    if len(obs) <= 3:
-                        continue
-                    level = cand.octave[i]
-                    n = 0
-                    for k2, i2 in obs.items():
-                        if k2 == k:
-                            continue
-                        other = m.keyframes.get(k2)
-                        if other is not None and other.octave[i2] <= level + 1:
-                            n += 1
-                            if n >= 3:
-                                redundant += 1
-                                break
-                if redundant > 0.9 * len(idx):
+                if self._redundant_fraction(cand) > 0.9:
                     neighbours = [m.keyframes[n] for n, _ in cand.neighbours if n in m.keyframes]
                     m.erase_keyframe(cand)
                     for nb in neighbours[:10]:
                         nb.neighbours = m.covisible(nb)
+
+    def _redundant_fraction(self, cand: KeyFrame) -> float:
+        m = self.map
+        idx = np.flatnonzero(cand.mp >= 0)
+        if len(idx) == 0:
+            return 0.0
+        order = np.argsort(cand.mp[idx])
+        sorted_pids = cand.mp[idx][order]
+        level = cand.octave[idx][order]
+        count = np.zeros(len(idx), np.int64)
+        for k, _ in cand.neighbours:
+            other = m.keyframes.get(k)
+            if other is None:
+                continue
+            j = np.flatnonzero(other.mp >= 0)
+            pos = np.searchsorted(sorted_pids, other.mp[j]).clip(0, len(sorted_pids) - 1)
+            hit = sorted_pids[pos] == other.mp[j]
+            finer = other.octave[j[hit]] <= level[pos[hit]] + 1
+            np.add.at(count, pos[hit][finer], 1)
+        return float(np.mean(count >= 3))

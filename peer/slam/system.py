@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -47,6 +48,11 @@ class System:
                                self.settings)
         self.frame_count = 0
         self.scale: float | None = None
+        if self.settings.threaded_mapping:
+            # Local mapping is mostly numpy but still holds the GIL between calls; a short
+            # switch interval hands it back to the tracking thread within a millisecond
+            # instead of the default 5 ms, which otherwise adds up over a frame's many calls.
+            sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
 
     def track(self, image_bgr: np.ndarray, t: float) -> TrackResult:
         if self.mapper.error is not None:
