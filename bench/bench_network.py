@@ -95,7 +95,8 @@ def _wait_for_go(args: argparse.Namespace) -> None:
     go = Path(args.go)
     while not go.is_file():
         time.sleep(0.01)
-    start_at = float(go.read_text())
+    # Cameras are not phase-locked: each peer starts its 30 Hz clock at its own phase.
+    start_at = float(go.read_text()) + (args.index / args.n) / RATE_HZ
     while time.time() < start_at:
         time.sleep(0.002)
 
@@ -148,7 +149,7 @@ def run_n(n: int, seconds: float, tmp: Path, bare: bool = False) -> dict:
         out = tmp / f"{kind}{n}_p{i}.json"
         cmd = [sys.executable, __file__, "--bare-worker" if bare else "--worker", "--id", f"p{i:02d}",
                "--port", str(ports[i]),
-               "--seconds", str(seconds), "--n", str(n), "--go", str(go), "--out", str(out),
+               "--seconds", str(seconds), "--n", str(n), "--index", str(i), "--go", str(go), "--out", str(out),
                "--connect", *map(str, ports[:i])]
         procs.append((subprocess.Popen(cmd, cwd=ROOT), out))
     deadline = time.time() + 60.0 + 3.0 * n
@@ -193,6 +194,7 @@ def main() -> int:
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--connect", type=int, nargs="*", default=[], help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--go", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:

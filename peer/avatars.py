@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.geometry import avatar_in_slam, from_pq
+from shared.geometry import avatar_in_slam
 
 # A peer whose last pose is older than this is drawn as lost (PROTOCOL: poses every tracked frame).
 STALE_S = 1.0
@@ -31,12 +31,29 @@ class Avatar:
         return now - self.t_recv > STALE_S
 
 
-def avatar_from_pose(pose, T_SP_self: np.ndarray, theta_self: float, now: float) -> Avatar:
-    """The avatar of `pose` (a protocol Pose in P') in this peer's SLAM frame."""
-    T_PpC = from_pq(np.asarray(pose.p, dtype=float), np.asarray(pose.q, dtype=float))
-    T_SC = avatar_in_slam(T_SP_self, theta_self, T_PpC)
-    return Avatar(peer=pose.peer, T_SC=T_SC, t_sent=float(pose.t), t_recv=now, seq=int(pose.seq),
-                  seat=pose.seat, scaled=bool(pose.scaled))
+class AvatarMapper:
+    """eq. 5 for many poses under one table frame and seat: T_S C = (T_SP · R_y(θ)⁻¹) · T_P'C.
+
+    The left factor is computed once (by shared.geometry) per table frame and seat; each
+    pose then costs one quaternion and one 4×4 product. The general geometry functions
+    validate every argument, which costs more than the network hop itself, and a Pose's
+    fields were already validated by the protocol decoder (finite, unit quaternion).
+    """
+
+    def __init__(self, T_SP_self: np.ndarray, theta_self: float) -> None:
+        self.M = avatar_in_slam(T_SP_self, theta_self, np.eye(4))
+
+    def __call__(self, pose, now: float) -> Avatar:
+        x, y, z, w = pose.q
+        px, py, pz = pose.p
+        T = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), px],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), py],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), pz],
+            [0.0, 0.0, 0.0, 1.0],
+        ])
+        return Avatar(peer=pose.peer, T_SC=self.M @ T, t_sent=float(pose.t), t_recv=now, seq=int(pose.seq),
+                      seat=pose.seat, scaled=bool(pose.scaled))
 
 
 def percentiles_ms(samples_s: list[float]) -> dict[str, float | int]:

@@ -26,7 +26,7 @@ import numpy as np
 import zenoh
 import zenoh.ext as zext
 
-from peer.avatars import Avatar, avatar_from_pose, percentiles_ms
+from peer.avatars import Avatar, AvatarMapper, percentiles_ms
 from peer.leader import Coordination
 from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
 from shared.protocol import (
@@ -128,6 +128,7 @@ class PeerNetwork:
         self.peer_id = peer_id
         self.events = events
         self._leader_pubs: tuple | None = None
+        self._own_pose_key = key_pose(room, peer_id)
         self.token = session.liveliness().declare_token(key_alive(room, peer_id))
         # Poses are the hot path: express (no batching delay), and a stale one is worth nothing.
         self.pose_pub = session.declare_publisher(
@@ -149,6 +150,8 @@ class PeerNetwork:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         now = time.time()
         key = str(sample.key_expr)
+        if key == self._own_pose_key:
+            return  # our own poses come back through our own subscriber
         try:
             msg = decode_for_key(key, sample.payload.to_bytes())
         except ProtocolError as exc:
@@ -229,6 +232,8 @@ class CoordinationLoop(threading.Thread):
         self._last_status = 0.0
         self._leading = False
         self._last_pose_seq: dict[str, int] = {}
+        self._mapper: AvatarMapper | None = None
+        self._mapper_key: tuple | None = None
 
     # --- the frame loop's side -------------------------------------------------------------
     def set_local(self, local: LocalState) -> None:
@@ -298,14 +303,18 @@ class CoordinationLoop(threading.Thread):
         local = self.local
         if msg.state != "ok" or msg.peer not in self.coord.live or local is None or local.T_SP is None:
             return
-        avatar = avatar_from_pose(msg, local.T_SP, self.shared_frame.theta, t_recv)
+        key = (local.hull_version, self.shared_frame.theta)
+        if self._mapper_key != key:
+            self._mapper = AvatarMapper(local.T_SP, self.shared_frame.theta)
+            self._mapper_key = key
+        avatar = self._mapper(msg, t_recv)
         now = time.time()
         self.stats.latency_s[msg.peer].append(now - msg.t)
         avatars = dict(self.avatars)
         avatars[msg.peer] = avatar
         self.avatars = avatars  # one reference swap: the frame loop reads a consistent dict
         if self.keep_avatars:
-            self.stats.avatars.append({"peer": msg.peer, "t_sent": msg.t, "t_recv": now, "seq": msg.seq,
+            self.stats.avatars.append({"peer": msg.peer, "t_sent": msg.t, "t_cb": t_recv, "t_recv": now, "seq": msg.seq,
                                        "theta": self.shared_frame.theta, "T_SC": avatar.T_SC.tolist()})
 
     def _on_alive(self, peer: str, alive: bool, t_recv: float) -> None:
