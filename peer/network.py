@@ -137,11 +137,15 @@ class PeerNetwork:
         self.hull_pub = zext.declare_advanced_publisher(
             session, key_hull(room, peer_id), cache=zext.CacheConfig(max_samples=1), publisher_detection=True)
         history = zext.HistoryConfig(detect_late_publishers=True, max_samples=1)
+        # On a wildcard key max_samples bounds the whole history reply, not one sample per peer;
+        # each hull publisher caches only its last hull anyway.
+        every_peer = zext.HistoryConfig(detect_late_publishers=True)
         self._subs = [
             session.liveliness().declare_subscriber(key_alive_all(room), self._on_alive, history=True),
             session.declare_subscriber(key_peer_all(room, "pose"), self._on_sample),
             session.declare_subscriber(key_peer_all(room, "status"), self._on_sample),
-            zext.declare_advanced_subscriber(session, key_peer_all(room, "hull"), self._on_sample, history=history),
+            zext.declare_advanced_subscriber(session, key_peer_all(room, "hull"), self._on_sample,
+                                             history=every_peer),
             zext.declare_advanced_subscriber(session, key_seats(room), self._on_sample, history=history),
             zext.declare_advanced_subscriber(session, key_intersection(room), self._on_sample, history=history),
         ]
