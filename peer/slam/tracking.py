@@ -56,8 +56,7 @@ class Tracker:
             return
         ok = False
         if self.state == "ok":
-            if self.velocity is not None:
-                ok = self._track_motion_model(F)
+            ok = self._track_motion_model(F)
             if not ok:
                 ok = self._track_reference_kf(F)
         else:
@@ -182,7 +181,12 @@ class Tracker:
 
     def _track_motion_model(self, F: Frame) -> bool:
         last = self.last
-        F.T_CW = self.velocity @ last.T_CW
+        if last is None or last.T_CW is None:
+            return False
+        # Without a velocity (first frame after initialisation or relocalisation) the last
+        # pose is the prediction and the search window is wider.
+        factors = (1.0, 2.0) if self.velocity is not None else (2.0, 4.0)
+        F.T_CW = (self.velocity if self.velocity is not None else np.eye(4)) @ last.T_CW
         with self.map.lock:
             li = np.flatnonzero(last.mp >= 0)
             pids = self.map.resolve(last.mp[li])
@@ -195,7 +199,7 @@ class Tracker:
         li, pids, uv, D = li[vis], pids[vis], uv[vis], D[vis]
         level = last.octave[li]
         index = self._index(F)
-        for factor in (1.0, 2.0):
+        for factor in factors:
             F.mp[:] = -1
             radius = factor * self.s.motion_search_px * self.ex.scale_factors[level]
             q, kp, _ = search_by_projection(index, F.desc, F.octave, F.mp >= 0, uv, radius, level, D,
@@ -218,7 +222,7 @@ class Tracker:
             pids = self.map.resolve(ref.mp[ki])
         keep = pids >= 0
         ki, pids = ki[keep], pids[keep]
-        a, b = knn_ratio(ref.desc[ki], F.desc, ratio=0.75, th=TH_LOW)
+        a, b = knn_ratio(ref.desc[ki], F.desc, ratio=0.8, th=TH_HIGH - 20)
         if len(a) < 15:
             return False
         rot = rotation_consistent(ref.angle[ki[a]], F.angle[b])
@@ -305,7 +309,10 @@ class Tracker:
         idle = self.mapper.idle()
         c1a = F.id >= self.last_kf_frame + max_frames
         c1b = idle
-        c2 = self.n_inliers < 0.9 * n_ref and self.n_inliers > 15
+        # ORB-SLAM2's 90 % rule, plus a keyframe every half second once the view has changed
+        # a little: a slow, smooth camera would otherwise leave the map with few keyframes.
+        half = F.id >= self.last_kf_frame + max_frames // 2
+        c2 = (self.n_inliers < 0.9 * n_ref or (half and self.n_inliers < 0.95 * n_ref)) and self.n_inliers > 15
         # Too few points tracked: a keyframe is needed now even if mapping is busy.
         urgent = self.n_inliers < 0.5 * n_ref and self.n_inliers > 15
         return ((c1a or c1b) and c2 and idle) or (urgent and self.mapper.queue_size() < 2)
