@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.geometry import avatar_in_slam
+from shared.geometry import avatar_in_slam, table_to_shared
 
 # A peer whose last pose is older than this is drawn as lost (PROTOCOL: poses every tracked frame).
 STALE_S = 1.0
@@ -43,7 +43,9 @@ class AvatarMapper:
     def __init__(self, T_SP_self: np.ndarray, theta_self: float) -> None:
         self.M = avatar_in_slam(T_SP_self, theta_self, np.eye(4))
 
-    def __call__(self, pose, now: float) -> Avatar:
+    def __call__(self, pose, now: float, theta_sender: float | None = None) -> Avatar:
+        """The avatar of `pose`; `theta_sender` is the θ the current seats give the sender, when
+        it differs from the θ the sender applied (protocol v2) the pose is re-expressed first."""
         x, y, z, w = pose.q
         px, py, pz = pose.p
         T = np.array([
@@ -52,6 +54,8 @@ class AvatarMapper:
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), pz],
             [0.0, 0.0, 0.0, 1.0],
         ])
+        if theta_sender is not None and theta_sender != pose.theta:
+            T = table_to_shared(theta_sender - pose.theta) @ T
         return Avatar(peer=pose.peer, T_SC=self.M @ T, t_sent=float(pose.t), t_recv=now, seq=int(pose.seq),
                       seat=pose.seat, scaled=bool(pose.scaled))
 

@@ -21,7 +21,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-from shared.geometry import intersect_convex, polygon_area
+from shared.geometry import hull_from_shared, hull_to_shared, intersect_convex, polygon_area, seat_angle
 from shared.protocol import Intersection, Seats
 
 
@@ -97,27 +97,38 @@ class Coordination:
     the leader, what to publish next (with a strictly increasing epoch).
     """
 
-    def __init__(self, self_id: str) -> None:
+    def __init__(self, self_id: str, mode: str = "collaboration") -> None:
         self.self_id = self_id
+        self.mode = mode
         self.live: set[str] = {self_id}
         self.leader: str | None = self_id
         self.max_epoch_seen = 0
         self.seats: dict[str, int] = {}
         self.seats_epoch: tuple[str, int] | None = None  # (leader, epoch) of the seats we hold
         self.intersection = None  # the newest accepted Intersection message (or our own)
-        self.hulls: dict[str, np.ndarray] = {}
+        # peer -> (hull in the P' it was sent in, the θ the sender applied or None if unknown)
+        self.hulls: dict[str, tuple[np.ndarray, float | None]] = {}
         # The newest Seats/Intersection of every sender, also those not (yet) our leader: a new
         # leader's first message can arrive before the DELETE of the old leader's token does.
         self._pending_seats: dict[str, Seats] = {}
         self._pending_inter: dict[str, Intersection] = {}
+        # What changed since the leader last looked: recomputing on every pose would cost more
+        # than the pose itself.
+        self._live_changed = True
+        self._hulls_changed = True
 
     # --- membership -------------------------------------------------------------------
     def set_live(self, live: Iterable[str]) -> bool:
         """Replace the live set (always including self); True when the leader changed."""
-        self.live = set(live) | {self.self_id}
+        live = set(live) | {self.self_id}
+        if live != self.live:
+            self._live_changed = self._hulls_changed = True
+        self.live = live
         leader = elect_leader(self.live)
         changed = leader != self.leader
         self.leader = leader
+        if changed:
+            self._live_changed = self._hulls_changed = True
         return changed
 
     @property
@@ -179,12 +190,33 @@ class Coordination:
 
     def forget(self, peer: str) -> None:
         """A peer left: its hull no longer counts (its seat is freed by the next leader_seats)."""
-        self.hulls.pop(peer, None)
+        if self.hulls.pop(peer, None) is not None:
+            self._hulls_changed = True
         self._pending_seats.pop(peer, None)
         self._pending_inter.pop(peer, None)
 
-    def set_hull(self, peer: str, pts_shared: np.ndarray) -> None:
-        self.hulls[peer] = np.asarray(pts_shared, dtype=float).reshape(-1, 2)
+    def set_hull(self, peer: str, pts_shared, theta: float | None = None) -> None:
+        """A peer's hull in P' as sent, with the θ it was rotated by (protocol v2), if known."""
+        self.hulls[peer] = (np.asarray(pts_shared, dtype=float).reshape(-1, 2), theta)
+        self._hulls_changed = True
+
+    def theta_of(self, peer: str, fallback: float) -> float:
+        """The θ the current seats give `peer`; `fallback` (what it used itself) when unseated."""
+        seat = self.seats.get(peer)
+        n = self.n()
+        if self.mode == "classroom":
+            return 0.0
+        if seat is None or n < 1:
+            return fallback
+        return seat_angle(seat, n, self.mode)
+
+    def hull_in_current_frame(self, peer: str) -> np.ndarray:
+        """A peer's hull re-expressed in the P' of the current seats (a sender may lag a seat change)."""
+        pts, theta = self.hulls[peer]
+        if theta is None:
+            return pts
+        current = self.theta_of(peer, theta)
+        return pts if current == theta else hull_to_shared(hull_from_shared(pts, theta), current)
 
     def seat_of(self, peer: str) -> int | None:
         return self.seats.get(peer)
@@ -195,8 +227,9 @@ class Coordination:
     # --- what a leader publishes --------------------------------------------------------
     def leader_seats(self, now: float) -> Seats | None:
         """New Seats when this peer leads and the live set changed the assignment, else None."""
-        if not self.is_leader:
+        if not self.is_leader or not self._live_changed:
             return None
+        self._live_changed = False
         seats = assign_seats(self.seats, self.live)
         held_by_us = self.seats_epoch is not None and self.seats_epoch[0] == self.self_id
         if held_by_us and seats == self.seats:
@@ -204,13 +237,15 @@ class Coordination:
         epoch = self.next_epoch()
         self.seats = seats
         self.seats_epoch = (self.self_id, epoch)
+        self._hulls_changed = True  # new seats rotate the hulls into a new P'
         return Seats(leader=self.self_id, epoch=epoch, n=seat_count(seats), seats=dict(seats), t=now)
 
     def leader_intersection(self, now: float) -> Intersection | None:
         """A new Intersection when this peer leads and the hulls changed it, else None."""
-        if not self.is_leader:
+        if not self.is_leader or not self._hulls_changed:
             return None
-        hulls = {p: h for p, h in self.hulls.items() if p in self.live}
+        self._hulls_changed = False
+        hulls = {p: self.hull_in_current_frame(p) for p in self.hulls if p in self.live}
         pts, area, members = compute_intersection(hulls)
         prev = self.intersection
         if (prev is not None and prev.leader == self.self_id and tuple(prev.members) == tuple(members)

@@ -224,7 +224,7 @@ class CoordinationLoop(threading.Thread):
         self.mode = mode
         self.keep_avatars = keep_avatars
         self.events = net.events
-        self.coord = Coordination(net.peer_id)
+        self.coord = Coordination(net.peer_id, mode)
         self.stats = NetStats(t_open=time.time() if t_open is None else t_open)
         self.shared_frame = SharedFrame(seat=None, n=0, theta=0.0, leader=net.peer_id)
         self.avatars: dict[str, Avatar] = {}
@@ -284,7 +284,7 @@ class CoordinationLoop(threading.Thread):
             # A hull may arrive (history) before its sender's liveliness token; the leader only
             # intersects the hulls of live peers, so keep it either way.
             if msg.peer != self.peer_id:
-                self.coord.set_hull(msg.peer, np.asarray(msg.pts, dtype=float))
+                self.coord.set_hull(msg.peer, np.asarray(msg.pts, dtype=float), msg.theta)
                 self.stats.events.append({"t": t_recv, "kind": "hull", "peer": msg.peer, "seq": msg.seq})
         elif isinstance(msg, Seats):
             if self.coord.accept_seats(msg):
@@ -311,7 +311,8 @@ class CoordinationLoop(threading.Thread):
         if self._mapper_key != key:
             self._mapper = AvatarMapper(local.T_SP, self.shared_frame.theta)
             self._mapper_key = key
-        avatar = self._mapper(msg, t_recv)
+        theta_sender = self.coord.theta_of(msg.peer, msg.theta)
+        avatar = self._mapper(msg, t_recv, theta_sender)
         now = time.time()
         self.stats.latency_s[msg.peer].append(now - msg.t)
         avatars = dict(self.avatars)
@@ -319,7 +320,8 @@ class CoordinationLoop(threading.Thread):
         self.avatars = avatars  # one reference swap: the frame loop reads a consistent dict
         if self.keep_avatars:
             self.stats.avatars.append({"peer": msg.peer, "t_sent": msg.t, "t_cb": t_recv, "t_recv": now, "seq": msg.seq,
-                                       "theta": self.shared_frame.theta, "T_SC": avatar.T_SC.tolist()})
+                                       "theta": self.shared_frame.theta, "theta_sender": theta_sender,
+                                       "T_SC": avatar.T_SC.tolist()})
 
     def _on_alive(self, peer: str, alive: bool, t_recv: float) -> None:
         live = set(self.coord.live)
@@ -405,9 +407,10 @@ class CoordinationLoop(threading.Thread):
         pts = hull_to_shared(local.hull_xz, theta)
         self._hull_seq += 1
         hull = Hull(peer=self.peer_id, seq=self._hull_seq, t=now, pts=tuple((float(x), float(z)) for x, z in pts),
-                    inliers=int(local.hull_inliers), rms=float(local.hull_rms), scaled=bool(local.scaled))
+                    inliers=int(local.hull_inliers), rms=float(local.hull_rms), scaled=bool(local.scaled),
+                    theta=float(theta))
         self.net.put_hull(hull)
-        self.coord.set_hull(self.peer_id, pts)
+        self.coord.set_hull(self.peer_id, pts, theta)
         self._published_hull = key
         self.stats.hulls_published += 1
 

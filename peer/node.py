@@ -342,7 +342,8 @@ class PeerProcess:
                 t_send = time.time()
                 net.put_pose(Pose(peer=self.peer_id, seq=seq, t=t_send, state=wire_state,
                                   p=tuple(float(x) for x in p), q=tuple(float(x) for x in q),
-                                  scaled=bool(self.tracker.scaled), mode=args.mode_ar, seat=sf.seat))
+                                  scaled=bool(self.tracker.scaled), mode=args.mode_ar, seat=sf.seat,
+                                  theta=float(sf.theta)))
                 self.frames_done += 1
                 self.records.append({"seq": seq, "t": t_send, "frame": frame.index, "frame_t": frame.t,
                                      "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,

@@ -207,7 +207,8 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
     """Position (cm) and rotation (°) error of every avatar `receiver` computed, per sender.
 
     Truth (in the receiver's world): T_WPr_true · R_y(θr)⁻¹ · R_y(θs) · T_WPs_true⁻¹ · T_WCs(true),
-    with the θs each side actually used for that pose; the estimate is the avatar mapped to
+    with the θs the receiver used for that pose (its own, and the one its seats give the
+    sender, into which it re-expressed the pose); the estimate is the avatar mapped to
     the receiver's world through its alignment. Avatars in the first `skip_s` seconds after
     the receiver's session opened are skipped (seats still settling), and any after `until`.
     """
@@ -229,7 +230,9 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
             gt = _gt_at(struth, sent["frame_t"])
             if gt is None:
                 continue
-            T_true = (rev.T_WP_true @ _ry(-av["theta"]) @ _ry(sent["theta"]) @ np.linalg.inv(sev.T_WP_true) @ gt)
+            # The receiver re-expresses a pose in the P' of its current seats (protocol v2).
+            theta_s = av.get("theta_sender", sent["theta"])
+            T_true = rev.T_WP_true @ _ry(-av["theta"]) @ _ry(theta_s) @ np.linalg.inv(sev.T_WP_true) @ gt
             T_est = _to_world(rev.A_WS, rev.s, np.asarray(av["T_SC"]))
             pos.append(float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
             rot.append(_angle_deg(T_est[:3, :3].T @ T_true[:3, :3]))

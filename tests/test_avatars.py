@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from peer.avatars import STALE_S, AvatarMapper, percentiles_ms
-from shared.geometry import avatar_in_slam, from_pq, rotation_about, se3, to_pq
+from shared.geometry import avatar_in_slam, from_pq, rotation_about, se3, table_to_shared, to_pq
 from shared.protocol import Pose
 
 unit = st.floats(-1.0, 1.0, allow_nan=False)
@@ -43,3 +43,15 @@ def test_percentiles_in_ms():
     out = percentiles_ms([0.001] * 99 + [0.1])
     assert out["n"] == 100 and abs(out["p50"] - 1.0) < 1e-9 and out["max"] == 100.0
     assert percentiles_ms([]) == {"n": 0}
+
+
+def test_pose_from_a_sender_lagging_a_seat_change_is_re_expressed():
+    T_SP = se3(rotation_about(np.array([0.0, 1.0, 0.0]), 0.4), np.array([0.2, 0.0, 1.0]))
+    T_P = se3(rotation_about(np.array([1.0, 0.0, 0.0]), 0.3), np.array([0.5, 0.6, -0.7]))  # sender's camera in P
+    old, new = np.pi, 2 * np.pi / 3  # n went from 2 to 3: the sender still used its old seat angle
+    pp, qq = to_pq(table_to_shared(old) @ T_P)
+    pose = Pose(peer="b", seq=1, t=0.0, state="ok", p=tuple(pp), q=tuple(qq), scaled=True,
+                mode="collaboration", seat=1, theta=old)
+    got = AvatarMapper(T_SP, 0.0)(pose, now=0.0, theta_sender=new)
+    expected = avatar_in_slam(T_SP, 0.0, table_to_shared(new) @ T_P)
+    np.testing.assert_allclose(got.T_SC, expected, atol=1e-12)

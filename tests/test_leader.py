@@ -9,6 +9,7 @@ import pytest
 from shapely.geometry import Polygon
 
 from peer.leader import Coordination, assign_seats, compute_intersection, elect_leader, seat_count
+from shared.geometry import hull_to_shared
 from shared.protocol import Intersection, Seats
 
 
@@ -128,3 +129,17 @@ def test_stale_message_from_a_lonely_start_is_not_adopted():
     c.set_live(["b", "c"])
     seats, _ = c.adopt_pending()
     assert seats is None and c.seats == {"a": 0, "b": 1, "c": 2}
+
+
+def test_leader_re_expresses_a_hull_sent_under_old_seats():
+    c = Coordination("a")
+    c.set_live(["a", "b"])
+    c.leader_seats(0.0)  # a:0, b:1 of n=2 -> b's theta is pi
+    table_b = rect(0.3, 0.0, 1.0, 0.6)
+    # b rotated its table-frame hull with theta 0 (before it heard of its seat).
+    c.set_hull("b", table_b, theta=0.0)
+    np.testing.assert_allclose(c.hull_in_current_frame("b"), hull_to_shared(table_b, math.pi), atol=1e-12)
+    c.set_hull("a", rect(0.0, 0.0, 2.0, 2.0), theta=0.0)
+    inter = c.leader_intersection(0.1)
+    expected = Polygon(rect(0.0, 0.0, 2.0, 2.0)).intersection(Polygon(hull_to_shared(table_b, math.pi)))
+    assert inter.area == pytest.approx(expected.area, rel=1e-9)
