@@ -26,22 +26,29 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zenoh.ext as zext
 
 from shared.errors import UserError
 from shared.net import free_port, loopback_config, open_session
-from shared.protocol import ProtocolError, Status, key_peer_all
+from shared.protocol import Intersection, ProtocolError, Status, key_intersection, key_peer_all
 
 USERS = (("alice", "room-a"), ("bob", "room-b"), ("carol", "room-c"))
 DEMO_ROOM = "demo"
 FPS = 30.0
 # The demo stops every peer itself at the same moment; --duration is only a safety net.
 STOP_GRACE_S = 60.0
+# Avatars and the shared area are scored over at least this long with every table shared.
+SHARED_S = 8.0
 VIDEO_FPS = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
-    parser.add_argument("--seconds", type=float, default=20.0, help="how long the peers run (default 20)")
+    parser.add_argument("--seconds", type=float, default=20.0,
+                        help="how long the peers run at least (default 20); the session goes on until "
+                             f"every table has been in the shared area for {SHARED_S:g} s")
+    parser.add_argument("--max-seconds", type=float, default=90.0,
+                        help="stop the peers after this long even if a table is missing (default 90)")
     parser.add_argument("--tracker", choices=("slam", "groundtruth"), default="slam",
                         help="slam (default) or the rooms' ground truth poses (network and plane only)")
     parser.add_argument("--mode", choices=("collaboration", "classroom"), default="collaboration",
@@ -80,14 +87,21 @@ def render_rooms(cache: Path, frames: int) -> dict[str, Path]:
 
 
 class StatusBoard:
-    """The demo's own Zenoh session: prints what the peers report in their 1 Hz Status."""
+    """The demo's own Zenoh session: the peers' 1 Hz Status and the leader's shared area."""
 
     def __init__(self, session) -> None:
         self.lock = threading.Lock()
         self.latest: dict[str, Status] = {}
-        self.sub = session.declare_subscriber(key_peer_all(DEMO_ROOM, "status"), self._on)
+        self.members: tuple[str, ...] = ()
+        self.t_all_members: float | None = None  # monotonic time the shared area first had every user
+        self.subs = [
+            session.declare_subscriber(key_peer_all(DEMO_ROOM, "status"), self._on_status),
+            zext.declare_advanced_subscriber(session, key_intersection(DEMO_ROOM), self._on_intersection,
+                                             history=zext.HistoryConfig(detect_late_publishers=True,
+                                                                        max_samples=1)),
+        ]
 
-    def _on(self, sample) -> None:
+    def _on_status(self, sample) -> None:
         try:
             st = Status.decode(sample.payload.to_bytes())
         except ProtocolError:
@@ -95,15 +109,28 @@ class StatusBoard:
         with self.lock:
             self.latest[st.peer] = st
 
+    def _on_intersection(self, sample) -> None:
+        try:
+            inter = Intersection.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        with self.lock:
+            self.members = tuple(inter.members)
+            if self.t_all_members is None and len(self.members) == len(USERS):
+                self.t_all_members = time.monotonic()
+
     def line(self) -> str:
         with self.lock:
             parts = [f"{p} {s.state} {s.fps:4.1f} fps" for p, s in sorted(self.latest.items())]
             leaders = {s.leader for s in self.latest.values()}
+            tables = len(self.members)
         lead = f" | leader {leaders.pop()}" if len(leaders) == 1 else ""
-        return " · ".join(parts) + lead if parts else "waiting for the peers' status"
+        shared = f" | tables in the shared area: {tables}/{len(USERS)}"
+        return " · ".join(parts) + lead + shared if parts else "waiting for the peers' status"
 
     def close(self) -> None:
-        self.sub.undeclare()
+        for sub in self.subs:
+            sub.undeclare()
 
 
 def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subprocess.Popen], list[int]]:
@@ -112,7 +139,7 @@ def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subp
     for i, (user, _) in enumerate(USERS):
         cmd = [sys.executable, "-m", "peer", "peer", "--id", user, "--source", str(rooms[user]),
                "--tracker", args.tracker, "--mode", args.mode, "--room", DEMO_ROOM,
-               "--duration", str(args.seconds + STOP_GRACE_S), "--no-multicast",
+               "--duration", str(args.max_seconds + STOP_GRACE_S), "--no-multicast",
                "--listen", f"tcp/127.0.0.1:{ports[i]}", "--stats-json", str(out / f"{user}.json")]
         for p in ports[:i]:
             cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
@@ -127,6 +154,17 @@ def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subp
     return procs, ports
 
 
+def _session_done(board: StatusBoard, t0: float, args) -> bool:
+    """--seconds have passed and every table has been in the shared area for SHARED_S
+    (SLAM must first calibrate the scale and lock its table), or --max-seconds have passed."""
+    now = time.monotonic()
+    if now - t0 >= args.max_seconds:
+        return True
+    with board.lock:
+        shared_since = board.t_all_members
+    return now - t0 >= args.seconds and shared_since is not None and now - shared_since >= SHARED_S
+
+
 def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict], float]:
     """Run the peers for --seconds, stop them together; (stats per user, wall time of the stop)."""
     procs, ports = start_peers(args, rooms, out)
@@ -135,12 +173,14 @@ def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict
     t0 = time.monotonic()
     t_stop = time.time()
     try:
-        while time.monotonic() - t0 < args.seconds:
-            dead = [u for u, p in procs.items() if p.poll() is not None]
-            if dead:
+        while not _session_done(board, t0, args):
+            if any(p.poll() is not None for p in procs.values()):
                 break
-            time.sleep(min(2.0, max(0.0, args.seconds - (time.monotonic() - t0))))
+            time.sleep(2.0)
             _progress(f"demo: [{time.monotonic() - t0:5.1f} s] {board.line()}")
+        if board.t_all_members is None:
+            _progress(f"demo: not every table made it into the shared area within {args.max_seconds:g} s; "
+                      "scoring what there is (a slow machine: try --seconds 40, or --tracker groundtruth)")
         t_stop = time.time()
         for p in procs.values():
             if p.poll() is None:
@@ -358,6 +398,8 @@ def render_ar_videos(stats: dict[str, dict], rooms: dict[str, Path], out: Path, 
 def run(args: argparse.Namespace) -> int:
     if args.seconds <= 0:
         raise UserError(f"--seconds must be positive, got {args.seconds}")
+    if args.max_seconds < args.seconds:
+        raise UserError(f"--max-seconds ({args.max_seconds:g}) must be at least --seconds ({args.seconds:g})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     frames = args.frames or int(math.ceil(args.seconds * FPS)) + 30

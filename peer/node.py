@@ -405,7 +405,8 @@ class PeerProcess:
             "plane": {
                 "locked": T_SP is not None, "T_SP": None if T_SP is None else T_SP.tolist(),
                 "hull_xz": self.plane.hull.tolist(), "inliers": self.plane.inliers, "rms": self.plane.rms,
-                "estimates": self.plane.estimates, "relocks": self.plane.relocks, "t_lock": self.t_lock,
+                "estimates": self.plane.estimates, "relocks": self.plane.relocks,
+                "refines": self.plane.refines, "t_lock": self.t_lock,
                 "history": self.plane_history,
             },
             "network": coord.summary(),

@@ -8,6 +8,10 @@ jitter: small disagreements are ignored; only a large change that persists over 
 estimates (the map was re-scaled, the first lock caught the wrong plane) or a forced
 re-estimate moves it.
 
+As the map grows the locked plane is refitted on the inliers of all frames so far, in a
+few discrete steps (each time they double) and only when the normal turns noticeably, so
+the frame settles toward the true table instead of jittering with every frame.
+
 The hull is the whole table, not one frame's view of it: the inliers of every frame are
 accumulated in the locked table frame on a grid of cells, and the hull is taken over the
 largest connected group of cells, so it grows as the camera sees more of the table while
@@ -39,6 +43,9 @@ class PlaneConfig:
     cell: float = 0.02  # accumulation grid cell (table frame, x-z)
     link_cells: int = 1  # cells this close count as connected (raise for sparse map points)
     max_extent: float = 4.0  # ignore accumulated points farther than this from the origin
+    refine_growth: float = 2.0  # refit the locked plane on all kept inliers each time they grow this much ...
+    refine_min_deg: float = 0.3  # ... and move the frame only when the normal turns at least this far
+    reservoir: int = 20000  # inlier points kept (uniform sample) for refits and re-hulling
     hull_change_area: float = 0.005  # publish a new hull when its area changes by this fraction ...
     hull_change_dist: float = 0.005  # ... or its bounding box by this much
 
@@ -84,6 +91,10 @@ class PlaneEstimator:
         self.rms = 0.0
         self.estimates = 0  # RANSAC estimates so far (for stats)
         self.relocks = 0
+        self.refines = 0
+        self._reservoir = np.zeros((0, 3))  # a uniform sample of every inlier since the lock, in S
+        self._seen = 0  # inliers offered to the reservoir since the lock
+        self._refit_at = 0  # _seen at the lock or the last refit
         self._candidates: list[tuple[np.ndarray, float, np.ndarray]] = []
         self._disagree = 0
         self._frames_since_check = 0
@@ -121,6 +132,9 @@ class PlaneEstimator:
             self._frames_since_check = 0
             frame_changed = self._check_relock(pts, cam)
         hull_changed = self._accumulate(pts) or frame_changed
+        if not frame_changed and self._seen >= cfg.refine_growth * max(self._refit_at, 1):
+            if self._refine():
+                frame_changed = hull_changed = True
         return PlaneUpdate(True, frame_changed, hull_changed)
 
     # --- estimate and lock ---------------------------------------------------------------
@@ -162,11 +176,55 @@ class PlaneEstimator:
         self._candidates.clear()
         self._disagree = 0
         self._frames_since_check = 0
+        self._clear_hull()
+        self._reservoir = np.zeros((0, 3))
+        self._seen = 0
+        self._refit_at = 0
+
+    def _clear_hull(self) -> None:
         self._sums[:] = 0.0
         self._sq_sum = 0.0
         self._hits = 0
         self.hull = np.zeros((0, 2))
         self._reported_hull = np.zeros((0, 2))
+
+    def _refine(self) -> bool:
+        """Refit the locked plane on the kept inliers of all frames so far (the map has grown).
+
+        Hysteresis: this runs only when the inliers have grown by `refine_growth` since the
+        last fit, so a session sees a handful of refits, and it moves the frame only when the
+        normal turned by `refine_min_deg` or more. The origin and x axis are kept, projected
+        onto the refitted plane, so the table does not jump, it only settles.
+        """
+        cfg = self.config
+        self._refit_at = self._seen
+        try:
+            fit = fit_plane(self._reservoir, threshold=cfg.threshold, rng=self.rng)
+        except ValueError:
+            return False
+        n = np.asarray(fit.normal, dtype=float)
+        d = float(fit.offset)
+        if n @ self.normal < 0:
+            n, d = -n, -d
+        angle = math.degrees(math.acos(float(np.clip(n @ self.normal, -1.0, 1.0))))
+        if angle < cfg.refine_min_deg or angle > cfg.relock_deg:
+            return False
+        o = self.T_SP[:3, 3]
+        o = o - (n @ o + d) * n
+        x = self.T_SP[:3, 0] - (self.T_SP[:3, 0] @ n) * n
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([x, n, np.cross(x, n)])
+        T[:3, 3] = o
+        self.T_SP, self.normal, self.offset = T, n, d
+        self.refines += 1
+        # Re-hull every kept inlier in the refitted frame.
+        kept = self._reservoir
+        self._clear_hull()
+        self._add_to_grid(kept)
+        self.hull = self._table_hull()
+        self._reported_hull = self.hull.copy()
+        return True
 
     def _check_relock(self, pts: np.ndarray, cam: np.ndarray) -> bool:
         cfg = self.config
@@ -187,6 +245,16 @@ class PlaneEstimator:
 
     # --- hull ----------------------------------------------------------------------------
     def _accumulate(self, pts: np.ndarray) -> bool:
+        if not self._add_to_grid(pts, keep=True):
+            return False
+        self.hull = self._table_hull()
+        if self._hull_differs(self.hull, self._reported_hull):
+            self._reported_hull = self.hull.copy()
+            return True
+        return False
+
+    def _add_to_grid(self, pts: np.ndarray, keep: bool = False) -> bool:
+        """Add the points within the inlier band to the grid (and, with keep, to the reservoir)."""
         cfg = self.config
         dist = pts @ self.normal + self.offset
         mask = np.abs(dist) <= cfg.threshold
@@ -196,6 +264,8 @@ class PlaneEstimator:
         xz = local[:, [0, 2]]
         cells = np.floor(xz / cfg.cell).astype(np.int64) + self._half
         near = np.all((cells >= 0) & (cells < self._size), axis=1)
+        if keep:
+            self._keep(pts[mask][near])
         xz, cells = xz[near], cells[near]
         if not len(xz):
             return False
@@ -204,11 +274,22 @@ class PlaneEstimator:
         np.add.at(self._sums, flat, np.column_stack([xz, np.ones(len(xz))]))
         self._hits += len(xz)
         self.rms = math.sqrt(self._sq_sum / self._hits)
-        self.hull = self._table_hull()
-        if self._hull_differs(self.hull, self._reported_hull):
-            self._reported_hull = self.hull.copy()
-            return True
-        return False
+        return True
+
+    def _keep(self, pts: np.ndarray) -> None:
+        """Reservoir sampling: every inlier since the lock is equally likely to be kept."""
+        cap = self.config.reservoir
+        k = len(pts)
+        room = max(0, cap - len(self._reservoir))
+        if room:
+            self._reservoir = np.vstack([self._reservoir, pts[:room]])
+        rest = pts[room:]
+        if len(rest):
+            index = self._seen + room + np.arange(len(rest))
+            take = self.rng.random(len(rest)) < cap / (index + 1.0)
+            slots = self.rng.integers(0, cap, int(np.count_nonzero(take)))
+            self._reservoir[slots] = rest[take]
+        self._seen += k
 
     def _table_hull(self) -> np.ndarray:
         """Convex hull of the largest connected group of occupied cells (cell means as points)."""

@@ -25,7 +25,7 @@ import zenoh
 import zenoh.ext as zext
 from shapely.geometry import Polygon
 
-from peer.session_eval import avatar_errors, evaluate_peer, load_truth
+from peer.session_eval import avatar_errors, evaluate_peer, intersection_at, load_truth, state_at
 from shared.geometry import hull_to_shared
 from shared.net import free_port, loopback_config, open_session
 from shared.protocol import (
@@ -177,6 +177,7 @@ def session_run(tmp_path_factory):
     finally:
         stop.set()
         rogue.join(timeout=5)
+        info["t_term"] = time.time()
         for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
@@ -216,19 +217,23 @@ def test_seats_and_intersection_agree_and_match_hulls(session_run):
         np.testing.assert_allclose(np.asarray(got["pts"]), np.asarray(last_inter.pts))
         seats = [e for e in ev if e["kind"] == "seats" and e["leader"] == "a" and e["t"] < t_kill][-1]
         assert seats["seats"] == last_seats.seats
-    # After the kill the survivors agree on the new leader's seats (a's seat freed, nobody moved).
+    # After the kill (and before the test stops them) the survivors agree on the new leader's
+    # seats: a's seat freed, nobody moved.
+    t_term = session_run["t_term"]
     for p in ("b", "c"):
-        net = session_run["peer_stats"][p]["network"]
-        assert net["leader"] == "b" and net["seats"] == {"b": 1, "c": 2}
-    # The final intersection is the intersection of b's and c's final hulls in P'.
+        ev = session_run["peer_stats"][p]["network"]["events"]
+        seats = [e for e in ev if e["kind"] == "seats" and t_kill < e["t"] < t_term][-1]
+        assert seats["leader"] == "b" and seats["seats"] == {"b": 1, "c": 2}
+    # The last intersection is the intersection of b's and c's hulls in P'.
     hulls = []
     for p in ("b", "c"):
         st = session_run["peer_stats"][p]
-        hulls.append(Polygon(hull_to_shared(np.asarray(st["plane"]["hull_xz"]), st["network"]["theta"])))
+        _, theta = state_at(st, t_term)
+        hulls.append(Polygon(hull_to_shared(np.asarray(st["plane"]["hull_xz"]), theta)))
     expected = hulls[0].intersection(hulls[1])
-    final = session_run["peer_stats"]["c"]["network"]["intersection"]
-    assert final["leader"] == "b" and final["members"] == ["b", "c"]
-    got = Polygon(final["pts"])
+    last = intersection_at(session_run["peer_stats"]["c"], t_term)
+    assert last["leader"] == "b" and last["members"] == ["b", "c"]
+    got = Polygon(last["pts"])
     assert got.symmetric_difference(expected).area < 0.02 * expected.area
 
 

@@ -81,8 +81,8 @@ def test_small_changes_ignored_large_sustained_change_relocks_and_reset_forces()
         est.update(table_points(rng, (-0.5, 0.5), (-0.4, 0.4)), CAMERA)
     T0 = est.T_SP.copy()
     # Tilts about the table's centre: the wobble of a re-fitted plane, not a camera motion.
-    small = rotation_about(T_TABLE[:3, 0], np.radians(2.0))
-    for _ in range(10):  # a 2° wobble: below the re-lock threshold, the frame stays
+    for k in range(10):  # a ±2° wobble: below the re-lock threshold, and it averages out: the frame stays
+        small = rotation_about(T_TABLE[:3, 0], np.radians(2.0 if k % 2 else -2.0))
         pts = table_points(rng, (-0.5, 0.5), (-0.4, 0.4))
         assert not est.update((small @ (pts - CENTRE).T).T + CENTRE, CAMERA).frame_changed
     np.testing.assert_array_equal(est.T_SP, T0)
@@ -102,3 +102,34 @@ def test_too_few_points_is_not_an_estimate():
     est = PlaneEstimator()
     u = est.update(np.zeros((5, 3)), CAMERA)
     assert not u.locked and est.estimates == 0
+
+
+def _patch(rng, half, n, noise):
+    """Noisy points on a centred patch of the table only (no clutter): what a young map sees."""
+    local = np.column_stack([rng.uniform(-half[0], half[0], n), rng.normal(0.0, noise, n),
+                             rng.uniform(-half[1], half[1], n)])
+    return (T_TABLE[:3, :3] @ local.T).T + T_TABLE[:3, 3]
+
+
+def test_locked_plane_settles_in_few_steps_as_inliers_accumulate():
+    normal_S = T_TABLE[:3, 1]
+
+    def err(T):
+        return np.degrees(np.arccos(np.clip(abs(T[:3, 1] @ normal_S), -1, 1)))
+
+    for seed in (5, 7, 9):
+        rng = np.random.default_rng(seed)
+        cfg = PlaneConfig(threshold=0.02, stable_estimates=2, check_every=1000, cell=0.03, link_cells=2,
+                          agree_deg=10.0, agree_offset=0.05)
+        est = PlaneEstimator(cfg)
+        for _ in range(2):  # locked from a 12 cm patch: a degree or two off
+            est.update(_patch(rng, (0.06, 0.06), 40, 0.006), CAMERA)
+        first = err(est.T_SP)
+        origin = est.T_SP[:3, 3].copy()
+        changes = sum(est.update(_patch(rng, (0.6, 0.4), 40, 0.006), CAMERA).frame_changed for _ in range(200))
+        assert first > 0.9
+        assert err(est.T_SP) < 0.3
+        # A handful of discrete steps (inliers doubling), never a change every frame, and the
+        # origin only slides onto the refitted plane.
+        assert 1 <= changes == est.refines <= 4
+        assert np.linalg.norm(est.T_SP[:3, 3] - origin) < 0.01
