@@ -48,6 +48,7 @@ CENTRE_FRACTION = 0.6
 MAX_DROPS_IN_ROW = 4
 PEER_CALIBRATION_FRAMES = 3
 PEER_CALIBRATION_KEYFRAMES = 4
+GIL_SWITCH_S = 0.0005
 
 
 @dataclass
@@ -212,6 +213,14 @@ class PeerProcess:
         self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
 
     def run(self) -> int:
+        try:
+            self._run_session()
+        finally:
+            self.source.close()
+            self.tracker.close()
+        return 0
+
+    def _run_session(self) -> None:
         args = self.args
         session = open_session(prepare_config(config_from_args(zenoh_namespace(args))))
         t_open = time.time()
@@ -225,7 +234,7 @@ class PeerProcess:
             if args.depth_model is not None:
                 from peer.depth_client import DepthClient
 
-                self.depth = DepthClient(session, check_id(args.depth_model, "depth model"), peer=self.peer_id)
+                self.depth = DepthClient(session, args.depth_model, peer=self.peer_id)
             coord.start()
             try:
                 self._loop(net, coord)
@@ -243,9 +252,6 @@ class PeerProcess:
                 recorder[2].undeclare()
                 recorder[0].close()
             session.close()
-            self.source.close()
-            self.tracker.close()
-        return 0
 
     # --- the frame loop --------------------------------------------------------------------
     def _frames(self):
@@ -492,8 +498,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         check_id(args.id, "peer id")
         check_id(args.room, "room")
+        if args.depth_model is not None:
+            check_id(args.depth_model, "depth model")
     except ValueError as exc:
-        raise UserError(f"{exc}; choose another --id/--room") from None
+        raise UserError(f"{exc}; choose another --id/--room/--depth-model") from None
+    # The coordination thread must turn a pose into an avatar within about a millisecond, but a
+    # thread waiting for the GIL waits up to the switch interval (5 ms by default) while the
+    # frame loop runs Python code; SLAM's heavy lifting is in C and releases the GIL anyway.
+    sys.setswitchinterval(GIL_SWITCH_S)
     proc = PeerProcess(args)
     _install_stop_handlers(proc.stop_event, proc.reestimate)
     return proc.run()
