@@ -116,7 +116,7 @@ def optimize_pose(
             dR = rodrigues(dx[:3])[0]
             R = dR @ R
             t = dR @ t + dx[3:]
-            if np.linalg.norm(dx) < 1e-7:
+            if np.linalg.norm(dx) < 1e-6:
                 break
         Xc = X @ R.T + t
         e = uv - project(K, Xc)

@@ -167,14 +167,14 @@ class Tracker:
     def _in_image(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
         return (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
 
-    def _optimize(self, F: Frame) -> int:
+    def _optimize(self, F: Frame, rounds: int = 4) -> int:
         """Pose-only optimisation on F's matches; drops outliers; returns the inlier count."""
         idx = np.flatnonzero(F.mp >= 0)
         if len(idx) < 10:
             return 0
         with self.map.lock:
             X = self.map.pos[F.mp[idx]].copy()
-        T, inl = optimize_pose(F.T_CW, X, F.kps[idx], self.ex.inv_level_sigma2[F.octave[idx]], self.K)
+        T, inl = optimize_pose(F.T_CW, X, F.kps[idx], self.ex.inv_level_sigma2[F.octave[idx]], self.K, rounds=rounds)
         F.T_CW = T
         F.mp[idx[~inl]] = -1
         return int(inl.sum())
@@ -211,7 +211,8 @@ class Tracker:
                 break
         if (F.mp >= 0).sum() < 20:
             return False
-        return self._optimize(F) >= 10
+        # A first estimate only: the local-map step re-optimises with all four rounds.
+        return self._optimize(F, rounds=2) >= 10
 
     def _track_reference_kf(self, F: Frame) -> bool:
         ref = self.ref_kf
