@@ -46,7 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     parser.add_argument("--seconds", type=float, default=20.0,
                         help="how long the peers run at least (default 20); the session goes on until "
-                             f"every table has been in the shared area for {SHARED_S:g} s")
+                             "every table has been in the shared area for --shared-seconds")
+    parser.add_argument("--shared-seconds", type=float, default=SHARED_S,
+                        help=f"how long every table must have been shared before the stop (default {SHARED_S:g})")
     parser.add_argument("--max-seconds", type=float, default=90.0,
                         help="stop the peers after this long even if a table is missing (default 90)")
     parser.add_argument("--tracker", choices=("slam", "groundtruth"), default="slam",
@@ -144,9 +146,10 @@ def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subp
         for p in ports[:i]:
             cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
         if args.tracker == "groundtruth":
-            # Ground truth keeps up with the camera's pace. SLAM on a few shared cores does not:
-            # paced, it would drop most frames and lose track, so it takes every frame instead.
-            cmd.append("--realtime")
+            # Ground truth keeps up with the camera's pace (and may replay a short room from its
+            # start). SLAM on a few shared cores does not: paced, it would drop most frames and
+            # lose track, so it takes every frame of one pass instead.
+            cmd += ["--realtime", "--loop"]
         log = open(out / f"{user}.log", "w")
         procs[user] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -155,14 +158,14 @@ def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subp
 
 
 def _session_done(board: StatusBoard, t0: float, args) -> bool:
-    """--seconds have passed and every table has been in the shared area for SHARED_S
+    """--seconds have passed and every table has been in the shared area for --shared-seconds
     (SLAM must first calibrate the scale and lock its table), or --max-seconds have passed."""
     now = time.monotonic()
     if now - t0 >= args.max_seconds:
         return True
     with board.lock:
         shared_since = board.t_all_members
-    return now - t0 >= args.seconds and shared_since is not None and now - shared_since >= SHARED_S
+    return now - t0 >= args.seconds and shared_since is not None and now - shared_since >= args.shared_seconds
 
 
 def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict], float]:
