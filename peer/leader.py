@@ -108,6 +108,7 @@ class Coordination:
         self.intersection = None  # the newest accepted Intersection message (or our own)
         # peer -> (hull in the P' it was sent in, the θ the sender applied or None if unknown)
         self.hulls: dict[str, tuple[np.ndarray, float | None]] = {}
+        self.unscaled: set[str] = set()  # peers whose hull is in SLAM units, not metres
         # The newest Seats/Intersection of every sender, also those not (yet) our leader: a new
         # leader's first message can arrive before the DELETE of the old leader's token does.
         self._pending_seats: dict[str, Seats] = {}
@@ -192,12 +193,14 @@ class Coordination:
         """A peer left: its hull no longer counts (its seat is freed by the next leader_seats)."""
         if self.hulls.pop(peer, None) is not None:
             self._hulls_changed = True
+        self.unscaled.discard(peer)
         self._pending_seats.pop(peer, None)
         self._pending_inter.pop(peer, None)
 
-    def set_hull(self, peer: str, pts_shared, theta: float | None = None) -> None:
+    def set_hull(self, peer: str, pts_shared, theta: float | None = None, scaled: bool = True) -> None:
         """A peer's hull in P' as sent, with the θ it was rotated by (protocol v2), if known."""
         self.hulls[peer] = (np.asarray(pts_shared, dtype=float).reshape(-1, 2), theta)
+        (self.unscaled.discard if scaled else self.unscaled.add)(peer)
         self._hulls_changed = True
 
     def theta_of(self, peer: str, fallback: float) -> float:
@@ -245,7 +248,12 @@ class Coordination:
         if not self.is_leader or not self._hulls_changed:
             return None
         self._hulls_changed = False
-        hulls = {p: self.hull_in_current_frame(p) for p in self.hulls if p in self.live}
+        live = [p for p in self.hulls if p in self.live]
+        # A table in SLAM units cannot be intersected with tables in metres: while any peer is
+        # calibrated, only calibrated tables count.
+        if any(p not in self.unscaled for p in live):
+            live = [p for p in live if p not in self.unscaled]
+        hulls = {p: self.hull_in_current_frame(p) for p in live}
         pts, area, members = compute_intersection(hulls)
         prev = self.intersection
         if (prev is not None and prev.leader == self.self_id and tuple(prev.members) == tuple(members)

@@ -143,3 +143,16 @@ def test_leader_re_expresses_a_hull_sent_under_old_seats():
     inter = c.leader_intersection(0.1)
     expected = Polygon(rect(0.0, 0.0, 2.0, 2.0)).intersection(Polygon(hull_to_shared(table_b, math.pi)))
     assert inter.area == pytest.approx(expected.area, rel=1e-9)
+
+
+def test_uncalibrated_table_is_left_out_while_others_are_in_metres():
+    c = Coordination("a")
+    c.set_live(["a", "b", "c"])
+    c.set_hull("a", rect(0, 0, 1.0, 1.0))
+    c.set_hull("b", rect(0, 0, 0.8, 0.8))
+    c.set_hull("c", rect(0, 0, 0.1, 0.1), scaled=False)  # SLAM units: not comparable
+    inter = c.leader_intersection(0.0)
+    assert inter.members == ("a", "b") and inter.area == pytest.approx(0.64)
+    c.set_hull("c", rect(0, 0, 0.5, 0.5), scaled=True)  # c calibrated its scale
+    inter = c.leader_intersection(0.1)
+    assert inter.members == ("a", "b", "c") and inter.area == pytest.approx(0.25)
