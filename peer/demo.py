@@ -230,6 +230,8 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float) -> dict:
         others = {s: (stats[s], evals[s], truths[s]) for s in stats if s != u}
         row["avatars"] = avatar_errors(st, evals[u], others, skip_s=1.0, until=at)
         net = st["network"]
+        sent = np.asarray([p["t"] for p in st["poses"] if p["t"] <= at], dtype=float)
+        row["frame_period_ms"] = float(np.median(np.diff(sent)) * 1e3) if len(sent) > 2 else None
         row["latency_ms"] = net["latency_ms_all"]
         row["interval_ms"] = {p: v for p, v in net["interval_ms"].items()}
         row["leader"] = net["leader"]
@@ -271,7 +273,7 @@ def print_table(result: dict) -> None:
     for u, r in rows.items():
         for other, e in r["avatars"].items():
             iv = r["interval_ms"].get(other, {})
-            period = 1e3 / rows[other]["fps"] if rows[other].get("fps") else None
+            period = rows[other].get("frame_period_ms")
             print(f"  {u:<6} sees {other:<6} {e['pos_cm_median']:6.3f} / {e['pos_cm_p95']:6.3f} cm   "
                   f"{e['rot_deg_median']:6.3f} / {e['rot_deg_p95']:6.3f} °   ({e['n']} poses)   "
                   f"interval p50 {_fmt(iv.get('p50'), '.1f')} ms (frame period {_fmt(period, '.1f')} ms)")
