@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from peer.avatars import percentiles_ms  # noqa: E402
-from peer.network import CoordinationLoop, LocalState, PeerNetwork, prepare_config  # noqa: E402
+from peer.network import CoordinationLoop, LocalState, PeerNetwork  # noqa: E402
 from shared.geometry import rot_y, se3, to_pq  # noqa: E402
 from shared.net import free_port, make_config, open_session  # noqa: E402
 from shared.protocol import Pose  # noqa: E402
@@ -42,7 +42,7 @@ RATE_HZ = 30.0
 def worker(args: argparse.Namespace) -> None:
     conf = make_config(listen=[f"tcp/127.0.0.1:{args.port}"],
                        connect=[f"tcp/127.0.0.1:{p}" for p in args.connect], multicast=False)
-    session = open_session(prepare_config(conf))
+    session = open_session(conf)
     events: queue.SimpleQueue = queue.SimpleQueue()
     net = PeerNetwork(session, "bench", args.id, events)
     coord = CoordinationLoop(net, "collaboration", keep_avatars=False)

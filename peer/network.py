@@ -113,12 +113,6 @@ class NetStats:
         }
 
 
-def prepare_config(conf: zenoh.Config) -> zenoh.Config:
-    """A peer's publishers keep a history for late joiners, and zenoh.ext caches need timestamps."""
-    conf.insert_json5("timestamping/enabled", "true")
-    return conf
-
-
 class PeerNetwork:
     """Declarations of one peer on one Zenoh session; callbacks decode and enqueue, nothing more."""
 

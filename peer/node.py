@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from peer.depth_client import depth_for_render
-from peer.network import CoordinationLoop, LocalState, PeerNetwork, prepare_config
+from peer.network import CoordinationLoop, LocalState, PeerNetwork
 from peer.plane import PlaneConfig, PlaneEstimator
 from peer.render import ORACLE_LABEL, ARRenderer
 from peer.render import Avatar as RenderAvatar
@@ -222,7 +222,7 @@ class PeerProcess:
 
     def _run_session(self) -> None:
         args = self.args
-        session = open_session(prepare_config(config_from_args(zenoh_namespace(args))))
+        session = open_session(config_from_args(zenoh_namespace(args)))
         t_open = time.time()
         events: queue.SimpleQueue = queue.SimpleQueue()
         recorder = None
@@ -481,8 +481,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         group.conflict_handler = "resolve"
     parser.add_argument("--mode", dest="mode_ar", choices=("classroom", "collaboration"), default="collaboration",
                         help="classroom: everyone on one side; collaboration: seats around the table (default)")
-    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
-                        help="zenoh session mode (default: peer)")
+    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                        help="zenoh session mode (default: peer, or what --config says)")
 
 
 def zenoh_namespace(args: argparse.Namespace) -> argparse.Namespace:
