@@ -19,7 +19,7 @@ import math
 import queue
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +56,7 @@ log = logging.getLogger("coplanar.peer")
 SETTLE_S = 0.3
 STATUS_PERIOD_S = 1.0
 REJECT_LOG_PERIOD_S = 60.0
+MAX_SAMPLES = 100_000  # latency / interval samples kept per sender
 
 
 @dataclass(frozen=True)
@@ -88,8 +89,9 @@ class NetStats:
     """Everything the coordination thread measured, for --stats-json and the tests."""
 
     t_open: float = 0.0  # when the session was open (the late-joiner clock starts here)
-    latency_s: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
-    interval_s: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    # Bounded: a peer runs for hours; the newest samples are the ones worth a percentile.
+    latency_s: dict[str, deque] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=MAX_SAMPLES)))
+    interval_s: dict[str, deque] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=MAX_SAMPLES)))
     avatars: list[dict] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
     rejected: int = 0
@@ -101,9 +103,9 @@ class NetStats:
     def summary(self) -> dict:
         return {
             "t_open": self.t_open,
-            "latency_ms": {p: percentiles_ms(v) for p, v in self.latency_s.items()},
+            "latency_ms": {p: percentiles_ms(list(v)) for p, v in self.latency_s.items()},
             "latency_ms_all": percentiles_ms([x for v in self.latency_s.values() for x in v]),
-            "interval_ms": {p: percentiles_ms(v) for p, v in self.interval_s.items()},
+            "interval_ms": {p: percentiles_ms(list(v)) for p, v in self.interval_s.items()},
             "rejected": self.rejected,
             "rejected_by_sender": dict(self.rejected_by_sender),
             "poses_received": self.poses_received,

@@ -228,7 +228,8 @@ class PeerProcess:
         recorder = None
         try:
             net = PeerNetwork(session, self.room, self.peer_id, events)
-            coord = CoordinationLoop(net, args.mode_ar, t_open=t_open)
+            # Per-pose records are for --stats-json only: a live session of hours must not grow.
+            coord = CoordinationLoop(net, args.mode_ar, t_open=t_open, keep_avatars=args.stats_json is not None)
             if args.record is not None:
                 recorder = _start_recorder(session, self.room, args.record, self.peer_id)
             if args.depth_model is not None:
@@ -351,10 +352,11 @@ class PeerProcess:
                                   scaled=bool(self.tracker.scaled), mode=args.mode_ar, seat=sf.seat,
                                   theta=float(sf.theta)))
                 self.frames_done += 1
-                self.records.append({"seq": seq, "t": t_send, "frame": frame.index, "frame_t": frame.t,
-                                     "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
-                                     "scaled": bool(self.tracker.scaled),
-                                     "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
+                if args.stats_json is not None:
+                        self.records.append({"seq": seq, "t": t_send, "frame": frame.index, "frame_t": frame.t,
+                                         "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
+                                         "scaled": bool(self.tracker.scaled),
+                                         "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
                 if args.ar_video is not None:
                     if video is None:
                         video = _open_video(args.ar_video, frame.image.shape[1], frame.image.shape[0],
