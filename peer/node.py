@@ -222,14 +222,14 @@ class PeerProcess:
 
     def _run_session(self) -> None:
         args = self.args
-        session = open_session(config_from_args(zenoh_namespace(args)))
+        session = open_session(config_from_args(args))
         t_open = time.time()
         events: queue.SimpleQueue = queue.SimpleQueue()
         recorder = None
         try:
             net = PeerNetwork(session, self.room, self.peer_id, events)
             # Per-pose records are for --stats-json only: a live session of hours must not grow.
-            coord = CoordinationLoop(net, args.mode_ar, t_open=t_open, keep_avatars=args.stats_json is not None)
+            coord = CoordinationLoop(net, args.mode, t_open=t_open, keep_avatars=args.stats_json is not None)
             if args.record is not None:
                 recorder = _start_recorder(session, self.room, args.record, self.peer_id)
             if args.depth_model is not None:
@@ -349,7 +349,7 @@ class PeerProcess:
                 t_send = time.time()
                 net.put_pose(Pose(peer=self.peer_id, seq=seq, t=t_send, state=wire_state,
                                   p=tuple(float(x) for x in p), q=tuple(float(x) for x in q),
-                                  scaled=bool(self.tracker.scaled), mode=args.mode_ar, seat=sf.seat,
+                                  scaled=bool(self.tracker.scaled), mode=args.mode, seat=sf.seat,
                                   theta=float(sf.theta)))
                 self.frames_done += 1
                 if args.stats_json is not None:
@@ -402,7 +402,7 @@ class PeerProcess:
     def _write_stats(self, path: Path, coord: CoordinationLoop) -> None:
         T_SP = self.plane.T_SP
         stats = {
-            "id": self.peer_id, "room": self.room, "mode": self.args.mode_ar, "tracker": self.tracker.name,
+            "id": self.peer_id, "room": self.room, "mode": self.args.mode, "tracker": self.tracker.name,
             "source": str(self.args.source),
             "intrinsics": {"fx": self.intrinsics.fx, "fy": self.intrinsics.fy, "cx": self.intrinsics.cx,
                            "cy": self.intrinsics.cy, "width": self.intrinsics.width,
@@ -473,25 +473,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--record", type=Path, help="record this peer's room traffic to this .mcap")
     parser.add_argument("--stats-json", type=Path, help="write timings, poses, avatars and plane to this JSON")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
-    add_zenoh_arguments(parser)
-    # The paper's interaction mode is this command's --mode (as the issue names it); the Zenoh
-    # session mode it displaces from the shared flags moves to --zenoh-mode.
-    # argparse has no public way to replace an option on a parser it did not create: switch the
-    # parser and its groups to conflict resolution, so the later --mode wins.
-    parser.conflict_handler = "resolve"
-    for group in parser._action_groups:
-        group.conflict_handler = "resolve"
-    parser.add_argument("--mode", dest="mode_ar", choices=("classroom", "collaboration"), default="collaboration",
+    parser.add_argument("--mode", choices=("classroom", "collaboration"), default="collaboration",
                         help="classroom: everyone on one side; collaboration: seats around the table (default)")
-    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
-                        help="zenoh session mode (default: peer, or what --config says)")
-
-
-def zenoh_namespace(args: argparse.Namespace) -> argparse.Namespace:
-    """The shared Zenoh flags with --mode meaning the Zenoh mode again (the peer's --mode is the AR mode)."""
-    ns = argparse.Namespace(**vars(args))
-    ns.mode = args.zenoh_mode
-    return ns
+    add_zenoh_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     rotate_bytes = None if args.rotate_mb is None else int(args.rotate_mb * 1e6)
     config = {
         "tool": "coplanar record", "room": room, "depth": bool(args.depth), "rotate_mb": args.rotate_mb,
-        "rotate_s": args.rotate_s, "mode": args.mode, "connect": list(args.connect), "listen": list(args.listen),
+        "rotate_s": args.rotate_s, "mode": args.zenoh_mode, "connect": list(args.connect), "listen": list(args.listen),
     }
     conf = config_from_args(args)
     writer = SessionWriter(args.out, room, config, rotate_bytes=rotate_bytes, rotate_seconds=args.rotate_s,

@@ -24,7 +24,8 @@ DEFAULT_LEASE_MS = 3000
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=("peer", "client"), default=None,
+    # --zenoh-mode, not --mode: the peer's --mode is the paper's classroom/collaboration mode.
+    g.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
                    help="zenoh session mode (default: peer, or what --config says)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
@@ -41,7 +42,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return make_config(
-        mode=getattr(args, "mode", None),
+        mode=getattr(args, "zenoh_mode", None),
         connect=getattr(args, "connect", []) or [],
         listen=getattr(args, "listen", []) or [],
         config_file=getattr(args, "config", None),

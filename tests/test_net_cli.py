@@ -46,7 +46,7 @@ def test_config_file_is_kept_unless_a_flag_overrides_it(tmp_path):
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7000"]
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 9000
-    conf = net.config_from_args(_args("--config", str(f), "--mode", "peer", "--lease-ms", "2000"))
+    conf = net.config_from_args(_args("--config", str(f), "--zenoh-mode", "peer", "--lease-ms", "2000"))
     assert json.loads(conf.get_json("mode")) == "peer"
     assert json.loads(conf.get_json("transport/link/tx/lease")) == 2000
 
