@@ -96,7 +96,8 @@ class LocalMapping:
             self._search_in_neighbours(kf)
         if self.queue.empty():
             self._local_ba(kf)
-            self._cull_keyframes(kf)
+            if self.s.cull_keyframes:
+                self._cull_keyframes(kf)
 
     # -- steps -------------------------------------------------------------------------------
     def _process_new_keyframe(self, kf: KeyFrame, kp_idx: np.ndarray, pids: np.ndarray) -> None:
@@ -394,7 +395,9 @@ class LocalMapping:
         m = self.map
         with m.lock:
             for k, _ in kf.neighbours[: self.s.local_ba_keyframes]:
-                if k == 0 or k == kf.id:
+                # The newest keyframes carry the constraints of the current motion; culling
+                # them (forward motion makes them look redundant) lets the scale drift.
+                if k == 0 or k > kf.id - self.s.keep_recent_keyframes:
                     continue
                 cand = m.keyframes.get(k)
                 if cand is None:

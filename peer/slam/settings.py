@@ -23,4 +23,10 @@ class Settings:
     local_ba_keyframes: int = 10
     triangulation_neighbours: int = 10
     fuse_neighbours: int = 10
+    # ORB-SLAM2's keyframe culling (90 % of the points seen by three others). Off by
+    # default: on the walk-in sequences it cost the local BA the constraints that hold the
+    # scale (Sim(3) ATE 8.8 cm with it, 1.5 cm without, over the first 160 frames).
+    cull_keyframes: bool = False
+    # Culling never touches the newest keyframes.
+    keep_recent_keyframes: int = 6
     reloc_min_matches: int = 20
