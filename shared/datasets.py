@@ -166,6 +166,9 @@ def write_camera_yaml(path: str | Path, k: Intrinsics, depth_factor: float = TUM
 def read_groundtruth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM trajectory file (`t tx ty tz qx qy qz qw` per line) → (timestamps (N,), T (N, 4, 4))."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"trajectory file {path} is a folder; give a TUM file (t tx ty tz qx qy qz qw) in it, "
+                        f"e.g. {path / 'groundtruth.txt'}")
     if not path.is_file():
         raise UserError(f"trajectory file {path} does not exist; give a TUM file (t tx ty tz qx qy qz qw)")
     rows = []
@@ -298,6 +301,11 @@ class TumSource(FrameSource):
                 raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
                 if raw is None or raw.ndim != 2:
                     raise UserError(f"depth image {p} is missing or not a 16-bit single-channel PNG")
+                if raw.dtype != np.uint16:
+                    # An 8-bit PNG cannot hold metres x 5000; scaling it would give a depth that looks valid.
+                    bits = 8 * raw.dtype.itemsize
+                    raise UserError(f"depth image {p} is a {bits}-bit PNG, but TUM depth is 16-bit (metres x "
+                                    f"{self.depth_factor:g}); re-export the depth images as 16-bit PNGs")
                 depth = raw.astype(np.float32) / self.depth_factor
             yield Frame(i, t, _imread(self.root / name), depth)
 
@@ -306,8 +314,19 @@ def _natural_key(p: Path):
     return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", p.name)]
 
 
+def _stamps_from_names(files: list[Path], fps: float) -> list[float]:
+    """Stems like TUM's `1305031102.175304` are seconds; anything else (`0001`, `frame_7`) gives index / fps.
+
+    A name without a '.' is a frame number (ffmpeg's default `%04d.png`), not seconds.
+    """
+    stems = [p.stem for p in files]
+    if all(re.fullmatch(r"\d+\.\d+", s) for s in stems):
+        return [float(s) for s in stems]
+    return [i / fps for i in range(len(files))]
+
+
 class ImageFolderSource(FrameSource):
-    """A folder of images; timestamps from numeric file names, else index / fps."""
+    """A folder of images; timestamps from TUM-style `seconds.fraction` names, else index / fps."""
 
     def __init__(self, root: Path, camera: Path | None):
         self.root = root
@@ -320,10 +339,7 @@ class ImageFolderSource(FrameSource):
         if not cam.is_file():
             raise UserError(f"no camera intrinsics for {root} ({cam} not found); {CAMERA_HINT}")
         self.intrinsics = load_camera(cam)
-        try:
-            self.stamps = [float(p.stem) for p in self.files]
-        except ValueError:
-            self.stamps = [i / self.intrinsics.fps for i in range(len(self.files))]
+        self.stamps = _stamps_from_names(self.files, self.intrinsics.fps)
 
     def __len__(self) -> int:
         return len(self.files)
@@ -412,6 +428,9 @@ def open_source(path_or_index: str | int | Path, camera: str | Path | None = Non
     if path.is_dir():
         if (path / "rgb.txt").is_file():
             return TumSource(path, cam)
+        if (path / "rgb").is_dir():
+            raise UserError(f"{path} looks like a TUM RGB-D folder (it has rgb/) but {path / 'rgb.txt'} is missing; "
+                            f"restore it ('timestamp rgb/NAME.png' per line) or give {path / 'rgb'} as an image folder")
         return ImageFolderSource(path, cam)
     if path.suffix.lower() in IMAGE_SUFFIXES:
         raise UserError(f"input {path} is a single image; give the folder that holds the sequence")

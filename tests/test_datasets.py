@@ -173,3 +173,43 @@ def test_broken_inputs_are_one_clear_sentence(tum, tmp_path):
     # A live camera that is not there.
     assert "needs intrinsics" in _err(datasets.open_source, 7)
     assert "could not be opened" in _err(datasets.open_source, "97", camera=tum / "camera.yaml")
+
+
+def test_numbered_image_names_are_frame_numbers_not_seconds(tum, tmp_path):
+    """ffmpeg's default 0001.png, 0002.png, … count frames: t = index / fps, not 1 s, 2 s, …"""
+    folder = tmp_path / "ffmpeg"
+    folder.mkdir()
+    for i, p in enumerate(sorted((tum / "rgb").glob("*.png")), start=1):
+        shutil.copy(p, folder / f"{i:04d}.png")
+    src = datasets.open_source(folder, camera=tum / "camera.yaml")
+    assert [f.t for f in src] == pytest.approx([i / 30 for i in range(5)])
+
+
+def test_an_8_bit_depth_png_is_one_sentence(tum, tmp_path):
+    shallow = tmp_path / "shallow"
+    shutil.copytree(tum, shallow)
+    first = (shallow / "depth.txt").read_text().split("\n")
+    name = next(ln.split()[1] for ln in first if ln and not ln.startswith("#"))
+    raw = cv2.imread(str(shallow / name), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(shallow / name), (raw // 256).astype(np.uint8))
+    msg = _err(lambda: list(datasets.open_source(shallow)))
+    assert name in msg and "8-bit" in msg and "16-bit" in msg
+
+
+def test_a_tum_folder_without_rgb_txt_names_it(tum, tmp_path):
+    nolist = tmp_path / "nolist"
+    shutil.copytree(tum, nolist)
+    (nolist / "rgb.txt").unlink()
+    msg = _err(datasets.open_source, nolist)
+    assert str(nolist / "rgb.txt") in msg and "missing" in msg
+
+
+def test_a_folder_given_as_trajectory_file_says_it_is_a_folder(tmp_path, capsys):
+    from peer import cli
+
+    good = tmp_path / "g.txt"
+    datasets.write_tum(good, np.arange(5) / 30, np.tile(np.eye(4), (5, 1, 1)))
+    msg = _err(datasets.read_groundtruth, tmp_path)
+    assert "is a folder" in msg and "does not exist" not in msg
+    assert cli.main(["eval", str(tmp_path), str(good)]) == 2
+    assert "is a folder" in capsys.readouterr().err
