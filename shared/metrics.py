@@ -5,7 +5,8 @@
 - `umeyama`: least-squares rigid / similarity transform between point sets.
 - `ate`: absolute trajectory error (translation) after an alignment.
 - `rpe`: relative pose error (translation and rotation) over index pairs, per frame
-  (`pairs_by_frames`) or per second (`pairs_by_seconds`, as TUM `evaluate_rpe.py`).
+  (`pairs_by_frames`) or per second (`pairs_by_seconds`: our rule, close to but not
+  TUM `evaluate_rpe.py`'s; see there).
 - `Stats`: the one statistics table (rmse, mean, median, std, min, max) used everywhere.
 
 Poses are (N, 4, 4) camera-to-world matrices; the estimate is aligned onto the reference.
@@ -143,7 +144,15 @@ def pairs_by_frames(n: int, delta: int = 1, all_pairs: bool = False) -> np.ndarr
 
 
 def pairs_by_seconds(stamps: np.ndarray, delta: float = 1.0) -> np.ndarray:
-    """For every pose, the pose whose stamp is closest to t + delta (TUM evaluate_rpe.py)."""
+    """Pairs (i, j): every pose i with t_i + delta within the trajectory, j the pose closest to t_i + delta.
+
+    Our rule, not exactly TUM `evaluate_rpe.py --fixed_delta`'s, which pairs every i with the
+    closest j too but then drops each pair whose j is the last pose (also a full-second pair
+    ending there) and keeps j == i (a zero error, after a gap of over 2·delta). Here a pair
+    ending on the last pose counts and j == i does not, so on regular stamps this is evo's
+    all-pairs RPE over round(delta · fps) frames (tests/test_eval.py checks that). Ties go to
+    the earlier pose. tests/test_metrics.py pins the difference against TUM's pairing loop.
+    """
     t = np.asarray(stamps, float)
     keep = t + delta <= t[-1] + 1e-9
     i = np.flatnonzero(keep)

@@ -110,3 +110,48 @@ def test_stats_table():
     assert s.std == pytest.approx(np.std([1, 2, 3, 10]))
     with pytest.raises(metrics.MetricsError):
         metrics.Stats.of(np.array([]))
+
+
+def _tum_find_closest_index(stamps, t):
+    """TUM evaluate_rpe.py find_closest_index, as written there (binary search, strict <)."""
+    beginning, difference, best, end = 0, abs(stamps[0] - t), 0, len(stamps)
+    while beginning < end:
+        middle = int((end + beginning) / 2)
+        if abs(stamps[middle] - t) < difference:
+            difference = abs(stamps[middle] - t)
+            best = middle
+        if t == stamps[middle]:
+            return middle
+        elif stamps[middle] > t:
+            end = middle
+        else:
+            beginning = middle + 1
+    return best
+
+
+def _tum_fixed_delta_pairs(stamps, delta):
+    """TUM evaluate_rpe.py's pairing loop for --fixed_delta with delta in seconds."""
+    pairs = []
+    for i in range(len(stamps)):
+        j = _tum_find_closest_index(stamps, stamps[i] + delta)
+        if j != len(stamps) - 1:
+            pairs.append((i, j))
+    return pairs
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_per_second_pairs_differ_from_tums_only_at_the_last_pose_and_self_pairs(seed):
+    """Our documented rule: TUM's pairs, minus j == i, plus the in-range pairs that end on the last pose."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(200) / 30 + rng.uniform(-0.004, 0.004, 200)
+    t = t[rng.random(200) > 0.1]
+    t[len(t) // 2:] += 2.5  # a gap longer than 2 s: TUM pairs the pose before it with itself
+    t = np.append(t, t[-25] + 1.0)  # a last pose exactly one second after another one
+    ours = {tuple(p) for p in metrics.pairs_by_seconds(t, 1.0).tolist()}
+    tum = set(_tum_fixed_delta_pairs(list(t), 1.0))
+    last = len(t) - 1
+    assert {p for p in tum if p[0] == p[1]}, "the gap must give TUM a self pair"
+    assert tum - ours == {p for p in tum if p[0] == p[1]}
+    assert ours - tum == {(i, last) for i in range(len(t)) if t[i] + 1.0 <= t[-1]
+                          and _tum_find_closest_index(list(t), t[i] + 1.0) == last}
+    assert ours - tum  # the last pose does end pairs of ours
