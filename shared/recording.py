@@ -32,6 +32,7 @@ from __future__ import annotations
 import fnmatch
 import json
 import math
+import os
 import queue
 import struct
 import threading
@@ -43,7 +44,8 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import msgpack
-from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -56,6 +58,8 @@ MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 METADATA_NAME = "coplanar"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+# opcode, length, summary start, summary offset start, summary CRC
+FOOTER_RECORD_BYTES = 1 + 8 + 8 + 8 + 4
 
 KIND_PUBLICATION = "publication"
 KIND_LIVELINESS = "liveliness"
@@ -295,12 +299,22 @@ class SessionWriter:
         return self._put(KIND_DEPTH_REPLY, depth_reply_topic(key), payload, log_time_ns, None)
 
     def flush(self, timeout: float = 10.0) -> None:
-        """Write everything queued so far and end the open chunk (blocks until done)."""
+        """Write everything queued so far and end the open chunk (blocks until done).
+
+        Raises UserError at once when the writer has failed: nothing more reaches the disk.
+        """
         if self._closed:
             return
-        marker = _Flush()
-        self._queue.put(marker)
-        marker.done.wait(timeout)
+        if self.error is None and self._thread.is_alive():
+            marker = _Flush()
+            self._queue.put(marker)
+            deadline = time.monotonic() + timeout
+            # A writer thread that fails after taking its last marker never sets this one: watch it.
+            while not marker.done.wait(0.05):
+                if not self._thread.is_alive() or time.monotonic() >= deadline:
+                    break
+        if self.error is not None:
+            raise UserError(self.error)
 
     def stats(self) -> WriterStats:
         stream = self._stream
@@ -566,20 +580,21 @@ class Recording:
             reader = StreamReader(f, emit_chunks=True, record_size_limit=max(self.size, 1024))
             records = reader.records
             while True:
-                offset = f.tell()
+                # The end of the last good record; the first call also reads the leading magic.
+                offset = max(f.tell(), len(MCAP_MAGIC))
                 try:
                     record = next(records)
                 except StopIteration:
                     self.complete = True
                     return
                 except _DAMAGE_ERRORS as exc:
-                    self._set_damage(offset, exc)
+                    self._set_damage(f, offset, exc)
                     return
                 if isinstance(record, Chunk):
                     try:
                         inner = breakup_chunk(record, validate_crc=True)
                     except _DAMAGE_ERRORS as exc:
-                        self._set_damage(offset, exc)
+                        self._set_damage(f, offset, exc)
                         return
                 else:
                     inner = [record]
@@ -631,13 +646,37 @@ class Recording:
                     out.append(topic)
         return out
 
-    def _set_damage(self, offset: int, exc: BaseException) -> None:
-        # A short read, or a record longer than the file, means the file simply stops there
-        # (SIGKILL, full disk, copy in progress) rather than holding garbage.
-        if isinstance(exc, (EndOfFile, struct.error, RecordLengthLimitExceeded)):
+    def _set_damage(self, f: BinaryIO, offset: int, exc: BaseException) -> None:
+        n = self.messages_read
+        if self.complete:
+            # Every record up to the footer was read; only the 8 closing magic bytes are cut or wrong.
+            if self.size - offset < len(MCAP_MAGIC):
+                self.damage = (f"{self.path} ends early at byte {self.size}, inside its closing magic bytes after "
+                               f"an intact footer (an interrupted copy?); all {n} messages were read")
+            else:
+                self.damage = (f"{self.path} has damaged closing magic bytes at byte {offset} after an intact "
+                               f"footer; all {n} messages were read")
+            return
+        if self._runs_past_the_end(f, offset):
+            # The file stops inside this record (SIGKILL, full disk, copy in progress), not garbage.
             self.damage = (f"{self.path} ends early at byte {offset} of {self.size} (no footer: the recorder was "
-                           f"stopped without closing it); read the {self.messages_read} messages before that point")
+                           f"stopped without closing it); read the {n} messages before that point")
         else:
             detail = str(exc) or type(exc).__name__
             self.damage = (f"{self.path} is damaged at byte {offset} of {self.size} ({detail}); read the "
-                           f"{self.messages_read} messages before that point")
+                           f"{n} messages before that point")
+
+    def _runs_past_the_end(self, f: BinaryIO, offset: int) -> bool:
+        """The record at `offset` is cut by the end of an unclosed file (a truncation, not a corruption).
+
+        A closed file (footer record and closing magic at its end) is never truncated: a record
+        claiming to run past its end has a corrupted length.
+        """
+        tail = os.pread(f.fileno(), FOOTER_RECORD_BYTES + len(MCAP_MAGIC),
+                        max(0, self.size - FOOTER_RECORD_BYTES - len(MCAP_MAGIC)))
+        closed = (self.size >= 2 * len(MCAP_MAGIC) + FOOTER_RECORD_BYTES and tail.endswith(MCAP_MAGIC)
+                  and tail[0] == Opcode.FOOTER and int.from_bytes(tail[1:9], "little") == FOOTER_RECORD_BYTES - 9)
+        if closed:
+            return False
+        header = os.pread(f.fileno(), 9, offset)
+        return len(header) < 9 or offset + 9 + int.from_bytes(header[1:9], "little") > self.size

@@ -265,3 +265,67 @@ def test_record_stops_cleanly_on_sigterm_and_closes_the_file(tmp_path):
     assert proc.returncode == 0 and "recorded 0 messages" in err
     rec = Recording(out)
     assert list(rec.messages()) == [] and rec.complete and rec.metadata["coplanar"]["room"] == ROOM
+
+
+def _top_level_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of every record after the leading magic, walked from the lengths."""
+    out, offset = [], 8
+    while offset + 9 <= len(data) - 8:
+        opcode, length = data[offset], int.from_bytes(data[offset + 1:offset + 9], "little")
+        out.append((offset, opcode, length))
+        offset += 9 + length
+    return out
+
+
+@pytest.mark.parametrize("byte", [1, 3, 7])
+def test_a_flipped_length_byte_mid_file_is_damage_at_the_last_good_record_not_truncation(chunky, tmp_path, byte):
+    path, payloads = chunky
+    data = bytearray(path.read_bytes())
+    indexes = [r for r in _top_level_records(bytes(data)) if r[1] == 0x07]  # MessageIndex records
+    offset = indexes[len(indexes) // 2][0]
+    data[offset + 1 + byte] ^= 0xFF  # the record now claims to run far past the end of the file
+    bad = tmp_path / "flipped.mcap"
+    bad.write_bytes(bytes(data))
+    rec = Recording(bad)
+    got = [m.data for m in rec.messages()]
+    assert got == payloads[:len(got)] and 0 < len(got) < len(payloads)
+    assert not rec.complete and "ends early" not in rec.damage and "no footer" not in rec.damage
+    assert f"damaged at byte {offset} of {len(data)}" in rec.damage
+
+
+def test_a_magic_only_file_ends_early_after_its_magic(tmp_path):
+    stub = tmp_path / "stub.mcap"
+    stub.write_bytes(b"\x89MCAP0\r\n")
+    rec = Recording(stub)
+    assert list(rec.messages()) == []
+    assert "ends early at byte 8 of 8" in rec.damage
+
+
+def test_a_file_cut_in_its_closing_magic_is_complete_and_says_only_that(chunky, tmp_path):
+    path, payloads = chunky
+    cut = tmp_path / "nomagic.mcap"
+    cut.write_bytes(path.read_bytes()[:-3])
+    rec = Recording(cut)
+    assert [m.data for m in rec.messages()] == payloads
+    assert rec.complete
+    assert "no footer" not in rec.damage and "closing magic" in rec.damage and f"all {len(payloads)}" in rec.damage
+
+
+def test_flush_after_a_writer_failure_raises_at_once(tmp_path):
+    path = tmp_path / "fail.mcap"
+    (tmp_path / "fail-0002.mcap").mkdir()  # the second part cannot be created: the writer thread fails there
+    w = SessionWriter(path, ROOM, rotate_bytes=2000, chunk_bytes=512)
+    try:
+        for seq in range(200):
+            w.write(key_pose(ROOM, "a"), _pose("a", seq))
+        deadline = time.monotonic() + 10
+        while w.error is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert w.error is not None and "fail-0002.mcap" in w.error
+        started = time.monotonic()
+        with pytest.raises(UserError, match="could not write the recording"):
+            w.flush(timeout=5.0)
+        assert time.monotonic() - started < 1.0
+    finally:
+        with pytest.raises(UserError):
+            w.close()
