@@ -5,6 +5,14 @@ libjpeg can decode at 1/2, 1/4 or 1/8 scale for a fraction of the cost (the IDCT
 is itself a proper downsampling filter), so when the network's input is at most that
 small, the worker decodes reduced and still answers at the request's full size. It never
 decodes below the network size, so the model sees no upsampled input.
+
+Nothing is decoded before its header has been read and found within MAX_SIDE: an image
+whose header this reader cannot parse is refused, since libjpeg reads past damage a
+strict parser stops at (a junk byte before the frame header) and would then allocate
+whatever size the frame header claims. The bytes must also be the format `enc` names;
+OpenCV would decode any format it knows. The decode ignores EXIF orientation: the reply
+and the request's points are in the stored pixel grid, which is what the peer encoded.
+`depth_worker/__init__.py` caps OpenCV's decoder itself as a second line of defence.
 """
 
 from __future__ import annotations
@@ -15,11 +23,19 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+MAX_SIDE = 4096
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8"
+MAGIC = {"png": PNG_MAGIC, "jpeg": JPEG_MAGIC}
 # Start-of-frame markers carry the image size (baseline, progressive, lossless, arithmetic).
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _STANDALONE = {0x01, 0xD8, *range(0xD0, 0xD8)}
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+_KEEP_GRID = cv2.IMREAD_IGNORE_ORIENTATION
+
+
+class ImageRefused(ValueError):
+    """The request's image is not decoded: wrong format for its `enc`, unreadable header, or too large."""
 
 
 def header_size(data: bytes) -> tuple[int, int] | None:
@@ -59,19 +75,28 @@ def reduction_for(size: tuple[int, int], network_hw: tuple[int, int]) -> int:
     return 1
 
 
-def decode_image(data: bytes, network_size: Callable[[int, int], tuple[int, int]]
-                 ) -> tuple[np.ndarray, tuple[int, int]] | None:
-    """(image to feed the model, (height, width) to answer at), or None when undecodable."""
-    buf = np.frombuffer(data, dtype=np.uint8)
+def decode_image(data: bytes, enc: str, network_size: Callable[[int, int], tuple[int, int]],
+                 max_side: int = MAX_SIDE) -> tuple[np.ndarray, tuple[int, int]]:
+    """(image to feed the model, (height, width) to answer at); raises ImageRefused."""
+    magic = MAGIC.get(enc)
+    if magic is None or not data.startswith(magic):
+        raise ImageRefused(f"img is not a {enc} image (its first bytes are not the {enc} signature)")
     size = header_size(data)
-    if size is not None and data[:2] == b"\xff\xd8" and min(size) > 0:
-        r = reduction_for(size, network_size(*size))
-        if r > 1:
-            image = cv2.imdecode(buf, _REDUCED[r])
-            # An EXIF rotation would swap the sides: then decode in full and trust the pixels.
-            if image is not None and image.shape[:2] == (math.ceil(size[0] / r), math.ceil(size[1] / r)):
-                return image, size
-    image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    if size is None or min(size) <= 0:
+        raise ImageRefused(f"img has no {enc} header this worker can read")
+    h, w = size
+    if h > max_side or w > max_side:
+        raise ImageRefused(f"image {w}x{h} exceeds {max_side} pixels a side")
+    buf = np.frombuffer(data, dtype=np.uint8)
+    r = reduction_for(size, network_size(h, w)) if enc == "jpeg" else 1
+    expected = (math.ceil(h / r), math.ceil(w / r))
+    try:
+        image = cv2.imdecode(buf, (_REDUCED[r] if r > 1 else cv2.IMREAD_COLOR) | _KEEP_GRID)
+    except cv2.error as exc:  # OpenCV's own pixel cap (OPENCV_IO_MAX_IMAGE_PIXELS) raises
+        raise ImageRefused(f"img could not be decoded as {enc} ({str(exc).strip().splitlines()[-1]})") from None
     if image is None:
-        return None
-    return image, image.shape[:2]
+        raise ImageRefused(f"img is not a decodable {enc} image")
+    if image.shape[:2] != expected:
+        # The decoder read another frame size than the header says: trust neither.
+        raise ImageRefused(f"img decodes to {image.shape[1]}x{image.shape[0]} but its header says {w}x{h}")
+    return image, size

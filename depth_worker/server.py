@@ -1,8 +1,9 @@
 """The depth worker's queryable: DepthRequest in, DepthReply (or DepthError) out.
 
-The Zenoh callback only decodes and validates the request and hands the query to a
-bounded queue; one serving thread decodes the image, runs the model, aligns to metric
-and replies. A malformed, oversized or undecodable request gets a `DepthError` reply and
+The Zenoh callback only checks the payload's size and hands the query and its raw bytes
+to a bounded queue (decoding a request with 65536 points takes about half a second, far
+too long for Zenoh's thread); one serving thread decodes the request and the image, runs
+the model, aligns to metric and replies. A malformed, oversized or undecodable request gets a `DepthError` reply and
 is counted; nothing a client sends stops the worker.
 
 Several workers may serve the same key: each declares its queryable `complete`, so a
@@ -30,16 +31,17 @@ from depth_worker.align import (
     inverse_to_metric,
     scale_depth,
 )
-from depth_worker.images import decode_image, header_size
+from depth_worker.images import ImageRefused, decode_image
 from depth_worker.model import DepthModel
 from depth_worker.presets import INVERSE_RELATIVE, METRIC
 from shared.protocol import MAX_BYTES, DepthError, DepthReply, DepthRequest, ProtocolError, key_depth
 
 log = logging.getLogger("coplanar.depth_worker")
 
-MAX_SIDE = 4096
 QUEUE_SIZE = 16
-MAX_WAIT_MS = 1000.0
+# About the peers' default deadline (peer/depth_client.py DEFAULT_DEADLINE_MS): a request that
+# waited longer in the queue would come back after its peer sent a newer frame.
+MAX_WAIT_MS = 150.0
 WARN_INTERVAL_S = 60.0
 
 
@@ -47,8 +49,8 @@ WARN_INTERVAL_S = 60.0
 class _Job:
     query: zenoh.Query
     received: float
-    request: DepthRequest | None
-    error: str | None
+    data: bytes | None      # the raw DepthRequest, decoded on the serving thread
+    error: str | None       # why it is refused before decoding
 
 
 @dataclass
@@ -89,16 +91,10 @@ class DepthPipeline:
         """`received`: perf_counter() when the request arrived (total_ms counts from there)."""
         t0 = time.perf_counter()
         received = t0 if received is None else received
-        size = header_size(req.img)
-        if size is not None and (size[0] > MAX_SIDE or size[1] > MAX_SIDE):
-            return self._error(f"frame {req.frame}: image {size[1]}x{size[0]} exceeds {MAX_SIDE} pixels a side",
-                               "image")
-        decoded = decode_image(req.img, self.model.network_size) if req.img else None
-        if decoded is None:
-            return self._error(f"frame {req.frame}: img is not a decodable {req.enc} image", "image")
-        image, (h, w) = decoded
-        if h > MAX_SIDE or w > MAX_SIDE:
-            return self._error(f"frame {req.frame}: image {w}x{h} exceeds {MAX_SIDE} pixels a side", "image")
+        try:
+            image, (h, w) = decode_image(req.img, req.enc, self.model.network_size)
+        except ImageRefused as exc:
+            return self._error(f"frame {req.frame}: {exc}", "image")
         t1 = time.perf_counter()
         pred, stages = self.model.predict(image, (h, w))
         t2 = time.perf_counter()
@@ -158,25 +154,20 @@ class DepthServer:
         self._thread.start()
         self._queryable = session.declare_queryable(self.key, self._on_query, complete=True)
 
-    # Zenoh thread: decode, validate, hand over.
+    # Zenoh thread: check the size, hand over the bytes.
     def _on_query(self, query: zenoh.Query) -> None:
         received = time.perf_counter()
         payload = query.payload
-        request: DepthRequest | None = None
+        data: bytes | None = None
         error: str | None = None
         if payload is None:
             error = "empty query: a DepthRequest payload is required"
+        elif len(payload) > MAX_BYTES["DepthRequest"]:
+            error = f"DepthRequest of {len(payload)} bytes exceeds the {MAX_BYTES['DepthRequest']}-byte limit"
         else:
             data = payload.to_bytes()
-            if len(data) > MAX_BYTES["DepthRequest"]:
-                error = f"DepthRequest of {len(data)} bytes exceeds the {MAX_BYTES['DepthRequest']}-byte limit"
-            else:
-                try:
-                    request = DepthRequest.decode(data)
-                except ProtocolError as exc:
-                    error = f"malformed DepthRequest: {exc}"
         try:
-            self._queue.put_nowait(_Job(query, received, request, error))
+            self._queue.put_nowait(_Job(query, received, data, error))
         except queue.Full:
             # Replying here is one small encode; blocking Zenoh's thread on a full queue would be worse.
             self._reply_error(query, f"depth worker {self.name} is busy ({self._queue.maxsize} requests queued)",
@@ -190,41 +181,49 @@ class DepthServer:
             except queue.Empty:
                 continue
             try:
-                waited_ms = (time.perf_counter() - job.received) * 1e3
-                if job.error is not None:
-                    self._reply_error(job.query, job.error, "malformed")
-                elif waited_ms > self.max_wait_ms:
-                    # Its querier has most likely given up (peers wait ~150 ms); spend the model on newer frames.
-                    self._reply_error(job.query, f"frame {job.request.frame} waited {waited_ms:.0f} ms in the queue "
-                                      f"of depth worker {self.name}; dropped", "stale")
-                else:
-                    self._handle(job)
+                self._serve_one(job)
             except Exception as exc:  # a bug on one request must not stop the worker; say it, count it
                 log.exception("depth worker failed on a request")
                 self._reply_error(job.query, f"depth worker internal error: {type(exc).__name__}: {exc}", "internal")
             finally:
                 job.query.drop()
 
-    def _handle(self, job: _Job) -> None:
-        assert job.request is not None
-        result = self.pipeline.process(job.request, job.received)
-        if isinstance(result.reply, DepthError):
-            self._reply_error(job.query, result.reply.error, result.reason or "image")
+    def _serve_one(self, job: _Job) -> None:
+        if job.error is not None:
+            self._reply_error(job.query, job.error, "malformed")
             return
-        job.query.reply(job.query.key_expr, result.payload)
+        try:
+            request = DepthRequest.decode(job.data)
+        except ProtocolError as exc:
+            self._reply_error(job.query, f"malformed DepthRequest: {exc}", "malformed")
+            return
+        waited_ms = (time.perf_counter() - job.received) * 1e3
+        if waited_ms > self.max_wait_ms:
+            # Its peer has most likely moved on to a newer frame; spend the model on newer requests.
+            self._reply_error(job.query, f"frame {request.frame} waited {waited_ms:.0f} ms in the queue "
+                              f"of depth worker {self.name} (--max-wait-ms {self.max_wait_ms:.0f}); dropped", "stale")
+            return
+        self._handle(job.query, job.received, request)
+
+    def _handle(self, query: zenoh.Query, received: float, request: DepthRequest) -> None:
+        result = self.pipeline.process(request, received)
+        if isinstance(result.reply, DepthError):
+            self._reply_error(query, result.reply.error, result.reason or "image")
+            return
+        query.reply(query.key_expr, result.payload)
         with self._lock:
             self.stats.replies += 1
             for stage, ms in result.stage_ms.items():
                 self.stats.stage_ms[stage].append(ms)
-            self.stats.stage_ms["total"].append((time.perf_counter() - job.received) * 1e3)
+            self.stats.stage_ms["total"].append((time.perf_counter() - received) * 1e3)
             if result.alignment is not None:
                 self.stats.aligned += 1
                 self.stats.last_alignment = result.alignment
             if result.alignment_error is not None:
                 self.stats.alignment_failures += 1
         if result.alignment_error is not None:
-            self._warn_once(f"align:{job.request.peer}",
-                            f"frame {job.request.frame} from {job.request.peer}: metric alignment failed "
+            self._warn_once(f"align:{request.peer}",
+                            f"frame {request.frame} from {request.peer}: metric alignment failed "
                             f"({result.alignment_error}); replying relative inverse depth")
 
     def _reply_error(self, query: zenoh.Query, message: str, reason: str) -> None:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import cv2
 import numpy as np
 import pytest
 
-from depth_worker.images import decode_image, header_size, reduction_for
+from depth_worker.images import ImageRefused, decode_image, header_size, reduction_for
 from depth_worker.model import DepthModel
 from depth_worker.server import DepthPipeline
 from depth_worker.testmodel import write_test_model
@@ -47,7 +49,7 @@ def test_reduced_decode_answers_at_full_size(tmp_path):
     model = DepthModel(path)
     img = textured(1080, 1920)
     data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
-    image, size = decode_image(data, model.network_size)
+    image, size = decode_image(data, "jpeg", model.network_size)
     assert size == (1080, 1920)
     assert image.shape[:2] == (270, 480)  # MiDaS small wants 256x160 (w x h): 1/4 scale still covers it
     reply = DepthPipeline(model, "luma-dyn").process(DepthRequest("a", 5, time.time(), "jpeg", data)).reply
@@ -66,3 +68,83 @@ def test_oversized_image_is_refused_from_its_header(tmp_path):
     fake = png[:16] + (5000).to_bytes(4, "big") + (5000).to_bytes(4, "big") + png[24:]
     result = pipe.process(DepthRequest("a", 1, time.time(), "png", fake))
     assert isinstance(result.reply, DepthError) and "exceeds" in result.reply.error
+
+
+def _junk_before_sof(jpeg: bytes, claim: tuple[int, int] | None = None) -> bytes:
+    """One extraneous byte before the frame header (libjpeg warns and reads on), optionally a patched size."""
+    j = jpeg.find(b"\xff\xc0")
+    b = bytearray(jpeg)
+    if claim is not None:
+        b[j + 5:j + 7] = claim[0].to_bytes(2, "big")
+        b[j + 7:j + 9] = claim[1].to_bytes(2, "big")
+    return bytes(b[:j]) + b"\x00" + bytes(b[j:])
+
+
+def _bomb() -> bytes:
+    """632 bytes of JPEG whose frame header, hidden behind a junk byte, claims 20000x20000."""
+    return _junk_before_sof(cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes(), (20000, 20000))
+
+
+@pytest.fixture(scope="module")
+def pipe(tmp_path_factory):
+    path = write_test_model(tmp_path_factory.mktemp("m") / "luma-dyn.onnx", size=None, name="luma-dyn",
+                            preset="midas_v21_small_256")
+    return DepthPipeline(DepthModel(path), "luma-dyn")
+
+
+def test_an_image_whose_header_cannot_be_read_is_refused_before_decoding(pipe):
+    bomb = _bomb()
+    assert len(bomb) < 1024 and header_size(bomb) is None
+    result = pipe.process(DepthRequest("a", 1, time.time(), "jpeg", bomb))
+    assert isinstance(result.reply, DepthError) and "header" in result.reply.error and result.reason == "image"
+    # The same damage on an honest size is refused too: the worker never decodes what it cannot measure.
+    tall = _junk_before_sof(cv2.imencode(".jpg", textured(5000, 64))[1].tobytes())
+    with pytest.raises(ImageRefused, match="header"):
+        decode_image(tall, "jpeg", pipe.model.network_size)
+
+
+def test_the_image_must_be_the_format_its_enc_names(pipe):
+    img = textured(48, 64)
+    bmp = cv2.imencode(".bmp", img)[1].tobytes()
+    png = cv2.imencode(".png", img)[1].tobytes()
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    for enc, data in (("png", bmp), ("jpeg", bmp), ("jpeg", png), ("png", jpg)):
+        result = pipe.process(DepthRequest("a", 1, time.time(), enc, data))
+        assert isinstance(result.reply, DepthError) and f"not a {enc} image" in result.reply.error, (enc, data[:4])
+    for enc, data in (("png", png), ("jpeg", jpg)):
+        assert isinstance(pipe.process(DepthRequest("a", 1, time.time(), enc, data)).reply, DepthReply)
+
+
+def test_opencv_pixel_cap_is_set_before_the_worker_loads_cv2():
+    """The backstop: in a process started like the worker, OpenCV itself refuses the bomb's claimed size."""
+    code = (
+        "import importlib, sys, numpy as np; import peer.cli; importlib.import_module('depth_worker.cli'); "
+        "import cv2, os; bomb = sys.stdin.buffer.read(); "
+        "print(os.environ['OPENCV_IO_MAX_IMAGE_PIXELS']); "
+        "\ntry:\n  out = cv2.imdecode(np.frombuffer(bomb, np.uint8), cv2.IMREAD_COLOR)\n"
+        "  print('decoded' if out is not None else 'none')\nexcept cv2.error:\n  print('refused')"
+    )
+    run = subprocess.run([sys.executable, "-c", code], input=_bomb(), capture_output=True, timeout=60)
+    assert run.returncode == 0, run.stderr.decode()
+    cap, outcome = run.stdout.decode().split()
+    assert int(cap) == 4096 * 4096 and outcome in ("refused", "none")
+
+
+def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """The JPEG with an APP1 Exif segment whose one IFD entry is Orientation (tag 0x0112)."""
+    tiff = (b"MM\x00\x2a\x00\x00\x00\x08" + (1).to_bytes(2, "big")
+            + b"\x01\x12\x00\x03" + (1).to_bytes(4, "big") + orientation.to_bytes(2, "big") + b"\x00\x00"
+            + (0).to_bytes(4, "big"))
+    body = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body + jpeg[2:]
+
+
+def test_exif_orientation_is_ignored_the_reply_is_in_the_stored_pixel_grid(pipe):
+    img = textured(120, 200)
+    data = _with_exif_orientation(cv2.imencode(".jpg", img)[1].tobytes(), 6)  # 6: "rotate 90° clockwise"
+    assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape[:2] == (200, 120)  # it is honoured
+    assert header_size(data) == (120, 200)
+    image, size = decode_image(data, "jpeg", pipe.model.network_size)
+    assert size == (120, 200) and image.shape[:2] == (120, 200)
+    reply = pipe.process(DepthRequest("a", 1, time.time(), "jpeg", data)).reply
+    assert isinstance(reply, DepthReply) and (reply.w, reply.h) == (200, 120)
