@@ -7,6 +7,12 @@ model smooths away), so the fit is RANSAC on pairs followed by Huber IRLS on the
 inliers. Residuals are relative (`(s·pred + t)·z − 1`, about the relative depth error),
 so one threshold serves near and far points. A metric model's output passes through
 or gets a scale-only fit `z = s·pred`.
+
+The points are in the requester's units (SLAM units, metres only once the peer is
+scaled), so the plausible depth range follows the points: NEAR_FACTOR and FAR_FACTOR
+times their median depth (0.01 and 100 at a median of 2 m). RANSAC scores its pair
+hypotheses on at most RANSAC_POINTS evenly strided points (each hypothesis costs O(n));
+the refinement uses every point.
 """
 
 from __future__ import annotations
@@ -16,9 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 MIN_POINTS = 6
-# Depths beyond this are "far": disparities below 1/MAX_DEPTH_M (and non-positive ones) map here.
-MAX_DEPTH_M = 100.0
-MIN_DEPTH_M = 0.01
+RANSAC_POINTS = 2000
+# Relative to the median point depth. Beyond far is "far": disparities below 1/far (and non-positive ones)
+# map to far; nearer than near is clamped to near.
+NEAR_FACTOR = 0.005
+FAR_FACTOR = 50.0
 
 
 class AlignmentError(ValueError):
@@ -34,6 +42,8 @@ class Alignment:
     n_points: int          # usable points offered
     n_inliers: int
     space: str             # "disparity" (1/z = s·pred + t) or "depth" (z = s·pred)
+    near: float            # the depth range used, in the points' units
+    far: float
 
 
 def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -58,26 +68,53 @@ def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarr
     return out
 
 
-def _usable(pred: np.ndarray, points_uvz) -> tuple[np.ndarray, np.ndarray]:
+def depth_range(z: np.ndarray) -> tuple[float, float]:
+    """(near, far) for points whose positive depths are z, in their units."""
+    med = float(np.median(z)) if len(z) else 1.0
+    return med * NEAR_FACTOR, med * FAR_FACTOR
+
+
+def _usable(pred: np.ndarray, points_uvz) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(prediction, depth) at the points on the image with a plausible depth, and (near, far)."""
     pts = np.asarray(points_uvz, dtype=np.float64).reshape(-1, 3)
     p = sample_bilinear(pred, pts[:, 0], pts[:, 1])
     z = pts[:, 2]
-    keep = np.isfinite(p) & np.isfinite(z) & (z > MIN_DEPTH_M) & (z < MAX_DEPTH_M)
-    return p[keep], z[keep]
+    ok = np.isfinite(p) & np.isfinite(z) & (z > 0)
+    near, far = depth_range(z[ok])
+    keep = ok & (z > near) & (z < far)
+    return p[keep], z[keep], near, far
+
+
+def huber_weights(r: np.ndarray, k: float = 1.345) -> np.ndarray:
+    """IRLS weights of residuals r: 1 within k robust sigmas, k·sigma/|r| beyond.
+
+    Sigma is the MAD of at most RANSAC_POINTS evenly strided residuals: the median is the costly part.
+    """
+    rs = r[_strided(len(r), RANSAC_POINTS)]
+    sigma = 1.4826 * float(np.median(np.abs(rs - np.median(rs)))) + 1e-12
+    ar = np.abs(r)
+    return np.where(ar <= k * sigma, 1.0, k * sigma / np.maximum(ar, 1e-15))
+
+
+def _strided(n: int, m: int) -> np.ndarray:
+    """At most m indices spread evenly over range(n), deterministic."""
+    return np.arange(n) if n <= m else np.linspace(0, n - 1, m).round().astype(int)
 
 
 def _weighted_line(p: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple[float, float]:
-    """Weighted least squares for d ≈ s·p + t."""
-    a = np.stack([p, np.ones_like(p)], axis=1) * np.sqrt(w)[:, None]
-    b = d * np.sqrt(w)
-    (s, t), *_ = np.linalg.lstsq(a, b, rcond=None)
-    return float(s), float(t)
+    """Weighted least squares for d ≈ s·p + t (normal equations about the weighted means: well conditioned)."""
+    # Plain reductions, not BLAS dot products: those wake BLAS threads that a busy machine makes slow.
+    sw = float(w.sum())
+    pm, dm = float((w * p).sum()) / sw, float((w * d).sum()) / sw
+    wpc = w * (p - pm)
+    s = float((wpc * (d - dm)).sum()) / float((wpc * (p - pm)).sum())
+    return s, dm - s * pm
 
 
 def fit_inverse_depth(pred: np.ndarray, points_uvz, *, threshold: float = 0.1, iterations: int = 200,
                       irls_steps: int = 10, rng: np.random.Generator | None = None) -> Alignment:
     """Fit 1/z = s·pred + t to points (u, v, z); raises AlignmentError when it cannot."""
-    p, z = _usable(pred, points_uvz)
+    p, z, near, far = _usable(pred, points_uvz)
     n = len(p)
     if n < MIN_POINTS:
         raise AlignmentError(f"only {n} sparse points fall on the image with a valid depth (need {MIN_POINTS})")
@@ -90,39 +127,33 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, threshold: float = 0.1, i
     def rel_residual(s: float, t: float) -> np.ndarray:
         return (s * p + t) * z - 1.0
 
-    best_inliers = np.zeros(n, dtype=bool)
-    best_cost = np.inf
-    pairs = rng.integers(0, n, size=(iterations, 2))
-    for i, j in pairs:
-        dp = p[i] - p[j]
-        if abs(dp) < 1e-9 * max(1.0, abs(p[i])):
-            continue
-        s = (d[i] - d[j]) / dp
-        if s <= 0:
-            continue
-        t = d[i] - s * p[i]
-        r = np.abs(rel_residual(s, t))
-        inl = r < threshold
-        # MSAC cost: inliers pay their residual, outliers the threshold.
-        cost = float(np.minimum(r, threshold).sum())
-        if cost < best_cost:
-            best_cost, best_inliers = cost, inl
-    if best_inliers.sum() < MIN_POINTS:
+    sub = _strided(n, RANSAC_POINTS)
+    ps, ds, zs = p[sub], d[sub], z[sub]
+    # All pair hypotheses at once: the line through two points, kept when its scale is positive.
+    i, j = rng.integers(0, len(sub), size=(2, iterations))
+    dp = ps[i] - ps[j]
+    ok = np.abs(dp) >= 1e-9 * np.maximum(1.0, np.abs(ps[i]))
+    hs = (ds[i][ok] - ds[j][ok]) / dp[ok]
+    ht = ds[i][ok] - hs * ps[i][ok]
+    ok = hs > 0
+    hs, ht = hs[ok], ht[ok]
+    inl = np.zeros(n, dtype=bool)
+    if len(hs):
+        r = np.abs((hs[:, None] * ps + ht[:, None]) * zs - 1.0)
+        # MSAC cost: inliers pay their residual, outliers the threshold; the first best wins ties.
+        k = int(np.argmin(np.minimum(r, threshold).sum(axis=1)))
+        inl = np.abs(rel_residual(float(hs[k]), float(ht[k]))) < threshold
+    if inl.sum() < MIN_POINTS:
         raise AlignmentError(f"no scale/shift with a positive scale explains {MIN_POINTS} or more sparse points")
 
-    inl = best_inliers
     s, t = _weighted_line(p[inl], d[inl], z[inl] ** 2)
     for _ in range(irls_steps):
         r = rel_residual(s, t)
         inl = np.abs(r) < threshold
         if inl.sum() < MIN_POINTS:
             break
-        sigma = 1.4826 * float(np.median(np.abs(r[inl] - np.median(r[inl])))) + 1e-12
-        delta = 1.345 * sigma
-        ar = np.abs(r[inl])
-        huber = np.where(ar <= delta, 1.0, delta / np.maximum(ar, 1e-15))
         # Weight z² turns the disparity residual into the relative one; Huber damps the tails.
-        s_new, t_new = _weighted_line(p[inl], d[inl], huber * z[inl] ** 2)
+        s_new, t_new = _weighted_line(p[inl], d[inl], huber_weights(r[inl]) * z[inl] ** 2)
         converged = abs(s_new - s) <= 1e-9 * abs(s) and abs(t_new - t) <= 1e-9 * max(abs(t), 1e-9)
         s, t = s_new, t_new
         if converged:
@@ -132,20 +163,20 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, threshold: float = 0.1, i
     r = rel_residual(s, t)
     inl = np.abs(r) < threshold
     disp_fit = s * p[inl] + t
-    z_fit = 1.0 / np.maximum(disp_fit, 1.0 / MAX_DEPTH_M)
+    z_fit = 1.0 / np.maximum(disp_fit, 1.0 / far)
     return Alignment(
         scale=s, shift=t,
         residual=float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan"),
         median_rel_error=float(np.median(np.abs(z_fit - z[inl]) / z[inl])) if inl.any() else float("nan"),
-        n_points=n, n_inliers=int(inl.sum()), space="disparity",
+        n_points=n, n_inliers=int(inl.sum()), space="disparity", near=near, far=far,
     )
 
 
 def fit_depth_scale(pred_depth: np.ndarray, points_uvz, *, threshold: float = 0.1,
                     irls_steps: int = 10) -> Alignment:
     """Scale-only fit z = s·pred for a metric model (its metres may be off by a factor)."""
-    p, z = _usable(pred_depth, points_uvz)
-    keep = p > MIN_DEPTH_M
+    p, z, near, far = _usable(pred_depth, points_uvz)
+    keep = p > 0
     p, z = p[keep], z[keep]
     n = len(p)
     if n < MIN_POINTS:
@@ -156,9 +187,7 @@ def fit_depth_scale(pred_depth: np.ndarray, points_uvz, *, threshold: float = 0.
         inl = np.abs(r) < threshold
         if inl.sum() < MIN_POINTS:
             break
-        sigma = 1.4826 * float(np.median(np.abs(r[inl] - np.median(r[inl])))) + 1e-12
-        ar = np.abs(r[inl])
-        w = np.where(ar <= 1.345 * sigma, 1.0, 1.345 * sigma / np.maximum(ar, 1e-15))
+        w = huber_weights(r[inl])
         # Minimise sum w (s·p/z − 1)²: closed form.
         q = p[inl] / z[inl]
         s = float(np.sum(w * q) / np.sum(w * q * q))
@@ -169,18 +198,19 @@ def fit_depth_scale(pred_depth: np.ndarray, points_uvz, *, threshold: float = 0.
     return Alignment(
         scale=s, shift=0.0, residual=float(np.sqrt(np.mean(r[inl] ** 2))),
         median_rel_error=float(np.median(np.abs(r[inl]))), n_points=n, n_inliers=int(inl.sum()), space="depth",
+        near=near, far=far,
     )
 
 
-def inverse_to_metric(pred: np.ndarray, alignment: Alignment, max_depth: float = MAX_DEPTH_M) -> np.ndarray:
-    """Metric depth from a relative inverse-depth map; near-zero and negative disparities become max_depth."""
+def inverse_to_metric(pred: np.ndarray, alignment: Alignment) -> np.ndarray:
+    """Depth 1/(s·pred + t) in the points' units; disparities below 1/far (and non-positive ones) become far."""
     disp = alignment.scale * pred.astype(np.float32) + np.float32(alignment.shift)
-    depth = np.full(disp.shape, np.float32(max_depth), dtype=np.float32)
-    ok = disp > 1.0 / max_depth
+    depth = np.full(disp.shape, np.float32(alignment.far), dtype=np.float32)
+    ok = disp > 1.0 / alignment.far
     depth[ok] = 1.0 / disp[ok]
-    return np.maximum(depth, np.float32(MIN_DEPTH_M), out=depth)
+    return np.maximum(depth, np.float32(alignment.near), out=depth)
 
 
-def scale_depth(pred_depth: np.ndarray, alignment: Alignment, max_depth: float = MAX_DEPTH_M) -> np.ndarray:
-    depth = pred_depth.astype(np.float32) * np.float32(alignment.scale)
-    return np.clip(depth, MIN_DEPTH_M, max_depth)
+def scale_depth(pred_depth: np.ndarray, alignment: Alignment) -> np.ndarray:
+    """Exactly z = scale·pred, as the reply's `scale` with a nil `shift` says (PROTOCOL.md)."""
+    return pred_depth.astype(np.float32) * np.float32(alignment.scale)

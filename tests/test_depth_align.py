@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from depth_worker.align import (
-    MAX_DEPTH_M,
+    FAR_FACTOR,
+    RANSAC_POINTS,
     AlignmentError,
     fit_depth_scale,
     fit_inverse_depth,
@@ -88,11 +89,11 @@ def test_near_zero_and_negative_disparities_become_far_not_infinite():
     from depth_worker.align import Alignment
 
     a = Alignment(scale=1.0, shift=-0.5, residual=0.0, median_rel_error=0.0, n_points=10, n_inliers=10,
-                  space="disparity")
+                  space="disparity", near=0.01, far=100.0)
     pred = np.array([[0.5, 0.50001, 0.0, 2.5]], dtype=np.float32)
     depth = inverse_to_metric(pred, a)
     assert np.all(np.isfinite(depth))
-    assert depth[0, 0] == MAX_DEPTH_M and depth[0, 2] == MAX_DEPTH_M
+    assert depth[0, 0] == 100.0 and depth[0, 2] == 100.0
     assert depth[0, 3] == pytest.approx(0.5)
     assert np.isfinite(depth.astype(np.float16)).all()
 
@@ -110,3 +111,32 @@ def test_bilinear_sampling():
     assert sample_bilinear(img, np.array([1.5]), np.array([1.0]))[0] == pytest.approx(5.5)
     assert np.isnan(sample_bilinear(img, np.array([-0.1]), np.array([0.0]))[0])
     assert sample_bilinear(img, np.array([3.0]), np.array([2.0]))[0] == pytest.approx(11.0)
+
+
+@pytest.mark.parametrize("units_per_metre", [1e-3, 1.0, 1e3])
+def test_points_in_any_slam_units_align_and_the_range_follows_them(units_per_metre):
+    """Points are in the requester's units (SLAM units before the peer is scaled), not metres."""
+    rng = np.random.default_rng(7)
+    z = scene_depth() * units_per_metre
+    s, t = 0.37 / units_per_metre, 0.12 / units_per_metre
+    pred = (1.0 / z - t) / s
+    pts = sparse_points(z, rng, outliers=0.0)
+    a = fit_inverse_depth(pred, pts, rng=rng)
+    assert abs(a.scale - s) / s < 0.01 and abs(a.shift - t) / t < 0.01
+    assert a.n_points == len(pts) and a.far == pytest.approx(FAR_FACTOR * np.median(pts[:, 2]))
+    depth = inverse_to_metric(pred, a)
+    assert np.median(np.abs(depth - z) / z) < 0.01
+    a = fit_depth_scale(z / 1.7, sparse_points(z, rng))
+    assert abs(a.scale - 1.7) / 1.7 < 0.01
+
+
+def test_many_points_are_subsampled_for_ransac_deterministically_and_all_refine():
+    rng = np.random.default_rng(11)
+    z = scene_depth()
+    s, t = 0.37, 0.12
+    pred = (1.0 / z - t) / s
+    pts = sparse_points(z, rng, n=65536, outliers=0.3)
+    a = fit_inverse_depth(pred, pts)
+    assert a.n_points > RANSAC_POINTS and a.n_inliers > 0.6 * a.n_points  # refined on all inliers, not the sample
+    assert abs(a.scale - s) / s < 0.005 and abs(a.shift - t) / t < 0.005
+    assert fit_inverse_depth(pred, pts) == a
