@@ -88,7 +88,7 @@ def check_recording(recording: Recording) -> OfflineReport:
     saw_liveliness = False
     hulls: dict[str, list[Hull]] = {}  # per peer, newest last
     changed_at: dict[str, int] = {}  # log time of each peer's last join, leave or first hull
-    seats_before: dict[str, int] = {}
+    seats_before: dict[str, int] | None = None  # the last Seats of any leader; None before the first
     seats_by_leader: dict[str, dict[str, int]] = {}
     for msg in recording.messages():
         if msg.kind == KIND_LIVELINESS:
@@ -132,12 +132,13 @@ def check_recording(recording: Recording) -> OfflineReport:
     return report
 
 
-def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int], last_by_leader: dict[str, dict],
+def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | None, last_by_leader: dict[str, dict],
                  live: set[str] | None, t_s: float) -> None:
     """Seats name exactly the peers their leader saw live, so its logic can be re-run from them.
 
     The previous assignment the leader started from is its own last Seats, or the last one
-    it heard from another leader (a new leader seeds from the old one), or none at all.
+    it heard from another leader (a new leader seeds from the old one); only the first Seats
+    of a recording may start from none, so a leader that forgot the seats is a difference.
     """
     report.seats += 1
     seen_live = set(msg.seats)
@@ -148,7 +149,7 @@ def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int], la
                                    "recomputed": leader})
     if live is not None and seen_live != live:
         report.seats_from_other_view += 1
-    candidates = [last_by_leader.get(msg.leader), last_any, {}]
+    candidates = [last_by_leader.get(msg.leader), last_any] if last_any is not None else [{}]
     for previous in candidates:
         if previous is None:
             continue
@@ -156,7 +157,7 @@ def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int], la
         if expected == dict(msg.seats) and seat_count(expected) == msg.n:
             report.seats_equal += 1
             return
-    expected = assign_seats(last_by_leader.get(msg.leader) or last_any, seen_live)
+    expected = assign_seats(last_by_leader.get(msg.leader) or last_any or {}, seen_live)
     report.differences.append({"what": "seats", "log_time_s": t_s, "epoch": msg.epoch,
                                "recorded": {"n": msg.n, "seats": dict(msg.seats)},
                                "recomputed": {"n": seat_count(expected), "seats": expected}})

@@ -1,0 +1,37 @@
+"""recorder/offline.py on small hand-made recordings: each Seats must follow from the seats before it."""
+
+from __future__ import annotations
+
+from recorder.offline import check_recording
+from shared.protocol import Seats, key_alive, key_seats
+from shared.recording import Recording, SessionWriter
+
+ROOM = "offline"
+T0 = 1_700_000_000_000_000_000
+
+
+def _recording(tmp_path, seats: list[Seats]) -> Recording:
+    path = tmp_path / "seats.mcap"
+    with SessionWriter(path, ROOM) as w:
+        for i, peer in enumerate(("a", "b", "c")):
+            w.write_liveliness(key_alive(ROOM, peer), True, T0 + i)
+        for k, msg in enumerate(seats):
+            w.write(key_seats(ROOM), msg.encode(), T0 + (k + 1) * 1_000_000_000)
+    return Recording(path)
+
+
+def test_a_leader_that_ignored_the_previous_seats_is_a_difference(tmp_path):
+    first = Seats("a", 1, 3, {"a": 0, "b": 1, "c": 2})
+    # b left: c keeps seat 2 (assign_seats from the previous Seats); seat 1 for c means a fresh start.
+    fresh = Seats("a", 2, 2, {"a": 0, "c": 1})
+    report = check_recording(_recording(tmp_path, [first, fresh]))
+    assert report.seats == 2 and report.seats_equal == 1 and not report.ok
+    (diff,) = report.differences
+    assert diff["what"] == "seats" and diff["recomputed"] == {"n": 3, "seats": {"a": 0, "c": 2}}
+
+
+def test_stable_seats_and_a_first_seats_from_nothing_are_reproduced(tmp_path):
+    first = Seats("a", 1, 3, {"a": 0, "b": 1, "c": 2})
+    stable = Seats("a", 2, 3, {"a": 0, "c": 2})
+    report = check_recording(_recording(tmp_path, [first, stable]))
+    assert report.seats == report.seats_equal == 2 and report.ok and report.differences == []
