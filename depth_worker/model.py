@@ -4,6 +4,11 @@ Execution providers in the order FACTS.md gives: TensorRT, CUDA, CPU. `onnxrunti
 brings the first two and replaces `onnxruntime` (install one, never both: the `gpu`
 extra of this package). The input size comes from the model: a fixed-size export is fed
 exactly its size, a dynamic one gets the preset's size rules applied to each image.
+
+The input is float32 or float16 (normalised as the preset says) or uint8 (an export with
+the normalisation baked in: it gets the resized RGB bytes). The output may carry any
+singleton axes around its two spatial ones ((1,H,W), (1,1,H,W), (1,H,W,1)); which axes are
+spatial is read from the declared output shape when the model loads.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from depth_worker.presets import Preset, resolve_preset
 from shared.errors import UserError
 
 DEVICES = ("auto", "cuda", "cpu")
+INPUT_TYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8)": np.uint8}
 TRT_CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coplanar" / "tensorrt"
 GPU_INSTALL_HINT = (
     "install the GPU build of ONNX Runtime in place of the CPU one "
@@ -56,6 +62,17 @@ def providers_for(device: str, available: list[str] | None = None) -> list:
         raise UserError(f"--device cuda was asked for but this ONNX Runtime has no CUDA provider; {GPU_INSTALL_HINT}")
     chosen.append("CPUExecutionProvider")
     return chosen
+
+
+def spatial_axes(shape: list) -> tuple[int, int] | None:
+    """The two spatial axes of a declared output shape, or None when they cannot be told apart.
+
+    Axes declared 1 are dropped, and so is a symbolic first axis of a 3-D or 4-D output (the
+    batch: the worker feeds one image).
+    """
+    keep = [i for i, d in enumerate(shape)
+            if not (d == 1 or (i == 0 and len(shape) > 2 and not isinstance(d, int)))]
+    return (keep[0], keep[1]) if len(keep) == 2 else None
 
 
 class DepthModel:
@@ -97,13 +114,30 @@ class DepthModel:
             )
         inp = inputs[0]
         self.input_name = inp.name
-        self.output_name = self.session.get_outputs()[0].name
-        self.input_dtype = np.float16 if inp.type == "tensor(float16)" else np.float32
+        if inp.type not in INPUT_TYPES:
+            raise UserError(
+                f"{self.path.name} takes its image as {inp.type}; this worker feeds float, float16 or uint8 "
+                f"(normalisation baked in) N×3×H×W: re-export the model with one of those input types"
+            )
+        self.input_dtype = INPUT_TYPES[inp.type]
+        output = self.session.get_outputs()[0]
+        self.output_name = output.name
+        self.output_shape = list(output.shape)
+        axes = spatial_axes(self.output_shape)
+        if axes is None:
+            raise UserError(
+                f"{self.path.name} outputs {output.name} of shape {self.output_shape}; a depth model outputs one "
+                f"H×W map, possibly with singleton axes around it (1×H×W, 1×1×H×W, 1×H×W×1)"
+            )
+        self._spatial = axes
         channels = inp.shape[1]
         if isinstance(channels, int) and channels != 3:
             raise UserError(f"{self.path.name} takes {channels} channels; a depth model takes 3 (RGB)")
         h, w = inp.shape[2], inp.shape[3]
         self.fixed_size: tuple[int, int] | None = (h, w) if isinstance(h, int) and isinstance(w, int) else None
+        # An export may fix one side only: that side is what it accepts.
+        self._fixed_h = h if isinstance(h, int) and h > 0 else None
+        self._fixed_w = w if isinstance(w, int) and w > 0 else None
         self.input_shape = inp.shape
         self.kind = self.preset.kind
         self._mean_rgb = tuple(float(m) * 255.0 for m in self.preset.mean)
@@ -123,23 +157,27 @@ class DepthModel:
     def network_size(self, height: int, width: int) -> tuple[int, int]:
         if self.fixed_size is not None:
             return self.fixed_size
-        return self.preset.network_size(height, width)
+        net_h, net_w = self.preset.network_size(height, width)
+        return self._fixed_h or net_h, self._fixed_w or net_w
 
     def preprocess(self, image_bgr: np.ndarray) -> np.ndarray:
         h, w = image_bgr.shape[:2]
         net_h, net_w = self.network_size(h, w)
         resized = cv2.resize(image_bgr, (net_w, net_h), interpolation=cv2.INTER_CUBIC)
+        if self.input_dtype == np.uint8:
+            return np.ascontiguousarray(resized[:, :, ::-1].transpose(2, 0, 1)[None])
         # blobFromImage does BGR->RGB, mean subtraction and HWC->NCHW in one pass (8x faster than numpy).
         x = cv2.dnn.blobFromImage(resized, 1.0, None, self._mean_rgb, swapRB=True, crop=False)
         x *= self._inv_std
         return x if self.input_dtype == np.float32 else x.astype(self.input_dtype)
 
     def infer(self, x: np.ndarray) -> np.ndarray:
-        out = self.session.run([self.output_name], {self.input_name: x})[0]
-        out = np.asarray(out, dtype=np.float32)
-        while out.ndim > 2:
-            out = out[0]
-        return out
+        out = np.asarray(self.session.run([self.output_name], {self.input_name: x})[0], dtype=np.float32)
+        a, b = self._spatial
+        if out.ndim != len(self.output_shape) or out.size != out.shape[a] * out.shape[b]:
+            raise RuntimeError(f"{self.path.name} returned shape {out.shape}, not its declared {self.output_shape} "
+                               f"with singleton axes besides {a} and {b}")
+        return np.ascontiguousarray(out.reshape(out.shape[a], out.shape[b]))
 
     @staticmethod
     def postprocess(pred: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -163,6 +201,13 @@ class DepthModel:
         """Run the model on a blank image so the first real request does not pay for allocation/engine build."""
         blank = np.full((height, width, 3), 127, dtype=np.uint8)
         t0 = time.perf_counter()
-        for _ in range(runs):
-            self.predict(blank)
+        try:
+            for _ in range(runs):
+                self.predict(blank)
+        except Exception as exc:  # ORT raises several types; whatever it is, the model cannot serve
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise UserError(
+                f"{self.path.name} failed its warm-up run on a {width}x{height} image ({first[:300]}); "
+                f"check that --preset {self.preset.name} matches the model's input"
+            ) from exc
         return (time.perf_counter() - t0) * 1e3

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
+from onnx import TensorProto, helper, numpy_helper
 
 from depth_worker.model import DepthModel, providers_for
 from depth_worker.presets import PRESETS, get_preset, guess_preset, resolve_preset, round_to_multiple
@@ -56,6 +59,33 @@ def test_preset_sizes_follow_the_reference_resize_rules():
                 assert max(nh, nw) <= p.size
     assert round_to_multiple(250.0, 32, max_val=256) == 256
     assert round_to_multiple(270.0, 32, max_val=256) == 256
+
+
+# FACTS.md "Monocular depth models", row by row: (size, keep aspect, resize mode, multiple, mean, std, output).
+IMAGENET = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
+HALF = ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5))
+FACTS_TABLE = {
+    "midas_v21_small_256": (256, True, "upper_bound", 32, *IMAGENET, "inverse_relative"),
+    "dpt_hybrid_384": (384, True, "minimal", 32, *HALF, "inverse_relative"),
+    "dpt_large_384": (384, True, "minimal", 32, *HALF, "inverse_relative"),
+    "dpt_swin2_tiny_256": (256, False, None, 32, *HALF, "inverse_relative"),
+    "dpt_swin2_large_384": (384, False, None, 32, *HALF, "inverse_relative"),
+    "depth_anything_v2_small": (518, True, "lower_bound", 14, *IMAGENET, "inverse_relative"),
+    "depth_anything_v2_metric_small": (518, True, "lower_bound", 14, *IMAGENET, "metric"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FACTS_TABLE))
+def test_each_preset_is_the_facts_table_row(name):
+    size, keep, mode, multiple, mean, std, kind = FACTS_TABLE[name]
+    p = get_preset(name)
+    assert (p.size, p.keep_aspect, p.multiple, p.mean, p.std, p.kind) == (size, keep, multiple, mean, std, kind)
+    if keep:  # without the aspect kept the resize mode only picks the rounding, not the size
+        assert p.resize_mode == mode
+
+
+def test_the_presets_are_exactly_the_facts_table():
+    assert set(PRESETS) == set(FACTS_TABLE)
 
 
 def test_preset_guessing_from_file_names():
@@ -117,17 +147,14 @@ def test_preprocessing_is_rgb_normalised_nchw():
     img = np.random.default_rng(5).integers(0, 256, (480, 640, 3), dtype=np.uint8)
     x = m.preprocess(img)
     assert x.shape == (1, 3, 256, 256) and x.dtype == np.float32 and x.flags["C_CONTIGUOUS"]
-    import cv2
-
     rgb = cv2.resize(img, (256, 256), interpolation=cv2.INTER_CUBIC)[:, :, ::-1].astype(np.float64) / 255.0
-    expected = ((rgb - np.array(m.preset.mean)) / np.array(m.preset.std)).transpose(2, 0, 1)[None]
+    # MiDaS v2.1 small normalises with the ImageNet mean and std (FACTS.md), written out, not read from the preset.
+    expected = ((rgb - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225])).transpose(2, 0, 1)[None]
     np.testing.assert_allclose(x, expected, atol=1e-4)
 
 
 def test_metric_models_pass_through_or_get_a_scale_fit(tmp_path):
     import time
-
-    import cv2
 
     from depth_worker.server import DepthPipeline
     from shared.protocol import DepthReply, DepthRequest
@@ -147,3 +174,90 @@ def test_metric_models_pass_through_or_get_a_scale_fit(tmp_path):
     assert isinstance(plain, DepthReply) and plain.kind == "metric" and plain.scale is None
     fitted = DepthPipeline(model, "luma-metric", metric_scale_fit=True).process(req).reply
     assert fitted.kind == "metric" and fitted.scale == pytest.approx(2.0, rel=0.01) and fitted.shift is None
+    # The reply's data is exactly z = scale·pred (PROTOCOL.md: scale set, shift nil), nothing clipped.
+    expected = (pred * np.float32(fitted.scale)).astype("<f2").tobytes()
+    assert fitted.data == expected
+
+
+def _model(path, nodes, in_type, in_shape, out_shape, initializers=(), preset="midas_v21_small_256"):
+    """A small real ONNX file: `nodes` from "input" to "output"."""
+    graph = helper.make_graph(
+        nodes, path.stem, [helper.make_tensor_value_info("input", in_type, in_shape)],
+        [helper.make_tensor_value_info("output", TensorProto.FLOAT, out_shape)], initializer=list(initializers))
+    model = helper.make_model(graph, ir_version=8, opset_imports=[helper.make_opsetid("", 13)])
+    helper.set_model_props(model, {"coplanar.preset": preset})
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def _red_channel_nodes(source: str, scale: float):
+    """Conv picking channel 0 (R in the model's RGB order), times scale: (1,1,H,W) "red"."""
+    w = np.zeros((1, 3, 1, 1), np.float32)
+    w[0, 0] = scale
+    return [helper.make_node("Conv", [source, "pick_w"], ["red"])], [numpy_helper.from_array(w, "pick_w")]
+
+
+def test_uint8_input_gets_the_resized_rgb_bytes(tmp_path):
+    """An export with the normalisation baked in takes uint8 NCHW: the worker feeds RGB bytes, not floats."""
+    conv, inits = _red_channel_nodes("f", 1.0 / 255.0)
+    nodes = [helper.make_node("Cast", ["input"], ["f"], to=TensorProto.FLOAT), *conv,
+             helper.make_node("Squeeze", ["red", "axis1"], ["output"])]
+    inits.append(numpy_helper.from_array(np.array([1], np.int64), "axis1"))
+    path = _model(tmp_path / "baked.onnx", nodes, TensorProto.UINT8, [1, 3, 256, 256], [1, 256, 256], inits)
+    m = DepthModel(path)
+    assert m.input_dtype == np.uint8 and m.warm_up() > 0
+    img = np.random.default_rng(1).integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    x = m.preprocess(img)
+    assert x.dtype == np.uint8 and x.shape == (1, 3, 256, 256)
+    out, _ = m.predict(img)
+    np.testing.assert_allclose(out, cv2.resize(img, (256, 256), interpolation=cv2.INTER_CUBIC)[:, :, 2] / 255.0,
+                               atol=1e-6)
+
+
+def test_other_input_types_are_a_user_error_naming_the_type(tmp_path):
+    nodes = [helper.make_node("Cast", ["input"], ["f"], to=TensorProto.FLOAT),
+             helper.make_node("ReduceMean", ["f"], ["output"], axes=[1], keepdims=0)]
+    path = _model(tmp_path / "ints.onnx", nodes, TensorProto.INT32, [1, 3, 256, 256], [1, 256, 256])
+    with pytest.raises(UserError, match=r"tensor\(int32\)"):
+        DepthModel(path)
+
+
+def test_a_model_that_fails_its_warm_up_is_a_user_error(tmp_path):
+    """Loads (dynamic input), but its fixed Reshape cannot take the preset's 192x256 input."""
+    nodes = [helper.make_node("ReduceMean", ["input"], ["m"], axes=[1], keepdims=0),
+             helper.make_node("Reshape", ["m", "shape"], ["output"])]
+    inits = [numpy_helper.from_array(np.array([1, 256, 256], np.int64), "shape")]
+    path = _model(tmp_path / "rigid.onnx", nodes, TensorProto.FLOAT, [1, 3, "h", "w"], [1, 256, 256], inits)
+    m = DepthModel(path)
+    with pytest.raises(UserError, match="failed its warm-up run.*--preset midas_v21_small_256"):
+        m.warm_up()
+
+
+@pytest.mark.parametrize("layout", ["1HW1", "11HW", "1HW", "NHW"])
+def test_output_layouts_with_singleton_axes_give_the_same_map(tmp_path, layout):
+    conv, inits = _red_channel_nodes("input", 1.0)
+    tail = {
+        "1HW1": ([helper.make_node("Transpose", ["red"], ["output"], perm=[0, 2, 3, 1])], [1, 64, 64, 1]),
+        "11HW": ([helper.make_node("Identity", ["red"], ["output"])], [1, 1, 64, 64]),
+        "1HW": ([helper.make_node("Squeeze", ["red", "axis1"], ["output"])], [1, 64, 64]),
+        "NHW": ([helper.make_node("Squeeze", ["red", "axis1"], ["output"])], ["batch", 64, 64]),
+    }[layout]
+    inits.append(numpy_helper.from_array(np.array([1], np.int64), "axis1"))
+    path = _model(tmp_path / f"{layout}.onnx", conv + tail[0], TensorProto.FLOAT, [1, 3, 64, 64], tail[1], inits)
+    m = DepthModel(path)
+    # A gradient that differs along rows and columns: a swapped or sliced layout cannot match it.
+    v, u = np.mgrid[0:64, 0:64]
+    img = np.zeros((64, 64, 3), np.uint8)
+    img[:, :, 2] = (u * 3 + v).astype(np.uint8)  # BGR: channel 2 is red
+    x = m.preprocess(img)
+    out, _ = m.predict(img)
+    assert out.shape == (64, 64)
+    np.testing.assert_allclose(out, x[0, 0], atol=1e-6)
+
+
+def test_output_without_two_spatial_axes_is_a_user_error(tmp_path):
+    nodes = [helper.make_node("Identity", ["input"], ["output"])]  # (1, 3, H, W): three maps, not one
+    path = _model(tmp_path / "rgb.onnx", nodes, TensorProto.FLOAT, [1, 3, 64, 64], [1, 3, 64, 64])
+    with pytest.raises(UserError, match=r"outputs output of shape \[1, 3, 64, 64\]"):
+        DepthModel(path)
