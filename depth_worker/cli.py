@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--metric-scale-fit", action="store_true",
                         help="for metric models: also fit a scale to the request's sparse points")
     parser.add_argument("--max-wait-ms", type=float, default=MAX_WAIT_MS, metavar="MS",
-                        help=f"drop requests that waited longer in the queue (default {MAX_WAIT_MS:.0f})")
+                        help=f"drop requests that waited longer in the queue (default {MAX_WAIT_MS:.0f}, the peers' "
+                             "default deadline: its peer then gets an error and sends its newest frame instead)")
     parser.add_argument("--status-every", type=float, default=10.0, metavar="SECONDS",
                         help="print a status line this often (0: never; default 10)")
     add_zenoh_arguments(parser)

@@ -2,15 +2,21 @@
 
 `submit()` only stores the frame and wakes a sender thread, so the frame loop never
 waits on the network. The sender encodes the newest frame, queries
-`coplanar/depth/<model>` with a deadline, and publishes the reply as the latest result.
-When no worker answers in time (dead, overloaded, absent) the last depth map stays the
-latest, the peer keeps rendering with it, and the client says so once; it says so again
-when a worker answers.
+`coplanar/depth/<model>` and publishes the reply as the latest result.
+
+A reply due by `deadline_ms` that has not come is counted as a timeout, but the query
+stays open (up to `late_ms`) and its reply is still used when it comes, counted as late;
+the next frame is sent once it has. So a model slower than the deadline gives depth at a
+lower rate instead of none (the worker's default --max-wait-ms is this deadline, so a
+request does not also wait long in its queue). When no worker answers at all (dead,
+absent, refusing) the last depth map stays the latest, the peer keeps rendering with it,
+and the client says so once; it says so again when a worker answers.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -26,14 +32,18 @@ from shared.protocol import DepthError, DepthRequest, ProtocolError, check_id, d
 log = logging.getLogger("coplanar.depth_client")
 
 DEFAULT_DEADLINE_MS = 150.0
+DEFAULT_LATE_MS = 2000.0
 JPEG_QUALITY = 90
 ORACLE_WORKER = "oracle"
+SLOW_LOG_INTERVAL_S = 60.0
+_ENDED = object()  # the query's end (its handler was dropped)
+_STOP = object()   # close() wakes a sender waiting on a reply
 
 
 @dataclass(frozen=True)
 class DepthResult:
     frame: int
-    depth: np.ndarray        # (h, w) float32 at the submitted image's size; metres when kind == "metric"
+    depth: np.ndarray        # (h, w) float32 at the submitted image's size; see `in_model_metres`
     kind: str                # "metric" or "inverse_relative" (no alignment was possible)
     model: str
     scale: float | None
@@ -45,10 +55,20 @@ class DepthResult:
     worker: str              # zenoh id of the worker that answered
     fit_error: float | None  # median |depth − z| / z at the sparse points sent (metric replies only)
     reply_wh: tuple[int, int] = (0, 0)  # the worker's map size before resizing to the submitted frame
+    late: bool = False       # the reply came after the client's deadline
 
     @property
     def is_metric(self) -> bool:
         return self.kind == "metric"
+
+    @property
+    def in_model_metres(self) -> bool:
+        """Metric depth in the model's own metres (no alignment to the points), not in the peer's SLAM units.
+
+        PROTOCOL.md: after an alignment (`scale` set) the depth is in the units of the request's
+        points; an unaligned metric model answers in metres. Oracle depth is already in SLAM units.
+        """
+        return self.is_metric and self.scale is None and self.worker != ORACLE_WORKER
 
     @property
     def label(self) -> str:
@@ -69,12 +89,19 @@ def oracle_depth(frame_index: int, depth: np.ndarray | None, slam_units_per_metr
                        fit_error=None, reply_wh=(d.shape[1], d.shape[0]))
 
 
-def depth_for_render(result: DepthResult | None) -> tuple[np.ndarray | None, str]:
-    """(metric depth for the occlusion test or None, label to draw): relative depth cannot occlude."""
+def depth_for_render(result: DepthResult | None, *, scaled: bool = False) -> tuple[np.ndarray | None, str]:
+    """(depth in SLAM units for the occlusion test or None, label to draw).
+
+    `scaled`: the peer's SLAM map is in metres (scale-calibrated). Relative depth cannot
+    occlude; nor can a metric model's metres while the map is in arbitrary SLAM units.
+    """
     if result is None:
         return None, "none yet (no occlusion)"
     if not result.is_metric:
         return None, f"{result.label}: relative only, no occlusion (send map points for metric alignment)"
+    if result.in_model_metres and not scaled:
+        return None, (f"{result.label}: in metres but this peer's map is not scale-calibrated yet, no occlusion "
+                      "(calibrate on the marker, or send map points for alignment)")
     return result.depth, result.label
 
 
@@ -84,7 +111,8 @@ class DepthClientStats:
     sent: int = 0
     replies: int = 0
     superseded: int = 0      # frames replaced by a newer one before they were sent
-    timeouts: int = 0        # no reply before the deadline
+    timeouts: int = 0        # no reply before the deadline (late or never)
+    late: int = 0            # replies used although they came after the deadline
     errors: int = 0          # DepthError replies
     rejected: int = 0        # replies that did not decode
 
@@ -94,7 +122,7 @@ class DepthClient:
 
     def __init__(self, session: zenoh.Session, model: str, deadline_ms: float = DEFAULT_DEADLINE_MS, *,
                  peer: str = "peer", enc: str = "jpeg", jpeg_quality: int = JPEG_QUALITY,
-                 max_side: int | None = None) -> None:
+                 max_side: int | None = None, late_ms: float = DEFAULT_LATE_MS) -> None:
         if enc not in ("jpeg", "png"):
             raise ValueError(f"enc must be 'jpeg' or 'png', not {enc!r}")
         check_id(peer, "peer id")  # a bad id would have every request refused by the worker
@@ -102,6 +130,8 @@ class DepthClient:
         self.model = model
         self.key = key_depth(model)
         self.deadline_ms = float(deadline_ms)
+        # How long a reply is still waited for (and used) after the deadline.
+        self.late_ms = max(float(late_ms), self.deadline_ms)
         self.peer = peer
         self.enc = enc
         self.jpeg_quality = int(jpeg_quality)
@@ -114,6 +144,8 @@ class DepthClient:
         self._answering: bool | None = None   # None until the first outcome
         self._stop = False
         self._last_refusal_log = -1e9
+        self._last_slow_log = -1e9
+        self._replies: queue.Queue | None = None  # the in-flight query's replies
         self._thread = threading.Thread(target=self._run, name=f"depth-client-{model}", daemon=True)
         self._thread.start()
 
@@ -150,7 +182,9 @@ class DepthClient:
         with self._cond:
             self._stop = True
             self._cond.notify()
-        self._thread.join(timeout=self.deadline_ms / 1e3 + 2.0)
+            if self._replies is not None:
+                self._replies.put(_STOP)
+        self._thread.join(timeout=5.0)
 
     def __enter__(self) -> DepthClient:
         return self
@@ -199,29 +233,25 @@ class DepthClient:
             points=None if pts is None or len(pts) == 0 else tuple(map(tuple, pts.tolist())),
         )
         payload = request.encode()
+        replies: queue.Queue = queue.Queue()
         with self._cond:
+            if self._stop:
+                return
             self.stats.sent += 1
-        replies = self.session.get(
-            self.key, payload=payload, target=zenoh.QueryTarget.BEST_MATCHING,
-            # One worker answers; NONE hands its reply over at once instead of waiting for the query's end.
-            consolidation=zenoh.ConsolidationMode.NONE, timeout=self.deadline_ms / 1e3,
-        )
-        answer = None
-        worker = ""
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                answer = decode_depth_reply(reply.ok.payload.to_bytes())
-            except ProtocolError as exc:
-                with self._cond:
-                    self.stats.rejected += 1
-                log.warning("a depth worker sent a reply that does not decode (%s); ignored", exc)
-                continue
-            worker = str(reply.replier_id.zid) if reply.replier_id is not None else ""
-            break
+            self._replies = replies
+        try:
+            self.session.get(
+                self.key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_ENDED)), payload=payload,
+                target=zenoh.QueryTarget.BEST_MATCHING,
+                # One worker answers; NONE hands its reply over at once instead of waiting for the query's end.
+                consolidation=zenoh.ConsolidationMode.NONE, timeout=self.late_ms / 1e3,
+            )
+            answer, worker, late = self._await_reply(replies, frame, t0)
+        finally:
+            with self._cond:
+                self._replies = None
         if answer is None:
-            self._missed(frame)
+            self._missed(frame, late)
             return
         if isinstance(answer, DepthError):
             with self._cond:
@@ -236,7 +266,9 @@ class DepthClient:
             return
         depth = np.frombuffer(answer.data, dtype="<f2").reshape(answer.h, answer.w).astype(np.float32)
         if depth.shape != (h0, w0):
-            depth = cv2.resize(depth, (w0, h0), interpolation=cv2.INTER_LINEAR)
+            # Nearest, as the renderer does: blending across a depth edge would invent depths in between
+            # (a halo of wrong occlusion around every foreground object).
+            depth = cv2.resize(depth, (w0, h0), interpolation=cv2.INTER_NEAREST)
         fit_error = None
         if answer.kind == "metric" and points is not None and len(points):
             fit_error = _fit_error(depth, points)
@@ -244,23 +276,63 @@ class DepthClient:
             frame=answer.frame, depth=depth, kind=answer.kind, model=answer.model, scale=answer.scale,
             shift=answer.shift, infer_ms=answer.infer_ms, total_ms=answer.total_ms,
             rtt_ms=(time.perf_counter() - t0) * 1e3, received=time.monotonic(), worker=worker,
-            fit_error=fit_error, reply_wh=(answer.w, answer.h),
+            fit_error=fit_error, reply_wh=(answer.w, answer.h), late=late,
         )
         with self._cond:
             self.stats.replies += 1
+            self.stats.late += int(late)
             self._latest = result
+        if late:
+            self._slow(result)
         self._answered()
 
-    def _missed(self, frame: int) -> None:
+    def _await_reply(self, replies: queue.Queue, frame: int, t0: float):
+        """(decoded reply or None, worker zid, whether it came after the deadline)."""
+        deadline = t0 + self.deadline_ms / 1e3
+        give_up = t0 + self.late_ms / 1e3
+        late = False
+        while True:
+            try:
+                item = replies.get(timeout=max(0.0, (give_up if late else deadline) - time.perf_counter()))
+            except queue.Empty:
+                if late:
+                    return None, "", late
+                late = True
+                with self._cond:
+                    self.stats.timeouts += 1
+                continue
+            if item is _ENDED or item is _STOP:
+                return None, "", late
+            if item.ok is None:
+                continue
+            try:
+                answer = decode_depth_reply(item.ok.payload.to_bytes())
+            except ProtocolError as exc:
+                with self._cond:
+                    self.stats.rejected += 1
+                log.warning("a depth worker sent a reply that does not decode (%s); ignored", exc)
+                continue
+            return answer, str(item.replier_id.zid) if item.replier_id is not None else "", late
+
+    def _slow(self, result: DepthResult) -> None:
+        now = time.monotonic()
+        if now - self._last_slow_log >= SLOW_LOG_INTERVAL_S:
+            self._last_slow_log = now
+            log.warning("depth from %s arrives after the %.0f ms deadline (%.0f ms for frame %d); using each "
+                        "reply when it comes, at a lower depth rate (logged at most once a minute)",
+                        self.key, self.deadline_ms, result.rtt_ms, result.frame)
+
+    def _missed(self, frame: int, counted: bool) -> None:
         with self._cond:
-            self.stats.timeouts += 1
+            if not counted:  # the deadline had not passed yet: the query ended with nothing
+                self.stats.timeouts += 1
             was = self._answering
             self._answering = False
             last = self._latest
         if was is not False:
             kept = f"keeping the depth map of frame {last.frame}" if last else "rendering without occlusion"
-            log.warning("no depth worker on %s answered frame %d within %.0f ms; %s until one answers",
-                        self.key, frame, self.deadline_ms, kept)
+            log.warning("no depth worker on %s answered frame %d (waited up to %.0f ms); %s until one answers",
+                        self.key, frame, self.late_ms, kept)
 
     def _answered(self) -> None:
         with self._cond:

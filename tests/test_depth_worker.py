@@ -14,14 +14,16 @@ import time
 import cv2
 import msgpack
 import numpy as np
+import onnx
 import pytest
 import zenoh
+from onnx import TensorProto, helper, numpy_helper
 
 from depth_worker.model import DepthModel
-from depth_worker.server import DepthServer
+from depth_worker.server import MAX_WAIT_MS, DepthServer
 from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
 from peer.cli import main as coplanar_main
-from peer.depth_client import DepthClient, DepthResult
+from peer.depth_client import DEFAULT_DEADLINE_MS, DepthClient, DepthResult, depth_for_render
 from shared.net import free_port, loopback_config, open_session
 from shared.protocol import (
     MAX_BYTES,
@@ -194,12 +196,9 @@ def test_client_submit_never_waits_and_the_newest_frame_wins(network):
     client = DepthClient(peer, MODEL, deadline_ms=1000)
     try:
         img = ramp_image()
-        t0 = time.perf_counter()
         for k in range(30):
             client.submit(k, img)
-        elapsed = time.perf_counter() - t0
-        # 30 submissions while at most one request is in flight: they must not each wait for a reply.
-        assert elapsed < 0.5
+        # Had submit() waited for replies, no frame would have been replaced before it was sent (superseded 0).
         assert wait_for(lambda: client.latest() is not None and client.latest().frame == 29 and not client.busy)
         st = client.stats
         assert st.submitted == 30 and st.superseded >= 25 and st.sent == st.replies <= 5
@@ -325,6 +324,9 @@ def test_client_downscales_on_request_and_answers_at_the_submitted_size(network)
         r = client.latest()
         assert r.depth.shape == (480, 640) and r.reply_wh == (320, 240)
         assert r.depth[:, 600:].mean() > r.depth[:, :40].mean() + 0.5
+        # Upscaled by nearest neighbour (each 2x2 block one reply pixel): no depths invented across edges.
+        for dv, du in ((0, 1), (1, 0), (1, 1)):
+            np.testing.assert_array_equal(r.depth[dv::2, du::2], r.depth[0::2, 0::2])
     finally:
         client.close()
 
@@ -388,6 +390,93 @@ def test_a_full_queue_answers_busy_at_once(model):
         assert any(isinstance(a, DepthReply) for a in answers)
         assert server.stats.errors["busy"] == len(busy)
     finally:
+        server.close()
+        peer.close()
+        worker.close()
+
+
+def _result(kind, scale=None, shift=None, worker="w") -> DepthResult:
+    return DepthResult(frame=1, depth=np.full((4, 4), 2.0, np.float32), kind=kind, model=MODEL, scale=scale,
+                       shift=shift, infer_ms=1.0, total_ms=2.0, rtt_ms=3.0, received=0.0, worker=worker,
+                       fit_error=None)
+
+
+def test_depth_for_render_refuses_model_metres_until_the_peer_is_scaled():
+    metres = _result("metric")  # an unaligned metric model: its own metres
+    depth, label = depth_for_render(metres)
+    assert depth is None and "not scale-calibrated" in label and MODEL in label
+    depth, label = depth_for_render(metres, scaled=False)
+    assert depth is None and "no occlusion" in label
+    depth, _ = depth_for_render(metres, scaled=True)
+    assert depth is metres.depth
+    # Aligned to the request's points (disparity fit, or a metric model's scale fit): the peer's own units.
+    for aligned in (_result("metric", 2.0, 0.1), _result("metric", 1.3)):
+        assert depth_for_render(aligned)[0] is aligned.depth and depth_for_render(aligned, scaled=True)[0] is not None
+
+
+def test_worker_default_max_wait_is_the_clients_default_deadline():
+    assert MAX_WAIT_MS == DEFAULT_DEADLINE_MS
+    assert f"default {MAX_WAIT_MS:.0f}" in _spawn_help()
+
+
+def _spawn_help() -> str:
+    run = subprocess.run([sys.executable, "-m", "peer.cli", "depth-worker", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    return " ".join(run.stdout.split())
+
+
+def _slow_model(path, layers: int = 8, channels: int = 16):
+    """A real ONNX model with MiDaS small's signature and a deliberately heavy body (3x3 convolutions)."""
+    rng = np.random.default_rng(0)
+    inits, nodes, prev, cin = [], [], "input", 3
+    for k in range(layers):
+        w = (rng.standard_normal((channels, cin, 3, 3)) / np.sqrt(9 * cin)).astype(np.float32)
+        inits.append(numpy_helper.from_array(w, f"w{k}"))
+        nodes.append(helper.make_node("Conv", [prev, f"w{k}"], [f"c{k}"], pads=[1, 1, 1, 1]))
+        prev, cin = f"c{k}", channels
+    inits.append(numpy_helper.from_array(np.full((1, channels, 1, 1), 1.0 / channels, np.float32), "w_out"))
+    nodes.append(helper.make_node("Conv", [prev, "w_out"], ["output"]))
+    graph = helper.make_graph(
+        nodes, "heavy", [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 3, 256, 256])],
+        [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 1, 256, 256])], initializer=inits)
+    model = helper.make_model(graph, ir_version=8, opset_imports=[helper.make_opsetid("", 13)])
+    helper.set_model_props(model, {"coplanar.preset": "midas_v21_small_256"})
+    onnx.save(model, str(path))
+    return path
+
+
+def test_a_model_slower_than_the_deadline_gives_late_depth_not_none(tmp_path, caplog):
+    """Eight 16-channel convolutions at 256x256 on one thread take tens of ms; the client's deadline is 5 ms.
+
+    Before, the client stopped listening at its deadline and never had depth; now each late reply is used.
+    """
+    slow = DepthModel(_slow_model(tmp_path / "heavy.onnx"), device="cpu", threads=1)
+    pw, pp = free_port(), free_port()
+    worker = open_session(loopback_config(pw))
+    peer = open_session(loopback_config(pp, [pw]))
+    caplog.set_level(logging.INFO, logger="coplanar.depth_client")
+    server = DepthServer(worker, slow, "heavy")  # the default --max-wait-ms
+    client = DepthClient(peer, "heavy", deadline_ms=5)
+    try:
+        img = ramp_image(120, 160)
+        frame = 0
+        end = time.monotonic() + 30.0
+        while time.monotonic() < end and client.stats.late < 3:
+            frame += 1
+            client.submit(frame, img)
+            time.sleep(0.03)
+        st = client.stats
+        assert st.late >= 3, st
+        r = client.latest()
+        assert r is not None and r.late and r.depth.shape == (120, 160)
+        assert client.answering is True and st.timeouts >= st.late
+        assert st.sent < st.submitted  # frames that came while a request was out were replaced, not queued
+        assert server.stats.errors["stale"] == 0 and server.stats.replies >= 3
+        slow_logs = [rec for rec in caplog.records if "after the 5 ms deadline" in rec.getMessage()]
+        assert len(slow_logs) == 1, "slowness is said once, not per frame"
+        assert not any("no depth worker" in rec.getMessage() for rec in caplog.records)
+    finally:
+        client.close()
         server.close()
         peer.close()
         worker.close()
