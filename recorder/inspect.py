@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from recorder.output import writing
+from shared.errors import UserError
 from shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, Status, decode_for_key
 from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
 
@@ -270,18 +272,32 @@ def _plot(session: Session, out: Path) -> None:
     plt.close(fig)
 
 
+def _check_plot_format(out: Path) -> None:
+    """Before the pass over the recording: matplotlib picks the format from the suffix."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if out.suffix.lower().lstrip(".") not in formats:
+        raise UserError(f"--plot {out}: matplotlib cannot write {out.suffix or 'suffix-less'} pictures; "
+                        "end the name in .png, .svg or .pdf")
+
+
 def run(args: argparse.Namespace) -> int:
     # A table piped into `head` should end quietly, not with a BrokenPipeError traceback.
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    if args.plot is not None:
+        _check_plot_format(args.plot)
     recording = Recording(args.input)
     report, session = analyse(recording)
     _print_report(report)
     if report["damage"]:
         print(f"coplanar inspect: warning: {report['damage']}", file=sys.stderr)
     if args.plot is not None:
-        _plot(session, args.plot)
+        with writing(args.plot, "plot"):
+            _plot(session, args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)
     if args.json is not None:
-        args.json.write_text(json.dumps(report, indent=2))
+        with writing(args.json, "JSON report"):
+            args.json.write_text(json.dumps(report, indent=2))
         print(f"wrote {args.json}", file=sys.stderr)
     return 0

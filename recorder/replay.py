@@ -31,6 +31,7 @@ import zenoh
 import zenoh.ext
 
 from recorder.offline import check_recording
+from recorder.output import writing
 from shared.errors import UserError
 from shared.net import add_zenoh_arguments, config_from_args, open_session
 from shared.protocol import ProtocolError, parse_key
@@ -85,7 +86,8 @@ def _run_offline(recording: Recording, args: argparse.Namespace) -> int:
     if len(report.differences) > 20:
         print(f"... and {len(report.differences) - 20} more differences")
     if args.json is not None:
-        args.json.write_text(json.dumps(report.as_dict(), indent=2))
+        with writing(args.json, "JSON report"):
+            args.json.write_text(json.dumps(report.as_dict(), indent=2))
     return 0 if report.ok else 1
 
 
@@ -211,6 +213,14 @@ def _wait_until(target: float, stop: threading.Event) -> bool:
     return stop.wait(wait) if wait > 0 else stop.is_set()
 
 
+def _nothing_to_send(recording: Recording, args: argparse.Namespace) -> str:
+    if args.topics is None and args.start is None and args.end is None:
+        return (f"{recording.path} holds no publication or liveliness message to replay; "
+                f"check it with `coplanar inspect {recording.path}`")
+    return (f"no message in {recording.path} matches --topics/--start/--end; compare the globs and the time "
+            f"window with the channels and duration that `coplanar inspect {recording.path}` lists")
+
+
 def _run_live(recording: Recording, args: argparse.Namespace) -> int:
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -229,8 +239,15 @@ def _run_live(recording: Recording, args: argparse.Namespace) -> int:
             return 130
         while not stop.is_set():
             ahead = _ReadAhead(_schedule(recording, args))
+            # The clock starts at the first message to send, after reading past those --start skips:
+            # started before, the skipped reading would make the first messages late, a burst.
+            item = ahead.next()
+            if item is None:
+                if recording.damage:
+                    print(f"coplanar replay: warning: {recording.damage}", file=sys.stderr)
+                raise UserError(_nothing_to_send(recording, args))
             clock0 = time.monotonic()
-            while (item := ahead.next()) is not None:
+            while item is not None:
                 offset_ns, msg = item
                 target = clock0 + offset_ns / 1e9 / args.speed
                 # Read on while there is time, so no chunk is decompressed when a message is due.
@@ -243,6 +260,7 @@ def _run_live(recording: Recording, args: argparse.Namespace) -> int:
                     replayer.liveliness(msg.data)
                 late.append(time.monotonic() - target)
                 sent += 1
+                item = ahead.next()
             if recording.damage and not warned:
                 print(f"coplanar replay: warning: {recording.damage}", file=sys.stderr)
                 warned = True
