@@ -4,6 +4,8 @@
 
 - stages: one 640×480 JPEG request through the worker's pipeline in this process
   (decode, preprocess, infer, postprocess, align, encode), medians;
+- many points: a request with the protocol's maximum 65536 points: decoding it (on the
+  worker's serving thread, not Zenoh's) and aligning to them;
 - transport: a worker in its own process (`coplanar depth-worker`), one peer querying it
   over Zenoh on loopback back to back; transport = round trip − worker total, overhead =
   round trip − inference (the paper's "data transmission", 27 ms);
@@ -114,6 +116,27 @@ def bench_stages(model_path: Path, jpeg: bytes, n: int) -> dict:
         for k, v in r.stage_ms.items():
             acc.setdefault(k, []).append(v)
     return {"provider": model.provider, **{k: stats(v) for k, v in acc.items()}}
+
+
+def bench_many_points(model_path: Path, image: np.ndarray, jpeg: bytes, n: int) -> dict:
+    model = DepthModel(model_path, device="auto")
+    pred, _ = model.predict(image)
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 639, 65536), rng.uniform(0, 479, 65536)
+    z = 1.0 / (2.0 * pred[v.astype(int), u.astype(int)] + 0.25)
+    bad = rng.random(65536) < 0.2  # outliers, as wrong map-point matches give
+    z[bad] = rng.uniform(0.3, 8.0, int(bad.sum()))
+    payload = DepthRequest("bench", 0, time.time(), "jpeg", jpeg,
+                           tuple(map(tuple, np.stack([u, v, z], axis=1).tolist()))).encode()
+    pipe = DepthPipeline(model, "bench")
+    decode, align = [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        req = DepthRequest.decode(payload)
+        decode.append((time.perf_counter() - t0) * 1e3)
+        align.append(pipe.process(req).stage_ms["align"])
+    return {"points": 65536, "request_bytes": len(payload), "decode_request_ms": stats(decode),
+            "align_ms": stats(align)}
 
 
 def bench_transport(session, name: str, payload: bytes, seconds: float) -> dict:
@@ -263,6 +286,7 @@ def main() -> int:
                     "host": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(),
                              "python": platform.python_version()}}
     result["stages_in_process"] = bench_stages(args.model, jpeg, 60)
+    result["many_points"] = bench_many_points(args.model, image, jpeg, 5)
 
     name = "bench-depth"
     wp = free_port()
@@ -303,6 +327,10 @@ def main() -> int:
     fa = result["fairness_3_peers"]
     rows = [(k, f"{st[k]['median']:.2f}", f"{st[k]['p90']:.2f}")
             for k in ("decode", "preprocess", "infer", "postprocess", "align", "encode")]
+    mp = result["many_points"]
+    rows += [("65536 points: DepthRequest.decode", f"{mp['decode_request_ms']['median']:.2f}",
+              f"{mp['decode_request_ms']['p90']:.2f}"),
+             ("65536 points: align", f"{mp['align_ms']['median']:.2f}", f"{mp['align_ms']['p90']:.2f}")]
     rows += [("transport (rtt - worker total)", f"{tr['transport_ms']['median']:.2f}",
               f"{tr['transport_ms']['p90']:.2f}"),
              ("overhead (rtt - inference)", f"{tr['overhead_ms']['median']:.2f}", f"{tr['overhead_ms']['p90']:.2f}"),

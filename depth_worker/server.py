@@ -192,16 +192,17 @@ class DepthServer:
         if job.error is not None:
             self._reply_error(job.query, job.error, "malformed")
             return
+        # Time in the queue only: decoding a request with many points is the worker's work, not waiting.
+        waited_ms = (time.perf_counter() - job.received) * 1e3
+        if waited_ms > self.max_wait_ms:
+            # Its peer has a newer frame by now; spend the model on that, not even decoding this one.
+            self._reply_error(job.query, f"the request waited {waited_ms:.0f} ms in the queue of depth worker "
+                              f"{self.name} (--max-wait-ms {self.max_wait_ms:.0f}); dropped", "stale")
+            return
         try:
             request = DepthRequest.decode(job.data)
         except ProtocolError as exc:
             self._reply_error(job.query, f"malformed DepthRequest: {exc}", "malformed")
-            return
-        waited_ms = (time.perf_counter() - job.received) * 1e3
-        if waited_ms > self.max_wait_ms:
-            # Its peer has most likely moved on to a newer frame; spend the model on newer requests.
-            self._reply_error(job.query, f"frame {request.frame} waited {waited_ms:.0f} ms in the queue "
-                              f"of depth worker {self.name} (--max-wait-ms {self.max_wait_ms:.0f}); dropped", "stale")
             return
         self._handle(job.query, job.received, request)
 

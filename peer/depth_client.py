@@ -331,8 +331,7 @@ class DepthClient:
             last = self._latest
         if was is not False:
             kept = f"keeping the depth map of frame {last.frame}" if last else "rendering without occlusion"
-            log.warning("no depth worker on %s answered frame %d (waited up to %.0f ms); %s until one answers",
-                        self.key, frame, self.late_ms, kept)
+            log.warning("no depth worker on %s answered frame %d; %s until one answers", self.key, frame, kept)
 
     def _answered(self) -> None:
         with self._cond:

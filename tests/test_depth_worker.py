@@ -480,3 +480,19 @@ def test_a_model_slower_than_the_deadline_gives_late_depth_not_none(tmp_path, ca
         server.close()
         peer.close()
         worker.close()
+
+
+def test_a_request_with_the_most_points_the_protocol_allows_is_aligned(network, model):
+    """65536 points: decoded on the serving thread, RANSAC on a strided sample, refined on all."""
+    _, peer, server = network
+    img = ramp_image(240, 320)
+    pred, _ = model.predict(img)
+    rng = np.random.default_rng(3)
+    u, v = rng.integers(0, 320, 65536), rng.integers(0, 240, 65536)
+    z = 1.0 / (2.0 * pred[v, u] + 0.25)
+    pts = np.stack([u, v, z], axis=1).astype(np.float64)
+    request = DepthRequest("alice", 8, time.time(), "png", _png(img), tuple(map(tuple, pts.tolist())))
+    ans = _query(peer, request.encode(), timeout=20.0)
+    assert isinstance(ans, DepthReply) and ans.kind == "metric"
+    assert ans.scale == pytest.approx(2.0, rel=0.01) and ans.shift == pytest.approx(0.25, rel=0.02)
+    assert server.stats.last_alignment.n_points == 65536
