@@ -137,8 +137,9 @@ def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | N
     """Seats name exactly the peers their leader saw live, so its logic can be re-run from them.
 
     The previous assignment the leader started from is its own last Seats, or the last one
-    it heard from another leader (a new leader seeds from the old one); only the first Seats
-    of a recording may start from none, so a leader that forgot the seats is a difference.
+    it heard from another leader (a new leader seeds from the old one), or none, but only
+    for a leader's first Seats: at startup it may decide before any other leader's Seats
+    reaches it. A leader that forgot its own seats is a difference.
     """
     report.seats += 1
     seen_live = set(msg.seats)
@@ -149,7 +150,8 @@ def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | N
                                    "recomputed": leader})
     if live is not None and seen_live != live:
         report.seats_from_other_view += 1
-    candidates = [last_by_leader.get(msg.leader), last_any] if last_any is not None else [{}]
+    own = last_by_leader.get(msg.leader)
+    candidates = [own, last_any] + ([{}] if own is None else [])
     for previous in candidates:
         if previous is None:
             continue
@@ -157,7 +159,7 @@ def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | N
         if expected == dict(msg.seats) and seat_count(expected) == msg.n:
             report.seats_equal += 1
             return
-    expected = assign_seats(last_by_leader.get(msg.leader) or last_any or {}, seen_live)
+    expected = assign_seats(own or last_any or {}, seen_live)
     report.differences.append({"what": "seats", "log_time_s": t_s, "epoch": msg.epoch,
                                "recorded": {"n": msg.n, "seats": dict(msg.seats)},
                                "recomputed": {"n": seat_count(expected), "seats": expected}})

@@ -13,7 +13,7 @@ T0 = 1_700_000_000_000_000_000
 def _recording(tmp_path, seats: list[Seats]) -> Recording:
     path = tmp_path / "seats.mcap"
     with SessionWriter(path, ROOM) as w:
-        for i, peer in enumerate(("a", "b", "c")):
+        for i, peer in enumerate(("a", "b", "c", "d")):
             w.write_liveliness(key_alive(ROOM, peer), True, T0 + i)
         for k, msg in enumerate(seats):
             w.write(key_seats(ROOM), msg.encode(), T0 + (k + 1) * 1_000_000_000)
@@ -35,3 +35,15 @@ def test_stable_seats_and_a_first_seats_from_nothing_are_reproduced(tmp_path):
     stable = Seats("a", 2, 3, {"a": 0, "c": 2})
     report = check_recording(_recording(tmp_path, [first, stable]))
     assert report.seats == report.seats_equal == 2 and report.ok and report.differences == []
+
+
+def test_a_new_leaders_first_seats_may_start_from_nothing_but_not_its_later_ones(tmp_path):
+    """Startup: a leads before b's Seats reaches it (seen in live recordings); later it must follow on."""
+    by_b = Seats("b", 1, 3, {"b": 0, "c": 1, "d": 2})
+    first_by_a = Seats("a", 1, 2, {"a": 0, "d": 1})  # from nothing: from b's Seats d would keep seat 2
+    c_back = Seats("a", 2, 3, {"a": 0, "d": 1, "c": 2})  # from a's own seats
+    fresh = Seats("a", 3, 2, {"a": 0, "c": 1})  # d left; c had seat 2 in a's own seats
+    report = check_recording(_recording(tmp_path, [by_b, first_by_a, c_back, fresh]))
+    assert report.seats == 4 and report.seats_equal == 3 and report.leader_differs == 0
+    (diff,) = report.differences
+    assert diff["epoch"] == 3 and diff["recomputed"] == {"n": 3, "seats": {"a": 0, "c": 2}}
