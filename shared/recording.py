@@ -456,9 +456,14 @@ class SessionWriter:
             raise UserError(f"cannot create the recording {path} ({exc.strerror}); pick a writable path") from None
         self._files.append(path)
         self._mcap = Writer(self._stream, chunk_size=self._chunk_bytes, compression=self._compression)
-        self._mcap.start(profile="", library=f"coplanar (protocol v{VERSION})")
-        self._mcap.add_metadata(METADATA_NAME, self._metadata())
-        self._mcap.flush()
+        try:
+            self._mcap.start(profile="", library=f"coplanar (protocol v{VERSION})")
+            self._mcap.add_metadata(METADATA_NAME, self._metadata())
+            self._mcap.flush()
+        except OSError as exc:  # a full disk refuses the header already
+            self._abandon_part()
+            raise UserError(f"cannot write the recording {path} ({exc.strerror or exc}); free disk space or "
+                            "pick another path") from None
         self._channels = {}
         self._schemas = {}
         self._part_started = time.monotonic()

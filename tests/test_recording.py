@@ -329,3 +329,9 @@ def test_flush_after_a_writer_failure_raises_at_once(tmp_path):
     finally:
         with pytest.raises(UserError):
             w.close()
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's always-full /dev/full")
+def test_a_full_disk_at_open_is_a_user_error():
+    with pytest.raises(UserError, match="free disk space"):
+        SessionWriter("/dev/full", ROOM)
