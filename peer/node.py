@@ -390,7 +390,7 @@ class PeerProcess:
             ok = z > 0
             self.depth.submit(frame.index, frame.image, np.column_stack([tr.pixels[ok], z[ok]]) if self.tracker.scaled
                               else None)
-            depth, label = depth_for_render(self.depth.latest())
+            depth, label = depth_for_render(self.depth.latest(), scaled=bool(self.tracker.scaled))
         else:
             depth = frame.depth if self.tracker.scaled else None
             label = ORACLE_LABEL if depth is not None else None
