@@ -19,13 +19,15 @@ hull published just before the newest one, and says when it had to.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from peer.leader import assign_seats, compute_intersection, elect_leader, seat_count
-from shared.protocol import Hull, Intersection, ProtocolError, Seats, decode_for_key, parse_key
+from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
+from shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, decode_for_key, parse_key
 from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
 
 # Per member, how many of its latest hulls may stand in for the one the leader had.
@@ -90,6 +92,7 @@ def check_recording(recording: Recording) -> OfflineReport:
     changed_at: dict[str, int] = {}  # log time of each peer's last join, leave or first hull
     seats_before: dict[str, int] | None = None  # the last Seats of any leader; None before the first
     seats_by_leader: dict[str, dict[str, int]] = {}
+    modes: dict[str, str] = {}  # per peer, from its Poses: classroom peers are never rotated
     for msg in recording.messages():
         if msg.kind == KIND_LIVELINESS:
             m = decode_map(msg.data)
@@ -107,14 +110,16 @@ def check_recording(recording: Recording) -> OfflineReport:
             continue
         try:
             topic = parse_key(msg.topic).topic
-            if topic not in ("hull", "seats", "intersection"):
+            if topic not in ("pose", "hull", "seats", "intersection"):
                 continue
             decoded = decode_for_key(msg.topic, msg.data)
         except ProtocolError:
             report.undecodable += 1
             continue
         t_s = msg.log_time_ns / 1e9
-        if isinstance(decoded, Hull):
+        if isinstance(decoded, Pose):
+            modes[decoded.peer] = decoded.mode
+        elif isinstance(decoded, Hull):
             if decoded.peer not in hulls:
                 changed_at[decoded.peer] = msg.log_time_ns
             hulls.setdefault(decoded.peer, []).append(decoded)
@@ -127,7 +132,9 @@ def check_recording(recording: Recording) -> OfflineReport:
             seats_by_leader[decoded.leader] = dict(decoded.seats)
         elif isinstance(decoded, Intersection):
             racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
-            _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s)
+            leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
+            in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader))
+            _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame)
     report.damage = recording.damage
     return report
 
@@ -165,8 +172,24 @@ def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | N
                                "recomputed": {"n": seat_count(expected), "seats": expected}})
 
 
+def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None) -> np.ndarray:
+    """The hull in the P' of the leader's seats, as peer.leader.Coordination re-expresses it.
+
+    A sender may lag a seat change; its `theta` says which P' it used. `mode` is the
+    leader's (it rotates by its own mode, as Coordination.theta_of does); unknown (no Pose of
+    the leader recorded) counts as collaboration when the hull's theta is not 0, since a
+    classroom theta is always 0.
+    """
+    pts = np.asarray(hull.pts, dtype=float)
+    classroom = mode == "classroom" or (mode is None and hull.theta == 0.0)
+    if classroom or hull.peer not in seats:
+        return pts
+    current = seat_angle(seats[hull.peer], seat_count(seats), "collaboration")
+    return pts if current == hull.theta else hull_to_shared(hull_from_shared(pts, hull.theta), current)
+
+
 def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
-                        live: set[str] | None, racing: set[str], t_s: float) -> None:
+                        live: set[str] | None, racing: set[str], t_s: float, in_frame) -> None:
     report.intersections += 1
     usable = sorted(p for p in hulls if live is None or p in live)
     # A hull reaches the leader and the recorder over different links: the leader may not
@@ -187,7 +210,7 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
     choices = [list(reversed(hulls[m])) for m in msg.members]
     first = True
     for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
-        polygons = {m: np.asarray(h.pts, dtype=float) for m, h in zip(msg.members, combo, strict=True)}
+        polygons = {m: in_frame(h) for m, h in zip(msg.members, combo, strict=True)}
         pts, area, _ = compute_intersection(polygons)
         if _same(pts, area, msg):
             if first:
@@ -196,7 +219,7 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
                 report.intersections_exact_with_earlier_hull += 1
             return
         first = False
-    newest = {m: np.asarray(hulls[m][-1].pts, dtype=float) for m in msg.members}
+    newest = {m: in_frame(hulls[m][-1]) for m in msg.members}
     pts, area, _ = compute_intersection(newest)
     report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
                                "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},

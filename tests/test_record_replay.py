@@ -411,7 +411,9 @@ def run_peer(peer: str, room: str, port: int, duration: float, connect_ports: li
     conf.insert_json5("timestamping/enabled", "true")  # advanced publishers (history) need timestamps
     session = zenoh.open(conf)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    coord = Coordination(peer)
+    # Classroom mode: these peers publish their tables unrotated (theta 0), as protocol v2 says a
+    # classroom peer does; the real-peer test (test_record_replay_peers.py) covers collaboration.
+    coord = Coordination(peer, mode="classroom")
     cache = zenoh.ext.CacheConfig(max_samples=1)
 
     def history_pub(key: str):
@@ -471,8 +473,8 @@ def run_peer(peer: str, room: str, port: int, duration: float, connect_ports: li
                 inter_pub.put(inter.encode())
             angle = 0.5 * (now - start) + 2.0 * index
             pose = Pose(peer, seq, t, "ok", (math.cos(angle), 0.4, math.sin(angle)),
-                        (0.0, math.sin(angle / 2), 0.0, math.cos(angle / 2)), True, "collaboration",
-                        coord.seat_of(peer))
+                        (0.0, math.sin(angle / 2), 0.0, math.cos(angle / 2)), True, "classroom",
+                        coord.seat_of(peer), 0.0)
             pose_pub.put(pose.encode())
             seq += 1
             if now >= next_status:

@@ -47,3 +47,26 @@ def test_a_new_leaders_first_seats_may_start_from_nothing_but_not_its_later_ones
     assert report.seats == 4 and report.seats_equal == 3 and report.leader_differs == 0
     (diff,) = report.differences
     assert diff["epoch"] == 3 and diff["recomputed"] == {"n": 3, "seats": {"a": 0, "c": 2}}
+
+
+def test_offline_re_expresses_a_lagging_hull_exactly_as_the_leader_does():
+    import math
+
+    import numpy as np
+
+    from peer.leader import Coordination
+    from recorder.offline import _in_current_frame
+    from shared.geometry import hull_to_shared
+    from shared.protocol import Hull
+
+    table = np.array([[-0.6, -0.4], [0.6, -0.4], [0.6, 0.4], [-0.6, 0.4]])
+    stale_theta = math.pi  # b rotated its table for seat 1 of 2; the leader now seats 3
+    hull = Hull("b", 1, 0.0, tuple(map(tuple, hull_to_shared(table, stale_theta))), 100, 0.01, True, stale_theta)
+    seats = {"a": 0, "b": 1, "c": 2}
+    leader = Coordination("a")
+    leader.seats = dict(seats)
+    leader.set_hull("b", hull.pts, hull.theta)
+    ours = _in_current_frame(hull, seats, "collaboration")
+    assert np.array_equal(ours, leader.hull_in_current_frame("b"))
+    assert np.allclose(ours, hull_to_shared(table, 2 * math.pi / 3))
+    assert np.array_equal(_in_current_frame(hull, seats, "classroom"), np.asarray(hull.pts))
