@@ -183,7 +183,10 @@ class PeerProcess:
         self.args = args
         self.peer_id = check_id(args.id, "peer id")
         self.room = check_id(args.room, "room")
-        self.source = open_source(args.source, args.camera)
+        # Depth is read only where it is used: the groundtruth tracker's plane and the live AR
+        # view's oracle occlusion (a depth worker replaces the latter with --depth-model).
+        needs_depth = args.tracker == "groundtruth" or (args.ar_video is not None and args.depth_model is None)
+        self.source = open_source(args.source, args.camera, with_depth=needs_depth)
         self.intrinsics = self.source.intrinsics
         root = Path(args.source)
         if args.tracker == "groundtruth":

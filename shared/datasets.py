@@ -274,8 +274,10 @@ def _depth_factor(camera: Path | None) -> float:
 class TumSource(FrameSource):
     """A TUM RGB-D folder: rgb.txt (+ depth.txt associated within `max_difference` s)."""
 
-    def __init__(self, root: Path, camera: Path | None, max_difference: float = 0.02):
+    def __init__(self, root: Path, camera: Path | None, max_difference: float = 0.02, with_depth: bool = True):
         self.root = root
+        # Decoding a 640x480 16-bit PNG costs ~15 ms a frame; a SLAM peer that uses no depth skips it.
+        self.with_depth = with_depth
         self.name = root.name
         self.rgb = _read_list(root / "rgb.txt", "rgb.txt")
         cam = camera or root / "camera.yaml"
@@ -296,7 +298,7 @@ class TumSource(FrameSource):
     def __iter__(self) -> Iterator[Frame]:
         for i, (t, name) in enumerate(self.rgb):
             depth = None
-            if i in self.depth_for:
+            if self.with_depth and i in self.depth_for:
                 p = self.root / self.depth_for[i]
                 raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
                 if raw is None or raw.ndim != 2:
@@ -416,8 +418,12 @@ class CameraSource(FrameSource):
         self.cap.release()
 
 
-def open_source(path_or_index: str | int | Path, camera: str | Path | None = None) -> FrameSource:
-    """Open a TUM RGB-D folder, an image folder, a video file or a camera index (int or digits)."""
+def open_source(path_or_index: str | int | Path, camera: str | Path | None = None, *,
+                with_depth: bool = True) -> FrameSource:
+    """Open a TUM RGB-D folder, an image folder, a video file or a camera index (int or digits).
+
+    `with_depth=False` leaves a TUM folder's depth images unread (`Frame.depth` is None).
+    """
     cam = Path(camera) if camera is not None else None
     if isinstance(path_or_index, int) or (isinstance(path_or_index, str) and path_or_index.isdigit()):
         return CameraSource(int(path_or_index), cam)
@@ -427,7 +433,7 @@ def open_source(path_or_index: str | int | Path, camera: str | Path | None = Non
                         f"a video file or a camera index")
     if path.is_dir():
         if (path / "rgb.txt").is_file():
-            return TumSource(path, cam)
+            return TumSource(path, cam, with_depth=with_depth)
         if (path / "rgb").is_dir():
             raise UserError(f"{path} looks like a TUM RGB-D folder (it has rgb/) but {path / 'rgb.txt'} is missing; "
                             f"restore it ('timestamp rgb/NAME.png' per line) or give {path / 'rgb'} as an image folder")

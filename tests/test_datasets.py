@@ -213,3 +213,14 @@ def test_a_folder_given_as_trajectory_file_says_it_is_a_folder(tmp_path, capsys)
     assert "is a folder" in msg and "does not exist" not in msg
     assert cli.main(["eval", str(tmp_path), str(good)]) == 2
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_tum_depth_can_be_left_unread(tmp_path):
+    from shared.datasets import open_source as _open
+    from shared.sim import render_room, room_spec
+
+    root = render_room(room_spec("room-a", frames=2), tmp_path / "r")
+    with_depth = next(iter(_open(root)))
+    without = next(iter(_open(root, with_depth=False)))
+    assert with_depth.depth is not None and without.depth is None
+    assert np.array_equal(with_depth.image, without.image)
