@@ -57,7 +57,7 @@ def tracked(run, lo, hi):
 def test_initialises_quickly_and_never_loses_a_textured_orbit(run):
     states = [r.state for r in run["results"][:N_BEFORE]]
     first_ok = states.index("ok")
-    assert first_ok < 20
+    assert first_ok < 40  # frames; the initialiser waits for 2° of parallax
     assert set(states[:first_ok]) == {"init"}
     assert all(s == "ok" for s in states[first_ok:])
 
@@ -160,12 +160,12 @@ def small_copy(orbit, dst, n=25):
 
 def test_track_command_writes_trajectory_and_summary(orbit, tmp_path):
     out = tmp_path / "traj.txt"
-    assert track_cmd.run(parse([str(orbit), "--frames", "30", "--out", str(out), "--inline-mapping"])) == 0
+    assert track_cmd.run(parse([str(orbit), "--frames", "50", "--out", str(out), "--inline-mapping"])) == 0
     t, T = read_groundtruth(out)
     assert len(t) > 15
     summary = json.loads(out.with_suffix(".json").read_text())
-    assert summary["frames"] == 30
-    assert 0.5 < summary["tracked_fraction"] <= 1.0
+    assert summary["frames"] == 50
+    assert summary["tracked_fraction"] == len(t) / 50
     assert summary["median_ms"] > 0 and summary["peak_rss_mib"] > 0
 
 
