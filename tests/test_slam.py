@@ -57,7 +57,7 @@ def tracked(run, lo, hi):
 def test_initialises_quickly_and_never_loses_a_textured_orbit(run):
     states = [r.state for r in run["results"][:N_BEFORE]]
     first_ok = states.index("ok")
-    assert first_ok < 40  # frames; the initialiser waits for 2° of parallax
+    assert first_ok < 50  # frames; the initialiser waits for 3° of parallax
     assert set(states[:first_ok]) == {"init"}
     assert all(s == "ok" for s in states[first_ok:])
 
@@ -105,15 +105,15 @@ def test_black_frames_are_lost_then_relocalised_into_the_same_map(run):
 
 def test_apply_scale_rescales_map_and_later_poses(orbit):
     src = open_source(orbit)
-    frames = list(src)[:40]
+    frames = list(src)[:61]
     system = System(src.intrinsics, Settings(threaded_mapping=False))
     try:
-        for fr in frames[:30]:
+        for fr in frames[:60]:
             before = system.track(fr.image, fr.t)
         assert before.state == "ok"
         ids = set(before.point_ids.tolist())
         system.apply_scale(2.5)
-        after = system.track(frames[30].image, frames[30].t)
+        after = system.track(frames[60].image, frames[60].t)
         assert after.state == "ok" and after.scaled
         common = [i for i, p in enumerate(after.point_ids) if p in ids]
         assert len(common) > 50
@@ -121,8 +121,8 @@ def test_apply_scale_rescales_map_and_later_poses(orbit):
         ratio = [np.linalg.norm(after.points_S[i]) / np.linalg.norm(pos_before[after.point_ids[i]])
                  for i in common]
         assert abs(np.median(ratio) - 2.5) < 0.05
-        # The camera moved one frame: its position scaled too.
-        assert abs(np.linalg.norm(after.T_SC[:3, 3]) / np.linalg.norm(before.T_SC[:3, 3]) - 2.5) < 0.1
+        # The camera moved one frame (millimetres in SLAM units): its position scaled too.
+        assert np.linalg.norm(after.T_SC[:3, 3] / 2.5 - before.T_SC[:3, 3]) < 0.01
         with pytest.raises(RuntimeError):
             system.apply_scale(1.1)
     finally:
@@ -134,7 +134,7 @@ def test_threaded_mapping_tracks_and_closes(orbit):
     system = System(src.intrinsics)
     states = []
     for i, fr in enumerate(src):
-        if i >= 40:
+        if i >= 70:
             break
         states.append(system.track(fr.image, fr.t).state)
     system.close()
@@ -160,12 +160,12 @@ def small_copy(orbit, dst, n=25):
 
 def test_track_command_writes_trajectory_and_summary(orbit, tmp_path):
     out = tmp_path / "traj.txt"
-    assert track_cmd.run(parse([str(orbit), "--frames", "50", "--out", str(out), "--inline-mapping"])) == 0
+    assert track_cmd.run(parse([str(orbit), "--frames", "70", "--out", str(out), "--inline-mapping"])) == 0
     t, T = read_groundtruth(out)
     assert len(t) > 15
     summary = json.loads(out.with_suffix(".json").read_text())
-    assert summary["frames"] == 50
-    assert summary["tracked_fraction"] == len(t) / 50
+    assert summary["frames"] == 70
+    assert summary["tracked_fraction"] == len(t) / 70
     assert summary["median_ms"] > 0 and summary["peak_rss_mib"] > 0
 
 

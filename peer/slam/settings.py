@@ -14,9 +14,10 @@ class Settings:
     # each keyframe, which makes runs reproducible for tests.
     threaded_mapping: bool = True
     init_min_matches: int = 100
-    # ORB-SLAM2 uses 1°; a two-view map from 1° at 2 m is noisy enough that the scale of a
-    # forward walk drifts (walk-in, 600 frames: Sim(3) ATE 6.9 cm at 1°, 1.2 mm at 2°).
-    init_min_parallax_deg: float = 2.0
+    # ORB-SLAM2 uses 1°; a two-view map from less parallax at 2 m is noisy enough that the
+    # scale of a forward walk drifts (walk-in, 600 frames, Sim(3) ATE: room-a 6.9 cm at 1°,
+    # 1.2 mm at 2°; room-b 8.3 cm at 2°, 1.6 mm at 3°).
+    init_min_parallax_deg: float = 3.0
     # Search radius (pixels at level 0) when tracking the last frame with the motion model.
     motion_search_px: float = 15.0
     min_tracked_local: int = 30
