@@ -14,12 +14,14 @@ lets `tests/golden/` hold byte vectors a C# or C++ client can test against.
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import msgpack
+import numpy as np
 
 VERSION = 2
 
@@ -175,15 +177,24 @@ def _points(m: dict, key: str, dim: int, max_points: int, limit: float) -> tuple
         raise ProtocolError(f"{key!r} must be a list of points")
     if len(value) > max_points:
         raise ProtocolError(f"{key!r} has {len(value)} points, more than {max_points}")
-    out = []
-    for pt in value:
-        if not isinstance(pt, list) or len(pt) != dim:
-            raise ProtocolError(f"{key!r} points must be lists of {dim} numbers")
-        coords = tuple(_finite(x, f"{key!r} coordinate") for x in pt)
-        if any(abs(x) > limit for x in coords):
-            raise ProtocolError(f"{key!r} coordinate beyond {limit:g}")
-        out.append(coords)
-    return tuple(out)
+    if not value:
+        return ()
+    # Type and shape checks by C-level passes over the lists, then one vectorised range check:
+    # a 65536-point DepthRequest validates in milliseconds, not a third of a second.
+    if set(map(type, value)) != {list} or set(map(len, value)) != {dim}:
+        raise ProtocolError(f"{key!r} points must be lists of {dim} numbers")
+    flat = list(itertools.chain.from_iterable(value))
+    if not set(map(type, flat)) <= {float, int}:
+        raise ProtocolError(f"{key!r} coordinates must be numbers")
+    try:
+        arr = np.array(flat, dtype=np.float64)
+    except OverflowError:
+        raise ProtocolError(f"{key!r} coordinate beyond {limit:g}") from None
+    if not np.isfinite(arr).all():
+        raise ProtocolError(f"{key!r} coordinates must be finite")
+    if (np.abs(arr) > limit).any():
+        raise ProtocolError(f"{key!r} coordinate beyond {limit:g}")
+    return tuple(map(tuple, arr.reshape(-1, dim).tolist()))
 
 
 def _polygon(m: dict, key: str, allow_empty: bool) -> tuple[tuple[float, float], ...]:
