@@ -32,7 +32,10 @@ from shared.errors import UserError
 from shared.net import free_port, loopback_config, open_session
 from shared.protocol import Intersection, ProtocolError, Status, key_intersection, key_peer_all
 
-USERS = (("alice", "room-a"), ("bob", "room-b"), ("carol", "room-c"))
+# (user, room, trajectory). Carol wanders in front of her square table (handheld): on the
+# room-c orbit the map initialises only after the camera has leaned away from the marker,
+# so the scale never calibrated and her table never joined the shared area.
+USERS = (("alice", "room-a", "orbit"), ("bob", "room-b", "orbit"), ("carol", "room-c", "handheld"))
 DEMO_ROOM = "demo"
 FPS = 30.0
 # The demo stops every peer itself at the same moment; --duration is only a safety net.
@@ -70,8 +73,8 @@ def render_rooms(cache: Path, frames: int) -> dict[str, Path]:
     from shared.sim import render_room, room_spec
 
     out = {}
-    for user, name in USERS:
-        d = cache / f"{name}-{frames}"
+    for user, name, trajectory in USERS:
+        d = cache / f"{name}-{trajectory}-{frames}"
         started = time.monotonic()
         last = [0.0]
 
@@ -81,7 +84,7 @@ def render_rooms(cache: Path, frames: int) -> dict[str, Path]:
                 last[0] = now
                 _progress(f"demo: rendering {name}: frame {i}/{n}")
 
-        render_room(room_spec(name, frames=frames), d, progress=progress)
+        render_room(room_spec(name, trajectory=trajectory, frames=frames), d, progress=progress)
         if time.monotonic() - started > 1.0:
             _progress(f"demo: {name} rendered in {time.monotonic() - started:.0f} s ({d})")
         out[user] = d
@@ -138,7 +141,7 @@ class StatusBoard:
 def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subprocess.Popen], list[int]]:
     ports = [free_port() for _ in USERS]
     procs = {}
-    for i, (user, _) in enumerate(USERS):
+    for i, (user, _, _) in enumerate(USERS):
         cmd = [sys.executable, "-m", "peer", "peer", "--id", user, "--source", str(rooms[user]),
                "--tracker", args.tracker, "--mode", args.mode, "--room", DEMO_ROOM,
                "--duration", str(args.max_seconds + STOP_GRACE_S), "--no-multicast",
@@ -205,7 +208,7 @@ def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict
     if failed:
         tail = (out / f"{failed[0]}.log").read_text(errors="replace").strip().splitlines()[-3:]
         raise UserError(f"peer {failed[0]} failed ({' / '.join(tail)}); see {out / (failed[0] + '.log')}")
-    return {u: json.loads((out / f"{u}.json").read_text()) for u, _ in USERS}, t_stop
+    return {u: json.loads((out / f"{u}.json").read_text()) for u, _, _ in USERS}, t_stop
 
 
 def score(stats: dict[str, dict], rooms: dict[str, Path], at: float) -> dict:
