@@ -294,9 +294,9 @@ def test_a_flipped_length_byte_mid_file_is_damage_at_the_last_good_record_not_tr
 
 
 def test_a_magic_only_file_ends_early_after_its_magic(tmp_path):
-    stub = tmp_path / "stub.mcap"
-    stub.write_bytes(b"\x89MCAP0\r\n")
-    rec = Recording(stub)
+    magic_only = tmp_path / "magic-only.mcap"
+    magic_only.write_bytes(b"\x89MCAP0\r\n")
+    rec = Recording(magic_only)
     assert list(rec.messages()) == []
     assert "ends early at byte 8 of 8" in rec.damage
 
