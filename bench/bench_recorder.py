@@ -26,7 +26,6 @@ import math
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shared.net import free_port, loopback_config  # noqa: E402
+from shared.net import free_port, loopback_config, wait_listening  # noqa: E402
 from shared.protocol import (  # noqa: E402
     Hull,
     Intersection,
@@ -100,13 +99,8 @@ def publish_main(port: int, recorder_port: int, rate: float, seconds: float) -> 
 
 
 def _wait_listening(port: int, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError(f"the recorder never listened on port {port}")
+    if not wait_listening(port, timeout):
+        raise RuntimeError(f"the recorder never listened on port {port}")
 
 
 def bench_live(rate: float, seconds: float, tmp: Path) -> dict:

@@ -16,7 +16,6 @@ import math
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,7 +28,7 @@ import zenoh
 import zenoh.ext
 
 from peer.leader import Coordination
-from shared.net import free_port, loopback_config
+from shared.net import free_port, loopback_config, wait_listening
 from shared.protocol import (
     VERSION,
     Hull,
@@ -66,13 +65,8 @@ def _ports(n: int) -> list[int]:
 
 
 def _wait_listening(port: int, timeout: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise AssertionError(f"nothing listens on port {port} after {timeout} s")
+    if not wait_listening(port, timeout):
+        raise AssertionError(f"nothing listens on port {port} after {timeout} s")
 
 
 def _coplanar(*args: str | Path, **kw) -> subprocess.Popen:
