@@ -126,6 +126,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def free_ports(n: int) -> list[int]:
+    """n distinct free loopback ports (free_port alone may hand out the same port twice)."""
+    ports: list[int] = []
+    while len(ports) < n:
+        port = free_port()
+        if port not in ports:
+            ports.append(port)
+    return ports
+
+
 def wait_listening(port: int, timeout: float = 20.0) -> bool:
     """True once something accepts TCP connections on 127.0.0.1:port, False after `timeout` s."""
     deadline = time.monotonic() + timeout

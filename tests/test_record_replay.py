@@ -28,7 +28,7 @@ import zenoh
 import zenoh.ext
 
 from peer.leader import Coordination
-from shared.net import free_port, loopback_config, wait_listening
+from shared.net import free_ports, loopback_config, wait_listening
 from shared.protocol import (
     VERSION,
     Hull,
@@ -55,15 +55,6 @@ POSE_HZ = 30.0
 PEERS = {"pa": 3.0, "pb": 5.0, "pc": 5.0}  # peer -> seconds it runs
 
 
-def _ports(n: int) -> list[int]:
-    ports: list[int] = []
-    while len(ports) < n:
-        p = free_port()
-        if p not in ports:
-            ports.append(p)
-    return ports
-
-
 def _wait_listening(port: int, timeout: float = 20.0) -> None:
     if not wait_listening(port, timeout):
         raise AssertionError(f"nothing listens on port {port} after {timeout} s")
@@ -80,7 +71,7 @@ def _run_coplanar(*args: str | Path, timeout: float = 60.0) -> subprocess.Comple
 
 def _start_peers(recorder_port: int | None, durations: dict[str, float]) -> tuple[list[subprocess.Popen], list[int]]:
     """The peer processes and the ports they listen on."""
-    ports = _ports(len(durations))
+    ports = free_ports(len(durations))
     procs = []
     for i, (peer, seconds) in enumerate(durations.items()):
         # Each peer connects to the recorder and to the peers started before it: a full mesh.
@@ -100,7 +91,7 @@ def _wait_all(procs: list[subprocess.Popen], timeout: float = 60.0) -> None:
 def recording(tmp_path_factory) -> Path:
     """A closed recording of the three-peer session, made by `coplanar record`."""
     out = tmp_path_factory.mktemp("rec") / "session.mcap"
-    (port,) = _ports(1)
+    (port,) = free_ports(1)
     rec = _coplanar("record", out, "--room", ROOM, "--no-multicast", "--listen", f"tcp/127.0.0.1:{port}",
                     stderr=subprocess.PIPE, text=True)
     try:
@@ -164,7 +155,7 @@ def test_recording_is_complete_with_schemas_metadata_and_wire_bytes(recording):
 
 
 def test_replay_is_byte_identical_in_order_with_original_timing(recording):
-    port = _ports(1)[0]
+    port = free_ports(1)[0]
     received: list[tuple[str, bytes, int]] = []
     tokens: list[tuple[str, bool]] = []
     session = zenoh.open(loopback_config(port))
@@ -201,7 +192,7 @@ def test_replay_is_byte_identical_in_order_with_original_timing(recording):
 
 def _replay_into_subscriber(recording: Path, *flags: str, stop_after: float | None = None):
     """Run `coplanar replay` against a fresh subscriber; (received [(key, bytes, t_ns)], stderr)."""
-    port = _ports(1)[0]
+    port = free_ports(1)[0]
     received: list[tuple[str, bytes, int]] = []
     session = zenoh.open(loopback_config(port))
     sub = session.declare_subscriber(
@@ -360,7 +351,7 @@ def test_a_late_recorder_gets_the_last_hull_seats_and_intersection_from_history(
 
 def test_sigkilled_recorder_leaves_a_readable_file_missing_at_most_one_second(tmp_path):
     out = tmp_path / "killed.mcap"
-    (port,) = _ports(1)
+    (port,) = free_ports(1)
     rec = _coplanar("record", out, "--room", ROOM, "--no-multicast", "--listen", f"tcp/127.0.0.1:{port}",
                     stderr=subprocess.DEVNULL)
     peers = []

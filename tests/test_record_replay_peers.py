@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
+from shared.net import free_ports, wait_listening
 from shared.protocol import Pose, decode_for_key, key_hull, key_intersection, key_pose, key_status
 from shared.recording import KIND_PUBLICATION, Recording
 from shared.sim import render_room, room_spec
-from tests.test_record_replay import _ports, _wait_listening
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "recpeers"
@@ -40,12 +40,12 @@ def session(tmp_path_factory) -> tuple[Path, Path]:
     for peer, (name, _) in PEERS.items():
         rooms[peer] = cache / f"{name}-{FRAMES}"
         render_room(room_spec(name, frames=FRAMES), rooms[peer])
-    rport, *ports = _ports(1 + len(PEERS))
+    rport, *ports = free_ports(1 + len(PEERS))
     rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(out), "--room", ROOM, "--no-multicast",
                             "--listen", f"tcp/127.0.0.1:{rport}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     procs = []
     try:
-        _wait_listening(rport)
+        assert wait_listening(rport), f"the recorder never listened on port {rport}"
         for i, (peer, (_, seconds)) in enumerate(PEERS.items()):
             cmd = [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(rooms[peer]),
                    "--tracker", "groundtruth", "--room", ROOM, "--realtime", "--loop", "--duration", str(seconds),
