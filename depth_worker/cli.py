@@ -16,11 +16,11 @@ import time
 
 from depth_worker.model import DEVICES, DepthModel
 from depth_worker.presets import PRESETS
-from depth_worker.server import MAX_WAIT_MS, DepthServer
+from depth_worker.server import MAX_WAIT_MS, DepthServer, default_worker_id
 from depth_worker.testmodel import TEST_MODEL_PATH
 from shared.errors import UserError
 from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import check_id, key_depth
+from shared.protocol import check_id, key_depth, key_depth_worker
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="auto: TensorRT/CUDA when this ONNX Runtime has them, else CPU (default auto)")
     parser.add_argument("--name", default=None, metavar="MODEL_KEY",
                         help="model name in the key coplanar/depth/<name> (default: the file name)")
+    parser.add_argument("--worker-id", default=None, metavar="ID",
+                        help="this worker's id in coplanar/depth/<name>/<id>, where clients address it and see "
+                             "it alive (default: <host>-<pid>; two workers must not share one)")
     parser.add_argument("--threads", type=int, default=0,
                         help="ONNX Runtime intra-op threads on CPU (default 0: ONNX Runtime decides)")
     parser.add_argument("--metric-scale-fit", action="store_true",
@@ -67,6 +70,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.max_wait_ms > 0:
         raise UserError(f"--max-wait-ms {args.max_wait_ms} must be positive")
     name = model_key_name(model_path, args.name)
+    worker_id = args.worker_id if args.worker_id is not None else default_worker_id()
+    try:
+        check_id(worker_id, "--worker-id")
+    except ValueError as exc:
+        raise UserError(f"{exc}; pick another --worker-id") from None
     model = DepthModel(model_path, preset=args.preset, device=args.device, threads=args.threads)
     warm_ms = model.warm_up()
     print(f"depth-worker: {model.describe()}", file=sys.stderr, flush=True)
@@ -77,11 +85,11 @@ def run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     session = open_session(config_from_args(args))
     try:
-        server = DepthServer(session, model, name, metric_scale_fit=args.metric_scale_fit,
+        server = DepthServer(session, model, name, worker_id=worker_id, metric_scale_fit=args.metric_scale_fit,
                              max_wait_ms=args.max_wait_ms)
         try:
-            print(f"depth-worker: serving {key_depth(name)} as zenoh id {session.info.zid()}; Ctrl-C stops",
-                  file=sys.stderr, flush=True)
+            print(f"depth-worker: serving {key_depth(name)} and {key_depth_worker(name, worker_id)} "
+                  f"as zenoh id {session.info.zid()}; Ctrl-C stops", file=sys.stderr, flush=True)
             last, last_text = time.monotonic(), ""
             while not stop.wait(0.2):
                 if args.status_every > 0 and time.monotonic() - last >= args.status_every:

@@ -6,20 +6,29 @@ too long for Zenoh's thread); one serving thread decodes the request and the ima
 the model, aligns to metric and replies. A malformed, oversized or undecodable request gets a `DepthError` reply and
 is counted; nothing a client sends stops the worker.
 
-Several workers may serve the same key: each declares its queryable `complete`, so a
-peer's BEST_MATCHING query is routed to exactly one of them, and when one dies Zenoh
-routes the next query to a survivor.
+Several workers may serve one model. Each declares two queryables, both `complete`: the
+shared `coplanar/depth/<model>` (a BEST_MATCHING query there reaches exactly one worker,
+but Zenoh keeps routing one client's queries to the same one) and its own
+`coplanar/depth/<model>/<worker>`, announced by a liveliness token on that key. Clients
+that watch the tokens pick a worker per request and so spread the load themselves
+(peer/depth_client.py); older clients still use the shared key.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
+import os
 import queue
+import re
+import socket
+import sys
 import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import zenoh
 
@@ -34,7 +43,16 @@ from depth_worker.align import (
 from depth_worker.images import ImageRefused, decode_image
 from depth_worker.model import DepthModel
 from depth_worker.presets import INVERSE_RELATIVE, METRIC
-from shared.protocol import MAX_BYTES, DepthError, DepthReply, DepthRequest, ProtocolError, key_depth
+from shared.protocol import (
+    MAX_BYTES,
+    DepthError,
+    DepthReply,
+    DepthRequest,
+    ProtocolError,
+    check_id,
+    key_depth,
+    key_depth_worker,
+)
 
 log = logging.getLogger("coplanar.depth_worker")
 
@@ -43,6 +61,26 @@ QUEUE_SIZE = 16
 # waited longer in the queue would come back after its peer sent a newer frame.
 MAX_WAIT_MS = 150.0
 WARN_INTERVAL_S = 60.0
+
+
+_DEFAULT_IDS = itertools.count()
+
+
+def default_worker_id(index: int = 0) -> str:
+    """`<host>-<pid>` (then `-<index>` for a process's further servers): unique, readable, within the id rule."""
+    suffix = f"{os.getpid()}" + (f"-{index}" if index else "")
+    host = re.sub(r"[^A-Za-z0-9_-]+", "-", socket.gethostname()).strip("-")[:63 - len(suffix)] or "worker"
+    return f"{host}-{suffix}"
+
+
+def f16_bytes(depth: np.ndarray) -> bytes:
+    """The reply's `data`: little-endian IEEE half floats, row-major.
+
+    OpenCV's vectorised conversion takes 0.13 ms at 640x480 where numpy's astype takes 1.2 ms,
+    and rounds the same way to the bit, inf and NaN included (tests/test_depth_worker.py).
+    """
+    half = cv2.multiply(np.ascontiguousarray(depth, dtype=np.float32), 1.0, dtype=cv2.CV_16F)
+    return (half if sys.byteorder == "little" else half.byteswap()).tobytes()
 
 
 @dataclass
@@ -100,7 +138,7 @@ class DepthPipeline:
         t2 = time.perf_counter()
         out, kind, scale, shift, alignment, align_error = self._to_metric(pred, req.points)
         t3 = time.perf_counter()
-        data = out.astype("<f2").tobytes()
+        data = f16_bytes(out)
         total_ms = (time.perf_counter() - received) * 1e3
         reply = DepthReply(model=self.name, frame=req.frame, w=w, h=h, kind=kind, dtype="f16", data=data,
                            scale=scale, shift=shift, infer_ms=stages.infer_ms, total_ms=total_ms)
@@ -134,15 +172,19 @@ class DepthPipeline:
 
 
 class DepthServer:
-    """Serves `coplanar/depth/<name>` with one model until `close()`."""
+    """Serves `coplanar/depth/<name>` and `coplanar/depth/<name>/<worker_id>` with one model until `close()`."""
 
     def __init__(self, session: zenoh.Session, model: DepthModel, name: str, *,
-                 metric_scale_fit: bool = False, queue_size: int = QUEUE_SIZE,
+                 worker_id: str | None = None, metric_scale_fit: bool = False, queue_size: int = QUEUE_SIZE,
                  max_wait_ms: float = MAX_WAIT_MS) -> None:
         self.session = session
         self.model = model
         self.name = name
+        if worker_id is None:
+            worker_id = default_worker_id(next(_DEFAULT_IDS))
+        self.worker_id = check_id(worker_id, "worker id")
         self.key = key_depth(name)
+        self.worker_key = key_depth_worker(name, self.worker_id)
         self.pipeline = DepthPipeline(model, name, metric_scale_fit)
         self.max_wait_ms = float(max_wait_ms)
         self.stats = ServerStats()
@@ -152,7 +194,11 @@ class DepthServer:
         self._warned: dict[str, float] = {}
         self._thread = threading.Thread(target=self._serve, name=f"depth-{name}", daemon=True)
         self._thread.start()
-        self._queryable = session.declare_queryable(self.key, self._on_query, complete=True)
+        # Both queryables feed one queue: a worker serves its requests in arrival order, whichever key.
+        self._queryables = [session.declare_queryable(k, self._on_query, complete=True)
+                            for k in (self.key, self.worker_key)]
+        # Announced last, so a client that sees the token can already reach the queryable.
+        self._token = session.liveliness().declare_token(self.worker_key)
 
     # Zenoh thread: check the size, hand over the bytes.
     def _on_query(self, query: zenoh.Query) -> None:
@@ -259,10 +305,12 @@ class DepthServer:
         """Stop serving: undeclare, then answer what is still queued with an error."""
         if self._stop.is_set():
             return
-        try:
-            self._queryable.undeclare()
-        except Exception as exc:  # the session may already be closed at interpreter shutdown
-            log.debug("undeclare failed: %s", exc)
+        # The token first: clients stop choosing this worker before its queryables go.
+        for declared in (self._token, *self._queryables):
+            try:
+                declared.undeclare()
+            except Exception as exc:  # the session may already be closed at interpreter shutdown
+                log.debug("undeclare failed: %s", exc)
         self._stop.set()
         self._thread.join(timeout=5.0)
         while True:

@@ -1,8 +1,21 @@
 """The peer's side of the depth service: one request in flight, newest frame wins.
 
 `submit()` only stores the frame and wakes a sender thread, so the frame loop never
-waits on the network. The sender encodes the newest frame, queries
-`coplanar/depth/<model>` and publishes the reply as the latest result.
+waits on the network. The sender encodes the newest frame, queries a depth worker and
+publishes the reply as the latest result.
+
+Which worker: the client watches the workers' liveliness tokens
+`coplanar/depth/<model>/<worker>` (with history, so workers that started earlier count)
+and sends each request to the next live worker in turn on its own key, starting at an
+offset taken from a hash of the peer id so that peers spread over the workers. Zenoh
+alone, on the shared key `coplanar/depth/<model>`, keeps one session's queries on one
+worker; the shared key is used only while no worker token is known (older workers
+announce none). A worker that timed out or answered an error is skipped for
+`suspend_s` (SUSPEND_S), and returns sooner when it answers (a late reply) or its token re-appears; a
+token's DELETE removes it at once and cuts short the request waiting on it, which is
+then sent to the next worker unless a newer frame is waiting. A refusal (busy, stale,
+shutting down), or a deadline passed while another worker is ready, sends the request to
+that one instead (cover); with no other worker ready the client waits on, as follows.
 
 A reply due by `deadline_ms` that has not come is counted as a timeout, but the query
 stays open (up to `late_ms`) and its reply is still used when it comes, counted as late;
@@ -19,7 +32,9 @@ import logging
 import queue
 import threading
 import time
-from dataclasses import dataclass
+import zlib
+from collections import Counter
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -27,7 +42,17 @@ import zenoh
 
 from peer.render import ORACLE_LABEL
 from shared.errors import UserError
-from shared.protocol import DepthError, DepthRequest, ProtocolError, check_id, decode_depth_reply, key_depth
+from shared.protocol import (
+    DepthError,
+    DepthRequest,
+    ProtocolError,
+    check_id,
+    decode_depth_reply,
+    key_depth,
+    key_depth_worker,
+    key_depth_workers,
+    parse_key,
+)
 
 log = logging.getLogger("coplanar.depth_client")
 
@@ -36,8 +61,19 @@ DEFAULT_LATE_MS = 2000.0
 JPEG_QUALITY = 90
 ORACLE_WORKER = "oracle"
 SLOW_LOG_INTERVAL_S = 60.0
+# How long a worker that timed out or refused is left out of the rotation before it is tried again.
+SUSPEND_S = 2.0
 _ENDED = object()  # the query's end (its handler was dropped)
 _STOP = object()   # close() wakes a sender waiting on a reply
+_GONE = object()   # the worker the query waits on withdrew its liveliness token
+
+
+@dataclass(frozen=True)
+class _Miss:
+    """Why a query brought no answer: "ended" (nobody replied), "gave up" (nothing even late),
+    "gone" (its worker left), "cover" (past the deadline, and another worker is ready)."""
+    why: str
+    timed_out: bool  # the deadline passed (already counted in stats.timeouts)
 
 
 @dataclass(frozen=True)
@@ -56,6 +92,7 @@ class DepthResult:
     fit_error: float | None  # median |depth − z| / z at the sparse points sent (metric replies only)
     reply_wh: tuple[int, int] = (0, 0)  # the worker's map size before resizing to the submitted frame
     late: bool = False       # the reply came after the client's deadline
+    worker_id: str | None = None  # the worker asked on its own key; None when asked on the shared key
 
     @property
     def is_metric(self) -> bool:
@@ -115,14 +152,19 @@ class DepthClientStats:
     late: int = 0            # replies used although they came after the deadline
     errors: int = 0          # DepthError replies
     rejected: int = 0        # replies that did not decode
+    lost: int = 0            # requests cut short because their worker left
+    resent: int = 0          # requests sent again to another worker (their worker left or was too slow)
+    # Replies per worker id; "" counts replies to the shared key (no worker token known).
+    by_worker: Counter = field(default_factory=Counter)
 
 
 class DepthClient:
-    """Asks the depth workers on `coplanar/depth/<model>` for depth maps without blocking the caller."""
+    """Asks the depth workers of `model` for depth maps, in turn, without blocking the caller."""
 
     def __init__(self, session: zenoh.Session, model: str, deadline_ms: float = DEFAULT_DEADLINE_MS, *,
                  peer: str = "peer", enc: str = "jpeg", jpeg_quality: int = JPEG_QUALITY,
-                 max_side: int | None = None, late_ms: float = DEFAULT_LATE_MS) -> None:
+                 max_side: int | None = None, late_ms: float = DEFAULT_LATE_MS,
+                 suspend_s: float = SUSPEND_S) -> None:
         if enc not in ("jpeg", "png"):
             raise ValueError(f"enc must be 'jpeg' or 'png', not {enc!r}")
         check_id(peer, "peer id")  # a bad id would have every request refused by the worker
@@ -133,6 +175,7 @@ class DepthClient:
         # How long a reply is still waited for (and used) after the deadline.
         self.late_ms = max(float(late_ms), self.deadline_ms)
         self.peer = peer
+        self.suspend_s = float(suspend_s)
         self.enc = enc
         self.jpeg_quality = int(jpeg_quality)
         self.max_side = max_side
@@ -146,8 +189,17 @@ class DepthClient:
         self._last_refusal_log = -1e9
         self._last_slow_log = -1e9
         self._replies: queue.Queue | None = None  # the in-flight query's replies
+        self._target: str | None = None           # the worker the in-flight query waits on
+        # Worker bookkeeping under self._cond: the liveliness callback records token changes, the
+        # sender thread reads them when it picks a worker.
+        self._live: set[str] = set()
+        self._suspended: dict[str, float] = {}    # worker id -> time.monotonic() when left out
+        self._last_worker: str | None = None
+        self._offset = zlib.crc32(peer.encode())
         self._thread = threading.Thread(target=self._run, name=f"depth-client-{model}", daemon=True)
         self._thread.start()
+        self._tokens = session.liveliness().declare_subscriber(key_depth_workers(model), self._on_token,
+                                                               history=True)
 
     # ------------------------------------------------------------------ caller side (frame loop)
 
@@ -178,7 +230,17 @@ class DepthClient:
         with self._cond:
             return self._in_flight or self._pending is not None
 
+    @property
+    def workers(self) -> list[str]:
+        """The ids of the workers whose liveliness tokens are up, sorted."""
+        with self._cond:
+            return sorted(self._live)
+
     def close(self) -> None:
+        try:
+            self._tokens.undeclare()
+        except Exception as exc:  # the session may already be closed
+            log.debug("undeclare failed: %s", exc)
         with self._cond:
             self._stop = True
             self._cond.notify()
@@ -233,29 +295,43 @@ class DepthClient:
             points=None if pts is None or len(pts) == 0 else tuple(map(tuple, pts.tolist())),
         )
         payload = request.encode()
-        replies: queue.Queue = queue.Queue()
-        with self._cond:
-            if self._stop:
-                return
-            self.stats.sent += 1
-            self._replies = replies
-        try:
-            self.session.get(
-                self.key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_ENDED)), payload=payload,
-                target=zenoh.QueryTarget.BEST_MATCHING,
-                # One worker answers; NONE hands its reply over at once instead of waiting for the query's end.
-                consolidation=zenoh.ConsolidationMode.NONE, timeout=self.late_ms / 1e3,
-            )
-            answer, worker, late = self._await_reply(replies, frame, t0)
-        finally:
+        tried: list[str] = []
+        deadline = t0 + self.deadline_ms / 1e3  # the first try's deadline counts the encoding too
+        worker = self._pick(tried, probe=True)
+        while True:
+            if worker is not None:
+                tried.append(worker)
+                self._last_worker = worker
+            outcome = self._ask(worker, payload, deadline, tried)
+            refused = not isinstance(outcome, _Miss) and isinstance(outcome[0], DepthError)
+            if refused:
+                with self._cond:
+                    self.stats.errors += 1
+                self._suspend(worker)
+            elif not isinstance(outcome, _Miss):
+                break
             with self._cond:
-                self._replies = None
-        if answer is None:
-            self._missed(frame, late)
-            return
+                self.stats.lost += int(not refused and outcome.why == "gone")
+                superseded = self._pending is not None or self._stop
+            if refused:
+                # Busy, stale or shutting down: a ready worker gets the frame; none ready, the refusal stands.
+                retry = None if worker is None or superseded else self._pick(tried, probe=False)
+                if retry is None:
+                    break
+            else:
+                retry = None if worker is None or outcome.why == "gave up" else self._pick(tried, probe=True)
+                if retry is None:
+                    if not superseded or outcome.why != "gone":
+                        self._missed(frame, counted=outcome.timed_out)
+                    return
+                if superseded:
+                    return  # a newer frame is waiting: that one goes next, to the next worker
+            with self._cond:
+                self.stats.resent += 1
+            worker = retry
+            deadline = time.perf_counter() + self.deadline_ms / 1e3
+        answer, zid, late = outcome
         if isinstance(answer, DepthError):
-            with self._cond:
-                self.stats.errors += 1
             now = time.monotonic()
             if now - self._last_refusal_log >= 60.0:
                 # A worker refusing every frame would otherwise log at the frame rate.
@@ -264,7 +340,9 @@ class DepthClient:
                             frame, answer.error)
             self._answered()
             return
-        depth = np.frombuffer(answer.data, dtype="<f2").reshape(answer.h, answer.w).astype(np.float32)
+        half = np.frombuffer(answer.data, dtype="<f2").reshape(answer.h, answer.w)
+        # OpenCV's vectorised conversion is ten times numpy's astype here (0.06 vs 0.6 ms at 640x480).
+        depth = cv2.multiply(half, 1.0, dtype=cv2.CV_32F) if half.dtype.isnative else half.astype(np.float32)
         if depth.shape != (h0, w0):
             # Nearest, as the renderer does: blending across a depth edge would invent depths in between
             # (a halo of wrong occlusion around every foreground object).
@@ -275,34 +353,69 @@ class DepthClient:
         result = DepthResult(
             frame=answer.frame, depth=depth, kind=answer.kind, model=answer.model, scale=answer.scale,
             shift=answer.shift, infer_ms=answer.infer_ms, total_ms=answer.total_ms,
-            rtt_ms=(time.perf_counter() - t0) * 1e3, received=time.monotonic(), worker=worker,
-            fit_error=fit_error, reply_wh=(answer.w, answer.h), late=late,
+            rtt_ms=(time.perf_counter() - t0) * 1e3, received=time.monotonic(), worker=zid,
+            fit_error=fit_error, reply_wh=(answer.w, answer.h), late=late, worker_id=worker,
         )
         with self._cond:
             self.stats.replies += 1
             self.stats.late += int(late)
+            self.stats.by_worker[worker or ""] += 1
             self._latest = result
         if late:
             self._slow(result)
         self._answered()
 
-    def _await_reply(self, replies: queue.Queue, frame: int, t0: float):
-        """(decoded reply or None, worker zid, whether it came after the deadline)."""
-        deadline = t0 + self.deadline_ms / 1e3
-        give_up = t0 + self.late_ms / 1e3
+    def _ask(self, worker: str | None, payload: bytes, deadline: float, tried: list[str]):
+        """One query: (decoded reply, worker zid, late) or a _Miss."""
+        key = self.key if worker is None else key_depth_worker(self.model, worker)
+        replies: queue.Queue = queue.Queue()
+        with self._cond:
+            if self._stop:
+                return _Miss("ended", False)
+            self.stats.sent += 1
+            self._replies = replies
+            self._target = worker
+        try:
+            self.session.get(
+                key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_ENDED)), payload=payload,
+                target=zenoh.QueryTarget.BEST_MATCHING,
+                # One worker answers; NONE hands its reply over at once instead of waiting for the query's end.
+                consolidation=zenoh.ConsolidationMode.NONE, timeout=self.late_ms / 1e3,
+            )
+            outcome = self._await_reply(replies, worker, deadline, tried)
+        finally:
+            with self._cond:
+                self._replies = None
+                self._target = None
+        if isinstance(outcome, _Miss):
+            if outcome.why != "gone":
+                self._suspend(worker)
+        else:
+            self._unsuspend(worker)  # it answered (an error reply suspends it again)
+        return outcome
+
+    def _await_reply(self, replies: queue.Queue, worker: str | None, deadline: float, tried: list[str]):
+        """(decoded reply, worker zid, whether it came after the deadline), or why there is none."""
+        give_up = deadline + (self.late_ms - self.deadline_ms) / 1e3
         late = False
         while True:
             try:
                 item = replies.get(timeout=max(0.0, (give_up if late else deadline) - time.perf_counter()))
             except queue.Empty:
                 if late:
-                    return None, "", late
-                late = True
+                    return _Miss("gave up", True)
                 with self._cond:
                     self.stats.timeouts += 1
+                if worker is not None:
+                    self._suspend(worker)
+                    if self._pick(tried, probe=False) is not None:
+                        return _Miss("cover", True)  # another worker is ready: ask it, not wait on this one
+                late = True
                 continue
+            if item is _GONE:
+                return _Miss("gone", late)
             if item is _ENDED or item is _STOP:
-                return None, "", late
+                return _Miss("ended", late)
             if item.ok is None:
                 continue
             try:
@@ -313,6 +426,54 @@ class DepthClient:
                 log.warning("a depth worker sent a reply that does not decode (%s); ignored", exc)
                 continue
             return answer, str(item.replier_id.zid) if item.replier_id is not None else "", late
+
+    # ------------------------------------------------------------------ worker choice
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        # Zenoh's thread: parse the key, record the change, wake a sender waiting on a worker that left.
+        try:
+            worker = parse_key(str(sample.key_expr)).worker
+        except ProtocolError:
+            return
+        if worker is None:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            (self._live.add if alive else self._live.discard)(worker)
+            # A token that (re)appears is a worker (re)started: it gets its turn at once.
+            self._suspended.pop(worker, None)
+            if not alive and self._target == worker and self._replies is not None:
+                self._replies.put(_GONE)
+        log.debug("depth worker %s on %s %s", worker, self.key, "is alive" if alive else "left")
+
+    def _pick(self, exclude: list[str], *, probe: bool) -> str | None:
+        """The next live worker in turn, not in `exclude` and not left out; None: no such worker.
+
+        probe: when every candidate is left out, take the one left out longest ago rather than none.
+        """
+        now = time.monotonic()
+        with self._cond:
+            candidates = sorted(w for w in self._live if w not in exclude)
+            suspended = {w: self._suspended[w] for w in candidates if w in self._suspended}
+        if not candidates:
+            return None
+        ready = [w for w in candidates if w not in suspended or now - suspended[w] >= self.suspend_s]
+        if not ready:
+            return min(candidates, key=suspended.__getitem__) if probe else None
+        if self._last_worker is None:
+            return ready[self._offset % len(ready)]
+        # The first after the last one asked, in id order: a fair turn however workers come and go.
+        return next((w for w in ready if w > self._last_worker), ready[0])
+
+    def _suspend(self, worker: str | None) -> None:
+        if worker is not None:
+            with self._cond:
+                self._suspended[worker] = time.monotonic()
+
+    def _unsuspend(self, worker: str | None) -> None:
+        if worker is not None:
+            with self._cond:
+                self._suspended.pop(worker, None)
 
     def _slow(self, result: DepthResult) -> None:
         now = time.monotonic()

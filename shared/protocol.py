@@ -701,14 +701,29 @@ def key_room_all(room: str) -> str:
 
 
 def key_depth(model: str) -> str:
+    """The key every worker of `model` serves: Zenoh picks one of them for each query."""
     return f"{PREFIX}/depth/{check_id(model, 'model name')}"
+
+
+def key_depth_worker(model: str, worker: str) -> str:
+    """One worker's own queryable and liveliness token, so a client can choose the worker itself."""
+    return f"{PREFIX}/depth/{check_id(model, 'model name')}/{check_id(worker, 'worker id')}"
+
+
+def key_depth_workers(model: str) -> str:
+    """The liveliness tokens of all workers of `model`."""
+    return f"{PREFIX}/depth/{check_id(model, 'model name')}/*"
 
 
 @dataclass(frozen=True, slots=True)
 class ParsedKey:
     room: str | None  # None for depth keys, which are not per room
-    peer: str | None  # the peer the key belongs to (alive/pose/hull/status); the model for depth
+    # The room peer the key belongs to (alive/pose/hull/status); never a model or a worker, because
+    # callers take it for the sender (spoofing check, rejection counts, recorded liveliness).
+    peer: str | None
     topic: str
+    model: str | None = None   # depth keys: the model name
+    worker: str | None = None  # depth keys: the worker id, for coplanar/depth/<model>/<worker>
 
 
 def parse_key(key: str) -> ParsedKey:
@@ -716,8 +731,10 @@ def parse_key(key: str) -> ParsedKey:
     parts = str(key).split("/")
     if len(parts) < 3 or parts[0] != PREFIX:
         raise ProtocolError(f"not a coplanar key: {key!r}")
-    if parts[1] == "depth" and len(parts) == 3 and _ID_RE.match(parts[2]):
-        return ParsedKey(None, parts[2], "depth")
+    if parts[1] == "depth":  # a reserved room name: the depth service's keys
+        if len(parts) in (3, 4) and all(_ID_RE.match(p) for p in parts[2:]):
+            return ParsedKey(None, None, "depth", parts[2], parts[3] if len(parts) == 4 else None)
+        raise ProtocolError(f"not a coplanar depth key: {key!r}")
     room = parts[1]
     if not _ID_RE.match(room):
         raise ProtocolError(f"bad room in key {key!r}")

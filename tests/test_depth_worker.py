@@ -496,3 +496,18 @@ def test_a_request_with_the_most_points_the_protocol_allows_is_aligned(network, 
     assert isinstance(ans, DepthReply) and ans.kind == "metric"
     assert ans.scale == pytest.approx(2.0, rel=0.01) and ans.shift == pytest.approx(0.25, rel=0.02)
     assert server.stats.last_alignment.n_points == 65536
+
+
+def test_f16_bytes_rounds_exactly_as_numpy_does():
+    """The reply's half floats come from OpenCV's conversion; they must be numpy's '<f2', bit for bit."""
+    from depth_worker.server import f16_bytes
+
+    rng = np.random.default_rng(5)
+    special = [0.0, -0.0, 1e-8, 6e-5, 65504.0, 65519.0, 65520.0, 1e9, -1e9, np.inf, -np.inf, np.nan]
+    values = np.concatenate([rng.random(20000) * 10, rng.standard_normal(20000) * 1e3, special]).astype(np.float32)
+    depth = np.resize(values, (137, 301))  # odd sizes: no help from a vector-friendly width
+    with np.errstate(over="ignore"):  # numpy warns where values overflow half floats (to inf, as OpenCV does)
+        expected = depth.astype("<f2")
+        assert f16_bytes(depth) == expected.tobytes()
+        assert f16_bytes(depth[:, ::2]) == expected[:, ::2].tobytes()  # a strided view
+        assert f16_bytes(depth.astype(np.float64)) == expected.tobytes()

@@ -201,6 +201,25 @@ def test_room_named_depth_is_reserved():
         P.key_seats("depth")
 
 
+def test_depth_worker_keys_build_and_parse():
+    assert P.key_depth_worker("dpt_hybrid_384", "gpu-box-1") == "coplanar/depth/dpt_hybrid_384/gpu-box-1"
+    assert P.key_depth_workers("dpt_hybrid_384") == "coplanar/depth/dpt_hybrid_384/*"
+    parsed = P.parse_key(P.key_depth_worker("dpt_hybrid_384", "gpu-box-1"))
+    assert parsed == P.ParsedKey(None, None, "depth", "dpt_hybrid_384", "gpu-box-1")
+    # A worker key names no room peer: callers take `peer` for the sender (a recorded worker token must
+    # not join a room's live peers), and it carries no publication to decode.
+    assert parsed.peer is None and parsed.room is None
+    with pytest.raises(P.ProtocolError, match="no publication"):
+        P.decode_for_key(P.key_depth_worker("m", "w"), GOLDEN["Pose"].encode())
+    for bad in ["coplanar/depth", "coplanar/depth/m/w/x", "coplanar/depth/m/bad id", "coplanar/depth//w",
+                "coplanar/depth/peer/alice/pose", "coplanar/depth/alive/x/y"]:
+        with pytest.raises(P.ProtocolError):
+            P.parse_key(bad)
+    for model, worker in (("m", "a/b"), ("m", ""), ("m", "x" * 65), ("bad model", "w")):
+        with pytest.raises(ValueError):
+            P.key_depth_worker(model, worker)
+
+
 def test_seats_rules():
     m = _raw("Seats")
     m["seats"] = {"alice": 0, "bob": 0}
@@ -228,7 +247,7 @@ def test_keys_build_and_parse():
     assert P.parse_key("coplanar/lab/peer/alice/hull") == P.ParsedKey("lab", "alice", "hull")
     assert P.parse_key("coplanar/lab/alive/bob") == P.ParsedKey("lab", "bob", "alive")
     assert P.parse_key("coplanar/lab/seats") == P.ParsedKey("lab", None, "seats")
-    assert P.parse_key(P.key_depth("dpt_hybrid_384")) == P.ParsedKey(None, "dpt_hybrid_384", "depth")
+    assert P.parse_key(P.key_depth("dpt_hybrid_384")) == P.ParsedKey(None, None, "depth", "dpt_hybrid_384")
     assert P.key_room_all("lab") == "coplanar/lab/**"
     for bad in ["other/lab/seats", "coplanar/lab/peer/alice", "coplanar/l a b/seats", "coplanar/lab/peer/a/x"]:
         with pytest.raises(P.ProtocolError):
