@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 from depth_worker.model import DepthModel  # noqa: E402
 from depth_worker.server import DepthPipeline  # noqa: E402
 from depth_worker.testmodel import TEST_MODEL_PATH  # noqa: E402
-from peer.depth_client import DepthClient  # noqa: E402
+from peer.depth_client import JPEG_QUALITY, DepthClient  # noqa: E402
 from shared.net import free_port, loopback_config, open_session  # noqa: E402
 from shared.protocol import DepthReply, DepthRequest, decode_depth_reply, key_depth  # noqa: E402
 
@@ -66,10 +66,13 @@ def stats(values) -> dict:
             "mean": float(a.mean()), "min": float(a.min()), "max": float(a.max())}
 
 
-def spawn_worker(model: Path, name: str, listen: int, connect: list[int], threads: int) -> tuple[subprocess.Popen, str]:
+def spawn_worker(model: Path, name: str, listen: int, connect: list[int], threads: int,
+                 worker_id: str | None = None) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "peer.cli", "depth-worker", "--model", str(model), "--name", name,
            "--device", "auto", "--threads", str(threads), "--status-every", "0", "--no-multicast",
            "--listen", f"tcp/127.0.0.1:{listen}"]
+    if worker_id is not None:
+        cmd += ["--worker-id", worker_id]
     for p in connect:
         cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -78,8 +81,11 @@ def spawn_worker(model: Path, name: str, listen: int, connect: list[int], thread
     ready = threading.Event()
     provider: list[str] = []
 
+    lines: list[str] = []
+
     def read():
         for line in proc.stderr:
+            lines.append(line)
             m = re.search(r"provider (\w+) \(available", line)
             if m:
                 provider.append(m.group(1))
@@ -93,16 +99,22 @@ def spawn_worker(model: Path, name: str, listen: int, connect: list[int], thread
         proc.kill()
         raise RuntimeError("depth worker did not start")
     proc.provider = provider[0] if provider else "?"  # type: ignore[attr-defined]
+    proc.lines = lines  # type: ignore[attr-defined]
     return proc, zid[0]
 
 
-def stop(proc: subprocess.Popen) -> None:
+def stop(proc: subprocess.Popen) -> dict[str, float]:
+    """Stop a worker; the per-stage medians (ms) it served with, from its last line."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+    time.sleep(0.2)  # the reader thread takes the last line
+    last = next((line for line in reversed(proc.lines) if "stopped;" in line), "")  # type: ignore[attr-defined]
+    medians = last.split("median ms:", 1)[1] if "median ms:" in last else ""
+    return {k: float(v) for k, v in re.findall(r"(\w+) ([0-9.]+|nan)", medians)}
 
 
 def bench_stages(model_path: Path, jpeg: bytes, n: int) -> dict:
@@ -140,7 +152,7 @@ def bench_many_points(model_path: Path, image: np.ndarray, jpeg: bytes, n: int) 
 
 
 def bench_transport(session, name: str, payload: bytes, seconds: float) -> dict:
-    rtt, transport, overhead, infer = [], [], [], []
+    rtt, transport, overhead, infer, worker_rest = [], [], [], [], []
     querier = session.declare_querier(key_depth(name), timeout=5.0)
     end = time.monotonic() + seconds
     try:
@@ -159,11 +171,29 @@ def bench_transport(session, name: str, payload: bytes, seconds: float) -> dict:
             transport.append(ms - got.total_ms)
             overhead.append(ms - got.infer_ms)
             infer.append(got.infer_ms)
+            worker_rest.append(got.total_ms - got.infer_ms)
     finally:
         querier.undeclare()
     return {"round_trip_ms": stats(rtt), "transport_ms": stats(transport),
             "overhead_ms": stats(overhead), "worker_infer_ms": stats(infer),
-            "throughput_hz": len(rtt) / seconds}
+            "worker_total_minus_infer_ms": stats(worker_rest), "throughput_hz": len(rtt) / seconds}
+
+
+def bench_client_stages(image: np.ndarray, reply: bytes, n: int) -> dict:
+    """The peer's own costs around a round trip: JPEG encode + request encode, reply decode + f16 -> f32."""
+    from peer.depth_client import reply_depth
+
+    enc, dec = [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1]
+        DepthRequest("bench", 0, time.time(), "jpeg", buf.tobytes()).encode()
+        t1 = time.perf_counter()
+        reply_depth(decode_depth_reply(reply))
+        t2 = time.perf_counter()
+        enc.append((t1 - t0) * 1e3)
+        dec.append((t2 - t1) * 1e3)
+    return {"encode_request_ms": stats(enc), "decode_reply_ms": stats(dec)}
 
 
 def bench_fairness(worker_port: int, name: str, image: np.ndarray, seconds: float, peers: int = 3) -> dict:
@@ -197,37 +227,74 @@ def bench_fairness(worker_port: int, name: str, image: np.ndarray, seconds: floa
             s.close()
 
 
-def bench_sharing(model: Path, image: np.ndarray, threads: int, peers: int = 6) -> dict:
-    """Two workers on one key, `peers` peer sessions: which worker answers each peer."""
+def bench_sharing(model: Path, image: np.ndarray, threads: int, seconds: float, peers_list=(3, 6)) -> dict:
+    """Two workers on one key: which worker serves each peer.
+
+    Baseline: plain queries on the shared key (what a client that ignores the worker tokens
+    gets: Zenoh's routing). Then `peers` DepthClients at once, each submitting as fast as it
+    is answered: requests each worker served, in total and per peer.
+    """
     ports = [free_port(), free_port()]
-    workers = [spawn_worker(model, "bench-sharing", ports[0], [], threads),
-               spawn_worker(model, "bench-sharing", ports[1], [ports[0]], threads)]
+    ids = ["wa", "wb"]
+    workers = [spawn_worker(model, "bench-sharing", ports[0], [], threads, ids[0]),
+               spawn_worker(model, "bench-sharing", ports[1], [ports[0]], threads, ids[1])]
     zids = [z for _, z in workers]
-    served: list[list[str]] = []
+    out: dict = {"workers": ids}
     try:
-        for i in range(peers):
+        payload = DepthRequest("bench", 0, time.time(), "jpeg",
+                               cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
+                               ).encode()
+        pinned = []
+        for _ in range(6):
             s = open_session(loopback_config(free_port(), ports))
             try:
                 time.sleep(0.5)
-                client = DepthClient(s, "bench-sharing", deadline_ms=1000, peer=f"peer{i}")
                 seen = []
-                for f in range(12):
-                    client.submit(f, image)
-                    t0 = time.monotonic()
-                    while time.monotonic() - t0 < 2 and (client.latest() is None or client.latest().frame != f):
-                        time.sleep(0.002)
-                    if client.latest() is not None:
-                        seen.append(zids.index(client.latest().worker))
-                client.close()
-                served.append(seen)
+                for _ in range(12):
+                    for reply in s.get(key_depth("bench-sharing"), payload=payload, timeout=5.0):
+                        if reply.ok is not None and reply.replier_id is not None:
+                            seen.append(ids[zids.index(str(reply.replier_id.zid))])
+                            break
+                pinned.append(seen)
             finally:
                 s.close()
+        out["shared_key_only_6_peers"] = {
+            "worker_of_each_reply": pinned,
+            "replies_per_worker": {w: sum(seen.count(w) for seen in pinned) for w in ids},
+            "peers_pinned_to_one_worker": sum(1 for seen in pinned if len(set(seen)) == 1)}
+        for peers in peers_list:
+            sessions = [open_session(loopback_config(free_port(), ports)) for _ in range(peers)]
+            try:
+                clients = [DepthClient(s, "bench-sharing", deadline_ms=2000, peer=f"peer{i}")
+                           for i, s in enumerate(sessions)]
+                end = time.monotonic() + 10
+                while time.monotonic() < end and not all(c.workers == ids for c in clients):
+                    time.sleep(0.01)
+                frame = 0
+                stop_at = time.monotonic() + seconds
+                while time.monotonic() < stop_at:
+                    frame += 1
+                    for c in clients:
+                        if not c.busy:
+                            c.submit(frame, image)
+                    time.sleep(0.001)
+                for c in clients:
+                    c.close()
+                per_peer = [{w: c.stats.by_worker.get(w, 0) for w in [*ids, ""]} for c in clients]
+                total = {w: sum(p[w] for p in per_peer) for w in [*ids, ""]}
+                served = sum(total.values())
+                out[f"clients_{peers}_peers"] = {
+                    "replies_per_worker": total, "per_peer": per_peer,
+                    "share": {w: total[w] / served if served else None for w in ids},
+                    "min_peer_share": min(min(p[w] for w in ids) / max(1, sum(p.values())) for p in per_peer),
+                    "timeouts": sum(c.stats.timeouts for c in clients), "total_hz": served / seconds}
+            finally:
+                for s in sessions:
+                    s.close()
     finally:
         for p, _ in workers:
             stop(p)
-    per_worker = [sum(seen.count(w) for seen in served) for w in (0, 1)]
-    return {"peers": peers, "worker_of_each_reply": served, "replies_per_worker": per_worker,
-            "peers_pinned_to_one_worker": sum(1 for seen in served if len(set(seen)) == 1)}
+    return out
 
 
 def bench_failover(model: Path, image: np.ndarray, threads: int) -> dict:
@@ -280,12 +347,15 @@ def main() -> int:
     args = ap.parse_args()
 
     image = frame_640x480()
-    jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
     print(f"request: 640x480 JPEG, {len(jpeg) / 1024:.0f} KiB; model {args.model.name}", file=sys.stderr)
     result: dict = {"model": args.model.name, "jpeg_bytes": len(jpeg), "image": [640, 480],
                     "host": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(),
                              "python": platform.python_version()}}
     result["stages_in_process"] = bench_stages(args.model, jpeg, 60)
+    model = DepthModel(args.model, device="auto")
+    reply = DepthPipeline(model, "bench").process(DepthRequest("bench", 0, time.time(), "jpeg", jpeg)).payload
+    result["client_stages_in_process"] = bench_client_stages(image, reply, 60)
     result["many_points"] = bench_many_points(args.model, image, jpeg, 5)
 
     name = "bench-depth"
@@ -312,12 +382,18 @@ def main() -> int:
             result["depth_client_round_trip_ms"] = stats(rtts)
         finally:
             s.close()
+    finally:
+        # The worker's own medians over the transport and DepthClient runs: where its non-inference time goes.
+        result["worker_process_stages_ms"] = stop(worker)
+    wp = free_port()
+    worker, _ = spawn_worker(args.model, name, wp, [], args.threads)
+    try:
         print("fairness ...", file=sys.stderr)
         result["fairness_3_peers"] = bench_fairness(wp, name, image, args.seconds)
     finally:
         stop(worker)
     print("sharing ...", file=sys.stderr)
-    result["sharing_2_workers"] = bench_sharing(args.model, image, args.threads)
+    result["sharing_2_workers"] = bench_sharing(args.model, image, args.threads, args.seconds / 2)
     print("failover ...", file=sys.stderr)
     result["failover"] = bench_failover(args.model, image, args.threads)
     result["host"]["load_avg_end"] = os.getloadavg()
@@ -331,24 +407,41 @@ def main() -> int:
     rows += [("65536 points: DepthRequest.decode", f"{mp['decode_request_ms']['median']:.2f}",
               f"{mp['decode_request_ms']['p90']:.2f}"),
              ("65536 points: align", f"{mp['align_ms']['median']:.2f}", f"{mp['align_ms']['p90']:.2f}")]
-    rows += [("transport (rtt - worker total)", f"{tr['transport_ms']['median']:.2f}",
+    cs = result["client_stages_in_process"]
+    rows += [("peer: JPEG + request encode", f"{cs['encode_request_ms']['median']:.2f}",
+              f"{cs['encode_request_ms']['p90']:.2f}"),
+             ("peer: reply decode + f16 -> f32", f"{cs['decode_reply_ms']['median']:.2f}",
+              f"{cs['decode_reply_ms']['p90']:.2f}")]
+    rows += [("worker process: total - inference", f"{tr['worker_total_minus_infer_ms']['median']:.2f}",
+              f"{tr['worker_total_minus_infer_ms']['p90']:.2f}"),
+             ("transport (rtt - worker total)", f"{tr['transport_ms']['median']:.2f}",
               f"{tr['transport_ms']['p90']:.2f}"),
              ("overhead (rtt - inference)", f"{tr['overhead_ms']['median']:.2f}", f"{tr['overhead_ms']['p90']:.2f}"),
              ("round trip (querier)", f"{tr['round_trip_ms']['median']:.2f}", f"{tr['round_trip_ms']['p90']:.2f}"),
              ("round trip (DepthClient, incl. JPEG encode)",
               f"{result['depth_client_round_trip_ms']['median']:.2f}",
               f"{result['depth_client_round_trip_ms']['p90']:.2f}")]
-    print(f"\ndepth service, {args.model.name}, provider {st['provider']}, 640x480 JPEG "
-          f"({len(jpeg) // 1024} KiB), load avg {result['host']['load_avg_start'][0]:.1f}")
+    print(f"\ndepth service, {args.model.name}, provider {st['provider']}, 640x480 JPEG q{JPEG_QUALITY} "
+          f"({len(jpeg) // 1024} KiB), load avg {result['host']['load_avg_start'][0]:.1f} at start, "
+          f"{result['host']['load_avg_end'][0]:.1f} at end (2-core machine: others' load inflates every number)")
     print(f"{'stage':46s} {'p50 ms':>8s} {'p90 ms':>8s}")
     for name_, p50, p90 in rows:
         print(f"{name_:46s} {p50:>8s} {p90:>8s}")
+    ws = result["worker_process_stages_ms"]
+    print("worker process, medians over the transport runs (ms): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in ws.items()))
     print(f"\nthroughput, one worker, one peer back to back: {tr['throughput_hz']:.1f} replies/s")
     print(f"three peers sharing one worker: replies {fa['replies']}, max deviation from mean "
           f"{100 * fa['max_deviation']:.1f} % (target 10 %), total {fa['total_hz']:.1f} replies/s")
     sh = result["sharing_2_workers"]
-    print(f"two workers, {sh['peers']} peers: replies per worker {sh['replies_per_worker']}, "
-          f"{sh['peers_pinned_to_one_worker']} of {sh['peers']} peers always served by the same worker")
+    base = sh["shared_key_only_6_peers"]
+    print(f"two workers, shared key only (Zenoh's routing), 6 peers x 12 queries: replies per worker "
+          f"{base['replies_per_worker']}, {base['peers_pinned_to_one_worker']} of 6 peers always on one worker")
+    for peers in (3, 6):
+        c = sh[f"clients_{peers}_peers"]
+        print(f"two workers, {peers} DepthClients: replies per worker {c['replies_per_worker']} "
+              f"(share {', '.join(f'{w} {100 * v:.1f} %' for w, v in c['share'].items())}), smallest per-peer "
+              f"share {100 * c['min_peer_share']:.1f} %, {c['total_hz']:.1f} replies/s, {c['timeouts']} timeouts")
     fo = result["failover"]
     rec = "never" if fo["recovered_s"] is None else f"{1e3 * fo['recovered_s']:.0f} ms"
     print(f"failover: serving worker SIGKILLed, other worker answered after {rec} ({fo['timeouts']} timeouts)")

@@ -61,6 +61,9 @@ QUEUE_SIZE = 16
 # waited longer in the queue would come back after its peer sent a newer frame.
 MAX_WAIT_MS = 150.0
 WARN_INTERVAL_S = 60.0
+# A served request's way, in order: queue wait, DepthRequest decode, the pipeline's stages, handing the
+# reply to Zenoh; `total` is receipt to reply handed over.
+STAGES = ("wait", "request", "decode", "preprocess", "infer", "postprocess", "align", "encode", "reply", "total")
 
 
 _DEFAULT_IDS = itertools.count()
@@ -99,7 +102,7 @@ class ServerStats:
     alignment_failures: int = 0
     last_alignment: Alignment | None = None
     stage_ms: dict[str, deque] = field(default_factory=lambda: {
-        k: deque(maxlen=512) for k in ("decode", "preprocess", "infer", "postprocess", "align", "encode", "total")
+        k: deque(maxlen=512) for k in STAGES
     })
 
     def median_ms(self, stage: str) -> float:
@@ -245,24 +248,28 @@ class DepthServer:
             self._reply_error(job.query, f"the request waited {waited_ms:.0f} ms in the queue of depth worker "
                               f"{self.name} (--max-wait-ms {self.max_wait_ms:.0f}); dropped", "stale")
             return
+        t0 = time.perf_counter()
         try:
             request = DepthRequest.decode(job.data)
         except ProtocolError as exc:
             self._reply_error(job.query, f"malformed DepthRequest: {exc}", "malformed")
             return
-        self._handle(job.query, job.received, request)
+        self._handle(job.query, job.received, request,
+                     {"wait": waited_ms, "request": (time.perf_counter() - t0) * 1e3})
 
-    def _handle(self, query: zenoh.Query, received: float, request: DepthRequest) -> None:
+    def _handle(self, query: zenoh.Query, received: float, request: DepthRequest, before: dict[str, float]) -> None:
         result = self.pipeline.process(request, received)
         if isinstance(result.reply, DepthError):
             self._reply_error(query, result.reply.error, result.reason or "image")
             return
+        t0 = time.perf_counter()
         query.reply(query.key_expr, result.payload)
+        t1 = time.perf_counter()
         with self._lock:
             self.stats.replies += 1
-            for stage, ms in result.stage_ms.items():
+            for stage, ms in (*before.items(), *result.stage_ms.items(), ("reply", (t1 - t0) * 1e3)):
                 self.stats.stage_ms[stage].append(ms)
-            self.stats.stage_ms["total"].append((time.perf_counter() - received) * 1e3)
+            self.stats.stage_ms["total"].append((t1 - received) * 1e3)
             if result.alignment is not None:
                 self.stats.aligned += 1
                 self.stats.last_alignment = result.alignment
@@ -293,8 +300,8 @@ class DepthServer:
         with self._lock:
             s = self.stats
             errors = ", ".join(f"{k} {v}" for k, v in sorted(s.errors.items())) or "none"
-            text = (f"{s.replies} replies, errors: {errors}; median infer {s.median_ms('infer'):.1f} ms, "
-                    f"total {s.median_ms('total'):.1f} ms")
+            text = (f"{s.replies} replies, errors: {errors}; median ms: "
+                    + ", ".join(f"{k} {s.median_ms(k):.2f}" for k in STAGES))
             if s.last_alignment is not None:
                 a = s.last_alignment
                 text += (f"; aligned {s.aligned} (failed {s.alignment_failures}), last fit residual "

@@ -44,6 +44,7 @@ from peer.render import ORACLE_LABEL
 from shared.errors import UserError
 from shared.protocol import (
     DepthError,
+    DepthReply,
     DepthRequest,
     ProtocolError,
     check_id,
@@ -58,7 +59,11 @@ log = logging.getLogger("coplanar.depth_client")
 
 DEFAULT_DEADLINE_MS = 150.0
 DEFAULT_LATE_MS = 2000.0
-JPEG_QUALITY = 90
+# 80, not 90: a third fewer bytes (94 -> 62 KiB for a rendered 640x480 frame) and 0.6 ms less JPEG decode on the
+# worker, while the error JPEG adds to the network's 256-384 px input grows from 5.6 to 7.0 grey levels RMS
+# RMS (bench/bench_depth.py's frame, after the preset's cubic resize to 256; that resize's own aliasing, against
+# an area-averaged one, is 7.8).
+JPEG_QUALITY = 80
 ORACLE_WORKER = "oracle"
 SLOW_LOG_INTERVAL_S = 60.0
 # How long a worker that timed out or refused is left out of the rotation before it is tried again.
@@ -340,9 +345,7 @@ class DepthClient:
                             frame, answer.error)
             self._answered()
             return
-        half = np.frombuffer(answer.data, dtype="<f2").reshape(answer.h, answer.w)
-        # OpenCV's vectorised conversion is ten times numpy's astype here (0.06 vs 0.6 ms at 640x480).
-        depth = cv2.multiply(half, 1.0, dtype=cv2.CV_32F) if half.dtype.isnative else half.astype(np.float32)
+        depth = reply_depth(answer)
         if depth.shape != (h0, w0):
             # Nearest, as the renderer does: blending across a depth edge would invent depths in between
             # (a halo of wrong occlusion around every foreground object).
@@ -500,6 +503,13 @@ class DepthClient:
             self._answering = True
         if was is False:
             log.info("a depth worker on %s answers again", self.key)
+
+
+def reply_depth(answer: DepthReply) -> np.ndarray:
+    """The reply's f16 data as an (h, w) float32 map, read in place (no copy before the conversion)."""
+    half = np.frombuffer(answer.data, dtype="<f2").reshape(answer.h, answer.w)
+    # OpenCV's vectorised conversion is ten times numpy's astype here (0.06 vs 0.6 ms at 640x480).
+    return cv2.multiply(half, 1.0, dtype=cv2.CV_32F) if half.dtype.isnative else half.astype(np.float32)
 
 
 def _fit_error(depth: np.ndarray, points: np.ndarray) -> float | None:
