@@ -287,7 +287,9 @@ def bench_sharing(model: Path, image: np.ndarray, threads: int, seconds: float, 
                     "replies_per_worker": total, "per_peer": per_peer,
                     "share": {w: total[w] / served if served else None for w in ids},
                     "min_peer_share": min(min(p[w] for w in ids) / max(1, sum(p.values())) for p in per_peer),
-                    "timeouts": sum(c.stats.timeouts for c in clients), "total_hz": served / seconds}
+                    "timeouts": sum(c.stats.timeouts for c in clients),
+                    "refusals": sum(c.stats.errors for c in clients),
+                    "resent": sum(c.stats.resent for c in clients), "total_hz": served / seconds}
             finally:
                 for s in sessions:
                     s.close()
@@ -344,12 +346,13 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=8.0, help="length of each network measurement")
     ap.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads of the worker process")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--note", default="", help="stored in the JSON: the conditions of this run (machine, load)")
     args = ap.parse_args()
 
     image = frame_640x480()
     jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
     print(f"request: 640x480 JPEG, {len(jpeg) / 1024:.0f} KiB; model {args.model.name}", file=sys.stderr)
-    result: dict = {"model": args.model.name, "jpeg_bytes": len(jpeg), "image": [640, 480],
+    result: dict = {"note": args.note, "model": args.model.name, "jpeg_bytes": len(jpeg), "image": [640, 480],
                     "host": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(),
                              "python": platform.python_version()}}
     result["stages_in_process"] = bench_stages(args.model, jpeg, 60)
@@ -393,7 +396,7 @@ def main() -> int:
     finally:
         stop(worker)
     print("sharing ...", file=sys.stderr)
-    result["sharing_2_workers"] = bench_sharing(args.model, image, args.threads, args.seconds / 2)
+    result["sharing_2_workers"] = bench_sharing(args.model, image, args.threads, args.seconds)
     print("failover ...", file=sys.stderr)
     result["failover"] = bench_failover(args.model, image, args.threads)
     result["host"]["load_avg_end"] = os.getloadavg()
@@ -441,7 +444,8 @@ def main() -> int:
         c = sh[f"clients_{peers}_peers"]
         print(f"two workers, {peers} DepthClients: replies per worker {c['replies_per_worker']} "
               f"(share {', '.join(f'{w} {100 * v:.1f} %' for w, v in c['share'].items())}), smallest per-peer "
-              f"share {100 * c['min_peer_share']:.1f} %, {c['total_hz']:.1f} replies/s, {c['timeouts']} timeouts")
+              f"share {100 * c['min_peer_share']:.1f} %, {c['total_hz']:.1f} replies/s, {c['timeouts']} timeouts, "
+              f"{c['refusals']} refusals")
     fo = result["failover"]
     rec = "never" if fo["recovered_s"] is None else f"{1e3 * fo['recovered_s']:.0f} ms"
     print(f"failover: serving worker SIGKILLed, other worker answered after {rec} ({fo['timeouts']} timeouts)")

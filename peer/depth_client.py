@@ -76,7 +76,7 @@ _GONE = object()   # the worker the query waits on withdrew its liveliness token
 @dataclass(frozen=True)
 class _Miss:
     """Why a query brought no answer: "ended" (nobody replied), "gave up" (nothing even late),
-    "gone" (its worker left), "cover" (past the deadline, and another worker is ready)."""
+    "gone" (its worker left), "cover" (past the deadline, and another worker is ready), "stopped" (close())."""
     why: str
     timed_out: bool  # the deadline passed (already counted in stats.timeouts)
 
@@ -315,6 +315,8 @@ class DepthClient:
                 self._suspend(worker)
             elif not isinstance(outcome, _Miss):
                 break
+            elif outcome.why == "stopped":
+                return  # close(): no loss to report
             with self._cond:
                 self.stats.lost += int(not refused and outcome.why == "gone")
                 superseded = self._pending is not None or self._stop
@@ -374,7 +376,7 @@ class DepthClient:
         replies: queue.Queue = queue.Queue()
         with self._cond:
             if self._stop:
-                return _Miss("ended", False)
+                return _Miss("stopped", False)
             self.stats.sent += 1
             self._replies = replies
             self._target = worker
@@ -417,7 +419,9 @@ class DepthClient:
                 continue
             if item is _GONE:
                 return _Miss("gone", late)
-            if item is _ENDED or item is _STOP:
+            if item is _STOP:
+                return _Miss("stopped", late)
+            if item is _ENDED:
                 return _Miss("ended", late)
             if item.ok is None:
                 continue
