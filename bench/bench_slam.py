@@ -6,8 +6,10 @@ Tables 1–2 (per-frame RPE before/after scaling), ATE after Sim(3) alignment an
 calibration with SE(3) only, the scale error, tracked fraction, time per frame and peak
 RSS. A blackout run (one second of black frames) measures relocalisation.
 
-    .venv/bin/python bench/bench_slam.py            # 3 trajectories × 3 seeds × 600 frames
+    .venv/bin/python bench/bench_slam.py            # 3 trajectories × 3 seeds (rooms a, b, c) × 600 frames
     .venv/bin/python bench/bench_slam.py --quick    # 3 trajectories × 1 seed × 300 frames
+    .venv/bin/python bench/bench_slam.py --seeds 3 --trajectories orbit --blackout-trajectories \\
+        --inline-mapping --out /tmp/slam.json       # one sequence, reproducible, results elsewhere
 """
 
 from __future__ import annotations
@@ -48,11 +50,11 @@ def render(cache: Path, trajectory: str, seed: int, frames: int) -> Path:
     return out
 
 
-def run_one(path: Path, blackout: tuple[int, int] | None = None) -> dict:
+def run_one(path: Path, blackout: tuple[int, int] | None = None, threaded: bool = True) -> dict:
     src = open_source(path)
     intr = src.intrinsics
     calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
-    system = System(intr, Settings())
+    system = System(intr, Settings(threaded_mapping=threaded))
 
     def frames():
         for fr in src:
@@ -105,57 +107,40 @@ def table(title: str, rows: list[tuple[str, dict, dict | None]], unit: str, fmt:
         print(f"{name:28s} " + " ".join(f"{v:{fmt}}" for v in vals) + f" {unit}")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="one seed, 300 frames")
-    ap.add_argument("--frames", type=int, help="frames per sequence (default 600, quick 300)")
-    ap.add_argument("--seeds", type=int, nargs="+", help="seeds (default 1 2 3, quick 1)")
-    ap.add_argument("--trajectories", nargs="+", choices=TRAJECTORIES, default=list(TRAJECTORIES))
-    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "slam.json")
-    args = ap.parse_args()
-    frames = args.frames or (300 if args.quick else 600)
-    seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
-    args.cache.mkdir(parents=True, exist_ok=True)
-    load = os.getloadavg()
-    results = []
-    for trajectory in args.trajectories:
-        for seed in seeds:
-            path = render(args.cache, trajectory, seed, frames)
-            print(f"{path.name}", file=sys.stderr)
-            results.append(run_one(path))
-    path = render(args.cache, "orbit", seeds[0], frames)
-    start = min(150, frames // 3)
-    print(f"{path.name} with a 1 s blackout at frame {start}", file=sys.stderr)
-    blackout = run_one(path, (start, 30))
+def check(agg: dict) -> list[str]:
+    """The targets a run misses, in words (an empty list: all met)."""
+    missed = []
+    limits = [("rpe_trans_m_max", "rpe_trans_m"), ("rpe_rot_deg_max", "rpe_rot_deg"), ("ate_sim3_m_max", "ate_sim3_m"),
+              ("ate_se3_m_max", "ate_se3_m"), ("scale_err_abs_max", "scale_err"), ("median_ms", "median_ms")]
+    for key, target in limits:
+        if agg[key] is None or agg[key] > TARGETS[target]:
+            missed.append(f"{key} {agg[key]} > {TARGETS[target]}")
+    if agg["uncalibrated"]:
+        missed.append(f"not calibrated: {', '.join(agg['uncalibrated'])}")
+    if agg["lost_frames"]:
+        missed.append(f"{agg['lost_frames']} lost frames")
+    if agg["reloc_frames"] is not None and agg["reloc_frames"] > TARGETS["reloc_frames"]:
+        missed.append(f"relocalised {agg['reloc_frames']} frames after the blackout > {TARGETS['reloc_frames']}")
+    return missed
 
-    print(f"\nlocalization module benchmark: {len(results)} sequences × {frames} frames; load average at start "
-          f"{load[0]:.1f} on {os.cpu_count()} cores (other work shares the CPU: times are inflated)")
-    for r in results:
-        name = r["sequence"]
-        table(f"Table 1 — translational RPE per frame, {name}",
-              [("before scaling (SLAM units)", r["rpe_before"]["trans_m"], None),
-               ("after scaling (m)", r.get("rpe_after", {}).get("trans_m"), None)], "", ".5f")
-        table(f"Table 2 — rotational RPE per frame, {name}",
-              [("before scaling", r["rpe_before"]["rot_deg"], None),
-               ("after scaling", r.get("rpe_after", {}).get("rot_deg"), None)], "°", ".4f")
-    print(f"\n{'sequence':28s} {'tracked':>8s} {'ATE sim3':>9s} {'ATE se3':>9s} {'RPE t':>9s} {'RPE r':>7s} "
-          f"{'scale err':>10s} {'paper err':>10s} {'med ms':>7s} {'p95 ms':>7s} {'cpu ms':>7s} {'RSS MiB':>8s}")
-    for r in results:
-        s = r["summary"]
-        se3 = r.get("ate_se3", {}).get("rmse")
-        rpe_t = r.get("rpe_after", r["rpe_before"])["trans_m"]["rmse"]
-        rpe_r = r["rpe_before"]["rot_deg"]["rmse"]
-        se = r.get("scale_err")
-        pe = r.get("scale_paper_err")
-        print(f"{r['sequence']:28s} {s['tracked_fraction']:8.1%} {r['ate_sim3']['rmse']:9.4f} "
-              f"{se3 if se3 is not None else float('nan'):9.4f} {rpe_t:9.5f} {rpe_r:7.3f} "
-              f"{se if se is not None else float('nan'):+10.2%} {pe if pe is not None else float('nan'):+10.2%} "
-              f"{s['median_ms']:7.1f} {s['p95_ms']:7.1f} {s['median_cpu_ms']:7.1f} {s['peak_rss_mib']:8.0f}")
-    print(f"\nblackout ({blackout['sequence']}, 30 black frames at {start}): relocalised "
-          f"{blackout['reloc_frames']} frames after the picture returned; lost frames outside the blackout: "
-          f"{blackout['lost_outside_blackout']}")
-    agg = {
+
+def summary_row(name: str, r: dict) -> str:
+    s = r["summary"]
+    se3 = r.get("ate_se3", {}).get("rmse")
+    rpe = r.get("rpe_after", r["rpe_before"])
+    se, pe = r.get("scale_err"), r.get("scale_paper_err")
+    nan = float("nan")
+    return (f"{name:26s} {s['tracked_fraction']:8.1%} {s['states'].get('init', 0):5d} {s['states'].get('lost', 0):5d} "
+            f"{r['ate_sim3']['rmse'] * 1000:9.2f} {(se3 if se3 is not None else nan) * 1000:8.2f} "
+            f"{rpe['trans_m']['rmse'] * 1000:8.3f} {r['rpe_before']['rot_deg']['rmse']:7.3f} "
+            f"{se if se is not None else nan:+9.2%} {pe if pe is not None else nan:+9.2%} "
+            f"{s['scale_frame'] if s['scale_frame'] is not None else -1:6d} "
+            f"{s['median_ms']:7.1f} {s['p95_ms']:7.1f} {s['median_cpu_ms']:7.1f}")
+
+
+def aggregate(results: list[dict], blackouts: list[dict]) -> dict:
+    reloc = [b["reloc_frames"] for b in blackouts]
+    return {
         "ate_sim3_m_max": max(r["ate_sim3"]["rmse"] for r in results),
         "ate_se3_m_max": max((r["ate_se3"]["rmse"] for r in results if "ate_se3" in r), default=None),
         "rpe_trans_m_max": max(r.get("rpe_after", r["rpe_before"])["trans_m"]["rmse"] for r in results),
@@ -164,16 +149,80 @@ def main() -> int:
         "median_ms": float(np.median([r["summary"]["median_ms"] for r in results])),
         "median_cpu_ms": float(np.median([r["summary"]["median_cpu_ms"] for r in results])),
         "tracked_fraction_min": min(r["summary"]["tracked_fraction"] for r in results),
+        "tracked_fraction_median": float(np.median([r["summary"]["tracked_fraction"] for r in results])),
+        "lost_frames": sum(r["summary"]["states"].get("lost", 0) for r in results),
         "uncalibrated": [r["sequence"] for r in results if "scale" not in r],
-        "reloc_frames": blackout["reloc_frames"],
+        # The worst relocalisation over the blackout runs (None: one never relocalised, or none ran).
+        "reloc_frames": (None if None in reloc else max(reloc)) if reloc else None,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
-    print("\nworst over sequences vs targets:")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="one seed, 300 frames")
+    ap.add_argument("--frames", type=int, help="frames per sequence (default 600, quick 300)")
+    ap.add_argument("--seeds", type=int, nargs="+", help="seeds (default 1 2 3, quick 1); seed → room: "
+                    + ", ".join(f"{k} → {v}" for k, v in ROOMS.items()))
+    ap.add_argument("--trajectories", nargs="+", choices=TRAJECTORIES, default=list(TRAJECTORIES))
+    ap.add_argument("--blackout-trajectories", nargs="*", choices=TRAJECTORIES, default=["orbit"],
+                    help="trajectories (first seed) run again with a 1 s blackout; none to skip")
+    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "slam.json")
+    ap.add_argument("--inline-mapping", action="store_true",
+                    help="local mapping on the tracking thread (reproducible A/B runs; times not comparable)")
+    ap.add_argument("--brief", action="store_true", help="leave out the paper's Tables 1-2 per sequence")
+    args = ap.parse_args()
+    frames = args.frames or (300 if args.quick else 600)
+    seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
+    threaded = not args.inline_mapping
+    args.cache.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()
+    results = []
+    for trajectory in args.trajectories:
+        for seed in seeds:
+            path = render(args.cache, trajectory, seed, frames)
+            print(f"{path.name}", file=sys.stderr)
+            results.append(run_one(path, threaded=threaded))
+    start = min(150, frames // 3)
+    blackouts = []
+    for trajectory in args.blackout_trajectories:
+        path = render(args.cache, trajectory, seeds[0], frames)
+        print(f"{path.name} with a 1 s blackout at frame {start}", file=sys.stderr)
+        blackouts.append(run_one(path, (start, 30), threaded=threaded))
+
+    print(f"\nlocalization module benchmark: {len(results)} sequences × {frames} frames, "
+          f"{'threaded' if threaded else 'inline'} mapping; load average at start {load[0]:.1f} on "
+          f"{os.cpu_count()} cores (other work shares the CPU: times are inflated)")
+    if not args.brief:
+        for r in results:
+            name = r["sequence"]
+            table(f"Table 1 — translational RPE per frame, {name}",
+                  [("before scaling (SLAM units)", r["rpe_before"]["trans_m"], None),
+                   ("after scaling (m)", r.get("rpe_after", {}).get("trans_m"), None)], "", ".5f")
+            table(f"Table 2 — rotational RPE per frame, {name}",
+                  [("before scaling", r["rpe_before"]["rot_deg"], None),
+                   ("after scaling", r.get("rpe_after", {}).get("rot_deg"), None)], "°", ".4f")
+    print("\nper sequence (ATE and RPE translation in mm; RPE after scaling, per frame at 30 Hz):")
+    print(f"{'sequence':26s} {'tracked':>8s} {'init':>5s} {'lost':>5s} {'ATE sim3':>9s} {'ATE se3':>8s} "
+          f"{'RPE t':>8s} {'RPE r°':>7s} {'scale err':>9s} {'paper err':>9s} {'@frame':>6s} "
+          f"{'med ms':>7s} {'p95 ms':>7s} {'cpu ms':>7s}")
+    for r in results:
+        print(summary_row(r["sequence"], r))
+    for b in blackouts:
+        print(f"blackout ({b['sequence']}, 30 black frames at {start}): relocalised {b['reloc_frames']} frames "
+              f"after the picture returned; lost frames outside the blackout: {b['lost_outside_blackout']}")
+    agg = aggregate(results, blackouts)
+    print("\naggregate over sequences (worst, unless named median):")
     for k, v in agg.items():
-        print(f"  {k:22s} {v}")
+        print(f"  {k:24s} {v}")
+    missed = check(agg)
+    print("targets: all met" if not missed else "targets missed: " + "; ".join(missed))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"frames": frames, "seeds": seeds, "load_average": load, "targets": TARGETS,
-                                    "aggregate": agg, "sequences": results, "blackout": blackout}, indent=1))
+    args.out.write_text(json.dumps({"frames": frames, "seeds": seeds, "threaded_mapping": threaded,
+                                    "load_average": load, "targets": TARGETS, "aggregate": agg,
+                                    "sequences": results, "blackout": blackouts[0] if blackouts else None,
+                                    "blackouts": blackouts, "missed": missed}, indent=1))
     print(f"\nwrote {args.out}")
     return 0
 

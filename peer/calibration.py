@@ -11,6 +11,11 @@ estimates of the SLAM-to-metre scale are computed from one frame:
   the map points, refitted without the points that disagree, gives the scale. Tens of
   points and two rounds of outlier rejection make it insensitive to the odd wrong match
   that can ruin the two-point formula.
+
+A view of the marker is kept as marker-plane coordinates paired with map point ids
+(`observe`), not as positions: the map may be too young to calibrate when the marker is in
+view, and by the time local bundle adjustment has settled it the camera may have moved on.
+`MarkerView.estimate` then measures the scale against the map points' current positions.
 """
 
 from __future__ import annotations
@@ -66,8 +71,8 @@ class MarkerCalibrator:
         self.min_inliers = min_inliers
         self.min_points = min_points
 
-    def paper_estimate(self, track_result) -> float | None:
-        """The paper's formula on the two best marker↔map-point correspondences."""
+    def _paper_pair(self, track_result) -> tuple[np.ndarray, np.ndarray] | None:
+        """Indices (marker keypoint, tracked point) of the two best correspondences, or None."""
         desc = getattr(track_result, "descriptors", None)
         if desc is None or len(desc) < 2:
             return None
@@ -80,40 +85,60 @@ class MarkerCalibrator:
             p = self.kps[m.queryIdx]
             P = track_result.points_S[m.trainIdx]
             # The pair must span some distance, or the ratio is all noise.
-            if best and (np.linalg.norm(p - best[0][0]) < 0.05 * self.width_px or np.linalg.norm(P - best[0][1]) == 0):
+            if best and (np.linalg.norm(p - self.kps[best[0][0]]) < 0.05 * self.width_px
+                         or np.linalg.norm(P - track_result.points_S[best[0][1]]) == 0):
                 continue
-            best.append((p, P))
+            best.append((m.queryIdx, m.trainIdx))
             if len(best) == 2:
                 break
         if len(best) < 2:
             return None
-        d_physic = self.m_per_px * float(np.linalg.norm(best[0][0] - best[1][0]))
-        d_slam = float(np.linalg.norm(best[0][1] - best[1][1]))
+        return np.array([b[0] for b in best]), np.array([b[1] for b in best])
+
+    def paper_formula(self, marker_px: np.ndarray, P: np.ndarray) -> float | None:
+        """D_physic = W_physic / W_pixel · ‖p1 − p2‖, scale = D_physic / ‖P1 − P2‖."""
+        d_physic = self.m_per_px * float(np.linalg.norm(marker_px[0] - marker_px[1]))
+        d_slam = float(np.linalg.norm(P[0] - P[1]))
         return d_physic / d_slam if d_slam > 0 else None
 
-    def estimate(self, image_bgr: np.ndarray, track_result, intrinsics) -> ScaleEstimate:
-        paper = self.paper_estimate(track_result) if track_result.state == "ok" else None
-        empty = ScaleEstimate(paper, None, 0)
-        if track_result.state != "ok" or len(track_result.points_S) < self.min_points:
-            return empty
+    def paper_estimate(self, track_result) -> float | None:
+        """The paper's formula on the two best marker↔map-point correspondences."""
+        pair = self._paper_pair(track_result)
+        if pair is None:
+            return None
+        return self.paper_formula(self.kps[pair[0]], track_result.points_S[pair[1]])
+
+    def observe(self, image_bgr: np.ndarray, track_result, intrinsics) -> MarkerView:
+        """The marker in one tracked frame: marker-plane points (metres) and the map points on them."""
+        view = MarkerView(self, np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3)))
+        if track_result.state != "ok":
+            return view
+        pair = self._paper_pair(track_result)
+        ids = np.asarray(getattr(track_result, "point_ids", np.zeros(0, np.int64)), np.int64)
+        has_ids = len(ids) == len(track_result.points_S)
+        if pair is not None:
+            view.paper_px = self.kps[pair[0]]
+            view.paper_P = np.asarray(track_result.points_S, np.float64)[pair[1]]
+            view.paper_ids = ids[pair[1]] if has_ids else None
+        if len(track_result.points_S) < self.min_points:
+            return view
         gray = image_bgr if image_bgr.ndim == 2 else cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
         kps, desc = self.frame_orb.detectAndCompute(gray, None)
         if desc is None or len(kps) < self.min_inliers:
-            return empty
+            return view
         K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1]], float)
         dist = getattr(intrinsics, "dist", None)
         pts = undistort_pixels(cv2.KeyPoint.convert(kps), K, dist)
         a, b = knn_ratio(self.desc, desc, ratio=0.8, th=80)
-        empty.n_matches = len(a)
+        view.n_matches = len(a)
         if len(a) < self.min_inliers:
-            return empty
+            return view
         H, mask = cv2.findHomography(self.kps[a], pts[b], cv2.RANSAC, 3.0, maxIters=2000, confidence=0.999)
         if H is None or mask is None:
-            return empty
-        n_inl = int(mask.sum())
-        empty.n_inliers = n_inl
-        if n_inl < self.min_inliers:
-            return empty
+            return view
+        view.n_inliers = int(mask.sum())
+        if view.n_inliers < self.min_inliers:
+            return view
         # Tracked keypoints inside the marker, taken back to marker pixels through H⁻¹.
         uv = np.asarray(track_result.keypoints, np.float64)
         back = cv2.perspectiveTransform(uv.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(-1, 2)
@@ -122,18 +147,54 @@ class MarkerCalibrator:
             (back[:, 0] > margin * self.width_px) & (back[:, 0] < (1 - margin) * self.width_px)
             & (back[:, 1] > margin * self.height_px) & (back[:, 1] < (1 - margin) * self.height_px)
         )
-        q = back[inside] * self.m_per_px
-        P = np.asarray(track_result.points_S, np.float64)[inside]
-        n = len(q)
-        empty.n_pairs = n
-        if n < self.min_points:
-            return empty
+        view.q = back[inside] * self.m_per_px
+        view.P = np.asarray(track_result.points_S, np.float64)[inside]
+        view.point_ids = ids[inside] if has_ids else np.full(int(inside.sum()), -1, np.int64)
+        return view
+
+    def estimate(self, image_bgr: np.ndarray, track_result, intrinsics) -> ScaleEstimate:
+        """Both estimates from one tracked frame, against the map points as that frame saw them."""
+        return self.observe(image_bgr, track_result, intrinsics).estimate()
+
+
+@dataclass
+class MarkerView:
+    """What one frame saw of the marker; `estimate(positions)` turns it into a scale."""
+    calibrator: MarkerCalibrator
+    q: np.ndarray  # (N,2) marker-plane coordinates, metres, of tracked keypoints inside the marker
+    point_ids: np.ndarray  # (N,) their map point ids (-1 where unknown)
+    P: np.ndarray  # (N,3) those map points' positions when the frame was tracked
+    n_matches: int = 0  # marker↔frame ORB matches
+    n_inliers: int = 0  # homography inliers among them
+    paper_px: np.ndarray | None = None  # (2,2) marker pixels of the paper's two best correspondences
+    paper_P: np.ndarray | None = None  # (2,3) their map points as seen then
+    paper_ids: np.ndarray | None = None  # (2,) their map point ids
+
+    @property
+    def n_points(self) -> int:
+        return len(self.q)
+
+    def estimate(self, positions=None) -> ScaleEstimate:
+        """The scale of this view; `positions(ids) -> (P (n,3), valid (n,))` gives the map's current
+        point positions (None: the positions the frame saw)."""
+        cal = self.calibrator
+        q, P = self.q, self.P
+        paper_P = self.paper_P
+        if positions is not None:
+            P, valid = positions(self.point_ids)
+            q, P = q[valid], P[valid]
+            if self.paper_ids is not None:
+                pp, pv = positions(self.paper_ids)
+                paper_P = pp if pv.all() else None
+        paper = cal.paper_formula(self.paper_px, paper_P) if paper_P is not None else None
+        est = ScaleEstimate(paper, None, len(q), self.n_matches, self.n_inliers)
+        if len(q) < cal.min_points:
+            return est
         scale, used = fit_marker_scale(q, P)
-        empty.n_pairs = int(used.sum())
-        if scale is None or empty.n_pairs < self.min_points:
-            return empty
-        empty.robust = scale
-        return empty
+        est.n_pairs = int(used.sum())
+        if scale is not None and est.n_pairs >= cal.min_points:
+            est.robust = scale
+        return est
 
 
 def fit_marker_scale(q: np.ndarray, P: np.ndarray, rounds: int = 4) -> tuple[float | None, np.ndarray]:

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from peer.calibration import MarkerCalibrator
+from peer.calibration import MarkerCalibrator, MarkerView
 from peer.slam import Settings, System
 from shared.datasets import load_camera, open_source, write_tum
 from shared.errors import UserError
@@ -29,8 +29,13 @@ from shared.errors import UserError
 CALIBRATION_FRAMES = 5
 CALIBRATION_MIN_POINTS = 15
 CALIBRATION_EVERY = 3
-# A young map (just initialised, not yet refined by local BA) has a scale that still moves.
+# A young map (just initialised, not yet refined by local BA) has a scale that still moves:
+# the marker views are kept (map point ids, not positions) and measured against the map
+# once it has this many keyframes.
 CALIBRATION_MIN_KEYFRAMES = 5
+# Frames without a new marker view after which the marker is taken to have left the view,
+# and the views at hand are used.
+CALIBRATION_MARKER_GONE = 30
 
 
 @dataclass
@@ -87,7 +92,7 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
                    total: int | None = None, progress: bool = False, viz=None) -> SequenceRun:
     """Track `(t, image)` pairs; calibrate the scale once from the marker when one is given."""
     run = SequenceRun()
-    collected: list = []
+    views: list[tuple[int, MarkerView]] = []
     t_start = time.perf_counter()
     for i, (t, image) in enumerate(frames):
         r = system.track(image, t)
@@ -96,15 +101,17 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
         run.states.append(r.state)
         run.ms.append(r.ms)
         run.cpu_ms.append(r.cpu_ms)
-        if (calibrator is not None and run.scale is None and r.state == "ok" and i % CALIBRATION_EVERY == 0
-                and system.n_keyframes >= CALIBRATION_MIN_KEYFRAMES):
-            est = calibrator.estimate(image, r, intrinsics)
-            if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
-                collected.append(est)
-                run.scale_estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
-                                            "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
-            if len(collected) >= CALIBRATION_FRAMES:
-                _calibrate(run, system, collected, i + 1)
+        if calibrator is not None and run.scale is None:
+            if r.state == "ok" and i % CALIBRATION_EVERY == 0:
+                view = calibrator.observe(image, r, intrinsics)
+                if view.n_points >= CALIBRATION_MIN_POINTS:
+                    views.append((i, view))
+                    del views[:-CALIBRATION_FRAMES]
+            if (views and system.n_keyframes >= CALIBRATION_MIN_KEYFRAMES
+                    and (len(views) >= CALIBRATION_FRAMES or i - views[-1][0] >= CALIBRATION_MARKER_GONE)):
+                # Views that gave nothing (their points culled since) are not tried again.
+                _calibrate(run, system, views, i + 1)
+                views.clear()
         if viz is not None:
             viz.write(draw(image, r, run.scale))
         if progress and (i % 10 == 0 or (total is not None and i + 1 == total)):
@@ -117,18 +124,40 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
                   f"median {np.median(run.ms):.1f} ms{scale}   ", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
-    if run.scale is None and collected:
-        # The marker left the view before enough frames were collected: use those we have.
-        _calibrate(run, system, collected, len(run.states))
+    if run.scale is None and views:
+        # The sequence ended before the map was old enough: use the views there are.
+        system.mapper.wait_idle()
+        _calibrate(run, system, views, len(run.states))
     system.mapper.wait_idle()
     run.n_keyframes = system.n_keyframes
     run.n_points = system.n_points
     return run
 
 
-def _calibrate(run: SequenceRun, system: System, collected: list, frame: int) -> None:
-    robust = float(np.median([e.robust for e in collected]))
-    papers = [e.paper for e in collected if e.paper is not None]
+def map_positions(system: System, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Current positions (n,3) of map points `ids` (following fusions) and which still exist (n,)."""
+    m = system.map
+    with m.lock:
+        cur = m.resolve(np.asarray(ids, np.int64))
+        valid = cur >= 0
+        P = m.pos[cur.clip(0)].copy()
+    return P, valid
+
+
+def _calibrate(run: SequenceRun, system: System, views: list[tuple[int, MarkerView]], frame: int) -> None:
+    """Apply the median scale of the marker views against the map as it is now (no scale when
+    none of them gives an estimate any more)."""
+    estimates = []
+    for i, view in views:
+        est = view.estimate(lambda ids: map_positions(system, ids))
+        if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
+            estimates.append(est)
+            run.scale_estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
+                                        "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
+    if not estimates:
+        return
+    robust = float(np.median([e.robust for e in estimates]))
+    papers = [e.paper for e in estimates if e.paper is not None]
     run.scale_robust = robust
     run.scale_paper = float(np.median(papers)) if papers else None
     run.scale = robust

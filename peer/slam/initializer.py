@@ -4,6 +4,14 @@ A homography and an essential matrix are fitted in parallel; the score ratio
 R_H = S_H / (S_H + S_F) picks the model (a planar or low-parallax scene favours H), its
 motion hypotheses are triangulated, and one wins only if it is clearly best, has enough
 parallax and puts points in front of both cameras.
+
+A plane seen from two views has two physically valid homography decompositions that
+explain every point equally well (ORB-SLAM2 then waits for non-planar structure). A user
+pointing the camera at a marker on a bare table sees nothing else, often until the marker
+has left the view. The two solutions differ in the plane normal, though: the true normal
+(in the reference camera) is the same for every later frame, while the false one follows
+the direction of motion. So the initializer remembers the plausible normals of earlier
+frames against the same reference and lets that history break the tie.
 """
 
 from __future__ import annotations
@@ -98,16 +106,57 @@ def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
     return consistent, good_par, X, float(np.degrees(np.arccos(np.clip(cs[idx], -1, 1))))
 
 
+# Plane normals from fewer degrees of parallax than this are too noisy to vote.
+NORMAL_MIN_PARALLAX_DEG = 1.0
+# Two normals within this angle are the same plane.
+NORMAL_MATCH_DEG = 8.0
+# Earlier frames that must single out one of two ambiguous normals before it is believed.
+NORMAL_MIN_VOTES = 3
+NORMAL_HISTORY = 90
+
+
+@dataclass
+class _Hypothesis:
+    n_good: int  # triangulated in front of both views with parallax
+    parallax: float
+    R: np.ndarray
+    t: np.ndarray
+    good: np.ndarray
+    X: np.ndarray
+    n_consistent: int
+    normal: np.ndarray | None = None  # plane normal in view 1 (homography hypotheses only)
+
+
+def _keys(p: np.ndarray) -> np.ndarray:
+    """One integer per reference keypoint (sub-pixel position), to recognise the reference frame."""
+    q = np.round(np.asarray(p, np.float64) * 64.0).astype(np.int64)
+    return q[:, 0] * (1 << 24) + q[:, 1]
+
+
 class Initializer:
     def __init__(self, K: np.ndarray, min_parallax_deg: float = 1.0, min_triangulated: int = 50):
         self.K = K
         self.min_parallax = min_parallax_deg
         self.min_triangulated = min_triangulated
+        self._ref_keys = np.zeros(0, np.int64)
+        # Per earlier frame against the current reference: unit normals (k,3) of its plausible
+        # homography hypotheses.
+        self._normals: list[np.ndarray] = []
+
+    def _follow_reference(self, p1: np.ndarray) -> None:
+        """Forget the normal history when the caller has moved on to another reference frame."""
+        keys = _keys(p1)
+        if len(self._ref_keys) == 0 or np.isin(keys, self._ref_keys).mean() < 0.5:
+            self._normals.clear()
+            self._ref_keys = np.unique(keys)
+        else:
+            self._ref_keys = np.union1d(self._ref_keys, keys)
 
     def initialize(self, p1: np.ndarray, p2: np.ndarray) -> TwoViewResult | None:
         K = self.K
         if len(p1) < 8:
             return None
+        self._follow_reference(p1)
         # Without image motion there is nothing to triangulate (and the solvers degenerate).
         if np.median(np.linalg.norm(p2 - p1, axis=1)) < 1.0:
             return None
@@ -132,30 +181,57 @@ class Initializer:
             return self._from_e(E, p1, p2, inl_f)
         return None
 
-    def _select(self, candidates, p1, p2, inliers, model, second_ratio):
-        results = []
-        for R, t in candidates:
+    def _hypotheses(self, candidates, p1, p2, inliers) -> list[_Hypothesis]:
+        out = []
+        for R, t, normal in candidates:
             consistent, good, X, par = check_rt(R, t.ravel(), p1, p2, inliers, self.K)
-            results.append((int(good.sum()), par, R, t.ravel(), good, X, int(consistent.sum())))
-        # The hypotheses compete on points triangulated in front with parallax; the winner
-        # must also explain almost all inliers (far points counted, as ORB-SLAM2 does).
-        results.sort(key=lambda r: -r[0])
-        best = results[0]
-        n_inl = int(inliers.sum())
-        min_good = max(int(0.9 * n_inl), self.min_triangulated)
-        if best[6] < min_good or best[1] < self.min_parallax or best[0] < self.min_triangulated:
+            out.append(_Hypothesis(int(good.sum()), par, R, t.ravel(), good, X, int(consistent.sum()), normal))
+        # The hypotheses compete on points triangulated in front with parallax.
+        out.sort(key=lambda h: -h.n_good)
+        return out
+
+    def _accept(self, best: _Hypothesis, inliers, model) -> TwoViewResult | None:
+        # The winner must also explain almost all inliers (far points counted, as ORB-SLAM2 does).
+        min_good = max(int(0.9 * int(inliers.sum())), self.min_triangulated)
+        if best.n_consistent < min_good or best.parallax < self.min_parallax or best.n_good < self.min_triangulated:
             return None
-        if len(results) > 1 and results[1][0] > second_ratio * best[0]:
-            return None
-        idx = np.flatnonzero(best[4])
-        return TwoViewResult(best[2], best[3], best[5][idx], idx, model, best[1])
+        idx = np.flatnonzero(best.good)
+        return TwoViewResult(best.R, best.t, best.X[idx], idx, model, best.parallax)
 
     def _from_h(self, H, p1, p2, inliers):
-        n, Rs, ts, _normals = cv2.decomposeHomographyMat(H, self.K)
-        cands = [(Rs[i], ts[i]) for i in range(n)]
-        return self._select(cands, p1, p2, inliers, "H", 0.75)
+        n, Rs, ts, normals = cv2.decomposeHomographyMat(H, self.K)
+        cands = [(Rs[i], ts[i], normals[i].ravel() / np.linalg.norm(normals[i])) for i in range(n)]
+        hyps = self._hypotheses(cands, p1, p2, inliers)
+        top = hyps[0]
+        if top.n_good < self.min_triangulated:
+            return None
+        plausible = [h for h in hyps if h.n_good > 0.75 * top.n_good]
+        best = self._vote(plausible) if len(plausible) > 1 else top
+        if top.parallax >= NORMAL_MIN_PARALLAX_DEG:
+            self._normals.append(np.stack([h.normal for h in plausible]))
+            del self._normals[:-NORMAL_HISTORY]
+        return None if best is None else self._accept(best, inliers, "H")
+
+    def _vote(self, plausible: list[_Hypothesis]) -> _Hypothesis | None:
+        """The one plausible hypothesis whose plane normal earlier frames single out, if any."""
+        cos_match = np.cos(np.radians(NORMAL_MATCH_DEG))
+        N = np.stack([h.normal for h in plausible])
+        votes = np.zeros(len(plausible), int)
+        for earlier in self._normals:
+            near = (N @ earlier.T >= cos_match).any(axis=1)
+            # A frame moving the same way as this one keeps both normals: it tells nothing.
+            if near.sum() == 1:
+                votes[near] += 1
+        winner = int(np.argmax(votes))
+        others = np.delete(votes, winner)
+        if votes[winner] >= NORMAL_MIN_VOTES and others.max() * 4 <= votes[winner]:
+            return plausible[winner]
+        return None
 
     def _from_e(self, E, p1, p2, inliers):
         R1, R2, t = cv2.decomposeEssentialMat(E)
-        cands = [(R1, t), (R1, -t), (R2, t), (R2, -t)]
-        return self._select(cands, p1, p2, inliers, "F", 0.7)
+        cands = [(R1, t, None), (R1, -t, None), (R2, t, None), (R2, -t, None)]
+        hyps = self._hypotheses(cands, p1, p2, inliers)
+        if len(hyps) > 1 and hyps[1].n_good > 0.7 * hyps[0].n_good:
+            return None
+        return self._accept(hyps[0], inliers, "F")
