@@ -10,10 +10,11 @@ and sends each request to the next live worker in turn on its own key, starting 
 offset taken from a hash of the peer id so that peers spread over the workers. Zenoh
 alone, on the shared key `coplanar/depth/<model>`, keeps one session's queries on one
 worker; the shared key is used only while no worker token is known (older workers
-announce none). A worker that timed out or answered an error is skipped for
-`suspend_s` (SUSPEND_S), and returns sooner when it answers (a late reply) or its token re-appears; a
-token's DELETE removes it at once and cuts short the request waiting on it, which is
-then sent to the next worker unless a newer frame is waiting. A refusal (busy, stale,
+announce none, and a client that knows a token leaves them out). A worker that timed
+out or answered an error is skipped for `suspend_s` (SUSPEND_S), and returns sooner when
+it answers (a late reply) or its token re-appears; a token's DELETE removes it at once
+and cuts short the request waiting on it, which is then sent to the next worker unless
+a newer frame is waiting. A refusal (busy, stale,
 shutting down), or a deadline passed while another worker is ready, sends the request to
 that one instead (cover); with no other worker ready the client waits on, as follows.
 
