@@ -110,3 +110,53 @@ def test_bundle_adjustment_refines_poses_and_points():
     assert np.median(np.linalg.norm(Xo - X, axis=1)) < np.median(np.linalg.norm(X0 - X, axis=1)) / 2
     assert np.median(chi2[25:]) < 3.0
     assert np.array_equal(poses[:2], noisy[:2])
+
+
+def test_batched_point_update_picks_the_median_descriptor_and_mean_normal():
+    from peer.slam.map import Map
+
+    class _Frame:
+        def __init__(self, i, desc):
+            self.id, self.t = i, float(i)
+            self.kps = np.tile([[320.0, 240.0]], (len(desc), 1))
+            self.kps_raw = self.kps
+            self.octave = np.arange(len(desc)) % 3
+            self.angle = np.zeros(len(desc))
+            self.desc = desc
+
+    rng = np.random.default_rng(3)
+    n_pts, n_kf = 40, 6
+    base = rng.integers(0, 256, (n_pts, 32), dtype=np.uint8)
+    m = Map(1.2, 8)
+    kfs = []
+    for k in range(n_kf):
+        noisy = base ^ (rng.random((n_pts, 32)) < 0.05 * (k + 1)).astype(np.uint8) * rng.integers(1, 256, (n_pts, 32),
+                                                                                                  dtype=np.uint8)
+        T = np.eye(4)
+        T[:3, 3] = rng.normal(size=3)
+        kf = m.new_keyframe(_Frame(k, noisy), T)
+        m.add_keyframe(kf)
+        kfs.append(kf)
+    pids = []
+    for j in range(n_pts):
+        seen = [k for k in range(n_kf) if rng.random() < 0.7] or [0]
+        pid = m.add_point(rng.normal(size=3) + [0, 0, 5], kfs[seen[0]], j)
+        for k in seen[1:]:
+            m.add_observation(pid, kfs[k], j)
+        pids.append(pid)
+    m.update_points(np.asarray(pids))
+    for pid in pids:
+        obs = sorted(m.obs[pid].items())
+        descs = np.stack([kfs[k].desc[i] for k, i in obs])
+        if len(descs) >= 3:
+            med = np.sort(hamming_matrix(descs, descs), axis=1)[:, (len(descs) - 1) // 2]
+            # Any descriptor with the least median distance is right (ties may go either way).
+            assert any(np.array_equal(m.desc[pid], d) for d in descs[med == med.min()])
+        else:
+            assert np.array_equal(m.desc[pid], descs[-1])
+        v = np.stack([m.pos[pid] - kfs[k].center for k, _ in obs])
+        n = (v / np.linalg.norm(v, axis=1, keepdims=True)).mean(axis=0)
+        assert np.allclose(m.normal[pid], n / np.linalg.norm(n))
+        ref = kfs[m.ref_kf[pid]]
+        level = ref.octave[m.obs[pid][ref.id]]
+        assert np.isclose(m.max_d[pid], np.linalg.norm(m.pos[pid] - ref.center) * 1.2**level)

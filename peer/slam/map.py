@@ -13,7 +13,7 @@ from collections import Counter
 
 import numpy as np
 
-from .matcher import KeypointIndex, hamming_matrix
+from .matcher import KeypointIndex, hamming_pairs
 
 
 class KeyFrame:
@@ -66,7 +66,6 @@ class Map:
         self.n = 0
         self._alloc(capacity)
         self.obs: list[dict[int, int]] = []
-        self.ref_kf: list[int] = []
         # Covisibility weights (shared map points) kept up to date on every observation change.
         self.covis: dict[int, Counter[int]] = {}
         # Bumped when the whole map changes frame (scale calibration): results computed from
@@ -91,6 +90,7 @@ class Map:
         grow("bad", (), bool, True)
         grow("first_kf", (), np.int64, -1)
         grow("replaced", (), np.int64, -1)
+        grow("ref_kf", (), np.int64, -1)
         self.cap = cap
 
     # -- keyframes -------------------------------------------------------------------------
@@ -140,7 +140,7 @@ class Map:
         self.found[pid] = 1
         self.first_kf[pid] = kf.id
         self.obs.append({})
-        self.ref_kf.append(kf.id)
+        self.ref_kf[pid] = kf.id
         self.add_observation(pid, kf, kp_idx)
         return pid
 
@@ -188,7 +188,11 @@ class Map:
                 kf.mp[idx] = -1
 
     def replace(self, pid: int, by: int) -> None:
-        """Fuse duplicate `pid` into `by` (observations move, `pid` turns bad)."""
+        """Fuse duplicate `pid` into `by` (observations move, `pid` turns bad).
+
+        The caller refreshes `by`'s descriptor and viewing data (`update_points`), once for
+        all the fusions of a step.
+        """
         if pid == by or self.bad[pid] or self.bad[by]:
             return
         moved = list(self.obs[pid].items())
@@ -201,79 +205,92 @@ class Map:
         self.found[by] += self.found[pid]
         self.bad[pid] = True
         self.replaced[pid] = by
-        self.update_descriptor(by)
-        self.update_normal_depth(by)
 
-    def update_normal_depth(self, pid: int) -> None:
-        obs = self.obs[pid]
-        if not obs:
-            return
-        p = self.pos[pid]
-        normals = []
-        for kf_id in obs:
-            kf = self.keyframes.get(kf_id)
-            if kf is None:
+    def gather(self, pids: np.ndarray, *fields: str) -> tuple[np.ndarray, ...]:
+        """Every observation of `pids`, read from the keyframes' point slots (kept equal to `obs`).
+
+        Returns (row into `pids`, keyframe id, keypoint index, then per observation the
+        named KeyFrame arrays, e.g. "desc", "octave", "kps"), grouped by keyframe: a few
+        array operations per keyframe instead of Python work per observation.
+        """
+        where = np.full(self.n, -1, np.int64)
+        where[pids] = np.arange(len(pids))
+        rows, kf_ids, kps = [], [], []
+        values: list[list[np.ndarray]] = [[] for _ in fields]
+        for kf in self.keyframes.values():
+            j = np.flatnonzero(kf.mp >= 0)
+            r = where[kf.mp[j]]
+            hit = r >= 0
+            if not hit.any():
                 continue
-            v = p - kf.center
-            normals.append(v / max(np.linalg.norm(v), 1e-12))
-        ref = self.keyframes.get(self.ref_kf[pid])
-        if ref is None or not normals:
-            return
-        n = np.mean(normals, axis=0)
-        self.normal[pid] = n / max(np.linalg.norm(n), 1e-12)
-        dist = np.linalg.norm(p - ref.center)
-        level = ref.octave[obs[ref.id]] if ref.id in obs else 0
-        self.max_d[pid] = dist * self.scale_factor**level
-        self.min_d[pid] = self.max_d[pid] / self.scale_factor ** (self.n_levels - 1)
+            j = j[hit]
+            rows.append(r[hit])
+            kf_ids.append(np.full(len(j), kf.id, np.int64))
+            kps.append(j)
+            for out, name in zip(values, fields, strict=True):
+                out.append(getattr(kf, name)[j])
+        if not rows:
+            # No observation at all: empty arrays (callers test the row count first).
+            return tuple(np.zeros(0, np.int64) for _ in range(3 + len(fields)))
+        return (np.concatenate(rows), np.concatenate(kf_ids), np.concatenate(kps),
+                *(np.concatenate(v) for v in values))
 
-    def update_normal_depth_many(self, pids: np.ndarray) -> None:
-        """Vectorised `update_normal_depth` for many points (after bundle adjustment)."""
+    def update_points(self, pids: np.ndarray, descriptors: bool = True) -> None:
+        """Refresh viewing normal, scale-invariance distances and (optionally) descriptor of `pids`."""
+        pids = np.unique(np.asarray(pids, np.int64))
+        pids = pids[~self.bad[pids]]
         if len(pids) == 0:
             return
-        n_ids = self.next_kf_id
-        centers = np.zeros((n_ids, 3))
-        alive = np.zeros(n_ids, bool)
+        rows, kf_ids, _kps, desc, octave = self.gather(pids, "desc", "octave")
+        if len(rows) == 0:
+            return
+        if descriptors:
+            self._update_descriptors(pids, rows, desc)
+        self._update_normal_depth(pids, rows, kf_ids, octave)
+
+    def _update_descriptors(self, pids: np.ndarray, rows: np.ndarray, desc: np.ndarray) -> None:
+        """Per point, the observation descriptor with the least median distance to the others (ORB-SLAM2)."""
+        order = np.argsort(rows, kind="stable")
+        rows, desc = rows[order], desc[order]
+        counts = np.bincount(rows, minlength=len(pids))
+        starts = np.cumsum(counts) - counts
+        # All pairs within each point's run: observation a against every b of the same point.
+        k = counts[rows]
+        a = np.repeat(np.arange(len(rows)), k)
+        row_start = np.cumsum(k) - k
+        b = np.repeat(starts[rows], k) + (np.arange(len(a)) - np.repeat(row_start, k))
+        d = hamming_pairs(desc[a], desc[b])
+        d = d[np.lexsort((d, a))]
+        median = d[row_start + (k - 1) // 2]
+        best = np.lexsort((median, rows))
+        first = best[starts[counts > 0]]
+        has = np.flatnonzero(counts > 0)
+        # Fewer than three observations: no median to speak of, the newest descriptor.
+        few = counts[has] < 3
+        pick = np.where(few, starts[has] + counts[has] - 1, first)
+        self.desc[pids[has]] = desc[pick]
+
+    def _update_normal_depth(self, pids: np.ndarray, rows: np.ndarray, kf_ids: np.ndarray,
+                             octave: np.ndarray) -> None:
+        centers = np.zeros((self.next_kf_id, 3))
         for k, kf in self.keyframes.items():
             centers[k] = kf.center
-            alive[k] = True
-        o_pt, o_kf = [], []
-        ref_level = np.zeros(len(pids), np.int64)
-        ref_id = np.zeros(len(pids), np.int64)
-        for j, p in enumerate(pids):
-            obs = self.obs[p]
-            for k in obs:
-                o_pt.append(j)
-                o_kf.append(k)
-            r = self.ref_kf[p]
-            ref_id[j] = r
-            kf = self.keyframes.get(r)
-            if kf is not None and r in obs:
-                ref_level[j] = kf.octave[obs[r]]
-        o_pt = np.asarray(o_pt, np.int64)
-        o_kf = np.asarray(o_kf, np.int64)
-        keep = alive[o_kf]
-        o_pt, o_kf = o_pt[keep], o_kf[keep]
         P = self.pos[pids]
-        v = P[o_pt] - centers[o_kf]
+        v = P[rows] - centers[kf_ids]
         v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
-        nsum = np.stack([np.bincount(o_pt, weights=v[:, c], minlength=len(pids)) for c in range(3)], axis=1)
+        nsum = np.stack([np.bincount(rows, weights=v[:, c], minlength=len(pids)) for c in range(3)], axis=1)
         norm = np.linalg.norm(nsum, axis=1)
-        ok = (norm > 1e-12) & alive[ref_id]
+        ref_id = self.ref_kf[pids]
+        is_ref = kf_ids == ref_id[rows]
+        has_ref = np.zeros(len(pids), bool)
+        has_ref[rows[is_ref]] = True
+        ref_level = np.zeros(len(pids), np.int64)
+        ref_level[rows[is_ref]] = octave[is_ref]
+        ok = (norm > 1e-12) & has_ref
         self.normal[pids[ok]] = nsum[ok] / norm[ok, None]
         dist = np.linalg.norm(P - centers[ref_id], axis=1)
         self.max_d[pids[ok]] = dist[ok] * self.scale_factor ** ref_level[ok]
         self.min_d[pids[ok]] = self.max_d[pids[ok]] / self.scale_factor ** (self.n_levels - 1)
-
-    def update_descriptor(self, pid: int) -> None:
-        """The observation descriptor with the least median distance to the others (ORB-SLAM2)."""
-        descs = [self.keyframes[k].desc[i] for k, i in self.obs[pid].items() if k in self.keyframes]
-        if len(descs) < 3:
-            if descs:
-                self.desc[pid] = descs[-1]
-            return
-        d = np.stack(descs)
-        D = np.sort(hamming_matrix(d, d), axis=1)
-        self.desc[pid] = d[int(np.argmin(D[:, (len(d) - 1) // 2]))]
 
     def predict_level(self, pids: np.ndarray, dist: np.ndarray) -> np.ndarray:
         ratio = self.max_d[pids] / np.maximum(dist, 1e-12)

@@ -109,9 +109,7 @@ class LocalMapping:
                 if p < 0 or kf.id in m.obs[p]:
                     continue
                 m.add_observation(int(p), kf, int(i))
-                m.update_descriptor(int(p))
-            pts = kf.mp[kf.mp >= 0]
-            m.update_normal_depth_many(pts)
+            m.update_points(kf.mp[kf.mp >= 0])
             m.update_connections(kf)
 
     def _cull_points(self, kf: KeyFrame) -> None:
@@ -164,14 +162,15 @@ class LocalMapping:
         with m.lock:
             if m.epoch != epoch:
                 return
+            added = []
             for X, i1, nb, i2 in new:
                 if kf.mp[i1] >= 0 or nb.mp[i2] >= 0 or nb.bad or nb.id not in m.keyframes:
                     continue
                 pid = m.add_point(X, kf, i1)
                 m.add_observation(pid, nb, i2)
-                m.update_normal_depth(pid)
-                m.update_descriptor(pid)
-                self.recent.append(pid)
+                added.append(pid)
+            m.update_points(np.asarray(added, np.int64))
+            self.recent.extend(added)
 
     def _match_epipolar(self, kf1, T1, i1, kf2, T2, i2):
         R1, t1, R2, t2 = T1[:3, :3], T1[:3, 3], T2[:3, :3], T2[:3, 3]
@@ -180,13 +179,17 @@ class LocalMapping:
         tx = np.array([[0, -t12[2], t12[1]], [t12[2], 0, -t12[0]], [-t12[1], t12[0], 0]])
         F12 = self.Kinv.T @ tx @ R12 @ self.Kinv
         x1 = np.c_[kf1.kps[i1], np.ones(len(i1))]
-        x2 = np.c_[kf2.kps[i2], np.ones(len(i2))]
-        L2 = x1 @ F12  # epipolar lines of kf1's keypoints in kf2
-        num = L2 @ x2.T
-        den = L2[:, 0] ** 2 + L2[:, 1] ** 2
-        d2 = num * num / np.maximum(den, 1e-12)[:, None]
-        s2 = self.sf[kf2.octave[i2]] ** 2
-        mask = d2 < 3.84 * s2[None, :]
+        L2 = (x1 @ F12).astype(np.float32)  # epipolar lines of kf1's keypoints in kf2
+        # Distance of every kf2 keypoint to every line, by broadcasting in float32: as one
+        # matrix product it is large enough for OpenBLAS to wake its threads, which then
+        # spin on the cores the tracking thread needs.
+        u2, v2 = (kf2.kps[i2].astype(np.float32).T)[:, None, :]
+        num = L2[:, 0:1] * u2
+        num += L2[:, 1:2] * v2
+        num += L2[:, 2:3]
+        den = np.maximum(L2[:, 0] ** 2 + L2[:, 1] ** 2, 1e-12)
+        s2 = (3.84 * self.sf[kf2.octave[i2]] ** 2).astype(np.float32)
+        mask = num * num < den[:, None] * s2[None, :]
         # Keypoints near the epipole have no reliable depth (ORB-SLAM2's check).
         C1 = -R1.T @ t1
         ep = self.K @ (R2 @ C1 + t2)
@@ -252,35 +255,33 @@ class LocalMapping:
                     if k2 not in seen:
                         seen.add(k2)
                         targets.append(k2)
+        survivors: list[int] = []
         for k in targets:
             with m.lock:
                 target = m.keyframes.get(k)
                 if target is None:
                     continue
                 pids = kf.mp[kf.mp >= 0]
-                self._fuse(target, pids[~m.bad[pids]])
+                survivors += self._fuse(target, pids[~m.bad[pids]])
         with m.lock:
             cand = [m.keyframes[k].mp for k in targets if k in m.keyframes]
             if cand:
                 pids = np.unique(np.concatenate(cand))
                 pids = pids[pids >= 0]
                 pids = pids[~m.bad[pids]]
-                self._fuse(kf, pids)
-            pts = np.unique(kf.mp[kf.mp >= 0])
-            pts = pts[~m.bad[pts]]
-            for p in pts:
-                m.update_descriptor(int(p))
-            m.update_normal_depth_many(pts)
+                survivors += self._fuse(kf, pids)
+            m.update_points(np.r_[kf.mp[kf.mp >= 0], np.asarray(survivors, np.int64)])
             m.update_connections(kf)
 
-    def _fuse(self, kf: KeyFrame, pids: np.ndarray, th: float = 3.0) -> None:
-        """Project points into `kf`; merge each with the keypoint's point or add the observation."""
+    def _fuse(self, kf: KeyFrame, pids: np.ndarray, th: float = 3.0) -> list[int]:
+        """Project points into `kf`; merge each with the keypoint's point or add the observation.
+
+        Returns the points that absorbed a duplicate (their descriptors need refreshing).
+        """
         m = self.map
+        pids = np.setdiff1d(pids, kf.mp[kf.mp >= 0])
         if len(pids) == 0:
-            return
-        pids = pids[np.fromiter((kf.id not in m.obs[p] for p in pids), bool, len(pids))]
-        if len(pids) == 0:
-            return
+            return []
         T = kf.T_CW
         X = m.pos[pids]
         Xc = X @ T[:3, :3].T + T[:3, 3]
@@ -294,26 +295,27 @@ class LocalMapping:
         ok = (z > 1e-6) & (dist >= 0.8 * m.min_d[pids]) & (dist <= 1.2 * m.max_d[pids]) & (cos_view >= 0.5)
         idx = np.flatnonzero(ok)
         if len(idx) == 0:
-            return
+            return []
         level = m.predict_level(pids[idx], dist[idx])
         radius = th * self.sf[level]
         q, kp = kf.index.candidates(uv[idx], radius, k=8)
         if len(q) == 0:
-            return
+            return []
         lv = kf.octave[kp] - level[q]
         e = np.sum((uv[idx][q] - kf.kps[kp]) ** 2, axis=1) * self.inv_s2[kf.octave[kp]]
         keep = (lv >= -1) & (lv <= 0) & (e < CHI2_MONO)
         q, kp = q[keep], kp[keep]
         if len(q) == 0:
-            return
+            return []
         d = hamming_pairs(m.desc[pids[idx][q]], kf.desc[kp])
         order = np.lexsort((d, q))
         q, kp, d = q[order], kp[order], d[order]
         firsts = np.r_[True, q[1:] != q[:-1]]
         q, kp, d = q[firsts], kp[firsts], d[firsts]
         good = d <= TH_LOW
-        for qq, kk in zip(q[good], kp[good], strict=True):
-            pid = int(pids[idx][qq])
+        survivors = []
+        for qq, kk in zip(q[good].tolist(), kp[good].tolist(), strict=True):
+            pid = int(pids[idx[qq]])
             if m.bad[pid] or kf.id in m.obs[pid]:
                 continue
             existing = int(kf.mp[kk])
@@ -322,10 +324,13 @@ class LocalMapping:
                     continue
                 if len(m.obs[existing]) > len(m.obs[pid]):
                     m.replace(pid, existing)
+                    survivors.append(existing)
                 else:
                     m.replace(existing, pid)
+                    survivors.append(pid)
             else:
-                m.add_observation(pid, kf, int(kk))
+                m.add_observation(pid, kf, kk)
+        return survivors
 
     def _local_ba(self, kf: KeyFrame) -> None:
         m = self.map
@@ -338,31 +343,18 @@ class LocalMapping:
             pids = pids[~m.bad[pids]]
             if len(pids) < 10:
                 return
-            kf_ids: list[int] = list(local)
-            slot = {k: i for i, k in enumerate(kf_ids)}
-            o_kf, o_pt, o_idx = [], [], []
-            for j, p in enumerate(pids):
-                for k, i in m.obs[p].items():
-                    if k not in m.keyframes:
-                        continue
-                    if k not in slot:
-                        slot[k] = len(kf_ids)
-                        kf_ids.append(k)
-                    o_kf.append(slot[k])
-                    o_pt.append(j)
-                    o_idx.append(i)
+            o_pt, o_kf_id, o_idx, uv, octave = m.gather(pids, "kps", "octave")
+            # Slots: the local keyframes first, then the others that see their points (held fixed).
+            others = np.setdiff1d(np.unique(o_kf_id), local)
+            kf_ids = list(local) + others.tolist()
+            slot_of = np.full(m.next_kf_id, -1, np.int64)
+            slot_of[kf_ids] = np.arange(len(kf_ids))
+            o_kf = slot_of[o_kf_id]
             kfs = [m.keyframes[k] for k in kf_ids]
             poses = np.stack([k.T_CW for k in kfs])
             X = m.pos[pids].copy()
-        o_kf = np.asarray(o_kf)
-        o_pt = np.asarray(o_pt)
-        o_idx = np.asarray(o_idx)
-        uv = np.empty((len(o_kf), 2))
-        w = np.empty(len(o_kf))
-        for s_i, k in enumerate(kfs):
-            sel = o_kf == s_i
-            uv[sel] = k.kps[o_idx[sel]]
-            w[sel] = self.inv_s2[k.octave[o_idx[sel]]]
+        uv = uv.astype(np.float64)
+        w = self.inv_s2[octave]
         fixed = np.array([k not in local_set for k in kf_ids])
         fixed |= np.array([k == 0 for k in kf_ids])
         if not fixed.any():
@@ -387,8 +379,7 @@ class LocalMapping:
                 k = kf_ids[o_kf[j]]
                 if not m.bad[p] and m.obs[p].get(k) == o_idx[j]:
                     m.erase_observation(p, k)
-            alive = pids[~m.bad[pids]]
-            m.update_normal_depth_many(alive)
+            m.update_points(pids, descriptors=False)
 
     def _cull_keyframes(self, kf: KeyFrame) -> None:
         """Erase neighbours whose points are 90 % seen by three other keyframes at the same or a finer scale."""

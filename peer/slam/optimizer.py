@@ -166,6 +166,32 @@ def _huber_cost(chi2: np.ndarray) -> float:
     return float(np.where(chi2 <= d2, chi2, 2 * HUBER_DELTA * np.sqrt(chi2) - d2).sum())
 
 
+def _same_point_pairs(pt: np.ndarray, pose: np.ndarray, nf: int):
+    """Pairs (a, b) of observations of one point with pose[a] < pose[b], grouped by pose block.
+
+    The reduced camera system is symmetric, so its upper blocks are the sum over these
+    pairs (a point has at most one observation per keyframe, so pose[a] == pose[b] only for
+    a == b: the diagonal). Returns (a, b, group starts, block index pose_a·nf + pose_b).
+    """
+    order = np.argsort(pt, kind="stable")
+    ps = pt[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(ps)) + 1]
+    counts = np.diff(np.r_[starts, len(ps)])
+    # For a point with k observations: k² ordered pairs (i, j) over its run in `order`.
+    rep = np.repeat(counts, counts)
+    a_sorted = np.repeat(np.arange(len(ps)), rep)
+    run_pos = np.arange(len(a_sorted)) - np.repeat(np.r_[0, np.cumsum(rep)[:-1]], rep)
+    a = order[a_sorted]
+    b = order[np.repeat(np.repeat(starts, counts), rep) + run_pos]
+    upper = pose[a] < pose[b]
+    a, b = a[upper], b[upper]
+    block = pose[a] * nf + pose[b]
+    by_block = np.argsort(block, kind="stable")
+    a, b, block = a[by_block], b[by_block], block[by_block]
+    g = np.r_[0, np.flatnonzero(np.diff(block)) + 1] if len(block) else np.zeros(0, np.int64)
+    return a, b, g, block[g]
+
+
 def bundle_adjust(
     poses: np.ndarray,
     fixed: np.ndarray,
@@ -193,13 +219,19 @@ def bundle_adjust(
     slot[free] = np.arange(int(free.sum()))
     nf = int(free.sum())
     of = slot[obs_kf]
-    has_pose = of >= 0
-    fo = np.flatnonzero(has_pose)
-    # Dense placement of the pose-point coupling blocks: W is (6·nf, 3·P), so the Schur
-    # complement is one matrix product instead of a sum over pairs of observations.
-    w_rows = (6 * of[fo])[:, None, None] + np.arange(6)[None, :, None]
-    w_cols = (3 * obs_pt[fo])[:, None, None] + np.arange(3)[None, None, :]
-    w_rows, w_cols = np.broadcast_arrays(w_rows, w_cols)
+    fo = np.flatnonzero(of >= 0)
+    eye3 = np.eye(3)[None]
+    eye6 = np.eye(6)[None]
+    if nf:
+        # Reduced camera system S = Hpp − Σ_points W_p·Hll_p⁻¹·W_pᵀ, summed over pairs of
+        # free-pose observations of the same point (the coupling W is sparse: a dense W made
+        # OpenBLAS spread a large product over threads the tracking thread needs).
+        pt_fo, pose_fo = obs_pt[fo], of[fo]
+        pa, pb, groups, blocks = _same_point_pairs(pt_fo, pose_fo, nf)
+        blk_r, blk_c = blocks // nf, blocks % nf
+        rows6 = (6 * blk_r)[:, None, None] + np.arange(6)[None, :, None]
+        cols6 = (6 * blk_c)[:, None, None] + np.arange(6)[None, None, :]
+        pose_diag = (6 * np.arange(nf))[:, None] + np.arange(6)[None, :]
 
     def evaluate(R, t, X):
         Xc = _mv(R[obs_kf], X[obs_pt]) + t[obs_kf]
@@ -241,26 +273,26 @@ def bundle_adjust(
             JpT = np.transpose(Jp, (0, 2, 1)) * wf[:, None, None]
             Hpp = _scatter(of[fo], JpT @ Jp, nf)
             gp = _scatter(of[fo], (JpT @ e[fo][:, :, None])[:, :, 0], nf)
-        if nf:
             Hpl = JpT @ Jl[fo]
-            W = np.zeros((6 * nf, 3 * n_pt))
-            W[w_rows, w_cols] = Hpl
+            HplT = np.transpose(Hpl, (0, 2, 1))
         while True:
-            Hll_d = Hll + lam * (Hll * np.eye(3)[None]) + 1e-9 * np.eye(3)[None]
+            Hll_d = Hll + lam * (Hll * eye3) + 1e-9 * eye3
             Hll_inv = _inv3(Hll_d)
             if nf:
-                Hpp_d = Hpp + lam * (Hpp * np.eye(6)[None]) + 1e-9 * np.eye(6)[None]
-                V = np.zeros((6 * nf, 3 * n_pt))
-                V[w_rows, w_cols] = Hpl @ Hll_inv[obs_pt[fo]]
-                Sm = -(V @ W.T)
-                for f in range(nf):
-                    Sm[6 * f:6 * f + 6, 6 * f:6 * f + 6] += Hpp_d[f]
-                b = -gp.ravel() + V @ gl.ravel()
+                Hpp_d = Hpp + lam * (Hpp * eye6) + 1e-9 * eye6
+                Y = Hpl @ Hll_inv[pt_fo]
+                Sm = np.zeros((6 * nf, 6 * nf))
+                if len(groups):
+                    upper = np.add.reduceat(Y[pa] @ HplT[pb], groups, axis=0)
+                    Sm[rows6, cols6] = -upper
+                    Sm[cols6.transpose(0, 2, 1), rows6.transpose(0, 2, 1)] = -upper.transpose(0, 2, 1)
+                Sm[pose_diag[:, :, None], pose_diag[:, None, :]] += Hpp_d - _scatter(pose_fo, Y @ HplT, nf)
+                b = -gp + _scatter(pose_fo, _mv(Y, gl[pt_fo]), nf)
                 try:
-                    dp = np.linalg.solve(Sm, b).reshape(nf, 6)
+                    dp = np.linalg.solve(Sm, b.ravel()).reshape(nf, 6)
                 except np.linalg.LinAlgError:
                     dp = np.zeros((nf, 6))
-                rhs = -gl - (W.T @ dp.ravel()).reshape(n_pt, 3)
+                rhs = -gl - _scatter(pt_fo, _mv(HplT, dp[pose_fo]), n_pt)
             else:
                 dp = np.zeros((0, 6))
                 rhs = -gl

@@ -137,9 +137,7 @@ class Tracker:
             for j in np.flatnonzero(good):
                 pid = m.add_point(X[j], kf1, int(i1[j]))
                 m.add_observation(pid, kf2, int(i2[j]))
-            for pid in np.unique(kf1.mp[kf1.mp >= 0]):
-                m.update_descriptor(int(pid))
-                m.update_normal_depth(int(pid))
+            m.update_points(kf1.mp[kf1.mp >= 0])
         F1.T_CW = np.eye(4)
         F2.T_CW = poses[1].copy()
         F2.mp[:] = kf2.mp
