@@ -83,6 +83,14 @@ def _same(pts_a: np.ndarray, area_a: float, msg: Intersection) -> bool:
     return a.shape == b.shape and bool(np.array_equal(a, b)) and float(area_a) == float(msg.area)
 
 
+def is_depth_worker_token(key) -> bool:
+    """A recorded liveliness key that belongs to a depth worker (`record --depth`), not to a peer."""
+    try:
+        return isinstance(key, str) and parse_key(key).topic == "depth"
+    except ProtocolError:
+        return False
+
+
 def check_recording(recording: Recording) -> OfflineReport:
     """Walk the recording once in receive order, re-deciding every Seats and Intersection."""
     report = OfflineReport()
@@ -96,6 +104,8 @@ def check_recording(recording: Recording) -> OfflineReport:
     for msg in recording.messages():
         if msg.kind == KIND_LIVELINESS:
             m = decode_map(msg.data)
+            if m is not None and is_depth_worker_token(m.get("key")):
+                continue  # a depth worker's token (record --depth): not a peer of the room
             if m is None or not isinstance(m.get("peer"), str):
                 report.undecodable += 1
                 continue

@@ -2,8 +2,9 @@
 
 Publications go out on their recorded key with the recorded bytes; hull, seats and
 intersection go through publishers with a one-sample cache, as live peers publish them, so
-a late joiner still gets the last one. Recorded liveliness tokens are declared and
-undeclared again, so a live leader or viewer sees the recorded peers join and leave.
+a late joiner still gets the last one. Recorded peer liveliness tokens are declared and
+undeclared again, so a live leader or viewer sees the recorded peers join and leave;
+recorded depth-worker tokens are not (no worker would stand behind them).
 Camera frames and depth traffic are recorder-only channels and are not republished.
 
 Timing: each message is sent when a monotonic clock reaches start + (log_time − first
@@ -30,7 +31,7 @@ from pathlib import Path
 import zenoh
 import zenoh.ext
 
-from recorder.offline import check_recording
+from recorder.offline import check_recording, is_depth_worker_token
 from recorder.output import writing
 from shared.errors import UserError
 from shared.net import add_zenoh_arguments, config_from_args, open_session
@@ -126,6 +127,10 @@ class _Replayer:
         if m is None or not isinstance(m.get("key"), str):
             return
         key = m["key"]
+        if is_depth_worker_token(key):
+            # A replayed worker token would announce a worker that is not there: live depth
+            # clients would send it requests and lose a deadline on each.
+            return
         if m.get("alive"):
             if key not in self.tokens:
                 self.tokens[key] = self.session.liveliness().declare_token(key)

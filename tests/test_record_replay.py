@@ -475,3 +475,33 @@ def run_peer(peer: str, room: str, port: int, duration: float, connect_ports: li
 
 if __name__ == "__main__":
     run_peer(sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), [int(p) for p in sys.argv[5:]])
+
+
+def test_replay_declares_recorded_peer_tokens_but_not_depth_worker_tokens(tmp_path):
+    """A replayed worker token would send live depth clients to a worker that is not there."""
+    from shared.protocol import key_depth_worker
+    from shared.recording import SessionWriter
+
+    path = tmp_path / "with-worker.mcap"
+    t0 = time.time_ns()
+    worker_key = key_depth_worker("midas_small_256", "gpu-box-1")
+    with SessionWriter(path, ROOM) as w:
+        w.write_liveliness(key_alive(ROOM, "pa"), True, t0)
+        w.write_liveliness(worker_key, True, t0 + 1_000_000)
+        w.write(key_pose(ROOM, "pa"), Pose("pa", 0, t0 / 1e9, "ok", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0),
+                                           True, "classroom", None, 0.0).encode(), t0 + 200_000_000)
+        w.write_liveliness(key_alive(ROOM, "pa"), False, t0 + 400_000_000)
+    port = free_ports(1)[0]
+    tokens: list[str] = []
+    session = zenoh.open(loopback_config(port))
+    live = session.liveliness().declare_subscriber("coplanar/**", lambda s: tokens.append(str(s.key_expr)))
+    try:
+        result = _run_coplanar("replay", path, "--no-multicast", "--connect", f"tcp/127.0.0.1:{port}",
+                               "--delay", "1.0", timeout=60)
+        time.sleep(0.3)
+    finally:
+        live.undeclare()
+        session.close()
+    assert result.returncode == 0, result.stderr
+    assert key_alive(ROOM, "pa") in tokens
+    assert worker_key not in tokens

@@ -70,3 +70,19 @@ def test_offline_re_expresses_a_lagging_hull_exactly_as_the_leader_does():
     assert np.array_equal(ours, leader.hull_in_current_frame("b"))
     assert np.allclose(ours, hull_to_shared(table, 2 * math.pi / 3))
     assert np.array_equal(_in_current_frame(hull, seats, "classroom"), np.asarray(hull.pts))
+
+
+def test_a_recorded_depth_worker_token_is_neither_a_peer_nor_undecodable(tmp_path):
+    from shared.protocol import key_depth_worker
+
+    path = tmp_path / "worker.mcap"
+    seats = Seats("a", 1, 2, {"a": 0, "b": 1})
+    with SessionWriter(path, ROOM) as w:
+        for i, peer in enumerate(("a", "b")):
+            w.write_liveliness(key_alive(ROOM, peer), True, T0 + i)
+        # record --depth: a worker whose id sorts before every peer would otherwise lead the room.
+        w.write_liveliness(key_depth_worker("midas_small_256", "A0"), True, T0 + 2)
+        w.write(key_seats(ROOM), seats.encode(), T0 + 1_000_000_000)
+    report = check_recording(Recording(path))
+    assert report.undecodable == 0
+    assert report.seats == report.seats_equal == 1 and report.leader_differs == 0 and report.ok
