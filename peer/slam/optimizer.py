@@ -6,6 +6,7 @@ level (σ² = scale_factor^(2·octave)), with ORB-SLAM2's χ² thresholds for 2-
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 CHI2_MONO = 5.991
@@ -67,56 +68,66 @@ def optimize_pose(
     iterations: int = 10,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Motion-only BA: returns (T_CW, inlier mask). Outliers are re-classified every round."""
-    fx, fy = K[0, 0], K[1, 1]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     R, t = T_CW[:3, :3].copy(), T_CW[:3, 3].copy()
     inlier = np.ones(len(X), bool)
     if len(X) < 3:
         return T_CW.copy(), np.zeros(len(X), bool)
+    X = np.asarray(X, np.float64)
+    uv = np.asarray(uv, np.float64)
     for rnd in range(rounds):
         robust = rnd < rounds - 2
+        # This round's inliers, gathered once rather than masked in every iteration.
+        Xi, ui, vi, si = X[inlier], uv[inlier, 0], uv[inlier, 1], inv_sigma2[inlier]
         for _ in range(iterations):
-            Xc = X @ R.T + t
+            Xc = Xi @ R.T + t
             z = Xc[:, 2]
-            ok = inlier & (z > 1e-6)
-            if ok.sum() < 3:
+            ok = z > 1e-6
+            if not ok.all():
+                Xc, z = Xc[ok], z[ok]
+                u, v, s = ui[ok], vi[ok], si[ok]
+            else:
+                u, v, s = ui, vi, si
+            if len(z) < 3:
                 break
-            Xo, wo = Xc[ok], inv_sigma2[ok]
-            e = uv[ok] - project(K, Xo)
-            chi2 = wo * np.einsum("ij,ij->i", e, e)
-            w = wo.copy()
+            iz = 1.0 / z
+            xn, yn = Xc[:, 0] * iz, Xc[:, 1] * iz
+            eu = u - (fx * xn + cx)
+            ev = v - (fy * yn + cy)
+            w = s
             if robust:
-                r = np.sqrt(chi2)
-                big = r > HUBER_DELTA
-                w[big] *= HUBER_DELTA / r[big]
-            x, y, zz = Xo[:, 0], Xo[:, 1], Xo[:, 2]
-            iz, iz2 = 1.0 / zz, 1.0 / (zz * zz)
-            # de/dξ for the left increment (ω, v): e = uv − π(exp(ξ)·X_c).
-            J = np.empty((len(Xo), 2, 6))
-            J[:, 0, 0] = fx * x * y * iz2
-            J[:, 0, 1] = -fx * (1 + x * x * iz2)
-            J[:, 0, 2] = fx * y * iz
-            J[:, 0, 3] = -fx * iz
-            J[:, 0, 4] = 0
-            J[:, 0, 5] = fx * x * iz2
-            J[:, 1, 0] = fy * (1 + y * y * iz2)
-            J[:, 1, 1] = -fy * x * y * iz2
-            J[:, 1, 2] = -fy * x * iz
-            J[:, 1, 3] = 0
-            J[:, 1, 4] = -fy * iz
-            J[:, 1, 5] = fy * y * iz2
-            Jf = J.reshape(-1, 6)
-            wf = np.repeat(w, 2)
-            Jw = Jf * wf[:, None]
-            H = Jw.T @ Jf
-            g = Jw.T @ e.ravel()
+                r = np.sqrt(s * (eu * eu + ev * ev))
+                w = s * np.minimum(1.0, HUBER_DELTA / np.maximum(r, 1e-12))
+            # de/dξ for the left increment (ω, v): e = uv − π(exp(ξ)·X_c); rows u then v.
+            n = len(z)
+            J = np.empty((2 * n, 6))
+            Ju, Jv = J[:n], J[n:]
+            xy = xn * yn
+            Ju[:, 0] = fx * xy
+            Ju[:, 1] = -fx * (1 + xn * xn)
+            Ju[:, 2] = fx * yn
+            Ju[:, 3] = -fx * iz
+            Ju[:, 4] = 0.0
+            Ju[:, 5] = fx * xn * iz
+            Jv[:, 0] = fy * (1 + yn * yn)
+            Jv[:, 1] = -fy * xy
+            Jv[:, 2] = -fy * xn
+            Jv[:, 3] = 0.0
+            Jv[:, 4] = -fy * iz
+            Jv[:, 5] = fy * yn * iz
+            w2 = np.concatenate([w, w])
+            Jw = J * w2[:, None]
+            H = Jw.T @ J
+            g = Jw.T @ np.concatenate([eu, ev])
+            H[np.diag_indices(6)] += 1e-9
             try:
-                dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+                dx = -np.linalg.solve(H, g)
             except np.linalg.LinAlgError:
                 break
-            dR = rodrigues(dx[:3])[0]
+            dR = cv2.Rodrigues(dx[:3])[0]
             R = dR @ R
             t = dR @ t + dx[3:]
-            if np.linalg.norm(dx) < 1e-6:
+            if dx @ dx < 1e-12:
                 break
         Xc = X @ R.T + t
         e = uv - project(K, Xc)

@@ -6,6 +6,9 @@ local map → keyframe decision; lost → relocalisation into the same map.
 
 from __future__ import annotations
 
+from collections import Counter
+from itertools import chain
+
 import numpy as np
 
 from .frame import Frame, OrbExtractor
@@ -234,10 +237,8 @@ class Tracker:
     def local_keyframes(self, F: Frame) -> list[KeyFrame]:
         """Keyframes that see F's matched points, then their best covisible neighbours."""
         m = self.map
-        counts: dict[int, int] = {}
-        for pid in F.mp[F.mp >= 0]:
-            for k in m.obs[pid]:
-                counts[k] = counts.get(k, 0) + 1
+        # Counted in C: the keyframe ids of every observation of every matched point.
+        counts = Counter(chain.from_iterable(map(m.obs.__getitem__, F.mp[F.mp >= 0].tolist())))
         ranked = sorted((c, k) for k, c in counts.items() if k in m.keyframes)[::-1]
         if not ranked:
             return []
@@ -304,7 +305,8 @@ class Tracker:
         with self.map.lock:
             ref_pids = self.ref_kf.mp[self.ref_kf.mp >= 0]
             min_obs = 2 if n_kfs <= 2 else 3
-            n_ref = sum(1 for p in ref_pids if len(self.map.obs[p]) >= min_obs)
+            n_obs = np.fromiter(map(len, map(self.map.obs.__getitem__, ref_pids.tolist())), np.int64, len(ref_pids))
+            n_ref = int((n_obs >= min_obs).sum())
         idle = self.mapper.idle()
         c1a = F.id >= self.last_kf_frame + max_frames
         c1b = idle
