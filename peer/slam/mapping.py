@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 
 import cv2
 import numpy as np
@@ -35,6 +36,13 @@ class LocalMapping:
         self.error: BaseException | None = None
         self.ba_runs = 0
         self._stop = threading.Event()
+        # Tracking priority: set while the tracker is inside a frame; mapping's checkpoints
+        # wait on the condition until the frame is done or this frame's budget is spent.
+        self._tracking = threading.Condition()
+        self._in_frame = False
+        self._frame_yielded = 0.0
+        self._yield_budget = max(float(settings.mapping_yield_ms), 0.0) / 1000.0
+        self.yield_s = 0.0  # total time mapping paused for tracking (diagnostics)
         self._thread: threading.Thread | None = None
         if threaded:
             self._thread = threading.Thread(target=self._run, name="slam-local-mapping", daemon=True)
@@ -52,6 +60,32 @@ class LocalMapping:
             self.queue.put((kf, kp_idx, pids))
         else:
             self._process(kf, kp_idx, pids)
+
+    def tracking_begin(self) -> None:
+        if self.threaded:
+            with self._tracking:
+                self._in_frame = True
+                self._frame_yielded = 0.0
+
+    def tracking_end(self) -> None:
+        if self.threaded:
+            with self._tracking:
+                self._in_frame = False
+                self._tracking.notify_all()
+
+    def checkpoint(self) -> None:
+        """Called by mapping between its steps (never holding the map lock): give way to tracking."""
+        if not self._in_frame or threading.current_thread() is not self._thread:
+            return
+        with self._tracking:
+            budget = self._yield_budget - self._frame_yielded
+            if not self._in_frame or budget <= 0:
+                return
+            t0 = time.perf_counter()
+            self._tracking.wait_for(lambda: not self._in_frame, timeout=budget)
+            waited = time.perf_counter() - t0
+            self._frame_yielded += waited
+            self.yield_s += waited
 
     def idle(self) -> bool:
         return not self.busy and self.queue.empty()
@@ -89,14 +123,17 @@ class LocalMapping:
                 self.busy = False
 
     def _process(self, kf: KeyFrame, kp_idx: np.ndarray, pids: np.ndarray) -> None:
+        self.checkpoint()
         self._process_new_keyframe(kf, kp_idx, pids)
         self._cull_points(kf)
+        self.checkpoint()
         self._create_new_points(kf)
         if self.queue.empty():
             self._search_in_neighbours(kf)
         if self.queue.empty():
             self._local_ba(kf)
             if self.s.cull_keyframes:
+                self.checkpoint()
                 self._cull_keyframes(kf)
 
     # -- steps -------------------------------------------------------------------------------
@@ -143,6 +180,7 @@ class LocalMapping:
         C1 = -T1[:3, :3].T @ T1[:3, 3]
         new: list[tuple[np.ndarray, int, KeyFrame, int]] = []
         for nb, T2, mp2, median_depth in snap:
+            self.checkpoint()
             C2 = -T2[:3, :3].T @ T2[:3, 3]
             if median_depth <= 0 or np.linalg.norm(C2 - C1) / median_depth < 0.01:
                 continue
@@ -257,12 +295,14 @@ class LocalMapping:
                         targets.append(k2)
         survivors: list[int] = []
         for k in targets:
+            self.checkpoint()
             with m.lock:
                 target = m.keyframes.get(k)
                 if target is None:
                     continue
                 pids = kf.mp[kf.mp >= 0]
                 survivors += self._fuse(target, pids[~m.bad[pids]])
+        self.checkpoint()
         with m.lock:
             cand = [m.keyframes[k].mp for k in targets if k in m.keyframes]
             if cand:
@@ -359,12 +399,15 @@ class LocalMapping:
         fixed |= np.array([k == 0 for k in kf_ids])
         if not fixed.any():
             fixed[int(np.argmin(kf_ids))] = True
-        poses, X, chi2 = bundle_adjust(poses, fixed, X, o_kf, o_pt, uv, w, self.K, iterations=5)
+        self.checkpoint()
+        poses, X, chi2 = bundle_adjust(poses, fixed, X, o_kf, o_pt, uv, w, self.K, iterations=5,
+                                       checkpoint=self.checkpoint)
         inlier = chi2 < CHI2_MONO
         if (~inlier).any():
             sel = inlier
             poses, X, chi2_in = bundle_adjust(poses, fixed, X, o_kf[sel], o_pt[sel], uv[sel], w[sel], self.K,
-                                              iterations=5)
+                                              iterations=5, checkpoint=self.checkpoint)
+        self.checkpoint()
         self.ba_runs += 1
         with m.lock:
             if m.epoch != epoch:

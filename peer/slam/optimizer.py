@@ -214,11 +214,13 @@ def bundle_adjust(
     K: np.ndarray,
     iterations: int = 10,
     robust: bool = True,
+    checkpoint=None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg–Marquardt bundle adjustment with the Schur complement on the poses.
 
     Poses T_CW (n,4,4) with `fixed` ones held constant (the gauge, the outer keyframes of a
     local BA); points (P,3). IRLS Huber weights. Returns (poses, points, χ² per observation).
+    `checkpoint`, if given, is called between iterations (local mapping yields to tracking there).
     """
     fx, fy = K[0, 0], K[1, 1]
     n_kf, n_pt = len(poses), len(points)
@@ -254,6 +256,8 @@ def bundle_adjust(
     cost = _huber_cost(chi2) if robust else float(chi2.sum())
     lam = 1e-3
     for _ in range(iterations):
+        if checkpoint is not None:
+            checkpoint()
         w = obs_inv_sigma2.copy()
         if robust:
             r = np.sqrt(chi2)

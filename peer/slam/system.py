@@ -64,7 +64,11 @@ class System:
         c0 = time.thread_time()
         F = make_frame(self.frame_count, t, image_bgr, self.extractor, self.K, self.dist)
         self.frame_count += 1
-        self.tracker.process(F)
+        self.mapper.tracking_begin()
+        try:
+            self.tracker.process(F)
+        finally:
+            self.mapper.tracking_end()
         state = self.tracker.state
         if state == "ok" and F.T_CW is not None:
             idx = np.flatnonzero(F.mp >= 0)
