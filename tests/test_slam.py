@@ -142,6 +142,51 @@ def test_threaded_mapping_tracks_and_closes(orbit):
     assert states[-1] == "ok" and "lost" not in states
 
 
+def test_mapping_gives_way_to_a_tracked_frame_within_its_budget():
+    import threading
+    import time
+
+    from peer.slam.map import Map
+    from peer.slam.mapping import LocalMapping
+
+    mapper = LocalMapping(Map(1.2, 8), np.eye(3), 1.2 ** np.arange(8), Settings(mapping_yield_ms=300.0), True)
+    try:
+        done = threading.Event()
+        took = []
+
+        def mapping_step():
+            t0 = time.perf_counter()
+            mapper.checkpoint()
+            took.append(time.perf_counter() - t0)
+            done.set()
+
+        # Tracking inside a frame: a mapping checkpoint waits until the frame ends.
+        mapper.tracking_begin()
+        threading.Thread(target=mapping_step).start()
+        assert not done.wait(0.1)
+        mapper.tracking_end()
+        assert done.wait(1.0)
+        assert 0.1 <= took[0] < 0.3
+        # A frame that outlasts the budget: mapping waits no more than the budget, then goes on.
+        done.clear()
+        mapper.tracking_begin()
+        threading.Thread(target=mapping_step).start()
+        assert done.wait(1.0)
+        assert 0.25 <= took[1] < 0.6
+        # The budget is per frame: it is spent, so a second checkpoint in this frame does not wait.
+        again = threading.Thread(target=mapper.checkpoint)
+        again.start()
+        again.join(0.1)
+        assert not again.is_alive()
+        t0 = time.perf_counter()
+        mapper._frame_yielded = 0.0  # a fresh budget: still, the tracking thread's own call never waits
+        mapper.checkpoint()
+        assert time.perf_counter() - t0 < 0.05
+        mapper.tracking_end()
+    finally:
+        mapper.close()
+
+
 # ---------------------------------------------------------------------------- the CLI
 
 

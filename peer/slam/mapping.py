@@ -41,6 +41,7 @@ class LocalMapping:
         self._tracking = threading.Condition()
         self._in_frame = False
         self._frame_yielded = 0.0
+        self._tracking_thread: int | None = None
         self._yield_budget = max(float(settings.mapping_yield_ms), 0.0) / 1000.0
         self.yield_s = 0.0  # total time mapping paused for tracking (diagnostics)
         self._thread: threading.Thread | None = None
@@ -66,6 +67,7 @@ class LocalMapping:
             with self._tracking:
                 self._in_frame = True
                 self._frame_yielded = 0.0
+                self._tracking_thread = threading.get_ident()
 
     def tracking_end(self) -> None:
         if self.threaded:
@@ -75,7 +77,8 @@ class LocalMapping:
 
     def checkpoint(self) -> None:
         """Called by mapping between its steps (never holding the map lock): give way to tracking."""
-        if not self._in_frame or threading.current_thread() is not self._thread:
+        # The tracking thread itself (mapping inline) never waits on its own frame.
+        if not self._in_frame or threading.get_ident() == self._tracking_thread:
             return
         with self._tracking:
             budget = self._yield_budget - self._frame_yielded
