@@ -69,7 +69,7 @@ def test_a_new_reference_frame_forgets_the_old_planes():
 @pytest.fixture(scope="module")
 def room_c_orbit(tmp_path_factory):
     """The start of room-c's orbit: leaning over a marker on a bare square table, then leaving."""
-    return render_room(room_spec("room-c", trajectory="orbit", frames=110, seed=3),
+    return render_room(room_spec("room-c", trajectory="orbit", frames=120, seed=3),
                        tmp_path_factory.mktemp("sim") / "room-c-orbit")
 
 
@@ -87,7 +87,8 @@ def test_room_c_orbit_initialises_and_calibrates_while_the_marker_is_in_view(roo
     # 3° of parallax come at frame ~60. Before the plane ambiguity was resolved, frame 115.
     assert first_ok < 70
     assert "lost" not in run.states
-    assert run.scale is not None and run.scale_frame < 100
+    # Calibrated once the marker had been out of view for a second, not at the end of the sequence.
+    assert run.scale is not None and run.scale_frame < 115
     assert all(e["frame"] < 80 for e in run.scale_estimates)
     gt_t, gt = read_groundtruth(room_c_orbit / "groundtruth.txt")
     ts, metric = run.metric_poses()

@@ -35,7 +35,9 @@ class TwoViewResult:
     parallax_deg: float
 
 
-def _score_h(H: np.ndarray, p1: np.ndarray, p2: np.ndarray, sigma: float = 1.0) -> tuple[float, np.ndarray]:
+def _score_h(H: np.ndarray, p1: np.ndarray, p2: np.ndarray,
+             sigma: float = 1.0) -> tuple[float, np.ndarray, float]:
+    """Score, inlier mask and the median transfer error (pixels, view 1 → 2) of a homography."""
     inv_s2 = 1.0 / (sigma * sigma)
     Hinv = np.linalg.inv(H)
 
@@ -48,7 +50,7 @@ def _score_h(H: np.ndarray, p1: np.ndarray, p2: np.ndarray, sigma: float = 1.0) 
     c2 = transfer(Hinv, p2, p1)
     ok = (c1 < CHI2_2DOF) & (c2 < CHI2_2DOF)
     score = np.where(c1 < CHI2_2DOF, CHI2_2DOF - c1, 0).sum() + np.where(c2 < CHI2_2DOF, CHI2_2DOF - c2, 0).sum()
-    return float(score), ok
+    return float(score), ok, float(np.sqrt(np.median(c1))) * sigma
 
 
 def _score_f(F: np.ndarray, p1: np.ndarray, p2: np.ndarray, sigma: float = 1.0) -> tuple[float, np.ndarray]:
@@ -113,6 +115,12 @@ NORMAL_MATCH_DEG = 8.0
 # Earlier frames that must single out one of two ambiguous normals before it is believed.
 NORMAL_MIN_VOTES = 3
 NORMAL_HISTORY = 90
+# The history may break the tie only where the views are a real plane: the homography clearly
+# beats the epipolar geometry (ORB-SLAM2's model threshold) and transfers points at keypoint
+# noise. A distant non-planar room at a few degrees of parallax (walk-in, R_H 0.42, 1.3 px)
+# is also explained by a homography, but its decomposition is the wrong motion.
+PLANE_MIN_RH = 0.45
+PLANE_MAX_ERR_PX = 1.0
 
 
 @dataclass
@@ -165,7 +173,7 @@ class Initializer:
             E, _ = cv2.findEssentialMat(p1, p2, K, cv2.RANSAC, 0.999, 1.0)
         except cv2.error:
             return None
-        sh, inl_h = _score_h(H, p1, p2) if H is not None else (0.0, None)
+        sh, inl_h, err_h = _score_h(H, p1, p2) if H is not None else (0.0, None, np.inf)
         if E is not None and E.shape == (3, 3):
             Kinv = np.linalg.inv(K)
             F = Kinv.T @ E @ Kinv
@@ -176,7 +184,7 @@ class Initializer:
             return None
         rh = sh / (sh + sf)
         if rh > 0.40 and H is not None:
-            return self._from_h(H, p1, p2, inl_h)
+            return self._from_h(H, p1, p2, inl_h, rh >= PLANE_MIN_RH and err_h <= PLANE_MAX_ERR_PX)
         if inl_f is not None:
             return self._from_e(E, p1, p2, inl_f)
         return None
@@ -198,16 +206,21 @@ class Initializer:
         idx = np.flatnonzero(best.good)
         return TwoViewResult(best.R, best.t, best.X[idx], idx, model, best.parallax)
 
-    def _from_h(self, H, p1, p2, inliers):
+    def _from_h(self, H, p1, p2, inliers, planar: bool):
         n, Rs, ts, normals = cv2.decomposeHomographyMat(H, self.K)
-        cands = [(Rs[i], ts[i], normals[i].ravel() / np.linalg.norm(normals[i])) for i in range(n)]
+        # A degenerate homography (no translation) can come with a zero normal; it then matches none.
+        cands = [(Rs[i], ts[i], normals[i].ravel() / max(float(np.linalg.norm(normals[i])), 1e-12))
+                 for i in range(n)]
         hyps = self._hypotheses(cands, p1, p2, inliers)
         top = hyps[0]
         if top.n_good < self.min_triangulated:
             return None
         plausible = [h for h in hyps if h.n_good > 0.75 * top.n_good]
-        best = self._vote(plausible) if len(plausible) > 1 else top
-        if top.parallax >= NORMAL_MIN_PARALLAX_DEG:
+        if len(plausible) == 1:
+            best = top
+        else:
+            best = self._vote(plausible) if planar else None
+        if planar and top.parallax >= NORMAL_MIN_PARALLAX_DEG:
             self._normals.append(np.stack([h.normal for h in plausible]))
             del self._normals[:-NORMAL_HISTORY]
         return None if best is None else self._accept(best, inliers, "H")
