@@ -25,8 +25,10 @@ from shared.datasets import load_camera, open_source, write_tum
 from shared.errors import UserError
 
 # Calibrate from several frames and take the median, so one frame's noise does not decide
-# the scale for the whole session.
-CALIBRATION_FRAMES = 5
+# the scale for the whole session. The first views, as the marker comes into view, are far
+# and oblique: on room-a walk-in the median of the first 5 was 0.6-1.0 % low, of the first
+# 10 within 0.1 %.
+CALIBRATION_FRAMES = 10
 CALIBRATION_MIN_POINTS = 15
 CALIBRATION_EVERY = 3
 # A young map (just initialised, not yet refined by local BA) has a scale that still moves:
