@@ -136,22 +136,12 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
     return run
 
 
-def map_positions(system: System, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Current positions (n,3) of map points `ids` (following fusions) and which still exist (n,)."""
-    m = system.map
-    with m.lock:
-        cur = m.resolve(np.asarray(ids, np.int64))
-        valid = cur >= 0
-        P = m.pos[cur.clip(0)].copy()
-    return P, valid
-
-
 def _calibrate(run: SequenceRun, system: System, views: list[tuple[int, MarkerView]], frame: int) -> None:
     """Apply the median scale of the marker views against the map as it is now (no scale when
     none of them gives an estimate any more)."""
     estimates = []
     for i, view in views:
-        est = view.estimate(lambda ids: map_positions(system, ids))
+        est = view.estimate(system.point_positions)
         if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
             estimates.append(est)
             run.scale_estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,

@@ -61,6 +61,7 @@ def test_a_new_reference_frame_forgets_the_old_planes():
     for _t, p2 in views[:3]:
         ini.initialize(p1, p2)
     assert len(ini._normals) == 3
+    ini.reset()  # the tracker's call when it takes another reference frame
     q1, other = plane_views(6)
     assert ini.initialize(q1, other[3][1]) is None  # on its own this pair is ambiguous
     assert len(ini._normals) == 1

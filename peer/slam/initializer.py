@@ -135,36 +135,23 @@ class _Hypothesis:
     normal: np.ndarray | None = None  # plane normal in view 1 (homography hypotheses only)
 
 
-def _keys(p: np.ndarray) -> np.ndarray:
-    """One integer per reference keypoint (sub-pixel position), to recognise the reference frame."""
-    q = np.round(np.asarray(p, np.float64) * 64.0).astype(np.int64)
-    return q[:, 0] * (1 << 24) + q[:, 1]
-
-
 class Initializer:
     def __init__(self, K: np.ndarray, min_parallax_deg: float = 1.0, min_triangulated: int = 50):
         self.K = K
         self.min_parallax = min_parallax_deg
         self.min_triangulated = min_triangulated
-        self._ref_keys = np.zeros(0, np.int64)
         # Per earlier frame against the current reference: unit normals (k,3) of its plausible
         # homography hypotheses.
         self._normals: list[np.ndarray] = []
 
-    def _follow_reference(self, p1: np.ndarray) -> None:
-        """Forget the normal history when the caller has moved on to another reference frame."""
-        keys = _keys(p1)
-        if len(self._ref_keys) == 0 or np.isin(keys, self._ref_keys).mean() < 0.5:
-            self._normals.clear()
-            self._ref_keys = np.unique(keys)
-        else:
-            self._ref_keys = np.union1d(self._ref_keys, keys)
+    def reset(self) -> None:
+        """Forget the normal history: the caller has moved on to another reference frame."""
+        self._normals.clear()
 
     def initialize(self, p1: np.ndarray, p2: np.ndarray) -> TwoViewResult | None:
         K = self.K
         if len(p1) < 8:
             return None
-        self._follow_reference(p1)
         # Without image motion there is nothing to triangulate (and the solvers degenerate).
         if np.median(np.linalg.norm(p2 - p1, axis=1)) < 1.0:
             return None

@@ -101,6 +101,12 @@ class System:
                 tr.velocity[:3, 3] *= s
             self.scale = float(s)
 
+    def point_positions(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Current positions (n,3) of map points `ids`, following fusions, and which still exist (n,)."""
+        with self.map.lock:
+            cur = self.map.resolve(np.asarray(ids, np.int64))
+            return self.map.pos[cur.clip(0)].copy(), cur >= 0
+
     @property
     def n_keyframes(self) -> int:
         return len(self.map.keyframes)

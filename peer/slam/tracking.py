@@ -91,7 +91,7 @@ class Tracker:
         s = self.s
         if self.init_ref is None:
             if F.n >= s.init_min_matches:
-                self.init_ref = F
+                self._set_init_ref(F)
             return
         ref = self.init_ref
         i1, i2 = knn_ratio(ref.desc, F.desc, ratio=0.9, th=TH_LOW)
@@ -101,12 +101,17 @@ class Tracker:
             rot = rotation_consistent(ref.angle[i1], F.angle[i2])
             i1, i2 = i1[rot], i2[rot]
         if len(i1) < s.init_min_matches:
-            self.init_ref = F if F.n >= s.init_min_matches else None
+            self._set_init_ref(F if F.n >= s.init_min_matches else None)
             return
         res = self.initializer.initialize(ref.kps[i1], F.kps[i2])
         if res is None:
             return
         self._create_initial_map(ref, F, i1[res.match_idx], i2[res.match_idx], res.R, res.t, res.points)
+
+    def _set_init_ref(self, F: Frame | None) -> None:
+        # The initialiser's plane-normal votes hold only against one reference frame.
+        self.init_ref = F
+        self.initializer.reset()
 
     def _create_initial_map(self, F1, F2, i1, i2, R, t, X) -> None:
         m = self.map
@@ -150,7 +155,7 @@ class Tracker:
         self.last_kf_frame = F2.id
         self.velocity = None
         self.state = "ok"
-        self.init_ref = None
+        self._set_init_ref(None)
         self.n_inliers = int(good.sum())
 
     # -- tracking ----------------------------------------------------------------------------
