@@ -119,13 +119,26 @@ class Map:
                 nb.neighbours = self.covisible(nb)
 
     def erase_keyframe(self, kf: KeyFrame) -> None:
-        for idx in np.flatnonzero(kf.mp >= 0):
-            self.erase_observation(int(kf.mp[idx]), kf.id)
+        """Remove `kf` (keyframe culling): its observations leave its points, points left with
+        one observation turn bad, the survivors get their viewing data from the keyframes that
+        still see them, and every keyframe it shared points with gets a fresh neighbour list."""
+        pids = kf.mp[kf.mp >= 0].copy()
+        linked = [k for k, w in self.covis.get(kf.id, Counter()).items() if w > 0]
+        for pid in pids.tolist():
+            self.erase_observation(pid, kf.id)
         kf.bad = True
         self.keyframes.pop(kf.id, None)
         for other in self.covis.pop(kf.id, Counter()):
             if other in self.covis:
                 self.covis[other].pop(kf.id, None)
+        kf.neighbours = []
+        # The normal and the scale-invariance distances were computed with this keyframe's
+        # view (and its level, where it was the reference keyframe).
+        self.update_points(pids)
+        for k in linked:
+            nb = self.keyframes.get(k)
+            if nb is not None:
+                nb.neighbours = self.covisible(nb)
 
     # -- map points ------------------------------------------------------------------------
     def add_point(self, pos: np.ndarray, kf: KeyFrame, kp_idx: int) -> int:

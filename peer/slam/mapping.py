@@ -35,6 +35,7 @@ class LocalMapping:
         self.recent: list[int] = []
         self.error: BaseException | None = None
         self.ba_runs = 0
+        self.culled = 0  # keyframes erased as redundant
         self._stop = threading.Event()
         # Tracking priority: set while the tracker is inside a frame; mapping's checkpoints
         # wait on the condition until the frame is done or this frame's budget is spent.
@@ -400,6 +401,14 @@ class LocalMapping:
         w = self.inv_s2[octave]
         fixed = np.array([k not in local_set for k in kf_ids])
         fixed |= np.array([k == 0 for k in kf_ids])
+        # A monocular map's gauge is a similarity: one fixed keyframe leaves the scale free,
+        # and the BA then lets it drift. With culling the outer keyframes that would be fixed
+        # are gone (room-a walk-in: only keyframe 0 fixed in 27 % of the BAs, the first 40
+        # included), so the oldest local keyframes are held until enough are.
+        short = self.s.local_ba_min_fixed - int(fixed.sum())
+        if short > 0:
+            for k in sorted(k for k in local if k != kf.id and not fixed[slot_of[k]])[:short]:
+                fixed[slot_of[k]] = True
         if not fixed.any():
             fixed[int(np.argmin(kf_ids))] = True
         self.checkpoint()
@@ -440,10 +449,8 @@ class LocalMapping:
                 if cand is None:
                     continue
                 if self._redundant_fraction(cand) > 0.9:
-                    neighbours = [m.keyframes[n] for n, _ in cand.neighbours if n in m.keyframes]
                     m.erase_keyframe(cand)
-                    for nb in neighbours[:10]:
-                        nb.neighbours = m.covisible(nb)
+                    self.culled += 1
 
     def _redundant_fraction(self, cand: KeyFrame) -> float:
         m = self.map
@@ -454,7 +461,8 @@ class LocalMapping:
         sorted_pids = cand.mp[idx][order]
         level = cand.octave[idx][order]
         count = np.zeros(len(idx), np.int64)
-        for k, _ in cand.neighbours:
+        # Fresh counts: a neighbour list may predate the keyframes that saw these points since.
+        for k, _ in m.covisible(cand):
             other = m.keyframes.get(k)
             if other is None:
                 continue

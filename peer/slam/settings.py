@@ -29,6 +29,8 @@ class Settings:
     min_tracked_after_reloc: int = 50
     max_local_keyframes: int = 30
     local_ba_keyframes: int = 10
+    # Keyframes the local BA holds fixed at the least (two fix a monocular map's scale).
+    local_ba_min_fixed: int = 2
     triangulation_neighbours: int = 10
     fuse_neighbours: int = 10
     # ORB-SLAM2's keyframe culling (90 % of the points seen by three others). Off by
