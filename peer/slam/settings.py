@@ -33,9 +33,11 @@ class Settings:
     local_ba_min_fixed: int = 2
     triangulation_neighbours: int = 10
     fuse_neighbours: int = 10
-    # ORB-SLAM2's keyframe culling (90 % of the points seen by three others). Off by
-    # default: on the walk-in sequences it cost the local BA the constraints that hold the
-    # scale (Sim(3) ATE 8.8 cm with it, 1.5 cm without, over the first 160 frames).
+    # ORB-SLAM2's keyframe culling (90 % of the points seen by three others). Its scale
+    # drift came from local BAs left with one fixed keyframe (fixed: `local_ba_min_fixed`).
+    # Off by default still: on 600-frame sims it halves the keyframes and keeps the Sim(3)
+    # ATE, but the marker-calibrated scale is worse (room-a handheld -0.44/-0.62 % vs
+    # +0.05/+0.07 % in two runs each, room-b orbit -1.00 vs -0.69 %).
     cull_keyframes: bool = False
     # Culling never touches the newest keyframes.
     keep_recent_keyframes: int = 6
