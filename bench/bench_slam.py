@@ -50,17 +50,26 @@ def render(cache: Path, trajectory: str, seed: int, frames: int) -> Path:
     return out
 
 
-def run_one(path: Path, blackout: tuple[int, int] | None = None, threaded: bool = True) -> dict:
+def run_one(path: Path, blackout: tuple[int, int] | None = None, threaded: bool = True, paced: bool = True) -> dict:
     src = open_source(path)
     intr = src.intrinsics
     calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
     system = System(intr, Settings(threaded_mapping=threaded))
 
     def frames():
+        start = t0 = None
         for fr in src:
             image = fr.image
             if blackout and blackout[0] <= fr.index < blackout[0] + blackout[1]:
                 image = np.zeros_like(image)
+            if paced:
+                # A camera delivers a frame every 1/fps s, not faster: wait for the frame's time, as
+                # ORB-SLAM2's mono_tum does, so local mapping gets the time a live device gives it.
+                if start is None:
+                    start, t0 = time.perf_counter(), fr.t
+                wait = start + (fr.t - t0) - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
             yield fr.t, image
 
     try:
@@ -172,6 +181,9 @@ def main() -> int:
     ap.add_argument("--inline-mapping", action="store_true",
                     help="local mapping on the tracking thread (reproducible A/B runs; times not comparable)")
     ap.add_argument("--brief", action="store_true", help="leave out the paper's Tables 1-2 per sequence")
+    ap.add_argument("--back-to-back", action="store_true",
+                    help="feed each frame as soon as the last is tracked (default: at the camera's rate, as "
+                         "ORB-SLAM2's examples do; back to back, local mapping gets only what tracking leaves)")
     args = ap.parse_args()
     frames = args.frames or (300 if args.quick else 600)
     seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
@@ -183,16 +195,17 @@ def main() -> int:
         for seed in seeds:
             path = render(args.cache, trajectory, seed, frames)
             print(f"{path.name}", file=sys.stderr)
-            results.append(run_one(path, threaded=threaded))
+            results.append(run_one(path, threaded=threaded, paced=not args.back_to_back))
     start = min(150, frames // 3)
     blackouts = []
     for trajectory in args.blackout_trajectories:
         path = render(args.cache, trajectory, seeds[0], frames)
         print(f"{path.name} with a 1 s blackout at frame {start}", file=sys.stderr)
-        blackouts.append(run_one(path, (start, 30), threaded=threaded))
+        blackouts.append(run_one(path, (start, 30), threaded=threaded, paced=not args.back_to_back))
 
     print(f"\nlocalization module benchmark: {len(results)} sequences × {frames} frames, "
-          f"{'threaded' if threaded else 'inline'} mapping; load average at start {load[0]:.1f} on "
+          f"{'threaded' if threaded else 'inline'} mapping, frames "
+          f"{'back to back' if args.back_to_back else 'at the camera rate'}; load average at start {load[0]:.1f} on "
           f"{os.cpu_count()} cores (other work shares the CPU: times are inflated)")
     if not args.brief:
         for r in results:
@@ -220,7 +233,8 @@ def main() -> int:
     print("targets: all met" if not missed else "targets missed: " + "; ".join(missed))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"frames": frames, "seeds": seeds, "threaded_mapping": threaded,
-                                    "load_average": load, "targets": TARGETS, "aggregate": agg,
+                                    "paced": not args.back_to_back, "load_average": load, "targets": TARGETS,
+                                    "aggregate": agg,
                                     "sequences": results, "blackout": blackouts[0] if blackouts else None,
                                     "blackouts": blackouts, "missed": missed}, indent=1))
     print(f"\nwrote {args.out}")

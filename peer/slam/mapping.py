@@ -405,7 +405,7 @@ class LocalMapping:
         # and the BA then lets it drift. With culling the outer keyframes that would be fixed
         # are gone (room-a walk-in: only keyframe 0 fixed in 27 % of the BAs, the first 40
         # included), so the oldest local keyframes are held until enough are.
-        short = self.s.local_ba_min_fixed - int(fixed.sum())
+        short = (self.s.local_ba_min_fixed_culling if self.s.cull_keyframes else 1) - int(fixed.sum())
         if short > 0:
             for k in sorted(k for k in local if k != kf.id and not fixed[slot_of[k]])[:short]:
                 fixed[slot_of[k]] = True

@@ -29,12 +29,17 @@ class Settings:
     min_tracked_after_reloc: int = 50
     max_local_keyframes: int = 30
     local_ba_keyframes: int = 10
-    # Keyframes the local BA holds fixed at the least (two fix a monocular map's scale).
-    local_ba_min_fixed: int = 2
+    # With culling on, keyframes the local BA holds fixed at the least (two fix a monocular
+    # map's scale). Without culling ORB-SLAM2's rule (the keyframes outside the window that
+    # see its points, and keyframe 0) is better: forcing two there pinned early windows to the
+    # scale of their two oldest keyframes (inline runs, 600 frames, scale error with 2 vs 1:
+    # room-b orbit -1.30 vs -0.50 %, room-c walk-in -0.62 vs -0.22 %, room-a walk-in -0.56 vs
+    # -0.62 %, room-a orbit +0.34 vs +0.27 %).
+    local_ba_min_fixed_culling: int = 2
     triangulation_neighbours: int = 10
     fuse_neighbours: int = 10
     # ORB-SLAM2's keyframe culling (90 % of the points seen by three others). Its scale
-    # drift came from local BAs left with one fixed keyframe (fixed: `local_ba_min_fixed`).
+    # drift came from local BAs left with one fixed keyframe (fixed: `local_ba_min_fixed_culling`).
     # Off by default still: on 600-frame sims it halves the keyframes and keeps the Sim(3)
     # ATE, but the marker-calibrated scale is worse (room-a handheld -0.44/-0.62 % vs
     # +0.05/+0.07 % in two runs each, room-b orbit -1.00 vs -0.69 %).
