@@ -14,11 +14,13 @@ re-running them over the recorded inputs must give the recorded outputs bit for 
 The recorder receives a hull, a liveliness change and the leader's reaction over separate
 links, so a hull published a few milliseconds before an Intersection may reach the recorder
 after it or the other way round; the check therefore also accepts, for each member, the
-hull published just before the newest one, and says when it had to.
+hull published just before the newest one, or one the recorder logged at most
+HULL_LOOKAHEAD_NS (100 ms) after the Intersection, and says when it had to.
 """
 
 from __future__ import annotations
 
+import bisect
 import functools
 import itertools
 from dataclasses import dataclass, field
@@ -36,6 +38,10 @@ MAX_COMBINATIONS = 256
 # A peer whose leave reached the recorder this shortly before an Intersection may still be
 # live for the leader: it being a member then is a race, not a difference.
 RACE_WINDOW_NS = 500_000_000
+# A hull goes to the leader and to the recorder over different links, so the recorder may log
+# it just after the Intersection the leader computed from it (seen in CI: logged in the same
+# nanosecond, after it). Hulls logged this shortly after an Intersection are candidates too.
+HULL_LOOKAHEAD_NS = 100_000_000
 
 
 @dataclass
@@ -43,6 +49,7 @@ class OfflineReport:
     intersections: int = 0
     intersections_exact: int = 0
     intersections_exact_with_earlier_hull: int = 0
+    intersections_exact_with_racing_hull: int = 0  # a hull the recorder logged just after the Intersection
     membership_differs: int = 0  # a member the leader cannot have had: no hull, or long gone
     members_from_other_view: int = 0  # the recorder had a hull the leader had not (yet): informational
     seats: int = 0
@@ -55,7 +62,8 @@ class OfflineReport:
 
     @property
     def ok(self) -> bool:
-        exact = self.intersections_exact + self.intersections_exact_with_earlier_hull
+        exact = self.intersections_exact + self.intersections_exact_with_earlier_hull \
+            + self.intersections_exact_with_racing_hull
         return exact == self.intersections and self.seats_equal == self.seats and self.membership_differs == 0 \
             and self.leader_differs == 0
 
@@ -64,6 +72,7 @@ class OfflineReport:
             "intersections": self.intersections,
             "intersections_exact": self.intersections_exact,
             "intersections_exact_with_earlier_hull": self.intersections_exact_with_earlier_hull,
+            "intersections_exact_with_racing_hull": self.intersections_exact_with_racing_hull,
             "membership_differs": self.membership_differs,
             "members_from_other_view": self.members_from_other_view,
             "seats": self.seats,
@@ -101,6 +110,7 @@ def check_recording(recording: Recording) -> OfflineReport:
     seats_before: dict[str, int] | None = None  # the last Seats of any leader; None before the first
     seats_by_leader: dict[str, dict[str, int]] = {}
     modes: dict[str, str] = {}  # per peer, from its Poses: classroom peers are never rotated
+    upcoming = _hulls_by_log_time(recording)
     for msg in recording.messages():
         if msg.kind == KIND_LIVELINESS:
             m = decode_map(msg.data)
@@ -144,7 +154,10 @@ def check_recording(recording: Recording) -> OfflineReport:
             racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
             leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
             in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader))
-            _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame)
+            late = {p: _logged_within(logged, msg.log_time_ns, HULL_LOOKAHEAD_NS, hulls.get(p, []))
+                    for p, logged in upcoming.items()}
+            _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame,
+                                late)
     report.damage = recording.damage
     return report
 
@@ -198,8 +211,35 @@ def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None) -> np
     return pts if current == hull.theta else hull_to_shared(hull_from_shared(pts, hull.theta), current)
 
 
+def _hulls_by_log_time(recording: Recording) -> dict[str, tuple[list[int], list[Hull]]]:
+    """Every decodable Hull of the recording per peer: (log times, hulls), in log order."""
+    out: dict[str, tuple[list[int], list[Hull]]] = {}
+    for msg in recording.messages():
+        if msg.kind != KIND_PUBLICATION:
+            continue
+        try:
+            if parse_key(msg.topic).topic != "hull":
+                continue
+            hull = decode_for_key(msg.topic, msg.data)
+        except ProtocolError:
+            continue
+        times, kept = out.setdefault(hull.peer, ([], []))
+        times.append(msg.log_time_ns)
+        kept.append(hull)
+    return out
+
+
+def _logged_within(logged: tuple[list[int], list[Hull]], t_ns: int, window_ns: int, seen: list[Hull]) -> list[Hull]:
+    """The hulls logged in [t_ns, t_ns + window_ns] that are not among those already `seen`."""
+    times, kept = logged
+    lo, hi = bisect.bisect_left(times, t_ns), bisect.bisect_right(times, t_ns + window_ns)
+    known = {(h.seq, h.t) for h in seen}
+    return [h for h in kept[lo:hi] if (h.seq, h.t) not in known]
+
+
 def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
-                        live: set[str] | None, racing: set[str], t_s: float, in_frame) -> None:
+                        live: set[str] | None, racing: set[str], t_s: float, in_frame,
+                        late: dict[str, list[Hull]]) -> None:
     report.intersections += 1
     usable = sorted(p for p in hulls if live is None or p in live)
     # A hull reaches the leader and the recorder over different links: the leader may not
@@ -211,13 +251,13 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
         report.membership_differs += 1
         report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
                                    "recorded": list(msg.members), "recomputed": usable})
-    missing = [m for m in msg.members if m not in hulls]
+    missing = [m for m in msg.members if m not in hulls and not late.get(m)]
     if missing:
         report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
                                    "error": f"no recorded hull of {missing}"})
         return
     # Newest hulls first; then combinations that use an earlier hull of some members.
-    choices = [list(reversed(hulls[m])) for m in msg.members]
+    choices = [list(reversed(hulls.get(m, []))) for m in msg.members]
     first = True
     for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
         polygons = {m: in_frame(h) for m, h in zip(msg.members, combo, strict=True)}
@@ -229,7 +269,18 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
                 report.intersections_exact_with_earlier_hull += 1
             return
         first = False
-    newest = {m: in_frame(hulls[m][-1]) for m in msg.members}
+    # Then with hulls the recorder logged just after the Intersection (a race of two links).
+    racing_choices = [list(reversed(hulls.get(m, []))) + late.get(m, []) for m in msg.members]
+    if any(late.get(m) for m in msg.members):
+        for combo in itertools.islice(itertools.product(*racing_choices), MAX_COMBINATIONS):
+            if not any(any(h is x for x in late.get(m, ())) for m, h in zip(msg.members, combo, strict=True)):
+                continue  # tried above
+            polygons = {m: in_frame(h) for m, h in zip(msg.members, combo, strict=True)}
+            pts, area, _ = compute_intersection(polygons)
+            if _same(pts, area, msg):
+                report.intersections_exact_with_racing_hull += 1
+                return
+    newest = {m: in_frame(hulls[m][-1] if m in hulls else late[m][0]) for m in msg.members}
     pts, area, _ = compute_intersection(newest)
     report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
                                "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},

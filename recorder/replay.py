@@ -74,10 +74,13 @@ def _run_offline(recording: Recording, args: argparse.Namespace) -> int:
     report = check_recording(recording)
     if report.damage:
         print(f"coplanar replay: warning: {report.damage}", file=sys.stderr)
-    exact = report.intersections_exact + report.intersections_exact_with_earlier_hull
+    exact = report.intersections_exact + report.intersections_exact_with_earlier_hull \
+        + report.intersections_exact_with_racing_hull
     print(f"intersections: {report.intersections} recorded, {exact} reproduced exactly"
           + (f" ({report.intersections_exact_with_earlier_hull} with a member's previous hull)"
-             if report.intersections_exact_with_earlier_hull else ""))
+             if report.intersections_exact_with_earlier_hull else "")
+          + (f" ({report.intersections_exact_with_racing_hull} with a hull logged just after the intersection)"
+             if report.intersections_exact_with_racing_hull else ""))
     print(f"seats: {report.seats} recorded, {report.seats_equal} reproduced "
           f"({report.seats_from_other_view} decided on another live set than the recorder saw); "
           f"leader differs {report.leader_differs}; intersection members differ {report.membership_differs} "

@@ -245,7 +245,8 @@ def test_offline_rerun_reproduces_recorded_intersections_and_seats(recording, tm
     report = json.loads(report_path.read_text())
     # At least: the first intersection, one per hull change, and the new leader's after pa left.
     assert report["intersections"] >= 3
-    assert report["intersections_exact"] + report["intersections_exact_with_earlier_hull"] == report["intersections"]
+    assert (report["intersections_exact"] + report["intersections_exact_with_earlier_hull"]
+            + report["intersections_exact_with_racing_hull"]) == report["intersections"]
     assert report["seats"] >= 2 and report["seats_equal"] == report["seats"]
     assert report["ok"] and report["differences"] == []
     leaders = {decode_for_key(m.topic, m.data).leader for m in _by_channel(recording)[key_intersection(ROOM)]}

@@ -92,7 +92,8 @@ def test_offline_reproduces_the_real_leaders_intersections(session, tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(report_path.read_text())
     assert report["intersections"] >= 2 and report["differences"] == []
-    assert report["intersections_exact"] + report["intersections_exact_with_earlier_hull"] == report["intersections"]
+    assert (report["intersections_exact"] + report["intersections_exact_with_earlier_hull"]
+            + report["intersections_exact_with_racing_hull"]) == report["intersections"]
     leaders = [decode_for_key(m.topic, m.data).leader for m in Recording(out).messages()
                if m.topic == key_intersection(ROOM)]
     last_a = len(leaders) - 1 - leaders[::-1].index("a")

@@ -86,3 +86,41 @@ def test_a_recorded_depth_worker_token_is_neither_a_peer_nor_undecodable(tmp_pat
     report = check_recording(Recording(path))
     assert report.undecodable == 0
     assert report.seats == report.seats_equal == 1 and report.leader_differs == 0 and report.ok
+
+
+def _square(cx: float, half: float) -> tuple[tuple[float, float], ...]:
+    return ((cx - half, -half), (cx + half, -half), (cx + half, half), (cx - half, half))
+
+
+def _racing_recording(tmp_path, lag_ns: int) -> Recording:
+    """a leads (classroom, theta 0); b's second hull reaches the recorder `lag_ns` after the
+    Intersection the leader computed from it."""
+    from peer.leader import compute_intersection
+    from shared.protocol import Hull, Intersection, key_hull, key_intersection
+
+    a = Hull("a", 1, 1.0, _square(0.0, 0.5), 100, 0.01, True, 0.0)
+    b1 = Hull("b", 1, 1.0, _square(0.3, 0.5), 100, 0.01, True, 0.0)
+    b2 = Hull("b", 2, 2.0, _square(0.4, 0.5), 100, 0.01, True, 0.0)
+    pts, area, members = compute_intersection({"a": a.pts, "b": b2.pts})
+    inter = Intersection("a", 1, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area)
+    path = tmp_path / "race.mcap"
+    with SessionWriter(path, ROOM) as w:
+        for i, peer in enumerate(("a", "b")):
+            w.write_liveliness(key_alive(ROOM, peer), True, T0 + i)
+        w.write(key_hull(ROOM, "a"), a.encode(), T0 + 10)
+        w.write(key_hull(ROOM, "b"), b1.encode(), T0 + 20)
+        w.write(key_intersection(ROOM), inter.encode(), T0 + 1_000_000_000)
+        w.write(key_hull(ROOM, "b"), b2.encode(), T0 + 1_000_000_000 + lag_ns)
+    return Recording(path)
+
+
+def test_a_hull_logged_just_after_the_intersection_made_from_it_is_a_race_not_a_difference(tmp_path):
+    report = check_recording(_racing_recording(tmp_path, 0))  # seen in CI: the same nanosecond, after it
+    assert report.intersections == report.intersections_exact_with_racing_hull == 1
+    assert report.differences == [] and report.ok
+
+
+def test_a_hull_logged_long_after_the_intersection_is_still_a_difference(tmp_path):
+    report = check_recording(_racing_recording(tmp_path, 2_000_000_000))
+    assert report.intersections == 1 and report.intersections_exact_with_racing_hull == 0
+    assert len(report.differences) == 1 and not report.ok
