@@ -18,6 +18,7 @@ from contextlib import ExitStack
 
 import numpy as np
 import pytest
+from depth_support import ramp_image, wait_for
 
 from depth_worker.model import DepthModel
 from depth_worker.server import DepthServer
@@ -30,20 +31,8 @@ pytestmark = pytest.mark.timeout(120)
 MODEL = TEST_MODEL_NAME
 
 
-def wait_for(pred, timeout=10.0, step=0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step)
-    return pred()
-
-
-def image(h=120, w=160, seed=0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    ramp = np.linspace(30, 225, w)[None, :, None] * np.ones((h, 1, 3))
-    return np.clip(ramp + rng.normal(0, 3, (h, w, 3)), 0, 255).astype(np.uint8)
+def image() -> np.ndarray:
+    return ramp_image(120, 160)
 
 
 def reply_to(client: DepthClient, frame: int, timeout: float = 5.0):

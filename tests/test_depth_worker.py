@@ -17,6 +17,7 @@ import numpy as np
 import onnx
 import pytest
 import zenoh
+from depth_support import ramp_image, wait_for
 from onnx import TensorProto, helper, numpy_helper
 
 from depth_worker.model import DepthModel
@@ -39,21 +40,6 @@ pytestmark = pytest.mark.timeout(90)
 MODEL = TEST_MODEL_NAME
 
 
-def wait_for(pred, timeout=10.0, step=0.02):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = pred()
-        if value:
-            return value
-        time.sleep(step)
-    return pred()
-
-
-def ramp_image(h=480, w=640, seed=0) -> np.ndarray:
-    """Left-to-right brightness ramp with texture: the test model's output varies across it."""
-    rng = np.random.default_rng(seed)
-    ramp = np.linspace(30, 225, w)[None, :, None] * np.ones((h, 1, 3))
-    return np.clip(ramp + rng.normal(0, 3, (h, w, 3)), 0, 255).astype(np.uint8)
 
 
 @pytest.fixture(scope="module")
