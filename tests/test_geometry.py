@@ -335,8 +335,15 @@ def _check_hull(pts: np.ndarray) -> None:
     assert all(np.any(np.all(pts == v, axis=1)) for v in h)
 
 
+# Coordinates of 1e-200 m and below mean nothing for a table, and there GEOS itself is wrong:
+# for (0, 0), (0, 1), (1, 0), (-2.4e-241, 0), (0, 6.1e-290) shapely's hull has area 1.2e-241
+# where the true one (and ours) is 0.5. So the reference is asked only about coordinates that
+# are 0 or at least 1e-100 in magnitude.
+coordinate = st.floats(-10, 10).filter(lambda v: v == 0.0 or abs(v) >= 1e-100)
+
+
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.tuples(st.floats(-10, 10), st.floats(-10, 10)), min_size=1, max_size=40))
+@given(st.lists(st.tuples(coordinate, coordinate), min_size=1, max_size=40))
 def test_convex_hull_random_points(pts):
     _check_hull(np.array(pts, dtype=float))
 
@@ -650,3 +657,11 @@ def test_intersect_input_errors():
         g.intersect_convex([np.zeros((3, 2)), np.zeros((3, 3))])
     with pytest.raises(ValueError, match="non-finite"):
         g.intersect_convex([[[0, 0], [1, 0], [math.nan, 1]]])
+
+
+def test_convex_hull_with_subnormal_scale_coordinates_keeps_the_unit_triangle():
+    """The case GEOS gets wrong (see `coordinate`): our hull is the unit triangle."""
+    pts = np.array([(0.0, 0.0), (0.0, 1.0), (0.0, 6.122398095007938e-290), (1.0, 0.0), (-2.358539900679011e-241, 0.0)])
+    h = g.convex_hull(pts)
+    assert abs(g.polygon_area(h) - 0.5) <= 1e-12
+    assert _strictly_convex_ccw(h)
