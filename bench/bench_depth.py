@@ -44,6 +44,7 @@ from depth_worker.server import DepthPipeline  # noqa: E402
 from depth_worker.testmodel import TEST_MODEL_PATH  # noqa: E402
 from peer.depth_client import JPEG_QUALITY, DepthClient  # noqa: E402
 from shared.net import free_port, loopback_config, open_session  # noqa: E402
+from shared.procs import stop_processes  # noqa: E402
 from shared.protocol import DepthReply, DepthRequest, decode_depth_reply, key_depth  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "depth.json"
@@ -105,12 +106,7 @@ def spawn_worker(model: Path, name: str, listen: int, connect: list[int], thread
 
 def stop(proc: subprocess.Popen) -> dict[str, float]:
     """Stop a worker; the per-stage medians (ms) it served with, from its last line."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    stop_processes([proc])
     time.sleep(0.2)  # the reader thread takes the last line
     last = next((line for line in reversed(proc.lines) if "stopped;" in line), "")  # type: ignore[attr-defined]
     medians = last.split("median ms:", 1)[1] if "median ms:" in last else ""

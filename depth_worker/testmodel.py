@@ -56,6 +56,14 @@ def reference_output(x: np.ndarray) -> np.ndarray:
     return out[None].astype(np.float32)
 
 
+def ramp_image(h: int = 480, w: int = 640, seed: int = 0) -> np.ndarray:
+    """A BGR left-to-right brightness ramp with a little texture: the test model's output
+    (luminance) varies across it, so a reply shows whether the image came through whole."""
+    rng = np.random.default_rng(seed)
+    ramp = np.linspace(30, 225, w)[None, :, None] * np.ones((h, 1, 3))
+    return np.clip(ramp + rng.normal(0, 3, (h, w, 3)), 0, 255).astype(np.uint8)
+
+
 def build_test_model(size: int | None = 256, name: str = TEST_MODEL_NAME, preset: str = TEST_MODEL_PRESET):
     """The test model as an onnx.ModelProto; size None gives dynamic height and width."""
     import onnx

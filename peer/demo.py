@@ -18,7 +18,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -30,6 +29,7 @@ import zenoh.ext as zext
 
 from shared.errors import UserError
 from shared.net import free_port, loopback_config, open_session
+from shared.procs import stop_processes
 from shared.protocol import Intersection, ProtocolError, Status, key_intersection, key_peer_all
 
 # (user, room, trajectory). Carol wanders in front of her square table (handheld): on the
@@ -188,15 +188,7 @@ def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict
             _progress(f"demo: not every table made it into the shared area within {args.max_seconds:g} s; "
                       "scoring what there is (a slow machine: try --seconds 40, or --tracker groundtruth)")
         t_stop = time.time()
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        stop_processes(procs.values(), timeout=60)
     finally:
         for p in procs.values():
             if p.poll() is None:

@@ -11,12 +11,12 @@ from __future__ import annotations
 import argparse
 import json
 import socket
-import time
 from pathlib import Path
 
 import zenoh
 
 from shared.errors import UserError
+from shared.procs import wait_until
 
 # A SIGKILLed peer's sockets close at once, but a silent loss (Wi-Fi, power) is only
 # noticed when the link lease runs out; 10 s by default is too slow for leader takeover.
@@ -138,10 +138,8 @@ def free_ports(n: int) -> list[int]:
 
 def wait_listening(port: int, timeout: float = 20.0) -> bool:
     """True once something accepts TCP connections on 127.0.0.1:port, False after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    def accepts() -> bool:
         with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return True
-        time.sleep(0.05)
-    return False
+            return s.connect_ex(("127.0.0.1", port)) == 0
+
+    return wait_until(accepts, timeout, 0.05)

@@ -18,13 +18,13 @@ from contextlib import ExitStack
 
 import numpy as np
 import pytest
-from depth_support import ramp_image, wait_for
 
 from depth_worker.model import DepthModel
 from depth_worker.server import DepthServer
-from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
+from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH, ramp_image
 from peer.depth_client import DepthClient
 from shared.net import free_ports, loopback_config, open_session
+from shared.procs import stop_processes, wait_until
 from shared.protocol import key_depth_worker
 
 pytestmark = pytest.mark.timeout(120)
@@ -37,7 +37,7 @@ def image() -> np.ndarray:
 
 def reply_to(client: DepthClient, frame: int, timeout: float = 5.0):
     """The result for `frame` once it has come, or None when it has not within `timeout`."""
-    return wait_for(lambda: (r := client.latest()) is not None and r.frame == frame and r, timeout, 0.002) or None
+    return wait_until(lambda: (r := client.latest()) is not None and r.frame == frame and r, timeout, 0.002) or None
 
 
 def ask(client: DepthClient, frame: int, img: np.ndarray, timeout: float = 5.0):
@@ -86,7 +86,7 @@ def test_two_workers_share_one_clients_requests(model):
     with ExitStack() as stack:
         workers = Workers(stack, model, 2)
         client = workers.client("alice", deadline_ms=2000)
-        assert wait_for(lambda: client.workers == ["w0", "w1"]), "the client never saw both workers' tokens"
+        assert wait_until(lambda: client.workers == ["w0", "w1"]), "the client never saw both workers' tokens"
         img = image()
         results = [ask(client, f, img) for f in range(n)]
         assert all(r is not None for r in results)
@@ -105,7 +105,7 @@ def test_three_clients_two_workers_each_worker_gets_about_half(model):
     with ExitStack() as stack:
         workers = Workers(stack, model, 2)
         clients = [workers.client(f"peer{i}", deadline_ms=2000) for i in range(3)]
-        assert wait_for(lambda: all(c.workers == ["w0", "w1"] for c in clients))
+        assert wait_until(lambda: all(c.workers == ["w0", "w1"] for c in clients))
         img = image()
         got: list[list] = [[] for _ in clients]
 
@@ -133,10 +133,10 @@ def test_a_late_worker_joins_the_rotation(model):
         workers = Workers(stack, model, 1)
         client = workers.client("alice", deadline_ms=2000)
         img = image()
-        assert wait_for(lambda: client.workers == ["w0"])
+        assert wait_until(lambda: client.workers == ["w0"])
         assert all(ask(client, f, img).worker_id == "w0" for f in range(5))
         late = workers.add("w-late")
-        assert wait_for(lambda: client.workers == ["w-late", "w0"]), client.workers
+        assert wait_until(lambda: client.workers == ["w-late", "w0"]), client.workers
         results = [ask(client, 100 + f, img) for f in range(n)]
         counts = Counter(r.worker_id for r in results)
         assert min(counts["w0"], counts["w-late"]) >= 0.35 * n, counts
@@ -152,7 +152,7 @@ def test_a_refusing_worker_is_skipped_and_its_frame_goes_to_the_other(model):
         good = workers.add("good")
         bad = workers.add("bad", max_wait_ms=1e-6)
         client = workers.client("alice", deadline_ms=2000, suspend_s=60.0)
-        assert wait_for(lambda: client.workers == ["bad", "good"])
+        assert wait_until(lambda: client.workers == ["bad", "good"])
         img = image()
         results = [ask(client, f, img) for f in range(n)]
         assert all(r is not None and r.worker_id == "good" for r in results)
@@ -176,7 +176,7 @@ def test_a_hung_worker_costs_one_deadline_then_the_other_covers(model):
         stack.callback(token.undeclare)
         workers.ports.append(port)
         client = workers.client("alice", deadline_ms=200, late_ms=5000, suspend_s=60.0)
-        assert wait_for(lambda: client.workers == ["hung", "w0"])
+        assert wait_until(lambda: client.workers == ["hung", "w0"])
         img = image()
         t0 = time.monotonic()
         results = [ask(client, f, img) for f in range(10)]
@@ -218,7 +218,7 @@ def test_a_worker_killed_mid_run_loses_at_most_the_request_in_flight():
         assert all(_started(p) for p in procs), "a worker did not start"
         client = DepthClient(peer, MODEL, deadline_ms=1000, peer="alice")
         try:
-            assert wait_for(lambda: client.workers == ids, 20.0), client.workers
+            assert wait_until(lambda: client.workers == ids, 20.0), client.workers
             img = image()
             answered, unanswered = [], []
             victim = None
@@ -242,16 +242,10 @@ def test_a_worker_killed_mid_run_loses_at_most_the_request_in_flight():
             survivors = [w for w in ids if w != victim_id]
             assert victim_id not in after and set(after) == set(survivors)  # the rest keep the rotation
             assert min(Counter(after).values()) >= 0.35 * len(after)
-            assert wait_for(lambda: client.workers == survivors, 5.0)
+            assert wait_until(lambda: client.workers == survivors, 5.0)
             assert client.answering is True
         finally:
             client.close()
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        stop_processes(procs)
         peer.close()

@@ -17,15 +17,15 @@ import numpy as np
 import onnx
 import pytest
 import zenoh
-from depth_support import ramp_image, wait_for
 from onnx import TensorProto, helper, numpy_helper
 
 from depth_worker.model import DepthModel
 from depth_worker.server import MAX_WAIT_MS, DepthServer
-from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
+from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH, ramp_image
 from peer.cli import main as coplanar_main
 from peer.depth_client import DEFAULT_DEADLINE_MS, DepthClient, DepthResult, depth_for_render
 from shared.net import free_port, loopback_config, open_session
+from shared.procs import stop_processes, wait_until
 from shared.protocol import (
     MAX_BYTES,
     VERSION,
@@ -55,7 +55,7 @@ def network(model):
     peer = open_session(loopback_config(pp, [pw]))
     server = DepthServer(worker, model, MODEL)
     try:
-        assert wait_for(lambda: _answers(peer), 10.0), "worker never became reachable"
+        assert wait_until(lambda: _answers(peer), 10.0), "worker never became reachable"
         yield worker, peer, server
     finally:
         server.close()
@@ -185,7 +185,7 @@ def test_client_submit_never_waits_and_the_newest_frame_wins(network):
         for k in range(30):
             client.submit(k, img)
         # Had submit() waited for replies, no frame would have been replaced before it was sent (superseded 0).
-        assert wait_for(lambda: client.latest() is not None and client.latest().frame == 29 and not client.busy)
+        assert wait_until(lambda: client.latest() is not None and client.latest().frame == 29 and not client.busy)
         st = client.stats
         assert st.submitted == 30 and st.superseded >= 25 and st.sent == st.replies <= 5
     finally:
@@ -265,16 +265,10 @@ def test_two_workers_one_killed_mid_run_the_other_answers():
         survivor_proc.send_signal(signal.SIGTERM)
         assert survivor_proc.wait(timeout=15) == 0
         log = logs[zids.index(survivor)]
-        assert wait_for(lambda: any("stopped;" in line for line in log), 5.0), "".join(log)
+        assert wait_until(lambda: any("stopped;" in line for line in log), 5.0), "".join(log)
         client.close()
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        stop_processes(procs)
         peer.close()
 
 
@@ -306,7 +300,7 @@ def test_client_downscales_on_request_and_answers_at_the_submitted_size(network)
     try:
         img = ramp_image()
         client.submit(1, img, np.array([[320.0, 240.0, 1.0]] * 3))
-        assert wait_for(lambda: client.latest() is not None)
+        assert wait_until(lambda: client.latest() is not None)
         r = client.latest()
         assert r.depth.shape == (480, 640) and r.reply_wh == (320, 240)
         assert r.depth[:, 600:].mean() > r.depth[:, :40].mean() + 0.5
@@ -343,7 +337,7 @@ def test_requests_that_waited_too_long_are_dropped_with_an_error(model):
     server = DepthServer(worker, model, MODEL, max_wait_ms=1e-6)
     try:
         payload = DepthRequest("alice", 9, time.time(), "png", _png(ramp_image(32, 32))).encode()
-        ans = wait_for(lambda: _query(peer, payload, timeout=1.0), 10.0)
+        ans = wait_until(lambda: _query(peer, payload, timeout=1.0), 10.0)
         assert isinstance(ans, DepthError) and "dropped" in ans.error
         assert server.stats.errors["stale"] >= 1 and server.stats.replies == 0
     finally:
@@ -358,7 +352,7 @@ def test_a_full_queue_answers_busy_at_once(model):
     peer = open_session(loopback_config(pp, [pw]))
     server = DepthServer(worker, model, MODEL, queue_size=1)
     try:
-        assert wait_for(lambda: _answers(peer), 10.0)
+        assert wait_until(lambda: _answers(peer), 10.0)
         answers: list = []
         lock = threading.Lock()
 
@@ -370,7 +364,7 @@ def test_a_full_queue_answers_busy_at_once(model):
         payload = DepthRequest("alice", 1, time.time(), "png", _png(ramp_image(240, 320))).encode()
         for _ in range(20):  # all at once, without waiting for replies
             peer.get(key_depth(MODEL), on_reply, payload=payload, timeout=10.0)
-        assert wait_for(lambda: len(answers) == 20, 20.0)
+        assert wait_until(lambda: len(answers) == 20, 20.0)
         busy = [a for a in answers if isinstance(a, DepthError)]
         assert busy and all("busy" in a.error for a in busy)
         assert any(isinstance(a, DepthReply) for a in answers)
