@@ -154,8 +154,8 @@ def check_recording(recording: Recording) -> OfflineReport:
             racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
             leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
             in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader))
-            late = {p: _logged_within(logged, msg.log_time_ns, HULL_LOOKAHEAD_NS, hulls.get(p, []))
-                    for p, logged in upcoming.items()}
+            late = {m: _logged_within(upcoming[m], msg.log_time_ns, HULL_LOOKAHEAD_NS, hulls.get(m, []))
+                    for m in decoded.members if m in upcoming}
             _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame,
                                 late)
     report.damage = recording.damage
@@ -256,30 +256,20 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
         report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
                                    "error": f"no recorded hull of {missing}"})
         return
-    # Newest hulls first; then combinations that use an earlier hull of some members.
-    choices = [list(reversed(hulls.get(m, []))) for m in msg.members]
-    first = True
-    for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
+    # Newest hulls first, then earlier ones, then those the recorder logged just after the
+    # Intersection (a race of two links).
+    choices = [list(reversed(hulls.get(m, []))) + late.get(m, []) for m in msg.members]
+    for i, combo in enumerate(itertools.islice(itertools.product(*choices), MAX_COMBINATIONS)):
         polygons = {m: in_frame(h) for m, h in zip(msg.members, combo, strict=True)}
         pts, area, _ = compute_intersection(polygons)
         if _same(pts, area, msg):
-            if first:
+            if any(any(h is x for x in late.get(m, ())) for m, h in zip(msg.members, combo, strict=True)):
+                report.intersections_exact_with_racing_hull += 1
+            elif i == 0:
                 report.intersections_exact += 1
             else:
                 report.intersections_exact_with_earlier_hull += 1
             return
-        first = False
-    # Then with hulls the recorder logged just after the Intersection (a race of two links).
-    racing_choices = [list(reversed(hulls.get(m, []))) + late.get(m, []) for m in msg.members]
-    if any(late.get(m) for m in msg.members):
-        for combo in itertools.islice(itertools.product(*racing_choices), MAX_COMBINATIONS):
-            if not any(any(h is x for x in late.get(m, ())) for m, h in zip(msg.members, combo, strict=True)):
-                continue  # tried above
-            polygons = {m: in_frame(h) for m, h in zip(msg.members, combo, strict=True)}
-            pts, area, _ = compute_intersection(polygons)
-            if _same(pts, area, msg):
-                report.intersections_exact_with_racing_hull += 1
-                return
     newest = {m: in_frame(hulls[m][-1] if m in hulls else late[m][0]) for m in msg.members}
     pts, area, _ = compute_intersection(newest)
     report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
