@@ -40,6 +40,60 @@ CALIBRATION_MIN_KEYFRAMES = 5
 CALIBRATION_MARKER_GONE = 30
 
 
+class MarkerScale:
+    """The one-time scale calibration of a tracking run, frame by frame.
+
+    Marker views are collected from initialisation on (every CALIBRATION_EVERY frames), kept
+    as map point ids, and measured against the map as it is when the map has `min_keyframes`
+    keyframes and either `n_views` views are in or the marker has left the view; the median
+    robust estimate is applied once. `coplanar track` and `coplanar peer` both calibrate so.
+    """
+
+    def __init__(self, calibrator: MarkerCalibrator, intrinsics, n_views: int = CALIBRATION_FRAMES,
+                 min_keyframes: int = CALIBRATION_MIN_KEYFRAMES) -> None:
+        self.calibrator = calibrator
+        self.intrinsics = intrinsics
+        self.n_views = n_views
+        self.min_keyframes = min_keyframes
+        self.views: list[tuple[int, MarkerView]] = []
+        self.scale: float | None = None
+        self.scale_paper: float | None = None
+        self.estimates: list[dict] = []  # every estimate measured, with the frame of its view
+
+    def step(self, i: int, image: np.ndarray, r, system: System) -> bool:
+        """Feed frame `i` and its track result; True when the scale was applied on this frame."""
+        if self.scale is not None:
+            return False
+        if r.state == "ok" and i % CALIBRATION_EVERY == 0:
+            view = self.calibrator.observe(image, r, self.intrinsics)
+            if view.n_points >= CALIBRATION_MIN_POINTS:
+                self.views.append((i, view))
+                del self.views[:-self.n_views]
+        if (self.views and system.n_keyframes >= self.min_keyframes
+                and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE)):
+            return self.apply(system)
+        return False
+
+    def apply(self, system: System) -> bool:
+        """Measure the views at hand against the map now and apply their median; False when none
+        gives an estimate any more (their points culled since): those views are not tried again."""
+        estimates = []
+        for i, view in self.views:
+            est = view.estimate(system.point_positions)
+            if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
+                estimates.append(est)
+                self.estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
+                                       "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
+        self.views.clear()
+        if not estimates:
+            return False
+        papers = [e.paper for e in estimates if e.paper is not None]
+        self.scale = float(np.median([e.robust for e in estimates]))
+        self.scale_paper = float(np.median(papers)) if papers else None
+        system.apply_scale(self.scale)
+        return True
+
+
 @dataclass
 class SequenceRun:
     timestamps: list[float] = field(default_factory=list)
@@ -94,7 +148,7 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
                    total: int | None = None, progress: bool = False, viz=None) -> SequenceRun:
     """Track `(t, image)` pairs; calibrate the scale once from the marker when one is given."""
     run = SequenceRun()
-    views: list[tuple[int, MarkerView]] = []
+    calibration = None if calibrator is None else MarkerScale(calibrator, intrinsics)
     t_start = time.perf_counter()
     for i, (t, image) in enumerate(frames):
         r = system.track(image, t)
@@ -103,17 +157,8 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
         run.states.append(r.state)
         run.ms.append(r.ms)
         run.cpu_ms.append(r.cpu_ms)
-        if calibrator is not None and run.scale is None:
-            if r.state == "ok" and i % CALIBRATION_EVERY == 0:
-                view = calibrator.observe(image, r, intrinsics)
-                if view.n_points >= CALIBRATION_MIN_POINTS:
-                    views.append((i, view))
-                    del views[:-CALIBRATION_FRAMES]
-            if (views and system.n_keyframes >= CALIBRATION_MIN_KEYFRAMES
-                    and (len(views) >= CALIBRATION_FRAMES or i - views[-1][0] >= CALIBRATION_MARKER_GONE)):
-                # Views that gave nothing (their points culled since) are not tried again.
-                _calibrate(run, system, views, i + 1)
-                views.clear()
+        if calibration is not None and calibration.step(i, image, r, system):
+            _record_scale(run, calibration, i + 1)
         if viz is not None:
             viz.write(draw(image, r, run.scale))
         if progress and (i % 10 == 0 or (total is not None and i + 1 == total)):
@@ -126,35 +171,23 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
                   f"median {np.median(run.ms):.1f} ms{scale}   ", end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
-    if run.scale is None and views:
+    if calibration is not None and calibration.scale is None and calibration.views:
         # The sequence ended before the map was old enough: use the views there are.
         system.mapper.wait_idle()
-        _calibrate(run, system, views, len(run.states))
+        if calibration.apply(system):
+            _record_scale(run, calibration, len(run.states))
+    if calibration is not None:
+        run.scale_estimates = calibration.estimates
     system.mapper.wait_idle()
     run.n_keyframes = system.n_keyframes
     run.n_points = system.n_points
     return run
 
 
-def _calibrate(run: SequenceRun, system: System, views: list[tuple[int, MarkerView]], frame: int) -> None:
-    """Apply the median scale of the marker views against the map as it is now (no scale when
-    none of them gives an estimate any more)."""
-    estimates = []
-    for i, view in views:
-        est = view.estimate(system.point_positions)
-        if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
-            estimates.append(est)
-            run.scale_estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
-                                        "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
-    if not estimates:
-        return
-    robust = float(np.median([e.robust for e in estimates]))
-    papers = [e.paper for e in estimates if e.paper is not None]
-    run.scale_robust = robust
-    run.scale_paper = float(np.median(papers)) if papers else None
-    run.scale = robust
+def _record_scale(run: SequenceRun, calibration: MarkerScale, frame: int) -> None:
+    run.scale = run.scale_robust = calibration.scale
+    run.scale_paper = calibration.scale_paper
     run.scale_frame = frame
-    system.apply_scale(robust)
 
 
 def draw(image: np.ndarray, r, scale: float | None) -> np.ndarray:
