@@ -108,6 +108,7 @@ class Coordination:
         self.intersection = None  # the newest accepted Intersection message (or our own)
         # peer -> (hull in the P' it was sent in, the θ the sender applied or None if unknown)
         self.hulls: dict[str, tuple[np.ndarray, float | None]] = {}
+        self.hull_seqs: dict[str, int | None] = {}  # peer -> seq of the Hull message held, if known
         self.unscaled: set[str] = set()  # peers whose hull is in SLAM units, not metres
         # The newest Seats/Intersection of every sender, also those not (yet) our leader: a new
         # leader's first message can arrive before the DELETE of the old leader's token does.
@@ -193,13 +194,16 @@ class Coordination:
         """A peer left: its hull no longer counts (its seat is freed by the next leader_seats)."""
         if self.hulls.pop(peer, None) is not None:
             self._hulls_changed = True
+        self.hull_seqs.pop(peer, None)
         self.unscaled.discard(peer)
         self._pending_seats.pop(peer, None)
         self._pending_inter.pop(peer, None)
 
-    def set_hull(self, peer: str, pts_shared, theta: float | None = None, scaled: bool = True) -> None:
-        """A peer's hull in P' as sent, with the θ it was rotated by (protocol v2), if known."""
+    def set_hull(self, peer: str, pts_shared, theta: float | None = None, scaled: bool = True,
+                 seq: int | None = None) -> None:
+        """A peer's hull in P' as sent, with the θ it was rotated by (protocol v2) and its Hull seq, if known."""
         self.hulls[peer] = (np.asarray(pts_shared, dtype=float).reshape(-1, 2), theta)
+        self.hull_seqs[peer] = seq
         (self.unscaled.discard if scaled else self.unscaled.add)(peer)
         self._hulls_changed = True
 
@@ -259,7 +263,9 @@ class Coordination:
         if (prev is not None and prev.leader == self.self_id and tuple(prev.members) == tuple(members)
                 and same_polygon(np.asarray(prev.pts, dtype=float), pts)):
             return None
+        seqs = [self.hull_seqs.get(p) for p in members]
         msg = Intersection(leader=self.self_id, epoch=self.next_epoch(), t=now, members=tuple(members),
-                           pts=tuple((float(x), float(z)) for x, z in pts), area=float(area))
+                           pts=tuple((float(x), float(z)) for x, z in pts), area=float(area),
+                           hull_seqs=None if None in seqs else tuple(seqs))
         self.intersection = msg
         return msg

@@ -280,7 +280,7 @@ class CoordinationLoop(threading.Thread):
             # A hull may arrive (history) before its sender's liveliness token; the leader only
             # intersects the hulls of live peers, so keep it either way.
             if msg.peer != self.peer_id:
-                self.coord.set_hull(msg.peer, np.asarray(msg.pts, dtype=float), msg.theta, msg.scaled)
+                self.coord.set_hull(msg.peer, np.asarray(msg.pts, dtype=float), msg.theta, msg.scaled, msg.seq)
                 self.stats.events.append({"t": t_recv, "kind": "hull", "peer": msg.peer, "seq": msg.seq})
         elif isinstance(msg, Seats):
             if self.coord.accept_seats(msg):
@@ -406,7 +406,7 @@ class CoordinationLoop(threading.Thread):
                     inliers=int(local.hull_inliers), rms=float(local.hull_rms), scaled=bool(local.scaled),
                     theta=float(theta))
         self.net.put_hull(hull)
-        self.coord.set_hull(self.peer_id, pts, theta, bool(local.scaled))
+        self.coord.set_hull(self.peer_id, pts, theta, bool(local.scaled), hull.seq)
         self._published_hull = key
         self.stats.hulls_published += 1
 

@@ -12,10 +12,12 @@ re-running them over the recorded inputs must give the recorded outputs bit for 
   leader's input is in the message), and the leader must be the smallest of them.
 
 The recorder receives a hull, a liveliness change and the leader's reaction over separate
-links, so a hull published a few milliseconds before an Intersection may reach the recorder
-after it or the other way round; the check therefore also accepts, for each member, the
-hull published just before the newest one, or one the recorder logged at most
-HULL_LOOKAHEAD_NS (100 ms) after the Intersection, and says when it had to.
+links, so a hull published before an Intersection may reach the recorder after it. An
+Intersection that names its inputs (`hull_seqs`, sent by this implementation) is re-run on
+exactly those hulls, wherever in the recording the recorder logged them. For one that does
+not (older leaders), the check accepts, for each member, the newest hull recorded before
+it, the one before that, or one the recorder logged at most HULL_LOOKAHEAD_NS (100 ms)
+after it, and says when it had to.
 """
 
 from __future__ import annotations
@@ -49,7 +51,8 @@ class OfflineReport:
     intersections: int = 0
     intersections_exact: int = 0
     intersections_exact_with_earlier_hull: int = 0
-    intersections_exact_with_racing_hull: int = 0  # a hull the recorder logged just after the Intersection
+    intersections_exact_with_racing_hull: int = 0  # a hull the recorder logged after the Intersection
+    intersections_named_inputs: int = 0  # Intersections that name their hulls (hull_seqs): checked on exactly those
     membership_differs: int = 0  # a member the leader cannot have had: no hull, or long gone
     members_from_other_view: int = 0  # the recorder had a hull the leader had not (yet): informational
     seats: int = 0
@@ -73,6 +76,7 @@ class OfflineReport:
             "intersections_exact": self.intersections_exact,
             "intersections_exact_with_earlier_hull": self.intersections_exact_with_earlier_hull,
             "intersections_exact_with_racing_hull": self.intersections_exact_with_racing_hull,
+            "intersections_named_inputs": self.intersections_named_inputs,
             "membership_differs": self.membership_differs,
             "members_from_other_view": self.members_from_other_view,
             "seats": self.seats,
@@ -111,6 +115,8 @@ def check_recording(recording: Recording) -> OfflineReport:
     seats_by_leader: dict[str, dict[str, int]] = {}
     modes: dict[str, str] = {}  # per peer, from its Poses: classroom peers are never rotated
     upcoming = _hulls_by_log_time(recording)
+    by_seq = _hulls_by_seq(upcoming)
+    gone_at: dict[str, int] = {}  # log time of each peer's last leave
     for msg in recording.messages():
         if msg.kind == KIND_LIVELINESS:
             m = decode_map(msg.data)
@@ -125,6 +131,7 @@ def check_recording(recording: Recording) -> OfflineReport:
                 live.add(m["peer"])
             else:
                 live.discard(m["peer"])
+                gone_at[m["peer"]] = msg.log_time_ns
             continue
         if msg.kind != KIND_PUBLICATION:
             continue
@@ -154,6 +161,11 @@ def check_recording(recording: Recording) -> OfflineReport:
             racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
             leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
             in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader))
+            if decoded.hull_seqs is not None:
+                named = _named_hulls(decoded, by_seq, msg.log_time_ns)
+                _check_named_intersection(report, decoded, live if saw_liveliness else None, gone_at,
+                                          msg.log_time_ns, in_frame, named)
+                continue
             late = {m: _logged_within(upcoming[m], msg.log_time_ns, HULL_LOOKAHEAD_NS, hulls.get(m, []))
                     for m in decoded.members if m in upcoming}
             _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame,
@@ -237,9 +249,68 @@ def _logged_within(logged: tuple[list[int], list[Hull]], t_ns: int, window_ns: i
     return [h for h in kept[lo:hi] if (h.seq, h.t) not in known]
 
 
-def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
-                        live: set[str] | None, racing: set[str], t_s: float, in_frame,
-                        late: dict[str, list[Hull]]) -> None:
+def _hulls_by_seq(logged: dict[str, tuple[list[int], list[Hull]]]) -> dict[tuple[str, int], list[tuple[int, Hull]]]:
+    """(peer, seq) -> every recorded Hull with that seq and its log time, in log order."""
+    out: dict[tuple[str, int], list[tuple[int, Hull]]] = {}
+    for peer, (times, kept) in logged.items():
+        for t, hull in zip(times, kept, strict=True):
+            out.setdefault((peer, hull.seq), []).append((t, hull))
+    return out
+
+
+def _named_hulls(msg: Intersection, by_seq: dict[tuple[str, int], list[tuple[int, Hull]]],
+                 t_ns: int) -> dict[str, tuple[Hull, bool] | None]:
+    """Per member, the recorded Hull with the seq the Intersection names, and whether it was logged after it.
+
+    A peer that restarted under the same id counts its seqs again, so of several hulls
+    with that seq the one logged last before the Intersection wins, else the first after.
+    """
+    out: dict[str, tuple[Hull, bool] | None] = {}
+    for member, seq in zip(msg.members, msg.hull_seqs, strict=True):
+        same = by_seq.get((member, seq), [])
+        before = [h for t, h in same if t <= t_ns]
+        out[member] = (before[-1], False) if before else (same[0][1], True) if same else None
+    return out
+
+
+def _check_named_intersection(report: OfflineReport, msg: Intersection, live: set[str] | None,
+                              gone_at: dict[str, int], t_ns: int, in_frame,
+                              named: dict[str, tuple[Hull, bool] | None]) -> None:
+    """Re-run the leader on the very hulls it names: anything but the recorded polygon is a difference.
+
+    The hulls are the leader's own inputs, so the only membership error left is a member
+    the recorder saw leave well before the Intersection; one the recorder has not seen join
+    yet is its own lag.
+    """
+    t_s = t_ns / 1e9
+    report.intersections += 1
+    report.intersections_named_inputs += 1
+    dead = [m for m in msg.members
+            if live is not None and m not in live and m in gone_at and t_ns - gone_at[m] > RACE_WINDOW_NS]
+    if dead:
+        report.membership_differs += 1
+        report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
+                                   "recorded": list(msg.members), "error": f"{dead} had left"})
+    missing = [f"{m} seq {seq}" for (m, seq) in zip(msg.members, msg.hull_seqs, strict=True) if named[m] is None]
+    if missing:
+        report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
+                                   "error": f"the recording lacks the hulls it used: {', '.join(missing)}"})
+        return
+    pts, area, _ = compute_intersection({m: in_frame(named[m][0]) for m in msg.members})
+    if not _same(pts, area, msg):
+        report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
+                                   "hull_seqs": dict(zip(msg.members, msg.hull_seqs, strict=True)),
+                                   "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
+                                   "recomputed": {"area": area, "pts": pts.tolist()}})
+    elif any(named[m][1] for m in msg.members):
+        report.intersections_exact_with_racing_hull += 1
+    else:
+        report.intersections_exact += 1
+
+
+def _check_members(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
+                   live: set[str] | None, racing: set[str], t_s: float) -> None:
+    """Count the Intersection; its members must be live peers the recorder has hulls of (or racing ones)."""
     report.intersections += 1
     usable = sorted(p for p in hulls if live is None or p in live)
     # A hull reaches the leader and the recorder over different links: the leader may not
@@ -251,6 +322,13 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
         report.membership_differs += 1
         report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
                                    "recorded": list(msg.members), "recomputed": usable})
+
+
+def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
+                        live: set[str] | None, racing: set[str], t_s: float, in_frame,
+                        late: dict[str, list[Hull]]) -> None:
+    """An Intersection that does not name its hulls: try the likely ones (see the module docstring)."""
+    _check_members(report, msg, hulls, live, racing, t_s)
     missing = [m for m in msg.members if m not in hulls and not late.get(m)]
     if missing:
         report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,

@@ -77,9 +77,11 @@ def _run_offline(recording: Recording, args: argparse.Namespace) -> int:
     exact = report.intersections_exact + report.intersections_exact_with_earlier_hull \
         + report.intersections_exact_with_racing_hull
     print(f"intersections: {report.intersections} recorded, {exact} reproduced exactly"
+          + (f" ({report.intersections_named_inputs} re-run on the hulls they name)"
+             if report.intersections_named_inputs else "")
           + (f" ({report.intersections_exact_with_earlier_hull} with a member's previous hull)"
              if report.intersections_exact_with_earlier_hull else "")
-          + (f" ({report.intersections_exact_with_racing_hull} with a hull logged just after the intersection)"
+          + (f" ({report.intersections_exact_with_racing_hull} with a hull logged after the intersection)"
              if report.intersections_exact_with_racing_hull else ""))
     print(f"seats: {report.seats} recorded, {report.seats_equal} reproduced "
           f"({report.seats_from_other_view} decided on another live set than the recorder saw); "

@@ -487,7 +487,12 @@ class Seats:
 
 @dataclass(frozen=True, slots=True)
 class Intersection:
-    """The leader's intersection of all members' hulls in P'; empty when they do not overlap."""
+    """The leader's intersection of all members' hulls in P'; empty when they do not overlap.
+
+    `hull_seqs` is optional: the `seq` of each member's Hull that was intersected, in the
+    order of `members`, so a recording can be checked against exactly the leader's inputs
+    (the recorder gets those hulls over other links, and may get them late).
+    """
 
     TYPE: ClassVar[str] = "Intersection"
     leader: str
@@ -496,12 +501,16 @@ class Intersection:
     members: tuple[str, ...]
     pts: tuple[tuple[float, float], ...]
     area: float
+    hull_seqs: tuple[int, ...] | None = None
 
     def encode(self) -> bytes:
-        return _pack({
+        m: dict[str, Any] = {
             "v": VERSION, "leader": self.leader, "epoch": int(self.epoch), "t": float(self.t),
             "members": list(self.members), "pts": [_fl(p) for p in self.pts], "area": float(self.area),
-        })
+        }
+        if self.hull_seqs is not None:
+            m["hull_seqs"] = [int(s) for s in self.hull_seqs]
+        return _pack(m)
 
     @classmethod
     def decode(cls, data: bytes) -> Intersection:
@@ -516,7 +525,19 @@ class Intersection:
             members=tuple(_ident(x, "member id") for x in members),
             pts=_polygon(m, "pts", allow_empty=True),
             area=_float(m, "area", 0.0, (2 * MAX_POSITION) ** 2),
+            hull_seqs=_hull_seqs(m, len(members)),
         )
+
+
+def _hull_seqs(m: dict, n_members: int) -> tuple[int, ...] | None:
+    raw = m.get("hull_seqs")
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or len(raw) != n_members:
+        raise ProtocolError("'hull_seqs' must be a list with one hull seq per member")
+    if any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= UINT64_MAX for s in raw):
+        raise ProtocolError("'hull_seqs' must hold unsigned integers")
+    return tuple(raw)
 
 
 @dataclass(frozen=True, slots=True)
@@ -802,7 +823,7 @@ SCHEMAS: dict[str, dict] = {
     }, ["leader", "epoch", "n", "seats"]),
     "coplanar.Intersection": _schema("coplanar.Intersection", {
         "leader": _ID, "epoch": _UINT, "t": _NUM, "members": {"type": "array", "items": _ID},
-        "pts": _POLY, "area": _NUM,
+        "pts": _POLY, "area": _NUM, "hull_seqs": {"type": "array", "items": _UINT},
     }, ["leader", "epoch", "t", "members", "pts", "area"]),
     "coplanar.DepthRequest": _schema("coplanar.DepthRequest", {
         "peer": _ID, "frame": {"type": "integer"}, "t": _NUM, "enc": {"enum": list(IMAGE_ENCODINGS)},

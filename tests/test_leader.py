@@ -81,6 +81,20 @@ def test_leader_publishes_increasing_epochs_only_on_change():
     assert s2 is not None and s2.epoch > i1.epoch and s2.seats["c"] == 2
 
 
+def test_leader_names_the_hull_seqs_it_intersected_only_when_it_knows_them_all():
+    c = Coordination("a")
+    c.set_live(["a", "b", "c"])
+    c.set_hull("a", rect(0, 0, 1, 1), seq=4)
+    c.set_hull("b", rect(0.5, 0, 1, 1), seq=9)
+    c.set_hull("c", rect(0, 0, 1, 1), scaled=False, seq=2)  # not a member: SLAM units
+    inter = c.leader_intersection(1.0)
+    assert inter.members == ("a", "b") and inter.hull_seqs == (4, 9)
+    assert Intersection.decode(inter.encode()) == inter
+    c.set_hull("b", rect(0.25, 0, 1, 1))  # from a caller that has no seq
+    inter = c.leader_intersection(2.0)
+    assert inter.members == ("a", "b") and inter.hull_seqs is None
+
+
 def test_follower_keeps_newest_from_current_leader_and_new_leader_goes_above():
     c = Coordination("b")
     c.set_live(["a", "b", "c"])

@@ -7,6 +7,7 @@ encodes these values and must get the same bytes. Regenerate the files with
 version 2).
 """
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -89,7 +90,7 @@ def test_unknown_keys_are_ignored():
 @pytest.mark.parametrize("name", ["Pose", "Hull", "Status", "Seats", "Intersection", "DepthRequest", "DepthReply"])
 def test_missing_required_key_is_rejected(name):
     # Nullable keys (Pose.seat, Status.scale/leader, DepthReply.scale/shift) are still required;
-    # only DepthRequest.points and the Seats.t extension may be absent.
+    # only DepthRequest.points and the Seats.t and Intersection.hull_seqs extensions may be absent.
     cls = getattr(P, name)
     optional = {"DepthRequest": {"points"}, "Seats": {"t"}}.get(name, set())
     for key in _raw(name):
@@ -169,6 +170,9 @@ def test_trailing_bytes_are_rejected():
     ("Status", "fps", -1.0), ("Status", "scale", math.inf), ("Status", "rejected", -1), ("Status", "leader", 5),
     ("Status", "state", "OK"),
     ("Intersection", "members", ["ok", "not ok"]), ("Intersection", "area", -1.0), ("Intersection", "epoch", -1),
+    ("Intersection", "hull_seqs", [1]), ("Intersection", "hull_seqs", [1, -2]),
+    ("Intersection", "hull_seqs", [1, True]), ("Intersection", "hull_seqs", {"alice": 1, "bob": 2}),
+    ("Intersection", "hull_seqs", [1, 2, 3]),
     ("Seats", "n", 1.5), ("Seats", "seats", [["alice", 0]]), ("Seats", "leader", ""),
     ("DepthRequest", "enc", "gif"), ("DepthRequest", "img", "not bytes"),
     ("DepthRequest", "points", [[1.0, 2.0, math.nan]]), ("DepthRequest", "frame", "7"),
@@ -185,6 +189,13 @@ def test_star_polygon_that_winds_twice_is_rejected():
     m = _raw("Hull")
     m["pts"] = star
     _rejects(P.Hull, m)
+
+
+def test_intersection_may_name_the_hull_seqs_it_used_one_per_member():
+    named = dataclasses.replace(GOLDEN["Intersection"], hull_seqs=(3, 2**64 - 1))
+    assert P.Intersection.decode(named.encode()) == named
+    assert msgpack.unpackb(named.encode())["hull_seqs"] == [3, 2**64 - 1]
+    assert "hull_seqs" not in msgpack.unpackb(GOLDEN["Intersection"].encode())  # absent: the golden bytes hold
 
 
 def test_large_but_valid_intersection_and_long_errors():

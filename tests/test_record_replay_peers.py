@@ -92,6 +92,8 @@ def test_offline_reproduces_the_real_leaders_intersections(session, tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(report_path.read_text())
     assert report["intersections"] >= 2 and report["differences"] == []
+    # Real peers name the hulls they intersected, so no timing window decides the check.
+    assert report["intersections_named_inputs"] == report["intersections"]
     assert (report["intersections_exact"] + report["intersections_exact_with_earlier_hull"]
             + report["intersections_exact_with_racing_hull"]) == report["intersections"]
     leaders = [decode_for_key(m.topic, m.data).leader for m in Recording(out).messages()
