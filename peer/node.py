@@ -46,8 +46,6 @@ log = logging.getLogger("coplanar.peer")
 DEPTH_STRIDE = 10
 CENTRE_FRACTION = 0.6
 MAX_DROPS_IN_ROW = 4
-PEER_CALIBRATION_FRAMES = 3
-PEER_CALIBRATION_KEYFRAMES = 4
 GIL_SWITCH_S = 0.0005
 
 
@@ -115,10 +113,10 @@ class GroundTruthTracker:
 class SlamTracker:
     """Monocular SLAM (peer/slam) with the paper's one-off marker scale calibration.
 
-    Calibration follows `coplanar track` (every few tracked frames once the map has settled,
-    the median of several frames' robust estimates, applied once), from a younger map and
-    fewer frames: a device has the marker in view only for its first seconds, and it cannot
-    share its table before it knows metres.
+    Calibration is `coplanar track`'s (`peer.track.MarkerScale`: marker views kept from
+    initialisation on, measured against the map once it has settled, their median applied
+    once), counted in the frames this peer tracked: a real-time peer skips frames it has no
+    time for.
     """
 
     name = "slam"
@@ -126,38 +124,28 @@ class SlamTracker:
     def __init__(self, intrinsics: Intrinsics, marker: Path | None, marker_width: float | None) -> None:
         # The SLAM stack is heavy; the groundtruth tracker never loads it.
         from peer.slam import System
-        from peer.track import load_marker
+        from peer.track import MarkerScale, load_marker
 
         self.intrinsics = intrinsics
         self.system = System(intrinsics)
         self.scale: float | None = None
         self.scaled = False
         self.plane_centre_only = False
-        self._estimates: list[float] = []
-        self._ok_frames = 0
-        self.calibrator = None if marker is None else load_marker(Path(marker), marker_width)
+        self._frames = 0
+        self.calibration = None if marker is None else MarkerScale(load_marker(Path(marker), marker_width), intrinsics)
 
     @property
     def ready_for_plane(self) -> bool:
         # A plane locked in SLAM units would be thrown away at calibration: wait for metres.
-        return self.scaled or self.calibrator is None
+        return self.scaled or self.calibration is None
 
     def track(self, frame) -> Tracked:
-        from peer.track import CALIBRATION_EVERY, CALIBRATION_MIN_POINTS
-
         res = self.system.track(frame.image, frame.t)
-        if res.state == "ok":
-            self._ok_frames += 1
-        if (self.calibrator is not None and not self.scaled and res.state == "ok"
-                and self._ok_frames % CALIBRATION_EVERY == 0 and self.system.n_keyframes >= PEER_CALIBRATION_KEYFRAMES):
-            est = self.calibrator.estimate(frame.image, res, self.intrinsics)
-            if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
-                self._estimates.append(float(est.robust))
-            if len(self._estimates) >= PEER_CALIBRATION_FRAMES:
-                self.scale = float(np.median(self._estimates))
-                self.system.apply_scale(self.scale)
-                self.scaled = True
-                return Tracked("rescaled", None, np.zeros((0, 3)), np.zeros((0, 2)))
+        self._frames += 1
+        if self.calibration is not None and self.calibration.step(self._frames, frame.image, res, self.system):
+            self.scale = self.calibration.scale
+            self.scaled = True
+            return Tracked("rescaled", None, np.zeros((0, 3)), np.zeros((0, 2)))
         if res.state != "ok" or res.T_SC is None:
             return Tracked(res.state, None, np.zeros((0, 3)), np.zeros((0, 2)))
         pts = np.asarray(res.points_S, dtype=float).reshape(-1, 3)

@@ -238,3 +238,26 @@ def test_unreadable_marker_is_a_user_error(orbit, tmp_path):
     with pytest.raises(UserError, match="features"):
         track_cmd.run(parse([str(orbit), "--marker", str(flat), "--marker-width", "0.2",
                              "--out", str(tmp_path / "t.txt")]))
+
+
+def test_the_peers_slam_tracker_calibrates_once_and_then_tracks_in_metres(orbit):
+    from peer.node import SlamTracker
+
+    src = open_source(orbit)
+    width = json.loads((orbit / "scene.json").read_text())["marker"]["width_m"]
+    tracker = SlamTracker(src.intrinsics, orbit / "marker.png", width)
+    states, stamps, poses = [], [], []
+    try:
+        for fr in src:
+            out = tracker.track(fr)
+            states.append(out.state)
+            if tracker.scaled and out.state == "ok":
+                stamps.append(fr.t)
+                poses.append(out.T_SC)
+    finally:
+        tracker.close()
+    assert states.count("rescaled") == 1 and tracker.scaled and not tracker.plane_centre_only
+    assert "lost" not in states and len(poses) > 15
+    gt_t, gt = read_groundtruth(orbit / "groundtruth.txt")
+    ev = evaluate(gt_t, gt, np.asarray(stamps), np.stack(poses), align="sim3")
+    assert abs(ev.scale - 1.0) < 0.02  # metres: what the paper's calibration is for
