@@ -20,7 +20,7 @@ from depth_worker.server import MAX_WAIT_MS, DepthServer, default_worker_id
 from depth_worker.testmodel import TEST_MODEL_PATH
 from shared.errors import UserError
 from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import check_id, key_depth, key_depth_worker
+from shared.protocol import check_id, check_worker_id, key_depth, key_depth_worker
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     name = model_key_name(model_path, args.name)
     worker_id = args.worker_id if args.worker_id is not None else default_worker_id()
     try:
-        check_id(worker_id, "--worker-id")
+        check_worker_id(worker_id, "--worker-id")
     except ValueError as exc:
         raise UserError(f"{exc}; pick another --worker-id") from None
     model = DepthModel(model_path, preset=args.preset, device=args.device, threads=args.threads)

@@ -49,7 +49,7 @@ from shared.protocol import (
     DepthReply,
     DepthRequest,
     ProtocolError,
-    check_id,
+    check_worker_id,
     key_depth,
     key_depth_worker,
 )
@@ -185,7 +185,7 @@ class DepthServer:
         self.name = name
         if worker_id is None:
             worker_id = default_worker_id(next(_DEFAULT_IDS))
-        self.worker_id = check_id(worker_id, "worker id")
+        self.worker_id = check_worker_id(worker_id)
         self.key = key_depth(name)
         self.worker_key = key_depth_worker(name, self.worker_id)
         self.pipeline = DepthPipeline(model, name, metric_scale_fit)

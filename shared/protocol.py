@@ -672,6 +672,7 @@ MESSAGE_CLASSES: dict[str, type] = {
 
 
 RESERVED_ROOMS = frozenset({"depth"})  # coplanar/depth/<model> is the depth service, not a room
+RESERVED_WORKER_IDS = frozenset({"reply"})  # coplanar/depth/<model>/reply: recorded depth replies
 
 
 def check_id(value: str, what: str = "id") -> str:
@@ -680,6 +681,14 @@ def check_id(value: str, what: str = "id") -> str:
         raise ValueError(f"{what} {value!r} must be 1-64 characters of A-Z, a-z, 0-9, '_' or '-'")
     if what == "room" and value in RESERVED_ROOMS:
         raise ValueError(f"room {value!r} is reserved for the depth service; choose another room name")
+    return value
+
+
+def check_worker_id(value: str, what: str = "worker id") -> str:
+    """A depth worker id: an id that is not `reply`, which names the recorder's reply channel of a model."""
+    check_id(value, what)
+    if value in RESERVED_WORKER_IDS:
+        raise ValueError(f"{what} {value!r} is reserved for recorded depth replies")
     return value
 
 
@@ -728,7 +737,7 @@ def key_depth(model: str) -> str:
 
 def key_depth_worker(model: str, worker: str) -> str:
     """One worker's own queryable and liveliness token, so a client can choose the worker itself."""
-    return f"{PREFIX}/depth/{check_id(model, 'model name')}/{check_id(worker, 'worker id')}"
+    return f"{PREFIX}/depth/{check_id(model, 'model name')}/{check_worker_id(worker)}"
 
 
 def key_depth_workers(model: str) -> str:

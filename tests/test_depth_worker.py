@@ -282,6 +282,10 @@ def test_cli_bad_model_is_one_sentence(tmp_path, capsys):
     assert "could not load" in capsys.readouterr().err
     assert coplanar_main(["depth-worker", "--name", "bad/name", "--no-multicast"]) == 2
     assert "--name" in capsys.readouterr().err
+    # coplanar/depth/<model>/reply is where recordings keep a model's replies.
+    assert coplanar_main(["depth-worker", "--worker-id", "reply", "--no-multicast"]) == 2
+    err = capsys.readouterr().err
+    assert "--worker-id 'reply' is reserved" in err and "pick another --worker-id" in err
 
 
 def test_worker_replies_use_the_reply_key_and_zenoh_query_target(network):
