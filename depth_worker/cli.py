@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model name in the key coplanar/depth/<name> (default: the file name)")
     parser.add_argument("--worker-id", default=None, metavar="ID",
                         help="this worker's id in coplanar/depth/<name>/<id>, where clients address it and see "
-                             "it alive (default: <host>-<pid>; two workers must not share one)")
+                             "it alive (default: <host>-<pid>; two workers must not share one; `reply` is reserved)")
     parser.add_argument("--threads", type=int, default=0,
                         help="ONNX Runtime intra-op threads on CPU (default 0: ONNX Runtime decides)")
     parser.add_argument("--metric-scale-fit", action="store_true",

@@ -3,10 +3,11 @@
 The leader's decisions are pure functions in `peer/leader.py` (`elect_leader`,
 `assign_seats`, `compute_intersection`, which calls `shared.geometry.intersect_convex`), so
 re-running them over the recorded inputs must give the recorded outputs bit for bit:
-- at each recorded Intersection: the members' hulls as recorded (the newest each member
-  published before the Intersection was received) intersected again; `pts` and `area` must
-  be equal exactly, and every member must be a live peer with a recorded hull (the leader
-  may lack a hull the recorder already has, which is counted but is no difference);
+- at each recorded Intersection: the members' recorded hulls intersected again (the ones
+  the Intersection names, or, from a leader that does not name them, the newest each
+  member published before it); `pts` and `area` must be equal exactly, and every member
+  must be a live peer with a recorded hull (the leader may lack a hull the recorder
+  already has, which is counted but is no difference);
 - at each recorded Seats: `assign_seats(previous seats, the peers it seats)` and `n` must
   give the recorded assignment (a Seats lists exactly the peers its leader saw live, so the
   leader's input is in the message), and the leader must be the smallest of them.
@@ -14,10 +15,12 @@ re-running them over the recorded inputs must give the recorded outputs bit for 
 The recorder receives a hull, a liveliness change and the leader's reaction over separate
 links, so a hull published before an Intersection may reach the recorder after it. An
 Intersection that names its inputs (`hull_seqs`, sent by this implementation) is re-run on
-exactly those hulls, wherever in the recording the recorder logged them. For one that does
-not (older leaders), the check accepts, for each member, the newest hull recorded before
-it, the one before that, or one the recorder logged at most HULL_LOOKAHEAD_NS (100 ms)
-after it, and says when it had to.
+exactly those hulls, wherever in the recording the recorder logged them; a named hull
+older than one the recorder had for RACE_WINDOW_NS is counted (a leader that lagged). For
+an Intersection that does not name them (older leaders), or whose named hulls the
+recording lacks (a recorder started late gets only each peer's newest hull), the check
+accepts, for each member, the newest hull recorded before it, the one before that, or one
+the recorder logged at most HULL_LOOKAHEAD_NS (100 ms) after it, and says when it had to.
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class OfflineReport:
     intersections_exact_with_earlier_hull: int = 0
     intersections_exact_with_racing_hull: int = 0  # a hull the recorder logged after the Intersection
     intersections_named_inputs: int = 0  # Intersections that name their hulls (hull_seqs): checked on exactly those
+    named_hulls_not_recorded: int = 0  # ... naming a hull the recording lacks: checked as an unnamed one
+    named_hulls_stale: int = 0  # ... naming a hull older than one the recorder had long had: a lagging leader
     membership_differs: int = 0  # a member the leader cannot have had: no hull, or long gone
     members_from_other_view: int = 0  # the recorder had a hull the leader had not (yet): informational
     seats: int = 0
@@ -77,6 +82,8 @@ class OfflineReport:
             "intersections_exact_with_earlier_hull": self.intersections_exact_with_earlier_hull,
             "intersections_exact_with_racing_hull": self.intersections_exact_with_racing_hull,
             "intersections_named_inputs": self.intersections_named_inputs,
+            "named_hulls_not_recorded": self.named_hulls_not_recorded,
+            "named_hulls_stale": self.named_hulls_stale,
             "membership_differs": self.membership_differs,
             "members_from_other_view": self.members_from_other_view,
             "seats": self.seats,
@@ -162,10 +169,12 @@ def check_recording(recording: Recording) -> OfflineReport:
             leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
             in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader))
             if decoded.hull_seqs is not None:
-                named = _named_hulls(decoded, by_seq, msg.log_time_ns)
-                _check_named_intersection(report, decoded, live if saw_liveliness else None, gone_at,
-                                          msg.log_time_ns, in_frame, named)
-                continue
+                named = _named_hulls(decoded, upcoming, by_seq, msg.log_time_ns)
+                if all(named.values()):
+                    _check_named_intersection(report, decoded, live if saw_liveliness else None, gone_at,
+                                              msg.log_time_ns, in_frame, named, upcoming)
+                    continue
+                report.named_hulls_not_recorded += 1
             late = {m: _logged_within(upcoming[m], msg.log_time_ns, HULL_LOOKAHEAD_NS, hulls.get(m, []))
                     for m in decoded.members if m in upcoming}
             _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame,
@@ -211,15 +220,17 @@ def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None) -> np
     """The hull in the P' of the leader's seats, as peer.leader.Coordination re-expresses it.
 
     A sender may lag a seat change; its `theta` says which P' it used. `mode` is the
-    leader's (it rotates by its own mode, as Coordination.theta_of does); unknown (no Pose of
-    the leader recorded) counts as collaboration when the hull's theta is not 0, since a
-    classroom theta is always 0.
+    leader's (it rotates by its own mode, as Coordination.theta_of does: a classroom leader
+    to θ = 0); unknown (no Pose of the leader recorded) counts as collaboration when the
+    hull's theta is not 0, and as no rotation when it is.
     """
     pts = np.asarray(hull.pts, dtype=float)
-    classroom = mode == "classroom" or (mode is None and hull.theta == 0.0)
-    if classroom or hull.peer not in seats:
+    if mode == "classroom":
+        current = 0.0  # a classroom leader puts every table at θ = 0, a collaboration sender's too
+    elif (mode is None and hull.theta == 0.0) or hull.peer not in seats:
         return pts
-    current = seat_angle(seats[hull.peer], seat_count(seats), "collaboration")
+    else:
+        current = seat_angle(seats[hull.peer], seat_count(seats), "collaboration")
     return pts if current == hull.theta else hull_to_shared(hull_from_shared(pts, hull.theta), current)
 
 
@@ -249,33 +260,33 @@ def _logged_within(logged: tuple[list[int], list[Hull]], t_ns: int, window_ns: i
     return [h for h in kept[lo:hi] if (h.seq, h.t) not in known]
 
 
-def _hulls_by_seq(logged: dict[str, tuple[list[int], list[Hull]]]) -> dict[tuple[str, int], list[tuple[int, Hull]]]:
-    """(peer, seq) -> every recorded Hull with that seq and its log time, in log order."""
-    out: dict[tuple[str, int], list[tuple[int, Hull]]] = {}
-    for peer, (times, kept) in logged.items():
-        for t, hull in zip(times, kept, strict=True):
-            out.setdefault((peer, hull.seq), []).append((t, hull))
+def _hulls_by_seq(logged: dict[str, tuple[list[int], list[Hull]]]) -> dict[tuple[str, int], list[int]]:
+    """(peer, seq) -> the indices into `logged[peer]` of every recorded Hull with that seq, in log order."""
+    out: dict[tuple[str, int], list[int]] = {}
+    for peer, (_, kept) in logged.items():
+        for i, hull in enumerate(kept):
+            out.setdefault((peer, hull.seq), []).append(i)
     return out
 
 
-def _named_hulls(msg: Intersection, by_seq: dict[tuple[str, int], list[tuple[int, Hull]]],
-                 t_ns: int) -> dict[str, tuple[Hull, bool] | None]:
-    """Per member, the recorded Hull with the seq the Intersection names, and whether it was logged after it.
-
-    A peer that restarted under the same id counts its seqs again, so of several hulls
-    with that seq the one logged last before the Intersection wins, else the first after.
+def _named_hulls(msg: Intersection, logged: dict[str, tuple[list[int], list[Hull]]],
+                 by_seq: dict[tuple[str, int], list[int]], t_ns: int) -> dict[str, list[int]]:
+    """Per member, the indices into `logged[member]` of the recorded Hulls with the seq the
+    Intersection names: those logged before it first, the latest first, then the later ones.
+    A peer restarted under its id counts its seqs from 1 again, so one seq can name hulls of
+    two runs; the check tries each.
     """
-    out: dict[str, tuple[Hull, bool] | None] = {}
+    out: dict[str, list[int]] = {}
     for member, seq in zip(msg.members, msg.hull_seqs, strict=True):
         same = by_seq.get((member, seq), [])
-        before = [h for t, h in same if t <= t_ns]
-        out[member] = (before[-1], False) if before else (same[0][1], True) if same else None
+        times = logged[member][0] if same else []
+        out[member] = [i for i in reversed(same) if times[i] <= t_ns] + [i for i in same if times[i] > t_ns]
     return out
 
 
 def _check_named_intersection(report: OfflineReport, msg: Intersection, live: set[str] | None,
                               gone_at: dict[str, int], t_ns: int, in_frame,
-                              named: dict[str, tuple[Hull, bool] | None]) -> None:
+                              named: dict[str, list[int]], logged: dict[str, tuple[list[int], list[Hull]]]) -> None:
     """Re-run the leader on the very hulls it names: anything but the recorded polygon is a difference.
 
     The hulls are the leader's own inputs, so the only membership error left is a member
@@ -291,21 +302,25 @@ def _check_named_intersection(report: OfflineReport, msg: Intersection, live: se
         report.membership_differs += 1
         report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
                                    "recorded": list(msg.members), "error": f"{dead} had left"})
-    missing = [f"{m} seq {seq}" for (m, seq) in zip(msg.members, msg.hull_seqs, strict=True) if named[m] is None]
-    if missing:
-        report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
-                                   "error": f"the recording lacks the hulls it used: {', '.join(missing)}"})
-        return
-    pts, area, _ = compute_intersection({m: in_frame(named[m][0]) for m in msg.members})
-    if not _same(pts, area, msg):
-        report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
-                                   "hull_seqs": dict(zip(msg.members, msg.hull_seqs, strict=True)),
-                                   "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
-                                   "recomputed": {"area": area, "pts": pts.tolist()}})
-    elif any(named[m][1] for m in msg.members):
-        report.intersections_exact_with_racing_hull += 1
-    else:
-        report.intersections_exact += 1
+    choices = [named[m] for m in msg.members]
+    for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
+        used = list(zip(msg.members, combo, strict=True))
+        pts, area, _ = compute_intersection({m: in_frame(logged[m][1][i]) for m, i in used})
+        if _same(pts, area, msg):
+            if any(logged[m][0][i] > t_ns for m, i in used):
+                report.intersections_exact_with_racing_hull += 1
+            else:
+                report.intersections_exact += 1
+            # A newer hull the recorder had long had: the leader lagged (informational).
+            if any(i + 1 < bisect.bisect_right(logged[m][0], t_ns - RACE_WINDOW_NS) for m, i in used):
+                report.named_hulls_stale += 1
+            return
+    first = {m: in_frame(logged[m][1][named[m][0]]) for m in msg.members}
+    pts, area, _ = compute_intersection(first)
+    report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
+                               "hull_seqs": dict(zip(msg.members, msg.hull_seqs, strict=True)),
+                               "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
+                               "recomputed": {"area": area, "pts": pts.tolist()}})
 
 
 def _check_members(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],

@@ -530,9 +530,9 @@ class Intersection:
 
 
 def _hull_seqs(m: dict, n_members: int) -> tuple[int, ...] | None:
-    raw = m.get("hull_seqs")
-    if raw is None:
+    if "hull_seqs" not in m:
         return None
+    raw = m["hull_seqs"]
     if not isinstance(raw, list) or len(raw) != n_members:
         raise ProtocolError("'hull_seqs' must be a list with one hull seq per member")
     if any(isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= UINT64_MAX for s in raw):

@@ -249,3 +249,23 @@ def test_a_worker_killed_mid_run_loses_at_most_the_request_in_flight():
     finally:
         stop_processes(procs)
         peer.close()
+
+
+def test_a_token_under_the_reserved_worker_id_is_never_chosen(model):
+    """An old worker may still call itself `reply`; no key can be built for it, so it is skipped."""
+    from shared.protocol import key_depth
+
+    with ExitStack() as stack:
+        workers = Workers(stack, model, 1)
+        (port,) = free_ports(1)
+        old = open_session(loopback_config(port, workers.ports))
+        stack.callback(old.close)
+        token = old.liveliness().declare_token(f"{key_depth(MODEL)}/reply")
+        stack.callback(token.undeclare)
+        client = workers.client("alice", deadline_ms=2000)
+        assert wait_until(lambda: client.workers == ["w0"])
+        time.sleep(0.2)  # the reserved token has had time to arrive too
+        img = image()
+        results = [ask(client, f, img) for f in range(6)]
+        assert all(r is not None and r.worker_id == "w0" for r in results)
+        assert client.workers == ["w0"] and client.stats.by_worker == {"w0": 6}

@@ -172,7 +172,7 @@ def test_trailing_bytes_are_rejected():
     ("Intersection", "members", ["ok", "not ok"]), ("Intersection", "area", -1.0), ("Intersection", "epoch", -1),
     ("Intersection", "hull_seqs", [1]), ("Intersection", "hull_seqs", [1, -2]),
     ("Intersection", "hull_seqs", [1, True]), ("Intersection", "hull_seqs", {"alice": 1, "bob": 2}),
-    ("Intersection", "hull_seqs", [1, 2, 3]),
+    ("Intersection", "hull_seqs", [1, 2, 3]), ("Intersection", "hull_seqs", None),
     ("Seats", "n", 1.5), ("Seats", "seats", [["alice", 0]]), ("Seats", "leader", ""),
     ("DepthRequest", "enc", "gif"), ("DepthRequest", "img", "not bytes"),
     ("DepthRequest", "points", [[1.0, 2.0, math.nan]]), ("DepthRequest", "frame", "7"),

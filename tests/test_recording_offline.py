@@ -69,7 +69,12 @@ def test_offline_re_expresses_a_lagging_hull_exactly_as_the_leader_does():
     ours = _in_current_frame(hull, seats, "collaboration")
     assert np.array_equal(ours, leader.hull_in_current_frame("b"))
     assert np.allclose(ours, hull_to_shared(table, 2 * math.pi / 3))
-    assert np.array_equal(_in_current_frame(hull, seats, "classroom"), np.asarray(hull.pts))
+    # A classroom leader puts every table at θ = 0, also one a collaboration peer rotated.
+    classroom = Coordination("a", mode="classroom")
+    classroom.seats = dict(seats)
+    classroom.set_hull("b", hull.pts, hull.theta)
+    assert np.array_equal(_in_current_frame(hull, seats, "classroom"), classroom.hull_in_current_frame("b"))
+    assert np.allclose(_in_current_frame(hull, seats, "classroom"), table)
 
 
 def test_a_recorded_depth_worker_token_is_neither_a_peer_nor_undecodable(tmp_path):
@@ -92,9 +97,9 @@ def _square(cx: float, half: float) -> tuple[tuple[float, float], ...]:
     return ((cx - half, -half), (cx + half, -half), (cx + half, half), (cx - half, half))
 
 
-def _racing_recording(tmp_path, lag_ns: int) -> Recording:
+def _racing_recording(tmp_path, lag_ns: int, hull_seqs: tuple[int, ...] | None = None) -> Recording:
     """a leads (classroom, theta 0); b's second hull reaches the recorder `lag_ns` after the
-    Intersection the leader computed from it."""
+    Intersection the leader computed from it. `hull_seqs`: what the Intersection says it used."""
     from peer.leader import compute_intersection
     from shared.protocol import Hull, Intersection, key_hull, key_intersection
 
@@ -102,7 +107,7 @@ def _racing_recording(tmp_path, lag_ns: int) -> Recording:
     b1 = Hull("b", 1, 1.0, _square(0.3, 0.5), 100, 0.01, True, 0.0)
     b2 = Hull("b", 2, 2.0, _square(0.4, 0.5), 100, 0.01, True, 0.0)
     pts, area, members = compute_intersection({"a": a.pts, "b": b2.pts})
-    inter = Intersection("a", 1, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area)
+    inter = Intersection("a", 1, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area, hull_seqs)
     path = tmp_path / "race.mcap"
     with SessionWriter(path, ROOM) as w:
         for i, peer in enumerate(("a", "b")):
@@ -124,3 +129,78 @@ def test_a_hull_logged_long_after_the_intersection_is_still_a_difference(tmp_pat
     report = check_recording(_racing_recording(tmp_path, 2_000_000_000))
     assert report.intersections == 1 and report.intersections_exact_with_racing_hull == 0
     assert len(report.differences) == 1 and not report.ok
+
+
+def test_an_intersection_naming_its_hulls_is_checked_on_them_however_late_they_were_logged(tmp_path):
+    # CI saw the recorder log the leader's input hulls more than 100 ms late under load.
+    report = check_recording(_racing_recording(tmp_path, 2_000_000_000, hull_seqs=(1, 2)))
+    assert report.intersections == report.intersections_named_inputs == 1
+    assert report.intersections_exact_with_racing_hull == 1 and report.differences == [] and report.ok
+
+
+def test_an_intersection_that_does_not_follow_from_the_hulls_it_names_is_a_difference(tmp_path):
+    # The polygon is a ∩ b2, but the leader claims b's seq 1: no window may excuse that.
+    report = check_recording(_racing_recording(tmp_path, 0, hull_seqs=(1, 1)))
+    assert report.intersections == report.intersections_named_inputs == 1 and not report.ok
+    (diff,) = report.differences
+    assert diff["what"] == "intersection" and diff["hull_seqs"] == {"a": 1, "b": 1}
+
+def _named_recording(tmp_path, events) -> Recording:
+    """A hand-made recording of (log offset ns, what) with a and b live; `what` is a Hull or an Intersection."""
+    from shared.protocol import Hull, key_hull, key_intersection
+
+    path = tmp_path / "named.mcap"
+    with SessionWriter(path, ROOM) as w:
+        for i, peer in enumerate(("a", "b")):
+            w.write_liveliness(key_alive(ROOM, peer), True, T0 + i)
+        for dt, what in events:
+            if isinstance(what, Hull):
+                w.write(key_hull(ROOM, what.peer), what.encode(), T0 + dt)
+            elif isinstance(what, tuple):  # ("leave" | "join", peer)
+                w.write_liveliness(key_alive(ROOM, what[1]), what[0] == "join", T0 + dt)
+            else:
+                w.write(key_intersection(ROOM), what.encode(), T0 + dt)
+    return Recording(path)
+
+
+def _hull(peer: str, seq: int, cx: float):
+    from shared.protocol import Hull
+
+    return Hull(peer, seq, 1.0, _square(cx, 0.5), 100, 0.01, True, 0.0)
+
+
+def _inter_of(*hulls, seqs=None):
+    from peer.leader import compute_intersection
+    from shared.protocol import Intersection
+
+    pts, area, members = compute_intersection({h.peer: h.pts for h in hulls})
+    return Intersection("a", 1, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area,
+                        tuple(h.seq for h in hulls) if seqs is None else seqs)
+
+
+def test_a_restarted_peer_reusing_a_seq_is_checked_on_the_hull_that_reproduces(tmp_path):
+    a, old_b, new_b = _hull("a", 1, 0.0), _hull("b", 3, 0.3), _hull("b", 3, 0.45)
+    # b's first run published seq 3; b restarted, and its new seq 3 reached the recorder after the Intersection.
+    events = [(10, a), (20, old_b), (30, ("leave", "b")), (40, ("join", "b")),
+              (1_000_000_000, _inter_of(a, new_b)), (1_000_000_100, new_b)]
+    report = check_recording(_named_recording(tmp_path, events))
+    assert report.intersections_named_inputs == 1 and report.intersections_exact_with_racing_hull == 1
+    assert report.differences == [] and report.ok
+
+
+def test_a_named_hull_the_recording_lacks_falls_back_to_the_recorded_ones(tmp_path):
+    # A recorder started late got only b's newest hull (seq 5); the leader's cached Intersection
+    # names seq 4, whose polygon was the same (the leader publishes only changed areas).
+    a, b4, b5 = _hull("a", 1, 0.0), _hull("b", 4, 0.3), _hull("b", 5, 0.3)
+    events = [(10, a), (20, b5), (1_000_000_000, _inter_of(a, b4))]
+    report = check_recording(_named_recording(tmp_path, events))
+    assert report.named_hulls_not_recorded == 1 and report.intersections_exact == 1 and report.ok
+
+
+def test_a_leader_intersecting_a_long_superseded_hull_is_counted(tmp_path):
+    a, b1, b2 = _hull("a", 1, 0.0), _hull("b", 1, 0.3), _hull("b", 2, 0.4)
+    events = [(10, a), (20, b1), (30, b2), (2_000_000_000, _inter_of(a, b1))]
+    report = check_recording(_named_recording(tmp_path, events))
+    assert report.intersections_exact == 1 and report.named_hulls_stale == 1
+    fresh = [(10, a), (20, b1), (1_900_000_000, b2), (2_000_000_000, _inter_of(a, b1))]  # b2 just in: a race
+    assert check_recording(_named_recording(tmp_path, fresh)).named_hulls_stale == 0
