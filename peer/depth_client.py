@@ -171,7 +171,7 @@ class DepthClient:
     def __init__(self, session: zenoh.Session, model: str, deadline_ms: float = DEFAULT_DEADLINE_MS, *,
                  peer: str = "peer", enc: str = "jpeg", jpeg_quality: int = JPEG_QUALITY,
                  max_side: int | None = None, late_ms: float = DEFAULT_LATE_MS,
-                 suspend_s: float = SUSPEND_S) -> None:
+                 suspend_s: float = SUSPEND_S, recorder=None) -> None:
         if enc not in ("jpeg", "png"):
             raise ValueError(f"enc must be 'jpeg' or 'png', not {enc!r}")
         check_id(peer, "peer id")  # a bad id would have every request refused by the worker
@@ -187,6 +187,9 @@ class DepthClient:
         self.jpeg_quality = int(jpeg_quality)
         self.max_side = max_side
         self.stats = DepthClientStats()
+        # A shared.recording.SessionWriter (`coplanar peer --record`): queries and their replies are
+        # seen only by the querier and the worker, so the querier records them. Writes only queue.
+        self.recorder = recorder
         self._cond = threading.Condition()
         self._pending: tuple[int, np.ndarray, np.ndarray | None] | None = None
         self._latest: DepthResult | None = None
@@ -382,6 +385,8 @@ class DepthClient:
             self.stats.sent += 1
             self._replies = replies
             self._target = worker
+        if self.recorder is not None:
+            self.recorder.write_depth_request(self.key, payload)
         try:
             self.session.get(
                 key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_ENDED)), payload=payload,
@@ -427,8 +432,11 @@ class DepthClient:
                 return _Miss("ended", late)
             if item.ok is None:
                 continue
+            data = item.ok.payload.to_bytes()
+            if self.recorder is not None:
+                self.recorder.write_depth_reply(self.key, data)
             try:
-                answer = decode_depth_reply(item.ok.payload.to_bytes())
+                answer = decode_depth_reply(data)
             except ProtocolError as exc:
                 with self._cond:
                     self.stats.rejected += 1

@@ -22,7 +22,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -226,7 +226,8 @@ class PeerProcess:
             if args.depth_model is not None:
                 from peer.depth_client import DepthClient
 
-                self.depth = DepthClient(session, args.depth_model, peer=self.peer_id)
+                self.depth = DepthClient(session, args.depth_model, peer=self.peer_id,
+                                         recorder=None if recorder is None else recorder[0])
             coord.start()
             try:
                 self._loop(net, coord)
@@ -409,6 +410,9 @@ class PeerProcess:
                 "history": self.plane_history,
             },
             "network": coord.summary(),
+            "depth": None if self.depth is None else {
+                "model": self.depth.model, **asdict(self.depth.stats),
+                "by_worker": dict(self.depth.stats.by_worker)},
             "poses": self.records,
         }
         path = Path(path)
@@ -428,7 +432,8 @@ def _open_video(path: Path, w: int, h: int, fps: float):
 
 
 def _start_recorder(session, room: str, path: Path, peer_id: str):
-    """Record everything this peer sees in its room (wire bytes, liveliness) to MCAP."""
+    """Record everything this peer sees in its room (wire bytes, liveliness) to MCAP; its DepthClient
+    adds the depth queries it sends and the replies it gets."""
     from shared.protocol import key_alive_all, key_room_all
     from shared.recording import SessionWriter
 
@@ -461,7 +466,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-model", metavar="NAME",
                         help="depth worker model for the AR view's occlusion (default: the source's own depth, "
                              "if it has one)")
-    parser.add_argument("--record", type=Path, help="record this peer's room traffic to this .mcap")
+    parser.add_argument("--record", type=Path,
+                        help="record this peer's room traffic, and its depth queries and replies, to this .mcap")
     parser.add_argument("--stats-json", type=Path, help="write timings, poses, avatars and plane to this JSON")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     parser.add_argument("--mode", choices=("classroom", "collaboration"), default="collaboration",

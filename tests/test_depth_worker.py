@@ -495,3 +495,40 @@ def test_f16_bytes_rounds_exactly_as_numpy_does():
         assert f16_bytes(depth) == expected.tobytes()
         assert f16_bytes(depth[:, ::2]) == expected[:, ::2].tobytes()  # a strided view
         assert f16_bytes(depth.astype(np.float64)) == expected.tobytes()
+
+
+def test_a_peer_renders_with_a_depth_worker_and_records_its_queries_and_replies(model, tmp_path):
+    """`coplanar peer --depth-model --record`: a query and its reply reach only the querier and
+    the worker, so the peer's own recording is the only place they can be kept."""
+    import json
+    from pathlib import Path
+
+    from shared.recording import KIND_DEPTH_REPLY, KIND_DEPTH_REQUEST, Recording
+    from shared.sim import render_room, room_spec
+
+    root = Path(__file__).resolve().parents[1]
+    room = render_room(room_spec("room-a", frames=30), root / ".cache" / "coplanar" / "test-rooms" / "room-a-30")
+    pw, pp = free_port(), free_port()
+    worker = open_session(loopback_config(pw))
+    server = DepthServer(worker, model, MODEL, worker_id="w0")
+    try:
+        rec, stats = tmp_path / "alice.mcap", tmp_path / "alice.json"
+        result = subprocess.run(
+            [sys.executable, "-m", "peer", "peer", "--id", "alice", "--source", str(room), "--tracker", "groundtruth",
+             "--depth-model", MODEL, "--ar-video", str(tmp_path / "ar.mp4"), "--record", str(rec),
+             "--stats-json", str(stats), "--realtime", "--no-multicast", "--listen", f"tcp/127.0.0.1:{pp}",
+             "--connect", f"tcp/127.0.0.1:{pw}"],
+            cwd=root, capture_output=True, text=True, timeout=80)
+        assert result.returncode == 0, result.stderr
+    finally:
+        server.close()
+        worker.close()
+    depth = json.loads(stats.read_text())["depth"]
+    assert depth["model"] == MODEL and depth["replies"] >= 5 and depth["by_worker"]["w0"] == depth["replies"]
+    recording = Recording(rec)
+    requests = [DepthRequest.decode(m.data) for m in recording.messages() if m.kind == KIND_DEPTH_REQUEST]
+    replies = [decode_depth_reply(m.data) for m in recording.messages() if m.kind == KIND_DEPTH_REPLY]
+    assert recording.complete and len(requests) == depth["sent"] and len(replies) >= depth["replies"]
+    assert {r.peer for r in requests} == {"alice"} and all(r.points for r in requests)  # scaled: points to align
+    assert {r.frame for r in replies if isinstance(r, DepthReply)} <= {r.frame for r in requests}
+    assert all(isinstance(r, DepthReply) and r.kind == "metric" for r in replies)
