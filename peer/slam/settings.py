@@ -21,7 +21,9 @@ class Settings:
     init_min_matches: int = 100
     # ORB-SLAM2 uses 1°; a two-view map from less parallax at 2 m is noisy enough that the
     # scale of a forward walk drifts (walk-in, 600 frames, Sim(3) ATE: room-a 6.9 cm at 1°,
-    # 1.2 mm at 2°; room-b 8.3 cm at 2°, 1.6 mm at 3°).
+    # 1.2 mm at 2°; room-b 8.3 cm at 2°, 1.6 mm at 3°). Measured again with today's mapping
+    # (bench_slam, 9 sequences): 2° tracks 90-98 % of frames instead of 86-97 %, but the
+    # room-b and room-c walk-ins drift to 11.9 and 6.8 cm and scale errors reach 6 %.
     init_min_parallax_deg: float = 3.0
     # Search radius (pixels at level 0) when tracking the last frame with the motion model.
     motion_search_px: float = 15.0
