@@ -13,16 +13,16 @@ IGNORES_TERM = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IG
     "time.sleep(60)"
 
 
-def test_stop_processes_terminates_kills_the_stubborn_and_skips_the_finished():
+def test_stop_processes_terminates_kills_one_ignoring_sigterm_and_skips_the_finished():
     polite = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    stubborn = subprocess.Popen([sys.executable, "-c", IGNORES_TERM], stdout=subprocess.PIPE, text=True)
+    deaf = subprocess.Popen([sys.executable, "-c", IGNORES_TERM], stdout=subprocess.PIPE, text=True)
     done = subprocess.Popen([sys.executable, "-c", "pass"])
     done.wait(timeout=30)
-    assert stubborn.stdout.readline().strip() == "ready"  # its SIGTERM handler is in place
+    assert deaf.stdout.readline().strip() == "ready"  # its SIGTERM handler is in place
     t0 = time.monotonic()
-    stop_processes([polite, stubborn, done], timeout=1.0)
+    stop_processes([polite, deaf, done], timeout=1.0)
     assert polite.returncode == -signal.SIGTERM
-    assert stubborn.returncode == -signal.SIGKILL
+    assert deaf.returncode == -signal.SIGKILL
     assert done.returncode == 0
     assert time.monotonic() - t0 < 10.0
 

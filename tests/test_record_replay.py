@@ -155,24 +155,8 @@ def test_recording_is_complete_with_schemas_metadata_and_wire_bytes(recording):
 
 
 def test_replay_is_byte_identical_in_order_with_original_timing(recording):
-    port = free_ports(1)[0]
-    received: list[tuple[str, bytes, int]] = []
-    tokens: list[tuple[str, bool]] = []
-    session = zenoh.open(loopback_config(port))
-    sub = session.declare_subscriber(
-        key_room_all(ROOM), lambda s: received.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic_ns())))
-    live = session.liveliness().declare_subscriber(
-        key_alive_all(ROOM), lambda s: tokens.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)))
-    try:
-        result = _run_coplanar("replay", recording, "--no-multicast", "--connect", f"tcp/127.0.0.1:{port}",
-                               "--delay", "1.0", timeout=60)
-        time.sleep(0.3)
-    finally:
-        sub.undeclare()
-        live.undeclare()
-        session.close()
-    assert result.returncode == 0, result.stderr
-    assert "replayed" in result.stderr
+    received, tokens, err = _replay_into_subscriber(recording, "--delay", "1.0", tokens_of=key_alive_all(ROOM))
+    assert "replayed" in err
     recorded = {t: ms for t, ms in _by_channel(recording).items() if ms[0].kind == KIND_PUBLICATION}
     got: dict[str, list[tuple[bytes, int]]] = defaultdict(list)
     for key, data, t in received:
@@ -192,13 +176,19 @@ def test_replay_is_byte_identical_in_order_with_original_timing(recording):
         assert (key_alive(ROOM, peer), True) in tokens and (key_alive(ROOM, peer), False) in tokens
 
 
-def _replay_into_subscriber(recording: Path, *flags: str, stop_after: float | None = None):
-    """Run `coplanar replay` against a fresh subscriber; (received [(key, bytes, t_ns)], stderr)."""
+def _replay_into_subscriber(recording: Path, *flags: str, stop_after: float | None = None,
+                            tokens_of: str | None = None):
+    """Run `coplanar replay` against a fresh subscriber; (received [(key, bytes, t_ns)], stderr), and
+    with `tokens_of` also the liveliness changes [(key, alive)] seen under that key expression."""
     port = free_ports(1)[0]
     received: list[tuple[str, bytes, int]] = []
+    tokens: list[tuple[str, bool]] = []
     session = zenoh.open(loopback_config(port))
-    sub = session.declare_subscriber(
-        key_room_all(ROOM), lambda s: received.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic_ns())))
+    subs = [session.declare_subscriber(
+        key_room_all(ROOM), lambda s: received.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic_ns())))]
+    if tokens_of is not None:
+        subs.append(session.liveliness().declare_subscriber(
+            tokens_of, lambda s: tokens.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT))))
     try:
         proc = _coplanar("replay", recording, "--no-multicast", "--connect", f"tcp/127.0.0.1:{port}", *flags,
                          stderr=subprocess.PIPE, text=True)
@@ -210,12 +200,13 @@ def _replay_into_subscriber(recording: Path, *flags: str, stop_after: float | No
         finally:
             if proc.poll() is None:
                 proc.kill()
-        time.sleep(0.2)
+        time.sleep(0.3)
     finally:
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         session.close()
     assert proc.returncode == 0, err
-    return received, err
+    return (received, err) if tokens_of is None else (received, tokens, err)
 
 
 def test_replay_window_topics_and_speed(recording):
@@ -494,17 +485,7 @@ def test_replay_declares_recorded_peer_tokens_but_not_depth_worker_tokens(tmp_pa
         w.write(key_pose(ROOM, "pa"), Pose("pa", 0, t0 / 1e9, "ok", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0),
                                            True, "classroom", None, 0.0).encode(), t0 + 200_000_000)
         w.write_liveliness(key_alive(ROOM, "pa"), False, t0 + 400_000_000)
-    port = free_ports(1)[0]
-    tokens: list[str] = []
-    session = zenoh.open(loopback_config(port))
-    live = session.liveliness().declare_subscriber("coplanar/**", lambda s: tokens.append(str(s.key_expr)))
-    try:
-        result = _run_coplanar("replay", path, "--no-multicast", "--connect", f"tcp/127.0.0.1:{port}",
-                               "--delay", "1.0", timeout=60)
-        time.sleep(0.3)
-    finally:
-        live.undeclare()
-        session.close()
-    assert result.returncode == 0, result.stderr
+    _, changes, _ = _replay_into_subscriber(path, "--delay", "1.0", tokens_of="coplanar/**")
+    tokens = [key for key, _ in changes]
     assert key_alive(ROOM, "pa") in tokens
     assert worker_key not in tokens
