@@ -175,6 +175,27 @@ def bench_transport(session, name: str, payload: bytes, seconds: float) -> dict:
             "worker_total_minus_infer_ms": stats(worker_rest), "throughput_hz": len(rtt) / seconds}
 
 
+def bench_transport_in_fresh_worker(model: Path, name: str, jpeg: bytes, threads: int, seconds: float) -> float:
+    """The overhead p50 (rtt - inference, ms) against a worker process of its own.
+
+    On this 2-core VM a worker process serves in one of two modes, the same code either
+    way (older commits re-run show both): its own stages at hot-loop speed, or 30-80 %
+    slower (decode 2.5 instead of 1.9 ms). One process is one draw; these are several.
+    """
+    wp = free_port()
+    worker, _ = spawn_worker(model, name, wp, [], threads)
+    try:
+        s = open_session(loopback_config(free_port(), [wp]))
+        try:
+            time.sleep(1.0)
+            payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
+            return bench_transport(s, name, payload, seconds)["overhead_ms"]["median"]
+        finally:
+            s.close()
+    finally:
+        stop(worker)
+
+
 def bench_client_stages(image: np.ndarray, reply: bytes, n: int) -> dict:
     """The peer's own costs around a round trip: JPEG encode + request encode, reply decode + f16 -> f32."""
     from peer.depth_client import reply_depth
@@ -341,6 +362,8 @@ def main() -> int:
     ap.add_argument("--model", type=Path, default=TEST_MODEL_PATH)
     ap.add_argument("--seconds", type=float, default=8.0, help="length of each network measurement")
     ap.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads of the worker process")
+    ap.add_argument("--process-runs", type=int, default=5,
+                    help="more worker processes the transport overhead is measured against, one after another")
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--note", default="", help="stored in the JSON: the conditions of this run (machine, load)")
     args = ap.parse_args()
@@ -384,6 +407,10 @@ def main() -> int:
     finally:
         # The worker's own medians over the transport and DepthClient runs: where its non-inference time goes.
         result["worker_process_stages_ms"] = stop(worker)
+    print(f"transport in {args.process_runs} more worker processes ...", file=sys.stderr)
+    result["overhead_p50_per_process_ms"] = [
+        bench_transport_in_fresh_worker(args.model, name, jpeg, args.threads, args.seconds / 2)
+        for _ in range(args.process_runs)]
     wp = free_port()
     worker, _ = spawn_worker(args.model, name, wp, [], args.threads)
     try:
@@ -429,6 +456,10 @@ def main() -> int:
     ws = result["worker_process_stages_ms"]
     print("worker process, medians over the transport runs (ms): "
           + ", ".join(f"{k} {v:.2f}" for k, v in ws.items()))
+    runs = result["overhead_p50_per_process_ms"]
+    if runs:
+        print(f"overhead p50 against {len(runs)} more worker processes: "
+              f"{', '.join(f'{v:.2f}' for v in runs)} ms (median {float(np.median(runs)):.2f})")
     print(f"\nthroughput, one worker, one peer back to back: {tr['throughput_hz']:.1f} replies/s")
     print(f"three peers sharing one worker: replies {fa['replies']}, max deviation from mean "
           f"{100 * fa['max_deviation']:.1f} % (target 10 %), total {fa['total_hz']:.1f} replies/s")
