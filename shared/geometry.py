@@ -538,6 +538,25 @@ def _merge_close(c: np.ndarray, tol: float) -> np.ndarray:
     return np.asarray(kept).reshape(-1, 2)
 
 
+def _without_short_edges(h: np.ndarray, tol: float) -> np.ndarray:
+    """The hull without vertices within ``tol`` of the previous kept one.
+
+    An edge shorter than the tolerance has no direction worth the name: two input vertices an
+    ulp apart make one, and as a half-plane in `_inside` it would cut a line through the hull
+    at whatever angle rounding gave it. Dropping a vertex of a convex polygon keeps it convex,
+    and in a convex polygon vertices that close are neighbours, so one pass around it does.
+    """
+    if len(h) < 2:
+        return h
+    kept = [0]
+    for i in range(1, len(h)):
+        if float(np.hypot(*(h[i] - h[kept[-1]]))) > tol:
+            kept.append(i)
+    if len(kept) > 1 and float(np.hypot(*(h[kept[-1]] - h[kept[0]]))) <= tol:
+        kept.pop()
+    return h[kept]
+
+
 def _intersect_pair(a: np.ndarray, b: np.ndarray, tol: float) -> np.ndarray:
     """A ∩ B for two hulls, from the paper's properties 1, 2 and 4 (3 follows from 1)."""
     if len(a) == 0 or len(b) == 0:
@@ -593,6 +612,7 @@ def intersect_convex(polygons: Sequence, rel_tol: float = 1e-11) -> tuple[np.nda
         return np.zeros((0, 2)), 0.0
     size = max(float(np.max(np.ptp(allp, axis=0))), float(np.max(np.abs(allp))))
     tol = rel_tol * size
+    hulls = [_without_short_edges(h, tol) for h in hulls]
     out = hulls[0]
     for h in hulls[1:]:
         out = _intersect_pair(out, h, tol)

@@ -665,3 +665,17 @@ def test_convex_hull_with_subnormal_scale_coordinates_keeps_the_unit_triangle():
     h = g.convex_hull(pts)
     assert abs(g.polygon_area(h) - 0.5) <= 1e-12
     assert _strictly_convex_ccw(h)
+
+
+def test_an_edge_an_ulp_long_cuts_nothing_away():
+    """Found by hypothesis on a loaded CI-like box: a vertex repeated an ulp off its neighbour made
+    an edge whose direction was rounding noise, and as a half-plane it clipped b away entirely."""
+    a = np.array([(0.40079986863460343, -0.8871924661454567), (0.40079986863460326, -0.8871924661454564),
+                  (-0.23509782401382492, 0.9389980936799309), (-0.6445700317279605, 0.524698088804796),
+                  (-0.672150154211753, 0.2276693114516028)])
+    b = np.array([(0.09839567296332022, -0.5385759263305788), (0.41717635644258644, -0.5029577585820193),
+                  (0.36181338140261976, -0.4506623297408105)])
+    _, area = _check_intersection([a, b])
+    assert area == pytest.approx(0.003136429568444905, rel=1e-9)
+    _, without_the_repeat = g.intersect_convex([np.delete(a, 1, axis=0), b])
+    assert area == pytest.approx(without_the_repeat, rel=1e-12)
