@@ -500,10 +500,14 @@ def test_intersect_random_pairs(a, b):
     _, area = _check_intersection([a, b])
     _, area_ba = g.intersect_convex([b, a])
     assert area_ba == pytest.approx(area, abs=AREA_TOL)
-    # SLAM and table coordinates need not be near the origin: the tolerance scales with them.
+    # SLAM and table coordinates need not be near the origin: the tolerance scales with them, and
+    # a point within it of a polygon counts as inside, so the area may differ by up to tolerance ×
+    # perimeter (seen: 1.8e-9 for a ∩ b with b an ulp-scale copy of a, 250 units out).
     shift = np.array([137.5, -250.25])
     _, area_far = g.intersect_convex([a + shift, b + shift])
-    assert area_far == pytest.approx(area, abs=1e-9)
+    tol_far = 1e-11 * float(np.max(np.abs(np.vstack([a, b]) + shift)))
+    perimeter = sum(float(np.sum(np.hypot(*(np.roll(h, -1, axis=0) - h).T))) for h in (a, b))
+    assert area_far == pytest.approx(area, abs=max(1e-12, 2 * tol_far * perimeter))
 
 
 @PROPERTY
