@@ -106,9 +106,9 @@ class Coordination:
         self.seats: dict[str, int] = {}
         self.seats_epoch: tuple[str, int] | None = None  # (leader, epoch) of the seats we hold
         self.intersection = None  # the newest accepted Intersection message (or our own)
-        # peer -> (hull in the P' it was sent in, the θ the sender applied or None if unknown)
-        self.hulls: dict[str, tuple[np.ndarray, float | None]] = {}
-        self.hull_seqs: dict[str, int | None] = {}  # peer -> seq of the Hull message held, if known
+        # peer -> (hull in the P' it was sent in, the θ the sender applied, the seq of its Hull
+        # message; θ and seq None when unknown)
+        self.hulls: dict[str, tuple[np.ndarray, float | None, int | None]] = {}
         self.unscaled: set[str] = set()  # peers whose hull is in SLAM units, not metres
         # The newest Seats/Intersection of every sender, also those not (yet) our leader: a new
         # leader's first message can arrive before the DELETE of the old leader's token does.
@@ -194,7 +194,6 @@ class Coordination:
         """A peer left: its hull no longer counts (its seat is freed by the next leader_seats)."""
         if self.hulls.pop(peer, None) is not None:
             self._hulls_changed = True
-        self.hull_seqs.pop(peer, None)
         self.unscaled.discard(peer)
         self._pending_seats.pop(peer, None)
         self._pending_inter.pop(peer, None)
@@ -202,8 +201,7 @@ class Coordination:
     def set_hull(self, peer: str, pts_shared, theta: float | None = None, scaled: bool = True,
                  seq: int | None = None) -> None:
         """A peer's hull in P' as sent, with the θ it was rotated by (protocol v2) and its Hull seq, if known."""
-        self.hulls[peer] = (np.asarray(pts_shared, dtype=float).reshape(-1, 2), theta)
-        self.hull_seqs[peer] = seq
+        self.hulls[peer] = (np.asarray(pts_shared, dtype=float).reshape(-1, 2), theta, seq)
         (self.unscaled.discard if scaled else self.unscaled.add)(peer)
         self._hulls_changed = True
 
@@ -219,7 +217,7 @@ class Coordination:
 
     def hull_in_current_frame(self, peer: str) -> np.ndarray:
         """A peer's hull re-expressed in the P' of the current seats (a sender may lag a seat change)."""
-        pts, theta = self.hulls[peer]
+        pts, theta, _ = self.hulls[peer]
         if theta is None:
             return pts
         current = self.theta_of(peer, theta)
@@ -263,7 +261,7 @@ class Coordination:
         if (prev is not None and prev.leader == self.self_id and tuple(prev.members) == tuple(members)
                 and same_polygon(np.asarray(prev.pts, dtype=float), pts)):
             return None
-        seqs = [self.hull_seqs.get(p) for p in members]
+        seqs = [self.hulls[p][2] for p in members]
         msg = Intersection(leader=self.self_id, epoch=self.next_epoch(), t=now, members=tuple(members),
                            pts=tuple((float(x), float(z)) for x, z in pts), area=float(area),
                            hull_seqs=None if None in seqs else tuple(seqs))
