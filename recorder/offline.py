@@ -165,7 +165,6 @@ def check_recording(recording: Recording) -> OfflineReport:
             seats_before = dict(decoded.seats)
             seats_by_leader[decoded.leader] = dict(decoded.seats)
         elif isinstance(decoded, Intersection):
-            racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
             leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
             in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader))
             if decoded.hull_seqs is not None:
@@ -175,6 +174,7 @@ def check_recording(recording: Recording) -> OfflineReport:
                                               msg.log_time_ns, in_frame, named, upcoming)
                     continue
                 report.named_hulls_not_recorded += 1
+            racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
             late = {m: _logged_within(upcoming[m], msg.log_time_ns, HULL_LOOKAHEAD_NS, hulls.get(m, []))
                     for m in decoded.members if m in upcoming}
             _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame,
@@ -302,25 +302,40 @@ def _check_named_intersection(report: OfflineReport, msg: Intersection, live: se
         report.membership_differs += 1
         report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
                                    "recorded": list(msg.members), "error": f"{dead} had left"})
-    choices = [named[m] for m in msg.members]
-    for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
-        used = list(zip(msg.members, combo, strict=True))
-        pts, area, _ = compute_intersection({m: in_frame(logged[m][1][i]) for m, i in used})
+    def polygon_of(member: str, i: int) -> np.ndarray:
+        return in_frame(logged[member][1][i])
+
+    found = _reproduce(msg, [named[m] for m in msg.members], polygon_of)
+    if found is None:
+        report.differences.append(_polygon_difference(msg, t_s, {m: polygon_of(m, named[m][0]) for m in msg.members},
+                                                      hull_seqs=dict(zip(msg.members, msg.hull_seqs, strict=True))))
+        return
+    used = list(zip(msg.members, found[1], strict=True))
+    if any(logged[m][0][i] > t_ns for m, i in used):
+        report.intersections_exact_with_racing_hull += 1
+    else:
+        report.intersections_exact += 1
+    # A newer hull the recorder had long had: the leader lagged (informational).
+    if any(i + 1 < bisect.bisect_right(logged[m][0], t_ns - RACE_WINDOW_NS) for m, i in used):
+        report.named_hulls_stale += 1
+
+
+def _reproduce(msg: Intersection, choices: list[list], polygon_of) -> tuple[int, tuple] | None:
+    """The first combination of the members' candidate hulls, in `choices` order, whose
+    intersection is the recorded polygon bit for bit: (its rank, the candidates), or None."""
+    for rank, combo in enumerate(itertools.islice(itertools.product(*choices), MAX_COMBINATIONS)):
+        pts, area, _ = compute_intersection({m: polygon_of(m, c) for m, c in zip(msg.members, combo, strict=True)})
         if _same(pts, area, msg):
-            if any(logged[m][0][i] > t_ns for m, i in used):
-                report.intersections_exact_with_racing_hull += 1
-            else:
-                report.intersections_exact += 1
-            # A newer hull the recorder had long had: the leader lagged (informational).
-            if any(i + 1 < bisect.bisect_right(logged[m][0], t_ns - RACE_WINDOW_NS) for m, i in used):
-                report.named_hulls_stale += 1
-            return
-    first = {m: in_frame(logged[m][1][named[m][0]]) for m in msg.members}
-    pts, area, _ = compute_intersection(first)
-    report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
-                               "hull_seqs": dict(zip(msg.members, msg.hull_seqs, strict=True)),
-                               "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
-                               "recomputed": {"area": area, "pts": pts.tolist()}})
+            return rank, combo
+    return None
+
+
+def _polygon_difference(msg: Intersection, t_s: float, polygons: dict[str, np.ndarray], **extra) -> dict:
+    """A difference entry: the recorded Intersection against the one `polygons` give."""
+    pts, area, _ = compute_intersection(polygons)
+    return {"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch, **extra,
+            "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
+            "recomputed": {"area": area, "pts": pts.tolist()}}
 
 
 def _check_members(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
@@ -352,19 +367,13 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
     # Newest hulls first, then earlier ones, then those the recorder logged just after the
     # Intersection (a race of two links).
     choices = [list(reversed(hulls.get(m, []))) + late.get(m, []) for m in msg.members]
-    for i, combo in enumerate(itertools.islice(itertools.product(*choices), MAX_COMBINATIONS)):
-        polygons = {m: in_frame(h) for m, h in zip(msg.members, combo, strict=True)}
-        pts, area, _ = compute_intersection(polygons)
-        if _same(pts, area, msg):
-            if any(any(h is x for x in late.get(m, ())) for m, h in zip(msg.members, combo, strict=True)):
-                report.intersections_exact_with_racing_hull += 1
-            elif i == 0:
-                report.intersections_exact += 1
-            else:
-                report.intersections_exact_with_earlier_hull += 1
-            return
-    newest = {m: in_frame(hulls[m][-1] if m in hulls else late[m][0]) for m in msg.members}
-    pts, area, _ = compute_intersection(newest)
-    report.differences.append({"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch,
-                               "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
-                               "recomputed": {"area": area, "pts": pts.tolist()}})
+    found = _reproduce(msg, choices, lambda _m, h: in_frame(h))
+    if found is None:
+        newest = {m: in_frame(hulls[m][-1] if m in hulls else late[m][0]) for m in msg.members}
+        report.differences.append(_polygon_difference(msg, t_s, newest))
+    elif any(any(h is x for x in late.get(m, ())) for m, h in zip(msg.members, found[1], strict=True)):
+        report.intersections_exact_with_racing_hull += 1
+    elif found[0] == 0:
+        report.intersections_exact += 1
+    else:
+        report.intersections_exact_with_earlier_hull += 1
