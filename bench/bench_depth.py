@@ -22,6 +22,7 @@ inflated by the other processes: the JSON records the load average.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -175,6 +176,25 @@ def bench_transport(session, name: str, payload: bytes, seconds: float) -> dict:
             "worker_total_minus_infer_ms": stats(worker_rest), "throughput_hz": len(rtt) / seconds}
 
 
+@contextlib.contextmanager
+def served(model: Path, name: str, threads: int, worker_stages: dict | None = None):
+    """A Zenoh session connected to a fresh worker process serving `name`; the worker's own
+    per-stage medians go into `worker_stages` when it is stopped."""
+    wp = free_port()
+    worker, _ = spawn_worker(model, name, wp, [], threads)
+    try:
+        s = open_session(loopback_config(free_port(), [wp]))
+        try:
+            time.sleep(1.0)
+            yield s, worker
+        finally:
+            s.close()
+    finally:
+        medians = stop(worker)
+        if worker_stages is not None:
+            worker_stages.update(medians)
+
+
 def bench_transport_in_fresh_worker(model: Path, name: str, jpeg: bytes, threads: int, seconds: float) -> float:
     """The overhead p50 (rtt - inference, ms) against a worker process of its own.
 
@@ -182,18 +202,9 @@ def bench_transport_in_fresh_worker(model: Path, name: str, jpeg: bytes, threads
     way (older commits re-run show both): its own stages at hot-loop speed, or 30-80 %
     slower (decode 2.5 instead of 1.9 ms). One process is one draw; these are several.
     """
-    wp = free_port()
-    worker, _ = spawn_worker(model, name, wp, [], threads)
-    try:
-        s = open_session(loopback_config(free_port(), [wp]))
-        try:
-            time.sleep(1.0)
-            payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
-            return bench_transport(s, name, payload, seconds)["overhead_ms"]["median"]
-        finally:
-            s.close()
-    finally:
-        stop(worker)
+    with served(model, name, threads) as (s, _):
+        payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
+        return bench_transport(s, name, payload, seconds)["overhead_ms"]["median"]
 
 
 def bench_client_stages(image: np.ndarray, reply: bytes, n: int) -> dict:
@@ -381,32 +392,24 @@ def main() -> int:
     result["many_points"] = bench_many_points(args.model, image, jpeg, 5)
 
     name = "bench-depth"
-    wp = free_port()
-    worker, _ = spawn_worker(args.model, name, wp, [], args.threads)
-    try:
+    # The worker's own medians over the transport and DepthClient runs: where its non-inference time goes.
+    result["worker_process_stages_ms"] = {}
+    with served(args.model, name, args.threads, result["worker_process_stages_ms"]) as (s, worker):
         result["worker_provider"] = worker.provider  # type: ignore[attr-defined]
-        s = open_session(loopback_config(free_port(), [wp]))
-        try:
-            time.sleep(1.0)
-            payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
-            print("transport ...", file=sys.stderr)
-            result["transport"] = bench_transport(s, name, payload, args.seconds)
-            client = DepthClient(s, name, deadline_ms=1000)
-            rtts = []
-            for i in range(40):
-                client.submit(i, image)
-                t0 = time.monotonic()
-                while time.monotonic() - t0 < 2 and (client.latest() is None or client.latest().frame != i):
-                    time.sleep(0.001)
-                if client.latest() is not None and client.latest().frame == i:
-                    rtts.append(client.latest().rtt_ms)
-            client.close()
-            result["depth_client_round_trip_ms"] = stats(rtts)
-        finally:
-            s.close()
-    finally:
-        # The worker's own medians over the transport and DepthClient runs: where its non-inference time goes.
-        result["worker_process_stages_ms"] = stop(worker)
+        payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
+        print("transport ...", file=sys.stderr)
+        result["transport"] = bench_transport(s, name, payload, args.seconds)
+        client = DepthClient(s, name, deadline_ms=1000)
+        rtts = []
+        for i in range(40):
+            client.submit(i, image)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 2 and (client.latest() is None or client.latest().frame != i):
+                time.sleep(0.001)
+            if client.latest() is not None and client.latest().frame == i:
+                rtts.append(client.latest().rtt_ms)
+        client.close()
+        result["depth_client_round_trip_ms"] = stats(rtts)
     print(f"transport in {args.process_runs} more worker processes ...", file=sys.stderr)
     result["overhead_p50_per_process_ms"] = [
         bench_transport_in_fresh_worker(args.model, name, jpeg, args.threads, args.seconds / 2)
