@@ -44,7 +44,6 @@ import zenoh
 from peer.render import ORACLE_LABEL
 from shared.errors import UserError
 from shared.protocol import (
-    RESERVED_WORKER_IDS,
     DepthError,
     DepthReply,
     DepthRequest,
@@ -452,8 +451,8 @@ class DepthClient:
             worker = parse_key(str(sample.key_expr)).worker
         except ProtocolError:
             return
-        if worker is None or worker in RESERVED_WORKER_IDS:
-            return  # an id no key can be built for (an old worker called `reply`): never chosen
+        if worker is None:
+            return
         alive = sample.kind == zenoh.SampleKind.PUT
         with self._cond:
             (self._live.add if alive else self._live.discard)(worker)

@@ -763,7 +763,9 @@ def parse_key(key: str) -> ParsedKey:
         raise ProtocolError(f"not a coplanar key: {key!r}")
     if parts[1] == "depth":  # a reserved room name: the depth service's keys
         if len(parts) in (3, 4) and all(_ID_RE.match(p) for p in parts[2:]):
-            return ParsedKey(None, None, "depth", parts[2], parts[3] if len(parts) == 4 else None)
+            # `reply` names a recorded reply channel (shared.recording), never a worker.
+            worker = parts[3] if len(parts) == 4 and parts[3] not in RESERVED_WORKER_IDS else None
+            return ParsedKey(None, None, "depth", parts[2], worker)
         raise ProtocolError(f"not a coplanar depth key: {key!r}")
     room = parts[1]
     if not _ID_RE.match(room):

@@ -213,6 +213,7 @@ def test_room_named_depth_is_reserved():
 
 
 def test_depth_worker_keys_build_and_parse():
+    assert P.parse_key("coplanar/depth/dpt_hybrid_384/reply").worker is None  # a recorded channel, not a worker
     assert P.key_depth_worker("dpt_hybrid_384", "gpu-box-1") == "coplanar/depth/dpt_hybrid_384/gpu-box-1"
     assert P.key_depth_workers("dpt_hybrid_384") == "coplanar/depth/dpt_hybrid_384/*"
     parsed = P.parse_key(P.key_depth_worker("dpt_hybrid_384", "gpu-box-1"))
