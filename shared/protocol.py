@@ -2,7 +2,9 @@
 
 Every message is a msgpack map with string keys and `v: 2`. Version 2 is version 1 plus
 `theta` on Pose and Hull — the seat rotation the sender applied, so a receiver knows
-which P' a message is in while seats change — and a reserved room name `depth`. Decoding validates exactly
+which P' a message is in while seats change — and a reserved room name `depth`. Each
+message's keys are described once (`MESSAGES`): encoding, decoding, the size limits and the
+MCAP schemas all follow that description. Decoding validates exactly
 what the protocol says — required keys, types, finite numbers, unit quaternions,
 positions within 1e4, polygons of at most 4096 points, a size limit per type — and
 raises `ProtocolError`, and nothing else, for anything it rejects, so a caller can count
@@ -41,20 +43,6 @@ MODES = ("classroom", "collaboration")
 IMAGE_ENCODINGS = ("jpeg", "png")
 DEPTH_KINDS = ("inverse_relative", "metric")
 DEPTH_DTYPES = ("f16",)
-
-# Size limits per message type (bytes on the wire). A Pose is ~150 bytes; a 4096-point
-# polygon ~80 KiB; a 640x480 f16 depth map 600 KiB and a 4K PNG request a few MiB.
-MAX_BYTES: dict[str, int] = {
-    "Pose": 1024,
-    "Hull": 128 * 1024,
-    "Status": 1024,
-    "Seats": 64 * 1024,
-    "Intersection": 128 * 1024,
-    "DepthRequest": 16 * 1024 * 1024,
-    "DepthReply": 40 * 1024 * 1024,
-    "DepthError": 4096,
-}
-
 
 class ProtocolError(ValueError):
     """A message that does not follow PROTOCOL.md; the one error decoding raises."""
@@ -224,30 +212,184 @@ def _polygon(m: dict, key: str, allow_empty: bool) -> tuple[tuple[float, float],
     return pts  # type: ignore[return-value]
 
 
-# Keys each message type reads; everything else is skipped without being built, so a
-# small hostile payload cannot make the decoder allocate millions of objects.
+# ----------------------------------------------------------------------------- message descriptions
+#
+# One description per message: its keys in wire order, each key's JSON schema, whether it may
+# be absent, and how many bytes it may span on the wire; and the message's size limit. The
+# encoders write exactly these keys in this order, the decoders read only these keys (all
+# others are skipped without being built, so a small hostile payload cannot make the decoder
+# allocate millions of objects) and refuse a message that lacks a required one, and the MCAP
+# schemas are generated from it: a key cannot be in one of them and missing from another.
+
+
+@dataclass(frozen=True, slots=True)
+class Field:
+    """One key of a message: the JSON schema of its value, whether it may be absent, its wire-byte budget."""
+
+    name: str
+    schema: dict
+    optional: bool = False  # may be absent (a nullable key that must be present says so in its schema)
+    # Bytes the value may span on the wire. Only binary blobs and point lists are big; the rest of
+    # even a 40 MiB depth message is a few scalars.
+    budget: int = 4096
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    """The keys of one message type, in wire order (`v` first), and its size limit in bytes."""
+
+    name: str
+    max_bytes: int
+    fields: tuple[Field, ...]
+    description: str = ""
+
+    @property
+    def names(self) -> frozenset[str]:
+        return frozenset(f.name for f in self.fields)
+
+    @property
+    def required(self) -> frozenset[str]:
+        return frozenset(f.name for f in self.fields if not f.optional)
+
+    def field(self, name: str) -> Field:
+        for f in self.fields:
+            if f.name == name:
+                return f
+        raise KeyError(f"{self.name} has no field {name!r}")
+
+
+_ID = {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$"}
+_NUM = {"type": "number"}
+_UINT = {"type": "integer", "minimum": 0}
+_BOOL = {"type": "boolean"}
+_PT2 = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
+_POLY = {"type": "array", "items": _PT2, "maxItems": MAX_POLYGON_POINTS}
+_OPT_NUM = {"type": ["number", "null"]}
+_STATE = {"enum": list(STATES)}
+_V = Field("v", {"const": VERSION})
+
+MAX_REASON_LEN = 32
+MAX_DETAIL_CHARS = 200
+# A sender trims `detail` to this many UTF-8 bytes as well, so that a Status with the longest ids
+# and 200 four-byte characters still fits its 1 KiB limit.
+MAX_DETAIL_BYTES = 600
+REASON_PATTERN = f"^[a-z0-9_]{{1,{MAX_REASON_LEN}}}$"
+_REASON_RE = re.compile(REASON_PATTERN)
+
+# Size limits per message type (bytes on the wire). A Pose is ~150 bytes; a 4096-point
+# polygon ~80 KiB; a 640x480 f16 depth map 600 KiB and a 4K PNG request a few MiB.
+MESSAGES: dict[str, MessageSpec] = {spec.name: spec for spec in (
+    MessageSpec("Pose", 1024, (
+        _V, Field("peer", _ID), Field("seq", _UINT), Field("t", _NUM), Field("state", _STATE),
+        Field("p", {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}),
+        Field("q", {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4}),
+        Field("scaled", _BOOL), Field("mode", {"enum": list(MODES)}),
+        Field("seat", {"type": ["integer", "null"], "minimum": 0}), Field("theta", _NUM),
+    )),
+    MessageSpec("Hull", 128 * 1024, (
+        _V, Field("peer", _ID), Field("seq", _UINT), Field("t", _NUM), Field("pts", _POLY, budget=128 * 1024),
+        Field("inliers", _UINT), Field("rms", _NUM), Field("scaled", _BOOL), Field("theta", _NUM),
+    )),
+    MessageSpec("Status", 1024, (
+        _V, Field("peer", _ID), Field("t", _NUM), Field("state", _STATE), Field("fps", _NUM),
+        Field("scaled", _BOOL), Field("scale", _OPT_NUM), Field("leader", {"anyOf": [_ID, {"type": "null"}]}),
+        Field("rejected", _UINT),
+        Field("reason", {"type": "string", "pattern": REASON_PATTERN}, optional=True),
+        Field("detail", {"type": "string", "maxLength": MAX_DETAIL_CHARS}, optional=True),
+    )),
+    MessageSpec("Seats", 64 * 1024, (
+        _V, Field("leader", _ID), Field("epoch", _UINT), Field("n", _UINT),
+        Field("seats", {"type": "object", "propertyNames": _ID, "additionalProperties": _UINT}, budget=64 * 1024),
+        Field("t", _NUM, optional=True),
+    )),
+    MessageSpec("Intersection", 128 * 1024, (
+        _V, Field("leader", _ID), Field("epoch", _UINT), Field("t", _NUM),
+        Field("members", {"type": "array", "items": _ID}, budget=128 * 1024),
+        Field("pts", _POLY, budget=128 * 1024), Field("area", _NUM),
+        Field("hull_seqs", {"type": "array", "items": _UINT}, optional=True, budget=128 * 1024),
+    )),
+    MessageSpec("DepthRequest", 16 * 1024 * 1024, (
+        _V, Field("peer", _ID), Field("frame", {"type": "integer"}), Field("t", _NUM),
+        Field("enc", {"enum": list(IMAGE_ENCODINGS)}),
+        Field("img", {"type": "string", "contentEncoding": "base64", "description": "msgpack bin"},
+              budget=16 * 1024 * 1024),
+        Field("points", {"type": "array", "items": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}},
+              optional=True, budget=32 * MAX_DEPTH_POINTS),
+    )),
+    MessageSpec("DepthReply", 40 * 1024 * 1024, (
+        _V, Field("model", _ID), Field("frame", {"type": "integer"}), Field("w", _UINT), Field("h", _UINT),
+        Field("kind", {"enum": list(DEPTH_KINDS)}), Field("dtype", {"enum": list(DEPTH_DTYPES)}),
+        Field("data", {"type": "string", "contentEncoding": "base64", "description": "msgpack bin, f16 h*w"},
+              budget=40 * 1024 * 1024),
+        Field("scale", _OPT_NUM), Field("shift", _OPT_NUM), Field("infer_ms", _NUM), Field("total_ms", _NUM),
+    )),
+    MessageSpec("DepthError", 4096, (_V, Field("error", {"type": "string"}))),
+)}
+
+MAX_BYTES: dict[str, int] = {name: spec.max_bytes for name, spec in MESSAGES.items()}
+
+
+def _read_specs(type_name: str) -> tuple[MessageSpec, ...]:
+    # A depth worker's reply payload is either form, so its reader knows the keys of both.
+    if type_name == "DepthReply":
+        return MESSAGES["DepthReply"], MESSAGES["DepthError"]
+    return (MESSAGES[type_name],)
+
+
+# The keys a reader of each type builds (and how many bytes each may span); derived, never edited.
 FIELDS: dict[str, frozenset[str]] = {
-    "Pose": frozenset({"v", "peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat", "theta"}),
-    "Hull": frozenset({"v", "peer", "seq", "t", "pts", "inliers", "rms", "scaled", "theta"}),
-    "Status": frozenset({"v", "peer", "t", "state", "fps", "scaled", "scale", "leader", "rejected"}),
-    "Seats": frozenset({"v", "leader", "epoch", "n", "seats", "t"}),
-    "Intersection": frozenset({"v", "leader", "epoch", "t", "members", "pts", "area"}),
-    "DepthRequest": frozenset({"v", "peer", "frame", "t", "enc", "img", "points"}),
-    "DepthReply": frozenset({"v", "model", "frame", "w", "h", "kind", "dtype", "data", "scale", "shift",
-                             "infer_ms", "total_ms", "error"}),
-    "DepthError": frozenset({"v", "error"}),
+    name: frozenset().union(*(s.names for s in _read_specs(name))) for name in MESSAGES
 }
-# Bytes one field may span on the wire. Only binary blobs and point lists are big; the
-# rest of a depth message is a few scalars, whatever its total size limit.
-_FIELD_BUDGET_DEFAULT = 4096
-_FIELD_BUDGET: dict[str, int] = {
-    "img": MAX_BYTES["DepthRequest"],
-    "data": MAX_BYTES["DepthReply"],
-    "points": 32 * MAX_DEPTH_POINTS,
-    "pts": MAX_BYTES["Hull"],
-    "seats": MAX_BYTES["Seats"],
-    "members": MAX_BYTES["Intersection"],
+_FIELD_BUDGET: dict[str, dict[str, int]] = {
+    name: {f.name: f.budget for s in reversed(_read_specs(name)) for f in s.fields} for name in MESSAGES
 }
+
+
+def _encode(spec: MessageSpec, values: dict[str, Any]) -> bytes:
+    """The message's map in its description's key order; an optional key whose value is None is left out."""
+    unknown = values.keys() - spec.names
+    if unknown:
+        raise TypeError(f"{spec.name} declares no field {sorted(unknown)[0]!r}")
+    m: dict[str, Any] = {"v": VERSION}
+    for f in spec.fields[1:]:
+        value = values[f.name]
+        if value is None and f.optional:
+            continue
+        m[f.name] = value
+    return _pack(m)
+
+
+def _check_required(m: dict, spec: MessageSpec) -> dict:
+    for f in spec.fields:
+        if not f.optional and f.name not in m:
+            raise ProtocolError(f"missing required key {f.name!r}")
+    return m
+
+
+def check_reason(value: str) -> str:
+    """A Status `reason`: a short machine-readable code; ValueError with the rule otherwise."""
+    if not isinstance(value, str) or not _REASON_RE.match(value):
+        raise ValueError(f"status reason {value!r} must be 1-{MAX_REASON_LEN} characters of a-z, 0-9 or '_'")
+    return value
+
+
+def trim_detail(text: str) -> str:
+    """A Status `detail` as sent: at most MAX_DETAIL_CHARS characters and MAX_DETAIL_BYTES UTF-8 bytes."""
+    return text[:MAX_DETAIL_CHARS].encode("utf-8")[:MAX_DETAIL_BYTES].decode("utf-8", errors="ignore")
+
+
+def json_schema(spec: MessageSpec, title: str | None = None, description: str | None = None) -> dict:
+    """The jsonschema of a message (MCAP schema encoding `jsonschema`), from its description."""
+    title = title or f"coplanar.{spec.name}"
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description or spec.description
+        or f"coplanar protocol v{VERSION} {title.split('.')[-1]}, msgpack-encoded on the wire",
+        "type": "object",
+        "properties": {f.name: f.schema for f in spec.fields},
+        "required": [f.name for f in spec.fields if not f.optional],
+    }
 
 
 # Below this size a payload cannot hold more than ~128 k objects (a few MiB of Python
@@ -286,6 +428,7 @@ def _unpack(data: bytes, type_name: str) -> dict:
     if len(data) <= _SMALL_PAYLOAD:
         return _unpack_small(data, type_name)
     known = FIELDS[type_name]
+    budgets = _FIELD_BUDGET[type_name]
     m: dict[str, Any] = {}
     try:
         up = msgpack.Unpacker(raw=False, strict_map_key=True, max_buffer_size=max(len(data), 1))
@@ -301,7 +444,7 @@ def _unpack(data: bytes, type_name: str) -> dict:
             up.skip()
             if not isinstance(key, str) or key not in known:
                 continue
-            if up.tell() - start > _FIELD_BUDGET.get(key, _FIELD_BUDGET_DEFAULT):
+            if up.tell() - start > budgets[key]:
                 raise ProtocolError(f"{type_name} field {key!r} is larger than its limit")
             m[key] = msgpack.unpackb(data[start:up.tell()], raw=False, strict_map_key=True)
         if up.tell() != len(data):
@@ -341,15 +484,15 @@ class Pose:
     theta: float = 0.0  # radians: P' = R_y(theta) · P, the sender's seat rotation (0 in classroom mode)
 
     def encode(self) -> bytes:
-        return _pack({
-            "v": VERSION, "peer": self.peer, "seq": int(self.seq), "t": float(self.t), "state": self.state,
+        return _encode(MESSAGES[self.TYPE], {
+            "peer": self.peer, "seq": int(self.seq), "t": float(self.t), "state": self.state,
             "p": _fl(self.p), "q": _fl(self.q), "scaled": bool(self.scaled), "mode": self.mode,
             "seat": None if self.seat is None else int(self.seat), "theta": float(self.theta),
         })
 
     @classmethod
     def decode(cls, data: bytes) -> Pose:
-        m = _unpack(data, cls.TYPE)
+        m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         return cls(
             peer=_ident(_require(m, "peer"), "'peer'"),
             seq=_int(m, "seq", 0),
@@ -379,15 +522,15 @@ class Hull:
     theta: float = 0.0  # radians: the seat rotation that took the table-frame hull into P'
 
     def encode(self) -> bytes:
-        return _pack({
-            "v": VERSION, "peer": self.peer, "seq": int(self.seq), "t": float(self.t),
+        return _encode(MESSAGES[self.TYPE], {
+            "peer": self.peer, "seq": int(self.seq), "t": float(self.t),
             "pts": [_fl(p) for p in self.pts], "inliers": int(self.inliers), "rms": float(self.rms),
             "scaled": bool(self.scaled), "theta": float(self.theta),
         })
 
     @classmethod
     def decode(cls, data: bytes) -> Hull:
-        m = _unpack(data, cls.TYPE)
+        m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         return cls(
             peer=_ident(_require(m, "peer"), "'peer'"),
             seq=_int(m, "seq", 0),
@@ -402,7 +545,12 @@ class Hull:
 
 @dataclass(frozen=True, slots=True)
 class Status:
-    """About once a second: how `peer` is doing and whom it believes leads."""
+    """About once a second, and at once when `reason` changes: how `peer` is doing and whom it believes leads.
+
+    `reason` and `detail` are optional (absent: None): a machine-readable code (`[a-z0-9_]{1,32}`,
+    e.g. `waiting_for_marker`, `no_table_plane`, `tracking_lost`, `ok`) and a human sentence of at
+    most 200 characters saying why the peer is not (yet) metric and on its table.
+    """
 
     TYPE: ClassVar[str] = "Status"
     peer: str
@@ -413,18 +561,24 @@ class Status:
     scale: float | None
     leader: str | None
     rejected: int
+    reason: str | None = None
+    detail: str | None = None
 
     def encode(self) -> bytes:
-        return _pack({
-            "v": VERSION, "peer": self.peer, "t": float(self.t), "state": self.state, "fps": float(self.fps),
+        return _encode(MESSAGES[self.TYPE], {
+            "peer": self.peer, "t": float(self.t), "state": self.state, "fps": float(self.fps),
             "scaled": bool(self.scaled), "scale": None if self.scale is None else float(self.scale),
-            "leader": self.leader, "rejected": int(self.rejected),
+            "leader": self.leader, "rejected": int(self.rejected), "reason": self.reason,
+            "detail": None if self.detail is None else trim_detail(self.detail),
         })
 
     @classmethod
     def decode(cls, data: bytes) -> Status:
-        m = _unpack(data, cls.TYPE)
+        m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         leader = _require(m, "leader")
+        reason = m.get("reason")
+        if reason is not None and (not isinstance(reason, str) or not _REASON_RE.match(reason)):
+            raise ProtocolError(f"'reason' must match {REASON_PATTERN}")
         return cls(
             peer=_ident(_require(m, "peer"), "'peer'"),
             t=_float(m, "t"),
@@ -434,6 +588,8 @@ class Status:
             scale=_opt_float(m, "scale", 0.0, 1e9),
             leader=None if leader is None else _ident(leader, "'leader'"),
             rejected=_int(m, "rejected", 0),
+            reason=reason,
+            detail=None if m.get("detail") is None else _str(m, "detail", MAX_DETAIL_CHARS),
         )
 
 
@@ -453,17 +609,15 @@ class Seats:
     t: float | None = None
 
     def encode(self) -> bytes:
-        m: dict[str, Any] = {
-            "v": VERSION, "leader": self.leader, "epoch": int(self.epoch), "n": int(self.n),
+        return _encode(MESSAGES[self.TYPE], {
+            "leader": self.leader, "epoch": int(self.epoch), "n": int(self.n),
             "seats": {k: int(self.seats[k]) for k in sorted(self.seats)},
-        }
-        if self.t is not None:
-            m["t"] = float(self.t)
-        return _pack(m)
+            "t": None if self.t is None else float(self.t),
+        })
 
     @classmethod
     def decode(cls, data: bytes) -> Seats:
-        m = _unpack(data, cls.TYPE)
+        m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         n = _int(m, "n", 0, MAX_SEATS)
         raw = _require(m, "seats")
         if not isinstance(raw, dict):
@@ -504,17 +658,15 @@ class Intersection:
     hull_seqs: tuple[int, ...] | None = None
 
     def encode(self) -> bytes:
-        m: dict[str, Any] = {
-            "v": VERSION, "leader": self.leader, "epoch": int(self.epoch), "t": float(self.t),
+        return _encode(MESSAGES[self.TYPE], {
+            "leader": self.leader, "epoch": int(self.epoch), "t": float(self.t),
             "members": list(self.members), "pts": [_fl(p) for p in self.pts], "area": float(self.area),
-        }
-        if self.hull_seqs is not None:
-            m["hull_seqs"] = [int(s) for s in self.hull_seqs]
-        return _pack(m)
+            "hull_seqs": None if self.hull_seqs is None else [int(s) for s in self.hull_seqs],
+        })
 
     @classmethod
     def decode(cls, data: bytes) -> Intersection:
-        m = _unpack(data, cls.TYPE)
+        m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         members = _require(m, "members")
         if not isinstance(members, list) or len(members) > MAX_MEMBERS:
             raise ProtocolError("'members' must be a list of peer ids")
@@ -553,17 +705,14 @@ class DepthRequest:
     points: tuple[tuple[float, float, float], ...] | None = None
 
     def encode(self) -> bytes:
-        m: dict[str, Any] = {
-            "v": VERSION, "peer": self.peer, "frame": int(self.frame), "t": float(self.t), "enc": self.enc,
-            "img": bytes(self.img),
-        }
-        if self.points is not None:
-            m["points"] = [_fl(p) for p in self.points]
-        return _pack(m)
+        return _encode(MESSAGES[self.TYPE], {
+            "peer": self.peer, "frame": int(self.frame), "t": float(self.t), "enc": self.enc,
+            "img": bytes(self.img), "points": None if self.points is None else [_fl(p) for p in self.points],
+        })
 
     @classmethod
     def decode(cls, data: bytes) -> DepthRequest:
-        m = _unpack(data, cls.TYPE)
+        m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         points = None
         if m.get("points") is not None:
             points = _points(m, "points", 3, MAX_DEPTH_POINTS, 1e6)
@@ -595,8 +744,8 @@ class DepthReply:
     total_ms: float
 
     def encode(self) -> bytes:
-        return _pack({
-            "v": VERSION, "model": self.model, "frame": int(self.frame), "w": int(self.w), "h": int(self.h),
+        return _encode(MESSAGES[self.TYPE], {
+            "model": self.model, "frame": int(self.frame), "w": int(self.w), "h": int(self.h),
             "kind": self.kind, "dtype": self.dtype, "data": bytes(self.data),
             "scale": None if self.scale is None else float(self.scale),
             "shift": None if self.shift is None else float(self.shift),
@@ -610,6 +759,7 @@ class DepthReply:
 
     @classmethod
     def _from_map(cls, m: dict) -> DepthReply:
+        _check_required(m, MESSAGES[cls.TYPE])
         w = _int(m, "w", 1, MAX_IMAGE_SIDE)
         h = _int(m, "h", 1, MAX_IMAGE_SIDE)
         payload = _bytes(m, "data")
@@ -640,11 +790,11 @@ class DepthError:
     def encode(self) -> bytes:
         # Truncate by UTF-8 bytes, not characters, so the result always fits MAX_BYTES["DepthError"].
         text = self.error.encode("utf-8")[:1024].decode("utf-8", errors="ignore")
-        return _pack({"v": VERSION, "error": text})
+        return _encode(MESSAGES[self.TYPE], {"error": text})
 
     @classmethod
     def decode(cls, data: bytes) -> DepthError:
-        m = _unpack(data, cls.TYPE)
+        m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         return cls(error=_str(m, "error", 1024))
 
 
@@ -675,12 +825,28 @@ RESERVED_ROOMS = frozenset({"depth"})  # coplanar/depth/<model> is the depth ser
 RESERVED_WORKER_IDS = frozenset({"reply"})  # coplanar/depth/<model>/reply: recorded depth replies
 
 
-def check_id(value: str, what: str = "id") -> str:
-    """Validate a room, peer or model id for key building; ValueError with the rule otherwise."""
+def _check_ident(value: str, what: str) -> str:
     if not isinstance(value, str) or not _ID_RE.match(value):
         raise ValueError(f"{what} {value!r} must be 1-64 characters of A-Z, a-z, 0-9, '_' or '-'")
-    if what == "room" and value in RESERVED_ROOMS:
-        raise ValueError(f"room {value!r} is reserved for the depth service; choose another room name")
+    return value
+
+
+def check_id(value: str, what: str = "id") -> str:
+    """Validate a peer, model or worker id for key building; ValueError with the rule otherwise.
+
+    A room is more than an id (some names are reserved): check it with `check_room`.
+    """
+    if what == "room":
+        # Callers written before check_room existed label a room "room"; they keep its reserved-name rule.
+        return check_room(value)
+    return _check_ident(value, what)
+
+
+def check_room(value: str, what: str = "room") -> str:
+    """A room name: an id that is not reserved (`depth` keys are the depth service's); ValueError otherwise."""
+    _check_ident(value, what)
+    if value in RESERVED_ROOMS:
+        raise ValueError(f"{what} {value!r} is reserved for the depth service; choose another room name")
     return value
 
 
@@ -693,41 +859,41 @@ def check_worker_id(value: str, what: str = "worker id") -> str:
 
 
 def key_alive(room: str, peer: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/alive/{check_id(peer, 'peer id')}"
+    return f"{PREFIX}/{check_room(room)}/alive/{check_id(peer, 'peer id')}"
 
 
 def key_alive_all(room: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/alive/*"
+    return f"{PREFIX}/{check_room(room)}/alive/*"
 
 
 def key_pose(room: str, peer: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/peer/{check_id(peer, 'peer id')}/pose"
+    return f"{PREFIX}/{check_room(room)}/peer/{check_id(peer, 'peer id')}/pose"
 
 
 def key_hull(room: str, peer: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/peer/{check_id(peer, 'peer id')}/hull"
+    return f"{PREFIX}/{check_room(room)}/peer/{check_id(peer, 'peer id')}/hull"
 
 
 def key_status(room: str, peer: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/peer/{check_id(peer, 'peer id')}/status"
+    return f"{PREFIX}/{check_room(room)}/peer/{check_id(peer, 'peer id')}/status"
 
 
 def key_peer_all(room: str, topic: str) -> str:
     if topic not in ("pose", "hull", "status"):
         raise ValueError(f"per-peer topic must be pose, hull or status, not {topic!r}")
-    return f"{PREFIX}/{check_id(room, 'room')}/peer/*/{topic}"
+    return f"{PREFIX}/{check_room(room)}/peer/*/{topic}"
 
 
 def key_seats(room: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/seats"
+    return f"{PREFIX}/{check_room(room)}/seats"
 
 
 def key_intersection(room: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/intersection"
+    return f"{PREFIX}/{check_room(room)}/intersection"
 
 
 def key_room_all(room: str) -> str:
-    return f"{PREFIX}/{check_id(room, 'room')}/**"
+    return f"{PREFIX}/{check_room(room)}/**"
 
 
 def key_depth(model: str) -> str:
@@ -794,59 +960,20 @@ def decode_for_key(key: str, payload: bytes):
 # ----------------------------------------------------------------------------- schemas (MCAP)
 
 
-def _schema(title: str, props: dict, required: list[str]) -> dict:
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "description": f"coplanar protocol v{VERSION} {title.split('.')[-1]}, msgpack-encoded on the wire",
-        "type": "object",
-        "properties": {"v": {"const": VERSION}, **props},
-        "required": ["v", *required],
-    }
+def _either_schema(title: str, *specs: MessageSpec) -> dict:
+    """One schema for a channel whose payload is any of `specs`: their keys, only the common ones required."""
+    schema = json_schema(specs[0], title)
+    for spec in specs[1:]:
+        schema["properties"].update({f.name: f.schema for f in spec.fields})
+        schema["required"] = [k for k in schema["required"] if k in spec.required]
+    return schema
 
-
-_ID = {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$"}
-_NUM = {"type": "number"}
-_UINT = {"type": "integer", "minimum": 0}
-_PT2 = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
-_POLY = {"type": "array", "items": _PT2, "maxItems": MAX_POLYGON_POINTS}
-_OPT_NUM = {"type": ["number", "null"]}
 
 SCHEMAS: dict[str, dict] = {
-    "coplanar.Pose": _schema("coplanar.Pose", {
-        "peer": _ID, "seq": _UINT, "t": _NUM, "state": {"enum": list(STATES)},
-        "p": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
-        "q": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
-        "scaled": {"type": "boolean"}, "mode": {"enum": list(MODES)},
-        "seat": {"type": ["integer", "null"], "minimum": 0}, "theta": _NUM,
-    }, ["peer", "seq", "t", "state", "p", "q", "scaled", "mode", "seat", "theta"]),
-    "coplanar.Hull": _schema("coplanar.Hull", {
-        "peer": _ID, "seq": _UINT, "t": _NUM, "pts": _POLY, "inliers": _UINT, "rms": _NUM,
-        "scaled": {"type": "boolean"}, "theta": _NUM,
-    }, ["peer", "seq", "t", "pts", "inliers", "rms", "scaled", "theta"]),
-    "coplanar.Status": _schema("coplanar.Status", {
-        "peer": _ID, "t": _NUM, "state": {"enum": list(STATES)}, "fps": _NUM, "scaled": {"type": "boolean"},
-        "scale": _OPT_NUM, "leader": {"anyOf": [_ID, {"type": "null"}]}, "rejected": _UINT,
-    }, ["peer", "t", "state", "fps", "scaled", "scale", "leader", "rejected"]),
-    "coplanar.Seats": _schema("coplanar.Seats", {
-        "leader": _ID, "epoch": _UINT, "n": _UINT,
-        "seats": {"type": "object", "propertyNames": _ID, "additionalProperties": _UINT}, "t": _NUM,
-    }, ["leader", "epoch", "n", "seats"]),
-    "coplanar.Intersection": _schema("coplanar.Intersection", {
-        "leader": _ID, "epoch": _UINT, "t": _NUM, "members": {"type": "array", "items": _ID},
-        "pts": _POLY, "area": _NUM, "hull_seqs": {"type": "array", "items": _UINT},
-    }, ["leader", "epoch", "t", "members", "pts", "area"]),
-    "coplanar.DepthRequest": _schema("coplanar.DepthRequest", {
-        "peer": _ID, "frame": {"type": "integer"}, "t": _NUM, "enc": {"enum": list(IMAGE_ENCODINGS)},
-        "img": {"type": "string", "contentEncoding": "base64", "description": "msgpack bin"},
-        "points": {"type": "array", "items": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}},
-    }, ["peer", "frame", "t", "enc", "img"]),
-    "coplanar.DepthReply": _schema("coplanar.DepthReply", {
-        "model": _ID, "frame": {"type": "integer"}, "w": _UINT, "h": _UINT,
-        "kind": {"enum": list(DEPTH_KINDS)}, "dtype": {"enum": list(DEPTH_DTYPES)},
-        "data": {"type": "string", "contentEncoding": "base64", "description": "msgpack bin, f16 h*w"},
-        "scale": _OPT_NUM, "shift": _OPT_NUM, "infer_ms": _NUM, "total_ms": _NUM, "error": {"type": "string"},
-    }, []),
+    **{f"coplanar.{name}": json_schema(MESSAGES[name])
+       for name in ("Pose", "Hull", "Status", "Seats", "Intersection", "DepthRequest")},
+    # The reply channel carries a DepthReply or its error form.
+    "coplanar.DepthReply": _either_schema("coplanar.DepthReply", MESSAGES["DepthReply"], MESSAGES["DepthError"]),
 }
 
 TOPIC_SCHEMA: dict[str, str] = {

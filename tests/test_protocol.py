@@ -3,8 +3,9 @@
 The golden messages below are what tests/golden/*.msgpack decode to. A foreign client
 (C# MessagePack, C++ msgpack-c) decodes each golden file and must get these values, and
 encodes these values and must get the same bytes. Regenerate the files with
-`python -m tests.test_protocol` only together with a protocol version bump (these are
-version 2).
+`python -m tests.test_protocol` only together with a protocol version bump, or when a
+message gains optional keys (these are version 2; Status carries its optional `reason`
+and `detail`, added in version 2 without a bump).
 """
 
 import dataclasses
@@ -27,7 +28,8 @@ GOLDEN = {
     "Hull": P.Hull(peer="alice", seq=3, t=1765600000.5, pts=((-0.6, -0.4), (0.6, -0.4), (0.6, 0.4), (-0.6, 0.4)),
                  inliers=812, rms=0.0021, scaled=True, theta=2.0943951023931953),
     "Status": P.Status(peer="alice", t=1765600001.0, state="ok", fps=29.97, scaled=True, scale=0.2543,
-                     leader="alice", rejected=0),
+                     leader="alice", rejected=0, reason="no_table_plane",
+                     detail="tracking at metric scale; looking for the table plane (12 of 25 points)"),
     "Seats": P.Seats(leader="alice", epoch=7, n=3, seats={"alice": 0, "bob": 1, "carol": 2}, t=1765600001.25),
     "Intersection": P.Intersection(leader="alice", epoch=7, t=1765600001.25, members=("alice", "bob"),
                                  pts=((-0.5, -0.4), (0.5, -0.4), (0.5, 0.4), (-0.5, 0.4)), area=0.8),
@@ -90,9 +92,10 @@ def test_unknown_keys_are_ignored():
 @pytest.mark.parametrize("name", ["Pose", "Hull", "Status", "Seats", "Intersection", "DepthRequest", "DepthReply"])
 def test_missing_required_key_is_rejected(name):
     # Nullable keys (Pose.seat, Status.scale/leader, DepthReply.scale/shift) are still required;
-    # only DepthRequest.points and the Seats.t and Intersection.hull_seqs extensions may be absent.
+    # only the keys the description marks optional (DepthRequest.points, Seats.t,
+    # Intersection.hull_seqs, Status.reason/detail) may be absent.
     cls = getattr(P, name)
-    optional = {"DepthRequest": {"points"}, "Seats": {"t"}}.get(name, set())
+    optional = {f.name for f in P.MESSAGES[name].fields if f.optional} & set(_raw(name))
     for key in _raw(name):
         if key in optional:
             continue
@@ -210,6 +213,84 @@ def test_large_but_valid_intersection_and_long_errors():
 def test_room_named_depth_is_reserved():
     with pytest.raises(ValueError, match="reserved"):
         P.key_seats("depth")
+    # The rule belongs to rooms, whatever a caller calls its argument, and never to other ids.
+    for label in ("room", "--room", "recorder room"):
+        with pytest.raises(ValueError, match="reserved"):
+            P.check_room("depth", label)
+    assert P.check_room("lab") == "lab"
+    assert P.check_id("depth", "peer id") == "depth"
+    with pytest.raises(ValueError, match="A-Z"):
+        P.check_room("a/b")
+    for build in (P.key_alive, P.key_pose, P.key_hull, P.key_status):
+        with pytest.raises(ValueError, match="reserved"):
+            build("depth", "alice")
+    for build in (P.key_alive_all, P.key_seats, P.key_intersection, P.key_room_all):
+        with pytest.raises(ValueError, match="reserved"):
+            build("depth")
+
+
+# Every message with every optional key set: what a full encoding holds.
+FULL = {
+    **GOLDEN,
+    "Seats": GOLDEN["Seats"],
+    "Intersection": dataclasses.replace(GOLDEN["Intersection"], hull_seqs=(3, 4)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(P.MESSAGES))
+def test_encoded_keys_are_the_declared_fields(name):
+    spec = P.MESSAGES[name]
+    full = FULL[name]
+    assert list(msgpack.unpackb(full.encode())) == [f.name for f in spec.fields]  # the same keys, in wire order
+    bare = dataclasses.replace(full, **{f.name: None for f in spec.fields if f.optional})
+    assert set(msgpack.unpackb(bare.encode())) == spec.required
+    assert type(full).decode(bare.encode()) == bare
+    assert P.FIELDS[name] >= spec.names
+    schema = P.SCHEMAS.get(f"coplanar.{name}")
+    if schema is not None and name != "DepthReply":
+        assert list(schema["properties"]) == [f.name for f in spec.fields]
+        assert set(schema["required"]) == spec.required
+
+
+@pytest.mark.parametrize("name", sorted(P.MESSAGES))
+def test_the_field_skipping_reader_keeps_every_declared_field(name, monkeypatch):
+    # Large payloads are read key by key, keeping only the declared keys; every message must survive
+    # that path too (Intersection.hull_seqs did not: the reader's key table lacked it).
+    monkeypatch.setattr(P, "_SMALL_PAYLOAD", 0)
+    full = FULL[name]
+    assert type(full).decode(full.encode()) == full
+
+
+def test_status_reason_and_detail_are_optional():
+    m = _raw("Status")
+    del m["reason"], m["detail"]
+    old = P.Status.decode(_pack(m))  # what a sender without the keys sends
+    assert old.reason is None and old.detail is None
+    assert old == dataclasses.replace(GOLDEN["Status"], reason=None, detail=None)
+    m["reason"], m["detail"] = None, None
+    assert P.Status.decode(_pack(m)) == old
+
+
+@pytest.mark.parametrize("key,bad", [
+    ("reason", "Not_OK"), ("reason", ""), ("reason", "x" * 33), ("reason", "tracking lost"), ("reason", 3),
+    ("detail", "x" * 201), ("detail", b"bytes"), ("detail", 1.0),
+])
+def test_status_reason_and_detail_rules(key, bad):
+    m = _raw("Status")
+    m[key] = bad
+    _rejects(P.Status, m)
+
+
+def test_status_detail_is_trimmed_to_fit_the_size_limit():
+    longest = dataclasses.replace(GOLDEN["Status"], peer="p" * 64, leader="l" * 64, rejected=2**64 - 1,
+                                  reason="r" * 32, detail="\N{GRINNING FACE}" * 300)
+    payload = longest.encode()
+    assert len(payload) <= P.MAX_BYTES["Status"]
+    decoded = P.Status.decode(payload)
+    assert decoded.detail == "\N{GRINNING FACE}" * (P.MAX_DETAIL_BYTES // 4)
+    assert P.check_reason("waiting_for_marker") == "waiting_for_marker"
+    with pytest.raises(ValueError, match="a-z"):
+        P.check_reason("Waiting")
 
 
 def test_depth_worker_keys_build_and_parse():
