@@ -53,6 +53,7 @@ class MarkerCalibrator:
         if not np.isfinite(marker_width_m) or marker_width_m <= 0:
             raise ValueError(f"the marker width must be a positive number of metres, got {marker_width_m}")
         gray = marker_bgr if marker_bgr.ndim == 2 else cv2.cvtColor(marker_bgr, cv2.COLOR_BGR2GRAY)
+        self.image = gray  # the printed image, for a MarkerFinder
         self.width_px = gray.shape[1]
         self.height_px = gray.shape[0]
         self.width_m = float(marker_width_m)
@@ -139,7 +140,27 @@ class MarkerCalibrator:
         view.n_inliers = int(mask.sum())
         if view.n_inliers < self.min_inliers:
             return view
-        # Tracked keypoints inside the marker, taken back to marker pixels through H⁻¹.
+        return self._points_under(H, track_result, view)
+
+    def view_from_homography(self, H: np.ndarray, track_result, n_inliers: int = 0) -> MarkerView:
+        """A view from a homography found elsewhere (a MarkerFinder's sighting): marker pixels →
+        undistorted frame pixels."""
+        view = MarkerView(self, np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3)), n_inliers=n_inliers)
+        if track_result.state != "ok" or len(track_result.points_S) < self.min_points:
+            return view
+        pair = self._paper_pair(track_result)
+        ids = np.asarray(getattr(track_result, "point_ids", np.zeros(0, np.int64)), np.int64)
+        if pair is not None:
+            view.paper_px = self.kps[pair[0]]
+            view.paper_P = np.asarray(track_result.points_S, np.float64)[pair[1]]
+            view.paper_ids = ids[pair[1]] if len(ids) == len(track_result.points_S) else None
+        return self._points_under(H, track_result, view)
+
+    def _points_under(self, H: np.ndarray, track_result, view: MarkerView) -> MarkerView:
+        """The view's marker-plane points: tracked keypoints inside the marker, taken back to
+        marker pixels through H⁻¹."""
+        ids = np.asarray(getattr(track_result, "point_ids", np.zeros(0, np.int64)), np.int64)
+        has_ids = len(ids) == len(track_result.points_S)
         uv = np.asarray(track_result.keypoints, np.float64)
         back = cv2.perspectiveTransform(uv.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(-1, 2)
         margin = 0.02
@@ -238,3 +259,167 @@ def _umeyama(x: np.ndarray, y: np.ndarray):
     R = U @ S @ Vt
     s = float(np.trace(np.diag(d) @ S) / var_x)
     return s, R, my - s * R @ mx
+
+
+# Calibrate from several views and take the median, so one frame's noise does not decide
+# the scale for the whole session. The first views, as the marker comes into view, are far
+# and oblique: on room-a walk-in the median of the first 5 was 0.6-1.0 % low, of the first
+# 10 within 0.1 %.
+CALIBRATION_FRAMES = 10
+CALIBRATION_MIN_POINTS = 15
+CALIBRATION_EVERY = 3
+# A young map (just initialised, not yet refined by local BA) has a scale that still moves:
+# the marker views are kept (map point ids, not positions) and measured against the map
+# once it has this many keyframes.
+CALIBRATION_MIN_KEYFRAMES = 5
+# Frames without a new marker view after which the marker is taken to have left the view,
+# and the views at hand are used.
+CALIBRATION_MARKER_GONE = 30
+# The marker-anchored start needs a view in which the marker's metric pose is sure: big
+# enough that a pixel of error is a small fraction of it, not grazing, one pose solution.
+ANCHOR_MIN_PX = 90.0
+ANCHOR_MAX_DEG = 60.0
+# How often the marker is looked for (fresh detections cost tens of ms; tracking it from
+# the last frame a few): while the scale is unknown, and once it is known (for the table).
+DETECT_EVERY_UNCALIBRATED = 3
+DETECT_EVERY_CALIBRATED = 15
+# Once the scale is known and the table's plane came from a view this large, the marker is
+# followed only now and then.
+PRIOR_GOOD_PX = 140.0
+
+
+@dataclass
+class MarkerPlane:
+    """The plane the marker lies on, in S: normal·x + offset = 0, normal toward the camera."""
+    normal: np.ndarray
+    offset: float
+    centre: np.ndarray  # marker centre in S
+    size_px: float  # of the sighting it came from
+    frame: int
+
+
+class MarkerScale:
+    """The marker's part in one tracking run, frame by frame (`coplanar track` and `peer`).
+
+    `track(system, i, image, t)` per frame: find the marker (tracked from the last frame,
+    else detected now and then); while the map is not initialised, start it from a good
+    sighting, in metres (the marker-anchored start); a map started without it is calibrated
+    once from marker views (kept as map point ids from initialisation on, measured against
+    the map once it has `min_keyframes` keyframes and either `n_views` views are in or the
+    marker has left the view; the median robust estimate is applied); and once metric, the
+    plane the marker lies on is kept as the table's (`plane`).
+    """
+
+    def __init__(self, calibrator: MarkerCalibrator, intrinsics, n_views: int = CALIBRATION_FRAMES,
+                 min_keyframes: int = CALIBRATION_MIN_KEYFRAMES, anchor: bool = True) -> None:
+        from peer.marker import MarkerFinder
+
+        self.calibrator = calibrator
+        self.intrinsics = intrinsics
+        self.n_views = n_views
+        self.min_keyframes = min_keyframes
+        self.anchor = anchor
+        K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1]], float)
+        self.finder = MarkerFinder(calibrator.image, calibrator.width_m, K, getattr(intrinsics, "dist", None),
+                                   (int(intrinsics.width), int(intrinsics.height)))
+        self.views: list[tuple[int, MarkerView]] = []
+        self.scale: float | None = None
+        self.scale_paper: float | None = None
+        self.anchored_frame: int | None = None
+        self.estimates: list[dict] = []  # every estimate measured, with the frame of its view
+        self.sighting = None  # this frame's MarkerSighting, or None
+        self.plane: MarkerPlane | None = None
+        self.first_seen: int | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.scale is not None
+
+    def track(self, system, i: int, image: np.ndarray, t: float):
+        """Track frame `i` with `system`; returns (TrackResult, whether the scale was applied
+        to an existing map on this frame — the caller's units changed)."""
+        sighting = self._find(system, i, image)
+        anchor = None
+        if self.anchor and sighting is not None and self._anchorable(sighting):
+            def anchor(frame):
+                on, Q = self.finder.points_on_marker(sighting, frame.kps)
+                return sighting.T_CM, on, Q
+        r = system.track(image, t, anchor=anchor)
+        if self.scale is None and getattr(system.tracker, "anchored", False):
+            self.scale = 1.0
+            self.anchored_frame = i
+            view = self.calibrator.view_from_homography(sighting.H, r)
+            est = view.estimate()
+            self.scale_paper = est.paper
+        applied = False
+        if self.scale is None:
+            applied = self._collect(i, r, system)
+        if not applied and sighting is not None and r.state == "ok" and system.scale is not None:
+            self._update_plane(i, sighting, r)
+        return r, applied
+
+    def _find(self, system, i: int, image: np.ndarray):
+        every = DETECT_EVERY_CALIBRATED if self.scale is not None else DETECT_EVERY_UNCALIBRATED
+        needed = self.scale is None or self.plane is None or self.plane.size_px < PRIOR_GOOD_PX
+        if needed or i % every == 0:
+            self.sighting = self.finder.find(image, detect=i % every == 0 or system.tracker.state == "init")
+        else:
+            self.sighting = None
+            self.finder.last = None
+        if self.sighting is not None and self.first_seen is None:
+            self.first_seen = i
+        return self.sighting
+
+    def _anchorable(self, s) -> bool:
+        return s.size_px >= ANCHOR_MIN_PX and s.angle_deg <= ANCHOR_MAX_DEG and not s.ambiguous
+
+    def _collect(self, i: int, r, system) -> bool:
+        s = self.sighting
+        if r.state == "ok" and s is not None and i % CALIBRATION_EVERY == 0:
+            view = self.calibrator.view_from_homography(s.H, r)
+            if view.n_points >= CALIBRATION_MIN_POINTS:
+                self.views.append((i, view))
+                del self.views[:-self.n_views]
+        if (self.views and system.n_keyframes >= self.min_keyframes
+                and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE)):
+            return self.apply(system)
+        return False
+
+    def apply(self, system) -> bool:
+        """Measure the views at hand against the map now and apply their median; False when none
+        gives an estimate any more (their points culled since): those views are not tried again."""
+        estimates = []
+        for i, view in self.views:
+            est = view.estimate(system.point_positions)
+            if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
+                estimates.append(est)
+                self.estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
+                                       "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
+        self.views.clear()
+        if not estimates:
+            return False
+        papers = [e.paper for e in estimates if e.paper is not None]
+        self.scale = float(np.median([e.robust for e in estimates]))
+        self.scale_paper = float(np.median(papers)) if papers else None
+        system.apply_scale(self.scale)
+        return True
+
+    def _update_plane(self, i: int, s, r) -> None:
+        """The marker plane in S from this sighting, kept when its view is the best yet."""
+        if self.plane is not None and s.size_px < self.plane.size_px:
+            return
+        T_SM = np.asarray(r.T_SC, np.float64) @ s.T_CM
+        n = -T_SM[:3, 2]
+        centre = T_SM[:3, :3] @ np.array([self.finder.width_m / 2, self.finder.height_px * self.finder.m_per_px / 2,
+                                          0.0]) + T_SM[:3, 3]
+        self.plane = MarkerPlane(n, -float(n @ centre), centre, s.size_px, i)
+
+    def status(self) -> tuple[str, str] | None:
+        """(reason, sentence) while the scale is unknown, else None."""
+        if self.scale is not None:
+            return None
+        if self.views:
+            return ("calibrating", f"marker found: measuring the scale ({len(self.views)} of {self.n_views} views)")
+        if self.finder.best is not None:
+            return ("calibrating", "marker found: measuring the scale once the map has settled")
+        return ("waiting_for_marker", self.finder.advice(float(self.intrinsics.fx)))

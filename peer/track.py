@@ -19,79 +19,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from peer.calibration import MarkerCalibrator, MarkerView
-from peer.slam import Settings, System
+from peer.calibration import MarkerCalibrator, MarkerScale
+from peer.slam import SWITCH_INTERVAL_S, Settings, System
 from shared.datasets import load_camera, open_source, write_tum
 from shared.errors import UserError
-
-# Calibrate from several frames and take the median, so one frame's noise does not decide
-# the scale for the whole session. The first views, as the marker comes into view, are far
-# and oblique: on room-a walk-in the median of the first 5 was 0.6-1.0 % low, of the first
-# 10 within 0.1 %.
-CALIBRATION_FRAMES = 10
-CALIBRATION_MIN_POINTS = 15
-CALIBRATION_EVERY = 3
-# A young map (just initialised, not yet refined by local BA) has a scale that still moves:
-# the marker views are kept (map point ids, not positions) and measured against the map
-# once it has this many keyframes.
-CALIBRATION_MIN_KEYFRAMES = 5
-# Frames without a new marker view after which the marker is taken to have left the view,
-# and the views at hand are used.
-CALIBRATION_MARKER_GONE = 30
-
-
-class MarkerScale:
-    """The one-time scale calibration of a tracking run, frame by frame.
-
-    Marker views are collected from initialisation on (every CALIBRATION_EVERY frames), kept
-    as map point ids, and measured against the map as it is when the map has `min_keyframes`
-    keyframes and either `n_views` views are in or the marker has left the view; the median
-    robust estimate is applied once. `coplanar track` and `coplanar peer` both calibrate so.
-    """
-
-    def __init__(self, calibrator: MarkerCalibrator, intrinsics, n_views: int = CALIBRATION_FRAMES,
-                 min_keyframes: int = CALIBRATION_MIN_KEYFRAMES) -> None:
-        self.calibrator = calibrator
-        self.intrinsics = intrinsics
-        self.n_views = n_views
-        self.min_keyframes = min_keyframes
-        self.views: list[tuple[int, MarkerView]] = []
-        self.scale: float | None = None
-        self.scale_paper: float | None = None
-        self.estimates: list[dict] = []  # every estimate measured, with the frame of its view
-
-    def step(self, i: int, image: np.ndarray, r, system: System) -> bool:
-        """Feed frame `i` and its track result; True when the scale was applied on this frame."""
-        if self.scale is not None:
-            return False
-        if r.state == "ok" and i % CALIBRATION_EVERY == 0:
-            view = self.calibrator.observe(image, r, self.intrinsics)
-            if view.n_points >= CALIBRATION_MIN_POINTS:
-                self.views.append((i, view))
-                del self.views[:-self.n_views]
-        if (self.views and system.n_keyframes >= self.min_keyframes
-                and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE)):
-            return self.apply(system)
-        return False
-
-    def apply(self, system: System) -> bool:
-        """Measure the views at hand against the map now and apply their median; False when none
-        gives an estimate any more (their points culled since): those views are not tried again."""
-        estimates = []
-        for i, view in self.views:
-            est = view.estimate(system.point_positions)
-            if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
-                estimates.append(est)
-                self.estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
-                                       "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
-        self.views.clear()
-        if not estimates:
-            return False
-        papers = [e.paper for e in estimates if e.paper is not None]
-        self.scale = float(np.median([e.robust for e in estimates]))
-        self.scale_paper = float(np.median(papers)) if papers else None
-        system.apply_scale(self.scale)
-        return True
 
 
 @dataclass
@@ -106,6 +37,10 @@ class SequenceRun:
     scale_robust: float | None = None
     scale_frame: int | None = None
     scale_estimates: list[dict] = field(default_factory=list)
+    anchored_frame: int | None = None  # the map was started from the marker on this frame (metric from it)
+    marker_first_seen: int | None = None
+    calibration_reason: str | None = None  # why the run ended uncalibrated
+    calibration_detail: str | None = None
     n_keyframes: int = 0
     n_points: int = 0
 
@@ -135,6 +70,10 @@ class SequenceRun:
             "scale_robust": self.scale_robust,
             "scale_frame": self.scale_frame,
             "scale_estimates": self.scale_estimates,
+            "anchored_frame": self.anchored_frame,
+            "marker_first_seen": self.marker_first_seen,
+            "calibration_reason": self.calibration_reason,
+            "calibration_detail": self.calibration_detail,
             "median_ms": float(np.median(ms)),
             "p95_ms": float(np.percentile(ms, 95)),
             "median_cpu_ms": float(np.median(self.cpu_ms)) if self.cpu_ms else 0.0,
@@ -145,19 +84,26 @@ class SequenceRun:
 
 
 def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrator | None, intrinsics,
-                   total: int | None = None, progress: bool = False, viz=None) -> SequenceRun:
-    """Track `(t, image)` pairs; calibrate the scale once from the marker when one is given."""
+                   total: int | None = None, progress: bool = False, viz=None, anchor: bool = True) -> SequenceRun:
+    """Track `(t, image)` pairs; with a marker, start the map from it (`anchor`) or calibrate
+    the scale once from it."""
     run = SequenceRun()
-    calibration = None if calibrator is None else MarkerScale(calibrator, intrinsics)
+    calibration = None if calibrator is None else MarkerScale(calibrator, intrinsics, anchor=anchor)
     t_start = time.perf_counter()
     for i, (t, image) in enumerate(frames):
-        r = system.track(image, t)
+        if calibration is None:
+            r, applied = system.track(image, t), False
+        else:
+            r, applied = calibration.track(system, i, image, t)
+            if calibration.anchored_frame == i:
+                run.anchored_frame = i
+                _record_scale(run, calibration, i)
         run.timestamps.append(t)
         run.poses.append(r.T_SC)
         run.states.append(r.state)
         run.ms.append(r.ms)
         run.cpu_ms.append(r.cpu_ms)
-        if calibration is not None and calibration.step(i, image, r, system):
+        if applied:
             _record_scale(run, calibration, i + 1)
         if viz is not None:
             viz.write(draw(image, r, run.scale))
@@ -178,6 +124,10 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
             _record_scale(run, calibration, len(run.states))
     if calibration is not None:
         run.scale_estimates = calibration.estimates
+        run.marker_first_seen = calibration.first_seen
+        why = calibration.status()
+        if why is not None:
+            run.calibration_reason, run.calibration_detail = why
     system.mapper.wait_idle()
     run.n_keyframes = system.n_keyframes
     run.n_points = system.n_points
@@ -232,6 +182,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, help="track only the first N frames")
     parser.add_argument("--out", required=True, help="TUM trajectory to write; the summary goes beside it (.json)")
     parser.add_argument("--viz", help="write a video with the tracked keypoints (e.g. out.mp4)")
+    parser.add_argument("--no-anchor", action="store_true",
+                        help="never start the map from the marker: two-view initialisation, then calibrate "
+                             "(the paper's way; for comparison)")
     parser.add_argument("--inline-mapping", action="store_true",
                         help="run local mapping after each keyframe on the tracking thread (reproducible)")
 
@@ -275,9 +228,11 @@ def run(args: argparse.Namespace) -> int:
                                 f"{intrinsics.width}x{intrinsics.height}; pass the matching --camera")
             yield fr.t, fr.image
 
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     system = System(intrinsics, Settings(threaded_mapping=not args.inline_mapping))
     try:
-        result = track_sequence(frames(), system, calibrator, intrinsics, total=total, progress=True, viz=writer)
+        result = track_sequence(frames(), system, calibrator, intrinsics, total=total, progress=True, viz=writer,
+                                anchor=not args.no_anchor)
     finally:
         system.close()
         source.close()
@@ -290,7 +245,15 @@ def run(args: argparse.Namespace) -> int:
                     "marker": None if calibrator is None else str(args.marker or dataset / "marker.png")})
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
     s = summary
-    scale = f"scale {s['scale']:.5f} (paper {s['scale_paper']})" if s["scale"] else "scale not calibrated"
+    if s["anchored_frame"] is not None:
+        paper = f"{s['scale_paper']:.4f}" if s["scale_paper"] else "none"
+        scale = f"metric from frame {s['anchored_frame']} (map started from the marker; paper's estimate {paper})"
+    elif s["scale"]:
+        scale = f"scale {s['scale']:.5f} (paper {s['scale_paper']})"
+    elif calibrator is None:
+        scale = "scale not calibrated (no marker)"
+    else:
+        scale = f"scale not calibrated: {s['calibration_detail']}"
     print(f"{s['frames']} frames, tracked {s['tracked_fraction']:.1%}, {scale}, median {s['median_ms']:.1f} ms, "
           f"p95 {s['p95_ms']:.1f} ms → {out}", file=sys.stderr)
     return 0

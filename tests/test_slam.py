@@ -123,8 +123,100 @@ def test_apply_scale_rescales_map_and_later_poses(orbit):
         assert abs(np.median(ratio) - 2.5) < 0.05
         # The camera moved one frame (millimetres in SLAM units): its position scaled too.
         assert np.linalg.norm(after.T_SC[:3, 3] / 2.5 - before.T_SC[:3, 3]) < 0.01
-        with pytest.raises(RuntimeError):
-            system.apply_scale(1.1)
+        # A later correction composes with the first (a refined calibration).
+        system.apply_scale(1.1)
+        assert system.scale == pytest.approx(2.75)
+        with pytest.raises(ValueError):
+            system.apply_scale(-1.0)
+    finally:
+        system.close()
+
+
+class _HeldMapping:
+    """Holds the mapping thread inside its next keyframe until released (a real thread,
+    stopped at a real step), so a test can act while a keyframe is in hand."""
+
+    def __init__(self, mapper):
+        import threading
+
+        self.mapper = mapper
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self._orig = mapper._process_new_keyframe
+
+        def held(kf, kp_idx, pids):
+            self.entered.set()
+            self.release.wait(30)
+            return self._orig(kf, kp_idx, pids)
+
+        mapper._process_new_keyframe = held
+
+
+def test_idle_is_never_reported_with_a_keyframe_in_hand(orbit):
+    src = open_source(orbit)
+    system = System(src.intrinsics)
+    try:
+        for fr in list(src)[:60]:
+            system.track(fr.image, fr.t)
+        assert system.mapper.wait_idle(30) and system.map.keyframes
+        hold = _HeldMapping(system.mapper)
+        kf = system.map.keyframes[max(system.map.keyframes)]
+        system.mapper.insert(kf, np.zeros(0, np.int64), np.zeros(0, np.int64))
+        assert hold.entered.wait(10)
+        # Taken off the queue (empty) but not processed: not idle.
+        assert system.mapper.queue.empty()
+        assert not system.mapper.idle() and system.mapper.busy
+        hold.release.set()
+        assert system.mapper.wait_idle(30) and system.mapper.idle()
+    finally:
+        system.close()
+
+
+def test_scale_applied_with_keyframes_queued_and_in_hand_lands_in_one_scale(orbit):
+    """Issue 18.1: a keyframe queued or in hand when the scale changes must not join the map
+    in the old units; every keyframe pose and map point ends in one scale."""
+    import threading
+
+    src = open_source(orbit)
+    frames = list(src)[:90]
+    system = System(src.intrinsics)
+    try:
+        for fr in frames[:60]:
+            system.track(fr.image, fr.t)
+        assert system.mapper.wait_idle(30)
+        hold = _HeldMapping(system.mapper)
+        # Keep tracking until mapping holds one keyframe in hand and another waits in the queue.
+        i = 60
+        while i < len(frames) and not (hold.entered.is_set() and system.mapper.queue_size() >= 1):
+            system.tracker._need_keyframe = lambda F: system.mapper.queue_size() < 1
+            system.track(frames[i].image, frames[i].t)
+            i += 1
+        assert hold.entered.is_set() and system.mapper.queue_size() >= 1, "no keyframe in hand and queued"
+        with system.map.lock:
+            before = {k: kf.center.copy() for k, kf in system.map.keyframes.items()}
+            queued = [kf.center.copy() for kf in system.mapper.pending_keyframes()]
+        # apply_scale drains mapping: let the held keyframe go once the call is under way.
+        threading.Timer(0.3, hold.release.set).start()
+        system.apply_scale(2.0)
+        assert system.mapper.wait_idle(30)
+        with system.map.lock:
+            for k, c in before.items():
+                if k in system.map.keyframes:
+                    assert np.allclose(system.map.keyframes[k].center, 2.0 * c, atol=0.05 * np.linalg.norm(c) + 1e-3)
+            # The keyframes that were still on their way are in the map, in the new units.
+            ids = sorted(system.map.keyframes)
+            newest = [system.map.keyframes[k].center for k in ids[-len(queued) - 1:]]
+        # Local BA still refines them afterwards (a few % of their distance from S's origin);
+        # unscaled, they would be a whole |q| off.
+        for q in queued:
+            assert min(np.linalg.norm(n - 2.0 * q) for n in newest) < 0.25 * np.linalg.norm(q)
+        # The points seen from the newest keyframe are in front of it at the new scale: their
+        # depths are those of a map in one unit (a half-scaled map would put them near 0.5×).
+        r = system.track(frames[i].image, frames[i].t)
+        assert r.state == "ok"
+        T_CS = np.linalg.inv(r.T_SC)
+        z = r.points_S @ T_CS[2, :3] + T_CS[2, 3]
+        assert np.all(z > 0)
     finally:
         system.close()
 

@@ -15,4 +15,10 @@ relocalises into its one map and never re-initialises silently.
 from .settings import Settings
 from .system import System, TrackResult
 
-__all__ = ["Settings", "System", "TrackResult"]
+# Local mapping is mostly numpy but still holds the GIL between calls; a short switch
+# interval hands it back to the tracking thread within a millisecond instead of the default
+# 5 ms, which otherwise adds up over a frame's many calls. Process-wide, so the programs
+# that run SLAM (`coplanar track`, `coplanar peer`, the benchmarks) set it at their entry.
+SWITCH_INTERVAL_S = 0.001
+
+__all__ = ["SWITCH_INTERVAL_S", "Settings", "System", "TrackResult"]

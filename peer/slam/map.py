@@ -91,6 +91,9 @@ class Map:
         grow("first_kf", (), np.int64, -1)
         grow("replaced", (), np.int64, -1)
         grow("ref_kf", (), np.int64, -1)
+        # Points whose metric position is known (on the marker, from the anchored start):
+        # bundle adjustment holds them, so they keep the map's scale in metres.
+        grow("anchor", (), bool, False)
         self.cap = cap
 
     # -- keyframes -------------------------------------------------------------------------
@@ -141,12 +144,13 @@ class Map:
                 nb.neighbours = self.covisible(nb)
 
     # -- map points ------------------------------------------------------------------------
-    def add_point(self, pos: np.ndarray, kf: KeyFrame, kp_idx: int) -> int:
+    def add_point(self, pos: np.ndarray, kf: KeyFrame, kp_idx: int, anchor: bool = False) -> int:
         if self.n == self.cap:
             self._alloc(self.cap * 2)
         pid = self.n
         self.n += 1
         self.pos[pid] = pos
+        self.anchor[pid] = anchor
         self.desc[pid] = kf.desc[kp_idx]
         self.bad[pid] = False
         self.visible[pid] = 1
@@ -216,6 +220,10 @@ class Map:
                 self.add_observation(by, kf, idx)
         self.visible[by] += self.visible[pid]
         self.found[by] += self.found[pid]
+        if self.anchor[pid] and not self.anchor[by]:
+            # The fused point is the known one: it keeps the known position.
+            self.anchor[by] = True
+            self.pos[by] = self.pos[pid]
         self.bad[pid] = True
         self.replaced[pid] = by
 

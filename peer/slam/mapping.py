@@ -30,8 +30,9 @@ class LocalMapping:
         self.inv_s2 = 1.0 / scale_factors**2
         self.s = settings
         self.threaded = threaded
+        # A keyframe counts as pending from `put` until `task_done` (after it is processed), so
+        # "idle" can never be read between the thread's `get` and its work on the keyframe.
         self.queue: queue.Queue = queue.Queue()
-        self.busy = False
         self.recent: list[int] = []
         self.error: BaseException | None = None
         self.ba_runs = 0
@@ -56,6 +57,12 @@ class LocalMapping:
             self.map.update_connections(kf1)
             self.map.update_connections(kf2)
         self.recent.extend(int(p) for p in kf2.mp[kf2.mp >= 0])
+
+    def register_anchor(self, kf: KeyFrame) -> None:
+        """A one-keyframe (marker-anchored) map: its points are known, not young guesses, so
+        they are not in `recent` (the culling of points too few keyframes confirm)."""
+        with self.map.lock:
+            self.map.update_connections(kf)
 
     def insert(self, kf: KeyFrame, kp_idx: np.ndarray, pids: np.ndarray) -> None:
         if self.threaded:
@@ -91,8 +98,19 @@ class LocalMapping:
             self._frame_yielded += waited
             self.yield_s += waited
 
+    @property
+    def busy(self) -> bool:
+        """A keyframe is in hand or waiting."""
+        return not self.idle()
+
     def idle(self) -> bool:
-        return not self.busy and self.queue.empty()
+        with self.queue.mutex:
+            return self.queue.unfinished_tasks == 0
+
+    def pending_keyframes(self) -> list[KeyFrame]:
+        """Keyframes queued and not yet taken by the thread."""
+        with self.queue.mutex:
+            return [item[0] for item in self.queue.queue]
 
     def queue_size(self) -> int:
         return self.queue.qsize()
@@ -102,13 +120,18 @@ class LocalMapping:
         if self._thread is not None:
             self._thread.join(timeout=10)
 
-    def wait_idle(self, timeout: float = 30.0) -> None:
-        """Block until the queue is drained (tests and end of a sequence)."""
-        deadline = threading.Event()
-        waited = 0.0
-        while not self.idle() and waited < timeout and self.error is None:
-            deadline.wait(0.01)
-            waited += 0.01
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until every queued keyframe is processed; False on timeout or a failed thread."""
+        if not self.threaded:
+            return True
+        deadline = time.monotonic() + timeout
+        with self.queue.all_tasks_done:
+            while self.queue.unfinished_tasks and self.error is None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.queue.all_tasks_done.wait(min(left, 0.05))
+        return self.error is None
 
     # -- thread ------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -117,14 +140,13 @@ class LocalMapping:
                 item = self.queue.get(timeout=0.05)
             except queue.Empty:
                 continue
-            self.busy = True
             try:
                 self._process(*item)
             except BaseException as exc:  # surfaced to the caller of System.track
                 self.error = exc
                 return
             finally:
-                self.busy = False
+                self.queue.task_done()
 
     def _process(self, kf: KeyFrame, kp_idx: np.ndarray, pids: np.ndarray) -> None:
         self.checkpoint()
@@ -397,6 +419,7 @@ class LocalMapping:
             kfs = [m.keyframes[k] for k in kf_ids]
             poses = np.stack([k.T_CW for k in kfs])
             X = m.pos[pids].copy()
+            held = m.anchor[pids].copy()
         uv = uv.astype(np.float64)
         w = self.inv_s2[octave]
         fixed = np.array([k not in local_set for k in kf_ids])
@@ -413,12 +436,12 @@ class LocalMapping:
             fixed[int(np.argmin(kf_ids))] = True
         self.checkpoint()
         poses, X, chi2 = bundle_adjust(poses, fixed, X, o_kf, o_pt, uv, w, self.K, iterations=5,
-                                       checkpoint=self.checkpoint)
+                                       checkpoint=self.checkpoint, fixed_points=held)
         inlier = chi2 < CHI2_MONO
         if (~inlier).any():
             sel = inlier
             poses, X, chi2_in = bundle_adjust(poses, fixed, X, o_kf[sel], o_pt[sel], uv[sel], w[sel], self.K,
-                                              iterations=5, checkpoint=self.checkpoint)
+                                              iterations=5, checkpoint=self.checkpoint, fixed_points=held)
         self.checkpoint()
         self.ba_runs += 1
         with m.lock:
@@ -427,7 +450,7 @@ class LocalMapping:
             for s_i, k in enumerate(kfs):
                 if not fixed[s_i] and not k.bad:
                     k.T_CW = poses[s_i]
-            alive = ~m.bad[pids]
+            alive = ~m.bad[pids] & ~m.anchor[pids]
             m.pos[pids[alive]] = X[alive]
             for j in np.flatnonzero(~inlier):
                 p = int(pids[o_pt[j]])

@@ -215,11 +215,13 @@ def bundle_adjust(
     iterations: int = 10,
     robust: bool = True,
     checkpoint=None,
+    fixed_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg–Marquardt bundle adjustment with the Schur complement on the poses.
 
     Poses T_CW (n,4,4) with `fixed` ones held constant (the gauge, the outer keyframes of a
-    local BA); points (P,3). IRLS Huber weights. Returns (poses, points, χ² per observation).
+    local BA); points (P,3), with `fixed_points` (P,) bool held constant (known positions:
+    they fix the gauge's scale too). IRLS Huber weights. Returns (poses, points, χ² per observation).
     `checkpoint`, if given, is called between iterations (local mapping yields to tracking there).
     """
     fx, fy = K[0, 0], K[1, 1]
@@ -235,6 +237,9 @@ def bundle_adjust(
     fo = np.flatnonzero(of >= 0)
     eye3 = np.eye(3)[None]
     eye6 = np.eye(6)[None]
+    # A held point is a point with infinite information: its block of the Schur complement
+    # vanishes (Hll⁻¹ → 0) and its step is zero, so the poses see it as a fixed landmark.
+    held = None if fixed_points is None or not np.any(fixed_points) else np.flatnonzero(fixed_points)
     if nf:
         # Reduced camera system S = Hpp − Σ_points W_p·Hll_p⁻¹·W_pᵀ, summed over pairs of
         # free-pose observations of the same point (the coupling W is sparse: a dense W made
@@ -275,6 +280,9 @@ def bundle_adjust(
         JlT = np.transpose(Jl, (0, 2, 1)) * w[:, None, None]
         Hll = _scatter(obs_pt, JlT @ Jl, n_pt)
         gl = _scatter(obs_pt, (JlT @ e[:, :, None])[:, :, 0], n_pt)
+        if held is not None:
+            Hll[held] += 1e15 * eye3[0]
+            gl[held] = 0.0
         if nf:
             Jp = np.empty((len(fo), 2, 6))
             S3 = np.zeros((len(fo), 3, 3))
@@ -312,6 +320,8 @@ def bundle_adjust(
                 dp = np.zeros((0, 6))
                 rhs = -gl
             dl = _mv(Hll_inv, rhs)
+            if held is not None:
+                dl[held] = 0.0
             Rn, tn = R.copy(), t.copy()
             if nf:
                 dR = rodrigues(dp[:, :3])

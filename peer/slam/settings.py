@@ -49,3 +49,7 @@ class Settings:
     # Culling never touches the newest keyframes.
     keep_recent_keyframes: int = 6
     reloc_min_matches: int = 20
+    # Marker-anchored start: keypoints on the marker needed to start a map from one view, and
+    # the baseline (fraction of the scene depth) after which its second keyframe is taken.
+    anchor_min_points: int = 30
+    anchor_second_kf_baseline: float = 0.03

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -47,14 +46,14 @@ class System:
         self.tracker = Tracker(self.K, (self.width, self.height), fps, self.extractor, self.map, self.mapper,
                                self.settings)
         self.frame_count = 0
-        self.scale: float | None = None
-        if self.settings.threaded_mapping:
-            # Local mapping is mostly numpy but still holds the GIL between calls; a short
-            # switch interval hands it back to the tracking thread within a millisecond
-            # instead of the default 5 ms, which otherwise adds up over a frame's many calls.
-            sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
+        self.scale: float | None = None  # SLAM → metres applied so far (1.0 for an anchored map)
+        # The GIL switch interval matters to the threaded mapping (see peer.slam.SWITCH_INTERVAL_S)
+        # but is a process-wide setting: entry points set it, library code does not.
 
-    def track(self, image_bgr: np.ndarray, t: float) -> TrackResult:
+    def track(self, image_bgr: np.ndarray, t: float, anchor=None) -> TrackResult:
+        """Track one frame. While initialising, `anchor(frame)` may return (T_CM, on_marker,
+        Q_M) — the marker's metric pose and, per keypoint of the frame, whether it lies on the
+        marker and where (marker frame, metres) — to start the map from this frame in metres."""
         if self.mapper.error is not None:
             raise RuntimeError("local mapping thread failed") from self.mapper.error
         h, w = image_bgr.shape[:2]
@@ -66,9 +65,12 @@ class System:
         self.frame_count += 1
         self.mapper.tracking_begin()
         try:
-            self.tracker.process(F)
+            hint = anchor(F) if anchor is not None and self.tracker.state == "init" else None
+            self.tracker.process(F, hint)
         finally:
             self.mapper.tracking_end()
+        if self.tracker.anchored and self.scale is None:
+            self.scale = 1.0
         state = self.tracker.state
         if state == "ok" and F.T_CW is not None:
             idx = np.flatnonzero(F.mp >= 0)
@@ -84,12 +86,23 @@ class System:
         return result
 
     def apply_scale(self, s: float) -> None:
-        """Rescale the map and all later output by `s` (metric after marker calibration); once."""
-        if self.scale is not None:
-            raise RuntimeError("the scale has already been applied")
+        """Rescale the map and all later output by `s` (metric after marker calibration).
+
+        Local mapping is drained first (ORB-SLAM3 brackets such changes with RequestStop and
+        Release): a keyframe still queued would otherwise join the map later with its pose in
+        the old units, and one in hand could write back points triangulated from old poses.
+        Only this (the tracking) thread queues keyframes, so once drained nothing new comes
+        until the scale is applied. Should the drain fail, queued keyframes are scaled too, and
+        the map's epoch makes work in hand discard itself.
+        """
         if not np.isfinite(s) or s <= 0:
             raise ValueError(f"scale must be a positive number, got {s}")
+        self.mapper.wait_idle(timeout=60.0)
         with self.map.lock:
+            for kf in self.mapper.pending_keyframes():
+                T = kf.T_CW.copy()
+                T[:3, 3] *= s
+                kf.T_CW = T
             self.map.apply_scale(s)
             tr = self.tracker
             for frame in (tr.last, tr.init_ref):
@@ -99,7 +112,7 @@ class System:
             if tr.velocity is not None:
                 tr.velocity = tr.velocity.copy()
                 tr.velocity[:3, 3] *= s
-            self.scale = float(s)
+            self.scale = float(s) * (self.scale if self.scale is not None else 1.0)
 
     def point_positions(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Current positions (n,3) of map points `ids`, following fusions, and which still exist (n,)."""

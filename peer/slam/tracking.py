@@ -48,10 +48,15 @@ class Tracker:
         self.last_reloc_frame = -(10**9)
         self.n_inliers = 0
         self.frames_since_lost = 0
+        self.anchored = False  # the map was started from the marker (metric from its first frame)
 
     # -- public ------------------------------------------------------------------------------
-    def process(self, F: Frame) -> None:
+    def process(self, F: Frame, anchor=None) -> None:
+        """Track F; `anchor` (marker pose T_CM and the metric marker-plane points of F's
+        keypoints on it) may start the map from this one frame while initialising."""
         if self.state == "init":
+            if anchor is not None and self._anchor(F, *anchor):
+                return
             self._initialize(F)
             return
         if F.n < 15:
@@ -107,6 +112,41 @@ class Tracker:
         if res is None:
             return
         self._create_initial_map(ref, F, i1[res.match_idx], i2[res.match_idx], res.R, res.t, res.points)
+
+    def _anchor(self, F: Frame, T_CM: np.ndarray, on_marker: np.ndarray, Q_M: np.ndarray) -> bool:
+        """The marker-anchored start: a one-keyframe map in metres from a single view.
+
+        The homography of a marker of known width gives the camera's metric pose relative to
+        the marker plane, and every keypoint on the marker a metric 3-D point (on the plane,
+        where its ray meets it). That is a map: tracking starts on this frame, in metres, with
+        no two-view initialisation (which needs parallax the user has not made yet, and whose
+        homography solution is ambiguous on a near-planar close-up). S is this camera's frame.
+        """
+        idx = np.flatnonzero(on_marker)
+        if len(idx) < self.s.anchor_min_points:
+            return False
+        X = Q_M[idx] @ T_CM[:3, :3].T + T_CM[:3, 3]
+        if np.any(X[:, 2] <= 0):
+            return False
+        m = self.map
+        with m.lock:
+            kf = m.new_keyframe(F, np.eye(4))
+            m.add_keyframe(kf)
+            for j, x in zip(idx, X, strict=True):
+                m.add_point(x, kf, int(j), anchor=True)
+            m.update_points(kf.mp[kf.mp >= 0])
+        F.T_CW = np.eye(4)
+        F.mp[:] = kf.mp
+        self.mapper.register_anchor(kf)
+        self.ref_kf = kf
+        self.last = F
+        self.last_kf_frame = F.id
+        self.velocity = None
+        self.state = "ok"
+        self.anchored = True
+        self._set_init_ref(None)
+        self.n_inliers = len(idx)
+        return True
 
     def _set_init_ref(self, F: Frame | None) -> None:
         # The initialiser's plane-normal votes hold only against one reference frame.
@@ -307,6 +347,8 @@ class Tracker:
         max_frames = int(round(self.fps))
         if F.id - self.last_reloc_frame < max_frames and n_kfs > max_frames:
             return False
+        if n_kfs == 1:
+            return self._need_second_keyframe(F)
         with self.map.lock:
             ref_pids = self.ref_kf.mp[self.ref_kf.mp >= 0]
             min_obs = 2 if n_kfs <= 2 else 3
@@ -322,6 +364,20 @@ class Tracker:
         # Too few points tracked: a keyframe is needed now even if mapping is busy.
         urgent = self.n_inliers < 0.5 * n_ref and self.n_inliers > 15
         return ((c1a or c1b) and c2 and idle) or (urgent and self.mapper.queue_size() < 2)
+
+    def _need_second_keyframe(self, F: Frame) -> bool:
+        """An anchored map has one keyframe, whose points are seen once: a second keyframe, to
+        triangulate the rest of the scene against, as soon as the camera has moved enough
+        for it (or the marker points start to leave the view)."""
+        kf = self.ref_kf
+        with self.map.lock:
+            pids = kf.mp[kf.mp >= 0]
+            depth = float(np.median(self.map.pos[pids] @ kf.T_CW[2, :3] + kf.T_CW[2, 3])) if len(pids) else 0.0
+        C = -F.T_CW[:3, :3].T @ F.T_CW[:3, 3]
+        baseline = float(np.linalg.norm(C - kf.center))
+        moved = depth > 0 and baseline >= self.s.anchor_second_kf_baseline * depth
+        fading = self.n_inliers < 0.7 * len(pids)
+        return (moved or fading) and self.n_inliers > 15 and self.mapper.idle()
 
     def _insert_keyframe(self, F: Frame) -> None:
         with self.map.lock:

@@ -1,0 +1,352 @@
+"""Finding and tracking the marker in frames (paper, section "Localization Module").
+
+The marker is any textured image of known physical width lying on the table. A person
+expects it to be found as they would find it: small (down to about 80 px, the square root
+of its area in the frame), oblique (up to about 60° from frontal), blurred and noisy. One
+ORB descriptor set of the printed image finds it only near its own scale and near a
+frontal view, so the finder keeps several:
+
+* **views** — the marker image at a few scales (a pyramid: ORB's own 8 levels span only
+  3.6×) and foreshortened as tilted views would show it (ASIFT's idea: simulate the
+  affine part of the viewpoint instead of hoping the descriptor survives it);
+* **verification and refinement** — a RANSAC homography from a handful of matches is only
+  a hypothesis: the marker image is aligned to the frame by ECC (enhanced correlation,
+  invariant to gain and bias, so exposure steps do not matter) from it, and accepted only
+  when the aligned images correlate well. The result is sub-pixel and needs no more than a
+  dozen correct matches to start from;
+* **tracking** — once found, the next frame starts ECC from the last homography (coarse to
+  fine), which keeps the marker long after a fresh detection would fail (smaller, more
+  oblique, blurred). Detection runs again only when tracking loses it.
+
+Everything is in undistorted pixels (the frame is undistorted once when the camera has
+distortion), the convention of the SLAM frames' keypoints.
+
+Marker frame M: origin at the image's top-left corner, x along the image width, y along
+its height (down), z = x × y into the table; metres. `T_CM` maps M to the camera.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+# Views of the marker image: widths (px) of the scaled copies, and the simulated tilts
+# (foreshortening factor, direction of the squeeze in degrees).
+VIEW_WIDTHS = (640, 320, 160)
+TILTS = ((1.0, 0.0), (2.0, 0.0), (2.0, 90.0), (2.0, 45.0), (2.0, 135.0))
+FRAME_FEATURES = 1500
+VIEW_FEATURES = 350
+MIN_MATCHES = 10  # RANSAC inliers before the (strict) ECC verification
+MIN_CORRELATION = 0.65  # ECC correlation of an accepted alignment
+MIN_SIZE_PX = 24.0  # smaller than this the marker is not worth aligning
+ECC_ITERATIONS = 40
+
+
+@dataclass
+class MarkerSighting:
+    """The marker in one frame."""
+
+    H: np.ndarray  # (3,3) marker image pixels → undistorted frame pixels
+    corners: np.ndarray  # (4,2) frame pixels of image corners (0,0) (W,0) (W,H) (0,H)
+    size_px: float  # square root of the marker's area in the frame
+    angle_deg: float  # between the marker's normal and the ray to the camera
+    distance_m: float  # camera centre to marker centre
+    T_CM: np.ndarray  # (4,4) marker → camera, metres
+    ambiguous: bool  # the planar pose's two solutions explain the image about equally well
+    correlation: float  # ECC correlation of the aligned marker
+    tracked: bool  # from the last frame's homography (True) or a fresh detection
+
+    @property
+    def frontal_enough(self) -> bool:
+        return self.angle_deg <= 60.0
+
+
+class MarkerFinder:
+    """Finds a known planar image in frames and tracks it from frame to frame."""
+
+    def __init__(self, marker_bgr: np.ndarray, width_m: float, K: np.ndarray, dist=None,
+                 image_size: tuple[int, int] | None = None) -> None:
+        if marker_bgr is None or getattr(marker_bgr, "size", 0) == 0:
+            raise ValueError("the marker image is empty")
+        if not np.isfinite(width_m) or width_m <= 0:
+            raise ValueError(f"the marker width must be a positive number of metres, got {width_m}")
+        gray = marker_bgr if marker_bgr.ndim == 2 else cv2.cvtColor(marker_bgr, cv2.COLOR_BGR2GRAY)
+        self.gray = gray
+        self.height_px, self.width_px = gray.shape
+        self.width_m = float(width_m)
+        self.m_per_px = self.width_m / self.width_px
+        self.K = np.asarray(K, np.float64)
+        self.dist = None if dist is None or not np.any(np.asarray(dist) != 0) else np.asarray(dist, np.float64)
+        self._undistort_maps = None
+        self._map_size = None
+        if self.dist is not None and image_size is not None:
+            self._make_maps(image_size)
+        # Pyramid of the marker for ECC templates: level k is 2^-k of the image.
+        self._templates = [gray.astype(np.float32)]
+        while min(self._templates[-1].shape) > 32:
+            self._templates.append(cv2.pyrDown(self._templates[-1]))
+        self.orb = cv2.ORB_create(nfeatures=FRAME_FEATURES, scaleFactor=1.2, nlevels=8, edgeThreshold=15,
+                                  fastThreshold=10)
+        self.kps, self.desc = self._views(gray)
+        if self.desc is None or len(self.kps) < 30:
+            raise ValueError("the marker image has too few ORB features to be recognised; use a textured image")
+        # Locality-sensitive hashing: brute force over every view's descriptors costs ~15 ns a
+        # pair here (100 ms a frame); LSH finds the same near neighbours in a fraction of it.
+        self.matcher = cv2.FlannBasedMatcher(dict(algorithm=6, table_number=8, key_size=14, multi_probe_level=1),
+                                             dict(checks=32))
+        self.matcher.add([self.desc])
+        self.matcher.train()
+        self._same_place2 = (0.02 * self.width_px) ** 2
+        self.last: MarkerSighting | None = None
+        self.best: MarkerSighting | None = None  # the largest frontal-enough sighting so far
+        self.best_any: MarkerSighting | None = None  # the largest sighting so far, however oblique
+        self.detections = 0
+        self.tracked_frames = 0
+
+    # -- the marker database ---------------------------------------------------------------
+    def _views(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints (marker pixels) and descriptors of the marker at several scales and tilts."""
+        orb = cv2.ORB_create(nfeatures=VIEW_FEATURES, scaleFactor=1.2, nlevels=4, edgeThreshold=15, fastThreshold=8)
+        all_kps, all_desc = [], []
+        h, w = gray.shape
+        pad = 24
+        for width in VIEW_WIDTHS:
+            s = min(1.0, width / w)
+            for tilt, deg in TILTS:
+                # A = R(-deg) · diag(1, 1/tilt) · R(deg) · diag(s, s): squeeze along direction deg.
+                c, sn = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+                R = np.array([[c, -sn], [sn, c]])
+                A = R.T @ np.diag([1.0, 1.0 / tilt]) @ R * s
+                corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], float) @ A.T
+                lo = corners.min(0)
+                M = np.c_[A, pad - lo]
+                size = tuple(int(x) for x in np.ceil(corners.max(0) - lo + 2 * pad))
+                if min(size) < 2 * pad + 24:
+                    continue
+                # The printed marker lies on some table: a neutral grey border, not a mirror.
+                view = cv2.warpAffine(gray, M, size, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_CONSTANT,
+                                      borderValue=int(np.median(gray)))
+                kps, desc = orb.detectAndCompute(view, None)
+                if desc is None:
+                    continue
+                pts = cv2.KeyPoint.convert(kps).astype(np.float64)
+                back = (pts - M[:, 2]) @ np.linalg.inv(A).T
+                inside = (back[:, 0] >= 0) & (back[:, 0] < w) & (back[:, 1] >= 0) & (back[:, 1] < h)
+                all_kps.append(back[inside])
+                all_desc.append(desc[inside])
+        if not all_desc:
+            return np.zeros((0, 2)), None
+        return np.vstack(all_kps), np.vstack(all_desc)
+
+    # -- frames ----------------------------------------------------------------------------
+    def _make_maps(self, size: tuple[int, int]) -> None:
+        w, h = size
+        self._undistort_maps = cv2.initUndistortRectifyMap(self.K, self.dist, None, self.K, (w, h), cv2.CV_16SC2)
+        self._map_size = (w, h)
+
+    def undistorted_gray(self, image: np.ndarray) -> np.ndarray:
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        if self.dist is None:
+            return gray
+        h, w = gray.shape
+        if self._map_size != (w, h):
+            self._make_maps((w, h))
+        return cv2.remap(gray, *self._undistort_maps, cv2.INTER_LINEAR)
+
+    def find(self, image: np.ndarray, detect: bool = True) -> MarkerSighting | None:
+        """The marker in this frame: tracked from the last sighting, else (with `detect`) detected."""
+        gray = self.undistorted_gray(image)
+        sighting = None
+        if self.last is not None:
+            sighting = self._align(gray, self.last.H, tracked=True)
+            if sighting is not None:
+                self.tracked_frames += 1
+        if sighting is None and detect:
+            sighting = self.detect_in(gray)
+        self.last = sighting
+        if sighting is not None:
+            if self.best_any is None or sighting.size_px > self.best_any.size_px:
+                self.best_any = sighting
+            if sighting.frontal_enough and (self.best is None or sighting.size_px > self.best.size_px):
+                self.best = sighting
+        return sighting
+
+    def detect_in(self, gray: np.ndarray) -> MarkerSighting | None:
+        """A fresh detection in an undistorted grey frame (no tracking)."""
+        kps, desc = self.orb.detectAndCompute(gray, None)
+        if desc is None or len(kps) < MIN_MATCHES:
+            return None
+        pts = cv2.KeyPoint.convert(kps).astype(np.float64)
+        a, b = self._match(desc)
+        if len(a) < MIN_MATCHES:
+            return None
+        # PROSAC draws from the best matches first (they come sorted by distance): with the
+        # marker a small part of the frame most matches are wrong, and plain RANSAC needs
+        # thousands of draws (100 ms) where this needs tens.
+        try:
+            H, mask = cv2.findHomography(self.kps[a], pts[b], cv2.USAC_PROSAC, 4.0, maxIters=2000, confidence=0.999)
+        except cv2.error:
+            return None
+        if H is None or mask is None or int(mask.sum()) < MIN_MATCHES or not self._plausible(H, gray.shape):
+            return None
+        sighting = self._align(gray, H, tracked=False)
+        if sighting is not None:
+            self.detections += 1
+        return sighting
+
+    def _match(self, desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frame→marker matches passing a ratio test against the best match elsewhere on the
+        marker (the views hold each physical point several times, so the runner-up at the same
+        place is no evidence of ambiguity)."""
+        knn = self.matcher.knnMatch(desc, k=4)
+        a, b, d = [], [], []
+        for i, ms in enumerate(knn):
+            if not ms or ms[0].distance > 64:
+                continue
+            best = ms[0]
+            p = self.kps[best.trainIdx]
+            second = None
+            for m in ms[1:]:
+                q = self.kps[m.trainIdx]
+                if (q[0] - p[0]) ** 2 + (q[1] - p[1]) ** 2 > self._same_place2:
+                    second = m
+                    break
+            if second is not None and best.distance > 0.85 * second.distance:
+                continue
+            a.append(best.trainIdx)
+            b.append(i)
+            d.append(best.distance)
+        order = np.argsort(np.asarray(d), kind="stable")
+        return np.asarray(a, np.int64)[order], np.asarray(b, np.int64)[order]
+
+    def _corners(self, H: np.ndarray) -> np.ndarray:
+        w, h = self.width_px, self.height_px
+        c = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64).reshape(-1, 1, 2)
+        return cv2.perspectiveTransform(c, H).reshape(-1, 2)
+
+    def _plausible(self, H: np.ndarray, shape) -> bool:
+        """A homography a flat printed image can have: convex, same orientation, not absurdly sized."""
+        if not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
+            return False
+        c = self._corners(H)
+        # Every corner in front of the camera: the projective denominator keeps its sign.
+        w, h = self.width_px, self.height_px
+        den = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float) @ H[2]
+        if np.any(den <= 0) and np.any(den >= 0):
+            return False
+        cross = [np.cross(c[(i + 1) % 4] - c[i], c[(i + 2) % 4] - c[(i + 1) % 4]) for i in range(4)]
+        if not (all(x > 0 for x in cross) or all(x < 0 for x in cross)):
+            return False
+        area = abs(_area(c))
+        if area < MIN_SIZE_PX**2 or area > 4.0 * shape[0] * shape[1]:
+            return False
+        sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+        return bool(sides.min() > 0.08 * sides.max())
+
+    def _align(self, gray: np.ndarray, H0: np.ndarray, tracked: bool) -> MarkerSighting | None:
+        """ECC from H0, coarse to fine; the sighting when it converges and correlates well."""
+        if not self._plausible(H0, gray.shape):
+            return None
+        size = math.sqrt(abs(_area(self._corners(H0))))
+        # The template level whose width is about the marker's width in the frame (never
+        # finer than needed: ECC costs the template's pixel count per iteration).
+        width_in_frame = size * math.sqrt(self.width_px / self.height_px)
+        level = int(np.clip(math.floor(math.log2(max(self.width_px / max(width_in_frame, 1.0), 1.0))), 0,
+                            len(self._templates) - 1))
+        H = H0.astype(np.float64)
+        rho = 0.0
+        # Coarse pass on a half-size frame when the marker is big enough for it.
+        passes = [(level + 1, 2)] if level + 1 < len(self._templates) and width_in_frame > 120 else []
+        passes.append((level, 1))
+        frame_f = gray.astype(np.float32)
+        half = None
+        for lv, shrink in passes:
+            tmpl = self._templates[lv]
+            s = 2.0**lv  # template pixel → marker pixel
+            S = np.diag([s, s, 1.0])
+            img = frame_f
+            D = np.eye(3)
+            if shrink == 2:
+                half = cv2.pyrDown(frame_f) if half is None else half
+                img = half
+                D = np.diag([0.5, 0.5, 1.0])
+            warp = (D @ H @ S).astype(np.float32)
+            warp /= warp[2, 2]
+            try:
+                rho, warp = cv2.findTransformECC(tmpl, img, warp, cv2.MOTION_HOMOGRAPHY,
+                                                 (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+                                                  ECC_ITERATIONS, 1e-4), None, 5)
+            except cv2.error:
+                return None
+            H = np.linalg.inv(D) @ warp.astype(np.float64) @ np.linalg.inv(S)
+            H /= H[2, 2]
+        if rho < MIN_CORRELATION or not self._plausible(H, gray.shape):
+            return None
+        return self._sighting(H, rho, tracked)
+
+    def _sighting(self, H: np.ndarray, rho: float, tracked: bool) -> MarkerSighting | None:
+        corners = self._corners(H)
+        # A grid of marker points (metres, z = 0) and where H puts them: the planar pose.
+        g = np.linspace(0.05, 0.95, 5)
+        uu, vv = np.meshgrid(g * self.width_px, g * self.height_px)
+        uv_m = np.column_stack([uu.ravel(), vv.ravel()])
+        img = cv2.perspectiveTransform(uv_m.reshape(-1, 1, 2), H).reshape(-1, 2)
+        obj = np.column_stack([uv_m * self.m_per_px, np.zeros(len(uv_m))])
+        try:
+            n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, self.K, None, flags=cv2.SOLVEPNP_IPPE)
+        except cv2.error:
+            return None
+        if n == 0:
+            return None
+        errs = np.asarray(errs).ravel()
+        order = np.argsort(errs)
+        sols = [(rvecs[i], tvecs[i]) for i in order]
+        ambiguous = len(errs) > 1 and errs[order[1]] < 1.5 * errs[order[0]] + 0.05
+        if ambiguous and self.last is not None:
+            # Continuity breaks the tie: the solution nearer the last pose.
+            ref = self.last.T_CM[:3, :3]
+            sols.sort(key=lambda rt: -np.trace(cv2.Rodrigues(rt[0])[0] @ ref.T))
+        R, _ = cv2.Rodrigues(sols[0][0])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, np.asarray(sols[0][1]).ravel()
+        centre = T[:3, :3] @ np.array([self.width_m / 2, self.height_px * self.m_per_px / 2, 0.0]) + T[:3, 3]
+        if centre[2] <= 0:
+            return None
+        normal = -T[:3, 2]  # toward the viewer
+        cos_a = float(normal @ (-centre) / np.linalg.norm(centre))
+        angle = math.degrees(math.acos(float(np.clip(cos_a, -1.0, 1.0))))
+        return MarkerSighting(H, corners, math.sqrt(abs(_area(corners))), angle, float(np.linalg.norm(centre)),
+                              T, bool(ambiguous), float(rho), tracked)
+
+    def points_on_marker(self, sighting: MarkerSighting, uv: np.ndarray, margin: float = 0.03):
+        """Which of the undistorted pixels `uv` (N,2) lie on the marker, and their marker-frame
+        coordinates (N,3, metres, z = 0)."""
+        uv = np.asarray(uv, np.float64).reshape(-1, 2)
+        if not len(uv):
+            return np.zeros(0, bool), np.zeros((0, 3))
+        back = cv2.perspectiveTransform(uv.reshape(-1, 1, 2), np.linalg.inv(sighting.H)).reshape(-1, 2)
+        w, h = self.width_px, self.height_px
+        inside = ((back[:, 0] > margin * w) & (back[:, 0] < (1 - margin) * w)
+                  & (back[:, 1] > margin * h) & (back[:, 1] < (1 - margin) * h))
+        return inside, np.column_stack([back * self.m_per_px, np.zeros(len(back))])
+
+    def advice(self, fx: float) -> str:
+        """What to do to get the marker found, as one sentence (for a peer's status)."""
+        near = fx * self.width_m / 150.0
+        seen = self.best_any
+        if seen is None:
+            return (f"waiting for the marker: not seen yet; point the camera at it from about {near:.1f} m, "
+                    "not too slanted")
+        if seen.angle_deg > 60.0:
+            return (f"waiting for the marker: best view {seen.size_px:.0f} px at {seen.angle_deg:.0f}°, "
+                    f"look at it more from above, from about {near:.1f} m")
+        return (f"waiting for the marker: best view {seen.size_px:.0f} px at {seen.angle_deg:.0f}°, "
+                f"bring the camera within about {near:.1f} m of it")
+
+
+def _area(c: np.ndarray) -> float:
+    x, y = c[:, 0], c[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
