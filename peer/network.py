@@ -2,24 +2,27 @@
 
 `PeerNetwork` declares everything PROTOCOL.md gives a peer: its liveliness token, a
 publisher per topic, and subscribers for the others. Its callbacks run on Zenoh's threads
-and only decode, validate and hand the result to one queue.
+and only check a payload's size and hand the raw bytes to one bounded `EventInbox`
+(validating a 4096-point hull is milliseconds of Python that would stall Zenoh's thread).
 
 `Coordination thread` (`CoordinationLoop`) is the owner of all network state: it drains
-that queue, keeps the live set and the leader (peer/leader.py), turns other users' poses
-into avatars at once (so pose latency does not depend on how long this peer's SLAM takes
-for a frame), republishes the hull when the seat changes, does the leader's work and
-sends Status at 1 Hz. The frame loop talks to it through the same queue (`set_local`)
-and reads its results as immutable snapshots (`shared_frame`, `avatars`).
+that inbox, decodes and validates what it takes, keeps the live set and the leader
+(peer/leader.py), turns other users' poses into avatars at once (so pose latency does not
+depend on how long this peer's SLAM takes for a frame), republishes the hull when the seat
+changes, does the leader's work and sends Status at 1 Hz and whenever the frame loop's
+`reason` changes. The frame loop hands it its state through the same inbox (`set_local`,
+one slot: the newest replaces the previous) and reads its results as immutable snapshots
+(`shared_frame` — seat, n, θ, leader and intersection together — and `avatars`).
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
-import queue
 import threading
 import time
-from collections import defaultdict, deque
+from collections import OrderedDict, defaultdict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,12 +33,15 @@ from peer.avatars import Avatar, AvatarMapper, percentiles_ms
 from peer.leader import Coordination
 from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
 from shared.protocol import (
+    MAX_BYTES,
+    MESSAGE_CLASSES,
     Hull,
     Intersection,
     Pose,
     ProtocolError,
     Seats,
     Status,
+    check_reason,
     decode_for_key,
     key_alive,
     key_alive_all,
@@ -57,21 +63,44 @@ SETTLE_S = 0.3
 STATUS_PERIOD_S = 1.0
 REJECT_LOG_PERIOD_S = 60.0
 MAX_SAMPLES = 100_000  # latency / interval samples kept per sender
+# Without --stats-json only the newest events are kept (summary() shows them): a peer runs for hours.
+EVENTS_KEPT = 1000
+# What may wait for the coordination thread besides liveliness changes (which always get in).
+# A flood beyond it is dropped and counted, never queued without end.
+INBOX_MAX_BYTES = 64 * 1024 * 1024
+INBOX_MAX_ENTRIES = 50_000
+# Bytes of Python objects a waiting event holds besides its payload (tuple, key string, dict node).
+ENTRY_OVERHEAD = 256
+DROP_LOG_PERIOD_S = 60.0
+# summary() waits this long for the coordination thread to finish the event it is handling.
+SUMMARY_WAIT_S = 5.0
+
+_LIMIT_BY_TOPIC = {topic: MAX_BYTES[cls.TYPE] for topic, cls in MESSAGE_CLASSES.items()}
 
 
 @dataclass(frozen=True)
 class SharedFrame:
-    """What the frame loop needs to express its camera in P': seat, n, θ (published atomically)."""
+    """The frame of this peer's shared table: seat, n, θ, leader and the accepted intersection.
+
+    Published as one object (one reference swap), so a reader that takes `shared_frame` once
+    gets an intersection and the θ that goes with it, never one from before a change and one
+    from after.
+    """
 
     seat: int | None
     n: int
     theta: float
     leader: str | None
+    intersection: Intersection | None = None
 
 
 @dataclass(frozen=True)
 class LocalState:
-    """The frame loop's latest plane and tracking state, handed to the coordination thread."""
+    """The frame loop's latest plane and tracking state, handed to the coordination thread.
+
+    `reason`/`detail`: why this peer is (not yet) metric and on its table, for its Status
+    (PROTOCOL.md: a code matching [a-z0-9_]{1,32} and a sentence of at most 200 characters).
+    """
 
     T_SP: np.ndarray | None
     hull_xz: np.ndarray  # (M,2) table frame
@@ -82,6 +111,121 @@ class LocalState:
     fps: float
     scaled: bool
     scale: float | None
+    reason: str | None = None
+    detail: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.reason is not None:
+            check_reason(self.reason)
+        if self.detail is not None and not isinstance(self.detail, str):
+            raise ValueError(f"status detail must be a sentence (a string), not {type(self.detail).__name__}")
+
+
+class EventInbox:
+    """What the Zenoh callbacks and the frame loop hand to the coordination thread, bounded.
+
+    - the frame loop's LocalState: one slot, the newest replaces the previous;
+    - a sender's pose, hull or status (raw bytes, decoded by the consumer): one slot per key
+      (sender and kind) and publishing session; a newer one replaces the one still waiting
+      (counted as coalesced). The session (`origin`, from the Zenoh timestamp) is part of the
+      slot because the bytes are not validated yet: a spoofer publishing on another peer's key
+      gets its own slot instead of displacing the real, possibly last, hull of that peer;
+    - everything else in arrival order, never coalesced: liveliness changes (never dropped:
+      the leader and the seats follow from every one of them), Seats and Intersection (the
+      leader's, and possibly a spoofer's on the same key: only the consumer can tell them
+      apart), and rejections (one entry per key with a count, so every rejection is counted).
+    All but liveliness count against `max_bytes` and `max_entries`; beyond them a new event
+    is dropped and counted. `drain` takes everything waiting in one batch, in the order the
+    events (a replaced one: its newest version) arrived.
+    """
+
+    def __init__(self, max_bytes: int = INBOX_MAX_BYTES, max_entries: int = INBOX_MAX_ENTRIES) -> None:
+        self.max_bytes = int(max_bytes)
+        self.max_entries = int(max_entries)
+        self._cond = threading.Condition(threading.Lock())
+        # slot -> [kind, key, payload, t_recv, cost]; a (key, origin) slot coalesces, an int one is one arrival
+        self._events: OrderedDict = OrderedDict()
+        self._local: LocalState | None = None
+        self._bytes = 0
+        self._ids = itertools.count()
+        self._stopped = False
+        self.coalesced = 0  # waiting events replaced by a newer one of the same key
+        self.dropped = 0  # events refused because the inbox was full
+        self.rejections_dropped = 0  # rejections that found the inbox full: still counted, sender unknown
+
+    @property
+    def entries(self) -> int:
+        return len(self._events) + (self._local is not None)
+
+    @property
+    def bytes(self) -> int:
+        return self._bytes
+
+    def put_local(self, local: LocalState) -> None:
+        with self._cond:
+            self._local = local
+            self._cond.notify()
+
+    def put_sample(self, key: str, payload: bytes, t_recv: float, *, coalesce: bool,
+                   origin: str | None = None) -> bool:
+        """Raw bytes received on `key` (from session `origin`); False when dropped (the inbox is full)."""
+        cost = len(payload) + ENTRY_OVERHEAD
+        slot = (key, origin) if coalesce else next(self._ids)
+        with self._cond:
+            old = self._events.get(slot) if coalesce else None
+            freed = 0 if old is None else old[4]
+            if self._bytes - freed + cost > self.max_bytes or (old is None and len(self._events) >= self.max_entries):
+                self.dropped += 1
+                return False
+            if old is not None:
+                del self._events[slot]
+                self.coalesced += 1
+            self._events[slot] = ["raw", key, payload, t_recv, cost]
+            self._bytes += cost - freed
+            self._cond.notify()
+            return True
+
+    def put_alive(self, peer: str, alive: bool, t_recv: float) -> None:
+        with self._cond:
+            self._events[next(self._ids)] = ["alive", peer, alive, t_recv, ENTRY_OVERHEAD]
+            self._bytes += ENTRY_OVERHEAD
+            self._cond.notify()
+
+    def put_rejected(self, key: str, reason: str, t_recv: float) -> None:
+        """A message refused before decoding (too large, bad key): counted by the consumer, per key."""
+        slot = ("rejected", key)
+        with self._cond:
+            held = self._events.get(slot)
+            if held is not None:
+                held[2] = (reason, held[2][1] + 1)
+                held[3] = t_recv
+            elif self._bytes + ENTRY_OVERHEAD > self.max_bytes or len(self._events) >= self.max_entries:
+                self.rejections_dropped += 1
+            else:
+                self._events[slot] = ["rejected", key, (reason, 1), t_recv, ENTRY_OVERHEAD]
+                self._bytes += ENTRY_OVERHEAD
+            self._cond.notify()
+
+    def stop(self) -> None:
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+
+    def drain(self, timeout: float) -> tuple[LocalState | None, list[list]]:
+        """(the newest LocalState or None, the waiting events in arrival order); waits up to `timeout` for one."""
+        with self._cond:
+            if not self._events and self._local is None and not self._stopped:
+                self._cond.wait(timeout)
+            local, self._local = self._local, None
+            events = list(self._events.values())
+            self._events = OrderedDict()
+            self._bytes = 0
+            return local, events
+
+    def counts(self) -> dict[str, int]:
+        with self._cond:
+            return {"coalesced": self.coalesced, "dropped": self.dropped,
+                    "rejections_dropped": self.rejections_dropped}
 
 
 @dataclass
@@ -93,12 +237,15 @@ class NetStats:
     latency_s: dict[str, deque] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=MAX_SAMPLES)))
     interval_s: dict[str, deque] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=MAX_SAMPLES)))
     avatars: list[dict] = field(default_factory=list)
-    events: list[dict] = field(default_factory=list)
+    events: list[dict] | deque = field(default_factory=lambda: deque(maxlen=EVENTS_KEPT))
     rejected: int = 0
     rejected_by_sender: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     poses_received: int = 0
     hulls_published: int = 0
     last_recv: dict[str, float] = field(default_factory=dict)
+    inbox_coalesced: int = 0  # network messages replaced, still waiting, by a newer one of their sender
+    inbox_dropped: int = 0  # network messages dropped because the inbox was full
+    rejections_dropped: int = 0  # of `rejected`: refused while the inbox was full (sender unknown)
 
     def summary(self) -> dict:
         return {
@@ -110,19 +257,28 @@ class NetStats:
             "rejected_by_sender": dict(self.rejected_by_sender),
             "poses_received": self.poses_received,
             "hulls_published": self.hulls_published,
-            "events": self.events,
+            "inbox_coalesced": self.inbox_coalesced,
+            "inbox_dropped": self.inbox_dropped,
+            "events": list(self.events),
             "avatars": self.avatars,
         }
 
 
 class PeerNetwork:
-    """Declarations of one peer on one Zenoh session; callbacks decode and enqueue, nothing more."""
+    """Declarations of one peer on one Zenoh session; callbacks size-check and enqueue, nothing more.
 
-    def __init__(self, session: zenoh.Session, room: str, peer_id: str, events: queue.SimpleQueue) -> None:
+    `events`: the EventInbox to feed (default: a new one, `self.inbox`). Anything else (callers
+    that made a queue.SimpleQueue for it) is accepted and not used.
+    """
+
+    def __init__(self, session: zenoh.Session, room: str, peer_id: str, events: object = None, *,
+                 inbox: EventInbox | None = None) -> None:
         self.session = session
         self.room = room
         self.peer_id = peer_id
-        self.events = events
+        if inbox is None:
+            inbox = events if isinstance(events, EventInbox) else EventInbox()
+        self.inbox = inbox
         self._leader_pubs: tuple | None = None
         self._own_pose_key = key_pose(room, peer_id)
         self.token = session.liveliness().declare_token(key_alive(room, peer_id))
@@ -138,26 +294,38 @@ class PeerNetwork:
         every_peer = zext.HistoryConfig(detect_late_publishers=True)
         self._subs = [
             session.liveliness().declare_subscriber(key_alive_all(room), self._on_alive, history=True),
-            session.declare_subscriber(key_peer_all(room, "pose"), self._on_sample),
-            session.declare_subscriber(key_peer_all(room, "status"), self._on_sample),
-            zext.declare_advanced_subscriber(session, key_peer_all(room, "hull"), self._on_sample,
+            session.declare_subscriber(key_peer_all(room, "pose"), self._on_peer_sample),
+            session.declare_subscriber(key_peer_all(room, "status"), self._on_peer_sample),
+            zext.declare_advanced_subscriber(session, key_peer_all(room, "hull"), self._on_peer_sample,
                                              history=every_peer),
-            zext.declare_advanced_subscriber(session, key_seats(room), self._on_sample, history=history),
-            zext.declare_advanced_subscriber(session, key_intersection(room), self._on_sample, history=history),
+            zext.declare_advanced_subscriber(session, key_seats(room), self._on_room_sample, history=history),
+            zext.declare_advanced_subscriber(session, key_intersection(room), self._on_room_sample,
+                                             history=history),
         ]
 
     # --- callbacks (Zenoh threads) -----------------------------------------------------------
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_peer_sample(self, sample: zenoh.Sample) -> None:
+        # A sender's pose, hull or status: only its newest one matters, so a waiting older one is replaced.
+        self._take(sample, coalesce=True)
+
+    def _on_room_sample(self, sample: zenoh.Sample) -> None:
+        self._take(sample, coalesce=False)
+
+    def _take(self, sample: zenoh.Sample, coalesce: bool) -> None:
         now = time.time()
         key = str(sample.key_expr)
         if key == self._own_pose_key:
             return  # our own poses come back through our own subscriber
-        try:
-            msg = decode_for_key(key, sample.payload.to_bytes())
-        except ProtocolError as exc:
-            self.events.put(("rejected", key, str(exc), now))
+        size = len(sample.payload)
+        limit = _LIMIT_BY_TOPIC.get(key.rsplit("/", 1)[-1])
+        if limit is not None and size > limit:
+            # The decoder's own words for it, without copying the payload out of Zenoh first.
+            name = MESSAGE_CLASSES[key.rsplit("/", 1)[-1]].TYPE
+            self.inbox.put_rejected(key, f"{name} payload of {size} bytes exceeds {limit}", now)
             return
-        self.events.put(("msg", key, msg, now))
+        stamp = sample.timestamp  # set by the publishing session (timestamping is on): who sent it
+        origin = None if stamp is None else str(stamp.get_id())
+        self.inbox.put_sample(key, sample.payload.to_bytes(), now, coalesce=coalesce, origin=origin)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         now = time.time()
@@ -165,9 +333,9 @@ class PeerNetwork:
         try:
             peer = parse_key(key).peer
         except ProtocolError as exc:
-            self.events.put(("rejected", key, str(exc), now))
+            self.inbox.put_rejected(key, str(exc), now)
             return
-        self.events.put(("alive", peer, sample.kind == zenoh.SampleKind.PUT, now))
+        self.inbox.put_alive(peer, sample.kind == zenoh.SampleKind.PUT, now)
 
     # --- publishing (any thread) -------------------------------------------------------------
     def put_pose(self, pose: Pose) -> None:
@@ -213,16 +381,27 @@ class CoordinationLoop(threading.Thread):
     """Owner of the network state: drains the event queue; see the module docstring."""
 
     def __init__(self, net: PeerNetwork, mode: str, *, keep_avatars: bool = True,
-                 t_open: float | None = None) -> None:
+                 keep_events: bool | None = None, t_open: float | None = None) -> None:
+        """`keep_avatars`: a record per avatar (for --stats-json); `keep_events`: every leader, seats,
+        intersection and liveliness event rather than the newest EVENTS_KEPT (default: as keep_avatars).
+        """
         super().__init__(name=f"coordination-{net.peer_id}", daemon=True)
         self.net = net
         self.peer_id = net.peer_id
         self.mode = mode
         self.keep_avatars = keep_avatars
-        self.events = net.events
+        self.inbox = net.inbox
         self.coord = Coordination(net.peer_id, mode)
         self.stats = NetStats(t_open=time.time() if t_open is None else t_open)
+        if keep_avatars if keep_events is None else keep_events:
+            self.stats.events = []
         self.shared_frame = SharedFrame(seat=None, n=0, theta=0.0, leader=net.peer_id)
+        # Held by the coordination thread while it changes its state (one event or one tick at a
+        # time), so summary() from another thread reads the dicts and counters between changes.
+        self._lock = threading.Lock()
+        self._sent_reason: str | None = None
+        self._dropped_logged = 0.0
+        self._dropped_seen = 0
         self.avatars: dict[str, Avatar] = {}
         self.local: LocalState | None = None
         self._published_hull: tuple[int, float] | None = None  # (hull_version, theta) last sent
@@ -237,40 +416,47 @@ class CoordinationLoop(threading.Thread):
 
     # --- the frame loop's side -------------------------------------------------------------
     def set_local(self, local: LocalState) -> None:
-        self.events.put(("local", None, local, time.time()))
+        """The frame loop's newest state; replaces one the coordination thread has not taken yet."""
+        self.inbox.put_local(local)
 
     def stop(self) -> None:
         self._halt.set()
-        self.events.put(("stop", None, None, time.time()))
+        self.inbox.stop()
 
     # --- the thread ------------------------------------------------------------------------
     def run(self) -> None:
         while not self._halt.is_set():
             timeout = max(0.0, self._last_status + STATUS_PERIOD_S - time.time())
-            try:
-                event = self.events.get(timeout=min(timeout, 0.1))
-            except queue.Empty:
-                event = None
-            if event is not None:
-                self._handle(event)
-                # Drain what is already queued before the (rarer) leader and status work.
-                while True:
-                    try:
-                        self._handle(self.events.get_nowait())
-                    except queue.Empty:
-                        break
-            self._tick(time.time())
+            local, events = self.inbox.drain(min(timeout, 0.1))
+            if local is not None:
+                with self._lock:
+                    self._take_local(local)
+            # Everything already waiting is handled before the (rarer) leader and status work.
+            for event in events:
+                with self._lock:
+                    self._handle(event)
+            with self._lock:
+                self._tick(time.time())
 
-    def _handle(self, event) -> None:
-        kind, key, payload, t_recv = event
-        if kind == "msg":
-            self._on_message(payload, t_recv)
+    def _take_local(self, local: LocalState) -> None:
+        self.local = local
+        if local.reason != self._sent_reason:
+            self._publish_status(time.time())  # a new reason is news now, not at the next tick
+
+    def _handle(self, event: list) -> None:
+        kind, key, payload, t_recv, _ = event
+        if kind == "raw":
+            try:
+                msg = decode_for_key(key, payload)
+            except ProtocolError as exc:
+                self._on_rejected(key, str(exc), t_recv)
+                return
+            self._on_message(msg, t_recv)
         elif kind == "alive":
             self._on_alive(key, payload, t_recv)
         elif kind == "rejected":
-            self._on_rejected(key, payload, t_recv)
-        elif kind == "local":
-            self.local = payload
+            reason, count = payload
+            self._on_rejected(key, reason, t_recv, count)
 
     def _on_message(self, msg, t_recv: float) -> None:
         if isinstance(msg, Pose):
@@ -290,6 +476,7 @@ class CoordinationLoop(threading.Thread):
         elif isinstance(msg, Intersection):
             if self.coord.accept_intersection(msg):
                 self._log_intersection(msg, t_recv)
+                self._update_shared_frame()
         # Status messages carry nothing this peer acts on; the recorder and tools read them.
 
     def _on_pose(self, msg: Pose, t_recv: float) -> None:
@@ -338,13 +525,13 @@ class CoordinationLoop(threading.Thread):
         self.stats.events.append({"t": t_recv, "kind": "alive" if alive else "gone", "peer": peer})
         self._update_shared_frame()
 
-    def _on_rejected(self, key: str, reason: str, t_recv: float) -> None:
-        self.stats.rejected += 1
+    def _on_rejected(self, key: str, reason: str, t_recv: float, count: int = 1) -> None:
+        self.stats.rejected += count
         try:
             sender = parse_key(key).peer or key
         except ProtocolError:
             sender = key
-        self.stats.rejected_by_sender[sender] += 1
+        self.stats.rejected_by_sender[sender] += count
         last = self._reject_logged.get(sender)
         if last is None or t_recv - last >= REJECT_LOG_PERIOD_S:
             self._reject_logged[sender] = t_recv
@@ -360,10 +547,12 @@ class CoordinationLoop(threading.Thread):
         seat = self.coord.seat_of(self.peer_id)
         n = self.coord.n()
         theta = seat_angle(seat, n, self.mode) if seat is not None and n > 0 else 0.0
-        self.shared_frame = SharedFrame(seat=seat, n=n, theta=theta, leader=self.coord.leader)
+        self.shared_frame = SharedFrame(seat=seat, n=n, theta=theta, leader=self.coord.leader,
+                                        intersection=self.coord.intersection)
 
     # --- periodic work ---------------------------------------------------------------------
     def _tick(self, now: float) -> None:
+        self._count_inbox_losses(now)
         self._publish_hull_if_needed(now)
         settled = now - self.stats.t_open >= SETTLE_S
         leading = settled and self.coord.is_leader
@@ -382,14 +571,37 @@ class CoordinationLoop(threading.Thread):
             if inter is not None:
                 self.net.put_intersection(inter)
                 self._log_intersection(inter, now)
+                self._update_shared_frame()
         if now - self._last_status >= STATUS_PERIOD_S:
-            self._last_status = now
-            local = self.local
-            self.net.put_status(Status(
-                peer=self.peer_id, t=now, state=local.state if local else "init",
-                fps=float(local.fps) if local and math.isfinite(local.fps) else 0.0,
-                scaled=bool(local.scaled) if local else False, scale=local.scale if local else None,
-                leader=self.coord.leader, rejected=self.stats.rejected))
+            self._publish_status(now)
+
+    def _publish_status(self, now: float) -> None:
+        self._last_status = now
+        local = self.local
+        self._sent_reason = local.reason if local else None
+        self.net.put_status(Status(
+            peer=self.peer_id, t=now, state=local.state if local else "init",
+            fps=float(local.fps) if local and math.isfinite(local.fps) else 0.0,
+            scaled=bool(local.scaled) if local else False, scale=local.scale if local else None,
+            leader=self.coord.leader, rejected=self.stats.rejected,
+            reason=local.reason if local else None, detail=local.detail if local else None))
+
+    def _count_inbox_losses(self, now: float) -> None:
+        counts = self.inbox.counts()
+        self.stats.inbox_coalesced = counts["coalesced"]
+        # A rejection that found the inbox full is still a rejection; its sender is not known.
+        unseen = counts["rejections_dropped"] - self.stats.rejections_dropped
+        if unseen:
+            self.stats.rejected += unseen
+            self.stats.rejections_dropped = counts["rejections_dropped"]
+        dropped = counts["dropped"]
+        if dropped > self._dropped_seen and now - self._dropped_logged >= DROP_LOG_PERIOD_S:
+            self._dropped_logged = now
+            log.warning("%s: the network inbox was full (%d MiB / %d events waiting): dropped %d messages so far "
+                        "(logged again in a minute)", self.peer_id, self.inbox.max_bytes >> 20,
+                        self.inbox.max_entries, dropped)
+        self._dropped_seen = dropped
+        self.stats.inbox_dropped = dropped
 
     def _publish_hull_if_needed(self, now: float) -> None:
         """Send the hull in the current P' when it changed or when the seat (θ) changed."""
@@ -413,22 +625,40 @@ class CoordinationLoop(threading.Thread):
     # --- snapshots for the frame loop ----------------------------------------------------------
     def intersection_in_table(self) -> np.ndarray:
         """The accepted intersection in this peer's table frame (x, z), or (0,2)."""
-        inter = self.coord.intersection
+        sf = self.shared_frame  # one snapshot: the intersection and the θ it is re-expressed with
+        inter = sf.intersection
         if inter is None or len(inter.pts) < 3:
             return np.zeros((0, 2))
-        return hull_from_shared(np.asarray(inter.pts, dtype=float), self.shared_frame.theta)
+        return hull_from_shared(np.asarray(inter.pts, dtype=float), sf.theta)
 
     def summary(self) -> dict:
-        inter = self.coord.intersection
-        return {
-            **self.stats.summary(),
-            "leader": self.coord.leader,
-            "live": sorted(self.coord.live),
-            "seat": self.shared_frame.seat,
-            "n": self.shared_frame.n,
-            "theta": self.shared_frame.theta,
-            "seats": dict(self.coord.seats),
-            "intersection": None if inter is None else {
-                "leader": inter.leader, "epoch": inter.epoch, "members": list(inter.members),
-                "pts": [list(p) for p in inter.pts], "area": inter.area},
-        }
+        """Everything measured, read between two of the coordination thread's changes.
+
+        Called from another thread, also while the coordination thread still runs (a join that
+        timed out). It waits SUMMARY_WAIT_S for the thread to finish its current event or tick;
+        a thread that holds its state longer is stuck in a call and changes nothing, so the
+        summary is then read as it stands and says so (`consistent: false`).
+        """
+        got = self._lock.acquire(timeout=SUMMARY_WAIT_S)
+        try:
+            if not got:
+                log.warning("%s: the coordination thread did not finish its work in %.0f s; summarising "
+                            "its state as it stands", self.peer_id, SUMMARY_WAIT_S)
+            sf = self.shared_frame
+            inter = sf.intersection
+            return {
+                **self.stats.summary(),
+                "consistent": got,
+                "leader": self.coord.leader,
+                "live": sorted(self.coord.live),
+                "seat": sf.seat,
+                "n": sf.n,
+                "theta": sf.theta,
+                "seats": dict(self.coord.seats),
+                "intersection": None if inter is None else {
+                    "leader": inter.leader, "epoch": inter.epoch, "members": list(inter.members),
+                    "pts": [list(p) for p in inter.pts], "area": inter.area},
+            }
+        finally:
+            if got:
+                self._lock.release()
