@@ -345,7 +345,7 @@ _FIELD_BUDGET: dict[str, dict[str, int]] = {
 }
 
 
-def _encode(spec: MessageSpec, values: dict[str, Any]) -> bytes:
+def encode_fields(spec: MessageSpec, values: dict[str, Any]) -> bytes:
     """The message's map in its description's key order; an optional key whose value is None is left out."""
     unknown = values.keys() - spec.names
     if unknown:
@@ -484,7 +484,7 @@ class Pose:
     theta: float = 0.0  # radians: P' = R_y(theta) · P, the sender's seat rotation (0 in classroom mode)
 
     def encode(self) -> bytes:
-        return _encode(MESSAGES[self.TYPE], {
+        return encode_fields(MESSAGES[self.TYPE], {
             "peer": self.peer, "seq": int(self.seq), "t": float(self.t), "state": self.state,
             "p": _fl(self.p), "q": _fl(self.q), "scaled": bool(self.scaled), "mode": self.mode,
             "seat": None if self.seat is None else int(self.seat), "theta": float(self.theta),
@@ -522,7 +522,7 @@ class Hull:
     theta: float = 0.0  # radians: the seat rotation that took the table-frame hull into P'
 
     def encode(self) -> bytes:
-        return _encode(MESSAGES[self.TYPE], {
+        return encode_fields(MESSAGES[self.TYPE], {
             "peer": self.peer, "seq": int(self.seq), "t": float(self.t),
             "pts": [_fl(p) for p in self.pts], "inliers": int(self.inliers), "rms": float(self.rms),
             "scaled": bool(self.scaled), "theta": float(self.theta),
@@ -565,7 +565,7 @@ class Status:
     detail: str | None = None
 
     def encode(self) -> bytes:
-        return _encode(MESSAGES[self.TYPE], {
+        return encode_fields(MESSAGES[self.TYPE], {
             "peer": self.peer, "t": float(self.t), "state": self.state, "fps": float(self.fps),
             "scaled": bool(self.scaled), "scale": None if self.scale is None else float(self.scale),
             "leader": self.leader, "rejected": int(self.rejected), "reason": self.reason,
@@ -609,7 +609,7 @@ class Seats:
     t: float | None = None
 
     def encode(self) -> bytes:
-        return _encode(MESSAGES[self.TYPE], {
+        return encode_fields(MESSAGES[self.TYPE], {
             "leader": self.leader, "epoch": int(self.epoch), "n": int(self.n),
             "seats": {k: int(self.seats[k]) for k in sorted(self.seats)},
             "t": None if self.t is None else float(self.t),
@@ -658,7 +658,7 @@ class Intersection:
     hull_seqs: tuple[int, ...] | None = None
 
     def encode(self) -> bytes:
-        return _encode(MESSAGES[self.TYPE], {
+        return encode_fields(MESSAGES[self.TYPE], {
             "leader": self.leader, "epoch": int(self.epoch), "t": float(self.t),
             "members": list(self.members), "pts": [_fl(p) for p in self.pts], "area": float(self.area),
             "hull_seqs": None if self.hull_seqs is None else [int(s) for s in self.hull_seqs],
@@ -705,7 +705,7 @@ class DepthRequest:
     points: tuple[tuple[float, float, float], ...] | None = None
 
     def encode(self) -> bytes:
-        return _encode(MESSAGES[self.TYPE], {
+        return encode_fields(MESSAGES[self.TYPE], {
             "peer": self.peer, "frame": int(self.frame), "t": float(self.t), "enc": self.enc,
             "img": bytes(self.img), "points": None if self.points is None else [_fl(p) for p in self.points],
         })
@@ -744,7 +744,7 @@ class DepthReply:
     total_ms: float
 
     def encode(self) -> bytes:
-        return _encode(MESSAGES[self.TYPE], {
+        return encode_fields(MESSAGES[self.TYPE], {
             "model": self.model, "frame": int(self.frame), "w": int(self.w), "h": int(self.h),
             "kind": self.kind, "dtype": self.dtype, "data": bytes(self.data),
             "scale": None if self.scale is None else float(self.scale),
@@ -790,7 +790,7 @@ class DepthError:
     def encode(self) -> bytes:
         # Truncate by UTF-8 bytes, not characters, so the result always fits MAX_BYTES["DepthError"].
         text = self.error.encode("utf-8")[:1024].decode("utf-8", errors="ignore")
-        return _encode(MESSAGES[self.TYPE], {"error": text})
+        return encode_fields(MESSAGES[self.TYPE], {"error": text})
 
     @classmethod
     def decode(cls, data: bytes) -> DepthError:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import logging
 import math
 import os
 import queue
@@ -52,7 +53,18 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from shared.errors import UserError
-from shared.protocol import SCHEMAS, TOPIC_SCHEMA, VERSION, ProtocolError, parse_key
+from shared.protocol import (
+    MAX_BYTES,
+    SCHEMAS,
+    TOPIC_SCHEMA,
+    VERSION,
+    Field,
+    MessageSpec,
+    ProtocolError,
+    encode_fields,
+    json_schema,
+    parse_key,
+)
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -71,40 +83,31 @@ KIND_DEPTH_REPLY = "depth_reply"
 # then loses at most this interval plus the writer's lag (bounded loss, at most ~1 s).
 DEFAULT_FLUSH_INTERVAL_S = 0.5
 DEFAULT_CHUNK_BYTES = 1024 * 1024
-# Messages waiting for the writer thread before new ones are dropped (and counted): at
-# 30 Hz poses from 10 peers this is minutes of backlog, never reached unless the disk stalls.
+# What may wait for the writer thread before new messages are dropped (and counted): in bytes,
+# because one depth reply is ~600 KiB where a pose is 150 bytes (200 000 replies would be
+# 120 GB); 256 MiB is minutes of a room's poses and hulls, or ~400 depth replies. The entry
+# bound caps the per-message overhead of tiny messages. Neither is reached unless the disk stalls.
+DEFAULT_QUEUE_BYTES = 256 * 1024 * 1024
 DEFAULT_QUEUE_LIMIT = 200_000
+# Python objects a queued message holds besides its payload (the tuple, the key, the times).
+QUEUED_ITEM_OVERHEAD = 200
+DROP_LOG_PERIOD_S = 1.0
 
-_RECORDER_SCHEMAS: dict[str, dict] = {
-    "coplanar.Liveliness": {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": "coplanar.Liveliness",
-        "description": "recorder-only: a liveliness token appeared (alive) or disappeared",
-        "type": "object",
-        "properties": {
-            "v": {"const": VERSION},
-            "key": {"type": "string"},
-            "peer": {"type": ["string", "null"]},
-            "alive": {"type": "boolean"},
-        },
-        "required": ["v", "key", "peer", "alive"],
-    },
-    "coplanar.Frame": {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": "coplanar.Frame",
-        "description": "recorder-only: one camera frame of a peer, compressed, for offline re-runs",
-        "type": "object",
-        "properties": {
-            "v": {"const": VERSION},
-            "peer": {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$"},
-            "frame": {"type": "integer", "minimum": 0},
-            "t": {"type": "number"},
-            "enc": {"enum": ["jpeg", "png"]},
-            "img": {"type": "string", "contentEncoding": "base64", "description": "msgpack bin"},
-        },
-        "required": ["v", "peer", "frame", "t", "enc", "img"],
-    },
-}
+log = logging.getLogger("coplanar.recording")
+
+# The recorder-only messages, described like the protocol's (shared/protocol.py MESSAGES): their
+# encoders and their MCAP schemas both follow these descriptions.
+LIVELINESS = MessageSpec("Liveliness", 1024, (
+    Field("v", {"const": VERSION}), Field("key", {"type": "string"}), Field("peer", {"type": ["string", "null"]}),
+    Field("alive", {"type": "boolean"}),
+), description="recorder-only: a liveliness token appeared (alive) or disappeared")
+FRAME = MessageSpec("Frame", MAX_BYTES["DepthRequest"], (
+    Field("v", {"const": VERSION}), Field("peer", {"type": "string", "pattern": "^[A-Za-z0-9_-]{1,64}$"}),
+    Field("frame", {"type": "integer", "minimum": 0}), Field("t", {"type": "number"}),
+    Field("enc", {"enum": ["jpeg", "png"]}),
+    Field("img", {"type": "string", "contentEncoding": "base64", "description": "msgpack bin"}),
+), description="recorder-only: one camera frame of a peer, compressed, for offline re-runs")
+_RECORDER_SCHEMAS: dict[str, dict] = {f"coplanar.{spec.name}": json_schema(spec) for spec in (LIVELINESS, FRAME)}
 ALL_SCHEMAS: dict[str, dict] = {**SCHEMAS, **_RECORDER_SCHEMAS}
 
 _KIND_SCHEMA = {
@@ -160,14 +163,12 @@ def encode_liveliness(key: str, alive: bool) -> bytes:
         peer = parse_key(key).peer
     except ProtocolError:
         peer = None
-    return msgpack.packb({"v": VERSION, "key": key, "peer": peer, "alive": bool(alive)}, use_bin_type=True)
+    return encode_fields(LIVELINESS, {"key": key, "peer": peer, "alive": bool(alive)})
 
 
 def encode_frame(peer: str, frame_index: int, image_bytes: bytes, t: float, enc: str = "jpeg") -> bytes:
-    return msgpack.packb(
-        {"v": VERSION, "peer": peer, "frame": int(frame_index), "t": float(t), "enc": enc, "img": bytes(image_bytes)},
-        use_bin_type=True,
-    )
+    return encode_fields(FRAME, {"peer": peer, "frame": int(frame_index), "t": float(t), "enc": enc,
+                                 "img": bytes(image_bytes)})
 
 
 def decode_map(payload: bytes) -> dict | None:
@@ -189,6 +190,7 @@ class WriterStats:
     dropped: int  # refused because the queue was full
     files: tuple[Path, ...]
     file_bytes: int  # bytes on disk over all parts so far (flushed chunks only)
+    queued_bytes: int = 0  # waiting for the writer thread now (payloads and their overhead)
 
 
 class _Flush:
@@ -229,6 +231,7 @@ class SessionWriter:
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         chunk_bytes: int = DEFAULT_CHUNK_BYTES,
         queue_limit: int = DEFAULT_QUEUE_LIMIT,
+        queue_bytes: int = DEFAULT_QUEUE_BYTES,
     ) -> None:
         self.path = Path(path)
         self.room = room
@@ -248,9 +251,16 @@ class SessionWriter:
         self._flush_interval = float(flush_interval_s)
         self._chunk_bytes = int(chunk_bytes)
         self._queue_limit = int(queue_limit)
+        if queue_bytes <= 0:
+            raise UserError(f"the recorder's queue size must be positive, got {queue_bytes} bytes")
+        self._queue_bytes = int(queue_bytes)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._drop_lock = threading.Lock()
+        self._drop_lock = threading.Lock()  # guards the counts below, taken by every writing thread
         self._dropped = 0
+        self._queued_items = 0
+        self._queued_bytes = 0
+        self._drops_logged_at = -DROP_LOG_PERIOD_S
+        self._drops_logged = 0
         self._closed = False
         self.error: str | None = None  # set by the writer thread when the disk refuses a write
 
@@ -325,7 +335,7 @@ class SessionWriter:
             except (ValueError, OSError):  # closed between the check and the call
                 current = 0
         return WriterStats(self._messages, self._payload_bytes, self._dropped, tuple(self._files),
-                           self._done_bytes + current)
+                           self._done_bytes + current, self._queued_bytes)
 
     @property
     def files(self) -> tuple[Path, ...]:
@@ -353,12 +363,28 @@ class SessionWriter:
             return False
         if log_time_ns is None:
             log_time_ns = time.time_ns()
-        if self._queue.qsize() >= self._queue_limit:
-            with self._drop_lock:
+        cost = len(payload) + QUEUED_ITEM_OVERHEAD
+        with self._drop_lock:
+            if self._queued_items >= self._queue_limit or self._queued_bytes + cost > self._queue_bytes:
                 self._dropped += 1
-            return False
-        self._queue.put((kind, key, bytes(payload), int(log_time_ns), publish_time_ns))
+                self._log_drops()
+                return False
+            self._queued_items += 1
+            self._queued_bytes += cost
+        self._queue.put((kind, key, bytes(payload), int(log_time_ns), publish_time_ns, cost))
         return True
+
+    def _log_drops(self) -> None:
+        """Say at most once a second that messages are being dropped (the caller holds _drop_lock)."""
+        now = time.monotonic()
+        if now - self._drops_logged_at < DROP_LOG_PERIOD_S:
+            return
+        log.warning("recording %s: the writer is %.0f MiB / %d messages behind (limit %.0f MiB / %d messages), "
+                    "so new messages are dropped: %d since the last warning, %d in all", self.path,
+                    self._queued_bytes / 2**20, self._queued_items, self._queue_bytes / 2**20, self._queue_limit,
+                    self._dropped - self._drops_logged, self._dropped)
+        self._drops_logged_at = now
+        self._drops_logged = self._dropped
 
     # --- the writer thread --------------------------------------------------------------
     def _run(self) -> None:
@@ -380,7 +406,12 @@ class SessionWriter:
                     pending = False
                     item.done.set()
                     continue
-                self._write_item(*item)
+                try:
+                    self._write_item(*item[:5])
+                finally:
+                    with self._drop_lock:
+                        self._queued_items -= 1
+                        self._queued_bytes -= item[5]
                 now = time.monotonic()
                 if not pending:
                     pending = True
