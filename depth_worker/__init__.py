@@ -1,11 +1,15 @@
-"""Depth worker: a Zenoh queryable running a monocular depth model with ONNX Runtime."""
+"""Depth worker: a Zenoh queryable running a monocular depth model with ONNX Runtime.
 
-import os
+Importing the package changes nothing process-wide. What the worker's command line needs
+before the heavy modules load (which import OpenCV) lives here, so `depth_worker.cli` can
+build its parser and set process-wide settings first.
+"""
 
-# OpenCV reads its decoder's pixel cap once, when cv2 is loaded, so it is set here, before any
-# module of the worker imports cv2. 4096² matches images.MAX_SIDE: a hostile header that slips
-# past the worker's own check still cannot make OpenCV allocate gigabytes.
-MAX_IMAGE_PIXELS = 4096 * 4096
-_set = os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS", "")
-if not (_set.isdigit() and int(_set) <= MAX_IMAGE_PIXELS):
-    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(MAX_IMAGE_PIXELS)
+DEVICES = ("auto", "cuda", "cpu")
+# About the peers' default deadline (peer/depth_client.py DEFAULT_DEADLINE_MS): a request that
+# waited longer in the queue would come back after its peer sent a newer frame.
+MAX_WAIT_MS = 150.0
+# The largest request image the worker decodes (depth_worker/images.py checks its header against
+# these before decoding anything; depth_worker/cli.py caps OpenCV's own decoder at MAX_PIXELS).
+MAX_SIDE = 4096
+MAX_PIXELS = MAX_SIDE * MAX_SIDE

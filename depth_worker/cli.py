@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import re
 import signal
 import sys
 import threading
 import time
 
-from depth_worker.model import DEVICES, DepthModel
+# Nothing here imports OpenCV: run() sets its process-wide cap before the worker's modules load it.
+from depth_worker import DEVICES, MAX_PIXELS, MAX_WAIT_MS
 from depth_worker.presets import PRESETS
-from depth_worker.server import MAX_WAIT_MS, DepthServer, default_worker_id
 from depth_worker.testmodel import TEST_MODEL_PATH
 from shared.errors import UserError
 from shared.net import add_zenoh_arguments, config_from_args, open_session
@@ -58,7 +59,24 @@ def model_key_name(model_path: str, name: str | None) -> str:
     return stem[:64] or "model"
 
 
+def limit_opencv_decoder() -> bool:
+    """Cap OpenCV's image decoder at MAX_PIXELS for this process; False when it is too late.
+
+    OpenCV reads OPENCV_IO_MAX_IMAGE_PIXELS once, when cv2 loads, so only a process entry point
+    that runs before that can set it (a smaller cap already set is kept). It backs up, and never
+    replaces, decode_image's own check of the header, which holds in any process.
+    """
+    current = os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS", "")
+    if not (current.isdigit() and int(current) <= MAX_PIXELS):
+        os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(MAX_PIXELS)
+    return "cv2" not in sys.modules
+
+
 def run(args: argparse.Namespace) -> int:
+    limit_opencv_decoder()
+    from depth_worker.model import DepthModel
+    from depth_worker.server import DepthServer, default_worker_id
+
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     model_path = args.model or str(TEST_MODEL_PATH)

@@ -6,13 +6,15 @@ is itself a proper downsampling filter), so when the network's input is at most 
 small, the worker decodes reduced and still answers at the request's full size. It never
 decodes below the network size, so the model sees no upsampled input.
 
-Nothing is decoded before its header has been read and found within MAX_SIDE: an image
-whose header this reader cannot parse is refused, since libjpeg reads past damage a
-strict parser stops at (a junk byte before the frame header) and would then allocate
-whatever size the frame header claims. The bytes must also be the format `enc` names;
-OpenCV would decode any format it knows. The decode ignores EXIF orientation: the reply
-and the request's points are in the stored pixel grid, which is what the peer encoded.
-`depth_worker/__init__.py` caps OpenCV's decoder itself as a second line of defence.
+Nothing is decoded before its header has been read and found within MAX_SIDE a side and
+MAX_PIXELS in all: an image whose header this reader cannot parse is refused, since libjpeg
+reads past damage a strict parser stops at (a junk byte before the frame header) and would
+then allocate whatever size the frame header claims. These checks are the limit, in any
+process: OpenCV's own cap (OPENCV_IO_MAX_IMAGE_PIXELS) is read once when cv2 loads, so it
+backs them up only where an entry point set it first (the worker's CLI does). The bytes
+must also be the format `enc` names; OpenCV would decode any format it knows. The decode
+ignores EXIF orientation: the reply and the request's points are in the stored pixel grid,
+which is what the peer encoded.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-MAX_SIDE = 4096
+from depth_worker import MAX_PIXELS, MAX_SIDE
+
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8"
 MAGIC = {"png": PNG_MAGIC, "jpeg": JPEG_MAGIC}
@@ -76,7 +79,7 @@ def reduction_for(size: tuple[int, int], network_hw: tuple[int, int]) -> int:
 
 
 def decode_image(data: bytes, enc: str, network_size: Callable[[int, int], tuple[int, int]],
-                 max_side: int = MAX_SIDE) -> tuple[np.ndarray, tuple[int, int]]:
+                 max_side: int = MAX_SIDE, max_pixels: int = MAX_PIXELS) -> tuple[np.ndarray, tuple[int, int]]:
     """(image to feed the model, (height, width) to answer at); raises ImageRefused."""
     magic = MAGIC.get(enc)
     if magic is None or not data.startswith(magic):
@@ -87,12 +90,14 @@ def decode_image(data: bytes, enc: str, network_size: Callable[[int, int], tuple
     h, w = size
     if h > max_side or w > max_side:
         raise ImageRefused(f"image {w}x{h} exceeds {max_side} pixels a side")
+    if h * w > max_pixels:
+        raise ImageRefused(f"image {w}x{h} has {h * w} pixels, more than the {max_pixels} this worker decodes")
     buf = np.frombuffer(data, dtype=np.uint8)
     r = reduction_for(size, network_size(h, w)) if enc == "jpeg" else 1
     expected = (math.ceil(h / r), math.ceil(w / r))
     try:
         image = cv2.imdecode(buf, (_REDUCED[r] if r > 1 else cv2.IMREAD_COLOR) | _KEEP_GRID)
-    except cv2.error as exc:  # OpenCV's own pixel cap (OPENCV_IO_MAX_IMAGE_PIXELS) raises
+    except cv2.error as exc:  # OpenCV's own pixel cap (OPENCV_IO_MAX_IMAGE_PIXELS), where set, raises
         raise ImageRefused(f"img could not be decoded as {enc} ({str(exc).strip().splitlines()[-1]})") from None
     if image is None:
         raise ImageRefused(f"img is not a decodable {enc} image")

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 import zenoh
 
+from depth_worker import MAX_WAIT_MS
 from depth_worker.align import (
     Alignment,
     AlignmentError,
@@ -57,9 +58,6 @@ from shared.protocol import (
 log = logging.getLogger("coplanar.depth_worker")
 
 QUEUE_SIZE = 16
-# About the peers' default deadline (peer/depth_client.py DEFAULT_DEADLINE_MS): a request that
-# waited longer in the queue would come back after its peer sent a newer frame.
-MAX_WAIT_MS = 150.0
 WARN_INTERVAL_S = 60.0
 # A served request's way, in order: queue wait, DepthRequest decode, the pipeline's stages, handing the
 # reply to Zenoh; `total` is receipt to reply handed over.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -115,19 +116,42 @@ def test_the_image_must_be_the_format_its_enc_names(pipe):
         assert isinstance(pipe.process(DepthRequest("a", 1, time.time(), enc, data)).reply, DepthReply)
 
 
-def test_opencv_pixel_cap_is_set_before_the_worker_loads_cv2():
-    """The backstop: in a process started like the worker, OpenCV itself refuses the bomb's claimed size."""
-    code = (
-        "import importlib, sys, numpy as np; import peer.cli; importlib.import_module('depth_worker.cli'); "
-        "import cv2, os; bomb = sys.stdin.buffer.read(); "
-        "print(os.environ['OPENCV_IO_MAX_IMAGE_PIXELS']); "
-        "\ntry:\n  out = cv2.imdecode(np.frombuffer(bomb, np.uint8), cv2.IMREAD_COLOR)\n"
-        "  print('decoded' if out is not None else 'none')\nexcept cv2.error:\n  print('refused')"
-    )
-    run = subprocess.run([sys.executable, "-c", code], input=_bomb(), capture_output=True, timeout=60)
+def _python(code: str, stdin: bytes = b"") -> list[str]:
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_IO_MAX_IMAGE_PIXELS"}
+    run = subprocess.run([sys.executable, "-c", code], input=stdin, capture_output=True, timeout=60, env=env)
     assert run.returncode == 0, run.stderr.decode()
-    cap, outcome = run.stdout.decode().split()
-    assert int(cap) == 4096 * 4096 and outcome in ("refused", "none")
+    return run.stdout.decode().split()
+
+
+def test_importing_the_worker_changes_nothing_process_wide():
+    # OpenCV reads its cap when cv2 loads: an import that sets it does nothing in a process that loaded
+    # cv2 first (any process that imports peer code first) and changes what every other user of cv2 gets.
+    out = _python("import os, sys, depth_worker, depth_worker.cli; print('cv2' in sys.modules); "
+                  "import depth_worker.server; print(os.environ.get('OPENCV_IO_MAX_IMAGE_PIXELS', 'unset'))")
+    assert out == ["False", "unset"]  # the CLI loads no cv2 before run(); nothing sets the variable
+
+
+def test_the_worker_entry_point_caps_opencv_before_cv2_loads():
+    """The backstop: `coplanar depth-worker` sets OpenCV's cap first, so OpenCV itself refuses the bomb."""
+    code = ("import sys, numpy as np; import peer.cli; import depth_worker.cli as c; print(c.limit_opencv_decoder()); "
+            "import cv2, os; print(os.environ['OPENCV_IO_MAX_IMAGE_PIXELS']); bomb = sys.stdin.buffer.read()"
+            "\ntry:\n  out = cv2.imdecode(np.frombuffer(bomb, np.uint8), cv2.IMREAD_COLOR)\n"
+            "  print('decoded' if out is not None else 'none')\nexcept cv2.error:\n  print('refused')")
+    took, cap, outcome = _python(code, _bomb())
+    assert took == "True" and int(cap) == 4096 * 4096 and outcome in ("refused", "none")
+    # Too late once cv2 is loaded: it says so, and the worker's own header checks are the limit.
+    assert _python("import cv2, depth_worker.cli as c; print(c.limit_opencv_decoder())") == ["False"]
+
+
+def test_the_pixel_limit_holds_where_cv2_was_loaded_first(pipe):
+    # This process loaded cv2 long before (at the top of this file) without any cap of its own.
+    png = cv2.imencode(".png", textured(48, 64))[1].tobytes()
+    with pytest.raises(ImageRefused, match="3072 pixels, more than the 3000"):
+        decode_image(png, "png", pipe.model.network_size, max_pixels=3000)
+    assert decode_image(png, "png", pipe.model.network_size, max_pixels=3072)[1] == (48, 64)
+    bomb = _bomb()
+    with pytest.raises(ImageRefused, match="header"):
+        decode_image(bomb, "jpeg", pipe.model.network_size)
 
 
 def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
