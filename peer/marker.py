@@ -42,7 +42,8 @@ VIEW_FEATURES = 350
 MIN_MATCHES = 10  # RANSAC inliers before the (strict) ECC verification
 MIN_CORRELATION = 0.65  # ECC correlation of an accepted alignment
 MIN_SIZE_PX = 24.0  # smaller than this the marker is not worth aligning
-ECC_ITERATIONS = 40
+ECC_ITERATIONS = 30
+TEMPLATE_MAX_PX = 40000  # template pixels (e.g. 230 x 173)
 
 
 @dataclass
@@ -84,10 +85,16 @@ class MarkerFinder:
         self._map_size = None
         if self.dist is not None and image_size is not None:
             self._make_maps(image_size)
-        # Pyramid of the marker for ECC templates: level k is 2^-k of the image.
-        self._templates = [gray.astype(np.float32)]
-        while min(self._templates[-1].shape) > 32:
-            self._templates.append(cv2.pyrDown(self._templates[-1]))
+        # Templates for ECC in steps of √2 (a factor 2 would leave ECC either twice the pixels
+        # it needs or a template coarser than the frame's view, and corner errors of 2-3 px).
+        self._templates = []
+        self._template_scale = []  # marker pixels per template pixel
+        f = 1.0
+        while min(self.height_px, self.width_px) * f >= 24:
+            size = (max(1, round(self.width_px * f)), max(1, round(self.height_px * f)))
+            self._templates.append(cv2.resize(gray, size, interpolation=cv2.INTER_AREA).astype(np.float32))
+            self._template_scale.append((self.width_px / size[0], self.height_px / size[1]))
+            f /= math.sqrt(2.0)
         self.orb = cv2.ORB_create(nfeatures=FRAME_FEATURES, scaleFactor=1.2, nlevels=8, edgeThreshold=15,
                                   fastThreshold=10)
         self.kps, self.desc = self._views(gray)
@@ -251,22 +258,26 @@ class MarkerFinder:
         if not self._plausible(H0, gray.shape):
             return None
         size = math.sqrt(abs(_area(self._corners(H0))))
-        # The template level whose width is about the marker's width in the frame (never
-        # finer than needed: ECC costs the template's pixel count per iteration).
-        width_in_frame = size * math.sqrt(self.width_px / self.height_px)
-        level = int(np.clip(math.floor(math.log2(max(self.width_px / max(width_in_frame, 1.0), 1.0))), 0,
-                            len(self._templates) - 1))
+        # ECC costs the template's pixel count per iteration: the finest template level no
+        # finer than the marker appears in the frame and no larger than TEMPLATE_MAX_PX.
+        level = len(self._templates) - 1
+        for lv, tmpl in enumerate(self._templates):
+            if tmpl.size <= TEMPLATE_MAX_PX and math.sqrt(tmpl.size) <= 1.2 * size:
+                level = lv
+                break
         H = H0.astype(np.float64)
         rho = 0.0
-        # Coarse pass on a half-size frame when the marker is big enough for it.
-        passes = [(level + 1, 2)] if level + 1 < len(self._templates) and width_in_frame > 120 else []
+        # A coarse pass on a half-size frame first when the marker is big enough for it (a wider
+        # basin of convergence for a fresh detection's rough homography).
+        passes = [(level + 2, 2)] if not tracked and level + 2 < len(self._templates) and size > 120 else []
         passes.append((level, 1))
         frame_f = gray.astype(np.float32)
         half = None
         for lv, shrink in passes:
             tmpl = self._templates[lv]
-            s = 2.0**lv  # template pixel → marker pixel
-            S = np.diag([s, s, 1.0])
+            # Template pixel → marker pixel, pixel centres on pixel centres (OpenCV's resize).
+            sx, sy = self._template_scale[lv]
+            S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
             img = frame_f
             D = np.eye(3)
             if shrink == 2:
@@ -278,7 +289,7 @@ class MarkerFinder:
             try:
                 rho, warp = cv2.findTransformECC(tmpl, img, warp, cv2.MOTION_HOMOGRAPHY,
                                                  (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
-                                                  ECC_ITERATIONS, 1e-4), None, 5)
+                                                  ECC_ITERATIONS, 1e-3), None, 5)
             except cv2.error:
                 return None
             H = np.linalg.inv(D) @ warp.astype(np.float64) @ np.linalg.inv(S)

@@ -35,7 +35,7 @@ from peer.render import ORACLE_LABEL, ARRenderer
 from peer.render import Avatar as RenderAvatar
 from shared.datasets import Intrinsics, open_source, read_groundtruth
 from shared.errors import UserError
-from shared.geometry import camera_in_shared, inv_se3, to_pq
+from shared.geometry import camera_in_shared, inv_se3, polygon_area, to_pq
 from shared.net import add_zenoh_arguments, config_from_args, open_session
 from shared.protocol import Pose, check_id
 
@@ -69,7 +69,8 @@ class GroundTruthTracker:
     name = "groundtruth"
     scaled = True
 
-    def __init__(self, root: Path, intrinsics: Intrinsics) -> None:
+    def __init__(self, root: Path, intrinsics: Intrinsics, marker: Path | None = None,
+                 marker_width: float | None = None) -> None:
         gt = root / "groundtruth.txt"
         if not gt.is_file():
             raise UserError(f"--tracker groundtruth needs {gt}; use a TUM folder with ground truth or --tracker slam")
@@ -80,15 +81,42 @@ class GroundTruthTracker:
         self.scale: float | None = 1.0
         self.plane_centre_only = True
         self.ready_for_plane = True
+        # With --marker the table is the plane the marker lies on (found in the frames and put
+        # in S through the true pose); without one the plane estimator's own rule picks it.
+        self.finder = None
+        if marker is not None:
+            from peer.marker import MarkerFinder
+            from peer.track import load_marker
+
+            cal = load_marker(Path(marker), marker_width)
+            self.finder = MarkerFinder(cal.image, cal.width_m, intrinsics.K, intrinsics.dist,
+                                       (int(intrinsics.width), int(intrinsics.height)))
+        self.plane_prior = None
+        self._frames = 0
 
     def close(self) -> None:
         """Nothing to release: the poses are an array."""
+
+    def status(self) -> tuple[str, str] | None:
+        return None  # metric from the start: the dataset's poses are in metres
 
     def track(self, frame) -> Tracked:
         i = int(np.argmin(np.abs(self.t - frame.t)))
         if abs(self.t[i] - frame.t) > 0.02:
             return Tracked("lost", None, np.zeros((0, 3)), np.zeros((0, 2)))
         T_SC = self.T_SC_all[i]
+        self._frames += 1
+        if self.finder is not None and (self.plane_prior is None or self.plane_prior.size_px < 140.0
+                                        or self._frames % 15 == 0):
+            from peer.calibration import MarkerPlane
+
+            s = self.finder.find(frame.image, detect=self._frames % 3 == 0)
+            if s is not None and (self.plane_prior is None or s.size_px >= self.plane_prior.size_px):
+                T_SM = T_SC @ s.T_CM
+                centre = T_SM[:3, :3] @ np.array([self.finder.width_m / 2,
+                                                  self.finder.height_px * self.finder.m_per_px / 2, 0.0]) + T_SM[:3, 3]
+                n = -T_SM[:3, 2]
+                self.plane_prior = MarkerPlane(n, -float(n @ centre), centre, s.size_px, self._frames)
         if frame.depth is None:
             return Tracked("ok", T_SC, np.zeros((0, 3)), np.zeros((0, 2)))
         h, w = frame.depth.shape
@@ -113,18 +141,19 @@ class GroundTruthTracker:
 class SlamTracker:
     """Monocular SLAM (peer/slam) with the paper's one-off marker scale calibration.
 
-    Calibration is `coplanar track`'s (`peer.track.MarkerScale`: marker views kept from
-    initialisation on, measured against the map once it has settled, their median applied
-    once), counted in the frames this peer tracked: a real-time peer skips frames it has no
-    time for.
+    The marker's part is `coplanar track`'s (`peer.calibration.MarkerScale`): the map starts
+    from the marker when it is in view (metric from that frame), else it is calibrated once
+    from marker views measured against the settled map; frames are counted as this peer
+    tracked them (a real-time peer skips frames it has no time for).
     """
 
     name = "slam"
 
     def __init__(self, intrinsics: Intrinsics, marker: Path | None, marker_width: float | None) -> None:
         # The SLAM stack is heavy; the groundtruth tracker never loads it.
+        from peer.calibration import MarkerScale
         from peer.slam import System
-        from peer.track import MarkerScale, load_marker
+        from peer.track import load_marker
 
         self.intrinsics = intrinsics
         self.system = System(intrinsics)
@@ -139,12 +168,27 @@ class SlamTracker:
         # A plane locked in SLAM units would be thrown away at calibration: wait for metres.
         return self.scaled or self.calibration is None
 
+    @property
+    def plane_prior(self):
+        """The plane the marker lies on, in S (metric), once seen; the table is that plane."""
+        return None if self.calibration is None else self.calibration.plane
+
+    def status(self) -> tuple[str, str] | None:
+        """(reason, sentence) while this tracker keeps the peer from being metric, else None."""
+        if self.calibration is None:
+            return ("no_marker", "no marker given: lengths stay in SLAM units; pass --marker and --marker-width")
+        return self.calibration.status()
+
     def track(self, frame) -> Tracked:
-        res = self.system.track(frame.image, frame.t)
+        if self.calibration is None:
+            res, applied = self.system.track(frame.image, frame.t), False
+        else:
+            res, applied = self.calibration.track(self.system, self._frames, frame.image, frame.t)
         self._frames += 1
-        if self.calibration is not None and self.calibration.step(self._frames, frame.image, res, self.system):
+        if self.calibration is not None and self.calibration.scale is not None and not self.scaled:
             self.scale = self.calibration.scale
             self.scaled = True
+        if applied:
             return Tracked("rescaled", None, np.zeros((0, 3)), np.zeros((0, 2)))
         if res.state != "ok" or res.T_SC is None:
             return Tracked(res.state, None, np.zeros((0, 3)), np.zeros((0, 2)))
@@ -180,7 +224,7 @@ class PeerProcess:
         if args.tracker == "groundtruth":
             if not root.is_dir():
                 raise UserError("--tracker groundtruth needs a TUM folder as --source (with groundtruth.txt)")
-            self.tracker = GroundTruthTracker(root, self.intrinsics)
+            self.tracker = GroundTruthTracker(root, self.intrinsics, args.marker, args.marker_width)
         else:
             marker = args.marker
             width = args.marker_width
@@ -202,6 +246,7 @@ class PeerProcess:
         self.depth = None  # DepthClient with --depth-model
         self.reestimate = threading.Event()  # set by SIGUSR1: the user forces a new table estimate
         self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
+        self._status: tuple[str | None, str | None] = (None, None)  # (reason, sentence) of the last frame
 
     def run(self) -> int:
         try:
@@ -313,15 +358,23 @@ class PeerProcess:
                 state = tr.state if tr.state in self.states else "init"
                 self.states[state] += 1
                 if state == "ok" and self.tracker.ready_for_plane:
-                    upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3])
+                    upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3], prior=self.tracker.plane_prior)
                     if upd.frame_changed or upd.hull_changed:
                         self.hull_version += 1
                     if upd.frame_changed:
-                        self.plane_history.append({"t": time.time(), "T_SP": self.plane.T_SP.tolist()})
-                        if self.t_lock is None:
+                        T_SP_now = self.plane.T_SP
+                        self.plane_history.append({"t": time.time(),
+                                                   "T_SP": None if T_SP_now is None else T_SP_now.tolist(),
+                                                   "event": self.plane.last_event})
+                        log.warning("%s: table %s", self.peer_id, self.plane.last_event)
+                        if self.t_lock is None and T_SP_now is not None:
                             self.t_lock = time.time()
                     if self.plane.locked:
                         self.tracker.plane_centre_only = False
+                reason, detail = self._status_reason(state)
+                if reason != self._status[0]:
+                    (log.info if reason == "ok" else log.warning)("%s: %s", self.peer_id, detail)
+                self._status = (reason, detail[:200])
                 now_m = time.monotonic()
                 fps_window = [t for t in fps_window if now_m - t < 2.0] + [now_m]
                 fps = (len(fps_window) - 1) / max(fps_window[-1] - fps_window[0], 1e-6) if len(fps_window) > 1 else 0.0
@@ -329,7 +382,8 @@ class PeerProcess:
                 coord.set_local(LocalState(
                     T_SP=None if T_SP is None else T_SP.copy(), hull_xz=self.plane.hull.copy(),
                     hull_inliers=self.plane.inliers, hull_rms=self.plane.rms, hull_version=self.hull_version,
-                    state=state, fps=fps, scaled=bool(self.tracker.scaled), scale=self.tracker.scale))
+                    state=state, fps=fps, scaled=bool(self.tracker.scaled), scale=self.tracker.scale,
+                    reason=reason, detail=detail[:200]))
                 sf = coord.shared_frame
                 seq += 1
                 if state == "ok" and T_SP is not None:
@@ -358,6 +412,28 @@ class PeerProcess:
             self.wall_s = time.monotonic() - t_start
             if video is not None:
                 video.release()
+
+    def _status_reason(self, state: str) -> tuple[str, str]:
+        """Why this peer is not (yet) metric and on its table, as (code, sentence); ("ok", …) when it is.
+        The user reads the sentence in the log and other peers in its Status, once per change."""
+        if state == "lost":
+            return ("tracking_lost", "tracking lost: move the camera back toward where tracking last worked, "
+                                     "slowly, over a textured part of the scene")
+        why = self.tracker.status()
+        if why is not None and why[0] != "no_marker":
+            return why
+        if state != "ok":
+            return ("not_initialised", "starting the map: move the camera sideways a little over the table"
+                    + ("" if why is None else "; " + why[1]))
+        if not self.plane.locked:
+            if self.plane.last_event is not None and self.plane.last_event.startswith("refused"):
+                return ("no_table_plane", f"no table yet: {self.plane.last_event}")
+            return ("no_table_plane", "no table plane in view: point the camera at the table top")
+        if len(self.plane.hull) < 3:
+            return ("table_growing", "table found: look around the table top so its outline can be measured")
+        if why is not None:
+            return why
+        return ("ok", f"metric and on its table ({polygon_area(self.plane.hull):.2f} m² seen)")
 
     def _ar_frame(self, frame, tr: Tracked, coord: CoordinationLoop) -> np.ndarray:
         """The AR view: house on the shared area, the others' avatars, occluded by real depth."""
@@ -402,6 +478,8 @@ class PeerProcess:
             "frames": self.frames_done, "dropped": self.frames_dropped, "states": self.states,
             "wall_s": self.wall_s, "fps": self.frames_done / self.wall_s if self.wall_s > 0 else 0.0,
             "scaled": bool(self.tracker.scaled), "scale": self.tracker.scale,
+            "status": {"reason": self._status[0], "detail": self._status[1]},
+            "anchored_frame": getattr(getattr(self.tracker, "calibration", None), "anchored_frame", None),
             "plane": {
                 "locked": T_SP is not None, "T_SP": None if T_SP is None else T_SP.tolist(),
                 "hull_xz": self.plane.hull.tolist(), "inliers": self.plane.inliers, "rms": self.plane.rms,

@@ -16,6 +16,18 @@ The hull is the whole table, not one frame's view of it: the inliers of every fr
 accumulated in the locked table frame on a grid of cells, and the hull is taken over the
 largest connected group of cells, so it grows as the camera sees more of the table while
 stray coplanar points (where a wall crosses the table's height) stay out.
+
+Which plane is the table:
+* with a marker, the plane the marker lies on (`prior`, from its metric pose): only points
+  near it are fitted, so the floor, a chair seat or a shelf never compete;
+* without one, the rule for a person at a table: among the planes a frame's points support
+  (sequential RANSAC, up to `max_planes`), the nearest to the camera of those with at least
+  `support_fraction` of the best one's support. Someone looking at a table from their seat
+  or walking up to it sees the table nearer than the floor beneath it, and the larger
+  support requirement keeps a box top from winning;
+* either way a hull over `max_table_area` (6 m²) is no table: that plane is refused, its
+  points are left out of later estimates, and the next best plane is locked.
+Each (re)lock says why in `last_event`.
 """
 
 from __future__ import annotations
@@ -48,6 +60,11 @@ class PlaneConfig:
     reservoir: int = 20000  # inlier points kept (uniform sample) for refits and re-hulling
     hull_change_area: float = 0.005  # publish a new hull when its area changes by this fraction ...
     hull_change_dist: float = 0.005  # ... or its bounding box by this much
+    max_planes: int = 3  # planes looked for in one frame (no marker)
+    support_fraction: float = 0.3  # of the best-supported plane's inliers, to be a candidate
+    max_table_area: float = 6.0  # m²: a larger hull is not a table
+    prior_band: float = 0.03  # with a marker, points within this of its plane are fitted
+    prior_deg: float = 8.0  # and the fit must agree with the marker's normal this closely
 
 
 @dataclass(frozen=True)
@@ -81,10 +98,17 @@ class PlaneEstimator:
     def __init__(self, config: PlaneConfig | None = None, rng: np.random.Generator | None = None) -> None:
         self.config = config or PlaneConfig()
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        # The search for further planes draws from its own stream, so the table's own fits and
+        # the inlier reservoir see the same random numbers whether or not other planes are there.
+        self._rng_others = np.random.default_rng(1)
         self.reset()
 
     def reset(self) -> None:
         """Forget the plane: the next frames estimate and lock a new one (a forced re-estimate)."""
+        self.refused: list[tuple[np.ndarray, float]] = []  # planes found too large for a table
+        self._clear_plane()
+
+    def _clear_plane(self) -> None:
         self.T_SP: np.ndarray | None = None
         self.normal: np.ndarray | None = None  # locked plane in S: normal·x + offset = 0
         self.offset = 0.0
@@ -106,6 +130,7 @@ class PlaneEstimator:
         self._hits = 0
         self.hull = np.zeros((0, 2))  # (M,2) x-z in the table frame, CCW
         self._reported_hull = np.zeros((0, 2))
+        self.last_event: str | None = None  # why the frame was last (re)locked or refused
 
     @property
     def locked(self) -> bool:
@@ -116,15 +141,25 @@ class PlaneEstimator:
         """Accumulated inlier points behind the hull."""
         return self._hits
 
-    def update(self, points_S: np.ndarray, camera_center_S: np.ndarray) -> PlaneUpdate:
-        """Feed one frame's 3-D points (SLAM frame) and camera centre; returns what changed."""
+    def update(self, points_S: np.ndarray, camera_center_S: np.ndarray, prior=None) -> PlaneUpdate:
+        """Feed one frame's 3-D points (SLAM frame) and camera centre; returns what changed.
+
+        `prior` (with `.normal`, `.offset`: the marker's plane in S, normal toward the camera)
+        makes the table the plane the marker lies on."""
         cfg = self.config
         pts = np.asarray(points_S, dtype=float).reshape(-1, 3)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         cam = np.asarray(camera_center_S, dtype=float).reshape(3)
+        self._prior = prior
         if len(pts) < cfg.min_points:
             return PlaneUpdate(self.locked, False, False)
         if not self.locked:
+            return self._try_lock(pts, cam)
+        if prior is not None and not self._agrees_with_prior(self.normal, self.offset, prior):
+            # A marker seen after the lock (or better than before) says the table is elsewhere.
+            self._clear_plane()
+            self.relocks += 1
+            self.last_event = "relocked: the locked plane is not the one the marker lies on"
             return self._try_lock(pts, cam)
         frame_changed = False
         self._frames_since_check += 1
@@ -132,21 +167,70 @@ class PlaneEstimator:
             self._frames_since_check = 0
             frame_changed = self._check_relock(pts, cam)
         hull_changed = self._accumulate(pts) or frame_changed
+        if hull_changed and len(self.hull) >= 3 and polygon_area(self.hull) > cfg.max_table_area:
+            area = polygon_area(self.hull)
+            self.refused.append((self.normal.copy(), self.offset))
+            self._clear_plane()
+            self.last_event = (f"refused: the plane grew to {area:.1f} m², too large for a table "
+                               f"(over {cfg.max_table_area:g} m²); looking for another")
+            return PlaneUpdate(False, True, True)
         if not frame_changed and self._seen >= cfg.refine_growth * max(self._refit_at, 1):
             if self._refine():
                 frame_changed = hull_changed = True
         return PlaneUpdate(True, frame_changed, hull_changed)
 
     # --- estimate and lock ---------------------------------------------------------------
+    def _agrees_with_prior(self, n: np.ndarray, d: float, prior) -> bool:
+        cfg = self.config
+        pn = np.asarray(prior.normal, float)
+        angle = math.degrees(math.acos(float(np.clip(abs(n @ pn), -1.0, 1.0))))
+        at = -float(prior.offset) * pn  # the prior plane's point nearest S's origin
+        centre = getattr(prior, "centre", None)
+        if centre is not None:
+            at = np.asarray(centre, float)
+        return angle <= cfg.prior_deg and abs(float(n @ at) + d) <= cfg.prior_band
+
     def _estimate(self, pts: np.ndarray, cam: np.ndarray) -> tuple[PlaneFit, np.ndarray, float] | None:
-        try:
-            fit = fit_plane(pts, threshold=self.config.threshold, rng=self.rng)
-        except ValueError:
+        """The table's plane in this frame's points (see the module docstring for the rule)."""
+        cfg = self.config
+        prior = getattr(self, "_prior", None)
+        keep = np.ones(len(pts), bool)
+        for rn, rd in self.refused:
+            keep &= np.abs(pts @ rn + rd) > 2.0 * cfg.threshold
+        if prior is not None:
+            pn = np.asarray(prior.normal, float)
+            keep &= np.abs(pts @ pn + float(prior.offset)) <= cfg.prior_band
+        cand = pts[keep]
+        best = None
+        for k in range(1 if prior is not None else cfg.max_planes):
+            if len(cand) < cfg.min_points:
+                break
+            try:
+                fit = fit_plane(cand, threshold=cfg.threshold, rng=self.rng if k == 0 else self._rng_others)
+            except ValueError:
+                break
+            count = int(np.count_nonzero(fit.inliers))
+            if count < cfg.min_points:
+                break
+            n, d = _oriented(fit, cam)
+            if prior is not None and not self._agrees_with_prior(n, d, prior):
+                break
+            distance = abs(float(n @ cam) + d)
+            if best is None:
+                best = (fit, n, d, count, distance)
+            elif count >= cfg.support_fraction * best[3] and distance < best[4]:
+                best = (fit, n, d, max(count, best[3]), distance)
+            # The next plane: what this one does not explain.
+            cand = cand[~fit.inliers]
+        if best is None:
             return None
-        if int(np.count_nonzero(fit.inliers)) < self.config.min_points:
+        fit, n, d = best[0], best[1], best[2]
+        # The inlier mask of the chosen plane over all of this frame's points.
+        dist = np.abs(pts @ np.asarray(fit.normal, float) + float(fit.offset))
+        fit = PlaneFit(np.asarray(fit.normal, float), float(fit.offset), dist <= cfg.threshold, fit.rms)
+        if int(np.count_nonzero(fit.inliers)) < cfg.min_points:
             return None
         self.estimates += 1
-        n, d = _oriented(fit, cam)
         return fit, n, d
 
     def _try_lock(self, pts: np.ndarray, cam: np.ndarray) -> PlaneUpdate:
@@ -165,6 +249,11 @@ class PlaneEstimator:
             return PlaneUpdate(False, False, False)
         self._lock(fit, pts, cam, n, d)
         self._accumulate(pts)
+        distance = abs(float(n @ cam) + d)
+        if getattr(self, "_prior", None) is not None:
+            self.last_event = f"locked on the marker's plane, {distance:.2f} from the camera"
+        else:
+            self.last_event = f"locked on the nearest well-supported plane, {distance:.2f} from the camera"
         return PlaneUpdate(True, True, True)
 
     def _lock(self, fit: PlaneFit, pts: np.ndarray, cam: np.ndarray, n: np.ndarray, d: float) -> None:
@@ -218,6 +307,7 @@ class PlaneEstimator:
         T[:3, 3] = o
         self.T_SP, self.normal, self.offset = T, n, d
         self.refines += 1
+        self.last_event = f"refined on {len(self._reservoir)} kept points: the normal turned {angle:.1f}°"
         # Re-hull every kept inlier in the refitted frame.
         kept = self._reservoir
         self._clear_hull()
@@ -241,6 +331,7 @@ class PlaneEstimator:
             return False
         self._lock(fit, pts, cam, n, d)
         self.relocks += 1
+        self.last_event = f"relocked: {cfg.relock_estimates} estimates in a row disagreed with the locked plane"
         return True
 
     # --- hull ----------------------------------------------------------------------------

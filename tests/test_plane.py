@@ -133,3 +133,71 @@ def test_locked_plane_settles_in_few_steps_as_inliers_accumulate():
         # origin only slides onto the refitted plane.
         assert 1 <= changes == est.refines <= 4
         assert np.linalg.norm(est.T_SP[:3, 3] - origin) < 0.01
+
+
+def _plane_points(rng, T, x_range, z_range, n, noise=0.002):
+    """n points on the y = 0 plane of frame T (table coords), in S."""
+    local = np.column_stack([rng.uniform(*x_range, n), rng.normal(0.0, noise, n), rng.uniform(*z_range, n)])
+    return (T[:3, :3] @ local.T).T + T[:3, 3]
+
+
+# A floor 0.75 m below the table (in the table's frame: y = -0.75), much larger in view.
+T_FLOOR = T_TABLE @ se3(np.eye(3), np.array([0.0, -0.75, 0.0]))
+
+
+def test_the_table_is_chosen_over_a_floor_that_dominates_the_view():
+    """A walk-up: the floor fills most of the view, the table is nearer (issue 15)."""
+    rng = np.random.default_rng(7)
+    est = PlaneEstimator(PlaneConfig(stable_estimates=3))
+    for _ in range(3):
+        pts = np.vstack([_plane_points(rng, T_TABLE, (-0.6, 0.6), (-0.4, 0.4), 250),
+                         _plane_points(rng, T_FLOOR, (-2.5, 2.5), (-3.0, 1.0), 700)])
+        est.update(pts, CAMERA)
+    assert est.locked
+    assert np.degrees(np.arccos(abs(est.T_SP[:3, 1] @ T_TABLE[:3, 1]))) < 1.0
+    # On the table's plane, not the floor's: the origin is within a centimetre of it.
+    assert abs(T_TABLE[:3, 1] @ (est.T_SP[:3, 3] - CENTRE)) < 0.01
+    assert "nearest" in est.last_event
+
+
+def test_a_marker_prior_picks_its_plane_even_when_another_is_nearer():
+    """With a marker the table is the plane it lies on: a nearer shelf loses (issue 15)."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(8)
+    T_SHELF = T_TABLE @ se3(np.eye(3), np.array([0.0, 0.45, -0.6]))  # 45 cm above, nearer the camera
+    n = T_TABLE[:3, 1]
+    prior = SimpleNamespace(normal=n, offset=-float(n @ CENTRE), centre=CENTRE)
+    est = PlaneEstimator(PlaneConfig(stable_estimates=3))
+    for _ in range(3):
+        pts = np.vstack([_plane_points(rng, T_TABLE, (-0.6, 0.6), (-0.4, 0.4), 150),
+                         _plane_points(rng, T_SHELF, (-0.8, 0.8), (-0.2, 0.2), 400)])
+        est.update(pts, CAMERA, prior=prior)
+    assert est.locked and "marker" in est.last_event
+    assert abs(n @ (est.T_SP[:3, 3] - CENTRE)) < 0.01
+    # Without the prior the nearer, better supported shelf would have been taken.
+    plain = PlaneEstimator(PlaneConfig(stable_estimates=3))
+    for _ in range(3):
+        pts = np.vstack([_plane_points(rng, T_TABLE, (-0.6, 0.6), (-0.4, 0.4), 150),
+                         _plane_points(rng, T_SHELF, (-0.8, 0.8), (-0.2, 0.2), 400)])
+        plain.update(pts, CAMERA)
+    assert abs(n @ (plain.T_SP[:3, 3] - CENTRE) - 0.45) < 0.01
+
+
+def test_a_plane_too_large_for_a_table_is_refused_and_the_next_one_locked():
+    """Only a floor in view at first: it locks, grows past 6 m², is refused, and the table
+    (once in view) is locked instead; the floor never comes back."""
+    rng = np.random.default_rng(9)
+    est = PlaneEstimator(PlaneConfig(stable_estimates=2, max_extent=6.0))
+    refused = False
+    for _ in range(12):
+        u = est.update(_plane_points(rng, T_FLOOR, (-2.0, 2.0), (-3.0, 0.5), 800), CAMERA)
+        refused |= not u.locked and u.frame_changed
+    assert refused and "too large" in est.last_event and len(est.refused) == 1
+    for _ in range(4):
+        pts = np.vstack([_plane_points(rng, T_TABLE, (-0.6, 0.6), (-0.4, 0.4), 200),
+                         _plane_points(rng, T_FLOOR, (-2.0, 2.0), (-3.0, 0.5), 800)])
+        est.update(pts, CAMERA)
+    assert est.locked
+    assert abs(T_TABLE[:3, 1] @ (est.T_SP[:3, 3] - CENTRE)) < 0.01
+    assert Polygon(est.hull).area < 1.5
