@@ -8,7 +8,7 @@ scene.json is a complete render of the same spec and is reused as it is.
 
 scene.json (world frame: z up, floor z = 0, table centred at the origin, metres):
     name, trajectory, seed, frames, depth_factor (5000), spec (every RoomSpec field),
-    spec_hash, render_version, effects {noise, blur, exposure_drift}
+    spec_hash, render_version, effects {noise, blur, exposure_drift, exposure_steps, jpeg_quality}
     camera  {fx, fy, cx, cy, dist [k1 k2 p1 p2 k3], width, height, fps}
     table   {size [W, D], height, plane {normal [0,0,1], offset -height} (n·x + offset = 0),
              corners [4 × [x, y, z]] counter-clockwise seen from above}
@@ -18,6 +18,14 @@ scene.json (world frame: z up, floor z = 0, table centred at the origin, metres)
              image "marker.png"}
     boxes   [{center [x, y, z] (footprint centre on the table top), size [sx, sy, sz], yaw}]
     room    {x_min, x_max, y_min, y_max, wall_height}
+    marker also has kind ("pattern", "photo", "text", "logo"); table_top (its texture kind)
+    planes  [{name, kind, height, corners [4 × xyz] CCW from above}]: every horizontal
+            surface but the table top (floor, furniture tops, chair seats, box tops)
+    furniture [{kind, center [x, y], size [sx, sy], top, yaw}] (chairs, side tables, shelves)
+    marker_visibility {sqrt_area_px, angle_deg, in_view_fraction}: per-frame lists
+            (`shared.sim.visibility.marker_visibility`)
+    marker_best {frame, t, sqrt_area_px, angle_deg, in_view_fraction} or null: the frame
+            where the marker looks largest with sqrt_area_px ≥ 80, angle ≤ 60°, ≥ 95 % in view
 marker.png is exactly the marker's texture (upward faces are not darkened by the light).
 """
 
@@ -37,15 +45,18 @@ import cv2
 import numpy as np
 
 from shared import datasets
-from shared.sim import trajectories
+from shared.sim import trajectories, visibility
 from shared.sim.renderer import Camera, Renderer, distortion_maps
-from shared.sim.scene import PRESETS, RoomSpec, build_scene
+from shared.sim.scene import PRESETS, RoomSpec, build_scene, planes
 
 # Bump when the renderer's output changes, so caches made by older code are redone.
 RENDER_VERSION = 3
 DEPTH_FACTOR = 5000.0
 NOISE_SIGMA = 2.5
 EXPOSURE_FRACTION = 0.5     # of the frame interval the shutter is open (motion blur length)
+EXPOSURE_STEP = (0.10, 0.25)  # relative size of a sudden auto-exposure gain change
+EXPOSURE_SETTLE_S = 0.1     # time constant of its settling (about 0.3 s to within 5 %)
+EXPOSURE_STEP_EVERY_S = 2.5  # mean interval between steps
 
 
 def room_spec(name: str, **overrides) -> RoomSpec:
@@ -56,9 +67,9 @@ def room_spec(name: str, **overrides) -> RoomSpec:
     if name not in PRESETS:
         raise ValueError(f"unknown room {name!r}; presets: {', '.join(sorted(PRESETS))}")
     spec = dataclasses.replace(PRESETS[name], **overrides)
-    if spec.trajectory not in trajectories.TRAJECTORIES:
+    if spec.trajectory not in trajectories.ALL_TRAJECTORIES:
         raise ValueError(f"unknown trajectory {spec.trajectory!r}; choose one of "
-                         f"{', '.join(trajectories.TRAJECTORIES)}")
+                         f"{', '.join(trajectories.ALL_TRAJECTORIES)}")
     if spec.frames < 1 or spec.fps <= 0 or min(spec.table) <= 0.2 or spec.marker_width <= 0:
         raise ValueError("frames must be ≥ 1, fps > 0, table sides > 0.2 m and marker width > 0")
     if spec.marker_width > 0.9 * min(spec.table):
@@ -74,12 +85,13 @@ def room_spec(name: str, **overrides) -> RoomSpec:
 
 
 def spec_hash(spec: RoomSpec) -> str:
-    blob = json.dumps({"v": RENDER_VERSION, "spec": spec.as_dict()}, sort_keys=True)
+    blob = json.dumps({"v": RENDER_VERSION, "spec": spec.hash_dict()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def intrinsics(spec: RoomSpec) -> datasets.Intrinsics:
-    return datasets.Intrinsics(spec.fx, spec.fy, (spec.width - 1) / 2.0, (spec.height - 1) / 2.0,
+    return datasets.Intrinsics(spec.fx, spec.fy, (spec.width - 1) / 2.0 + spec.principal_offset[0],
+                               (spec.height - 1) / 2.0 + spec.principal_offset[1],
                                (spec.distortion[0], spec.distortion[1], 0.0, 0.0, 0.0),
                                spec.width, spec.height, spec.fps)
 
@@ -115,6 +127,8 @@ class SequenceRenderer:
             # Auto-exposure hunting: slow ±15 % swings, smooth in time.
             for _ in range(3):
                 self.gain += 0.05 * np.sin(2 * np.pi * rng.uniform(0.05, 0.3) * t + rng.uniform(0, 2 * np.pi))
+        if spec.exposure_steps:
+            self.gain *= exposure_steps(spec.seed, t)
 
     def render(self, i: int) -> RenderedFrame:
         spec = self.spec
@@ -125,12 +139,15 @@ class SequenceRenderer:
             depth = _remap_depth(depth, *self.maps)
         if spec.blur and i > 0:
             image = self._motion_blur(image, depth, self.poses[i - 1], T)
-        if spec.exposure_drift or spec.noise:
+        if spec.exposure_drift or spec.noise or spec.exposure_steps:
             f = image.astype(np.float32) * self.gain[i]
             if spec.noise:
                 rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 0x50, i]))
                 f += rng.normal(0.0, NOISE_SIGMA, f.shape).astype(np.float32)
             image = np.clip(f + 0.5, 0, 255).astype(np.uint8)
+        if spec.jpeg_quality > 0:
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])
+            image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         return RenderedFrame(i, float(self.stamps[i]), T, image, depth)
 
     def _motion_blur(self, image: np.ndarray, depth: np.ndarray, T_prev: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -176,12 +193,36 @@ class SequenceRenderer:
             "seed": spec.seed,
             "frames": spec.frames,
             "depth_factor": DEPTH_FACTOR,
-            "effects": {"noise": spec.noise, "blur": spec.blur, "exposure_drift": spec.exposure_drift},
+            "effects": {"noise": spec.noise, "blur": spec.blur, "exposure_drift": spec.exposure_drift,
+                        "exposure_steps": spec.exposure_steps, "jpeg_quality": spec.jpeg_quality,
+                        "distortion": any(spec.distortion)},
             "spec": spec.as_dict(),
             "spec_hash": spec_hash(spec),
             "render_version": RENDER_VERSION,
         })
+        d.update(visibility_description(spec, self.poses))
         return d
+
+
+def visibility_description(spec: RoomSpec, T_wc: np.ndarray) -> dict:
+    """scene.json's marker_visibility (per-frame lists) and marker_best."""
+    vis = visibility.marker_visibility(spec, T_wc)
+    return {"marker_visibility": {k: [round(float(x), 3) for x in v] for k, v in vis.items()},
+            "marker_best": visibility.best_frame(vis, spec.fps)}
+
+
+def exposure_steps(seed: int, t: np.ndarray) -> np.ndarray:
+    """Gain (N,) of an auto exposure that jumps now and then: at random moments (about every
+    2.5 s) the gain changes suddenly by ±10–25 %, then settles back over ~0.3 s."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE1]))
+    gain = np.ones_like(t)
+    when = 0.5 + rng.exponential(EXPOSURE_STEP_EVERY_S)
+    while when < (t[-1] if len(t) else 0.0):
+        size = rng.uniform(*EXPOSURE_STEP) * (1 if rng.random() < 0.5 else -1)
+        after = t >= when
+        gain[after] *= 1.0 + size * np.exp(-(t[after] - when) / EXPOSURE_SETTLE_S)
+        when += 0.4 + rng.exponential(EXPOSURE_STEP_EVERY_S)
+    return gain
 
 
 def _remap_depth(depth: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
@@ -207,6 +248,21 @@ def _is_cached(out: Path, spec: RoomSpec) -> bool:
     return all((out / f).is_file() for f in ("rgb.txt", "depth.txt", "groundtruth.txt", "camera.yaml", "marker.png"))
 
 
+def _top_up(out: Path, spec: RoomSpec) -> None:
+    """Add what later versions put in scene.json (marker visibility, planes) to a cached
+    render that lacks it; the frames are the same, so they are not redone."""
+    path = out / "scene.json"
+    meta = json.loads(path.read_text())
+    if "marker_visibility" in meta and "planes" in meta:
+        return
+    meta.setdefault("planes", planes(spec))
+    meta["marker"].setdefault("kind", spec.marker_kind)
+    meta.update(visibility_description(spec, trajectories.poses(spec)[1]))
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(path)
+
+
 def _write_png(path: Path, img: np.ndarray) -> None:
     if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
         raise OSError(f"could not write {path}")
@@ -220,6 +276,7 @@ def render_room(spec: RoomSpec, out_dir: str | Path, progress: Callable[[int, in
     (unless `force`). `progress(done, total, fps)` is called after every frame."""
     out = Path(out_dir)
     if not force and _is_cached(out, spec):
+        _top_up(out, spec)
         return out
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
