@@ -2,11 +2,17 @@
 
 `render_room(room_spec("room-a", trajectory="orbit", frames=300), out_dir)` renders a
 room (textured table, boxes on it, walls, floor, the calibration marker) along a camera
-trajectory; `coplanar sim` is the command-line face of the same call.
+trajectory; `render_room(random_room(seed), out_dir)` renders a randomized room (table,
+marker kind and size, furniture, camera, effects and path drawn from the seed);
+`marker_visibility(spec)` says per frame how well the marker is seen, without rendering.
+`coplanar sim` is the command-line face of the same calls.
 """
 
+from shared.sim.generator import random_room
 from shared.sim.scene import PRESETS, RoomSpec
 from shared.sim.sequence import SequenceRenderer, render_room, room_spec
-from shared.sim.trajectories import TRAJECTORIES
+from shared.sim.trajectories import RANDOM_TRAJECTORIES, TRAJECTORIES
+from shared.sim.visibility import best_frame, marker_visibility
 
-__all__ = ["PRESETS", "TRAJECTORIES", "RoomSpec", "SequenceRenderer", "render_room", "room_spec"]
+__all__ = ["PRESETS", "RANDOM_TRAJECTORIES", "TRAJECTORIES", "RoomSpec", "SequenceRenderer", "best_frame",
+           "marker_visibility", "random_room", "render_room", "room_spec"]

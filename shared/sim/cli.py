@@ -1,23 +1,31 @@
-"""`coplanar sim NAME OUT_DIR`: render a synthetic tabletop room as a TUM RGB-D folder."""
+"""`coplanar sim NAME OUT_DIR`: render a synthetic tabletop room as a TUM RGB-D folder.
+
+NAME is a preset (room-a, room-b, room-c) or `random`: a randomized room drawn from
+`--seed` (`shared.sim.generator.random_room`), along `--trajectory` or a drawn one."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from shared.errors import UserError
+from shared.sim.generator import random_room
 from shared.sim.scene import PRESETS
 from shared.sim.sequence import render_room, room_spec
-from shared.sim.trajectories import TRAJECTORIES
+from shared.sim.trajectories import ALL_TRAJECTORIES, RANDOM_TRAJECTORIES, TRAJECTORIES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     presets = ", ".join(f"{k} (table {v.table[0]}x{v.table[1]})" for k, v in sorted(PRESETS.items()))
-    parser.add_argument("name", metavar="NAME", help=f"room preset: {presets}")
+    parser.add_argument("name", metavar="NAME", help=f"room preset: {presets}; or 'random' (a room drawn from "
+                        "--seed)")
     parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write the TUM RGB-D sequence into")
     parser.add_argument("--table", metavar="WxD", help="table size in metres, e.g. 1.2x0.8 (default: preset's)")
     parser.add_argument("--marker-width", type=float, help="physical marker width in metres (default 0.20)")
-    parser.add_argument("--trajectory", choices=TRAJECTORIES, default="orbit", help="camera path (default orbit)")
+    parser.add_argument("--trajectory", choices=ALL_TRAJECTORIES,
+                        help=f"camera path (presets: {', '.join(TRAJECTORIES)}, default orbit; random rooms: "
+                             f"{', '.join(RANDOM_TRAJECTORIES)}, default drawn from the seed)")
     parser.add_argument("--frames", type=int, default=300, help="number of frames (default 300)")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate (default 30)")
     parser.add_argument("--seed", type=int, help="seed for textures and trajectory jitter (default: preset's)")
@@ -36,8 +44,23 @@ def _pair(text: str, sep: str, what: str) -> tuple[float, float]:
     return a, b
 
 
+def _random_spec(args: argparse.Namespace):
+    for flag, value in (("--table", args.table), ("--marker-width", args.marker_width),
+                        ("--distortion", args.distortion)):
+        if value is not None:
+            raise UserError(f"{flag} cannot be set for a random room: the seed draws it")
+    try:
+        spec = random_room(0 if args.seed is None else args.seed, args.trajectory, args.frames)
+    except (ValueError, RuntimeError) as exc:
+        raise UserError(str(exc)) from None
+    return dataclasses.replace(spec, fps=args.fps, noise=spec.noise or args.noise, blur=spec.blur or args.blur,
+                               exposure_drift=spec.exposure_drift or args.exposure_drift)
+
+
 def spec_from_args(args: argparse.Namespace):
-    over: dict = {"trajectory": args.trajectory, "frames": args.frames, "fps": args.fps,
+    if args.name == "random":
+        return _random_spec(args)
+    over: dict = {"trajectory": args.trajectory or "orbit", "frames": args.frames, "fps": args.fps,
                   "noise": args.noise, "blur": args.blur, "exposure_drift": args.exposure_drift}
     if args.table:
         over["table"] = _pair(args.table, "x", "--table")
