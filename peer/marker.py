@@ -244,7 +244,9 @@ class MarkerFinder:
         den = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float) @ H[2]
         if np.any(den <= 0) and np.any(den >= 0):
             return False
-        cross = [np.cross(c[(i + 1) % 4] - c[i], c[(i + 2) % 4] - c[(i + 1) % 4]) for i in range(4)]
+        e = np.roll(c, -1, axis=0) - c
+        f = np.roll(e, -1, axis=0)
+        cross = e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0]
         if not (all(x > 0 for x in cross) or all(x < 0 for x in cross)):
             return False
         area = abs(_area(c))

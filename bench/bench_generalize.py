@@ -1,0 +1,303 @@
+"""Generalization suite (issue 15): rooms no setting was tuned on.
+
+Each room is `shared.sim.random_room(seed)`: a random table (0.6–2.0 m), a marker of a random
+kind (photograph, printed page, logo, pattern), 0.10–0.30 m wide, anywhere on the table,
+boxes, other planes in view (floor, chair seats, a second table, a shelf), a random camera
+(fx 450–650, radial distortion in camera.yaml) and camera effects (noise, motion blur,
+auto-exposure steps, JPEG q75), along one of four paths: look at the marker first, walk up
+from ~3 m, seated sway at a grazing 20–30°, orbit.
+
+Per room, what a SLAM peer does with it (the peer's own code: `MarkerScale` — marker found,
+map anchored or calibrated — and `PlaneEstimator` with the peer's SLAM settings and the
+marker's plane), fed at the camera's rate on the threaded system:
+
+    tracked %, metric from which frame (anchored or calibrated), scale error (Sim(3)
+    alignment of the metric trajectory), table picked, normal error, hull IoU with the true
+    table top, ATE SE(3) of the metric part, and the reason when not metric;
+
+and, as a second column set, the ground-truth tracker's plane without a marker (rendered
+depth, the no-marker table rule): table picked, normal error.
+
+Seeds 1000–1011 are the tuning half (settings may be chosen looking at them), 1012–1023 the
+report half (never looked at while tuning). The README's figures are the report half.
+
+    .venv/bin/python bench/bench_generalize.py                  # report half, 12 rooms × 300 frames
+    .venv/bin/python bench/bench_generalize.py --half tune
+    .venv/bin/python bench/bench_generalize.py --seeds 1003 1017 --back-to-back
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from peer.calibration import MarkerScale  # noqa: E402
+from peer.node import GroundTruthTracker, plane_config_for  # noqa: E402
+from peer.plane import PlaneConfig, PlaneEstimator  # noqa: E402
+from peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
+from peer.track import load_marker  # noqa: E402
+from shared.datasets import open_source, read_groundtruth  # noqa: E402
+from shared.geometry import intersect_convex, polygon_area  # noqa: E402
+from shared.metrics import evaluate  # noqa: E402
+from shared.sim import random_room, render_room  # noqa: E402
+
+TUNE = tuple(range(1000, 1012))
+REPORT = tuple(range(1012, 1024))
+HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "tracked_median", "tracked_min"}
+TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02, "table_picked": 1.0,
+           "hull_iou_median": 0.8, "normal_err_median_deg": 0.5, "tracked_median": 0.97, "tracked_min": 0.90,
+           "ate_se3_median_m": 0.01}
+
+
+def render(seed: int, frames: int, cache: Path) -> Path:
+    spec = random_room(seed, frames=frames)
+    out = cache / f"random-s{seed}-{frames}"
+    t0 = time.perf_counter()
+    render_room(spec, out)
+    if time.perf_counter() - t0 > 1:
+        print(f"  rendered {out.name} ({spec.trajectory}) in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return out
+
+
+def _paced(src, paced: bool):
+    start = t0 = None
+    for fr in src:
+        if paced:
+            if start is None:
+                start, t0 = time.perf_counter(), fr.t
+            wait = start + (fr.t - t0) - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+        yield fr
+
+
+def slam_room(path: Path, paced: bool) -> dict:
+    """A SLAM peer's view of the room: marker, map, scale and table, as `coplanar peer` does it."""
+    scene = json.loads((path / "scene.json").read_text())
+    src = open_source(path, with_depth=False)
+    intr = src.intrinsics
+    calibration = MarkerScale(load_marker(path / "marker.png", scene["marker"]["width_m"]), intr)
+    system = System(intr, Settings())
+    plane = PlaneEstimator(plane_config_for("slam"))
+    stamps, poses, states, ms = [], [], [], []
+    scaled_at = None
+    try:
+        for i, fr in enumerate(_paced(src, paced)):
+            t0 = time.perf_counter()
+            r, applied = calibration.track(system, i, fr.image, fr.t)
+            ms.append((time.perf_counter() - t0) * 1000.0)
+            if applied:
+                # The map changed units: earlier poses are rescaled for scoring, the plane restarts.
+                poses = [None if T is None else _scaled(T, calibration.scale) for T in poses]
+                plane.reset()
+            if calibration.scale is not None and scaled_at is None:
+                scaled_at = i
+            stamps.append(fr.t)
+            states.append(r.state)
+            poses.append(None if r.T_SC is None else np.asarray(r.T_SC, float))
+            if r.state == "ok" and system.scale is not None and not applied:
+                plane.update(r.points_S, r.T_SC[:3, 3], prior=calibration.plane)
+    finally:
+        system.close()
+        src.close()
+    out = {"frames": len(states), "tracked": states.count("ok") / max(len(states), 1),
+           "median_ms": float(np.median(ms)), "metric_from": scaled_at,
+           "anchored": calibration.anchored_frame is not None,
+           "marker_first_seen": calibration.first_seen, "reason": None}
+    why = calibration.status()
+    if why is not None:
+        out["reason"] = why[1]
+    gt_t, gt = read_groundtruth(path / "groundtruth.txt")
+    ok = [i for i, T in enumerate(poses) if T is not None]
+    if len(ok) < 10:
+        return out
+    t = np.asarray(stamps)[ok]
+    T = np.stack([poses[i] for i in ok])
+    ev = evaluate(gt_t, gt, t, T, align="sim3")
+    out["ate_sim3_m"] = ev.ate.rmse
+    if scaled_at is None:
+        return out
+    metric = [k for k, i in enumerate(ok) if i >= scaled_at]
+    if len(metric) < 10:
+        return out
+    ev_m = evaluate(gt_t, gt, t[metric], T[metric], align="se3")
+    out["ate_se3_m"] = ev_m.ate.rmse
+    out["rpe_trans_m"] = ev_m.rpe_trans.rmse
+    out["rpe_rot_deg"] = ev_m.rpe_rot.rmse
+    # Scale error: the Sim(3) scale that best maps the metric trajectory onto the truth.
+    out["scale_err"] = float(abs(evaluate(gt_t, gt, t[metric], T[metric], align="sim3").scale - 1.0))
+    # The table: the plane and hull taken to the world with the SE(3) alignment.
+    out.update(score_table(plane, ev_m.S[:3, :3], ev_m.S[:3, 3], scene))
+    return out
+
+
+def _scaled(T: np.ndarray, s: float) -> np.ndarray:
+    T = T.copy()
+    T[:3, 3] *= s
+    return T
+
+
+def score_table(plane: PlaneEstimator, R_WS: np.ndarray, t_WS: np.ndarray, scene: dict) -> dict:
+    """Table picked, normal error and hull IoU of a plane estimator's table, S → world by (R, t)."""
+    out = {"table_picked": False, "normal_err_deg": None, "hull_iou": 0.0, "hull_m2": 0.0}
+    if plane.T_SP is None:
+        return out
+    T_WP = np.eye(4)
+    T_WP[:3, :3] = R_WS @ plane.T_SP[:3, :3]
+    T_WP[:3, 3] = R_WS @ plane.T_SP[:3, 3] + t_WS
+    n = T_WP[:3, 1]
+    out["normal_err_deg"] = math.degrees(math.acos(min(1.0, abs(float(n[2])))))
+    height = scene["table"]["height"]
+    table = np.asarray(scene["table"]["corners"], float)[:, :2]
+    if len(plane.hull) >= 3:
+        hull_P = np.column_stack([plane.hull[:, 0], np.zeros(len(plane.hull)), plane.hull[:, 1]])
+        hull_W = hull_P @ T_WP[:3, :3].T + T_WP[:3, 3]
+        poly = _ccw(hull_W[:, :2])
+        inter = intersect_convex(poly, _ccw(table))
+        a_i = polygon_area(inter) if len(inter) >= 3 else 0.0
+        a_h, a_t = polygon_area(poly), polygon_area(_ccw(table))
+        out["hull_iou"] = a_i / max(a_h + a_t - a_i, 1e-12)
+        out["hull_m2"] = a_h
+        centre = hull_W.mean(axis=0)
+    else:
+        centre = T_WP[:3, 3]
+    inside = bool(polygon_area(intersect_convex(_ccw(table), _ccw(_square(centre[:2], 0.01)))) > 0)
+    out["table_picked"] = bool(out["normal_err_deg"] < 5.0 and abs(centre[2] - height) < 0.03 and inside)
+    return out
+
+
+def _square(c: np.ndarray, h: float) -> np.ndarray:
+    return np.array([[c[0] - h, c[1] - h], [c[0] + h, c[1] - h], [c[0] + h, c[1] + h], [c[0] - h, c[1] + h]])
+
+
+def _ccw(p: np.ndarray) -> np.ndarray:
+    p = np.asarray(p, float)
+    x, y = p[:, 0], p[:, 1]
+    area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+    return p if area >= 0 else p[::-1]
+
+
+def groundtruth_plane(path: Path) -> dict:
+    """The ground-truth tracker's table without a marker (rendered depth; the no-marker rule)."""
+    src = open_source(path, with_depth=True)
+    tracker = GroundTruthTracker(path, src.intrinsics)
+    plane = PlaneEstimator(PlaneConfig())
+    try:
+        for fr in src:
+            tr = tracker.track(fr)
+            if tr.state == "ok":
+                plane.update(tr.points_S, tr.T_SC[:3, 3])
+                if plane.locked:
+                    tracker.plane_centre_only = False
+    finally:
+        src.close()
+    T_WS = tracker.T_WS
+    return {f"gt_{k}": v for k, v in score_table(plane, T_WS[:3, :3], T_WS[:3, 3],
+                                                 json.loads((path / "scene.json").read_text())).items()}
+
+
+def run_room(seed: int, frames: int, cache: Path, paced: bool) -> dict:
+    path = render(seed, frames, cache)
+    scene = json.loads((path / "scene.json").read_text())
+    spec = scene["spec"]
+    row = {"seed": seed, "trajectory": spec["trajectory"], "marker_kind": spec.get("marker_kind"),
+           "marker_width": spec["marker_width"], "table": spec["table"], "fx": spec["fx"],
+           "effects": {k: spec.get(k) for k in ("noise", "blur", "exposure_steps", "jpeg_quality", "distortion")},
+           "marker_best": scene.get("marker_best")}
+    row.update(slam_room(path, paced))
+    row.update(groundtruth_plane(path))
+    return row
+
+
+def summarize(rows: list[dict]) -> dict:
+    eligible = [r for r in rows if r.get("marker_best")]
+    calibrated = [r for r in eligible if r["metric_from"] is not None]
+    scale = [r["scale_err"] for r in rows if r.get("scale_err") is not None]
+    iou = [r["hull_iou"] for r in rows if r.get("metric_from") is not None]
+    normal = [r["normal_err_deg"] for r in rows if r.get("normal_err_deg") is not None]
+    tracked = [r["tracked"] for r in rows]
+    ate = [r["ate_se3_m"] for r in rows if r.get("ate_se3_m") is not None]
+
+    def med(x):
+        return float(np.median(x)) if x else None
+
+    return {
+        "rooms": len(rows), "marker_eligible": len(eligible),
+        "calibrated": len(calibrated) / max(len(eligible), 1),
+        "anchored": sum(r["anchored"] for r in rows),
+        "scale_err_median": med(scale), "scale_err_max": max(scale) if scale else None,
+        "table_picked": sum(bool(r.get("table_picked")) for r in rows) / max(len(rows), 1),
+        "hull_iou_median": med(iou), "normal_err_median_deg": med(normal),
+        "tracked_median": med(tracked), "tracked_min": min(tracked) if tracked else None,
+        "ate_se3_median_m": med(ate), "median_ms": med([r["median_ms"] for r in rows]),
+        "gt_table_picked": sum(bool(r.get("gt_table_picked")) for r in rows) / max(len(rows), 1),
+        "gt_normal_err_median_deg": med([r["gt_normal_err_deg"] for r in rows
+                                         if r.get("gt_normal_err_deg") is not None]),
+    }
+
+
+def _fmt(x, spec: str = ".3f") -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    return format(x, spec)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--half", choices=("tune", "report", "all"), default="report")
+    ap.add_argument("--seeds", type=int, nargs="*", help="run these seeds instead of a half")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--back-to-back", action="store_true",
+                    help="feed frames as fast as they are tracked, not at the camera rate")
+    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
+    ap.add_argument("--out", type=Path, help="JSON results (default bench/results/generalize_<half>.json)")
+    args = ap.parse_args()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    seeds = args.seeds or {"tune": TUNE, "report": REPORT, "all": TUNE + REPORT}[args.half]
+    label = "custom" if args.seeds else args.half
+    rows = []
+    print(f"{'seed':>5} {'trajectory':12} {'marker':7} {'w':>5} {'tracked':>7} {'metric@':>7} {'scale%':>7} "
+          f"{'table':>5} {'n°':>5} {'IoU':>5} {'ATE cm':>6} {'ms':>5} {'gt-table':>8}  reason")
+    for seed in seeds:
+        r = run_room(seed, args.frames, args.cache, paced=not args.back_to_back)
+        rows.append(r)
+        metric = ("a" if r["anchored"] else "c") + str(r["metric_from"]) if r["metric_from"] is not None else "—"
+        scale_pct = None if r.get("scale_err") is None else 100 * r["scale_err"]
+        ate_cm = None if r.get("ate_se3_m") is None else 100 * r["ate_se3_m"]
+        print(f"{seed:>5} {r['trajectory']:12} {str(r['marker_kind']):7} {r['marker_width']:5.2f} "
+              f"{r['tracked']:7.1%} {metric:>7} {_fmt(scale_pct, '.2f'):>7} {_fmt(r.get('table_picked')):>5} "
+              f"{_fmt(r.get('normal_err_deg'), '.2f'):>5} {_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
+              f"{r['median_ms']:5.1f} {_fmt(r.get('gt_table_picked')):>8}  {r['reason'] or ''}", flush=True)
+    summary = summarize(rows)
+    print("\nsummary (" + label + " half" * (not args.seeds) + "):")
+    for k, v in summary.items():
+        target = TARGETS.get(k)
+        mark = ""
+        if target is not None and v is not None:
+            up = k in HIGHER_IS_BETTER
+            good = v >= target if up else v <= target
+            mark = f"  (target {'≥' if up else '≤'} {target}: {'met' if good else 'NOT met'})"
+        print(f"  {k:26} {v}{mark}")
+    out = args.out or ROOT / "bench" / "results" / f"generalize_{label}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"half": label, "seeds": list(seeds), "frames": args.frames,
+                               "paced": not args.back_to_back, "summary": summary, "rooms": rows}, indent=1,
+                              default=float))
+    print(f"→ {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Finding and tracking the marker (issue 15): size and angle limits, blur and noise, tracking
+past where detection fails, the marker-anchored start, and the reasons a peer gives."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from peer.calibration import MarkerCalibrator, MarkerScale
+from peer.marker import MarkerFinder
+from peer.slam import Settings, System
+from shared.datasets import open_source, read_groundtruth
+from shared.sim import SequenceRenderer, random_room, render_room, room_spec
+from shared.sim.trajectories import look_at
+
+
+@pytest.fixture(scope="module")
+def room():
+    seq = SequenceRenderer(room_spec("room-b", frames=2))
+    finder = MarkerFinder(seq.scene.marker, seq.spec.marker_width, seq.camera.K)
+    return seq, finder
+
+
+def view(seq, size_px: float, angle_deg: float, azimuth_deg: float = 20.0):
+    """A rendered frame with the marker about `size_px` (√area) big, `angle_deg` from frontal."""
+    spec, scene = seq.spec, seq.scene
+    mc = scene.T_world_marker[:3, 3]
+    mw = spec.marker_width
+    area = mw * mw * scene.marker.shape[0] / scene.marker.shape[1] * math.cos(math.radians(angle_deg))
+    d = seq.camera.fx * math.sqrt(area) / size_px
+    a, z = math.radians(azimuth_deg), math.radians(angle_deg)
+    C = mc + d * np.array([math.sin(z) * math.cos(a), math.sin(z) * math.sin(a), math.cos(z)])
+    T = look_at(C[None], mc[None] + np.array([[1e-4, 1e-4, 0.0]]), np.zeros(1))[0]
+    image, _ = seq.renderer.render(T)
+    return image, T
+
+
+def true_corners(seq, T):
+    Xc = (seq.scene.marker_corners - T[:3, 3]) @ T[:3, :3]
+    return (Xc @ seq.camera.K.T)[:, :2] / Xc[:, 2:3]
+
+
+@pytest.mark.parametrize("size, angle", [(85, 0), (85, 58), (150, 45), (300, 60)])
+def test_found_down_to_80_px_and_up_to_60_degrees(room, size, angle):
+    seq, finder = room
+    image, T = view(seq, size, angle)
+    finder.last = None
+    s = finder.find(image)
+    assert s is not None, f"not found at {size} px, {angle}°"
+    assert not s.tracked
+    assert np.abs(s.corners - true_corners(seq, T)).max() < 1.5
+    c = true_corners(seq, T)
+    true_size = math.sqrt(0.5 * abs(np.dot(c[:, 0], np.roll(c[:, 1], -1)) - np.dot(np.roll(c[:, 0], -1), c[:, 1])))
+    assert s.size_px == pytest.approx(true_size, rel=0.02)
+    assert s.angle_deg == pytest.approx(angle, abs=3.0)  # a near-frontal tilt is the least certain
+    # The metric pose: the marker centre's distance from the camera.
+    centre = seq.scene.T_world_marker[:3, 3]
+    assert s.distance_m == pytest.approx(np.linalg.norm(T[:3, 3] - centre), rel=0.01)
+
+
+def test_found_under_motion_blur_noise_and_an_exposure_step(room):
+    seq, finder = room
+    image, T = view(seq, 120, 45)
+    kernel = np.zeros((9, 9), np.float32)
+    cv2.line(kernel, (0, 4), (8, 4), 1.0)
+    blurred = cv2.filter2D(image, -1, kernel / kernel.sum())
+    rng = np.random.default_rng(0)
+    noisy = np.clip(blurred.astype(np.float32) * 0.7 + rng.normal(0, 4.0, image.shape) + 0.5, 0, 255).astype(np.uint8)
+    finder.last = None
+    s = finder.find(noisy)
+    assert s is not None
+    assert np.abs(s.corners - true_corners(seq, T)).max() < 2.5
+
+
+def test_not_found_where_it_is_not(room):
+    seq, finder = room
+    image, _ = view(seq, 120, 30)
+    # The same frame with the marker painted over by the table's colour around it.
+    corners = true_corners(seq, view(seq, 120, 30)[1])
+    covered = image.copy()
+    cv2.fillConvexPoly(covered, np.round(corners).astype(np.int32), tuple(int(x) for x in np.median(image, (0, 1))))
+    finder.last = None
+    assert finder.find(covered) is None
+    assert finder.find(np.full_like(image, 128)) is None
+
+
+def test_tracking_keeps_the_marker_after_a_fresh_detection_fails(room):
+    """Backing off from 150 px to 55 px: detection alone loses it below ~80 px, tracking keeps it."""
+    seq, finder = room
+    finder.last = None
+    sizes = np.linspace(150, 55, 12)
+    kept = []
+    for size in sizes:
+        image, T = view(seq, float(size), 50.0)
+        s = finder.find(image)
+        kept.append(s is not None and np.abs(s.corners - true_corners(seq, T)).max() < 2.0)
+    assert all(kept)
+    assert finder.last.tracked and finder.last.size_px < 60
+    fresh = MarkerFinder(seq.scene.marker, seq.spec.marker_width, seq.camera.K)
+    assert fresh.find(view(seq, 55.0, 50.0)[0]) is None
+
+
+@pytest.fixture(scope="module")
+def close_up(tmp_path_factory):
+    """A randomized look-at-the-marker-first room (a seed of the suite's tuning half)."""
+    spec = random_room(1002, trajectory="marker-first", frames=40)
+    return render_room(spec, tmp_path_factory.mktemp("closeup") / "room")
+
+
+def test_the_map_starts_from_the_marker_on_the_first_frame_in_metres(close_up):
+    import json
+
+    scene = json.loads((close_up / "scene.json").read_text())
+    src = open_source(close_up, with_depth=False)
+    frames = list(src)
+    cal = MarkerCalibrator(cv2.imread(str(close_up / "marker.png")), scene["marker"]["width_m"])
+    scale = MarkerScale(cal, src.intrinsics)
+    system = System(src.intrinsics, Settings(threaded_mapping=False))
+    try:
+        results = [scale.track(system, i, fr.image, fr.t)[0] for i, fr in enumerate(frames)]
+    finally:
+        system.close()
+    assert results[0].state == "ok" and results[0].scaled and scale.anchored_frame == 0
+    assert all(r.state == "ok" for r in results)
+    # Metric from frame 1 on: camera motion relative to the first frame matches the truth in metres.
+    _, gt = read_groundtruth(close_up / "groundtruth.txt")
+    G0inv = np.linalg.inv(gt[0])
+    err = [np.linalg.norm(r.T_SC[:3, 3] - (G0inv @ gt[i])[:3, 3]) for i, r in enumerate(results)]
+    travelled = [np.linalg.norm((G0inv @ gt[i])[:3, 3]) for i in range(len(results))]
+    assert max(err) < 0.01, (max(err), max(travelled))
+    # The marker's plane (the table) is known in S from the first frame.
+    assert scale.plane is not None
+    n_true = (G0inv[:3, :3] @ np.array([0.0, 0.0, 1.0]))
+    assert math.degrees(math.acos(abs(float(scale.plane.normal @ n_true)))) < 1.0
+
+
+def test_reasons_say_what_to_do(room):
+    seq, _ = room
+    finder = MarkerFinder(seq.scene.marker, seq.spec.marker_width, seq.camera.K)
+    assert "not seen yet" in finder.advice(seq.camera.fx)
+    image, _ = view(seq, 140, 66)
+    assert finder.find(image) is not None and finder.best is None  # seen, but too slanted to use
+    text = finder.advice(seq.camera.fx)
+    assert "66°" in text or "65°" in text or "67°" in text
+    assert "from above" in text
+    far, _ = view(seq, 140, 30)
+    finder.find(far)
+    assert finder.best is not None
