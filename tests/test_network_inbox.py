@@ -136,9 +136,12 @@ def test_hulls_are_validated_on_the_coordination_thread_and_rejections_counted(s
     good = _circle_hull("a", 1)
     star = [[math.cos(math.radians(a)), math.sin(math.radians(a))] for a in (0, 144, 288, 72, 216)]
     bad = Hull(peer="c", seq=1, t=time.time(), pts=tuple(map(tuple, star)), inliers=5, rms=0.0, scaled=True)
-    pubs["a"].put(good.encode())
-    pubs["c"].put(bad.encode())
-    _settled(lambda: net.inbox.entries, quiet_s=1.0)  # the two hulls and this peer's own token
+    deadline = time.monotonic() + 20
+    while net.inbox.entries < 3:  # the two hulls and this peer's own token; a put may miss a fresh subscriber
+        assert time.monotonic() < deadline, "the hulls never reached the peer"
+        pubs["a"].put(good.encode())  # a repeat waits in the same slot (same key, same session)
+        pubs["c"].put(bad.encode())
+        _settled(lambda: net.inbox.entries, quiet_s=0.5)
     # The callbacks only took the bytes: nothing is decoded or counted before the coordination thread runs.
     _, waiting = net.inbox.drain(0.0)
     raw = [e for e in waiting if e[0] == "raw"]
