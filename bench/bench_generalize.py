@@ -163,15 +163,14 @@ def score_table(plane: PlaneEstimator, R_WS: np.ndarray, t_WS: np.ndarray, scene
         hull_P = np.column_stack([plane.hull[:, 0], np.zeros(len(plane.hull)), plane.hull[:, 1]])
         hull_W = hull_P @ T_WP[:3, :3].T + T_WP[:3, 3]
         poly = _ccw(hull_W[:, :2])
-        inter = intersect_convex(poly, _ccw(table))
-        a_i = polygon_area(inter) if len(inter) >= 3 else 0.0
+        _, a_i = intersect_convex([poly, table])
         a_h, a_t = polygon_area(poly), polygon_area(_ccw(table))
         out["hull_iou"] = a_i / max(a_h + a_t - a_i, 1e-12)
         out["hull_m2"] = a_h
         centre = hull_W.mean(axis=0)
     else:
         centre = T_WP[:3, 3]
-    inside = bool(polygon_area(intersect_convex(_ccw(table), _ccw(_square(centre[:2], 0.01)))) > 0)
+    inside = intersect_convex([table, _square(centre[:2], 0.01)])[1] > 0
     out["table_picked"] = bool(out["normal_err_deg"] < 5.0 and abs(centre[2] - height) < 0.03 and inside)
     return out
 

@@ -17,7 +17,6 @@ import argparse
 import json
 import math
 import os
-import queue
 import struct
 import subprocess
 import sys
@@ -43,8 +42,7 @@ def worker(args: argparse.Namespace) -> None:
     conf = make_config(listen=[f"tcp/127.0.0.1:{args.port}"],
                        connect=[f"tcp/127.0.0.1:{p}" for p in args.connect], multicast=False)
     session = open_session(conf)
-    events: queue.SimpleQueue = queue.SimpleQueue()
-    net = PeerNetwork(session, "bench", args.id, events)
+    net = PeerNetwork(session, "bench", args.id)
     coord = CoordinationLoop(net, "collaboration", keep_avatars=False)
     T_SP = se3(rot_y(0.3), np.array([0.1, -0.2, 1.0]))
     coord.set_local(LocalState(T_SP=T_SP, hull_xz=np.array([[-0.5, -0.4], [0.5, -0.4], [0.5, 0.4], [-0.5, 0.4]]),

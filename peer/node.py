@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import queue
 import signal
 import sys
 import threading
@@ -37,7 +36,7 @@ from shared.datasets import Intrinsics, open_source, read_groundtruth
 from shared.errors import UserError
 from shared.geometry import camera_in_shared, inv_se3, polygon_area, to_pq
 from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import Pose, check_id
+from shared.protocol import Pose, check_id, check_room
 
 log = logging.getLogger("coplanar.peer")
 
@@ -214,7 +213,7 @@ class PeerProcess:
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
         self.peer_id = check_id(args.id, "peer id")
-        self.room = check_id(args.room, "room")
+        self.room = check_room(args.room)
         # Depth is read only where it is used: the groundtruth tracker's plane and the live AR
         # view's oracle occlusion (a depth worker replaces the latter with --depth-model).
         needs_depth = args.tracker == "groundtruth" or (args.ar_video is not None and args.depth_model is None)
@@ -260,10 +259,9 @@ class PeerProcess:
         args = self.args
         session = open_session(config_from_args(args))
         t_open = time.time()
-        events: queue.SimpleQueue = queue.SimpleQueue()
         recorder = None
         try:
-            net = PeerNetwork(session, self.room, self.peer_id, events)
+            net = PeerNetwork(session, self.room, self.peer_id)
             # Per-pose records are for --stats-json only: a live session of hours must not grow.
             coord = CoordinationLoop(net, args.mode, t_open=t_open, keep_avatars=args.stats_json is not None)
             if args.record is not None:
@@ -273,6 +271,11 @@ class PeerProcess:
 
                 self.depth = DepthClient(session, args.depth_model, peer=self.peer_id,
                                          recorder=None if recorder is None else recorder[0])
+            # Never silent, not even before the first frame: the source and tracker are starting.
+            coord.set_local(LocalState(
+                T_SP=None, hull_xz=np.zeros((0, 2)), hull_inliers=0, hull_rms=0.0, hull_version=0, state="init",
+                fps=0.0, scaled=False, scale=None, reason="starting",
+                detail=f"starting: reading {self.args.source} and starting the {self.tracker.name} tracker"[:200]))
             coord.start()
             try:
                 self._loop(net, coord)
@@ -558,7 +561,7 @@ def run(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     try:
         check_id(args.id, "peer id")
-        check_id(args.room, "room")
+        check_room(args.room)
         if args.depth_model is not None:
             check_id(args.depth_model, "depth model")
     except ValueError as exc:

@@ -27,7 +27,7 @@ import zenoh.ext
 
 from shared.errors import UserError
 from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import check_id, key_alive_all, key_room_all
+from shared.protocol import check_room, key_alive_all, key_room_all
 from shared.recording import SessionWriter
 
 DEPTH_ALL = "coplanar/depth/**"
@@ -66,7 +66,7 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        room = check_id(args.room, "room")
+        room = check_room(args.room)
     except ValueError as exc:
         raise UserError(f"{exc}; pass a valid --room") from None
     rotate_bytes = None if args.rotate_mb is None else int(args.rotate_mb * 1e6)
