@@ -326,7 +326,20 @@ MESSAGES: dict[str, MessageSpec] = {spec.name: spec for spec in (
     MessageSpec("DepthError", 4096, (_V, Field("error", {"type": "string"}))),
 )}
 
+# A later, optional addition (PROTOCOL.md "Previews"): a peer's small JPEG of its AR view, sent
+# only with `coplanar peer --preview HZ`. Peers neither send nor subscribe to it by default; a
+# dashboard, a recorder and Foxglove read it. It is described like the others but kept out of
+# MESSAGES, whose entries are the messages every peer exchanges (and the protocol tests' table).
+MAX_PREVIEW_SIDE = 640
+PREVIEW = MessageSpec("Preview", 64 * 1024, (
+    _V, Field("peer", _ID), Field("seq", _UINT), Field("t", _NUM), Field("enc", {"enum": ["jpeg"]}),
+    Field("w", _UINT), Field("h", _UINT),
+    Field("img", {"type": "string", "contentEncoding": "base64", "description": "msgpack bin, a JPEG"},
+          budget=64 * 1024),
+))
+
 MAX_BYTES: dict[str, int] = {name: spec.max_bytes for name, spec in MESSAGES.items()}
+MAX_BYTES[PREVIEW.name] = PREVIEW.max_bytes
 
 
 def _read_specs(type_name: str) -> tuple[MessageSpec, ...]:
@@ -808,19 +821,61 @@ def decode_depth_reply(data: bytes) -> DepthReply | DepthError:
     return DepthReply._from_map(m)
 
 
+@dataclass(frozen=True, slots=True)
+class Preview:
+    """A thumbnail of `peer`'s AR view (optional, `coplanar peer --preview HZ`): a JPEG of w×h pixels.
+
+    64 KiB at most, sides at most MAX_PREVIEW_SIDE; the image bytes are not decoded here (a
+    reader that shows them decodes them with its own limits).
+    """
+
+    TYPE: ClassVar[str] = "Preview"
+    peer: str
+    seq: int
+    t: float
+    w: int
+    h: int
+    img: bytes
+    enc: str = "jpeg"
+
+    def encode(self) -> bytes:
+        return encode_fields(PREVIEW, {"peer": self.peer, "seq": int(self.seq), "t": float(self.t), "enc": self.enc,
+                                       "w": int(self.w), "h": int(self.h), "img": bytes(self.img)})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Preview:
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ProtocolError("Preview payload must be bytes")
+        data = bytes(data)
+        if len(data) > PREVIEW.max_bytes:  # below _SMALL_PAYLOAD: always unpacked whole
+            raise ProtocolError(f"Preview payload of {len(data)} bytes exceeds {PREVIEW.max_bytes}")
+        m = _check_required(_unpack_small(data, cls.TYPE), PREVIEW)
+        return cls(
+            peer=_ident(_require(m, "peer"), "'peer'"),
+            seq=_int(m, "seq", 0),
+            t=_float(m, "t"),
+            w=_int(m, "w", 1, MAX_PREVIEW_SIDE),
+            h=_int(m, "h", 1, MAX_PREVIEW_SIDE),
+            img=_bytes(m, "img"),
+            enc=_enum(m, "enc", ("jpeg",)),
+        )
+
+
 # ----------------------------------------------------------------------------- key expressions
 
 PREFIX = "coplanar"
-TOPICS = ("alive", "pose", "hull", "status", "seats", "intersection", "depth")
+TOPICS = ("alive", "pose", "hull", "status", "preview", "seats", "intersection", "depth")
 MESSAGE_CLASSES: dict[str, type] = {
     "pose": Pose,
     "hull": Hull,
     "status": Status,
     "seats": Seats,
     "intersection": Intersection,
+    "preview": Preview,
 }
 
 
+PEER_TOPICS = ("pose", "hull", "status", "preview")  # coplanar/<room>/peer/<peer>/<topic>
 RESERVED_ROOMS = frozenset({"depth"})  # coplanar/depth/<model> is the depth service, not a room
 RESERVED_WORKER_IDS = frozenset({"reply"})  # coplanar/depth/<model>/reply: recorded depth replies
 
@@ -878,9 +933,13 @@ def key_status(room: str, peer: str) -> str:
     return f"{PREFIX}/{check_room(room)}/peer/{check_id(peer, 'peer id')}/status"
 
 
+def key_preview(room: str, peer: str) -> str:
+    return f"{PREFIX}/{check_room(room)}/peer/{check_id(peer, 'peer id')}/preview"
+
+
 def key_peer_all(room: str, topic: str) -> str:
-    if topic not in ("pose", "hull", "status"):
-        raise ValueError(f"per-peer topic must be pose, hull or status, not {topic!r}")
+    if topic not in PEER_TOPICS:
+        raise ValueError(f"per-peer topic must be one of {', '.join(PEER_TOPICS)}, not {topic!r}")
     return f"{PREFIX}/{check_room(room)}/peer/*/{topic}"
 
 
@@ -940,7 +999,7 @@ def parse_key(key: str) -> ParsedKey:
         return ParsedKey(room, None, parts[2])
     if len(parts) == 4 and parts[2] == "alive" and _ID_RE.match(parts[3]):
         return ParsedKey(room, parts[3], "alive")
-    if len(parts) == 5 and parts[2] == "peer" and _ID_RE.match(parts[3]) and parts[4] in ("pose", "hull", "status"):
+    if len(parts) == 5 and parts[2] == "peer" and _ID_RE.match(parts[3]) and parts[4] in PEER_TOPICS:
         return ParsedKey(room, parts[3], parts[4])
     raise ProtocolError(f"not a coplanar key: {key!r}")
 
@@ -974,6 +1033,7 @@ SCHEMAS: dict[str, dict] = {
        for name in ("Pose", "Hull", "Status", "Seats", "Intersection", "DepthRequest")},
     # The reply channel carries a DepthReply or its error form.
     "coplanar.DepthReply": _either_schema("coplanar.DepthReply", MESSAGES["DepthReply"], MESSAGES["DepthError"]),
+    "coplanar.Preview": json_schema(PREVIEW),
 }
 
 TOPIC_SCHEMA: dict[str, str] = {
@@ -982,4 +1042,5 @@ TOPIC_SCHEMA: dict[str, str] = {
     "status": "coplanar.Status",
     "seats": "coplanar.Seats",
     "intersection": "coplanar.Intersection",
+    "preview": "coplanar.Preview",
 }
