@@ -37,6 +37,7 @@ from shared.errors import UserError
 from shared.geometry import camera_in_shared, inv_se3, polygon_area, to_pq
 from shared.net import add_zenoh_arguments, config_from_args, open_session
 from shared.protocol import Pose, check_id, check_room
+from view.ar import add_view_arguments, open_ar_view
 
 log = logging.getLogger("coplanar.peer")
 
@@ -216,7 +217,8 @@ class PeerProcess:
         self.room = check_room(args.room)
         # Depth is read only where it is used: the groundtruth tracker's plane and the live AR
         # view's oracle occlusion (a depth worker replaces the latter with --depth-model).
-        needs_depth = args.tracker == "groundtruth" or (args.ar_video is not None and args.depth_model is None)
+        wants_ar = args.ar_video is not None or args.view is not None or bool(args.preview)  # --view: view/ar.py
+        needs_depth = args.tracker == "groundtruth" or (wants_ar and args.depth_model is None)
         self.source = open_source(args.source, args.camera, with_depth=needs_depth)
         self.intrinsics = self.source.intrinsics
         root = Path(args.source)
@@ -243,6 +245,7 @@ class PeerProcess:
         self.wall_s = 0.0
         self.renderer: ARRenderer | None = None
         self.depth = None  # DepthClient with --depth-model
+        self.view = None  # view.ar.ARView with --view/--preview: the AR frames go there live
         self.reestimate = threading.Event()  # set by SIGUSR1: the user forces a new table estimate
         self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
         self._status: tuple[str | None, str | None] = (None, None)  # (reason, sentence) of the last frame
@@ -271,6 +274,7 @@ class PeerProcess:
 
                 self.depth = DepthClient(session, args.depth_model, peer=self.peer_id,
                                          recorder=None if recorder is None else recorder[0])
+            self.view = open_ar_view(args, session, self.room, self.peer_id)
             # Never silent, not even before the first frame: the source and tracker are starting.
             coord.set_local(LocalState(
                 T_SP=None, hull_xz=np.zeros((0, 2)), hull_inliers=0, hull_rms=0.0, hull_version=0, state="init",
@@ -286,6 +290,8 @@ class PeerProcess:
                     self._write_stats(args.stats_json, coord)
                 net.close()
         finally:
+            if self.view is not None:
+                self.view.close()
             if self.depth is not None:
                 self.depth.close()
             if recorder is not None:
@@ -406,11 +412,16 @@ class PeerProcess:
                                          "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
                                          "scaled": bool(self.tracker.scaled),
                                          "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
-                if args.ar_video is not None:
-                    if video is None:
-                        video = _open_video(args.ar_video, frame.image.shape[1], frame.image.shape[0],
-                                            self.intrinsics.fps or 30.0)
-                    video.write(self._ar_frame(frame, tr, coord))
+                # The live view takes a frame only while a page is open or a preview is due.
+                if args.ar_video is not None or (self.view is not None and self.view.wanted):
+                    image = self._ar_frame(frame, tr, coord)
+                    if args.ar_video is not None:
+                        if video is None:
+                            video = _open_video(args.ar_video, frame.image.shape[1], frame.image.shape[0],
+                                                self.intrinsics.fps or 30.0)
+                        video.write(image)
+                    if self.view is not None:
+                        self.view.submit(image, t_send)
         finally:
             self.wall_s = time.monotonic() - t_start
             if video is not None:
@@ -553,6 +564,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     parser.add_argument("--mode", choices=("classroom", "collaboration"), default="collaboration",
                         help="classroom: everyone on one side; collaboration: seats around the table (default)")
+    add_view_arguments(parser)
     add_zenoh_arguments(parser)
 
 
