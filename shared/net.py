@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import socket
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from shared.procs import wait_until
 # A SIGKILLed peer's sockets close at once, but a silent loss (Wi-Fi, power) is only
 # noticed when the link lease runs out; 10 s by default is too slow for leader takeover.
 DEFAULT_LEASE_MS = 3000
+CONFIG_FILE_META = "coplanar_config_file"
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,6 +75,9 @@ def make_config(
             conf = zenoh.Config.from_file(str(path))
         except Exception as exc:  # zenoh raises its own error type with the parser message
             raise UserError(f"zenoh config file {path} is not valid json5 zenoh config ({exc}); fix the file") from exc
+        if json.loads(conf.get_json("metadata")) is None:
+            # open_session names the file when the link is refused; a zenoh.Config holds no other attribute.
+            conf.insert_json5("metadata", json.dumps({CONFIG_FILE_META: str(path)}))
     else:
         conf = zenoh.Config()
     if mode is None and config_file is None:
@@ -105,9 +110,30 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise UserError(
-            f"could not open a zenoh session ({exc}); check the --listen/--connect endpoints and that ports are free"
-        ) from exc
+        raise UserError(_open_failure(conf, exc)) from None
+
+
+def _open_failure(conf: zenoh.Config, exc: Exception) -> str:
+    """One sentence for a session that did not open; for a client of a router, naming the config and the causes."""
+    # zenoh appends the Rust source location ("at /root/.cargo/…/orchestrator.rs:388."): noise to a user.
+    exc = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()
+    meta = json.loads(conf.get_json("metadata")) or {}
+    source = meta.get(CONFIG_FILE_META) if isinstance(meta, dict) else None
+    mode = json.loads(conf.get_json("mode"))
+    if mode == "client":
+        endpoints = json.loads(conf.get_json("connect/endpoints"))
+        if isinstance(endpoints, dict):
+            endpoints = endpoints.get("client", [])
+        tls = json.loads(conf.get_json("transport/link/tls/root_ca_certificate")) is not None or \
+            json.loads(conf.get_json("transport/link/tls/root_ca_certificate_base64")) is not None
+        where = f"the router at {', '.join(endpoints) or '(no --connect endpoint)'}"
+        how = f"with {source}" if source else "with the --connect flags"
+        cause = ("the router refused the link or is not running: check that it runs, and that this config's "
+                 "certificate, CA and password come from the router's coplanar keys folder"
+                 if tls else "check that the router runs and the endpoint is right")
+        return f"could not connect to {where} {how} ({exc}): {cause}"
+    return (f"could not open a zenoh session{' with ' + source if source else ''} ({exc}); check the "
+            "--listen/--connect endpoints and that ports are free")
 
 
 def loopback_config(port: int, connect_ports: list[int] | tuple[int, ...] = ()) -> zenoh.Config:

@@ -1,0 +1,244 @@
+"""`coplanar router`: the room's Zenoh router, in Python (zenoh-python opens one in mode "router").
+
+`--config DIR/router.json5` (from `coplanar keys`) gives mTLS, usrpwd and the roster's
+access-control list; `--listen tcp/0.0.0.0:7447` alone is a quick plain router for one LAN
+or a test, with nobody authenticated and nothing denied.
+
+Denials: zenoh-python has no hook for the ACL's decisions and the PyPI wheel exposes no
+drop statistics (its admin space has no metrics). Zenoh does log every decision, at trace
+level, from `zenoh::net::routing::interceptor::access_control`, naming the session id,
+its authenticated subject (certificate CN and user name) and the key. So this process
+sends Zenoh's own log (the Rust side writes it to file descriptor 1) into a pipe, counts the
+"is unauthorized" lines per identity, logs a denial once per identity per minute, and
+passes every other log line on to the real stderr. The cost: zenoh formats a trace line
+for every message the ACL checks, allowed ones too; `--no-deny-count` turns this off
+(bench_router.py measures both).
+A link whose credentials match no subject at all gets the default deny without a trace
+line per message (zenoh logs that once, at info, when the link opens); such a link is
+counted once, as "unmatched", when it opens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import logging
+import os
+import re
+import signal
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+from shared.errors import UserError
+
+log = logging.getLogger("coplanar.router")
+
+DENY_LOG_PERIOD_S = 60.0
+ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
+PIPE_BYTES = 1 << 20  # zenoh's threads block when the pipe is full; a large one rides out a slow reader
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_DENIED = re.compile(r"(?:Using cached result: )?(?P<zid>[0-9a-f]+)(?: on (?P<subject>\S+))? is unauthorized to "
+                     r"(?P<action>.+?) \((?P<flow>ingress|egress)\) on (?P<key>\S+)")
+_CN = re.compile(r"CertCommonName\(([^)]*)\)")
+_USER = re.compile(r"Username\(([^)]*)\)")
+_UNMATCHED = re.compile(r"(?P<zid>[0-9a-f]+) did not match any configured ACL subject")
+_CACHING = re.compile(r"caching permissions for `(?P<key>[^`]*)`")
+_THREAD = re.compile(r"ThreadId\((\d+)\)")
+
+
+class DenialCounter:
+    """Counts the ACL's denials per identity from Zenoh's log lines; logs each identity at most once a minute."""
+
+    def __init__(self, period_s: float = DENY_LOG_PERIOD_S, emit=None) -> None:
+        self.period_s = period_s
+        self.counts: dict[str, int] = defaultdict(int)
+        self.examples: dict[str, str] = {}
+        self._who: dict[str, str] = {}  # zid -> identity, learned from the uncached lines that name the subject
+        # thread -> key whose permissions that thread is computing: zenoh evaluates all nine actions
+        # for a key the first time it sees it (lines that say "unauthorized" for actions nobody tried),
+        # so those lines teach who a session is but are not denials.
+        self._caching: dict[str, str] = {}
+        self._logged: dict[str, float] = {}
+        self._lock = threading.Lock()
+        self._emit = emit or (lambda msg: log.warning("%s", msg))
+
+    def feed(self, line: str) -> bool:
+        """Take one log line; True when it was an ACL line (counted or not), False for anything else."""
+        line = _ANSI.sub("", line)
+        if ACL_TARGET not in line:
+            return False
+        thread_m = _THREAD.search(line)
+        thread = thread_m[1] if thread_m else ""
+        c = _CACHING.search(line)
+        if c is not None:
+            self._caching[thread] = c["key"]
+            return True
+        m = _DENIED.search(line)
+        if m is None:
+            subject = re.search(r"(?P<zid>[0-9a-f]+) on (?P<subject>\S+) is authorized", line)
+            if subject is not None:
+                self._learn(subject["zid"], subject["subject"])
+            u = _UNMATCHED.search(line)
+            if u is not None:
+                self._count(f"unmatched:{u['zid'][:8]}", "a link whose certificate and user name match no identity "
+                                                          "of the roster (every message it sends is denied)")
+            return True
+        zid = m["zid"]
+        if m["subject"]:
+            self._learn(zid, m["subject"])
+            if self._caching.get(thread) == m["key"]:
+                return True  # an evaluation for the cache, not a message
+        self._count(self._who.get(zid, zid[:8]), f"{m['action'].lower()} ({m['flow']}) on {m['key']}")
+        return True
+
+    def _learn(self, zid: str, subject: str) -> None:
+        if zid not in self._who:
+            cn, user = _CN.search(subject), _USER.search(subject)
+            self._who[zid] = (cn or user)[1] if (cn or user) else zid[:8]
+
+    def _count(self, who: str, what: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts[who] += 1
+            self.examples[who] = what
+            last = self._logged.get(who)
+            due = last is None or now - last >= self.period_s
+            if due:
+                self._logged[who] = now
+            n = self.counts[who]
+        if due:
+            self._emit(f"denied {who}: {what} ({n} denial{'s' if n != 1 else ''} of {who} so far; "
+                       f"further ones are counted and logged again in a minute)")
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)
+
+
+def capture_zenoh_log(counter: DenialCounter | None, base_level: str) -> None:
+    """Route Zenoh's log through a pipe into `counter`; Python's own stdout and stderr stay where they were.
+
+    Zenoh's Rust logger writes to file descriptor 1 (stdout). This must run before that logger
+    starts (init_log_from_env_or), once per process.
+    """
+    directives = base_level
+    if counter is not None:
+        directives += f",{ACL_TARGET}=trace"
+    os.environ["RUST_LOG"] = directives
+    import zenoh
+
+    if counter is None:
+        zenoh.init_log_from_env_or(base_level)
+        return
+    sys.stdout.flush()
+    real = os.dup(1)
+    r, w = os.pipe()
+    try:
+        fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except OSError:
+        pass  # the default 64 KiB still works, only with less slack
+    os.dup2(w, 1)
+    os.close(w)
+    sys.stdout = os.fdopen(real, "w", buffering=1)
+    out = sys.stdout
+
+    def pump() -> None:
+        with os.fdopen(r, "r", errors="replace") as lines:
+            for line in lines:
+                if not counter.feed(line):
+                    out.write(line)
+
+    threading.Thread(target=pump, name="zenoh-log", daemon=True).start()
+    zenoh.init_log_from_env_or(base_level)
+
+
+def build_config(config: Path | None, listen: list[str], lease_ms: int | None):
+    """The router's zenoh.Config: the file (its dictionary_file resolved next to it) with the flags on top."""
+    import zenoh
+
+    if config is None and not listen:
+        raise UserError("the router needs --config DIR/router.json5 (from coplanar keys) or --listen ENDPOINT")
+    if config is not None:
+        path = Path(config)
+        if not path.is_file():
+            raise UserError(f"router config {path} does not exist; run coplanar keys ROOM --peers … --out DIR "
+                            "and pass DIR/router.json5")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except Exception as exc:
+            raise UserError(f"router config {path} is not a valid zenoh config ({exc}); regenerate it with "
+                            "coplanar keys") from None
+        dictionary = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+        if dictionary:
+            full = Path(dictionary) if Path(dictionary).is_absolute() else path.parent / dictionary
+            if not full.is_file():
+                raise UserError(f"the usrpwd dictionary {full} named by {path} does not exist; keep it next to "
+                                "router.json5 or regenerate the folder with coplanar keys")
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(full.resolve())))
+    else:
+        conf = zenoh.Config()
+        # A quick plain router: devices dial it explicitly, nothing to scout for.
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("timestamping/enabled", "true")
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    return conf
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, metavar="FILE",
+                        help="router.json5 from coplanar keys: mTLS, usrpwd and the room's access-control list")
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; overrides the config's)")
+    parser.add_argument("--lease-ms", type=int, default=None,
+                        help="the router's link lease: how fast devices notice that the router is gone")
+    parser.add_argument("--no-deny-count", action="store_true",
+                        help="do not count and log ACL denials (saves the router formatting a log line per message)")
+    parser.add_argument("--stats-json", type=Path, help="write the denial counts to this JSON when stopping")
+    parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.WARNING),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    conf = build_config(args.config, list(args.listen), args.lease_ms)
+    acl = json.loads(conf.get_json("access_control/enabled")) is True
+    counter = DenialCounter() if acl and not args.no_deny_count else None
+    capture_zenoh_log(counter, "warn" if str(args.log_level).upper() != "DEBUG" else "info")
+    import zenoh
+
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda _s, _f: stop.set())
+    try:
+        session = zenoh.open(conf)
+    except Exception as exc:
+        raise UserError(f"could not start the router ({exc}); check that the --listen/config endpoints name "
+                        "this machine's addresses and that the port is free") from None
+    try:
+        endpoints = json.loads(conf.get_json("listen/endpoints"))
+        if isinstance(endpoints, dict):  # zenoh's default: one list per mode
+            endpoints = endpoints.get("router", [])
+        subjects = json.loads(conf.get_json("access_control/subjects")) or []
+        what = f"access control for {len(subjects)} identities" if acl else "no access control"
+        print(f"coplanar router {session.info.zid()} listening on {', '.join(map(str, endpoints))}, {what}",
+              flush=True)
+        stop.wait()
+    finally:
+        session.close()
+        if counter is not None:
+            counts = counter.snapshot()
+            if counts:
+                print("denials: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), flush=True)
+        if args.stats_json is not None:
+            args.stats_json.write_text(json.dumps({"denials": counter.snapshot() if counter else None,
+                                                   "examples": dict(counter.examples) if counter else None},
+                                                  indent=2) + "\n")
+    return 0
