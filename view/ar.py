@@ -15,6 +15,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 
 import cv2
 import numpy as np
@@ -60,6 +61,7 @@ class ARView:
         self.frames_sent = 0
         self.previews_sent = 0
         self.encode_s = 0.0
+        self.compose_s: deque = deque(maxlen=300)
         self._cond = threading.Condition()
         self._slot: tuple[np.ndarray, float] | None = None
         self._stopped = False
@@ -70,7 +72,7 @@ class ARView:
             from view.web import WebServer
 
             self.web = WebServer("ar", host, port, title=f"coplanar · {peer}'s AR view",
-                                 state_json=lambda: json.dumps({"peer": peer, "frames": self.frames_sent}))
+                                 state_json=self._state_json)
             try:
                 self.web.start()
             except OSError as exc:
@@ -86,6 +88,11 @@ class ARView:
         self._thread = threading.Thread(target=self._run, name=f"ar-view-{peer}", daemon=True)
         self._thread.start()
 
+    def _state_json(self) -> str:
+        compose = sorted(self.compose_s)
+        return json.dumps({"peer": self.peer, "frames": self.frames_sent, "previews": self.previews_sent,
+                           "compose_ms_p50": 1e3 * compose[len(compose) // 2] if compose else None})
+
     @property
     def wanted(self) -> bool:
         """Whether a frame is worth composing now: a page is open or a preview is due."""
@@ -94,10 +101,16 @@ class ARView:
         return self.preview_hz is not None and time.monotonic() - self._last_preview >= 1.0 / self.preview_hz
 
     def submit(self, image: np.ndarray, t: float | None = None) -> None:
-        """The newest AR frame (BGR), `t` the time of the frame it shows (default: now)."""
+        """The newest AR frame (BGR), `t` the time of the camera frame it shows (default: now).
+
+        Pages get the time of the hand-over (so they show how far the stream is behind the composed
+        frame); how long composing took after `t` is kept in `compose_s`, the peer's own cost."""
+        now = time.time()
         with self._cond:
-            self._slot = (image, time.time() if t is None else float(t))
+            self._slot = (image, now)
             self.frames_in += 1
+            if t is not None:
+                self.compose_s.append(now - float(t))
             self._cond.notify()
 
     def _run(self) -> None:
