@@ -13,6 +13,15 @@ changes, does the leader's work and sends Status at 1 Hz and whenever the frame 
 `reason` changes. The frame loop hands it its state through the same inbox (`set_local`,
 one slot: the newest replaces the previous) and reads its results as immutable snapshots
 (`shared_frame` — seat, n, θ, leader and intersection together — and `avatars`).
+
+Behind a router (devices are Zenoh clients) a dead router and dead peers look the same:
+every token gets a DELETE. So a DELETE that arrives while this session has lost its only
+router is held, not acted on: the peers keep their seats, the leader stays the leader,
+and once the session has reconnected (zenoh retries by itself; the tokens and subscribers
+come back with it) a held peer whose token has not come back within RECONCILE_S is let go.
+A client's own token comes back to it through the router, so its DELETE says the same: our
+link is gone. Every DELETE waits GONE_GRACE_S before it is told apart, because it can arrive
+before the session's own view of its links has changed.
 """
 
 from __future__ import annotations
@@ -60,6 +69,12 @@ log = logging.getLogger("coplanar.peer")
 # before it acts as leader itself, so a joiner with the smallest id adopts the seats that
 # already exist instead of publishing its own lonely assignment first.
 SETTLE_S = 0.3
+# After a lost router link is back: how long a held peer's token may take to reappear before
+# that peer counts as gone (tokens came back within 0.1 s of reconnecting on loopback).
+RECONCILE_S = 2.0
+# A DELETE can reach the coordination thread before zenoh has dropped the lost router from
+# its session info, so a DELETE waits this long before it is told apart (peer gone, or our link).
+GONE_GRACE_S = 0.1
 STATUS_PERIOD_S = 1.0
 REJECT_LOG_PERIOD_S = 60.0
 MAX_SAMPLES = 100_000  # latency / interval samples kept per sender
@@ -281,6 +296,7 @@ class PeerNetwork:
         self.inbox = inbox
         self._leader_pubs: tuple | None = None
         self._own_pose_key = key_pose(room, peer_id)
+        self._had_router = bool(session.info.routers_zid())
         self.token = session.liveliness().declare_token(key_alive(room, peer_id))
         # Poses are the hot path: express (no batching delay), and a stale one is worth nothing.
         self.pose_pub = session.declare_publisher(
@@ -336,6 +352,17 @@ class PeerNetwork:
             self.inbox.put_rejected(key, str(exc), now)
             return
         self.inbox.put_alive(peer, sample.kind == zenoh.SampleKind.PUT, now)
+
+    # --- the links ------------------------------------------------------------------------------
+    def isolated(self) -> bool:
+        """True while this session, which had a router, has neither a router nor a direct peer.
+
+        Then every other token's DELETE is this session's own loss, not the peers' (any thread).
+        """
+        if self.session.info.routers_zid():
+            self._had_router = True
+            return False
+        return self._had_router and not self.session.info.peers_zid()
 
     # --- publishing (any thread) -------------------------------------------------------------
     def put_pose(self, pose: Pose) -> None:
@@ -413,6 +440,10 @@ class CoordinationLoop(threading.Thread):
         self._last_pose_seq: dict[str, int] = {}
         self._mapper: AvatarMapper | None = None
         self._mapper_key: tuple | None = None
+        self._held: set[str] = set()  # peers whose DELETE came while this session had lost its router
+        self._pending_gone: dict[str, float] = {}  # peer -> monotonic time of a DELETE not yet told apart
+        self._own_gone = False  # our own token was deleted: our link to the router is gone
+        self._relinked_at: float | None = None  # when the router was back, while peers are held
 
     # --- the frame loop's side -------------------------------------------------------------
     def set_local(self, local: LocalState) -> None:
@@ -507,6 +538,40 @@ class CoordinationLoop(threading.Thread):
                                        "T_SC": avatar.T_SC.tolist()})
 
     def _on_alive(self, peer: str, alive: bool, t_recv: float) -> None:
+        if peer == self.peer_id:
+            # This peer is live by definition; its own token's DELETE only says its link is gone.
+            self._own_gone = not alive
+            if not alive:
+                return
+        elif alive:
+            self._held.discard(peer)
+            self._pending_gone.pop(peer, None)
+        elif peer in self.coord.live:
+            self._pending_gone.setdefault(peer, time.monotonic())
+            return
+        self._apply_alive(peer, alive, t_recv)
+
+    def _link_lost(self) -> bool:
+        return self._own_gone or self.net.isolated()
+
+    def _settle_gone(self, now: float) -> None:
+        """DELETEs older than GONE_GRACE_S: held while our link is lost, else the peer is gone."""
+        due = [p for p, t in self._pending_gone.items() if time.monotonic() - t >= GONE_GRACE_S]
+        if not due:
+            return
+        lost = self._link_lost()
+        for peer in sorted(due):
+            del self._pending_gone[peer]
+            if lost:
+                # Our own link is gone, not the peer: keep its seat and the leader until the router is back.
+                if not self._held:
+                    log.warning("%s: lost the router; keeping the room as it was until it is back", self.peer_id)
+                self._held.add(peer)
+                self.stats.events.append({"t": now, "kind": "held", "peer": peer})
+            else:
+                self._apply_alive(peer, False, now)
+
+    def _apply_alive(self, peer: str, alive: bool, t_recv: float) -> None:
         live = set(self.coord.live)
         if alive:
             live.add(peer)
@@ -551,7 +616,25 @@ class CoordinationLoop(threading.Thread):
                                         intersection=self.coord.intersection)
 
     # --- periodic work ---------------------------------------------------------------------
+    def _reconcile_held(self, now: float) -> None:
+        """Let go of held peers whose tokens did not come back within RECONCILE_S of the router's return."""
+        if self._link_lost():
+            self._relinked_at = None
+            return
+        if self._relinked_at is None:
+            self._relinked_at = now
+            log.warning("%s: the router is back; waiting %.0f s for %s to reappear", self.peer_id, RECONCILE_S,
+                        ", ".join(sorted(self._held)))
+        elif now - self._relinked_at >= RECONCILE_S:
+            gone, self._held, self._relinked_at = sorted(self._held), set(), None
+            for peer in gone:
+                self._apply_alive(peer, False, now)
+
     def _tick(self, now: float) -> None:
+        if self._pending_gone:
+            self._settle_gone(now)
+        if self._held:
+            self._reconcile_held(now)
         self._count_inbox_losses(now)
         self._publish_hull_if_needed(now)
         settled = now - self.stats.t_open >= SETTLE_S
