@@ -10,6 +10,9 @@ truth (peer/session_eval.py) and writes, under --out:
                                 (drawn after the session from what each peer recorded, at 10 fps)
     topdown.png                 tables, hulls, intersection and users in the shared frame P'
     <user>.json                 each peer's own stats (poses, avatars, timings, plane)
+
+and records the session (`coplanar record`, depth traffic included) to
+recordings/demo-<time>.mcap; `--view PORT` serves the room's live dashboard while it runs.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import numpy as np
 import zenoh.ext as zext
 
 from shared.errors import UserError
-from shared.net import free_port, loopback_config, open_session
+from shared.net import free_port, free_ports, loopback_config, open_session, wait_listening
 from shared.procs import stop_processes
 from shared.protocol import Intersection, ProtocolError, Status, key_intersection, key_peer_all
 
@@ -62,6 +65,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where rendered rooms are kept between runs (default .cache/coplanar/rooms)")
     parser.add_argument("--frames", type=int, help="frames per room (default: enough for --seconds at 30 fps)")
     parser.add_argument("--no-video", action="store_true", help="skip the AR videos (faster)")
+    parser.add_argument("--recording", type=Path,
+                        help="record the session to this .mcap (default recordings/demo-<time>.mcap)")
+    parser.add_argument("--no-record", action="store_true", help="do not record the session")
+    parser.add_argument("--view", type=int, metavar="PORT",
+                        help="serve the room's live dashboard at http://127.0.0.1:PORT/ while the demo runs")
 
 
 def _progress(text: str) -> None:
@@ -138,15 +146,17 @@ class StatusBoard:
             sub.undeclare()
 
 
-def start_peers(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, subprocess.Popen], list[int]]:
-    ports = [free_port() for _ in USERS]
+def start_peers(args, rooms: dict[str, Path], out: Path,
+                connect: tuple[int, ...] = ()) -> tuple[dict[str, subprocess.Popen], list[int]]:
+    """The peers; each also connects to the `connect` ports (the recorder's, the dashboard's)."""
+    ports = [p for p in free_ports(len(USERS) + len(connect)) if p not in connect][:len(USERS)]
     procs = {}
     for i, (user, _, _) in enumerate(USERS):
         cmd = [sys.executable, "-m", "peer", "peer", "--id", user, "--source", str(rooms[user]),
                "--tracker", args.tracker, "--mode", args.mode, "--room", DEMO_ROOM,
                "--duration", str(args.max_seconds + STOP_GRACE_S), "--no-multicast",
                "--listen", f"tcp/127.0.0.1:{ports[i]}", "--stats-json", str(out / f"{user}.json")]
-        for p in ports[:i]:
+        for p in [*connect, *ports[:i]]:
             cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
         if args.tracker == "groundtruth":
             # Ground truth keeps up with the camera's pace (and may replay a short room from its
@@ -171,9 +181,40 @@ def _session_done(board: StatusBoard, t0: float, args) -> bool:
     return now - t0 >= args.seconds and shared_since is not None and now - shared_since >= args.shared_seconds
 
 
+def start_observers(args, out: Path) -> tuple[dict[str, subprocess.Popen], tuple[int, ...]]:
+    """`coplanar record` (with the depth traffic a third party sees) and, with --view, `coplanar view`:
+    Zenoh subscribers like any other, started before the peers and listening, so that the peers
+    connect to them and nothing of the session is missed."""
+    procs, ports = {}, []
+    common = ["--room", DEMO_ROOM, "--no-multicast"]
+    if args.recording is not None:
+        port = free_port()
+        log = open(out / "record.log", "w")
+        procs["record"] = subprocess.Popen([sys.executable, "-m", "peer", "record", str(args.recording), "--depth",
+                                            *common, "--listen", f"tcp/127.0.0.1:{port}"],
+                                           stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        ports.append(port)
+    if args.view is not None:
+        port = free_port()
+        log = open(out / "view.log", "w")
+        procs["view"] = subprocess.Popen([sys.executable, "-m", "peer", "view", *common, "--port", str(args.view),
+                                          "--listen", f"tcp/127.0.0.1:{port}"], stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        ports.append(port)
+    for name, port in zip(procs, ports, strict=True):
+        if not wait_listening(port, timeout=30.0):
+            stop_processes(procs.values(), timeout=10)
+            raise UserError(f"coplanar {name} did not start; see {out / (name + '.log')}")
+    if args.view is not None:
+        _progress(f"demo: the room's live dashboard is at http://127.0.0.1:{args.view}/")
+    return procs, tuple(ports)
+
+
 def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict], float]:
     """Run the peers for --seconds, stop them together; (stats per user, wall time of the stop)."""
-    procs, ports = start_peers(args, rooms, out)
+    observers, observer_ports = start_observers(args, out)
+    procs, ports = start_peers(args, rooms, out, observer_ports)
     session = open_session(loopback_config(free_port(), ports))
     board = StatusBoard(session)
     t0 = time.monotonic()
@@ -194,6 +235,10 @@ def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        # The recorder and the dashboard outlive the peers by a moment, so the last tokens' DELETEs
+        # are recorded; SIGTERM makes the recorder finish its file.
+        time.sleep(0.3)
+        stop_processes(observers.values(), timeout=30)
         board.close()
         session.close()
     failed = [u for u, p in procs.items() if p.returncode != 0]
@@ -402,6 +447,12 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--max-seconds ({args.max_seconds:g}) must be at least --seconds ({args.seconds:g})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.no_record:
+        args.recording = None
+    elif args.recording is None:
+        args.recording = Path("recordings") / f"demo-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    if args.recording is not None:
+        args.recording.parent.mkdir(parents=True, exist_ok=True)
     frames = args.frames or int(math.ceil(args.seconds * FPS)) + 30
     _progress(f"demo: rooms ({frames} frames each) in {args.cache}")
     rooms = render_rooms(Path(args.cache), frames)
@@ -422,4 +473,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_video:
         written += render_ar_videos(stats, rooms, out, at)
     _progress(f"demo: wrote {', '.join(str(w) for w in written)}")
+    if args.recording is not None and args.recording.is_file():
+        rec = args.recording
+        print()
+        print(f"the session is recorded in {rec}; look at it with:")
+        print(f"  coplanar inspect {rec}")
+        # Explicit endpoints: multicast scouting does not work in every container or Wi-Fi.
+        print(f"  coplanar view --room {DEMO_ROOM} --port 8080 --no-multicast --listen tcp/127.0.0.1:7450 &"
+              "   # then open http://127.0.0.1:8080/")
+        print(f"  coplanar replay {rec} --no-multicast --connect tcp/127.0.0.1:7450   # republished with its timing")
     return 0
