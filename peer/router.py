@@ -5,17 +5,19 @@ access-control list; `--listen tcp/0.0.0.0:7447` alone is a quick plain router f
 or a test, with nobody authenticated and nothing denied.
 
 Denials: zenoh-python has no hook for the ACL's decisions and the PyPI wheel exposes no
-drop statistics (its admin space has no metrics). Zenoh does log every decision, at trace
-level, from `zenoh::net::routing::interceptor::access_control`, naming the session id,
-its authenticated subject (certificate CN and user name) and the key. So this process
-sends Zenoh's own log (the Rust side writes it to file descriptor 1) into a pipe, counts the
-"is unauthorized" lines per identity, logs a denial once per identity per minute, and
-passes every other log line on to the real stderr. The cost: zenoh formats a trace line
-for every message the ACL checks, allowed ones too; `--no-deny-count` turns this off
-(bench_router.py measures both).
-A link whose credentials match no subject at all gets the default deny without a trace
-line per message (zenoh logs that once, at info, when the link opens); such a link is
-counted once, as "unmatched", when it opens.
+drop statistics (its admin space has no metrics). What zenoh does is log, at trace level:
+`zenoh::net::routing::interceptor` says "Msg intercepted!" for every message an interceptor
+(here only the ACL) dropped, naming nobody; `…::access_control` logs every decision, allowed
+ones too, naming the session, its subject (certificate CN, user name) and the key. So this
+process sends zenoh's own log (the Rust side writes it to file descriptor 1) into a pipe and
+counts from it, passing every other line on to the real stdout:
+- by default it turns on only the first: every denied message is counted, none is named, and
+  the count is logged at most once a minute. It costs next to nothing (one line per denial);
+- `--deny-detail` turns on the second: denials are counted per identity and logged once per
+  identity per minute, but zenoh then formats a line for every message the ACL checks, which
+  costs the router several times its CPU and, on a loaded machine, poses (bench_router.py).
+A link whose credentials match no subject at all gets the default deny; zenoh logs that once,
+at info, when the link opens, and it is counted once, as "unmatched", in both modes.
 """
 
 from __future__ import annotations
@@ -38,7 +40,9 @@ from shared.errors import UserError
 log = logging.getLogger("coplanar.router")
 
 DENY_LOG_PERIOD_S = 60.0
-ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
+INTERCEPTOR_TARGET = "zenoh::net::routing::interceptor"
+ACL_TARGET = INTERCEPTOR_TARGET + "::access_control"
+ANONYMOUS = "(unnamed)"
 PIPE_BYTES = 1 << 20  # zenoh's threads block when the pipe is full; a large one rides out a slow reader
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _DENIED = re.compile(r"(?:Using cached result: )?(?P<zid>[0-9a-f]+)(?: on (?P<subject>\S+))? is unauthorized to "
@@ -53,8 +57,10 @@ _THREAD = re.compile(r"ThreadId\((\d+)\)")
 class DenialCounter:
     """Counts the ACL's denials per identity from Zenoh's log lines; logs each identity at most once a minute."""
 
-    def __init__(self, period_s: float = DENY_LOG_PERIOD_S, emit=None) -> None:
+    def __init__(self, period_s: float = DENY_LOG_PERIOD_S, emit=None, *, detail: bool = False) -> None:
+        """`detail`: zenoh's per-decision lines are on (count per identity); else only its drop lines."""
         self.period_s = period_s
+        self.detail = detail
         self.counts: dict[str, int] = defaultdict(int)
         self.examples: dict[str, str] = {}
         self._who: dict[str, str] = {}  # zid -> identity, learned from the uncached lines that name the subject
@@ -66,9 +72,23 @@ class DenialCounter:
         self._lock = threading.Lock()
         self._emit = emit or (lambda msg: log.warning("%s", msg))
 
+    def feed_bytes(self, line: bytes) -> bool:
+        """`feed` for a raw line, skipping the allowed-message lines (nearly all of them) without decoding."""
+        if b"Msg intercepted!" in line:
+            if not self.detail:
+                self._count(ANONYMOUS, "a message the access-control list does not allow")
+            return True
+        if b"access_control" not in line:
+            return False
+        if b"is authorized" in line and b"Using cached result" in line:
+            return True  # an allowed message: nothing to count or learn
+        return self.feed(line.decode(errors="replace"))
+
     def feed(self, line: str) -> bool:
         """Take one log line; True when it was an ACL line (counted or not), False for anything else."""
         line = _ANSI.sub("", line)
+        if "Msg intercepted!" in line:
+            return self.feed_bytes(line.encode())
         if ACL_TARGET not in line:
             return False
         thread_m = _THREAD.search(line)
@@ -110,7 +130,10 @@ class DenialCounter:
             if due:
                 self._logged[who] = now
             n = self.counts[who]
-        if due:
+        if due and who == ANONYMOUS:
+            self._emit(f"denied {n} message{'s' if n != 1 else ''} so far, the latest {what} (zenoh names "
+                       "the sender only with --deny-detail; further ones are counted and logged again in a minute)")
+        elif due:
             self._emit(f"denied {who}: {what} ({n} denial{'s' if n != 1 else ''} of {who} so far; "
                        f"further ones are counted and logged again in a minute)")
 
@@ -126,8 +149,14 @@ def capture_zenoh_log(counter: DenialCounter | None, base_level: str) -> None:
     starts (init_log_from_env_or), once per process.
     """
     directives = base_level
-    if counter is not None:
+    if counter is not None and counter.detail:
         directives += f",{ACL_TARGET}=trace"
+    elif counter is not None:
+        # The drop line of the interceptor chain, not its members' own trace lines; info keeps the
+        # ACL's "did not match any subject" line.
+        directives += f",{INTERCEPTOR_TARGET}=trace,{ACL_TARGET}=info" + "".join(
+            f",{INTERCEPTOR_TARGET}::{m}={base_level}" for m in ("authorization", "downsampling", "low_pass",
+                                                                   "qos_overwrite"))
     os.environ["RUST_LOG"] = directives
     import zenoh
 
@@ -147,10 +176,14 @@ def capture_zenoh_log(counter: DenialCounter | None, base_level: str) -> None:
     out = sys.stdout
 
     def pump() -> None:
-        with os.fdopen(r, "r", errors="replace") as lines:
+        # Bytes in large reads: zenoh writes a line for every message the ACL allows, and a slow
+        # reader would stall zenoh's threads on a full pipe.
+        rest = b""
+        while chunk := os.read(r, PIPE_BYTES):
+            *lines, rest = (rest + chunk).split(b"\n")
             for line in lines:
-                if not counter.feed(line):
-                    out.write(line)
+                if not counter.feed_bytes(line):
+                    out.write(line.decode(errors="replace") + "\n")
 
     threading.Thread(target=pump, name="zenoh-log", daemon=True).start()
     zenoh.init_log_from_env_or(base_level)
@@ -199,8 +232,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; overrides the config's)")
     parser.add_argument("--lease-ms", type=int, default=None,
                         help="the router's link lease: how fast devices notice that the router is gone")
-    parser.add_argument("--no-deny-count", action="store_true",
-                        help="do not count and log ACL denials (saves the router formatting a log line per message)")
+    parser.add_argument("--deny-detail", action="store_true",
+                        help="count and log ACL denials per identity (zenoh then logs every message the ACL checks: "
+                             "several times the router's CPU)")
+    parser.add_argument("--no-deny-count", action="store_true", help="do not count ACL denials at all")
     parser.add_argument("--stats-json", type=Path, help="write the denial counts to this JSON when stopping")
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
 
@@ -210,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     conf = build_config(args.config, list(args.listen), args.lease_ms)
     acl = json.loads(conf.get_json("access_control/enabled")) is True
-    counter = DenialCounter() if acl and not args.no_deny_count else None
+    counter = DenialCounter(detail=args.deny_detail) if acl and not args.no_deny_count else None
     capture_zenoh_log(counter, "warn" if str(args.log_level).upper() != "DEBUG" else "info")
     import zenoh
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from peer.router import DenialCounter
+from peer.router import ANONYMOUS, DenialCounter
 from shared.net import free_ports, wait_listening
 from shared.procs import stop_processes, wait_until
 from shared.protocol import Pose, key_alive, key_pose
@@ -44,9 +44,9 @@ def keys(tmp_path_factory) -> tuple[Path, int]:
     return out, port
 
 
-def start_router(keys_dir: Path, port: int, stats: Path | None = None) -> subprocess.Popen:
+def start_router(keys_dir: Path, port: int, stats: Path | None = None, *extra: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "peer", "router", "--config", str(keys_dir / "router.json5"),
-           "--listen", f"tls/127.0.0.1:{port}"]
+           "--listen", f"tls/127.0.0.1:{port}", *extra]
     if stats is not None:
         cmd += ["--stats-json", str(stats)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -104,11 +104,12 @@ def test_bad_roster_is_one_sentence(tmp_path):
     assert "listed twice" in result.stderr and result.stderr.count("\n") == 1
 
 
-def test_the_acl_lets_a_peer_speak_only_for_itself(keys, tmp_path):
+@pytest.mark.parametrize("detail", [False, True], ids=["counted", "per-identity"])
+def test_the_acl_lets_a_peer_speak_only_for_itself(keys, tmp_path, detail):
     """alice's credentials on bob's pose key and bob's token: dropped at the router; alice's own traffic flows."""
     out, port = keys
     stats = tmp_path / "router.json"
-    router = start_router(out, port, stats)
+    router = start_router(out, port, stats, *(["--deny-detail"] if detail else []))
     sessions = []
     try:
         alice, carol = client(out, "alice"), client(out, "carol")
@@ -159,9 +160,14 @@ def test_the_acl_lets_a_peer_speak_only_for_itself(keys, tmp_path):
         router.send_signal(signal.SIGTERM)
         _, err = router.communicate(timeout=10)
     counts = json.loads(stats.read_text())["denials"]
-    # Every spoofed put is counted (cached decisions), the token at least once; carol and nobody else denied.
-    assert counts.get("alice", 0) >= 21 and set(counts) == {"alice"}, counts
-    assert err.count("denied alice:") == 1, err  # logged once per identity per minute
+    if detail:
+        # Every spoofed put is counted, and the token; carol and nobody else denied.
+        assert counts.get("alice", 0) >= 22 and set(counts) == {"alice"}, counts
+        assert err.count("denied alice:") == 1, err  # logged once per identity per minute
+    else:
+        # zenoh names nobody at this level: every dropped message is counted, logged once a minute.
+        assert counts.get(ANONYMOUS, 0) >= 22 and set(counts) == {ANONYMOUS}, counts
+        assert err.count("denied 1 message so far") == 1 and err.count("denied") == 1, err
 
 
 def test_refused_links_say_so_naming_the_config(keys, tmp_path):
@@ -210,7 +216,7 @@ def _render(path: Path, name: str) -> None:
 def test_denial_counter_tells_cache_evaluations_from_denials():
     """zenoh evaluates all nine actions when it first caches a key; only the later decisions are messages."""
     logged: list[str] = []
-    c = DenialCounter(period_s=60, emit=logged.append)
+    c = DenialCounter(period_s=60, emit=logged.append, detail=True)
     t = "TRACE rx-0 ThreadId(07) zenoh::net::routing::interceptor::access_control: "
     subject = "Interface(lo)+CertCommonName(alice)+Username(alice)+Transport(Tls)+abc123"
     c.feed(t + "ACL (ingress): caching permissions for `coplanar/r/peer/bob/pose` ...")
@@ -218,11 +224,19 @@ def test_denial_counter_tells_cache_evaluations_from_denials():
     c.feed(t + f"abc123 on {subject} is unauthorized to Reply (ingress) on coplanar/r/peer/bob/pose")
     assert c.snapshot() == {}
     for _ in range(3):
-        c.feed(t + "Using cached result: abc123 is unauthorized to Put (ingress) on coplanar/r/peer/bob/pose")
-    c.feed(t + "Using cached result: abc123 is authorized to Put (ingress) on coplanar/r/peer/alice/pose")
+        c.feed_bytes((t + "Using cached result: abc123 is unauthorized to Put (ingress) on coplanar/r/peer/bob/pose")
+                     .encode())
+    assert c.feed_bytes((t + "Using cached result: abc123 is authorized to Put (ingress) on coplanar/r/peer/alice/pose")
+                        .encode())
     assert c.snapshot() == {"alice": 3} and len(logged) == 1
     assert "put (ingress) on coplanar/r/peer/bob/pose" in logged[0]
     assert not c.feed("WARN zenoh_link_tls::unicast: something else")
+    assert not c.feed_bytes(b"WARN zenoh_link_tls::unicast: something else")
+    assert c.feed_bytes(b"TRACE rx-0 ThreadId(07) zenoh::net::routing::interceptor: Msg intercepted!")
+    assert c.snapshot() == {"alice": 3}  # with the detail on, the drop line would count a denial twice
+    plain = DenialCounter(period_s=60, emit=logged.append)
+    plain.feed_bytes(b"TRACE rx-0 ThreadId(07) zenoh::net::routing::interceptor: Msg intercepted!")
+    assert plain.snapshot() == {ANONYMOUS: 1} and "denied 1 message so far" in logged[-1]
 
 
 def test_acl_rules_per_role():
