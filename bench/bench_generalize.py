@@ -96,15 +96,19 @@ def slam_room(path: Path, paced: bool) -> dict:
             t0 = time.perf_counter()
             r, applied = calibration.track(system, i, fr.image, fr.t)
             ms.append((time.perf_counter() - t0) * 1000.0)
+            T_SC = None if r.T_SC is None else np.asarray(r.T_SC, float)
             if applied:
-                # The map changed units: earlier poses are rescaled for scoring, the plane restarts.
+                # The map changed units after this frame was tracked: every pose so far (this one
+                # too) is brought to metres for scoring, as `coplanar track` writes them; the plane
+                # restarts.
                 poses = [None if T is None else _scaled(T, calibration.scale) for T in poses]
+                T_SC = None if T_SC is None else _scaled(T_SC, calibration.scale)
                 plane.reset()
             if calibration.scale is not None and scaled_at is None:
                 scaled_at = i
             stamps.append(fr.t)
             states.append(r.state)
-            poses.append(None if r.T_SC is None else np.asarray(r.T_SC, float))
+            poses.append(T_SC)
             if r.state == "ok" and system.scale is not None and not applied:
                 plane.update(r.points_S, r.T_SC[:3, 3], prior=calibration.plane)
     finally:
@@ -127,15 +131,14 @@ def slam_room(path: Path, paced: bool) -> dict:
     out["ate_sim3_m"] = ev.ate.rmse
     if scaled_at is None:
         return out
-    metric = [k for k, i in enumerate(ok) if i >= scaled_at]
-    if len(metric) < 10:
-        return out
-    ev_m = evaluate(gt_t, gt, t[metric], T[metric], align="se3")
+    # Metric from calibration on, and (rescaled) before it: the whole run in metres, as
+    # `coplanar track` writes it and bench_slam scores it.
+    ev_m = evaluate(gt_t, gt, t, T, align="se3")
     out["ate_se3_m"] = ev_m.ate.rmse
     out["rpe_trans_m"] = ev_m.rpe_trans.rmse
     out["rpe_rot_deg"] = ev_m.rpe_rot.rmse
     # Scale error: the Sim(3) scale that best maps the metric trajectory onto the truth.
-    out["scale_err"] = float(abs(evaluate(gt_t, gt, t[metric], T[metric], align="sim3").scale - 1.0))
+    out["scale_err"] = float(abs(ev.scale - 1.0))
     # The table: the plane and hull taken to the world with the SE(3) alignment.
     out.update(score_table(plane, ev_m.S[:3, :3], ev_m.S[:3, 3], scene))
     return out

@@ -27,6 +27,7 @@ its height (down), z = x × y into the table; metres. `T_CM` maps M to the camer
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -35,7 +36,7 @@ import numpy as np
 
 # Views of the marker image: widths (px) of the scaled copies, and the simulated tilts
 # (foreshortening factor, direction of the squeeze in degrees).
-VIEW_WIDTHS = (640, 320, 160)
+VIEW_WIDTHS = (640, 320, 200, 130)
 TILTS = ((1.0, 0.0), (2.0, 0.0), (2.0, 90.0), (2.0, 45.0), (2.0, 135.0))
 FRAME_FEATURES = 1500
 VIEW_FEATURES = 350
@@ -43,6 +44,9 @@ MIN_MATCHES = 10  # RANSAC inliers before the (strict) ECC verification
 MIN_CORRELATION = 0.65  # ECC correlation of an accepted alignment
 MIN_SIZE_PX = 24.0  # smaller than this the marker is not worth aligning
 ECC_ITERATIONS = 30
+OUTLINE_MIN_SCORE = 0.25  # correlation of the marker with a quadrilateral before ECC tries it
+OUTLINE_TRIES = 3
+OUTLINE_MIN_CORRELATION = 0.85  # ECC correlation an outline detection needs (features: MIN_CORRELATION)
 TEMPLATE_MAX_PX = 40000  # template pixels (e.g. 230 x 173)
 
 
@@ -182,7 +186,16 @@ class MarkerFinder:
         return sighting
 
     def detect_in(self, gray: np.ndarray) -> MarkerSighting | None:
-        """A fresh detection in an undistorted grey frame (no tracking)."""
+        """A fresh detection in an undistorted grey frame (no tracking): by features, else by
+        the printed sheet's outline."""
+        sighting = self._detect_by_features(gray)
+        if sighting is None:
+            sighting = self._detect_by_outline(gray)
+        if sighting is not None:
+            self.detections += 1
+        return sighting
+
+    def _detect_by_features(self, gray: np.ndarray) -> MarkerSighting | None:
         kps, desc = self.orb.detectAndCompute(gray, None)
         if desc is None or len(kps) < MIN_MATCHES:
             return None
@@ -199,10 +212,64 @@ class MarkerFinder:
             return None
         if H is None or mask is None or int(mask.sum()) < MIN_MATCHES or not self._plausible(H, gray.shape):
             return None
-        sighting = self._align(gray, H, tracked=False)
-        if sighting is not None:
-            self.detections += 1
-        return sighting
+        return self._align(gray, H, tracked=False)
+
+    def _detect_by_outline(self, gray: np.ndarray) -> MarkerSighting | None:
+        """The marker is a printed sheet: a convex quadrilateral of its own brightness on the
+        table. A page of small text or a plain logo has too few features that survive being
+        seen at 100 px, but its outline does; each quadrilateral (in its four rotations) is
+        compared with the marker warped onto it, and the best one goes to ECC."""
+        edges = cv2.Canny(cv2.GaussianBlur(gray, (5, 5), 0), 40, 120)
+        edges = cv2.dilate(edges, np.ones((3, 3), np.uint8))
+        contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+        quads = []
+        for c in contours:
+            area = cv2.contourArea(c)
+            if area < MIN_SIZE_PX**2:
+                continue
+            # The hull first: a mark on the table touching the sheet's edge adds a bump to its
+            # outline, not a corner to its hull.
+            hull = cv2.convexHull(c)
+            approx = cv2.approxPolyDP(hull, 0.04 * cv2.arcLength(hull, True), True)
+            if len(approx) == 4 and cv2.isContourConvex(approx):
+                quads.append((area, approx.reshape(4, 2).astype(np.float64)))
+        quads.sort(key=lambda q: -q[0])
+        w, h = self.width_px, self.height_px
+        src = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
+        probe = self._templates[-1] if self._templates[-1].shape[1] >= 32 else self._templates[-2]
+        ph, pw = probe.shape
+        sx, sy = w / pw, h / ph
+        S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+        scored = []
+        for _, q in quads[:8]:
+            # Outlines come in either orientation; the marker's corners go clockwise in the image.
+            if _area(q) < 0:
+                q = q[::-1]
+            # The outline found may be an inner block of the sheet (the text of a page, a
+            # logo's frame): the quadrilateral grown by the usual margins is tried too.
+            centre = q.mean(axis=0)
+            for grow, k in itertools.product((1.0, 1.2, 1.4), range(4)):
+                qk = centre + grow * (np.roll(q, -k, axis=0) - centre)
+                H = cv2.getPerspectiveTransform(src.astype(np.float32), qk.astype(np.float32))
+                if not self._plausible(H, gray.shape):
+                    continue
+                # The frame seen through H, at the probe template's resolution: correlation.
+                patch = cv2.warpPerspective(gray, H @ S, (pw, ph), flags=cv2.INTER_AREA | cv2.WARP_INVERSE_MAP)
+                score = float(cv2.matchTemplate(patch.astype(np.float32), probe, cv2.TM_CCOEFF_NORMED)[0, 0])
+                if score > OUTLINE_MIN_SCORE:
+                    scored.append((score, H))
+        # ECC decides among the few best (an outline may be the sheet's or an inner block's:
+        # ECC from either converges to the sheet when the marker is really there).
+        scored.sort(key=lambda x: -x[0])
+        for _, H in scored[:OUTLINE_TRIES]:
+            sighting = self._align(gray, H, tracked=False)
+            # No features vouch for an outline: ECC must agree strongly, and must not have
+            # wandered off to something much smaller or larger than the outline it started from.
+            size0 = math.sqrt(abs(_area(self._corners(H))))
+            if (sighting is not None and sighting.correlation >= OUTLINE_MIN_CORRELATION
+                    and 0.7 < sighting.size_px / size0 < 1.4):
+                return sighting
+        return None
 
     def _match(self, desc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Frame→marker matches passing a ratio test against the best match elsewhere on the

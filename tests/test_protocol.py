@@ -39,6 +39,7 @@ GOLDEN = {
                              data=bytes([0x00, 0x3C, 0x00, 0x40, 0x00, 0x42, 0x00, 0x44]),
                              scale=1.5, shift=0.1, infer_ms=53.0, total_ms=61.5),
     "DepthError": P.DepthError(error="image could not be decoded"),
+    "Preview": P.Preview(peer="alice", seq=7, t=1700000000.25, w=4, h=3, img=b"\xff\xd8\xff\xe0JFIF\xff\xd9"),
 }
 
 
@@ -47,7 +48,8 @@ def write_golden() -> None:
     for name, msg in GOLDEN.items():
         (GOLDEN_DIR / f"{name}.msgpack").write_bytes(msg.encode())
 
-DECODERS = [P.Pose, P.Hull, P.Status, P.Seats, P.Intersection, P.DepthRequest, P.DepthReply, P.DepthError]
+DECODERS = [P.Pose, P.Hull, P.Status, P.Seats, P.Intersection, P.DepthRequest, P.DepthReply, P.DepthError,
+            P.Preview]
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN))
