@@ -219,9 +219,15 @@ class MarkerFinder:
         table. A page of small text or a plain logo has too few features that survive being
         seen at 100 px, but its outline does; each quadrilateral (in its four rotations) is
         compared with the marker warped onto it, and the best one goes to ECC."""
-        edges = cv2.Canny(cv2.GaussianBlur(gray, (5, 5), 0), 40, 120)
-        edges = cv2.dilate(edges, np.ones((3, 3), np.uint8))
-        contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)
+        # Outlines two ways: edges (a sheet darker or lighter than the table) and bright blobs
+        # at a few levels (a white page on a busy table, whose edges run into the pattern's).
+        smooth = cv2.GaussianBlur(gray, (5, 5), 0)
+        edges = cv2.dilate(cv2.Canny(smooth, 40, 120), np.ones((3, 3), np.uint8))
+        contours = list(cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)[0])
+        for q in np.percentile(smooth, (75, 88, 95)):
+            _, mask = cv2.threshold(smooth, float(q), 255, cv2.THRESH_BINARY)
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+            contours += list(cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0])
         quads = []
         for c in contours:
             area = cv2.contourArea(c)
@@ -241,7 +247,7 @@ class MarkerFinder:
         sx, sy = w / pw, h / ph
         S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
         scored = []
-        for _, q in quads[:8]:
+        for _, q in quads[:12]:
             # Outlines come in either orientation; the marker's corners go clockwise in the image.
             if _area(q) < 0:
                 q = q[::-1]

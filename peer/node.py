@@ -202,8 +202,11 @@ class SlamTracker:
 
 def plane_config_for(tracker_name: str) -> PlaneConfig:
     if tracker_name == "slam":
-        # Map points are sparse and noisier than rendered depth: wider inlier band, linked cells.
-        return PlaneConfig(threshold=0.015, min_points=25, stable_estimates=4, cell=0.03, link_cells=2,
+        # Map points are sparse and noisier than rendered depth: wider inlier band, and cells
+        # linked across 15 cm, since a plain table top gives few points and the largest group of
+        # cells linked across 6 cm held a fifth of the table (generalization suite, tuning
+        # seeds 1000-1007: hull IoU median 0.35 → 0.78 with 5 cm cells linked by 3).
+        return PlaneConfig(threshold=0.015, min_points=25, stable_estimates=4, cell=0.05, link_cells=3,
                            check_every=3)
     return PlaneConfig()
 
