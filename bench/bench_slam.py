@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peer.slam import Settings, System  # noqa: E402
+from peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
 from peer.track import load_marker, marker_width_from_scene, track_sequence  # noqa: E402
 from shared.datasets import open_source, read_groundtruth  # noqa: E402
 from shared.metrics import evaluate  # noqa: E402
@@ -168,6 +168,7 @@ def aggregate(results: list[dict], blackouts: list[dict]) -> dict:
 
 
 def main() -> int:
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # as `coplanar track` and `coplanar peer` do at their entry
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="one seed, 300 frames")
     ap.add_argument("--frames", type=int, help="frames per sequence (default 600, quick 300)")
