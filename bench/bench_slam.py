@@ -50,7 +50,8 @@ def render(cache: Path, trajectory: str, seed: int, frames: int) -> Path:
     return out
 
 
-def run_one(path: Path, blackout: tuple[int, int] | None = None, threaded: bool = True, paced: bool = True) -> dict:
+def run_one(path: Path, blackout: tuple[int, int] | None = None, threaded: bool = True, paced: bool = True,
+            anchor: bool = True) -> dict:
     src = open_source(path)
     intr = src.intrinsics
     calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
@@ -73,7 +74,7 @@ def run_one(path: Path, blackout: tuple[int, int] | None = None, threaded: bool 
             yield fr.t, image
 
     try:
-        run = track_sequence(frames(), system, None if blackout else calibrator, intr, total=len(src),
+        run = track_sequence(frames(), system, None if blackout else calibrator, intr, total=len(src), anchor=anchor,
                              progress=True)
     finally:
         system.close()
@@ -179,6 +180,8 @@ def main() -> int:
                     help="trajectories (first seed) run again with a 1 s blackout; none to skip")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "slam.json")
+    ap.add_argument("--no-anchor", action="store_true",
+                    help="never start the map from the marker (two-view start, then calibration: the old way)")
     ap.add_argument("--inline-mapping", action="store_true",
                     help="local mapping on the tracking thread (reproducible A/B runs; times not comparable)")
     ap.add_argument("--brief", action="store_true", help="leave out the paper's Tables 1-2 per sequence")
@@ -196,7 +199,7 @@ def main() -> int:
         for seed in seeds:
             path = render(args.cache, trajectory, seed, frames)
             print(f"{path.name}", file=sys.stderr)
-            results.append(run_one(path, threaded=threaded, paced=not args.back_to_back))
+            results.append(run_one(path, threaded=threaded, paced=not args.back_to_back, anchor=not args.no_anchor))
     start = min(150, frames // 3)
     blackouts = []
     for trajectory in args.blackout_trajectories:
