@@ -56,7 +56,7 @@ REPORT = tuple(range(1012, 1024))
 HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "tracked_median", "tracked_min"}
 TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02, "table_picked": 1.0,
            "hull_iou_median": 0.8, "normal_err_median_deg": 0.5, "tracked_median": 0.97, "tracked_min": 0.90,
-           "ate_se3_median_m": 0.01}
+           "ate_se3_median_m": 0.01, "thirds_scale_change_max": 0.02}
 
 
 def render(seed: int, frames: int, cache: Path) -> Path:
@@ -139,6 +139,12 @@ def slam_room(path: Path, paced: bool) -> dict:
     out["rpe_rot_deg"] = ev_m.rpe_rot.rmse
     # Scale error: the Sim(3) scale that best maps the metric trajectory onto the truth.
     out["scale_err"] = float(abs(ev.scale - 1.0))
+    # Scale drift: the Sim(3) scales of the first and last thirds of the tracked run, apart.
+    third = len(t) // 3
+    if third >= 10:
+        s_first = evaluate(gt_t, gt, t[:third], T[:third], align="sim3").scale
+        s_last = evaluate(gt_t, gt, t[-third:], T[-third:], align="sim3").scale
+        out["thirds_scale_change"] = float(abs(s_last / s_first - 1.0))
     # The table: the plane and hull taken to the world with the SE(3) alignment.
     out.update(score_table(plane, ev_m.S[:3, :3], ev_m.S[:3, 3], scene))
     return out
@@ -242,6 +248,9 @@ def summarize(rows: list[dict]) -> dict:
         "hull_iou_median": med(iou), "normal_err_median_deg": med(normal),
         "tracked_median": med(tracked), "tracked_min": min(tracked) if tracked else None,
         "ate_se3_median_m": med(ate), "median_ms": med([r["median_ms"] for r in rows]),
+        "thirds_scale_change_median": med([r["thirds_scale_change"] for r in rows if "thirds_scale_change" in r]),
+        "thirds_scale_change_max": max([r["thirds_scale_change"] for r in rows if "thirds_scale_change" in r],
+                                       default=None),
         "gt_table_picked": sum(bool(r.get("gt_table_picked")) for r in rows) / max(len(rows), 1),
         "gt_normal_err_median_deg": med([r["gt_normal_err_deg"] for r in rows
                                          if r.get("gt_normal_err_deg") is not None]),
