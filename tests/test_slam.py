@@ -306,6 +306,22 @@ def test_track_command_writes_trajectory_and_summary(orbit, tmp_path):
     assert summary["median_ms"] > 0 and summary["peak_rss_mib"] > 0
 
 
+def test_track_says_why_it_ended_uncalibrated(orbit, tmp_path, capsys):
+    """A marker that is not in the room: the run ends in SLAM units and says why, in words and JSON."""
+    rng = np.random.default_rng(5)
+    other = cv2.GaussianBlur(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), (0, 0), 2.0)
+    cv2.imwrite(str(tmp_path / "other.png"), other)
+    out = tmp_path / "traj.txt"
+    args = parse([str(orbit), "--frames", "60", "--out", str(out), "--inline-mapping",
+                  "--marker", str(tmp_path / "other.png"), "--marker-width", "0.2"])
+    assert track_cmd.run(args) == 0
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["scale"] is None and summary["anchored_frame"] is None
+    assert summary["calibration_reason"] == "waiting_for_marker"
+    assert "not seen yet" in summary["calibration_detail"]
+    assert "scale not calibrated: waiting for the marker" in capsys.readouterr().err
+
+
 def test_missing_camera_file_is_a_user_error(orbit, tmp_path):
     with pytest.raises(UserError, match="camera"):
         track_cmd.run(parse([str(orbit), "--camera", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "t.txt")]))
