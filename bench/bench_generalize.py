@@ -131,15 +131,23 @@ def slam_room(path: Path, paced: bool) -> dict:
     out["ate_sim3_m"] = ev.ate.rmse
     if scaled_at is None:
         return out
-    # Metric from calibration on, and (rescaled) before it: the whole run in metres, as
-    # `coplanar track` writes it and bench_slam scores it.
+    # What a peer uses is the metric part, from calibration on: its ATE (SE(3)) and its scale
+    # (the Sim(3) scale that maps it onto the truth). The whole run, earlier frames rescaled as
+    # `coplanar track` writes them, is scored too.
+    metric = [k for k, i in enumerate(ok) if i >= scaled_at]
+    ev_run = evaluate(gt_t, gt, t, T, align="se3")
+    out["ate_se3_run_m"] = ev_run.ate.rmse
+    out["scale_err_run"] = float(abs(ev.scale - 1.0))
+    if len(metric) < 30:
+        out.update(score_table(plane, ev_run.S[:3, :3], ev_run.S[:3, 3], scene))
+        return out
+    t, T = t[metric], T[metric]
     ev_m = evaluate(gt_t, gt, t, T, align="se3")
     out["ate_se3_m"] = ev_m.ate.rmse
     out["rpe_trans_m"] = ev_m.rpe_trans.rmse
     out["rpe_rot_deg"] = ev_m.rpe_rot.rmse
-    # Scale error: the Sim(3) scale that best maps the metric trajectory onto the truth.
-    out["scale_err"] = float(abs(ev.scale - 1.0))
-    # Scale drift: the Sim(3) scales of the first and last thirds of the tracked run, apart.
+    out["scale_err"] = float(abs(evaluate(gt_t, gt, t, T, align="sim3").scale - 1.0))
+    # Scale drift: the Sim(3) scales of the first and last thirds of the metric part, apart.
     third = len(t) // 3
     if third >= 10:
         s_first = evaluate(gt_t, gt, t[:third], T[:third], align="sim3").scale

@@ -388,11 +388,12 @@ class MarkerScale:
     def apply(self, system) -> bool:
         """Measure the views at hand against the map now and apply their median; False when none
         gives an estimate any more (their points culled since): those views are not tried again."""
-        estimates = []
+        estimates, views_used = [], []
         for i, view in self.views:
             est = view.estimate(system.point_positions)
             if est.robust is not None and est.n_pairs >= CALIBRATION_MIN_POINTS:
                 estimates.append(est)
+                views_used.append((i, view))
                 self.estimates.append({"frame": i, "paper": est.paper, "robust": est.robust,
                                        "n_pairs": est.n_pairs, "n_inliers": est.n_inliers})
         self.views.clear()
@@ -402,6 +403,10 @@ class MarkerScale:
         self.scale = float(np.median([e.robust for e in estimates]))
         self.scale_paper = float(np.median(papers)) if papers else None
         system.apply_scale(self.scale)
+        # From now on the points on the marker are known in metres: local BA holds them (as it
+        # holds an anchored start's), so the map keeps the calibrated scale around the table
+        # instead of drifting away from it.
+        system.anchor_points(np.concatenate([v.point_ids for _, v in views_used]))
         return True
 
     def _update_plane(self, i: int, s, r) -> None:

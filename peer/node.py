@@ -149,7 +149,8 @@ class SlamTracker:
 
     name = "slam"
 
-    def __init__(self, intrinsics: Intrinsics, marker: Path | None, marker_width: float | None) -> None:
+    def __init__(self, intrinsics: Intrinsics, marker: Path | None, marker_width: float | None,
+                 anchor: bool = True) -> None:
         # The SLAM stack is heavy; the groundtruth tracker never loads it.
         from peer.calibration import MarkerScale
         from peer.slam import System
@@ -161,7 +162,8 @@ class SlamTracker:
         self.scaled = False
         self.plane_centre_only = False
         self._frames = 0
-        self.calibration = None if marker is None else MarkerScale(load_marker(Path(marker), marker_width), intrinsics)
+        self.calibration = None if marker is None else MarkerScale(load_marker(Path(marker), marker_width), intrinsics,
+                                                                   anchor=anchor)
 
     @property
     def ready_for_plane(self) -> bool:

@@ -348,12 +348,15 @@ def test_unreadable_marker_is_a_user_error(orbit, tmp_path):
                              "--out", str(tmp_path / "t.txt")]))
 
 
-def test_the_peers_slam_tracker_calibrates_once_and_then_tracks_in_metres(orbit):
+@pytest.mark.parametrize("anchor", [True, False], ids=["anchored", "two-view-then-calibrated"])
+def test_the_peers_slam_tracker_is_metric_and_tracks_in_metres(orbit, anchor):
+    """The marker is in view from the start: the map starts from it (metric from frame 0, no
+    rescale); without the anchored start the map is calibrated once (one rescale)."""
     from peer.node import SlamTracker
 
     src = open_source(orbit)
     width = json.loads((orbit / "scene.json").read_text())["marker"]["width_m"]
-    tracker = SlamTracker(src.intrinsics, orbit / "marker.png", width)
+    tracker = SlamTracker(src.intrinsics, orbit / "marker.png", width, anchor=anchor)
     states, stamps, poses = [], [], []
     try:
         for fr in src:
@@ -364,7 +367,11 @@ def test_the_peers_slam_tracker_calibrates_once_and_then_tracks_in_metres(orbit)
                 poses.append(out.T_SC)
     finally:
         tracker.close()
-    assert states.count("rescaled") == 1 and tracker.scaled and not tracker.plane_centre_only
+    assert tracker.scaled and not tracker.plane_centre_only
+    if anchor:
+        assert states.count("rescaled") == 0 and tracker.calibration.anchored_frame == 0 and states[0] == "ok"
+    else:
+        assert states.count("rescaled") == 1 and tracker.calibration.anchored_frame is None
     assert "lost" not in states and len(poses) > 15
     gt_t, gt = read_groundtruth(orbit / "groundtruth.txt")
     ev = evaluate(gt_t, gt, np.asarray(stamps), np.stack(poses), align="sim3")

@@ -280,7 +280,9 @@ def test_the_peers_ar_stream_keeps_up_with_its_fps(room):
           f"{np.median(delays):.0f} ms p90 {np.percentile(delays, 90):.0f} ms")
     # Every composed frame reaches the page: the stream runs at the peer's own frame rate (on a quiet
     # machine 30 frames/s; composing the view costs the peer 25 ms a frame there, far more under load).
-    assert rate > 0 and abs(rate - fps) <= 0.2 * fps, (rate, fps)
+    # Counts in a 3 s window are whole frames: at a loaded box's 1-2 frames/s one frame is
+    # already 20 %, so the window may differ by one frame beyond the 20 %.
+    assert rate > 0 and abs(rate - fps) <= max(0.2 * fps, 1.0 / 3.0 + 1e-9), (rate, fps)
     for _, _, jpeg in frames[:: max(1, len(frames) // 5)]:
         img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.shape == (480, 640, 3)

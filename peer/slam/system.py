@@ -114,6 +114,15 @@ class System:
                 tr.velocity[:3, 3] *= s
             self.scale = float(s) * (self.scale if self.scale is not None else 1.0)
 
+    def anchor_points(self, ids: np.ndarray) -> int:
+        """Hold map points `ids` (following fusions) fixed in bundle adjustment from now on:
+        their metric positions are known (on the marker). Returns how many."""
+        with self.map.lock:
+            cur = self.map.resolve(np.asarray(ids, np.int64))
+            cur = np.unique(cur[cur >= 0])
+            self.map.anchor[cur] = True
+            return len(cur)
+
     def point_positions(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Current positions (n,3) of map points `ids`, following fusions, and which still exist (n,)."""
         with self.map.lock:
