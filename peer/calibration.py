@@ -243,6 +243,25 @@ def fit_marker_scale(q: np.ndarray, P: np.ndarray, rounds: int = 4) -> tuple[flo
     return (1.0 / s if s else None), used
 
 
+def _fit_similarity_scale(x: np.ndarray, y: np.ndarray, rounds: int = 4) -> tuple[float | None, int]:
+    """s of y ≈ s·R·x + t (Umeyama), refitted without the points whose residual is over three
+    robust standard deviations; (s or None, points used)."""
+    used = np.ones(len(x), bool)
+    s = None
+    for _ in range(rounds):
+        if used.sum() < 4:
+            return None, int(used.sum())
+        s, R, t = _umeyama(x[used], y[used])
+        if s is None:
+            return None, int(used.sum())
+        r = np.linalg.norm(y - (s * x @ R.T + t), axis=1)
+        new = r <= max(3.0 * 1.4826 * np.median(r[used]), 1e-12)
+        if np.array_equal(new, used):
+            break
+        used = new
+    return s, int(used.sum())
+
+
 def _umeyama(x: np.ndarray, y: np.ndarray):
     """s, R, t minimising Σ‖y − (s R x + t)‖²; (None, None, None) when x is degenerate."""
     mx, my = x.mean(0), y.mean(0)
@@ -279,6 +298,13 @@ CALIBRATION_MARKER_GONE = 30
 # enough that a pixel of error is a small fraction of it, not grazing, one pose solution.
 ANCHOR_MIN_PX = 90.0
 ANCHOR_MAX_DEG = 60.0
+# A marker with too few map points on it is calibrated from the camera's path instead: its
+# metric pose against tracking, over frames where it is this big, once the camera has moved
+# this much (RMS about the mean position) while it was in view.
+POSE_PAIR_MIN_PX = 80.0
+POSE_PAIRS_MIN = 20
+POSE_PAIRS_KEPT = 150
+POSE_PAIRS_SPREAD_M = 0.05
 # How often the marker is looked for (fresh detections cost tens of ms; tracking it from
 # the last frame a few): while the scale is unknown, and once it is known (for the table).
 DETECT_EVERY_UNCALIBRATED = 3
@@ -328,6 +354,7 @@ class MarkerScale:
         self.anchored_frame: int | None = None
         self.estimates: list[dict] = []  # every estimate measured, with the frame of its view
         self.sighting = None  # this frame's MarkerSighting, or None
+        self.pose_pairs: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, T_SC, T_CM) while in view
         self.plane: MarkerPlane | None = None
         self.first_seen: int | None = None
 
@@ -380,10 +407,37 @@ class MarkerScale:
             if view.n_points >= CALIBRATION_MIN_POINTS:
                 self.views.append((i, view))
                 del self.views[:-self.n_views]
-        if (self.views and system.n_keyframes >= self.min_keyframes
-                and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE)):
+        if (r.state == "ok" and s is not None and s.size_px >= POSE_PAIR_MIN_PX and not s.ambiguous
+                and s.angle_deg <= ANCHOR_MAX_DEG):
+            self.pose_pairs.append((i, np.asarray(r.T_SC, float).copy(), s.T_CM.copy()))
+            del self.pose_pairs[:-POSE_PAIRS_KEPT]
+        if system.n_keyframes < self.min_keyframes:
+            return False
+        if self.views and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE):
             return self.apply(system)
+        if not self.views and len(self.pose_pairs) >= POSE_PAIRS_MIN:
+            return self._apply_from_poses(i, system)
         return False
+
+    def _apply_from_poses(self, i: int, system) -> bool:
+        """The scale from where the camera was, seen two ways, while the marker was in view: in
+        metres relative to the marker (its pose) and in SLAM units (tracking). For a marker with
+        too few map points on it to measure (a page of small text), once the camera has moved
+        enough for the two paths to be compared (`POSE_PAIRS_SPREAD_M`)."""
+        C_S = np.stack([T[:3, 3] for _, T, _ in self.pose_pairs])
+        C_M = np.stack([-T[:3, :3].T @ T[:3, 3] for _, _, T in self.pose_pairs])
+        spread = float(np.sqrt(np.mean(np.sum((C_M - C_M.mean(0)) ** 2, axis=1))))
+        if spread < POSE_PAIRS_SPREAD_M:
+            return False
+        s, used = _fit_similarity_scale(C_M, C_S)
+        if s is None or used < POSE_PAIRS_MIN:
+            return False
+        self.scale = 1.0 / s
+        self.estimates.append({"frame": i, "paper": None, "robust": self.scale, "n_pairs": used,
+                               "from": "camera path", "spread_m": spread})
+        self.pose_pairs.clear()
+        system.apply_scale(self.scale)
+        return True
 
     def apply(self, system) -> bool:
         """Measure the views at hand against the map now and apply their median; False when none

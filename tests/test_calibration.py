@@ -79,3 +79,18 @@ def test_bad_marker_inputs_are_rejected():
         MarkerCalibrator(np.zeros((10, 10, 3), np.uint8), -1.0)
     with pytest.raises(ValueError, match="empty"):
         MarkerCalibrator(np.zeros((0, 0, 3), np.uint8), 0.2)
+
+
+def test_the_camera_path_scale_fit_recovers_a_similarity_despite_outliers():
+    """The fallback for markers with too few map points on them: where the camera was, in metres
+    (marker pose) and in SLAM units (tracking), related by one similarity."""
+    from peer.calibration import _fit_similarity_scale
+    from shared.geometry import rotation_about
+
+    rng = np.random.default_rng(4)
+    C_M = rng.normal(0.0, 0.06, (60, 3)) + np.array([0.1, -0.2, 0.5])  # a lean over the marker: cm
+    R = rotation_about(np.array([0.3, 1.0, -0.2]), 1.1)
+    C_S = 3.7 * C_M @ R.T + np.array([2.0, 0.5, -1.0]) + rng.normal(0.0, 0.002, (60, 3))
+    C_S[:5] += rng.normal(0.0, 0.3, (5, 3))  # tracking glitches
+    s, used = _fit_similarity_scale(C_M, C_S)
+    assert s == pytest.approx(3.7, rel=0.01) and 50 <= used <= 56
