@@ -402,13 +402,15 @@ class MarkerScale:
 
     def _collect(self, i: int, r, system) -> bool:
         s = self.sighting
-        if r.state == "ok" and s is not None and i % CALIBRATION_EVERY == 0:
+        # Views as the anchored start takes them: not grazing (at 68° a room's text page gave
+        # 180 consistent points and a scale 1.6x off), the marker big enough to measure.
+        usable = s is not None and s.angle_deg <= ANCHOR_MAX_DEG and s.size_px >= POSE_PAIR_MIN_PX
+        if r.state == "ok" and usable and i % CALIBRATION_EVERY == 0:
             view = self.calibrator.view_from_homography(s.H, r)
             if view.n_points >= CALIBRATION_MIN_POINTS:
                 self.views.append((i, view))
                 del self.views[:-self.n_views]
-        if (r.state == "ok" and s is not None and s.size_px >= POSE_PAIR_MIN_PX and not s.ambiguous
-                and s.angle_deg <= ANCHOR_MAX_DEG):
+        if r.state == "ok" and usable and not s.ambiguous:
             self.pose_pairs.append((i, np.asarray(r.T_SC, float).copy(), s.T_CM.copy()))
             del self.pose_pairs[:-POSE_PAIRS_KEPT]
         if system.n_keyframes < self.min_keyframes:

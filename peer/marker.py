@@ -46,6 +46,9 @@ MIN_SIZE_PX = 24.0  # smaller than this the marker is not worth aligning
 ECC_ITERATIONS = 30
 OUTLINE_MIN_SCORE = 0.25  # correlation of the marker with a quadrilateral before ECC tries it
 OUTLINE_TRIES = 3
+# A homography a real view of the marker can have through this camera (metric_consistency).
+MAX_METRIC_RATIO = 0.06
+MAX_METRIC_SKEW_DEG = 4.0
 OUTLINE_MIN_CORRELATION = 0.85  # ECC correlation an outline detection needs (features: MIN_CORRELATION)
 TEMPLATE_MAX_PX = 40000  # template pixels (e.g. 230 x 173)
 
@@ -373,8 +376,26 @@ class MarkerFinder:
             return None
         return self._sighting(H, rho, tracked)
 
+    def metric_consistency(self, H: np.ndarray) -> tuple[float, float]:
+        """How far H is from a view of the marker through this camera: K⁻¹·H·diag(m, m, 1) is
+        [s·r1, s·r2, t] for a real view, its first two columns equal in length and at right
+        angles. Returns (length ratio − 1, angle from 90° in degrees); a quadrilateral that
+        merely looks like the marker (another sheet, the wrong aspect) is far off."""
+        A = np.linalg.solve(self.K, H) @ np.diag([self.m_per_px, self.m_per_px, 1.0])
+        a, b = A[:, 0], A[:, 1]
+        na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+        ratio = max(na, nb) / max(min(na, nb), 1e-12) - 1.0
+        cos = abs(float(a @ b)) / max(na * nb, 1e-12)
+        return ratio, 90.0 - math.degrees(math.acos(min(cos, 1.0)))
+
     def _sighting(self, H: np.ndarray, rho: float, tracked: bool) -> MarkerSighting | None:
         corners = self._corners(H)
+        ratio, skew = self.metric_consistency(H)
+        size = math.sqrt(abs(_area(corners)))
+        # A few pixels of corner noise on a small marker bend H more than on a large one.
+        slack = 1.0 + max(0.0, (120.0 - size) / 60.0)
+        if ratio > MAX_METRIC_RATIO * slack or skew > MAX_METRIC_SKEW_DEG * slack:
+            return None
         # A grid of marker points (metres, z = 0) and where H puts them: the planar pose.
         g = np.linspace(0.05, 0.95, 5)
         uu, vv = np.meshgrid(g * self.width_px, g * self.height_px)
