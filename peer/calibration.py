@@ -481,6 +481,7 @@ class MarkerScale:
             return None
         if self.views:
             return ("calibrating", f"marker found: measuring the scale ({len(self.views)} of {self.n_views} views)")
-        if self.finder.best is not None:
-            return ("calibrating", "marker found: measuring the scale once the map has settled")
+        if self.pose_pairs:
+            return ("calibrating", "marker found: move the camera a little around it, keeping it in view, "
+                                   "to measure the scale")
         return ("waiting_for_marker", self.finder.advice(float(self.intrinsics.fx)))

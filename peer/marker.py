@@ -447,7 +447,7 @@ class MarkerFinder:
         if seen is None:
             return (f"waiting for the marker: not seen yet; point the camera at it from about {near:.1f} m, "
                     "not too slanted")
-        if seen.angle_deg > 60.0:
+        if seen.angle_deg > 60.0 or (self.best is not None and self.best.size_px < 80.0 and seen.angle_deg > 45.0):
             return (f"waiting for the marker: best view {seen.size_px:.0f} px at {seen.angle_deg:.0f}°, "
                     f"look at it more from above, from about {near:.1f} m")
         return (f"waiting for the marker: best view {seen.size_px:.0f} px at {seen.angle_deg:.0f}°, "
