@@ -65,6 +65,7 @@ class PlaneConfig:
     max_table_area: float = 6.0  # m²: a larger hull is not a table
     prior_band: float = 0.03  # with a marker, points within this of its plane are fitted
     prior_deg: float = 8.0  # and the fit must agree with the marker's normal this closely
+    relock_farther: float = 0.10  # without a marker, never re-lock onto a plane this much farther away
 
 
 @dataclass(frozen=True)
@@ -326,6 +327,11 @@ class PlaneEstimator:
         if _planes_agree(n, d, self.normal, self.offset, cfg.relock_deg, cfg.relock_offset, centroid):
             self._disagree = 0
             return False
+        if getattr(self, "_prior", None) is None:
+            # The table is the nearest well-supported plane: a plane farther from the camera than
+            # the locked one (the floor, while an orbit looks past the table) is no reason to move.
+            if abs(float(n @ cam) + d) > abs(float(self.normal @ cam) + self.offset) + cfg.relock_farther:
+                return False
         self._disagree += 1
         if self._disagree < cfg.relock_estimates:
             return False

@@ -201,3 +201,17 @@ def test_a_plane_too_large_for_a_table_is_refused_and_the_next_one_locked():
     assert est.locked
     assert abs(T_TABLE[:3, 1] @ (est.T_SP[:3, 3] - CENTRE)) < 0.01
     assert Polygon(est.hull).area < 1.5
+
+
+def test_a_farther_plane_seen_for_long_does_not_take_the_table_away():
+    """An orbit looks past the table at the floor for seconds: without a marker the locked
+    table stays (the rule is the nearest plane), where 12 disagreeing estimates used to re-lock."""
+    rng = np.random.default_rng(10)
+    est = PlaneEstimator(PlaneConfig(stable_estimates=2, check_every=1, relock_estimates=5))
+    for _ in range(2):
+        est.update(_plane_points(rng, T_TABLE, (-0.6, 0.6), (-0.4, 0.4), 300), CAMERA)
+    T0 = est.T_SP.copy()
+    for _ in range(20):
+        est.update(_plane_points(rng, T_FLOOR, (-2.0, 2.0), (-3.0, 0.5), 800), CAMERA)
+    assert est.relocks == 0
+    np.testing.assert_array_equal(est.T_SP, T0)
