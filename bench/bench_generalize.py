@@ -237,6 +237,7 @@ def run_room(seed: int, frames: int, cache: Path, paced: bool) -> dict:
 
 def summarize(rows: list[dict]) -> dict:
     eligible = [r for r in rows if r.get("marker_best")]
+    metric_rows = [r for r in rows if r.get("metric_from") is not None]
     calibrated = [r for r in eligible if r["metric_from"] is not None]
     scale = [r["scale_err"] for r in rows if r.get("scale_err") is not None]
     iou = [r["hull_iou"] for r in rows if r.get("metric_from") is not None]
@@ -252,7 +253,8 @@ def summarize(rows: list[dict]) -> dict:
         "calibrated": len(calibrated) / max(len(eligible), 1),
         "anchored": sum(r["anchored"] for r in rows),
         "scale_err_median": med(scale), "scale_err_max": max(scale) if scale else None,
-        "table_picked": sum(bool(r.get("table_picked")) for r in rows) / max(len(rows), 1),
+        # The table is looked for once the peer is metric: scored over the rooms where it was.
+        "table_picked": sum(bool(r.get("table_picked")) for r in metric_rows) / max(len(metric_rows), 1),
         "hull_iou_median": med(iou), "normal_err_median_deg": med(normal),
         "tracked_median": med(tracked), "tracked_min": min(tracked) if tracked else None,
         "ate_se3_median_m": med(ate), "median_ms": med([r["median_ms"] for r in rows]),

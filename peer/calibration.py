@@ -294,6 +294,10 @@ CALIBRATION_MIN_KEYFRAMES = 5
 # Frames without a new marker view after which the marker is taken to have left the view,
 # and the views at hand are used.
 CALIBRATION_MARKER_GONE = 30
+# Views that come slowly (the marker only now and then big and frontal enough): after this
+# many frames since the first, this many views are enough for the median.
+CALIBRATION_PATIENCE = 60
+CALIBRATION_ENOUGH_VIEWS = 5
 # The marker-anchored start needs a view in which the marker's metric pose is sure: big
 # enough that a pixel of error is a small fraction of it, not grazing, one pose solution.
 ANCHOR_MIN_PX = 90.0
@@ -415,7 +419,9 @@ class MarkerScale:
             del self.pose_pairs[:-POSE_PAIRS_KEPT]
         if system.n_keyframes < self.min_keyframes:
             return False
-        if self.views and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE):
+        if self.views and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE
+                           or (len(self.views) >= CALIBRATION_ENOUGH_VIEWS
+                               and i - self.views[0][0] >= CALIBRATION_PATIENCE)):
             return self.apply(system)
         if not self.views and len(self.pose_pairs) >= POSE_PAIRS_MIN:
             return self._apply_from_poses(i, system)
