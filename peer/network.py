@@ -181,6 +181,32 @@ class EventInbox:
             self._local = local
             self._cond.notify()
 
+    def take(self, sample: zenoh.Sample, coalesce: bool) -> None:
+        """A Zenoh callback's whole job for a room message: size-check it (the decoder's own words
+        for a refusal, without copying the payload out of Zenoh first) and hand its bytes over."""
+        now = time.time()
+        key = str(sample.key_expr)
+        size = len(sample.payload)
+        topic = key.rsplit("/", 1)[-1]
+        limit = _LIMIT_BY_TOPIC.get(topic)
+        if limit is not None and size > limit:
+            self.put_rejected(key, f"{MESSAGE_CLASSES[topic].TYPE} payload of {size} bytes exceeds {limit}", now)
+            return
+        stamp = sample.timestamp  # set by the publishing session (timestamping is on): who sent it
+        origin = None if stamp is None else str(stamp.get_id())
+        self.put_sample(key, sample.payload.to_bytes(), now, coalesce=coalesce, origin=origin)
+
+    def take_alive(self, sample: zenoh.Sample) -> None:
+        """A Zenoh liveliness callback's whole job: the token's peer and whether it came or went."""
+        now = time.time()
+        key = str(sample.key_expr)
+        try:
+            peer = parse_key(key).peer
+        except ProtocolError as exc:
+            self.put_rejected(key, str(exc), now)
+            return
+        self.put_alive(peer, sample.kind == zenoh.SampleKind.PUT, now)
+
     def put_sample(self, key: str, payload: bytes, t_recv: float, *, coalesce: bool,
                    origin: str | None = None) -> bool:
         """Raw bytes received on `key` (from session `origin`); False when dropped (the inbox is full)."""
@@ -328,30 +354,12 @@ class PeerNetwork:
         self._take(sample, coalesce=False)
 
     def _take(self, sample: zenoh.Sample, coalesce: bool) -> None:
-        now = time.time()
-        key = str(sample.key_expr)
-        if key == self._own_pose_key:
+        if str(sample.key_expr) == self._own_pose_key:
             return  # our own poses come back through our own subscriber
-        size = len(sample.payload)
-        limit = _LIMIT_BY_TOPIC.get(key.rsplit("/", 1)[-1])
-        if limit is not None and size > limit:
-            # The decoder's own words for it, without copying the payload out of Zenoh first.
-            name = MESSAGE_CLASSES[key.rsplit("/", 1)[-1]].TYPE
-            self.inbox.put_rejected(key, f"{name} payload of {size} bytes exceeds {limit}", now)
-            return
-        stamp = sample.timestamp  # set by the publishing session (timestamping is on): who sent it
-        origin = None if stamp is None else str(stamp.get_id())
-        self.inbox.put_sample(key, sample.payload.to_bytes(), now, coalesce=coalesce, origin=origin)
+        self.inbox.take(sample, coalesce)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        now = time.time()
-        key = str(sample.key_expr)
-        try:
-            peer = parse_key(key).peer
-        except ProtocolError as exc:
-            self.inbox.put_rejected(key, str(exc), now)
-            return
-        self.inbox.put_alive(peer, sample.kind == zenoh.SampleKind.PUT, now)
+        self.inbox.take_alive(sample)
 
     # --- the links ------------------------------------------------------------------------------
     def isolated(self) -> bool:

@@ -32,8 +32,6 @@ from peer.leader import Coordination
 from peer.network import ENTRY_OVERHEAD, EventInbox
 from shared.geometry import seat_angle, table_to_shared
 from shared.protocol import (
-    MAX_BYTES,
-    MESSAGE_CLASSES,
     Hull,
     Intersection,
     Pose,
@@ -61,7 +59,6 @@ TRAIL_POINTS = 90
 SAMPLES_KEPT = 600  # latency / interval samples per peer behind the card's percentiles
 GONE_KEPT_S = 120.0  # a peer whose token went stays on the page, marked lost, this long
 REJECT_LOG_PERIOD_S = 60.0
-_LIMIT_BY_TOPIC = {topic: MAX_BYTES[cls.TYPE] for topic, cls in MESSAGE_CLASSES.items()}
 
 
 @dataclass
@@ -154,29 +151,12 @@ class RoomModel(threading.Thread):
         self._take(sample, coalesce=False)
 
     def _take(self, sample: zenoh.Sample, coalesce: bool) -> None:
-        now = time.time()
-        key = str(sample.key_expr)
-        topic = key.rsplit("/", 1)[-1]
-        size = len(sample.payload)
-        limit = _LIMIT_BY_TOPIC.get(topic)
-        if limit is not None and size > limit:
-            self.inbox.put_rejected(key, f"{MESSAGE_CLASSES[topic].TYPE} payload of {size} bytes exceeds {limit}", now)
-            return
-        stamp = sample.timestamp
-        origin = None if stamp is None else str(stamp.get_id())
         # Poses coalesce per sender like the peers' (only the newest matters to the page); the
         # trail keeps what the thread takes, 50 Hz and more of it.
-        self.inbox.put_sample(key, sample.payload.to_bytes(), now, coalesce=coalesce, origin=origin)
+        self.inbox.take(sample, coalesce)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        now = time.time()
-        key = str(sample.key_expr)
-        try:
-            peer = parse_key(key).peer
-        except ProtocolError as exc:
-            self.inbox.put_rejected(key, str(exc), now)
-            return
-        self.inbox.put_alive(peer, sample.kind == zenoh.SampleKind.PUT, now)
+        self.inbox.take_alive(sample)
 
     # --- the model's thread -----------------------------------------------------------------
     def run(self) -> None:
