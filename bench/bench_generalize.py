@@ -179,9 +179,9 @@ def score_table(plane: PlaneEstimator, R_WS: np.ndarray, t_WS: np.ndarray, scene
     if len(plane.hull) >= 3:
         hull_P = np.column_stack([plane.hull[:, 0], np.zeros(len(plane.hull)), plane.hull[:, 1]])
         hull_W = hull_P @ T_WP[:3, :3].T + T_WP[:3, 3]
-        poly = _ccw(hull_W[:, :2])
-        _, a_i = intersect_convex([poly, table])
-        a_h, a_t = polygon_area(poly), polygon_area(_ccw(table))
+        poly = hull_W[:, :2]
+        _, a_i = intersect_convex([poly, table])  # takes either orientation
+        a_h, a_t = abs(polygon_area(poly)), abs(polygon_area(table))
         out["hull_iou"] = a_i / max(a_h + a_t - a_i, 1e-12)
         out["hull_m2"] = a_h
         centre = hull_W.mean(axis=0)
@@ -194,13 +194,6 @@ def score_table(plane: PlaneEstimator, R_WS: np.ndarray, t_WS: np.ndarray, scene
 
 def _square(c: np.ndarray, h: float) -> np.ndarray:
     return np.array([[c[0] - h, c[1] - h], [c[0] + h, c[1] - h], [c[0] + h, c[1] + h], [c[0] - h, c[1] + h]])
-
-
-def _ccw(p: np.ndarray) -> np.ndarray:
-    p = np.asarray(p, float)
-    x, y = p[:, 0], p[:, 1]
-    area = 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-    return p if area >= 0 else p[::-1]
 
 
 def groundtruth_plane(path: Path) -> dict:

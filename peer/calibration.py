@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from peer.marker import DETECT_EVERY_CALIBRATED, DETECT_EVERY_UNCALIBRATED, PRIOR_GOOD_PX, MarkerFinder, MarkerPlane
 from peer.slam.frame import undistort_pixels
 from peer.slam.matcher import TH_LOW, knn_ratio
 
@@ -111,17 +112,8 @@ class MarkerCalibrator:
 
     def observe(self, image_bgr: np.ndarray, track_result, intrinsics) -> MarkerView:
         """The marker in one tracked frame: marker-plane points (metres) and the map points on them."""
-        view = MarkerView(self, np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3)))
-        if track_result.state != "ok":
-            return view
-        pair = self._paper_pair(track_result)
-        ids = np.asarray(getattr(track_result, "point_ids", np.zeros(0, np.int64)), np.int64)
-        has_ids = len(ids) == len(track_result.points_S)
-        if pair is not None:
-            view.paper_px = self.kps[pair[0]]
-            view.paper_P = np.asarray(track_result.points_S, np.float64)[pair[1]]
-            view.paper_ids = ids[pair[1]] if has_ids else None
-        if len(track_result.points_S) < self.min_points:
+        view = self._start_view(track_result)
+        if track_result.state != "ok" or len(track_result.points_S) < self.min_points:
             return view
         gray = image_bgr if image_bgr.ndim == 2 else cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
         kps, desc = self.frame_orb.detectAndCompute(gray, None)
@@ -145,16 +137,23 @@ class MarkerCalibrator:
     def view_from_homography(self, H: np.ndarray, track_result, n_inliers: int = 0) -> MarkerView:
         """A view from a homography found elsewhere (a MarkerFinder's sighting): marker pixels →
         undistorted frame pixels."""
-        view = MarkerView(self, np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3)), n_inliers=n_inliers)
+        view = self._start_view(track_result, n_inliers)
         if track_result.state != "ok" or len(track_result.points_S) < self.min_points:
             return view
+        return self._points_under(H, track_result, view)
+
+    def _start_view(self, track_result, n_inliers: int = 0) -> MarkerView:
+        """An empty view of this frame, with the paper's two best correspondences when it has them."""
+        view = MarkerView(self, np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros((0, 3)), n_inliers=n_inliers)
+        if track_result.state != "ok":
+            return view
         pair = self._paper_pair(track_result)
-        ids = np.asarray(getattr(track_result, "point_ids", np.zeros(0, np.int64)), np.int64)
         if pair is not None:
+            ids = np.asarray(getattr(track_result, "point_ids", np.zeros(0, np.int64)), np.int64)
             view.paper_px = self.kps[pair[0]]
             view.paper_P = np.asarray(track_result.points_S, np.float64)[pair[1]]
             view.paper_ids = ids[pair[1]] if len(ids) == len(track_result.points_S) else None
-        return self._points_under(H, track_result, view)
+        return view
 
     def _points_under(self, H: np.ndarray, track_result, view: MarkerView) -> MarkerView:
         """The view's marker-plane points: tracked keypoints inside the marker, taken back to
@@ -309,23 +308,8 @@ POSE_PAIR_MIN_PX = 80.0
 POSE_PAIRS_MIN = 20
 POSE_PAIRS_KEPT = 150
 POSE_PAIRS_SPREAD_M = 0.05
-# How often the marker is looked for (fresh detections cost tens of ms; tracking it from
-# the last frame a few): while the scale is unknown, and once it is known (for the table).
-DETECT_EVERY_UNCALIBRATED = 3
-DETECT_EVERY_CALIBRATED = 15
-# Once the scale is known and the table's plane came from a view this large, the marker is
-# followed only now and then.
-PRIOR_GOOD_PX = 140.0
 
 
-@dataclass
-class MarkerPlane:
-    """The plane the marker lies on, in S: normal·x + offset = 0, normal toward the camera."""
-    normal: np.ndarray
-    offset: float
-    centre: np.ndarray  # marker centre in S
-    size_px: float  # of the sighting it came from
-    frame: int
 
 
 class MarkerScale:
@@ -342,7 +326,6 @@ class MarkerScale:
 
     def __init__(self, calibrator: MarkerCalibrator, intrinsics, n_views: int = CALIBRATION_FRAMES,
                  min_keyframes: int = CALIBRATION_MIN_KEYFRAMES, anchor: bool = True) -> None:
-        from peer.marker import MarkerFinder
 
         self.calibrator = calibrator
         self.intrinsics = intrinsics
@@ -473,13 +456,8 @@ class MarkerScale:
 
     def _update_plane(self, i: int, s, r) -> None:
         """The marker plane in S from this sighting, kept when its view is the best yet."""
-        if self.plane is not None and s.size_px < self.plane.size_px:
-            return
-        T_SM = np.asarray(r.T_SC, np.float64) @ s.T_CM
-        n = -T_SM[:3, 2]
-        centre = T_SM[:3, :3] @ np.array([self.finder.width_m / 2, self.finder.height_px * self.finder.m_per_px / 2,
-                                          0.0]) + T_SM[:3, 3]
-        self.plane = MarkerPlane(n, -float(n @ centre), centre, s.size_px, i)
+        if self.plane is None or self.plane.improved_by(s):
+            self.plane = MarkerPlane.seen(self.finder, s, r.T_SC, i)
 
     def status(self) -> tuple[str, str] | None:
         """(reason, sentence) while the scale is unknown, else None."""

@@ -34,6 +34,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from shared.geometry import polygon_area
+
 # Views of the marker image: widths (px) of the scaled copies, and the simulated tilts
 # (foreshortening factor, direction of the squeeze in degrees).
 VIEW_WIDTHS = (640, 320, 200, 130)
@@ -51,6 +53,36 @@ MAX_METRIC_RATIO = 0.06
 MAX_METRIC_SKEW_DEG = 4.0
 OUTLINE_MIN_CORRELATION = 0.85  # ECC correlation an outline detection needs (features: MIN_CORRELATION)
 TEMPLATE_MAX_PX = 40000  # template pixels (e.g. 230 x 173)
+
+# How often the marker is looked for (fresh detections cost tens of ms; tracking it from
+# the last frame a few): while the scale is unknown, and once it is known (for the table).
+DETECT_EVERY_UNCALIBRATED = 3
+DETECT_EVERY_CALIBRATED = 15
+# Once the scale is known and the table's plane came from a view this large, the marker is
+# followed only now and then.
+PRIOR_GOOD_PX = 140.0
+
+
+@dataclass
+class MarkerPlane:
+    """The plane the marker lies on, in S: normal·x + offset = 0, normal toward the camera."""
+    normal: np.ndarray
+    offset: float
+    centre: np.ndarray  # marker centre in S
+    size_px: float  # of the sighting it came from
+    frame: int
+
+    @classmethod
+    def seen(cls, finder, sighting, T_SC: np.ndarray, frame: int) -> MarkerPlane:
+        """The marker's plane in S from a sighting in a frame whose (metric) pose is T_SC."""
+        T_SM = np.asarray(T_SC, np.float64) @ sighting.T_CM
+        n = -T_SM[:3, 2]
+        centre = T_SM[:3, :3] @ finder.centre_m + T_SM[:3, 3]
+        return cls(n, -float(n @ centre), centre, sighting.size_px, frame)
+
+    def improved_by(self, sighting) -> bool:
+        """A larger view of the marker than the one this plane came from."""
+        return sighting.size_px >= self.size_px
 
 
 @dataclass
@@ -86,6 +118,7 @@ class MarkerFinder:
         self.height_px, self.width_px = gray.shape
         self.width_m = float(width_m)
         self.m_per_px = self.width_m / self.width_px
+        self.centre_m = np.array([self.width_m / 2, self.height_px * self.m_per_px / 2, 0.0])  # in M
         self.K = np.asarray(K, np.float64)
         self.dist = None if dist is None or not np.any(np.asarray(dist) != 0) else np.asarray(dist, np.float64)
         self._undistort_maps = None
@@ -252,7 +285,7 @@ class MarkerFinder:
         scored = []
         for _, q in quads[:12]:
             # Outlines come in either orientation; the marker's corners go clockwise in the image.
-            if _area(q) < 0:
+            if polygon_area(q) < 0:
                 q = q[::-1]
             # The outline found may be an inner block of the sheet (the text of a page, a
             # logo's frame): the quadrilateral grown by the usual margins is tried too.
@@ -274,7 +307,7 @@ class MarkerFinder:
             sighting = self._align(gray, H, tracked=False)
             # No features vouch for an outline: ECC must agree strongly, and must not have
             # wandered off to something much smaller or larger than the outline it started from.
-            size0 = math.sqrt(abs(_area(self._corners(H))))
+            size0 = math.sqrt(abs(polygon_area(self._corners(H))))
             if (sighting is not None and sighting.correlation >= OUTLINE_MIN_CORRELATION
                     and 0.7 < sighting.size_px / size0 < 1.4):
                 return sighting
@@ -325,7 +358,7 @@ class MarkerFinder:
         cross = e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0]
         if not (all(x > 0 for x in cross) or all(x < 0 for x in cross)):
             return False
-        area = abs(_area(c))
+        area = abs(polygon_area(c))
         if area < MIN_SIZE_PX**2 or area > 4.0 * shape[0] * shape[1]:
             return False
         sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
@@ -335,7 +368,7 @@ class MarkerFinder:
         """ECC from H0, coarse to fine; the sighting when it converges and correlates well."""
         if not self._plausible(H0, gray.shape):
             return None
-        size = math.sqrt(abs(_area(self._corners(H0))))
+        size = math.sqrt(abs(polygon_area(self._corners(H0))))
         # ECC costs the template's pixel count per iteration: the finest template level no
         # finer than the marker appears in the frame and no larger than TEMPLATE_MAX_PX.
         level = len(self._templates) - 1
@@ -391,7 +424,7 @@ class MarkerFinder:
     def _sighting(self, H: np.ndarray, rho: float, tracked: bool) -> MarkerSighting | None:
         corners = self._corners(H)
         ratio, skew = self.metric_consistency(H)
-        size = math.sqrt(abs(_area(corners)))
+        size = math.sqrt(abs(polygon_area(corners)))
         # A few pixels of corner noise on a small marker bend H more than on a large one.
         slack = 1.0 + max(0.0, (120.0 - size) / 60.0)
         if ratio > MAX_METRIC_RATIO * slack or skew > MAX_METRIC_SKEW_DEG * slack:
@@ -419,13 +452,13 @@ class MarkerFinder:
         R, _ = cv2.Rodrigues(sols[0][0])
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, np.asarray(sols[0][1]).ravel()
-        centre = T[:3, :3] @ np.array([self.width_m / 2, self.height_px * self.m_per_px / 2, 0.0]) + T[:3, 3]
+        centre = T[:3, :3] @ self.centre_m + T[:3, 3]
         if centre[2] <= 0:
             return None
         normal = -T[:3, 2]  # toward the viewer
         cos_a = float(normal @ (-centre) / np.linalg.norm(centre))
         angle = math.degrees(math.acos(float(np.clip(cos_a, -1.0, 1.0))))
-        return MarkerSighting(H, corners, math.sqrt(abs(_area(corners))), angle, float(np.linalg.norm(centre)),
+        return MarkerSighting(H, corners, math.sqrt(abs(polygon_area(corners))), angle, float(np.linalg.norm(centre)),
                               T, bool(ambiguous), float(rho), tracked)
 
     def points_on_marker(self, sighting: MarkerSighting, uv: np.ndarray, margin: float = 0.03):
@@ -454,6 +487,3 @@ class MarkerFinder:
                 f"bring the camera within about {near:.1f} m of it")
 
 
-def _area(c: np.ndarray) -> float:
-    x, y = c[:, 0], c[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from peer.depth_client import depth_for_render
+from peer.marker import DETECT_EVERY_CALIBRATED, DETECT_EVERY_UNCALIBRATED, PRIOR_GOOD_PX, MarkerPlane
 from peer.network import CoordinationLoop, LocalState, PeerNetwork
 from peer.plane import PlaneConfig, PlaneEstimator
 from peer.render import ORACLE_LABEL, ARRenderer
@@ -106,17 +107,11 @@ class GroundTruthTracker:
             return Tracked("lost", None, np.zeros((0, 3)), np.zeros((0, 2)))
         T_SC = self.T_SC_all[i]
         self._frames += 1
-        if self.finder is not None and (self.plane_prior is None or self.plane_prior.size_px < 140.0
-                                        or self._frames % 15 == 0):
-            from peer.calibration import MarkerPlane
-
-            s = self.finder.find(frame.image, detect=self._frames % 3 == 0)
-            if s is not None and (self.plane_prior is None or s.size_px >= self.plane_prior.size_px):
-                T_SM = T_SC @ s.T_CM
-                centre = T_SM[:3, :3] @ np.array([self.finder.width_m / 2,
-                                                  self.finder.height_px * self.finder.m_per_px / 2, 0.0]) + T_SM[:3, 3]
-                n = -T_SM[:3, 2]
-                self.plane_prior = MarkerPlane(n, -float(n @ centre), centre, s.size_px, self._frames)
+        if self.finder is not None and (self.plane_prior is None or self.plane_prior.size_px < PRIOR_GOOD_PX
+                                        or self._frames % DETECT_EVERY_CALIBRATED == 0):
+            s = self.finder.find(frame.image, detect=self._frames % DETECT_EVERY_UNCALIBRATED == 0)
+            if s is not None and (self.plane_prior is None or self.plane_prior.improved_by(s)):
+                self.plane_prior = MarkerPlane.seen(self.finder, s, T_SC, self._frames)
         if frame.depth is None:
             return Tracked("ok", T_SC, np.zeros((0, 3)), np.zeros((0, 2)))
         h, w = frame.depth.shape

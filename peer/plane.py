@@ -99,6 +99,7 @@ class PlaneEstimator:
     def __init__(self, config: PlaneConfig | None = None, rng: np.random.Generator | None = None) -> None:
         self.config = config or PlaneConfig()
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self._prior = None  # the marker's plane the last frame came with (see update)
         # The search for further planes draws from its own stream, so the table's own fits and
         # the inlier reservoir see the same random numbers whether or not other planes are there.
         self._rng_others = np.random.default_rng(1)
@@ -194,7 +195,7 @@ class PlaneEstimator:
     def _estimate(self, pts: np.ndarray, cam: np.ndarray) -> tuple[PlaneFit, np.ndarray, float] | None:
         """The table's plane in this frame's points (see the module docstring for the rule)."""
         cfg = self.config
-        prior = getattr(self, "_prior", None)
+        prior = self._prior
         keep = np.ones(len(pts), bool)
         for rn, rd in self.refused:
             keep &= np.abs(pts @ rn + rd) > 2.0 * cfg.threshold
@@ -251,7 +252,7 @@ class PlaneEstimator:
         self._lock(fit, pts, cam, n, d)
         self._accumulate(pts)
         distance = abs(float(n @ cam) + d)
-        if getattr(self, "_prior", None) is not None:
+        if self._prior is not None:
             self.last_event = f"locked on the marker's plane, {distance:.2f} from the camera"
         else:
             self.last_event = f"locked on the nearest well-supported plane, {distance:.2f} from the camera"
@@ -327,7 +328,7 @@ class PlaneEstimator:
         if _planes_agree(n, d, self.normal, self.offset, cfg.relock_deg, cfg.relock_offset, centroid):
             self._disagree = 0
             return False
-        if getattr(self, "_prior", None) is None:
+        if self._prior is None:
             # The table is the nearest well-supported plane: a plane farther from the camera than
             # the locked one (the floor, while an orbit looks past the table) is no reason to move.
             if abs(float(n @ cam) + d) > abs(float(self.normal @ cam) + self.offset) + cfg.relock_farther:
