@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -249,6 +249,7 @@ class PeerProcess:
         self.reestimate = threading.Event()  # set by SIGUSR1: the user forces a new table estimate
         self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
         self._status: tuple[str | None, str | None] = (None, None)  # (reason, sentence) of the last frame
+        self._local: LocalState | None = None  # the last state handed to the coordination thread
 
     def run(self) -> int:
         try:
@@ -276,10 +277,11 @@ class PeerProcess:
                                          recorder=None if recorder is None else recorder[0])
             self.view = open_ar_view(args, session, self.room, self.peer_id)
             # Never silent, not even before the first frame: the source and tracker are starting.
-            coord.set_local(LocalState(
+            self._local = LocalState(
                 T_SP=None, hull_xz=np.zeros((0, 2)), hull_inliers=0, hull_rms=0.0, hull_version=0, state="init",
                 fps=0.0, scaled=False, scale=None, reason="starting",
-                detail=f"starting: reading {self.args.source} and starting the {self.tracker.name} tracker"[:200]))
+                detail=f"starting: reading {self.args.source} and starting the {self.tracker.name} tracker"[:200])
+            coord.set_local(self._local)
             coord.start()
             try:
                 self._loop(net, coord)
@@ -301,7 +303,7 @@ class PeerProcess:
             session.close()
 
     # --- the frame loop --------------------------------------------------------------------
-    def _frames(self):
+    def _frames(self, coord: CoordinationLoop):
         """Frames of the source, looped with --loop, paced at the source's fps with --realtime."""
         args = self.args
         fps = self.intrinsics.fps if self.intrinsics.fps and self.intrinsics.fps > 0 else 30.0
@@ -312,7 +314,7 @@ class PeerProcess:
         while True:
             first_t = None
             last_t = 0.0
-            for frame in self.source:
+            for frame in self.source.frames(self.stop_event, lambda why: self._source_idle(coord, why)):
                 if first_t is None:
                     first_t = frame.t
                 rel = offset + frame.t - first_t
@@ -346,7 +348,7 @@ class PeerProcess:
         seq = 0
         fps_window: list[float] = []
         try:
-            for frame in self._frames():
+            for frame in self._frames(coord):
                 if args.frames is not None and self.frames_done >= args.frames:
                     break
                 if args.duration is not None and time.monotonic() - t_start >= args.duration:
@@ -388,11 +390,12 @@ class PeerProcess:
                 fps_window = [t for t in fps_window if now_m - t < 2.0] + [now_m]
                 fps = (len(fps_window) - 1) / max(fps_window[-1] - fps_window[0], 1e-6) if len(fps_window) > 1 else 0.0
                 T_SP = self.plane.T_SP
-                coord.set_local(LocalState(
+                self._local = LocalState(
                     T_SP=None if T_SP is None else T_SP.copy(), hull_xz=self.plane.hull.copy(),
                     hull_inliers=self.plane.inliers, hull_rms=self.plane.rms, hull_version=self.hull_version,
                     state=state, fps=fps, scaled=bool(self.tracker.scaled), scale=self.tracker.scale,
-                    reason=reason, detail=detail[:200]))
+                    reason=reason, detail=detail[:200])
+                coord.set_local(self._local)
                 sf = coord.shared_frame
                 seq += 1
                 if state == "ok" and T_SP is not None:
@@ -426,6 +429,17 @@ class PeerProcess:
             self.wall_s = time.monotonic() - t_start
             if video is not None:
                 video.release()
+
+    def _source_idle(self, coord: CoordinationLoop, why: tuple[str, str] | None) -> None:
+        """No frame is coming (a camera or stream that dropped and is being reconnected): the peer keeps
+        running and its Status says why, logged once per change; the next frame's state replaces it."""
+        if why is None or self._local is None:
+            return
+        reason, detail = why[0], why[1][:200]
+        if reason != self._status[0]:
+            log.warning("%s: %s", self.peer_id, detail)
+        self._status = (reason, detail)
+        coord.set_local(replace(self._local, state="lost", fps=0.0, reason=reason, detail=detail))
 
     def _status_reason(self, state: str) -> tuple[str, str]:
         """Why this peer is not (yet) metric and on its table, as (code, sentence); ("ok", …) when it is.
@@ -490,6 +504,7 @@ class PeerProcess:
                            "cy": self.intrinsics.cy, "width": self.intrinsics.width,
                            "height": self.intrinsics.height, "fps": self.intrinsics.fps},
             "frames": self.frames_done, "dropped": self.frames_dropped, "states": self.states,
+            "source_stats": self.source.stats(),
             "wall_s": self.wall_s, "fps": self.frames_done / self.wall_s if self.wall_s > 0 else 0.0,
             "scaled": bool(self.tracker.scaled), "scale": self.tracker.scale,
             "status": {"reason": self._status[0], "detail": self._status[1]},

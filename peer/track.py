@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import signal
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterable
@@ -21,7 +23,7 @@ import numpy as np
 
 from peer.calibration import MarkerCalibrator, MarkerScale
 from peer.slam import SWITCH_INTERVAL_S, Settings, System
-from shared.datasets import load_camera, open_source, write_tum
+from shared.datasets import is_stream_url, load_camera, open_source, write_tum
 from shared.errors import UserError
 
 
@@ -173,7 +175,8 @@ def marker_width_from_scene(dataset: Path) -> float | None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dataset", help="TUM RGB-D folder, image folder or video")
+    parser.add_argument("dataset", help="TUM RGB-D folder, image folder, video, camera index or stream URL "
+                                        "(http://…/video.mjpg, rtsp://…; Ctrl-C ends a live one and writes the result)")
     parser.add_argument("--camera", help="camera yaml (default: DATASET/camera.yaml)")
     parser.add_argument("--marker", help="marker image for scale calibration (default: DATASET/marker.png)")
     parser.add_argument("--marker-width", type=float, help="physical marker width in metres "
@@ -190,9 +193,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    live = is_stream_url(args.dataset) or args.dataset.isdigit()
     dataset = Path(args.dataset)
-    if not dataset.exists():
-        raise UserError(f"dataset {dataset} does not exist; give a TUM RGB-D folder, image folder or video")
+    if not live and not dataset.exists():
+        raise UserError(f"dataset {dataset} does not exist; give a TUM RGB-D folder, image folder, video, "
+                        f"camera index or stream URL")
     camera = Path(args.camera) if args.camera else (dataset / "camera.yaml" if dataset.is_dir() else None)
     if camera is None or not camera.is_file():
         raise UserError(f"camera file {camera or 'camera.yaml'} not found; pass --camera camera.yaml")
@@ -205,7 +210,11 @@ def run(args: argparse.Namespace) -> int:
         if marker is not None and marker.is_file():
             width = args.marker_width if args.marker_width is not None else marker_width_from_scene(dataset)
             calibrator = load_marker(marker, width)
-    source = open_source(dataset, camera)
+    source = open_source(args.dataset if live else dataset, camera)
+    stop = threading.Event()
+    if live:
+        # A live source never ends by itself: Ctrl-C ends it, and the run is written as for a file.
+        signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
     total = len(source) if hasattr(source, "__len__") else None
     if args.frames is not None:
         total = min(total, args.frames) if total is not None else args.frames
@@ -219,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"cannot write video {args.viz}; use an .mp4 path in a writable folder")
 
     def frames():
-        for i, fr in enumerate(source):
+        for i, fr in enumerate(source.frames(stop)):
             if args.frames is not None and i >= args.frames:
                 return
             h, w = fr.image.shape[:2]

@@ -1,7 +1,9 @@
-"""Where frames come from: TUM RGB-D folders, image folders, video files, live cameras.
+"""Where frames come from: TUM RGB-D folders, image folders, video files, live cameras, network streams.
 
 One interface for all of them (`open_source` → iterable of `Frame`, with `.intrinsics`),
-so the same pipeline runs on a synthetic room, a real TUM sequence or a phone video.
+so the same pipeline runs on a synthetic room, a real TUM sequence, a phone video or a
+phone streaming its camera (MJPEG over HTTP, RTSP). Live sources stamp frames on arrival,
+drop the ones the consumer was too late for, and reconnect by themselves (`LiveSource`).
 Intrinsics come from an ORB-SLAM2 settings yaml (`Camera.fx` …) or an OpenCV calibration
 yaml (`camera_matrix`, `distortion_coefficients`, `image_width`, `image_height`).
 Every broken input is a `UserError` with one sentence naming the file and the fix.
@@ -11,7 +13,9 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import os
 import re
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -134,11 +138,14 @@ def _checked(path: Path, k: Intrinsics) -> Intrinsics:
     return k
 
 
-def write_camera_yaml(path: str | Path, k: Intrinsics, depth_factor: float = TUM_DEPTH_FACTOR) -> None:
-    """ORB-SLAM2 settings file for these intrinsics (readable by `load_camera` and ORB-SLAM2)."""
+def write_camera_yaml(path: str | Path, k: Intrinsics, depth_factor: float = TUM_DEPTH_FACTOR,
+                      comment: str | None = None) -> None:
+    """ORB-SLAM2 settings file for these intrinsics (readable by `load_camera` and ORB-SLAM2);
+    `comment` (where they came from) goes under the header."""
     k1, k2, p1, p2, k3 = k.dist
     lines = [
         "%YAML:1.0",
+        *([f"# {line}" for line in comment.splitlines()] if comment else []),
         "",
         "# Camera calibration and distortion parameters (OpenCV)",
         f"Camera.fx: {k.fx:.6f}", f"Camera.fy: {k.fy:.6f}", f"Camera.cx: {k.cx:.6f}", f"Camera.cy: {k.cy:.6f}",
@@ -223,6 +230,23 @@ class FrameSource(abc.ABC):
     @abc.abstractmethod
     def __iter__(self) -> Iterator[Frame]:
         """Frames in order, from the first each time for files."""
+
+    def frames(self, stop: threading.Event | None = None, on_idle=None) -> Iterator[Frame]:
+        """The frames, ending early once `stop` is set. A live source that has no frame to give calls
+        `on_idle(self.status())` now and then while it waits, in the consumer's thread (a recorded one never
+        waits): a consumer can keep saying why nothing comes."""
+        for frame in self:
+            if stop is not None and stop.is_set():
+                return
+            yield frame
+
+    def status(self) -> tuple[str, str] | None:
+        """(reason, sentence) while the source cannot give frames (a live one that dropped), else None."""
+        return None
+
+    def stats(self) -> dict:
+        """What the source counted (live sources: frames received, dropped late, outages)."""
+        return {"kind": "recorded"}
 
     def close(self) -> None:
         """Release a device or file handle; file lists hold none."""
@@ -330,7 +354,7 @@ def _stamps_from_names(files: list[Path], fps: float) -> list[float]:
 class ImageFolderSource(FrameSource):
     """A folder of images; timestamps from TUM-style `seconds.fraction` names, else index / fps."""
 
-    def __init__(self, root: Path, camera: Path | None):
+    def __init__(self, root: Path, camera: Path | None, needs_camera: bool = True):
         self.root = root
         self.name = root.name
         self.files = sorted((p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
@@ -338,10 +362,10 @@ class ImageFolderSource(FrameSource):
             raise UserError(f"folder {root} has no images ({', '.join(IMAGE_SUFFIXES)}) and no rgb.txt; "
                             f"point to a TUM folder, an image folder or a video")
         cam = camera or root / "camera.yaml"
-        if not cam.is_file():
+        if not cam.is_file() and needs_camera:
             raise UserError(f"no camera intrinsics for {root} ({cam} not found); {CAMERA_HINT}")
-        self.intrinsics = load_camera(cam)
-        self.stamps = _stamps_from_names(self.files, self.intrinsics.fps)
+        self.intrinsics = load_camera(cam) if cam.is_file() else None
+        self.stamps = _stamps_from_names(self.files, self.intrinsics.fps if self.intrinsics else 30.0)
 
     def __len__(self) -> int:
         return len(self.files)
@@ -354,7 +378,7 @@ class ImageFolderSource(FrameSource):
 class VideoSource(FrameSource):
     """A video file through cv2.VideoCapture; timestamps are index / fps of the file."""
 
-    def __init__(self, path: Path, camera: Path | None):
+    def __init__(self, path: Path, camera: Path | None, needs_camera: bool = True):
         self.path = path
         self.name = path.stem
         cam = camera
@@ -363,16 +387,16 @@ class VideoSource(FrameSource):
                 if c.is_file():
                     cam = c
                     break
-        if cam is None or not cam.is_file():
+        if (cam is None or not cam.is_file()) and needs_camera:
             raise UserError(f"no camera intrinsics for video {path} (looked for {path.with_suffix('.yaml').name} "
                             f"and camera.yaml beside it); {CAMERA_HINT}")
-        self.intrinsics = load_camera(cam)
+        self.intrinsics = load_camera(cam) if cam is not None and cam.is_file() else None
         self.cap = cv2.VideoCapture(str(path))
         if not self.cap.isOpened():
             raise UserError(f"video {path} could not be opened (unsupported codec or broken file); "
                             f"convert it, e.g. ffmpeg -i {path.name} -c:v mjpeg out.avi")
         fps = self.cap.get(cv2.CAP_PROP_FPS)
-        self.fps = fps if fps and fps > 0 else self.intrinsics.fps
+        self.fps = fps if fps and fps > 0 else (self.intrinsics.fps if self.intrinsics else 30.0)
         n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.count = n if n > 0 else None
 
@@ -390,54 +414,282 @@ class VideoSource(FrameSource):
         self.cap.release()
 
 
-class CameraSource(FrameSource):
-    """A live camera by index; timestamps from the monotonic clock since opening."""
+# ---------------------------------------------------------------------------- live sources
 
-    def __init__(self, index: int, camera: Path | None):
-        self.name = f"camera{index}"
-        if camera is None:
-            raise UserError(f"live camera {index} needs intrinsics; {CAMERA_HINT}")
-        self.intrinsics = load_camera(camera)
-        self.cap = cv2.VideoCapture(index)
-        if not self.cap.isOpened():
-            raise UserError(f"camera {index} could not be opened; check that it is connected and not in use")
-        self.cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.intrinsics.width)
-        self.cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.intrinsics.height)
+STREAM_SCHEMES = ("http://", "https://", "rtsp://", "rtsps://")
+# A network camera: how long it may take to answer, and to send the next frame before it counts as lost.
+STREAM_OPEN_TIMEOUT_S = 5.0
+STREAM_READ_TIMEOUT_S = 2.0
+# A lost live source is reopened after RETRY_FIRST_S, then at doubling intervals up to RETRY_MAX_S, for as
+# long as the source is open: a phone that went to sleep or an app that was restarted comes back, and
+# giving up would end the peer. A refused connection costs nothing, so the cap can be short.
+RETRY_FIRST_S = 0.25
+RETRY_MAX_S = 1.0
+# While no frame comes, the iterator hands control back this often (to `on_idle`, and to see `stop`).
+IDLE_EVERY_S = 0.25
+CLOSE_WAIT_S = STREAM_OPEN_TIMEOUT_S + 1.0
+
+
+def is_stream_url(source: object) -> bool:
+    """An MJPEG-over-HTTP or RTSP address (`http://…/video.mjpg`, `rtsp://…`)."""
+    return isinstance(source, str) and source.lower().startswith(STREAM_SCHEMES)
+
+
+def redact_url(url: str) -> str:
+    """The address without its password (rtsp://user:secret@host → rtsp://user:***@host): it goes into
+    logs and into the peer's Status, which the whole room reads."""
+    return re.sub(r"^([a-zA-Z][a-zA-Z0-9+.-]*://)([^/@:]*):[^/@]*@", r"\1\2:***@", url)
+
+
+@dataclasses.dataclass
+class Outage:
+    """A time a live source sent nothing, on the source's clock (`Frame.t`)."""
+
+    start: float  # the last frame before it
+    end: float | None = None  # the first frame after it; None while it lasts
+    retries: int = 0
+
+    def seconds(self, now: float) -> float:
+        return (now if self.end is None else self.end) - self.start
+
+
+class LiveSource(FrameSource):
+    """A live camera: a reader thread takes its frames as they come and stamps each on arrival
+    (`Frame.t`: seconds since opening, monotonic clock; `Frame.index` counts the frames received).
+
+    The consumer always gets the newest frame: one that a newer frame replaced before it was
+    taken is dropped and counted, since the camera has moved on and a queue would only add
+    latency. When the camera stops sending it is reopened with back-off for as long as the
+    source is open; meanwhile the iterator waits (handing control to `on_idle` now and then),
+    `status()` says why no frame comes, and `stats()` counts the outages.
+    """
+
+    what: str  # "camera 0", "stream http://…": names it in sentences
+    kind: str
+    hint: str  # what to check when it cannot be opened or drops
+
+    def _open(self) -> cv2.VideoCapture | None:
+        """A capture that is opened, or None."""
+        raise NotImplementedError
+
+    def _start(self, intrinsics: Intrinsics | None, cannot_open: str) -> None:
+        self.intrinsics = intrinsics
+        self._cond = threading.Condition()
+        self._closed = threading.Event()
+        self._latest: Frame | None = None
+        self._error: str | None = None
+        self._outages: list[Outage] = []
+        self.received = self.delivered = self.dropped_late = 0
+        self._t0 = time.monotonic()
+        self._last_t = 0.0
+        cap = self._open()
+        if cap is None:
+            raise UserError(cannot_open)
+        ok, image = cap.read()
+        if not ok or image is None:
+            cap.release()
+            raise UserError(f"{self.what} opened but sent no frame; {self.hint}")
+        error = self._size_error(image)
+        if error is not None:
+            cap.release()
+            raise UserError(error)
+        self.size = (image.shape[1], image.shape[0])
+        self._put(image)
+        self._reader = threading.Thread(target=self._read_loop, args=(cap,), name=f"source {self.what}",
+                                        daemon=True)
+        self._reader.start()
+
+    def _size_error(self, image: np.ndarray) -> str | None:
+        k = self.intrinsics
+        h, w = image.shape[:2]
+        if k is None or (w, h) == (k.width, k.height):
+            return None
+        return (f"{self.what} sends {w}x{h} frames but its camera file is for {k.width}x{k.height}; set the "
+                f"camera (or its app) to {k.width}x{k.height}, or calibrate it at {w}x{h} (coplanar calibrate)")
+
+    def _put(self, image: np.ndarray) -> None:
+        with self._cond:
+            t = time.monotonic() - self._t0
+            if self._latest is not None:
+                self.dropped_late += 1
+            if self._outages and self._outages[-1].end is None:
+                self._outages[-1].end = t
+            self._latest = Frame(self.received, t, image)
+            self.received += 1
+            self._last_t = t
+            self._cond.notify_all()
+
+    def _read_loop(self, cap: cv2.VideoCapture | None) -> None:
+        delay = RETRY_FIRST_S
+        try:
+            while not self._closed.is_set():
+                if cap is None:
+                    if self._closed.wait(delay):
+                        return
+                    delay = min(2 * delay, RETRY_MAX_S)
+                    with self._cond:
+                        self._outages[-1].retries += 1
+                    cap = self._open()
+                    continue
+                ok, image = cap.read()
+                if not ok or image is None:
+                    cap.release()
+                    cap = None
+                    delay = RETRY_FIRST_S
+                    with self._cond:
+                        if not self._outages or self._outages[-1].end is not None:
+                            self._outages.append(Outage(self._last_t))
+                        self._cond.notify_all()
+                    continue
+                error = self._size_error(image)
+                if error is not None:
+                    with self._cond:
+                        self._error = error
+                        self._cond.notify_all()
+                    return
+                self._put(image)
+        finally:
+            if cap is not None:
+                cap.release()
+
+    def frames(self, stop: threading.Event | None = None, on_idle=None) -> Iterator[Frame]:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._latest is not None or self._error is not None
+                                    or self._closed.is_set(), timeout=IDLE_EVERY_S)
+                frame, self._latest = self._latest, None
+                error = self._error
+            if error is not None:
+                raise UserError(error)
+            if self._closed.is_set() or (stop is not None and stop.is_set()):
+                return
+            if frame is not None:
+                self.delivered += 1
+                yield frame
+            elif on_idle is not None:
+                on_idle(self.status())
 
     def __iter__(self) -> Iterator[Frame]:
-        t0 = time.monotonic()
-        i = 0
-        while True:
-            ok, img = self.cap.read()
-            if not ok:
-                return
-            yield Frame(i, time.monotonic() - t0, img)
-            i += 1
+        return self.frames()
+
+    def status(self) -> tuple[str, str] | None:
+        with self._cond:
+            outage = self._outages[-1] if self._outages and self._outages[-1].end is None else None
+            if outage is None:
+                return None
+            lost = time.monotonic() - self._t0 - outage.start
+            tries = outage.retries
+        return ("source_lost", f"{self.what} sent nothing for {lost:.1f} s; reconnecting every {RETRY_MAX_S:g} s "
+                               f"(try {tries}): {self.hint}")
+
+    def stats(self) -> dict:
+        with self._cond:
+            now = time.monotonic() - self._t0
+            gaps = [{"start": o.start, "end": o.end, "s": o.seconds(now), "retries": o.retries}
+                    for o in self._outages]
+            return {"kind": self.kind, "source": self.what, "received": self.received, "delivered": self.delivered,
+                    "dropped_late": self.dropped_late, "outages": len(gaps),
+                    "reconnects": sum(1 for g in gaps if g["end"] is not None),
+                    "outage_s": sum(g["s"] for g in gaps), "longest_outage_s": max((g["s"] for g in gaps), default=0.0),
+                    "lost_now": bool(gaps) and gaps[-1]["end"] is None, "gaps": gaps}
 
     def close(self) -> None:
-        self.cap.release()
+        self._closed.set()
+        with self._cond:
+            self._cond.notify_all()
+        # The reader owns the capture and releases it; it may be inside an open or a read (seconds).
+        self._reader.join(timeout=CLOSE_WAIT_S)
+
+
+class CameraSource(LiveSource):
+    """A camera by index (V4L2 on Linux); captured at its camera file's size (or `size`)."""
+
+    kind = "camera"
+    hint = "check its cable and that no other program took it"
+
+    def __init__(self, index: int, camera: Path | None, *, needs_camera: bool = True,
+                 size: tuple[int, int] | None = None):
+        self.index = index
+        self.name = f"camera{index}"
+        self.what = f"camera {index}"
+        if camera is None and needs_camera:
+            raise UserError(f"live camera {index} needs intrinsics; {CAMERA_HINT}")
+        intrinsics = None if camera is None else load_camera(camera)
+        self.capture_size = size if intrinsics is None else (intrinsics.width, intrinsics.height)
+        self._start(intrinsics, f"camera {index} could not be opened; check that it is connected and not in use")
+
+    def _open(self) -> cv2.VideoCapture | None:
+        cap = cv2.VideoCapture(self.index)
+        if not cap.isOpened():
+            cap.release()
+            return None
+        if self.capture_size is not None:
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.capture_size[0])
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.capture_size[1])
+        return cap
+
+
+class StreamSource(LiveSource):
+    """A network camera (an IP-camera app's MJPEG over HTTP, or RTSP) through OpenCV's FFmpeg backend."""
+
+    kind = "stream"
+    hint = "check that the camera app is streaming and that this machine reaches it (open the address in a browser)"
+
+    def __init__(self, url: str, camera: Path | None, *, needs_camera: bool = True):
+        self.url = url
+        self.what = f"stream {redact_url(url)}"
+        self.name = re.sub(r"[^A-Za-z0-9_.-]+", "_", redact_url(url).split("://", 1)[-1]).strip("_")[:64] or "stream"
+        if camera is None and needs_camera:
+            raise UserError(f"{self.what} needs intrinsics; {CAMERA_HINT} (coplanar calibrate --source {url} "
+                            f"makes one)")
+        intrinsics = None if camera is None else load_camera(camera)
+        # FFmpeg prints a line per failed reconnect; the source says it once, in its own words.
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        self._start(intrinsics, f"{self.what} could not be opened within {STREAM_OPEN_TIMEOUT_S:g} s; {self.hint}")
+
+    def _open(self) -> cv2.VideoCapture | None:
+        params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(STREAM_OPEN_TIMEOUT_S * 1000),
+                  cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(STREAM_READ_TIMEOUT_S * 1000)]
+        level = cv2.utils.logging.getLogLevel()
+        # OpenCV warns on every open that fails ("can't be used to capture by name"): while the stream is down
+        # that is one line every RETRY_MAX_S s saying what status() already says.
+        cv2.utils.logging.setLogLevel(min(level, cv2.utils.logging.LOG_LEVEL_ERROR))
+        try:
+            cap = cv2.VideoCapture(self.url, cv2.CAP_FFMPEG, params)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        if not cap.isOpened():
+            cap.release()
+            return None
+        return cap
 
 
 def open_source(path_or_index: str | int | Path, camera: str | Path | None = None, *,
-                with_depth: bool = True) -> FrameSource:
-    """Open a TUM RGB-D folder, an image folder, a video file or a camera index (int or digits).
+                with_depth: bool = True, needs_camera: bool = True,
+                size: tuple[int, int] | None = None) -> FrameSource:
+    """Open a TUM RGB-D folder, an image folder, a video file, a camera index (int or digits) or a
+    stream URL (`http://…`, `rtsp://…`).
 
     `with_depth=False` leaves a TUM folder's depth images unread (`Frame.depth` is None).
+    `needs_camera=False` opens a source without intrinsics (`.intrinsics` is None then), for
+    calibrating it; `size` is the (width, height) a camera index is asked for then.
     """
     cam = Path(camera) if camera is not None else None
     if isinstance(path_or_index, int) or (isinstance(path_or_index, str) and path_or_index.isdigit()):
-        return CameraSource(int(path_or_index), cam)
+        return CameraSource(int(path_or_index), cam, needs_camera=needs_camera, size=size)
+    if is_stream_url(path_or_index):
+        return StreamSource(str(path_or_index), cam, needs_camera=needs_camera)
     path = Path(path_or_index)
     if not path.exists():
         raise UserError(f"input {path} does not exist; give a TUM RGB-D folder, an image folder, "
-                        f"a video file or a camera index")
+                        f"a video file, a camera index or a stream URL (http://…, rtsp://…)")
     if path.is_dir():
         if (path / "rgb.txt").is_file():
             return TumSource(path, cam, with_depth=with_depth)
         if (path / "rgb").is_dir():
             raise UserError(f"{path} looks like a TUM RGB-D folder (it has rgb/) but {path / 'rgb.txt'} is missing; "
                             f"restore it ('timestamp rgb/NAME.png' per line) or give {path / 'rgb'} as an image folder")
-        return ImageFolderSource(path, cam)
+        return ImageFolderSource(path, cam, needs_camera)
     if path.suffix.lower() in IMAGE_SUFFIXES:
         raise UserError(f"input {path} is a single image; give the folder that holds the sequence")
-    return VideoSource(path, cam)
+    return VideoSource(path, cam, needs_camera)
