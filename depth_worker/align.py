@@ -1,4 +1,4 @@
-"""Metric alignment of a relative prediction to sparse metric depths (pure numpy).
+"""Metric alignment of a relative prediction to sparse metric depths (numpy, OpenCV for the full map).
 
 MiDaS-like models predict inverse depth up to an unknown scale and shift, so per frame
 we fit `1/z = s·pred + t` in disparity space to the SLAM map points the peer sent
@@ -13,6 +13,15 @@ scaled), so the plausible depth range follows the points: NEAR_FACTOR and FAR_FA
 times their median depth (0.01 and 100 at a median of 2 m). RANSAC scores its pair
 hypotheses on at most RANSAC_POINTS evenly strided points (each hypothesis costs O(n));
 the refinement uses every point.
+
+Cost: the fit reads the prediction at the points only, at the model's own resolution:
+`sample_resized` evaluates the bicubic interpolant that resizing the prediction to the
+request's size samples (16 pixels a point), so no full-size map is needed to fit, and the
+scoring matrix of the hypotheses is float32 (its residuals are only compared with a
+threshold of 0.1 and summed). A fitted disparity `s·pred + t` is affine, so it is taken at
+the model's resolution too (`disparity`) and resized afterwards (resizing is linear); only
+the clamp and the reciprocal run at the request's size (`clamp_disparity`, then
+`inverse_to_metric` or the worker's f16 conversion).
 """
 
 from __future__ import annotations
@@ -27,6 +36,8 @@ RANSAC_POINTS = 2000
 # map to far; nearer than near is clamped to near.
 NEAR_FACTOR = 0.005
 FAR_FACTOR = 50.0
+# IRLS stops when scale and shift change by less than this, relatively: far below the reply's f16 precision.
+IRLS_TOLERANCE = 1e-6
 
 
 class AlignmentError(ValueError):
@@ -46,38 +57,67 @@ class Alignment:
     far: float
 
 
-def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """image at sub-pixel (u, v) (pixel centres at integers); NaN outside the image."""
-    h, w = image.shape
+_CUBIC_A = -0.75  # OpenCV's bicubic kernel (cv2.INTER_CUBIC)
+
+
+def _cubic_weights(t: np.ndarray) -> np.ndarray:
+    """(n, 4) weights of the taps at offsets -1, 0, 1, 2 for fractional positions t, as OpenCV computes them."""
+    a = _CUBIC_A
+    t1 = t + 1.0
+    u = 1.0 - t
+    w0 = ((a * t1 - 5.0 * a) * t1 + 8.0 * a) * t1 - 4.0 * a
+    w1 = ((a + 2.0) * t - (a + 3.0)) * t * t + 1.0
+    w2 = ((a + 2.0) * u - (a + 3.0)) * u * u + 1.0
+    return np.stack([w0, w1, w2, 1.0 - w0 - w1 - w2], axis=1)
+
+
+def sample_resized(pred: np.ndarray, size: tuple[int, int], u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """pred resized to `size` (h, w) by cv2.resize's bicubic, at sub-pixel (u, v) of that size; float64.
+
+    The resized map holds samples, at the pixel centres (integers), of one bicubic interpolant
+    of pred; this evaluates that interpolant at the points, so at a pixel it is the resized
+    map's value (to float32 rounding) without resizing anything: 16 pixels of pred a point.
+    NaN outside [0, w-1] x [0, h-1].
+    """
+    hl, wl = pred.shape
+    h, w = size
     u = np.asarray(u, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     out = np.full(u.shape, np.nan)
-    ok = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1) & np.isfinite(u) & np.isfinite(v)
+    ok = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)  # NaN compares False: non-finite points are out
     if not ok.any():
         return out
-    uu, vv = u[ok], v[ok]
-    u0 = np.minimum(np.floor(uu).astype(int), w - 2) if w > 1 else np.zeros(uu.shape, int)
-    v0 = np.minimum(np.floor(vv).astype(int), h - 2) if h > 1 else np.zeros(vv.shape, int)
-    du = uu - u0
-    dv = vv - v0
-    u1 = np.minimum(u0 + 1, w - 1)
-    v1 = np.minimum(v0 + 1, h - 1)
-    img = image.astype(np.float64)
-    out[ok] = ((1 - du) * (1 - dv) * img[v0, u0] + du * (1 - dv) * img[v0, u1]
-               + (1 - du) * dv * img[v1, u0] + du * dv * img[v1, u1])
+    # cv2.resize's source coordinate of a destination pixel, and its border rule (replicate).
+    fx = (u[ok] + 0.5) * (wl / w) - 0.5
+    fy = (v[ok] + 0.5) * (hl / h) - 0.5
+    x0 = np.floor(fx)
+    y0 = np.floor(fy)
+    wx = _cubic_weights(fx - x0)
+    wy = _cubic_weights(fy - y0)
+    taps = np.arange(-1, 3)
+    xs = np.clip(x0.astype(np.intp)[:, None] + taps, 0, wl - 1)
+    ys = np.clip(y0.astype(np.intp)[:, None] + taps, 0, hl - 1)
+    patch = pred[ys[:, :, None], xs[:, None, :]].astype(np.float64)  # (n, 4 rows, 4 columns)
+    out[ok] = ((patch * wx[:, None, :]).sum(axis=2) * wy).sum(axis=1)
     return out
 
 
 def depth_range(z: np.ndarray) -> tuple[float, float]:
     """(near, far) for points whose positive depths are z, in their units."""
-    med = float(np.median(z)) if len(z) else 1.0
+    med = _median(z) if len(z) else 1.0
     return med * NEAR_FACTOR, med * FAR_FACTOR
 
 
-def _usable(pred: np.ndarray, points_uvz) -> tuple[np.ndarray, np.ndarray, float, float]:
+def points_array(points_uvz) -> np.ndarray:
+    """Points as an (n, 3) float64 array (no copy when they already are one)."""
+    return np.asarray(points_uvz, dtype=np.float64).reshape(-1, 3)
+
+
+def _usable(pred: np.ndarray, points_uvz, size: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray, float,
+                                                                                 float]:
     """(prediction, depth) at the points on the image with a plausible depth, and (near, far)."""
-    pts = np.asarray(points_uvz, dtype=np.float64).reshape(-1, 3)
-    p = sample_bilinear(pred, pts[:, 0], pts[:, 1])
+    pts = points_array(points_uvz)
+    p = sample_resized(pred, pred.shape if size is None else size, pts[:, 0], pts[:, 1])
     z = pts[:, 2]
     ok = np.isfinite(p) & np.isfinite(z) & (z > 0)
     near, far = depth_range(z[ok])
@@ -85,15 +125,34 @@ def _usable(pred: np.ndarray, points_uvz) -> tuple[np.ndarray, np.ndarray, float
     return p[keep], z[keep], near, far
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median of a finite 1-D array, without its overhead (a quarter of the IRLS step on few points)."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return 0.5 * (float(part[k - 1]) + float(part[k]))
+
+
+def _quantiles(x: np.ndarray, *qs: float) -> list[float]:
+    """np.percentile's default (linear) quantiles of a finite 1-D array, by one partition."""
+    pos = [q * (len(x) - 1) for q in qs]
+    lo = [int(np.floor(p)) for p in pos]
+    part = np.partition(x, sorted({i for k in lo for i in (k, min(k + 1, len(x) - 1))}))
+    return [float(part[k]) + (p - k) * (float(part[min(k + 1, len(x) - 1)]) - float(part[k]))
+            for p, k in zip(pos, lo, strict=True)]
+
+
 def huber_weights(r: np.ndarray, k: float = 1.345) -> np.ndarray:
     """IRLS weights of residuals r: 1 within k robust sigmas, k·sigma/|r| beyond.
 
     Sigma is the MAD of at most RANSAC_POINTS evenly strided residuals: the median is the costly part.
     """
-    rs = r[_strided(len(r), RANSAC_POINTS)]
-    sigma = 1.4826 * float(np.median(np.abs(rs - np.median(rs)))) + 1e-12
+    rs = r if len(r) <= RANSAC_POINTS else r[_strided(len(r), RANSAC_POINTS)]
+    sigma = 1.4826 * _median(np.abs(rs - _median(rs))) + 1e-12
     ar = np.abs(r)
-    return np.where(ar <= k * sigma, 1.0, k * sigma / np.maximum(ar, 1e-15))
+    return np.minimum(1.0, k * sigma / np.maximum(ar, 1e-15))
 
 
 def _strided(n: int, m: int) -> np.ndarray:
@@ -111,50 +170,69 @@ def _weighted_line(p: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple[float, 
     return s, dm - s * pm
 
 
-def fit_inverse_depth(pred: np.ndarray, points_uvz, *, threshold: float = 0.1, iterations: int = 200,
-                      irls_steps: int = 10, rng: np.random.Generator | None = None) -> Alignment:
-    """Fit 1/z = s·pred + t to points (u, v, z); raises AlignmentError when it cannot."""
-    p, z, near, far = _usable(pred, points_uvz)
+def _best_pair_hypothesis(p: np.ndarray, d: np.ndarray, z: np.ndarray, threshold: float, iterations: int,
+                          rng: np.random.Generator) -> tuple[float, float] | None:
+    """RANSAC on pairs, all hypotheses at once, scored (MSAC) on at most RANSAC_POINTS strided points."""
+    if len(p) > RANSAC_POINTS:
+        sub = _strided(len(p), RANSAC_POINTS)
+        p, d, z = p[sub], d[sub], z[sub]
+    i, j = rng.integers(0, len(p), size=(2, iterations))
+    dp = p[i] - p[j]
+    ok = np.abs(dp) >= 1e-9 * np.maximum(1.0, np.abs(p[i]))
+    hs = (d[i][ok] - d[j][ok]) / dp[ok]
+    ht = d[i][ok] - hs * p[i][ok]
+    ok = hs > 0
+    hs, ht = hs[ok], ht[ok]
+    if not len(hs):
+        return None
+    # |(s·p + t)·z − 1| = |s·p + t − d|·z, built in one float32 matrix, in place.
+    r = np.multiply.outer(hs.astype(np.float32), p.astype(np.float32))
+    r += ht.astype(np.float32)[:, None]
+    r -= d.astype(np.float32)
+    np.abs(r, out=r)
+    r *= z.astype(np.float32)
+    np.minimum(r, np.float32(threshold), out=r)
+    # MSAC cost: inliers pay their residual, outliers the threshold; the first best wins ties.
+    k = int(np.argmin(r.sum(axis=1, dtype=np.float64)))
+    return float(hs[k]), float(ht[k])
+
+
+def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | None = None, threshold: float = 0.1,
+                      iterations: int = 200, irls_steps: int = 10, rng: np.random.Generator | None = None) -> Alignment:
+    """Fit 1/z = s·pred + t to points (u, v, z); raises AlignmentError when it cannot.
+
+    `size`: the (h, w) of the image the points' pixels are in, when pred is at another
+    resolution (the model's): pred is read as resized to it (`sample_resized`). Default: pred's.
+    """
+    p, z, near, far = _usable(pred, points_uvz, size)
     n = len(p)
     if n < MIN_POINTS:
         raise AlignmentError(f"only {n} sparse points fall on the image with a valid depth (need {MIN_POINTS})")
-    spread = np.percentile(p, 90) - np.percentile(p, 10)
-    if not spread > 1e-6 * max(1.0, float(np.abs(p).max())):
+    p10, p90 = _quantiles(p, 0.1, 0.9)
+    if not p90 - p10 > 1e-6 * max(1.0, float(np.abs(p).max())):
         raise AlignmentError("the prediction is flat at the sparse points; scale cannot be fitted")
     d = 1.0 / z
+    z2 = z * z
     rng = rng if rng is not None else np.random.default_rng(0)
 
     def rel_residual(s: float, t: float) -> np.ndarray:
         return (s * p + t) * z - 1.0
 
-    sub = _strided(n, RANSAC_POINTS)
-    ps, ds, zs = p[sub], d[sub], z[sub]
-    # All pair hypotheses at once: the line through two points, kept when its scale is positive.
-    i, j = rng.integers(0, len(sub), size=(2, iterations))
-    dp = ps[i] - ps[j]
-    ok = np.abs(dp) >= 1e-9 * np.maximum(1.0, np.abs(ps[i]))
-    hs = (ds[i][ok] - ds[j][ok]) / dp[ok]
-    ht = ds[i][ok] - hs * ps[i][ok]
-    ok = hs > 0
-    hs, ht = hs[ok], ht[ok]
-    inl = np.zeros(n, dtype=bool)
-    if len(hs):
-        r = np.abs((hs[:, None] * ps + ht[:, None]) * zs - 1.0)
-        # MSAC cost: inliers pay their residual, outliers the threshold; the first best wins ties.
-        k = int(np.argmin(np.minimum(r, threshold).sum(axis=1)))
-        inl = np.abs(rel_residual(float(hs[k]), float(ht[k]))) < threshold
+    best = _best_pair_hypothesis(p, d, z, threshold, iterations, rng)
+    inl = np.zeros(n, dtype=bool) if best is None else np.abs(rel_residual(*best)) < threshold
     if inl.sum() < MIN_POINTS:
         raise AlignmentError(f"no scale/shift with a positive scale explains {MIN_POINTS} or more sparse points")
 
-    s, t = _weighted_line(p[inl], d[inl], z[inl] ** 2)
+    s, t = _weighted_line(p[inl], d[inl], z2[inl])
     for _ in range(irls_steps):
         r = rel_residual(s, t)
         inl = np.abs(r) < threshold
         if inl.sum() < MIN_POINTS:
             break
         # Weight z² turns the disparity residual into the relative one; Huber damps the tails.
-        s_new, t_new = _weighted_line(p[inl], d[inl], huber_weights(r[inl]) * z[inl] ** 2)
-        converged = abs(s_new - s) <= 1e-9 * abs(s) and abs(t_new - t) <= 1e-9 * max(abs(t), 1e-9)
+        s_new, t_new = _weighted_line(p[inl], d[inl], huber_weights(r[inl]) * z2[inl])
+        converged = (abs(s_new - s) <= IRLS_TOLERANCE * abs(s)
+                     and abs(t_new - t) <= IRLS_TOLERANCE * max(abs(t), 1e-9))
         s, t = s_new, t_new
         if converged:
             break
@@ -167,50 +245,103 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, threshold: float = 0.1, i
     return Alignment(
         scale=s, shift=t,
         residual=float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan"),
-        median_rel_error=float(np.median(np.abs(z_fit - z[inl]) / z[inl])) if inl.any() else float("nan"),
+        median_rel_error=_median(np.abs(z_fit - z[inl]) / z[inl]) if inl.any() else float("nan"),
         n_points=n, n_inliers=int(inl.sum()), space="disparity", near=near, far=far,
     )
 
 
-def fit_depth_scale(pred_depth: np.ndarray, points_uvz, *, threshold: float = 0.1,
-                    irls_steps: int = 10) -> Alignment:
-    """Scale-only fit z = s·pred for a metric model (its metres may be off by a factor)."""
-    p, z, near, far = _usable(pred_depth, points_uvz)
+def fit_depth_scale(pred_depth: np.ndarray, points_uvz, *, size: tuple[int, int] | None = None,
+                    threshold: float = 0.1, irls_steps: int = 10) -> Alignment:
+    """Scale-only fit z = s·pred for a metric model (its metres may be off by a factor); `size` as for
+    fit_inverse_depth."""
+    p, z, near, far = _usable(pred_depth, points_uvz, size)
     keep = p > 0
     p, z = p[keep], z[keep]
     n = len(p)
     if n < MIN_POINTS:
         raise AlignmentError(f"only {n} sparse points fall on the image with a valid depth (need {MIN_POINTS})")
-    s = float(np.median(z / p))
+    q_all = p / z
+    s = _median(z / p)
     for _ in range(irls_steps):
-        r = s * p / z - 1.0
+        r = s * q_all - 1.0
         inl = np.abs(r) < threshold
         if inl.sum() < MIN_POINTS:
             break
         w = huber_weights(r[inl])
         # Minimise sum w (s·p/z − 1)²: closed form.
-        q = p[inl] / z[inl]
+        q = q_all[inl]
         s = float(np.sum(w * q) / np.sum(w * q * q))
-    r = s * p / z - 1.0
+    r = s * q_all - 1.0
     inl = np.abs(r) < threshold
     if not s > 0 or inl.sum() < MIN_POINTS:
         raise AlignmentError("no positive scale explains the sparse points")
     return Alignment(
         scale=s, shift=0.0, residual=float(np.sqrt(np.mean(r[inl] ** 2))),
-        median_rel_error=float(np.median(np.abs(r[inl]))), n_points=n, n_inliers=int(inl.sum()), space="depth",
+        median_rel_error=_median(np.abs(r[inl])), n_points=n, n_inliers=int(inl.sum()), space="depth",
         near=near, far=far,
     )
 
 
-def inverse_to_metric(pred: np.ndarray, alignment: Alignment) -> np.ndarray:
-    """Depth 1/(s·pred + t) in the points' units; disparities below 1/far (and non-positive ones) become far."""
-    disp = alignment.scale * pred.astype(np.float32) + np.float32(alignment.shift)
-    depth = np.full(disp.shape, np.float32(alignment.far), dtype=np.float32)
-    ok = disp > 1.0 / alignment.far
-    depth[ok] = 1.0 / disp[ok]
-    return np.maximum(depth, np.float32(alignment.near), out=depth)
+def _float32(pred: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    """The buffer to work in: `out` (pred itself may be it), else a float32 copy of pred."""
+    if out is None:
+        return np.array(pred, dtype=np.float32)
+    if out is not pred:
+        np.copyto(out, pred, casting="same_kind")
+    return out
 
 
-def scale_depth(pred_depth: np.ndarray, alignment: Alignment) -> np.ndarray:
-    """Exactly z = scale·pred, as the reply's `scale` with a nil `shift` says (PROTOCOL.md)."""
-    return pred_depth.astype(np.float32) * np.float32(alignment.scale)
+def disparity(pred: np.ndarray, alignment: Alignment, out: np.ndarray | None = None) -> np.ndarray:
+    """s·pred + t, float32; a non-finite result becomes 0 (no disparity: far). `out` as for inverse_to_metric.
+
+    Affine, so resizing commutes with it: the worker takes it at the model's resolution.
+    """
+    disp = _float32(pred, out)
+    disp *= np.float32(alignment.scale)
+    disp += np.float32(alignment.shift)
+    if not np.isfinite(disp).all():
+        disp[~np.isfinite(disp)] = 0.0
+    return disp
+
+
+def _floor_for(far: float) -> np.float32:
+    """The largest float32 disparity whose float32 reciprocal is at least far."""
+    lo = np.float32(1.0 / far)
+    while np.float32(1.0) / lo < np.float32(far):
+        lo = np.nextafter(lo, np.float32(0.0))
+    return lo
+
+
+def _ceiling_for(near: float) -> np.float32:
+    """The smallest float32 disparity whose float32 reciprocal is at most near."""
+    hi = np.float32(1.0 / near)
+    while np.float32(1.0) / hi > np.float32(near):
+        hi = np.nextafter(hi, np.float32(np.inf))
+    return hi
+
+
+def clamp_disparity(disp: np.ndarray, alignment: Alignment) -> np.ndarray:
+    """In place: disparities up to 1/far (zero and negative ones too) to 1/far, beyond 1/near to 1/near.
+
+    Their reciprocal is then depth within [near, far] (to one float32 rounding), far for no disparity.
+    """
+    return np.clip(disp, _floor_for(alignment.far), _ceiling_for(alignment.near), out=disp)
+
+
+def inverse_to_metric(pred: np.ndarray, alignment: Alignment, out: np.ndarray | None = None) -> np.ndarray:
+    """Depth 1/(s·pred + t) in the points' units; disparities below 1/far (and non-positive ones) become far.
+
+    float32, within [near, far]. `out` (float32, pred's shape, may be pred itself): written in
+    place and returned, no allocation; else a new array.
+    """
+    depth = clamp_disparity(disparity(pred, alignment, out), alignment)
+    np.reciprocal(depth, out=depth)
+    return np.clip(depth, np.float32(alignment.near), np.float32(alignment.far), out=depth)
+
+
+def scale_depth(pred_depth: np.ndarray, alignment: Alignment, out: np.ndarray | None = None) -> np.ndarray:
+    """Exactly z = scale·pred, as the reply's `scale` with a nil `shift` says (PROTOCOL.md); float32, `out` as
+    for inverse_to_metric."""
+    depth = _float32(pred_depth, out)
+    depth *= np.float32(alignment.scale)
+    return depth

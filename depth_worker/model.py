@@ -140,6 +140,7 @@ class DepthModel:
         self._fixed_w = w if isinstance(w, int) and w > 0 else None
         self.input_shape = inp.shape
         self.kind = self.preset.kind
+        self.runs = 0  # inferences run, warm-up included
         self._mean_rgb = tuple(float(m) * 255.0 for m in self.preset.mean)
         self._inv_std = (1.0 / (np.asarray(self.preset.std, dtype=np.float32) * 255.0)).reshape(1, 3, 1, 1)
 
@@ -172,6 +173,7 @@ class DepthModel:
         return x if self.input_dtype == np.float32 else x.astype(self.input_dtype)
 
     def infer(self, x: np.ndarray) -> np.ndarray:
+        self.runs += 1
         out = np.asarray(self.session.run([self.output_name], {self.input_name: x})[0], dtype=np.float32)
         a, b = self._spatial
         if out.ndim != len(self.output_shape) or out.size != out.shape[a] * out.shape[b]:
@@ -180,10 +182,14 @@ class DepthModel:
         return np.ascontiguousarray(out.reshape(out.shape[a], out.shape[b]))
 
     @staticmethod
-    def postprocess(pred: np.ndarray, height: int, width: int) -> np.ndarray:
+    def postprocess(pred: np.ndarray, height: int, width: int, out: np.ndarray | None = None) -> np.ndarray:
+        """pred at (height, width), cubic; into `out` (float32, that shape) when given, else a new array.
+
+        At the model's own size pred itself comes back (no copy).
+        """
         if pred.shape == (height, width):
             return pred
-        return cv2.resize(pred, (width, height), interpolation=cv2.INTER_CUBIC)
+        return cv2.resize(pred, (width, height), dst=out, interpolation=cv2.INTER_CUBIC)
 
     def predict(self, image_bgr: np.ndarray, out_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, StageTimes]:
         """Raw model output resized to out_hw (default: the image's size)."""

@@ -99,6 +99,7 @@ class DepthResult:
     reply_wh: tuple[int, int] = (0, 0)  # the worker's map size before resizing to the submitted frame
     late: bool = False       # the reply came after the client's deadline
     worker_id: str | None = None  # the worker asked on its own key; None when asked on the shared key
+    stage_ms: dict[str, float] | None = None  # the worker's time per stage, when its reply says (PROTOCOL.md)
 
     @property
     def is_metric(self) -> bool:
@@ -301,7 +302,7 @@ class DepthClient:
             raise ValueError(f"could not encode frame {frame} as {self.enc}")
         request = DepthRequest(
             peer=self.peer, frame=frame, t=time.time(), enc=self.enc, img=buf.tobytes(),
-            points=None if pts is None or len(pts) == 0 else tuple(map(tuple, pts.tolist())),
+            points=None if pts is None or len(pts) == 0 else pts,  # the array encodes as the tuples would
         )
         payload = request.encode()
         tried: list[str] = []
@@ -364,6 +365,7 @@ class DepthClient:
             shift=answer.shift, infer_ms=answer.infer_ms, total_ms=answer.total_ms,
             rtt_ms=(time.perf_counter() - t0) * 1e3, received=time.monotonic(), worker=zid,
             fit_error=fit_error, reply_wh=(answer.w, answer.h), late=late, worker_id=worker,
+            stage_ms=answer.stage_ms,
         )
         with self._cond:
             self.stats.replies += 1

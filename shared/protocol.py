@@ -160,13 +160,19 @@ def _quaternion(m: dict, key: str) -> tuple[float, float, float, float]:
 
 
 def _points(m: dict, key: str, dim: int, max_points: int, limit: float) -> tuple[tuple[float, ...], ...]:
+    arr = _points_array(m, key, dim, max_points, limit)
+    return tuple(map(tuple, arr.tolist())) if len(arr) else ()
+
+
+def _points_array(m: dict, key: str, dim: int, max_points: int, limit: float) -> np.ndarray:
+    """The points of `key` validated, as an (n, dim) float64 array."""
     value = _require(m, key)
     if not isinstance(value, list):
         raise ProtocolError(f"{key!r} must be a list of points")
     if len(value) > max_points:
         raise ProtocolError(f"{key!r} has {len(value)} points, more than {max_points}")
     if not value:
-        return ()
+        return np.empty((0, dim))
     # Type and shape checks by C-level passes over the lists, then one vectorised range check:
     # a 65536-point DepthRequest validates in milliseconds, not a third of a second.
     if set(map(type, value)) != {list} or set(map(len, value)) != {dim}:
@@ -182,7 +188,7 @@ def _points(m: dict, key: str, dim: int, max_points: int, limit: float) -> tuple
         raise ProtocolError(f"{key!r} coordinates must be finite")
     if (np.abs(arr) > limit).any():
         raise ProtocolError(f"{key!r} coordinate beyond {limit:g}")
-    return tuple(map(tuple, arr.reshape(-1, dim).tolist()))
+    return arr.reshape(-1, dim)
 
 
 def _polygon(m: dict, key: str, allow_empty: bool) -> tuple[tuple[float, float], ...]:
@@ -275,6 +281,10 @@ MAX_DETAIL_CHARS = 200
 MAX_DETAIL_BYTES = 600
 REASON_PATTERN = f"^[a-z0-9_]{{1,{MAX_REASON_LEN}}}$"
 _REASON_RE = re.compile(REASON_PATTERN)
+# DepthReply.stage_ms: at most MAX_STAGES stage names, each matching STAGE_PATTERN.
+MAX_STAGES = 16
+STAGE_PATTERN = "^[a-z_]{1,32}$"
+_STAGE_RE = re.compile(STAGE_PATTERN)
 
 # Size limits per message type (bytes on the wire). A Pose is ~150 bytes; a 4096-point
 # polygon ~80 KiB; a 640x480 f16 depth map 600 KiB and a 4K PNG request a few MiB.
@@ -322,6 +332,8 @@ MESSAGES: dict[str, MessageSpec] = {spec.name: spec for spec in (
         Field("data", {"type": "string", "contentEncoding": "base64", "description": "msgpack bin, f16 h*w"},
               budget=40 * 1024 * 1024),
         Field("scale", _OPT_NUM), Field("shift", _OPT_NUM), Field("infer_ms", _NUM), Field("total_ms", _NUM),
+        Field("stage_ms", {"type": "object", "maxProperties": MAX_STAGES, "propertyNames": {"pattern": STAGE_PATTERN},
+                           "additionalProperties": {"type": "number", "minimum": 0}}, optional=True),
     )),
     MessageSpec("DepthError", 4096, (_V, Field("error", {"type": "string"}))),
 )}
@@ -707,7 +719,13 @@ def _hull_seqs(m: dict, n_members: int) -> tuple[int, ...] | None:
 
 @dataclass(frozen=True, slots=True)
 class DepthRequest:
-    """A camera frame sent to a depth worker, with optional sparse metric depths (u, v, z)."""
+    """A camera frame sent to a depth worker, with optional sparse metric depths (u, v, z).
+
+    `points` may also be an (n, 3) array: it encodes to the same bytes as the tuples, without
+    building them. `decode(data, points_array=True)` gives them as a read-only (n, 3) float64
+    array (the depth worker's way: what it computes with, without a tuple per point); such a
+    request does not compare equal with `==`.
+    """
 
     TYPE: ClassVar[str] = "DepthRequest"
     peer: str
@@ -715,20 +733,24 @@ class DepthRequest:
     t: float
     enc: str
     img: bytes
-    points: tuple[tuple[float, float, float], ...] | None = None
+    points: tuple[tuple[float, float, float], ...] | np.ndarray | None = None
 
     def encode(self) -> bytes:
         return encode_fields(MESSAGES[self.TYPE], {
             "peer": self.peer, "frame": int(self.frame), "t": float(self.t), "enc": self.enc,
-            "img": bytes(self.img), "points": None if self.points is None else [_fl(p) for p in self.points],
+            "img": bytes(self.img), "points": None if self.points is None else _point_rows(self.points),
         })
 
     @classmethod
-    def decode(cls, data: bytes) -> DepthRequest:
+    def decode(cls, data: bytes, *, points_array: bool = False) -> DepthRequest:
         m = _check_required(_unpack(data, cls.TYPE), MESSAGES[cls.TYPE])
         points = None
         if m.get("points") is not None:
-            points = _points(m, "points", 3, MAX_DEPTH_POINTS, 1e6)
+            if points_array:
+                points = _points_array(m, "points", 3, MAX_DEPTH_POINTS, 1e6)
+                points.flags.writeable = False
+            else:
+                points = _points(m, "points", 3, MAX_DEPTH_POINTS, 1e6)
         return cls(
             peer=_ident(_require(m, "peer"), "'peer'"),
             frame=_int(m, "frame"),
@@ -737,6 +759,31 @@ class DepthRequest:
             img=_bytes(m, "img"),
             points=points,  # type: ignore[arg-type]
         )
+
+
+def _point_rows(points) -> list[list[float]]:
+    if isinstance(points, np.ndarray):
+        return np.asarray(points, dtype=np.float64).reshape(-1, 3).tolist()
+    return [_fl(p) for p in points]
+
+
+
+
+def _stage_ms(m: dict) -> dict[str, float] | None:
+    """DepthReply's optional `stage_ms`: {stage name: milliseconds}, or None when absent."""
+    raw = m.get("stage_ms")
+    if raw is None:
+        return None
+    if not isinstance(raw, dict) or len(raw) > MAX_STAGES:
+        raise ProtocolError(f"'stage_ms' must be a map of at most {MAX_STAGES} stages")
+    out = {}
+    for name, ms in raw.items():
+        if not isinstance(name, str) or not _STAGE_RE.match(name):
+            raise ProtocolError("'stage_ms' names must match [a-z_]{1,32}")
+        out[name] = _finite(ms, f"'stage_ms' {name!r}")
+        if out[name] < 0.0:
+            raise ProtocolError(f"'stage_ms' {name!r} must not be negative")
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -755,6 +802,8 @@ class DepthReply:
     shift: float | None
     infer_ms: float
     total_ms: float
+    # Optional: the worker's time per stage of this request, {name: ms} (PROTOCOL.md); None: not said.
+    stage_ms: dict[str, float] | None = None
 
     def encode(self) -> bytes:
         return encode_fields(MESSAGES[self.TYPE], {
@@ -763,6 +812,7 @@ class DepthReply:
             "scale": None if self.scale is None else float(self.scale),
             "shift": None if self.shift is None else float(self.shift),
             "infer_ms": float(self.infer_ms), "total_ms": float(self.total_ms),
+            "stage_ms": None if self.stage_ms is None else {str(k): float(v) for k, v in self.stage_ms.items()},
         })
 
     @classmethod
@@ -790,6 +840,7 @@ class DepthReply:
             shift=_opt_float(m, "shift"),
             infer_ms=_float(m, "infer_ms", 0.0),
             total_ms=_float(m, "total_ms", 0.0),
+            stage_ms=_stage_ms(m),
         )
 
 

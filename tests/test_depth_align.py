@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,10 +12,11 @@ from depth_worker.align import (
     FAR_FACTOR,
     RANSAC_POINTS,
     AlignmentError,
+    disparity,
     fit_depth_scale,
     fit_inverse_depth,
     inverse_to_metric,
-    sample_bilinear,
+    sample_resized,
 )
 
 H, W = 240, 320
@@ -30,7 +32,7 @@ def scene_depth() -> np.ndarray:
 def sparse_points(z, rng, n=300, noise=0.01, outliers=0.2):
     u = rng.uniform(0, W - 1, n)
     v = rng.uniform(0, H - 1, n)
-    zm = sample_bilinear(z, u, v) * (1 + noise * rng.standard_normal(n))
+    zm = sample_resized(z, z.shape, u, v) * (1 + noise * rng.standard_normal(n))
     bad = rng.random(n) < outliers
     zm[bad] = rng.uniform(0.3, 8.0, bad.sum())
     return np.stack([u, v, zm], axis=1)
@@ -106,11 +108,51 @@ def test_scale_only_fit_for_metric_models():
     assert abs(a.scale - 1.7) / 1.7 < 0.01 and a.shift == 0.0 and a.space == "depth"
 
 
-def test_bilinear_sampling():
-    img = np.arange(12, dtype=np.float64).reshape(3, 4)
-    assert sample_bilinear(img, np.array([1.5]), np.array([1.0]))[0] == pytest.approx(5.5)
-    assert np.isnan(sample_bilinear(img, np.array([-0.1]), np.array([0.0]))[0])
-    assert sample_bilinear(img, np.array([3.0]), np.array([2.0]))[0] == pytest.approx(11.0)
+@pytest.mark.parametrize("low,size", [((256, 256), (480, 640)), ((60, 80), (480, 640)), ((256, 256), (100, 90)),
+                                      ((48, 64), (48, 64))])
+def test_sampling_at_the_model_resolution_is_the_resized_map(low, size):
+    """At every pixel (borders included) the sampler gives what cv2.resize's bicubic gives, from pred alone."""
+    rng = np.random.default_rng(2)
+    pred = rng.random(low).astype(np.float32)
+    resized = cv2.resize(pred, size[::-1], interpolation=cv2.INTER_CUBIC)
+    v, u = np.mgrid[0:size[0], 0:size[1]]
+    got = sample_resized(pred, size, u.ravel().astype(float), v.ravel().astype(float)).reshape(size)
+    np.testing.assert_allclose(got, resized, rtol=0, atol=1e-6)
+    # Off the image (or not finite): NaN.
+    off = sample_resized(pred, size, np.array([-0.1, size[1] - 1.0, np.nan]), np.array([0.0, size[0], 1.0]))
+    assert np.isnan(off).all()
+
+
+def test_a_fit_at_the_model_resolution_equals_the_fit_on_the_resized_map():
+    """What the worker does (fit on the model's output, read as resized) is the fit on the full-size map."""
+    rng = np.random.default_rng(8)
+    z = scene_depth()
+    s, t = 0.37, 0.12
+    pred_low = cv2.resize(((1.0 / z - t) / s).astype(np.float32), (80, 60), interpolation=cv2.INTER_AREA)
+    full = cv2.resize(pred_low, (W, H), interpolation=cv2.INTER_CUBIC)
+    pts = sparse_points(z, rng)
+    pts[:, :2] = np.floor(pts[:, :2])  # at pixels, where both read the same values
+    a_low = fit_inverse_depth(pred_low, pts, size=(H, W))
+    a_full = fit_inverse_depth(full, pts)
+    assert a_low.n_inliers == a_full.n_inliers
+    assert a_low.scale == pytest.approx(a_full.scale, rel=1e-5) and a_low.shift == pytest.approx(a_full.shift, rel=1e-5)
+    # Between pixels the two interpolants differ a little, the fits hardly.
+    pts = sparse_points(z, rng)
+    a_low, a_full = fit_inverse_depth(pred_low, pts, size=(H, W)), fit_inverse_depth(full, pts)
+    assert a_low.scale == pytest.approx(a_full.scale, rel=2e-3) and a_low.shift == pytest.approx(a_full.shift, rel=2e-3)
+    # The disparity taken at the model's resolution and then resized is the resized map's disparity.
+    disp = cv2.resize(disparity(pred_low, a_low), (W, H), interpolation=cv2.INTER_CUBIC)
+    np.testing.assert_allclose(disp, a_low.scale * full + a_low.shift, rtol=1e-5, atol=1e-6)
+
+
+def test_non_finite_predictions_become_far():
+    from depth_worker.align import Alignment
+
+    a = Alignment(scale=2.0, shift=0.1, residual=0.0, median_rel_error=0.0, n_points=10, n_inliers=10,
+                  space="disparity", near=0.01, far=100.0)
+    depth = inverse_to_metric(np.array([[np.nan, -np.inf, np.inf, 0.2]], dtype=np.float32), a)
+    assert depth[0, 0] == 100.0 and depth[0, 1] == 100.0 and depth[0, 2] == 100.0
+    assert depth[0, 3] == pytest.approx(2.0)
 
 
 @pytest.mark.parametrize("units_per_metre", [1e-3, 1.0, 1e3])

@@ -109,6 +109,8 @@ def test_sparse_points_give_a_metric_reply(network, model):
     assert ans.scale == pytest.approx(s, rel=0.01) and ans.shift == pytest.approx(t, rel=0.02)
     depth = np.frombuffer(ans.data, "<f2").reshape(480, 640).astype(np.float32)
     np.testing.assert_allclose(depth, 1.0 / (s * pred + t), rtol=0.01)
+    # The data is exactly the reply's own scale and shift applied to the full-size prediction (to f16).
+    np.testing.assert_allclose(depth, 1.0 / (ans.scale * pred + ans.shift), rtol=1e-3)
 
 
 def test_malformed_and_oversized_requests_get_an_error_reply_and_the_worker_lives(network):
@@ -296,6 +298,41 @@ def test_worker_replies_use_the_reply_key_and_zenoh_query_target(network):
                                    timeout=5.0) if r.ok is not None]
     assert len(replies) == 1
     assert str(replies[0].ok.key_expr) == key_depth(MODEL)
+
+
+@pytest.mark.parametrize("wildcard", ["coplanar/depth/**", f"coplanar/depth/{MODEL}/**"])
+def test_a_wildcard_query_on_both_of_a_workers_keys_is_answered_once_and_runs_the_model_once(network, model,
+                                                                                            wildcard):
+    """Both queryables (the shared key and the worker's own) match the wildcard; the worker's own answers."""
+    _, peer, server = network
+    runs, duplicates = model.runs, server.stats.duplicates
+    payload = DepthRequest("bob", 5, time.time(), "png", _png(ramp_image(48, 64))).encode()
+    # Every reply until the query ends (each queryable that got it has finished), none merged.
+    replies = list(peer.get(wildcard, payload=payload, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE))
+    assert len(replies) == 1 and replies[0].ok is not None
+    assert str(replies[0].ok.key_expr) == server.worker_key  # the key that names the worker, not the wildcard
+    ans = decode_depth_reply(replies[0].ok.payload.to_bytes())
+    assert isinstance(ans, DepthReply) and ans.frame == 5
+    assert model.runs - runs == 1
+    assert server.stats.duplicates - duplicates == 1
+    # The exact keys are each answered on themselves, once, as before.
+    for key in (key_depth(MODEL), server.worker_key):
+        replies = list(peer.get(key, payload=payload, timeout=5.0, consolidation=zenoh.ConsolidationMode.NONE))
+        assert [str(r.ok.key_expr) for r in replies] == [key]
+    assert model.runs - runs == 3
+
+
+def test_a_reply_says_its_time_per_stage(network):
+    _, peer, _ = network
+    img = ramp_image()
+    pts = [(10.5 + 3 * i, 20.25 + 2 * i, 1.0 + 0.01 * i) for i in range(100)]
+    ans = _query(peer, DepthRequest("alice", 9, time.time(), "png", _png(img), tuple(pts)).encode())
+    assert isinstance(ans, DepthReply) and ans.stage_ms is not None
+    stages = ("wait", "request", "decode", "preprocess", "infer", "postprocess", "align", "encode")
+    assert tuple(ans.stage_ms) == stages and all(v >= 0 for v in ans.stage_ms.values())
+    assert ans.stage_ms["infer"] == ans.infer_ms
+    # The stages are the worker's time from receipt to the reply's data, in order and without overlap.
+    assert sum(ans.stage_ms.values()) <= ans.total_ms + 1e-6
 
 
 def test_client_downscales_on_request_and_answers_at_the_submitted_size(network):
@@ -495,6 +532,10 @@ def test_f16_bytes_rounds_exactly_as_numpy_does():
         assert f16_bytes(depth) == expected.tobytes()
         assert f16_bytes(depth[:, ::2]) == expected[:, ::2].tobytes()  # a strided view
         assert f16_bytes(depth.astype(np.float64)) == expected.tobytes()
+    # An aligned map's data: the reciprocal of the clamped disparity, taken in the same pass, is numpy's
+    # float32 reciprocal rounded to half, bit for bit.
+    disp = np.resize(np.exp(rng.uniform(np.log(1e-3), np.log(1e3), 40000)).astype(np.float32), (137, 301))
+    assert f16_bytes(disp, reciprocal=True) == (np.float32(1.0) / disp).astype("<f2").tobytes()
 
 
 def test_a_peer_renders_with_a_depth_worker_and_records_its_queries_and_replies(model, tmp_path):

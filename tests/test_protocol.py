@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -37,7 +38,8 @@ GOLDEN = {
                                  img=bytes(range(16)), points=((320.0, 240.0, 1.25), (100.5, 80.25, 2.0))),
     "DepthReply": P.DepthReply(model="dpt_hybrid_384", frame=120, w=2, h=2, kind="metric", dtype="f16",
                              data=bytes([0x00, 0x3C, 0x00, 0x40, 0x00, 0x42, 0x00, 0x44]),
-                             scale=1.5, shift=0.1, infer_ms=53.0, total_ms=61.5),
+                             scale=1.5, shift=0.1, infer_ms=53.0, total_ms=61.5,
+                             stage_ms={"decode": 1.75, "preprocess": 0.5, "infer": 53.0, "align": 0.25}),
     "DepthError": P.DepthError(error="image could not be decoded"),
     "Preview": P.Preview(peer="alice", seq=7, t=1700000000.25, w=4, h=3, img=b"\xff\xd8\xff\xe0JFIF\xff\xd9"),
 }
@@ -182,6 +184,10 @@ def test_trailing_bytes_are_rejected():
     ("DepthRequest", "enc", "gif"), ("DepthRequest", "img", "not bytes"),
     ("DepthRequest", "points", [[1.0, 2.0, math.nan]]), ("DepthRequest", "frame", "7"),
     ("DepthReply", "kind", "absolute"), ("DepthReply", "dtype", "f32"), ("DepthReply", "h", 0),
+    ("DepthReply", "stage_ms", [1.0]), ("DepthReply", "stage_ms", {"decode": "1"}),
+    ("DepthReply", "stage_ms", {"decode": -1.0}), ("DepthReply", "stage_ms", {"decode": math.inf}),
+    ("DepthReply", "stage_ms", {"Decode!": 1.0}),
+    ("DepthReply", "stage_ms", {f"s{chr(97 + i)}": 1.0 for i in range(17)}),
 ])
 def test_field_rules_of_every_message(name, key, bad):
     m = _raw(name)
@@ -329,6 +335,21 @@ def test_depth_reply_data_length_must_match_shape():
     m = _raw("DepthReply")
     m["w"] = 3
     _rejects(P.DepthReply, m)
+
+
+def test_depth_request_points_as_an_array_are_the_same_bytes_and_decode_to_one():
+    req = GOLDEN["DepthRequest"]
+    as_array = dataclasses.replace(req, points=np.array(req.points))
+    assert as_array.encode() == req.encode()
+    got = P.DepthRequest.decode(req.encode(), points_array=True).points
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64 and not got.flags.writeable
+    np.testing.assert_array_equal(got, np.array(req.points))
+    m = _raw("DepthRequest")
+    m["points"] = []
+    assert P.DepthRequest.decode(_pack(m), points_array=True).points.shape == (0, 3)
+    m["points"] = [[1.0, 2.0, "3"]]
+    with pytest.raises(P.ProtocolError):
+        P.DepthRequest.decode(_pack(m), points_array=True)
 
 
 def test_depth_reply_or_error():
