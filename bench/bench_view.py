@@ -38,7 +38,7 @@ ROOM = "benchview"
 RATE_HZ = 30.0
 
 
-def sender(peer: str, connect: list[str], seconds: float, index: int) -> int:
+def sender(peer: str, connect: list[str], seconds: float, index: int, room: str = ROOM) -> int:
     """One peer on the wire (no tracking): token, hull, 1 Hz status, poses at RATE_HZ."""
     import zenoh
     import zenoh.ext as zext
@@ -46,11 +46,11 @@ def sender(peer: str, connect: list[str], seconds: float, index: int) -> int:
     from shared.protocol import Hull, Pose, Status, key_alive, key_hull, key_pose, key_status
 
     session = zenoh.open(make_config(connect=connect, multicast=False))
-    token = session.liveliness().declare_token(key_alive(ROOM, peer))
-    pose_pub = session.declare_publisher(key_pose(ROOM, peer), express=True,
+    token = session.liveliness().declare_token(key_alive(room, peer))
+    pose_pub = session.declare_publisher(key_pose(room, peer), express=True,
                                          congestion_control=zenoh.CongestionControl.DROP)
-    status_pub = session.declare_publisher(key_status(ROOM, peer))
-    hull_pub = zext.declare_advanced_publisher(session, key_hull(ROOM, peer), cache=zext.CacheConfig(max_samples=1),
+    status_pub = session.declare_publisher(key_status(room, peer))
+    hull_pub = zext.declare_advanced_publisher(session, key_hull(room, peer), cache=zext.CacheConfig(max_samples=1),
                                                publisher_detection=True)
     table = ((-0.5, -0.4), (0.5, -0.4), (0.5, 0.4), (-0.5, 0.4))
     hull_pub.put(Hull(peer, 1, time.time(), table, 500, 0.002, True, 0.0).encode())
@@ -76,9 +76,47 @@ def sender(peer: str, connect: list[str], seconds: float, index: int) -> int:
     return 0
 
 
+STAGES = (("network", "t_pose_ms", "t_recv_ms"), ("batching", "t_recv_ms", "t_snap_ms"),
+          ("websocket", "t_snap_ms", "t_msg_ms"), ("frame_wait", "t_msg_ms", "t_draw_ms"),
+          ("drawing", "t_draw_ms", "t_done_ms"))
+
+
+def _pcts(values) -> dict:
+    a = np.asarray(values, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p90": float(np.percentile(a, 90)),
+            "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    """Every live descendant of `pid` (from /proc: each process's parent)."""
+    parent: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+def _cpus_s(pids: list[int]) -> dict[int, float]:
+    out = {}
+    for pid in pids:
+        try:
+            out[pid] = _cpu_s(pid)
+        except OSError:
+            pass  # ended
+    return out
 
 
 def _browser():
@@ -125,41 +163,225 @@ def run_case(n: int, seconds: float) -> dict:
             driver.quit()
             shutil.rmtree(profile, ignore_errors=True)
         stop_processes([*senders, view], timeout=10)
-    lat = np.array([d["t_draw_ms"] - d["t_pose_ms"] for d in drawn if t0 <= d["t_draw_ms"] <= t1])
+    window = [d for d in drawn if t0 <= d["t_draw_ms"] <= t1]
+    lat = np.array([d["t_draw_ms"] - d["t_pose_ms"] for d in window])
     per_peer = len(lat) / n / (seconds)
+    # Where the time goes, one pose at a time: sender -> the view's Zenoh callback -> the snapshot
+    # that carried it -> the page's WebSocket handler -> the animation frame that drew it -> drawn.
+    stages = {name: _pcts([d[b] - d[a] for d in window]) for name, a, b in STAGES}
     return {"peers": n, "seconds": seconds, "poses_drawn": int(len(lat)), "drawn_per_peer_hz": per_peer,
-            "latency_ms": {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
-                           "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
+            "latency_ms": _pcts(lat), "stages_ms": stages,
+            "latency_to_drawn_ms": _pcts([d["t_done_ms"] - d["t_pose_ms"] for d in window]),
             "view_cpu_percent": 100.0 * (cpu1 - cpu0) / seconds,
             "view_cpu_percent_per_peer": 100.0 * (cpu1 - cpu0) / seconds / n,
             "page_updates": updates}
 
 
+# --- the AR view of `coplanar peer --view` ----------------------------------------------------
+
+AR_ROOM = "room-a"
+AR_FRAMES = 90
+
+
+def _jpeg_room(tmp: Path) -> Path:
+    """The rendered room with its colour frames as JPEG (q95): a camera hands over decoded frames, while
+    decoding the renders' PNGs alone took this box 30 ms a frame, so with PNGs the peer could not track
+    at the 15 frames/s the target is stated for. Depth and ground truth stay as rendered."""
+    import cv2
+
+    from shared.sim import render_room, room_spec
+
+    src = render_room(room_spec(AR_ROOM, frames=AR_FRAMES), ROOT / ".cache" / "coplanar" / "test-rooms"
+                      / f"{AR_ROOM}-{AR_FRAMES}")
+    out = tmp / f"{AR_ROOM}-jpeg"
+    (out / "rgb").mkdir(parents=True)
+    lines = []
+    for line in (src / "rgb.txt").read_text().splitlines():
+        if line.startswith("#") or not line.strip():
+            lines.append(line)
+            continue
+        t, name = line.split()[:2]
+        jpg = Path(name).with_suffix(".jpg")
+        cv2.imwrite(str(out / jpg), cv2.imread(str(src / name), cv2.IMREAD_COLOR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        lines.append(f"{t} {jpg}")
+    (out / "rgb.txt").write_text("\n".join(lines) + "\n")
+    for name in ("depth", "depth.txt", "groundtruth.txt", "camera.yaml", "scene.json", "marker.png"):
+        if (src / name).exists():
+            (out / name).symlink_to(src / name)
+    return out
+
+
+def _rate(times_s: list[float], t0: float, t1: float) -> float:
+    return sum(t0 <= t < t1 for t in times_s) / (t1 - t0)
+
+
+def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
+    """`coplanar peer --view` on a 640x480 room at 30 frames/s (ground-truth tracker, --realtime) with one
+    other peer on the wire (a bench sender: its avatar and table are in the AR frame). First `baseline_s`
+    with no page open (the peer's own rate), then a headless Chromium on the AR page for `seconds`:
+    frames drawn per second there and how far each is behind its camera frame (the moment the peer's
+    frame loop took it -> drawn on the page's canvas: compose, encode, send, decode, draw)."""
+    import urllib.request
+
+    import zenoh
+
+    from shared.protocol import Pose, key_pose
+
+    zport, ar_port, sport = free_ports(3)
+    tmp = Path(tempfile.mkdtemp(prefix="coplanar-bench-ar-"))
+    room = _jpeg_room(tmp)
+    common = ["--room", ROOM + "-ar", "--no-multicast"]
+    peer = subprocess.Popen([sys.executable, "-m", "peer", "peer", "--id", "ar", "--source", str(room), *common,
+                             "--tracker", "groundtruth", "--realtime", "--loop", "--view", str(ar_port),
+                             "--listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT, stderr=subprocess.DEVNULL)
+    other = None
+    driver, profile = None, None
+    poses: list[float] = []
+    session = None
+    try:
+        assert wait_listening(zport) and wait_listening(ar_port), "coplanar peer --view did not start"
+        other = subprocess.Popen([sys.executable, __file__, "--sender", "p0", "--room", ROOM + "-ar",
+                                  "--seconds", str(baseline_s + seconds + 30), "--connect",
+                                  f"tcp/127.0.0.1:{zport}"], cwd=ROOT)
+        session = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{zport}"], multicast=False))
+        sub = session.declare_subscriber(key_pose(ROOM + "-ar", "ar"),
+                                         lambda s: poses.append(Pose.decode(s.payload.to_bytes()).t))
+        assert wait_until(lambda: len(poses) > 30, 20.0, 0.2), "the peer sends no poses"
+        time.sleep(1.0)
+        b0 = time.time()
+        time.sleep(baseline_s)
+        b1 = time.time()
+        driver, profile = _browser()
+        driver.get(f"http://127.0.0.1:{ar_port}/")
+        assert wait_until(lambda: driver.execute_script("return window.coplanarAR.drawn") >= 10, 20.0, 0.2), \
+            "the AR page draws no frames"
+        time.sleep(1.0)
+        composer = _children(peer.pid)  # view/composer.py, the peer's only child
+        browser = _children(driver.service.process.pid)
+        t0, cpu0 = time.time(), _cpus_s([peer.pid, *composer, *browser])
+        time.sleep(seconds)
+        t1, cpu1 = time.time(), _cpus_s([peer.pid, *composer, *browser])
+        drawn = driver.execute_script("const c = document.getElementById('arview'); return {times: "
+                                      "window.coplanarAR.times, delays: window.coplanarAR.delays, "
+                                      "size: [c.width, c.height], bad: coplanar.bad}")
+        with urllib.request.urlopen(f"http://127.0.0.1:{ar_port}/state.json", timeout=5) as r:
+            state = json.loads(r.read())
+        sub.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+        if driver is not None:
+            driver.quit()
+            shutil.rmtree(profile, ignore_errors=True)
+        stop_processes([p for p in (peer, other) if p is not None], timeout=10)
+        shutil.rmtree(tmp, ignore_errors=True)
+    times = [t / 1e3 for t in drawn["times"]]
+    delays = [d for t, d in zip(times, drawn["delays"], strict=True) if t0 <= t < t1]
+
+    def cpu_percent(pids: list[int]) -> float:
+        return 100.0 * sum(cpu1[p] - cpu0[p] for p in pids if p in cpu0 and p in cpu1) / (t1 - t0)
+    return {"size": drawn["size"], "seconds": seconds, "source_fps": 30.0,
+            "peer_fps_no_page": _rate(poses, b0, b1), "peer_fps_page_open": _rate(poses, t0, t1),
+            "page_fps": _rate(times, t0, t1), "behind_frame_ms": _pcts(delays),
+            "peer_compose_ms_p50": state.get("compose_ms_p50"), "peer_behind_ms_p50": state.get("behind_ms_p50"),
+            "frames_in": state.get("frames_in"), "frames_dropped": state.get("frames_dropped"),
+            "frames_sent": state.get("frames"), "composer_starts": state.get("composer_starts"),
+            # CPU over the measured window, in % of one core: the box has two, shared with other jobs.
+            "peer_cpu_percent": cpu_percent([peer.pid]), "composer_cpu_percent": cpu_percent(composer),
+            "browser_cpu_percent": cpu_percent(browser), "loadavg": os.getloadavg(),
+            "page_bad_frames": drawn["bad"]}
+
+
+def _median_row(runs: list[dict], keys: list[tuple[str, ...]]) -> dict:
+    """The median over runs of each numeric field named by a key path."""
+    out: dict = {}
+    for path in keys:
+        vals = []
+        for r in runs:
+            v = r
+            for k in path:
+                v = v.get(k) if isinstance(v, dict) else None
+            if isinstance(v, (int, float)):
+                vals.append(float(v))
+        node = out
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+        node[path[-1]] = float(np.median(vals)) if vals else None
+    return out
+
+
+DASH_KEYS = [("drawn_per_peer_hz",), ("latency_ms", "p50"), ("latency_ms", "p90"), ("latency_ms", "p99"),
+             ("latency_to_drawn_ms", "p50"), ("latency_to_drawn_ms", "p99"), ("view_cpu_percent",),
+             ("view_cpu_percent_per_peer",), *((("stages_ms", name, "p50")) for name, _, _ in STAGES)]
+AR_KEYS = [("peer_fps_no_page",), ("peer_fps_page_open",), ("page_fps",), ("behind_frame_ms", "p50"),
+           ("behind_frame_ms", "p90"), ("behind_frame_ms", "p99"), ("peer_compose_ms_p50",),
+           ("peer_behind_ms_p50",), ("peer_cpu_percent",), ("composer_cpu_percent",), ("browser_cpu_percent",)]
+
+
+def _print_dashboard(title: str, rows: list[dict]) -> None:
+    print(f"{title}\n{'peers':>5} {'drawn/peer/s':>12} {'p50 ms':>7} {'p90 ms':>7} {'p99 ms':>7} {'drawn p50':>9} "
+          f"{'view CPU %':>10} {'CPU %/peer':>10}   p50 ms: " + " ".join(f"{n:>10}" for n, _, _ in STAGES))
+    for r in rows:
+        lat = r["latency_ms"]
+        print(f"{r['peers']:>5} {r['drawn_per_peer_hz']:>12.1f} {lat['p50']:>7.1f} {lat['p90']:>7.1f} "
+              f"{lat['p99']:>7.1f} {r['latency_to_drawn_ms']['p50']:>9.1f} {r['view_cpu_percent']:>10.1f} "
+              f"{r['view_cpu_percent_per_peer']:>10.2f}           "
+              + " ".join(f"{r['stages_ms'][n]['p50']:>10.1f}" for n, _, _ in STAGES))
+
+
+def _print_ar(title: str, rows: list[dict]) -> None:
+    print(f"{title}\n{'peer fps, no page':>17} {'page open':>9} {'page fps':>8} {'behind p50':>10} {'p90':>6} "
+          f"{'p99':>6} {'compose p50':>11}   CPU % of a core: {'peer':>5} {'composer':>8} {'browser':>7}")
+    for r in rows:
+        b = r["behind_frame_ms"]
+        compose = r["peer_compose_ms_p50"]
+        print(f"{r['peer_fps_no_page']:>17.1f} {r['peer_fps_page_open']:>9.1f} {r['page_fps']:>8.1f} "
+              f"{b['p50']:>10.1f} {b['p90']:>6.1f} {b['p99']:>6.1f} "
+              f"{'-' if compose is None else f'{compose:.1f}':>11}                    {r['peer_cpu_percent']:>5.0f} "
+              f"{r['composer_cpu_percent']:>8.0f} {r['browser_cpu_percent']:>7.0f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--peers", type=int, nargs="+", default=[3, 8])
+    ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per case (default 10)")
+    ap.add_argument("--peers", type=int, nargs="*", default=[3, 8], help="dashboard cases (default 3 8; none: skip)")
+    ap.add_argument("--no-ar", action="store_true", help="skip the AR view case")
+    ap.add_argument("--runs", type=int, default=1, help="repeat every case this many times; medians are reported")
     ap.add_argument("--sender", help=argparse.SUPPRESS)
+    ap.add_argument("--room", default=ROOM, help=argparse.SUPPRESS)
     ap.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--connect", action="append", default=[], help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.sender:
-        return sender(args.sender, args.connect, args.seconds, args.index)
+        return sender(args.sender, args.connect, args.seconds, args.index, args.room)
     load_before = os.getloadavg()
-    rows = [run_case(n, args.seconds) for n in args.peers]
-    print(f"{'peers':>5} {'drawn/peer/s':>12} {'p50 ms':>7} {'p90 ms':>7} {'p99 ms':>7} {'max ms':>7} "
-          f"{'view CPU %':>10} {'CPU %/peer':>10}")
-    for r in rows:
-        lat = r["latency_ms"]
-        print(f"{r['peers']:>5} {r['drawn_per_peer_hz']:>12.1f} {lat['p50']:>7.1f} {lat['p90']:>7.1f} "
-              f"{lat['p99']:>7.1f} {lat['max']:>7.1f} {r['view_cpu_percent']:>10.1f} "
-              f"{r['view_cpu_percent_per_peer']:>10.2f}")
-    print("target: p50 <= 50 ms, p99 <= 150 ms (pose t at the sender -> drawn in the browser)")
+    runs: list[dict] = []
+    for run in range(args.runs):
+        # The cases of one run back to back, so that 3 and 8 peers (and the AR view) meet the same load.
+        rows = [run_case(n, args.seconds) for n in args.peers]
+        ar = None if args.no_ar else run_ar_case(args.seconds)
+        runs.append({"dashboard": rows, "ar": ar, "loadavg": os.getloadavg()})
+        if rows:
+            _print_dashboard(f"run {run + 1}: room dashboard (pose t at the sender -> drawn in the browser)", rows)
+        if ar is not None:
+            _print_ar(f"run {run + 1}: AR view of coplanar peer --view, 640x480 at 30 frames/s", [ar])
+    medians = {"dashboard": [{"peers": n, **_median_row([r["dashboard"][i] for r in runs], DASH_KEYS)}
+                             for i, n in enumerate(args.peers)],
+               "ar": None if args.no_ar else _median_row([r["ar"] for r in runs], AR_KEYS)}
+    if args.runs > 1:
+        print(f"\nmedians of {args.runs} runs")
+        if medians["dashboard"]:
+            _print_dashboard("room dashboard", medians["dashboard"])
+        if medians["ar"] is not None:
+            _print_ar("AR view", [medians["ar"]])
+    print("targets: dashboard p50 <= 50 ms, p99 <= 150 ms; AR view >= 15 frames/s when the peer tracks at >= 15, "
+          "<= 100 ms behind the frame")
     out = ROOT / "bench" / "results" / "bench_view.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"rows": rows, "rate_hz": RATE_HZ, "loadavg_before": load_before,
-                               "loadavg_after": os.getloadavg(), "cpus": os.cpu_count(),
-                               "note": "shared, loaded machine: other jobs ran on the same 2 cores"}, indent=2))
+    out.write_text(json.dumps({"medians": medians, "runs": runs, "rate_hz": RATE_HZ, "seconds": args.seconds,
+                               "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
+                               "cpus": os.cpu_count(),
+                               "note": "shared machine: other engineers' jobs ran on the same 2 cores"}, indent=2))
     print(f"wrote {out}")
     return 0
 

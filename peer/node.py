@@ -38,7 +38,7 @@ from shared.errors import UserError
 from shared.geometry import camera_in_shared, inv_se3, polygon_area, to_pq
 from shared.net import add_zenoh_arguments, config_from_args, open_session
 from shared.protocol import Pose, check_id, check_room
-from view.ar import add_view_arguments, open_ar_view
+from view.ar import ComposeRequest, add_view_arguments, compose_ar, open_ar_view
 
 log = logging.getLogger("coplanar.peer")
 
@@ -275,7 +275,7 @@ class PeerProcess:
 
                 self.depth = DepthClient(session, args.depth_model, peer=self.peer_id,
                                          recorder=None if recorder is None else recorder[0])
-            self.view = open_ar_view(args, session, self.room, self.peer_id)
+            self.view = open_ar_view(args, session, self.room, self.peer_id, self.intrinsics)
             # Never silent, not even before the first frame: the source and tracker are starting.
             self._local = LocalState(
                 T_SP=None, hull_xz=np.zeros((0, 2)), hull_inliers=0, hull_rms=0.0, hull_version=0, state="init",
@@ -349,6 +349,7 @@ class PeerProcess:
         fps_window: list[float] = []
         try:
             for frame in self._frames(coord):
+                t_frame = time.time()  # when the loop took the frame: the AR view's lag counts from here
                 if args.frames is not None and self.frames_done >= args.frames:
                     break
                 if args.duration is not None and time.monotonic() - t_start >= args.duration:
@@ -415,16 +416,21 @@ class PeerProcess:
                                          "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
                                          "scaled": bool(self.tracker.scaled),
                                          "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
-                # The live view takes a frame only while a page is open or a preview is due.
-                if args.ar_video is not None or (self.view is not None and self.view.wanted):
-                    image = self._ar_frame(frame, tr, coord)
-                    if args.ar_video is not None:
-                        if video is None:
-                            video = _open_video(args.ar_video, frame.image.shape[1], frame.image.shape[0],
-                                                self.intrinsics.fps or 30.0)
-                        video.write(image)
-                    if self.view is not None:
-                        self.view.submit(image, t_send)
+                # The AR view. --ar-video needs every frame: composed here. The live view (only while a
+                # page is open or a preview is due) is composed in a process of its own (view/ar.py), the
+                # newest frame first, so that a slow compose costs it frames, never the frame loop its time.
+                if args.ar_video is not None:
+                    if self.renderer is None:
+                        self.renderer = ARRenderer(self.intrinsics)
+                    image = compose_ar(self.renderer, self._ar_request(frame, tr, coord))
+                    if video is None:
+                        video = _open_video(args.ar_video, frame.image.shape[1], frame.image.shape[0],
+                                            self.intrinsics.fps or 30.0)
+                    video.write(image)
+                    if self.view is not None and self.view.wanted:
+                        self.view.submit(image, t_frame)
+                elif self.view is not None and self.view.wanted:
+                    self.view.submit_compose(self._ar_request(frame, tr, coord), t_frame)
         finally:
             self.wall_s = time.monotonic() - t_start
             if video is not None:
@@ -463,20 +469,20 @@ class PeerProcess:
             return why
         return ("ok", f"metric and on its table ({polygon_area(self.plane.hull):.2f} m² seen)")
 
-    def _ar_frame(self, frame, tr: Tracked, coord: CoordinationLoop) -> np.ndarray:
-        """The AR view: house on the shared area, the others' avatars, occluded by real depth."""
-        if self.renderer is None:
-            self.renderer = ARRenderer(self.intrinsics)
-        if tr.T_SC is None or self.plane.T_SP is None:
-            out = frame.image.copy()
-            cv2.putText(out, f"{self.peer_id}: {'tracking' if tr.T_SC is not None else tr.state}, no table yet",
-                        (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2)
-            return out
+    def _ar_request(self, frame, tr: Tracked, coord: CoordinationLoop) -> ComposeRequest:
+        """What the AR view shows of this frame (house on the shared area, the others' avatars, occluded by
+        real depth), taken now; view.ar.compose_ar draws it, here (--ar-video) or in the view's process."""
+        T_SP = self.plane.T_SP
+        if tr.T_SC is None or T_SP is None:
+            return ComposeRequest(frame.image, None, None, [], None, None, None,
+                                  note=f"{self.peer_id}: {'tracking' if tr.T_SC is not None else tr.state}, "
+                                       "no table yet")
         now = time.time()
         avatars = [RenderAvatar(peer=a.peer, T_SC=a.T_SC, lost=a.lost(now)) for a in coord.avatars.values()]
         area = coord.intersection_in_table()
         if len(area) < 3:
-            area = self.plane.hull
+            area = self.plane.hull.copy()
+        scaled = bool(self.tracker.scaled)
         # The rendered rooms carry their true depth: the occlusion test's oracle (a depth worker's
         # model replaces it with --depth-model in the depth helper's pipeline).
         if self.depth is not None:
@@ -484,15 +490,13 @@ class PeerProcess:
             T_CS = inv_se3(tr.T_SC)
             z = tr.points_S @ T_CS[2, :3] + T_CS[2, 3]
             ok = z > 0
-            self.depth.submit(frame.index, frame.image, np.column_stack([tr.pixels[ok], z[ok]]) if self.tracker.scaled
-                              else None)
-            depth, label = depth_for_render(self.depth.latest(), scaled=bool(self.tracker.scaled))
+            self.depth.submit(frame.index, frame.image, np.column_stack([tr.pixels[ok], z[ok]]) if scaled else None)
+            depth, label = depth_for_render(self.depth.latest(), scaled=scaled)
         else:
-            depth = frame.depth if self.tracker.scaled else None
+            depth = frame.depth if scaled else None
             label = ORACLE_LABEL if depth is not None else None
-        result = self.renderer.render(frame.image, tr.T_SC, self.plane.T_SP, avatars,
-                                      area if len(area) >= 3 else None, depth=depth, depth_label=label)
-        return result.image
+        return ComposeRequest(frame.image, tr.T_SC, T_SP.copy(), avatars, area if len(area) >= 3 else None,
+                              depth, label)
 
     # --- stats -------------------------------------------------------------------------------
     def _write_stats(self, path: Path, coord: CoordinationLoop) -> None:

@@ -57,6 +57,10 @@ _NOT_A_PEER = "\x7f"
 TRAIL_S = 3.0  # the avatar trail on the page: this many seconds of positions
 TRAIL_POINTS = 90
 SAMPLES_KEPT = 600  # latency / interval samples per peer behind the card's percentiles
+# The cards' percentiles are for a person to read: recomputed twice a second, not in every
+# snapshot (at 8 peers and 50 snapshots a second they had been half the view's CPU, and the
+# snapshots came late for it: bench_view).
+CARD_STATS_EVERY_S = 0.5
 GONE_KEPT_S = 120.0  # a peer whose token went stays on the page, marked lost, this long
 REJECT_LOG_PERIOD_S = 60.0
 
@@ -80,13 +84,15 @@ class PeerView:
     rejected: int = 0  # messages on this peer's keys this view refused
     preview: Preview | None = None
     previews: int = 0
+    card_stats: tuple[dict, dict] | None = None  # (latency_ms, interval_ms) as last computed
+    t_card_stats: float = 0.0
 
 
 def _ms(samples) -> dict:
     if not samples:
         return {"n": 0}
-    a = np.asarray(samples, dtype=float) * 1e3
-    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+    p50, p99 = np.percentile(np.fromiter(samples, dtype=float, count=len(samples)) * 1e3, (50, 99))
+    return {"n": len(samples), "p50": float(p50), "p99": float(p99)}
 
 
 def _heading(q) -> float:
@@ -230,7 +236,8 @@ class RoomModel(threading.Thread):
             pv.latency_s.append(t_recv - msg.t)
             if msg.state == "ok":
                 p = self._in_current_frame(msg)
-                pv.trail.append((msg.t, p[0], p[2]))
+                # Rounded once here, not in every snapshot that shows it.
+                pv.trail.append((msg.t, [round(float(p[0]), 4), round(float(p[2]), 4)]))
         elif isinstance(msg, Status):
             pv = self._peer(msg.peer)
             pv.status, pv.t_status_recv = msg, t_recv
@@ -307,6 +314,7 @@ class RoomModel(threading.Thread):
         for peer in [p for p, v in self.peers.items() if v.t_gone is not None and now - v.t_gone > GONE_KEPT_S]:
             del self.peers[peer]
         peers = []
+        trail_from = now - TRAIL_S
         for peer in sorted(self.peers):
             pv = self.peers[peer]
             st, pose = pv.status, pv.pose
@@ -319,8 +327,12 @@ class RoomModel(threading.Thread):
                 p = self._in_current_frame(pose)
                 theta_now = self.coord.theta_of(peer, pose.theta)
                 q = _rotate_y(theta_now - pose.theta, pose.q)
-                pose_out = {"t": pose.t, "seq": pose.seq, "x": float(p[0]), "y": float(p[1]), "z": float(p[2]),
-                            "q": q, "heading": _heading(q)}
+                # recv: when this view got it (bench_view splits the way to the screen there)
+                pose_out = {"t": pose.t, "recv": pv.t_pose_recv, "seq": pose.seq, "x": float(p[0]),
+                            "y": float(p[1]), "z": float(p[2]), "q": q, "heading": _heading(q)}
+            if pv.card_stats is None or now - pv.t_card_stats >= CARD_STATS_EVERY_S:
+                pv.card_stats, pv.t_card_stats = (_ms(pv.latency_s), _ms(pv.interval_s)), now
+            stats = pv.card_stats
             stale = pose is None or now - pv.t_pose_recv > STALE_S
             if not pv.alive:
                 shown = "lost"
@@ -343,11 +355,11 @@ class RoomModel(threading.Thread):
                 "believes_leader": None if st is None else st.leader,
                 "rejected_by_peer": None if st is None else st.rejected,
                 "rejected_here": pv.rejected,
-                "latency_ms": _ms(pv.latency_s), "interval_ms": _ms(pv.interval_s), "poses": pv.poses,
+                "latency_ms": stats[0], "interval_ms": stats[1], "poses": pv.poses,
                 "seat": seat,
                 "seat_theta": (seat_angle(seat, n, self.coord.mode) if seat is not None and n > 0 else None),
                 "pose": pose_out,
-                "trail": [[round(x, 4), round(z, 4)] for t, x, z in pv.trail if now - t <= TRAIL_S],
+                "trail": [xz for t, xz in pv.trail if t >= trail_from],
                 "hull": hull,
                 "preview_seq": None if pv.preview is None else pv.preview.seq,
             })

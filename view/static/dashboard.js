@@ -19,6 +19,7 @@ function onText(text) {
   const s = JSON.parse(text);
   if (typeof s !== "object" || s === null || !Array.isArray(s.peers)) throw new Error("not a room state");
   view.state = s;
+  view.stateAt = coplanar.wallNow();  // when this state reached the page (bench_view splits the latency here)
   view.updates += 1;
   if (!pending) { pending = true; requestAnimationFrame(draw); }
 }
@@ -48,6 +49,7 @@ function draw() {
   const drawnAt = coplanar.wallNow();
   drawMap(s);
   drawCards(s);
+  const doneAt = coplanar.wallNow();
   view.draws += 1;
   // One record per pose drawn for the first time: its sender time and when it reached the screen.
   const fresh = [];
@@ -56,7 +58,8 @@ function draw() {
     const key = p.id;
     if (view.seenPose[key] !== p.pose.seq) {
       view.seenPose[key] = p.pose.seq;
-      fresh.push({ peer: p.id, seq: p.pose.seq, t_pose_ms: p.pose.t * 1000, t_draw_ms: drawnAt });
+      fresh.push({ peer: p.id, seq: p.pose.seq, t_pose_ms: p.pose.t * 1000, t_recv_ms: p.pose.recv * 1000,
+                   t_snap_ms: s.t * 1000, t_msg_ms: view.stateAt, t_draw_ms: drawnAt, t_done_ms: doneAt });
     }
   }
   if (fresh.length) {
@@ -130,7 +133,8 @@ function drawMap(s) {
     g.fillStyle = "#ddd"; g.font = "11px sans-serif"; g.fillText(`seat ${p.seat}`, X(sx) + 12, Z(sz) + 4);
   }
   const list = document.getElementById("avatars");
-  list.replaceChildren();
+  const items = new Map([...list.children].map((e) => [e.dataset.peer, e]));
+  let at = 0;  // the list is kept in the state's order, its items reused (no new nodes per frame)
   for (const p of s.peers) {
     const c = colour(p.id);
     if (p.trail.length > 1) {
@@ -146,14 +150,20 @@ function drawMap(s) {
     g.fillStyle = "#fff"; g.font = "bold 13px sans-serif";
     g.fillText((p.leader ? "★ " : "") + p.id, px + 11, pz - 10);
     g.globalAlpha = 1;
-    const item = el("li", { "data-peer": p.id, "data-x": p.pose.x.toFixed(4), "data-z": p.pose.z.toFixed(4),
-                            "data-seq": p.pose.seq },
-      `${p.leader ? "★ " : ""}${p.id}: (${p.pose.x.toFixed(2)}, ${p.pose.z.toFixed(2)}) m, heading `
-      + `${(p.pose.heading * 180 / Math.PI).toFixed(0)}°`);
+    let item = items.get(p.id);
+    if (!item) item = el("li", { "data-peer": p.id });
+    items.delete(p.id);
+    item.dataset.x = p.pose.x.toFixed(4); item.dataset.z = p.pose.z.toFixed(4); item.dataset.seq = p.pose.seq;
+    item.textContent = `${p.leader ? "★ " : ""}${p.id}: (${p.pose.x.toFixed(2)}, ${p.pose.z.toFixed(2)}) m, heading `
+      + `${(p.pose.heading * 180 / Math.PI).toFixed(0)}°`;
     item.style.color = c;
-    list.appendChild(item);
+    if (list.children[at] !== item) list.insertBefore(item, list.children[at] || null);
+    at += 1;
   }
+  for (const gone of items.values()) gone.remove();
 }
+
+const cardSaid = new WeakMap();  // card element -> what it shows now
 
 function drawCards(s) {
   const box = document.getElementById("cards");
@@ -162,9 +172,6 @@ function drawCards(s) {
     keep.add(p.id);
     let card = box.querySelector(`[data-peer="${CSS.escape(p.id)}"]`);
     if (!card) { card = el("article", { class: "card", "data-peer": p.id }); box.appendChild(card); }
-    card.className = `card ${p.shown}`;
-    card.dataset.shown = p.shown;
-    card.style.borderLeftColor = colour(p.id);
     const metric = p.scaled === null ? "—" : p.scaled ? `yes (scale ${fmt(p.scale, 3)})` : "no";
     const rows = [
       ["state", p.shown + (p.why_lost ? "" : "")],
@@ -177,8 +184,17 @@ function drawCards(s) {
       ["seat", p.seat === null ? "—" : `${p.seat} of ${s.n}`],
       ["leader", p.believes_leader ?? "—"],
     ];
+    // A card is rebuilt only when what it says changed (its numbers change about twice a second,
+    // the map at every pose): rebuilding every card at every frame had been most of the drawing.
+    const heading = (p.leader ? "★ " : "") + p.id + (p.leader ? " (leader)" : "");
+    const said = JSON.stringify([heading, p.why_lost, rows]);
+    if (cardSaid.get(card) === said) continue;
+    cardSaid.set(card, said);
+    card.className = `card ${p.shown}`;
+    card.dataset.shown = p.shown;
+    card.style.borderLeftColor = colour(p.id);
     card.replaceChildren();
-    card.appendChild(el("h2", {}, (p.leader ? "★ " : "") + p.id + (p.leader ? " (leader)" : "")));
+    card.appendChild(el("h2", {}, heading));
     if (p.why_lost) card.appendChild(el("p", { class: "why" }, `lost: ${p.why_lost}`));
     const dl = el("dl");
     for (const [k, v] of rows) { dl.appendChild(el("dt", {}, k)); dl.appendChild(el("dd", { "data-k": k }, v)); }
