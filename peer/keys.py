@@ -17,6 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", nargs="*", default=[], metavar="ID", help="depth workers' ids")
     parser.add_argument("--observers", nargs="*", default=[], metavar="ID",
                         help="read-only identities: a recorder, a viewer (subscribe and query, publish nothing)")
+    parser.add_argument("--replayers", nargs="*", default=[], metavar="ID",
+                        help="identities that may replay a recording into the room (coplanar replay): they speak "
+                             "for every peer of it, so use them on a router of the replay's own, never on a device")
     parser.add_argument("--router-host", action="append", default=[], metavar="HOST",
                         help="a DNS name or IP address devices dial for the router (repeatable; the first is the "
                              "one written into the device configs; default localhost and 127.0.0.1)")
@@ -32,12 +35,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     roster = Roster(room=args.room, peers=tuple(args.peers), workers=tuple(args.workers),
-                    observers=tuple(args.observers))
+                    observers=tuple(args.observers), replayers=tuple(args.replayers))
     hosts = list(args.router_host) or ["localhost", "127.0.0.1"]
     bundle = write_bundle(args.out, roster, hosts=hosts, port=args.port, lease_ms=args.lease_ms, new_ca=args.new_ca)
     out = bundle.out
     print(f"room {roster.room}: {len(roster.peers)} peers, {len(roster.workers)} workers, "
-          f"{len(roster.observers)} observers; router tls/{hosts[0]}:{args.port} (certificate for {', '.join(hosts)})")
+          f"{len(roster.observers)} observers, {len(roster.replayers)} replayers; router tls/{hosts[0]}:{args.port} "
+          f"(certificate for {', '.join(hosts)})")
     print(f"  router:  coplanar router --config {out / 'router.json5'}   (needs usrpwd.txt beside it)")
     for ident in roster.ids():
         print(f"  {roster.role(ident):8} {ident}: copy {out / (ident + '.json5')} to its machine, pass --config")

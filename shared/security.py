@@ -23,6 +23,11 @@ The rules (zenoh 1.10 has no per-user template, so there is one rule set per ide
   coplanar/depth/*/w.
 - observer o (recorder, view): subscribes and queries the room and the depth service,
   publishes nothing, declares no token.
+- replayer r (`coplanar replay`): may put and delete anything under coplanar/<room>/**,
+  declare any token under coplanar/<room>/alive/*, and the history caches of its advanced
+  publishers, in the room only (not the depth service: replay sends no depth traffic). It
+  speaks for every peer of the room, which is what a replay is and what the ACL exists to
+  forbid everyone else: give it to a replay into a router of its own, not to a device.
 - everything else is denied (default_permission deny); the router's deliveries to a
   client (egress) are allowed within the room and the depth service.
 Subjects need both the certificate CN and the usrpwd user name (fields of one subject are
@@ -54,7 +59,7 @@ RECONNECT_INIT_MS = 250
 RECONNECT_MAX_MS = 1000
 CONNECT_TIMEOUT_MS = 5000
 
-ROLES = ("peer", "worker", "observer")
+ROLES = ("peer", "worker", "observer", "replayer")
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,7 @@ class Roster:
     peers: tuple[str, ...]
     workers: tuple[str, ...] = ()
     observers: tuple[str, ...] = ()
+    replayers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         try:
@@ -82,13 +88,15 @@ class Roster:
             raise UserError("a room needs at least one peer; pass --peers ID [ID …]")
 
     def ids(self) -> list[str]:
-        return [*self.peers, *self.workers, *self.observers]
+        return [*self.peers, *self.workers, *self.observers, *self.replayers]
 
     def role(self, ident: str) -> str:
         if ident in self.peers:
             return "peer"
         if ident in self.workers:
             return "worker"
+        if ident in self.replayers:
+            return "replayer"
         return "observer"
 
 
@@ -125,6 +133,17 @@ def _ingress_rules(roster: Roster, ident: str) -> list[dict]:
              "key_exprs": [f"coplanar/{room}/alive/{ident}", *adv]},
             # The hull's and the leader's history caches answer late joiners.
             {"id": f"{ident}-cache", "messages": ["declare_queryable", "reply"], "key_exprs": adv},
+        ]
+    elif role == "replayer":
+        room_keys = _room_keys(room)
+        rules += [
+            {"id": f"{ident}-publish", "messages": ["put", "delete"], "key_exprs": room_keys},
+            # The recorded peers' tokens, and the liveliness tokens and cache queryables of the
+            # advanced publishers it replays hulls, seats and intersections through.
+            {"id": f"{ident}-token", "messages": ["liveliness_token"],
+             "key_exprs": [f"coplanar/{room}/alive/*", f"coplanar/{room}/**/@adv/**"]},
+            {"id": f"{ident}-cache", "messages": ["declare_queryable", "reply"],
+             "key_exprs": [f"coplanar/{room}/**/@adv/**"]},
         ]
     elif role == "worker":
         rules += [
@@ -402,5 +421,6 @@ def write_bundle(out: Path, roster: Roster, *, hosts: list[str], port: int = DEF
                                    indent=2) + "\n", True)
     put("roster.json", json.dumps({"room": roster.room, "peers": list(roster.peers),
                                    "workers": list(roster.workers), "observers": list(roster.observers),
+                                   "replayers": list(roster.replayers),
                                    "router_hosts": list(hosts), "port": port}, indent=2) + "\n", False)
     return bundle

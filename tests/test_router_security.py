@@ -240,7 +240,7 @@ def test_denial_counter_tells_cache_evaluations_from_denials():
 
 
 def test_acl_rules_per_role():
-    acl = acl_config(Roster("r", ("alice",), ("gpu1",), ("rec",)))
+    acl = acl_config(Roster("r", ("alice",), ("gpu1",), ("rec",), ("replay",)))
     rules = {r["id"]: r for r in acl["rules"]}
     assert acl["default_permission"] == "deny"
     assert rules["alice-publish"]["key_exprs"] == ["coplanar/r/peer/alice/**", "coplanar/r/seats",
@@ -252,6 +252,11 @@ def test_acl_rules_per_role():
                                                                           "liveliness_token"} for r in acl["rules"])
     assert {s["id"]: (s["cert_common_names"], s["usernames"]) for s in acl["subjects"]}["alice"] == (["alice"],
                                                                                                      ["alice"])
+    # The replayer speaks for the whole room (every peer's keys and tokens), never in the depth service.
+    assert rules["replay-publish"]["key_exprs"] == ["coplanar/r/**", "coplanar/r/**/@adv/**"]
+    assert "coplanar/r/alive/*" in rules["replay-token"]["key_exprs"]
+    assert not any(k.startswith("coplanar/depth") for r in acl["rules"] if r["id"].startswith("replay-")
+                   and r["id"] != "replay-read" for k in r["key_exprs"])
 
 
 def test_router_needs_a_config_or_a_listen_endpoint():
