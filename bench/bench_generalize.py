@@ -18,7 +18,7 @@ marker's plane), fed at the camera's rate on the threaded system:
 and, as a second column set, the ground-truth tracker's plane without a marker (rendered
 depth, the no-marker table rule): table picked, normal error.
 
-Seeds 1000–1011 are the tuning half (settings may be chosen looking at them), 1012–1023 the
+Seeds 1000–1023 are the tuning half (settings may be chosen looking at them), 2000–2011 the
 report half (never looked at while tuning). The README's figures are the report half.
 
     .venv/bin/python bench/bench_generalize.py                  # report half, 12 rooms × 300 frames
@@ -51,11 +51,14 @@ from shared.geometry import intersect_convex, polygon_area  # noqa: E402
 from shared.metrics import evaluate  # noqa: E402
 from shared.sim import random_room, render_room  # noqa: E402
 
-TUNE = tuple(range(1000, 1012))
-REPORT = tuple(range(1012, 1024))
+# Seeds 1012-1023 were the first report half; four of them (1014, 1015, 1021, 1022) then
+# shaped rule changes, so they joined the tuning half and the report moved to fresh seeds.
+TUNE = tuple(range(1000, 1024))
+REPORT = tuple(range(2000, 2012))
 HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "tracked_median", "tracked_min"}
 TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02, "table_picked": 1.0,
-           "hull_iou_median": 0.8, "normal_err_median_deg": 0.5, "tracked_median": 0.97, "tracked_min": 0.90,
+           "hull_iou_median": 0.8, "normal_err_median_deg": 0.5, "normal_err_cam_median_deg": 0.5,
+           "tracked_median": 0.97, "tracked_min": 0.90,
            "ate_se3_median_m": 0.01, "thirds_scale_change_max": 0.02}
 
 
@@ -99,11 +102,12 @@ def slam_room(path: Path, paced: bool) -> dict:
             T_SC = None if r.T_SC is None else np.asarray(r.T_SC, float)
             if applied:
                 # The map changed units after this frame was tracked: every pose so far (this one
-                # too) is brought to metres for scoring, as `coplanar track` writes them; the plane
-                # restarts.
-                poses = [None if T is None else _scaled(T, calibration.scale) for T in poses]
-                T_SC = None if T_SC is None else _scaled(T_SC, calibration.scale)
-                plane.reset()
+                # too) is brought to the new units for scoring, as `coplanar track` writes them; the
+                # plane goes with the map, as the peer's does.
+                factor = calibration.last_factor
+                poses = [None if T is None else _scaled(T, factor) for T in poses]
+                T_SC = None if T_SC is None else _scaled(T_SC, factor)
+                plane.rescale(factor)
             if calibration.scale is not None and scaled_at is None:
                 scaled_at = i
             stamps.append(fr.t)
@@ -155,7 +159,34 @@ def slam_room(path: Path, paced: bool) -> dict:
         out["thirds_scale_change"] = float(abs(s_last / s_first - 1.0))
     # The table: the plane and hull taken to the world with the SE(3) alignment.
     out.update(score_table(plane, ev_m.S[:3, :3], ev_m.S[:3, 3], scene))
+    out.update(score_table_seen(plane, t, T, gt_t, gt, scene))
     return out
+
+
+def score_table_seen(plane: PlaneEstimator, t: np.ndarray, T_SC: np.ndarray, gt_t: np.ndarray, gt: np.ndarray,
+                     scene: dict) -> dict:
+    """The table as each frame's camera sees it: the final plane's normal and distance in the
+    camera's frame against the true table's, median over the metric frames.
+
+    This is what AR draws with (a virtual object's tilt and height over the real table, seen
+    from where the user is), and it needs no alignment of the trajectory to the world: the
+    normal error through the SE(3) alignment (`normal_err_deg`) also holds the alignment's
+    own rotation error, which on a seated sway's few centimetres of path is as large as the
+    plane's (the trajectory fixes the rotation about as well as ATE / path length)."""
+    if plane.T_SP is None or not len(t):
+        return {"normal_err_cam_deg": None, "table_dist_err_cam_m": None}
+    n_S = plane.T_SP[:3, 1]
+    d_S = -float(n_S @ plane.T_SP[:3, 3])
+    k = np.clip(np.searchsorted(gt_t, t), 1, len(gt_t) - 1)
+    k = np.where(np.abs(gt_t[k - 1] - t) < np.abs(gt_t[k] - t), k - 1, k)
+    T_WC = gt[k]
+    n_C = np.einsum("nji,j->ni", T_SC[:, :3, :3], n_S)  # R_SC^T n_S
+    n_C_true = T_WC[:, 2, :3]  # R_WC^T e_z: the table's normal (world up) in each camera
+    cos = np.abs(np.sum(n_C * n_C_true, axis=1))
+    dist = np.abs(T_SC[:, :3, 3] @ n_S + d_S)
+    dist_true = np.abs(T_WC[:, 2, 3] - scene["table"]["height"])
+    return {"normal_err_cam_deg": float(np.median(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))),
+            "table_dist_err_cam_m": float(np.median(np.abs(dist - dist_true)))}
 
 
 def _scaled(T: np.ndarray, s: float) -> np.ndarray:
@@ -235,6 +266,7 @@ def summarize(rows: list[dict]) -> dict:
     scale = [r["scale_err"] for r in rows if r.get("scale_err") is not None]
     iou = [r["hull_iou"] for r in rows if r.get("metric_from") is not None]
     normal = [r["normal_err_deg"] for r in rows if r.get("normal_err_deg") is not None]
+    normal_cam = [r["normal_err_cam_deg"] for r in rows if r.get("normal_err_cam_deg") is not None]
     tracked = [r["tracked"] for r in rows]
     ate = [r["ate_se3_m"] for r in rows if r.get("ate_se3_m") is not None]
 
@@ -249,6 +281,9 @@ def summarize(rows: list[dict]) -> dict:
         # The table is looked for once the peer is metric: scored over the rooms where it was.
         "table_picked": sum(bool(r.get("table_picked")) for r in metric_rows) / max(len(metric_rows), 1),
         "hull_iou_median": med(iou), "normal_err_median_deg": med(normal),
+        "normal_err_cam_median_deg": med(normal_cam),
+        "table_dist_err_cam_median_m": med([r["table_dist_err_cam_m"] for r in rows
+                                            if r.get("table_dist_err_cam_m") is not None]),
         "tracked_median": med(tracked), "tracked_min": min(tracked) if tracked else None,
         "ate_se3_median_m": med(ate), "median_ms": med([r["median_ms"] for r in rows]),
         "thirds_scale_change_median": med([r["thirds_scale_change"] for r in rows if "thirds_scale_change" in r]),

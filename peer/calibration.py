@@ -20,6 +20,8 @@ view, and by the time local bundle adjustment has settled it the camera may have
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -189,6 +191,7 @@ class MarkerView:
     paper_px: np.ndarray | None = None  # (2,2) marker pixels of the paper's two best correspondences
     paper_P: np.ndarray | None = None  # (2,3) their map points as seen then
     paper_ids: np.ndarray | None = None  # (2,) their map point ids
+    size_px: float = 0.0  # the marker's size in the frame (square root of its area)
 
     @property
     def n_points(self) -> int:
@@ -308,6 +311,22 @@ POSE_PAIR_MIN_PX = 80.0
 POSE_PAIRS_MIN = 20
 POSE_PAIRS_KEPT = 150
 POSE_PAIRS_SPREAD_M = 0.05
+# Once calibrated, later views keep measuring the map against the marker: when this many
+# agree that the map is off by more than REFINE_MIN_CHANGE (and by more than three standard
+# errors of their median), the map is rescaled again and the views start over. On random
+# room 1019 the views after calibration scattered ±1 % around the truth, so twenty (taken on
+# consecutive frames, 0.7 s at 30 fps: the better views may not last) locate the scale
+# within about 0.3-0.5 %; a calibration 2.4 % off (seen there once in two runs of
+# the threaded system) is corrected, one within the noise is left alone. Only views clearly
+# better than the calibration's count (the marker REFINE_BETTER × larger in the frame): on
+# random room 1001, backing off from the marker after calibrating close to it, the views'
+# estimates slid 8 % as the marker shrank from 125 to 80 px, so a worse view would only
+# undo a good calibration. An anchored map is not refined: its anchors sit exactly on the
+# marker, so its views measure it against itself.
+REFINE_VIEWS = 20
+REFINE_MIN_CHANGE = 0.005
+REFINE_MAX = 3
+REFINE_BETTER = 1.1
 
 
 
@@ -318,10 +337,12 @@ class MarkerScale:
     `track(system, i, image, t)` per frame: find the marker (tracked from the last frame,
     else detected now and then); while the map is not initialised, start it from a good
     sighting, in metres (the marker-anchored start); a map started without it is calibrated
-    once from marker views (kept as map point ids from initialisation on, measured against
-    the map once it has `min_keyframes` keyframes and either `n_views` views are in or the
-    marker has left the view; the median robust estimate is applied); and once metric, the
-    plane the marker lies on is kept as the table's (`plane`).
+    from marker views (kept as map point ids from initialisation on, measured against the
+    map once it has `min_keyframes` keyframes and either `n_views` views are in or the
+    marker has left the view; the median robust estimate is applied), and refined when
+    clearly better views later agree it is off (`_refine`); and once metric, the plane the
+    marker lies on is kept as the table's (`plane`). Every rescale of the map is in
+    `rescales`; `track` says when one happened, and `last_factor` by how much.
     """
 
     def __init__(self, calibrator: MarkerCalibrator, intrinsics, n_views: int = CALIBRATION_FRAMES,
@@ -344,6 +365,9 @@ class MarkerScale:
         self.pose_pairs: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, T_SC, T_CM) while in view
         self.plane: MarkerPlane | None = None
         self.first_seen: int | None = None
+        self.refine_views: list[tuple[float, float]] = []  # (estimate, marker px) of later views
+        self.calibrated_px: float | None = None  # how big the marker was in the views the scale came from
+        self.rescales: list[tuple[int, float]] = []  # (frame, factor) of every rescale applied to the map
 
     @property
     def done(self) -> bool:
@@ -366,8 +390,13 @@ class MarkerScale:
             est = view.estimate()
             self.scale_paper = est.paper
         applied = False
+        scale_before = self.scale
         if self.scale is None:
             applied = self._collect(i, r, system)
+        elif self._refinable:
+            applied = self._refine(i, r, system)
+        if applied:
+            self.rescales.append((i, self.scale / (scale_before or 1.0)))
         if not applied and sighting is not None and r.state == "ok" and system.scale is not None:
             self._update_plane(i, sighting, r)
         return r, applied
@@ -375,6 +404,10 @@ class MarkerScale:
     def _find(self, system, i: int, image: np.ndarray):
         every = DETECT_EVERY_CALIBRATED if self.scale is not None else DETECT_EVERY_UNCALIBRATED
         needed = self.scale is None or self.plane is None or self.plane.size_px < PRIOR_GOOD_PX
+        # While the scale can still be refined, a marker seen big enough to refine it is followed
+        # on every frame, so its views come on consecutive frames (see REFINE_VIEWS).
+        big = self.sighting is not None and self.sighting.size_px >= self._refine_px
+        needed = needed or (self._refinable and big)
         if needed or i % every == 0:
             self.sighting = self.finder.find(image, detect=i % every == 0 or system.tracker.state == "init")
         else:
@@ -394,6 +427,7 @@ class MarkerScale:
         usable = s is not None and s.angle_deg <= ANCHOR_MAX_DEG and s.size_px >= POSE_PAIR_MIN_PX
         if r.state == "ok" and usable and i % CALIBRATION_EVERY == 0:
             view = self.calibrator.view_from_homography(s.H, r)
+            view.size_px = s.size_px
             if view.n_points >= CALIBRATION_MIN_POINTS:
                 self.views.append((i, view))
                 del self.views[:-self.n_views]
@@ -410,6 +444,52 @@ class MarkerScale:
             return self._apply_from_poses(i, system)
         return False
 
+    @property
+    def last_factor(self) -> float:
+        """The factor the map was rescaled by last (the caller's units changed by it)."""
+        return self.rescales[-1][1] if self.rescales else 1.0
+
+    @property
+    def _refinable(self) -> bool:
+        return self.scale is not None and self.anchored_frame is None and len(self.rescales) <= REFINE_MAX
+
+    @property
+    def _refine_px(self) -> float:
+        """How big the marker must be in a view that may refine the scale."""
+        return max(POSE_PAIR_MIN_PX, REFINE_BETTER * (self.calibrated_px or 0.0))
+
+    def _refine(self, i: int, r, system) -> bool:
+        """Measure the metric map against this frame's view of the marker; rescale it when enough
+        views agree it is off (see REFINE_VIEWS)."""
+        s = self.sighting
+        usable = (s is not None and r.state == "ok" and s.angle_deg <= ANCHOR_MAX_DEG
+                  and s.size_px >= self._refine_px)
+        if not usable:
+            return False
+        est = self.calibrator.view_from_homography(s.H, r).estimate()
+        if est.robust is None or est.n_pairs < CALIBRATION_MIN_POINTS:
+            return False
+        self.refine_views.append((est.robust, s.size_px))
+        if len(self.refine_views) < REFINE_VIEWS:
+            return False
+        views = np.asarray([v for v, _ in self.refine_views])
+        sizes = [px for _, px in self.refine_views]
+        self.refine_views.clear()
+        factor = float(np.median(views))
+        sigma = 1.4826 * float(np.median(np.abs(views - factor)))
+        standard_error = 1.2533 * sigma / math.sqrt(len(views))
+        if abs(factor - 1.0) <= max(REFINE_MIN_CHANGE, 3.0 * standard_error):
+            return False
+        self.scale *= factor
+        self.calibrated_px = float(np.median(sizes))
+        self.estimates.append({"frame": i, "paper": None, "robust": factor, "n_views": len(views),
+                               "from": "refine", "sigma": sigma, "size_px": self.calibrated_px})
+        system.apply_scale(factor)
+        if self.plane is not None:
+            self.plane = dataclasses.replace(self.plane, offset=self.plane.offset * factor,
+                                             centre=self.plane.centre * factor)
+        return True
+
     def _apply_from_poses(self, i: int, system) -> bool:
         """The scale from where the camera was, seen two ways, while the marker was in view: in
         metres relative to the marker (its pose) and in SLAM units (tracking). For a marker with
@@ -424,6 +504,7 @@ class MarkerScale:
         if s is None or used < POSE_PAIRS_MIN:
             return False
         self.scale = 1.0 / s
+        self.calibrated_px = POSE_PAIR_MIN_PX
         self.estimates.append({"frame": i, "paper": None, "robust": self.scale, "n_pairs": used,
                                "from": "camera path", "spread_m": spread})
         self.pose_pairs.clear()
@@ -446,6 +527,7 @@ class MarkerScale:
             return False
         papers = [e.paper for e in estimates if e.paper is not None]
         self.scale = float(np.median([e.robust for e in estimates]))
+        self.calibrated_px = float(np.median([v.size_px for _, v in views_used]))
         self.scale_paper = float(np.median(papers)) if papers else None
         system.apply_scale(self.scale)
         # From now on the points on the marker are known in metres: local BA holds them (as it

@@ -166,6 +166,11 @@ class SlamTracker:
         return self.scaled or self.calibration is None
 
     @property
+    def last_factor(self) -> float:
+        """What the map's units were last multiplied by (after a "rescaled" frame)."""
+        return 1.0 if self.calibration is None else self.calibration.last_factor
+
+    @property
     def plane_prior(self):
         """The plane the marker lies on, in S (metric), once seen; the table is that plane."""
         return None if self.calibration is None else self.calibration.plane
@@ -182,8 +187,8 @@ class SlamTracker:
         else:
             res, applied = self.calibration.track(self.system, self._frames, frame.image, frame.t)
         self._frames += 1
-        if self.calibration is not None and self.calibration.scale is not None and not self.scaled:
-            self.scale = self.calibration.scale
+        if self.calibration is not None and self.calibration.scale is not None:
+            self.scale = self.calibration.scale  # refinements change it after the first calibration
             self.scaled = True
         if applied:
             return Tracked("rescaled", None, np.zeros((0, 3)), np.zeros((0, 2)))
@@ -356,10 +361,13 @@ class PeerProcess:
                     break
                 tr = self.tracker.track(frame)
                 if tr.state == "rescaled":
-                    # The map changed units: the locked table is in old units, estimate it again.
-                    self.plane.reset()
+                    # The map changed units (calibration, or its refinement from later views): the
+                    # table goes with it.
+                    self.plane.rescale(self.tracker.last_factor)
                     self.hull_version += 1
-                    self.plane_history.append({"t": time.time(), "T_SP": None})
+                    T_SP_now = self.plane.T_SP
+                    self.plane_history.append({"t": time.time(),
+                                               "T_SP": None if T_SP_now is None else T_SP_now.tolist()})
                     tr = Tracked("init", None, np.zeros((0, 3)), np.zeros((0, 2)))
                 if self.reestimate.is_set():
                     self.reestimate.clear()

@@ -134,6 +134,26 @@ class PlaneEstimator:
         self._reported_hull = np.zeros((0, 2))
         self.last_event: str | None = None  # why the frame was last (re)locked or refused
 
+    def rescale(self, factor: float) -> None:
+        """The map's units changed by `factor` (a marker calibration or its refinement): scale the
+        locked plane, its kept inliers and the hull with it, rather than starting over, so a
+        refinement of a percent does not throw away the table seen so far. Candidates not yet
+        locked are in the old units: they start over."""
+        self._candidates.clear()
+        self.refused = [(n, d * factor) for n, d in self.refused]
+        if self.T_SP is None:
+            return
+        self.T_SP = self.T_SP.copy()
+        self.T_SP[:3, 3] *= factor
+        self.offset *= factor
+        kept = self._reservoir * factor
+        self._clear_hull()
+        self._reservoir = kept
+        self._add_to_grid(kept)
+        self.hull = self._table_hull()
+        self._reported_hull = self.hull.copy()
+        self.last_event = f"rescaled by {factor:.4f} with the map"
+
     @property
     def locked(self) -> bool:
         return self.T_SP is not None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import signal
 import sys
@@ -37,7 +38,8 @@ class SequenceRun:
     scale: float | None = None
     scale_paper: float | None = None
     scale_robust: float | None = None
-    scale_frame: int | None = None
+    scale_frame: int | None = None  # the first frame tracked in metres
+    rescales: list[tuple[int, float]] = field(default_factory=list)  # (first frame in the new units, factor)
     scale_estimates: list[dict] = field(default_factory=list)
     anchored_frame: int | None = None  # the map was started from the marker on this frame (metric from it)
     marker_first_seen: int | None = None
@@ -47,14 +49,14 @@ class SequenceRun:
     n_points: int = 0
 
     def metric_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """Tracked poses with those from before calibration brought to the same (metric) scale."""
+        """Tracked poses with those from before each rescale (calibration, refinements) brought to
+        the final (metric) units."""
         ts, Ts = [], []
         for i, (t, T) in enumerate(zip(self.timestamps, self.poses, strict=True)):
             if T is None:
                 continue
             T = T.copy()
-            if self.scale is not None and (self.scale_frame is None or i < self.scale_frame):
-                T[:3, 3] *= self.scale
+            T[:3, 3] *= math.prod(f for frame, f in self.rescales if i < frame)
             ts.append(t)
             Ts.append(T)
         return np.asarray(ts), (np.stack(Ts) if Ts else np.zeros((0, 4, 4)))
@@ -71,6 +73,7 @@ class SequenceRun:
             "scale_paper": self.scale_paper,
             "scale_robust": self.scale_robust,
             "scale_frame": self.scale_frame,
+            "rescales": [list(r) for r in self.rescales],
             "scale_estimates": self.scale_estimates,
             "anchored_frame": self.anchored_frame,
             "marker_first_seen": self.marker_first_seen,
@@ -99,14 +102,15 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
             r, applied = calibration.track(system, i, image, t)
             if calibration.anchored_frame == i:
                 run.anchored_frame = i
-                _record_scale(run, calibration, i)
+                _record_scale(run, calibration, i, 1.0)
         run.timestamps.append(t)
         run.poses.append(r.T_SC)
         run.states.append(r.state)
         run.ms.append(r.ms)
         run.cpu_ms.append(r.cpu_ms)
         if applied:
-            _record_scale(run, calibration, i + 1)
+            # This frame was tracked before the map was rescaled: it is in the old units.
+            _record_scale(run, calibration, i + 1, calibration.last_factor)
         if viz is not None:
             viz.write(draw(image, r, run.scale))
         if progress and (i % 10 == 0 or (total is not None and i + 1 == total)):
@@ -123,7 +127,7 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
         # The sequence ended before the map was old enough: use the views there are.
         system.mapper.wait_idle()
         if calibration.apply(system):
-            _record_scale(run, calibration, len(run.states))
+            _record_scale(run, calibration, len(run.states), calibration.scale)
     if calibration is not None:
         run.scale_estimates = calibration.estimates
         run.marker_first_seen = calibration.first_seen
@@ -136,10 +140,12 @@ def track_sequence(frames: Iterable, system: System, calibrator: MarkerCalibrato
     return run
 
 
-def _record_scale(run: SequenceRun, calibration: MarkerScale, frame: int) -> None:
+def _record_scale(run: SequenceRun, calibration: MarkerScale, frame: int, factor: float) -> None:
     run.scale = run.scale_robust = calibration.scale
     run.scale_paper = calibration.scale_paper
-    run.scale_frame = frame
+    if run.scale_frame is None:
+        run.scale_frame = frame
+    run.rescales.append((frame, factor))
 
 
 def draw(image: np.ndarray, r, scale: float | None) -> np.ndarray:
