@@ -24,6 +24,8 @@ COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("inspect", "recorder.inspect", "per-channel and per-peer statistics of a recording; plot it from above"),
     ("export", "recorder.export", "convert a recording to Foxglove JSON schemas"),
     ("peer", "peer.node", "run one AR device as a Zenoh peer: track, estimate the table, share poses, show avatars"),
+    ("calibrate", "peer.calibrate", "the --camera yaml, from views of a chessboard or ChArUco board"),
+    ("marker", "peer.marker_sheet", "a marker to print at an exact width (PDF + PNG); rates your own image first"),
     ("keys", "peer.keys", "make a room's CA, certificates, passwords, router config with its ACL, and device configs"),
     ("router", "peer.router", "run the room's Zenoh router (TLS, usrpwd, access control) for devices across buildings"),
     ("view", "view.cli", "a room's live dashboard in the browser (and Foxglove with --foxglove): peers, tables"),

@@ -481,6 +481,7 @@ class LiveSource(FrameSource):
         self._outages: list[Outage] = []
         self.received = self.delivered = self.dropped_late = 0
         self._t0 = time.monotonic()
+        self._first_t: float | None = None
         self._last_t = 0.0
         cap = self._open()
         if cap is None:
@@ -516,6 +517,7 @@ class LiveSource(FrameSource):
                 self._outages[-1].end = t
             self._latest = Frame(self.received, t, image)
             self.received += 1
+            self._first_t = t if self._first_t is None else self._first_t
             self._last_t = t
             self._cond.notify_all()
 
@@ -587,7 +589,11 @@ class LiveSource(FrameSource):
             now = time.monotonic() - self._t0
             gaps = [{"start": o.start, "end": o.end, "s": o.seconds(now), "retries": o.retries}
                     for o in self._outages]
+            # The camera's own rate: frames over the time they came in, outages left out.
+            sending = self._last_t - (self._first_t or 0.0) - sum(g["s"] for g in gaps if g["end"] is not None)
+            fps = (self.received - 1) / sending if self.received > 1 and sending > 0 else 0.0
             return {"kind": self.kind, "source": self.what, "received": self.received, "delivered": self.delivered,
+                    "fps": fps,
                     "dropped_late": self.dropped_late, "outages": len(gaps),
                     "reconnects": sum(1 for g in gaps if g["end"] is not None),
                     "outage_s": sum(g["s"] for g in gaps), "longest_outage_s": max((g["s"] for g in gaps), default=0.0),
