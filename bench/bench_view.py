@@ -283,7 +283,9 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
     return {"size": drawn["size"], "seconds": seconds, "source_fps": 30.0,
             "peer_fps_no_page": _rate(poses, b0, b1), "peer_fps_page_open": _rate(poses, t0, t1),
             "page_fps": _rate(times, t0, t1), "behind_frame_ms": _pcts(delays),
-            "peer_compose_ms_p50": state.get("compose_ms_p50"), "peer_behind_ms_p50": state.get("behind_ms_p50"),
+            "peer_compose_ms_p50": state.get("compose_ms_p50"),
+            "peer_compose_cpu_ms_p50": state.get("compose_cpu_ms_p50"),
+            "peer_behind_ms_p50": state.get("behind_ms_p50"),
             "frames_in": state.get("frames_in"), "frames_dropped": state.get("frames_dropped"),
             "frames_sent": state.get("frames"), "composer_starts": state.get("composer_starts"),
             # CPU over the measured window, in % of one core: the box has two, shared with other jobs.
@@ -315,7 +317,8 @@ DASH_KEYS = [("drawn_per_peer_hz",), ("latency_ms", "p50"), ("latency_ms", "p90"
              ("view_cpu_percent_per_peer",), *((("stages_ms", name, "p50")) for name, _, _ in STAGES)]
 AR_KEYS = [("peer_fps_no_page",), ("peer_fps_page_open",), ("page_fps",), ("behind_frame_ms", "p50"),
            ("behind_frame_ms", "p90"), ("behind_frame_ms", "p99"), ("peer_compose_ms_p50",),
-           ("peer_behind_ms_p50",), ("peer_cpu_percent",), ("composer_cpu_percent",), ("browser_cpu_percent",)]
+           ("peer_compose_cpu_ms_p50",), ("peer_behind_ms_p50",), ("peer_cpu_percent",),
+           ("composer_cpu_percent",), ("browser_cpu_percent",)]
 
 
 def _print_dashboard(title: str, rows: list[dict]) -> None:

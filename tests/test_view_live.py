@@ -34,7 +34,10 @@ from shared.sim import render_room, room_spec
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "viewtest"
 FRAMES = 45
-PEERS = {"a": ("room-a", 34.0), "b": ("room-b", 24.0)}
+# (room, seconds, camera frames/s). a's AR view is streamed: its room is filmed at 5 frames/s, a rate
+# its compositor sustains on a 2-core box (composing one 640x480 frame costs 100-180 ms of CPU there),
+# so that the stream test below tests delivery; how fast the AR view can go is bench_view's question.
+PEERS = {"a": ("room-a", 34.0, 5.0), "b": ("room-b", 24.0, 30.0)}
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 
@@ -57,9 +60,9 @@ def room(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("view")
     cache = ROOT / ".cache" / "coplanar" / "test-rooms"
     rooms = {}
-    for peer, (name, _) in PEERS.items():
-        rooms[peer] = cache / f"{name}-{FRAMES}"
-        render_room(room_spec(name, frames=FRAMES), rooms[peer])
+    for peer, (name, _, fps) in PEERS.items():
+        rooms[peer] = cache / (f"{name}-{FRAMES}" if fps == 30.0 else f"{name}-{FRAMES}-{fps:g}fps")
+        render_room(room_spec(name, frames=FRAMES, fps=fps), rooms[peer])
     zport, rport, web, fox, ar, *ports = free_ports(5 + len(PEERS))
     common = ["--no-multicast", "--room", ROOM]
     view = subprocess.Popen([sys.executable, "-m", "peer", "view", *common, "--port", str(web), "--foxglove", str(fox),
@@ -69,7 +72,7 @@ def room(tmp_path_factory):
     procs = {}
     try:
         assert wait_listening(zport) and wait_listening(rport) and wait_listening(web)
-        for i, (peer, (_, seconds)) in enumerate(PEERS.items()):
+        for i, (peer, (_, seconds, _fps)) in enumerate(PEERS.items()):
             cmd = [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(rooms[peer]), *common,
                    "--tracker", "groundtruth", "--realtime", "--loop", "--duration", str(seconds),
                    "--listen", f"tcp/127.0.0.1:{ports[i]}"]

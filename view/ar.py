@@ -138,7 +138,7 @@ class _Composer:
             write_message(self.proc.stdin, {"fx": float(k.fx), "fy": float(k.fy), "cx": float(k.cx),
                                             "cy": float(k.cy), "width": int(k.width), "height": int(k.height)})
 
-    def compose(self, req: ComposeRequest) -> tuple[bytes, tuple[bytes, int, int] | None, float, float]:
+    def compose(self, req: ComposeRequest) -> tuple[bytes, tuple[bytes, int, int] | None, float, float, float]:
         from view.composer import read_message, write_message
 
         self.start()
@@ -181,6 +181,7 @@ class ARView:
         self.previews_sent = 0
         self.encode_s = 0.0
         self.compose_s: deque = deque(maxlen=300)  # composing one frame (in the compositor process)
+        self.compose_cpu_s: deque = deque(maxlen=300)  # the CPU time of it (the wall time, less any waiting for a core)
         self.behind_s: deque = deque(maxlen=300)  # the camera frame to its JPEG handed to the pages
         self._composer = None if intrinsics is None else _Composer(intrinsics, peer)
         self._cond = threading.Condition()
@@ -217,7 +218,8 @@ class ARView:
 
         return json.dumps({"peer": self.peer, "frames": self.frames_sent, "frames_in": self.frames_in,
                            "frames_dropped": self.frames_dropped, "previews": self.previews_sent,
-                           "compose_ms_p50": p50_ms(self.compose_s), "behind_ms_p50": p50_ms(self.behind_s),
+                           "compose_ms_p50": p50_ms(self.compose_s),
+                           "compose_cpu_ms_p50": p50_ms(self.compose_cpu_s), "behind_ms_p50": p50_ms(self.behind_s),
                            "composer_starts": None if self._composer is None else self._composer.started})
 
     @property
@@ -272,8 +274,9 @@ class ARView:
         preview_due = self._pub is not None and time.monotonic() - self._last_preview >= 1.0 / self.preview_hz
         if isinstance(item, ComposeRequest):
             item.preview = preview_due
-            jpeg, preview, compose_s, encode_s = self._composer.compose(item)
+            jpeg, preview, compose_s, compose_cpu_s, encode_s = self._composer.compose(item)
             self.compose_s.append(compose_s)
+            self.compose_cpu_s.append(compose_cpu_s)
         else:
             started = time.perf_counter()
             jpeg = encode_jpeg(item)

@@ -1,16 +1,18 @@
 """The AR compositor's own process: `coplanar peer --view` composes its live AR frames here.
 
 Composing a 640×480 AR frame (peer/render.py: rasterising the house and the avatars, the shared
-area, the occlusion test) is numpy in many small steps, which hold the GIL. On a thread of the
-peer's process it took the GIL from the frame loop: on this 2-core box a peer that tracked at
-14 frames/s with no page open fell to 4 with one open (bench/bench_view.py). In a process of its
-own it costs the frame loop only the hand-over (pickling the frame: a copy).
+area, the occlusion test) took 96-182 ms of CPU on this 2-core box (median 125 ms, room-a at
+0.5 m from its table), a quarter of it holding the GIL (py-spy --gil): on a thread of the peer's
+process that is ~30 ms a composed frame that the frame loop cannot run. In a process of its own
+it takes no GIL from the frame loop; the hand-over costs the peer one pickle of the frame and its
+depth (2.1 MB, 3.3 ms), and only for frames this process takes, never for those replaced.
 
 Wire, both ways over the process's stdin/stdout: u64 LE length, then a pickle. The parent sends
 the camera intrinsics first (a dict: fx, fy, cx, cy, width, height), then one
 `view.ar.ComposeRequest` at a time, and waits for its reply `(jpeg, preview or None, compose_s,
-encode_s)`; EOF on stdin ends the process (so it never outlives its peer, however the peer
-ends). Only its parent writes to it: the pickles are trusted.
+compose_cpu_s, encode_s)` (composing's wall and CPU time: on a shared box they differ); EOF on
+stdin ends the process (so it never outlives its peer, however the peer ends). Only its parent
+writes to it: the pickles are trusted.
 """
 
 from __future__ import annotations
@@ -60,12 +62,12 @@ def main() -> int:
         renderer = ARRenderer(SimpleNamespace(**read_message(inp)))
         while True:
             req = read_message(inp)
-            started = time.perf_counter()
+            started, cpu = time.perf_counter(), time.process_time()
             image = compose_ar(renderer, req)
-            composed = time.perf_counter()
+            composed, composed_cpu = time.perf_counter(), time.process_time()
             jpeg = encode_jpeg(image)
             preview = preview_jpeg(image) if req.preview else None
-            write_message(out, (jpeg, preview, composed - started, time.perf_counter() - composed))
+            write_message(out, (jpeg, preview, composed - started, composed_cpu - cpu, time.perf_counter() - composed))
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
         return 0
 
