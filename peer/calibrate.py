@@ -165,7 +165,17 @@ class Board:
             crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
             pts = cv2.cornerSubPix(gray, pts.reshape(-1, 1, 2).astype(np.float32), (win, win), (-1, -1), crit)
             return pts.reshape(-1, 2), np.arange(self.cols * self.rows)
-        corners, ids, _, _ = self._detector.detectBoard(gray)
+        corners, ids, _, marker_ids = self._detector.detectBoard(gray)
+        if ids is None and marker_ids is not None and len(marker_ids) >= 4 and self.rows % 2 == 0 \
+                and not self._charuco.getLegacyPattern():
+            # Markers but no corners: with an even number of rows that is a board printed by OpenCV
+            # before 4.6 or by calib.io (the "legacy" layout), which OpenCV does not report. Switch to it.
+            self._charuco.setLegacyPattern(True)
+            self._detector.setBoard(self._charuco)
+            corners, ids, _, _ = self._detector.detectBoard(gray)
+            if ids is None:
+                self._charuco.setLegacyPattern(False)
+                self._detector.setBoard(self._charuco)
         if ids is None or len(ids) < MIN_CORNERS:
             return None
         ids = ids.ravel()

@@ -141,6 +141,21 @@ def test_a_charuco_board_calibrates_from_views_that_show_only_part_of_it():
     assert_close(err)
 
 
+def test_a_charuco_board_in_the_legacy_layout_is_found_too():
+    """An even number of rows printed by OpenCV before 4.6 (or calib.io) has another layout, which
+    OpenCV's detector does not report on its own: zero corners, found markers."""
+    board = Board.parse("charuco:7x6:0.035:0.026:5X5_100")
+    legacy = Board.parse("charuco:7x6:0.035:0.026:5X5_100")
+    legacy._charuco.setLegacyPattern(True)
+    tex, m_per_px, x0, y0 = legacy.texture(64)
+    pose = look_at_target(board.corners_m.mean(0), board.corners_m.mean(0) + [0.05, -0.1, -0.45])
+    view = PlanarRenderer(PlanarTarget(tex, m_per_px, x0, y0), CAMERA, K1, K2).render(pose, blur_sigma=0.7)
+    found = board.detect(view)
+    assert found is not None and len(found[1]) >= 20
+    # The corners are where the legacy board's corners project (the object points are the same grid).
+    assert np.allclose(board.corners_m[found[1]], legacy.corners_m[found[1]])
+
+
 def _coplanar(*args: str, timeout: float = 90) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "peer", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
