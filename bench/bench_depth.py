@@ -1,28 +1,36 @@
-"""Depth service benchmark: per-stage times, transport overhead, fairness, CPU throughput, failover.
+"""Depth service benchmark: what a request with a peer's sparse points costs, stage by stage, against bare Zenoh.
 
-    .venv/bin/python bench/bench_depth.py [--seconds 8] [--model PATH.onnx] [--threads 1]
+    .venv/bin/python bench/bench_depth.py [--baseline-root DIR] [--rounds 6] [--per-round 8] [--seconds 8]
 
-- stages: one 640×480 JPEG request through the worker's pipeline in this process
-  (decode, preprocess, infer, postprocess, align, encode), medians;
-- many points: a request with the protocol's maximum 65536 points: decoding it (on the
-  worker's serving thread, not Zenoh's) and aligning to them;
-- transport: a worker in its own process (`coplanar depth-worker`), one peer querying it
-  over Zenoh on loopback back to back; transport = round trip − worker total, overhead =
-  round trip − inference (the paper's "data transmission", 27 ms);
-- fairness: three peers (three sessions) sharing one worker, each with a DepthClient
-  submitting as fast as it gets answers; replies per peer vs. their mean (target ±10 %);
-- throughput: replies per second of one worker on this CPU with the test model;
-- sharing: two workers on one key, six peer sessions: which worker serves each peer;
-- failover: two workers, the serving one SIGKILLed, time until the other answers.
+- requests as peers send them: a 640x480 JPEG (q80, a rendered room) with 0, 200, PEER_POINTS
+  (a real `coplanar peer` run's median, see below), 2000 and 20000 sparse points, each
+  (u, v, z) at a corner the way a SLAM map point projects (ORB keypoints of the frame,
+  sub-pixel, then random pixels once they run out), as the peer's DepthClient encodes them;
+  z is the depth the model's own prediction implies (1/(2·pred + 0.25)), with 1 % noise and
+  10 % outliers, so that the worker aligns (the test model is no depth estimator: true depths
+  would not fit it, and a failed fit is not the path peers take);
+- worker side, from each reply's own `stage_ms` (PROTOCOL.md): queue wait, request decode,
+  image decode, preprocess, inference, postprocess, alignment, encode; `total_ms` − inference;
+- the client's round trip (a querier sending the encoded request, until the reply is
+  decoded) − inference, against a bare zenoh-python queryable in another process that
+  answers the same request bytes with a reply of the same size, in the same run;
+- with --baseline-root (a checkout of older code, e.g. `git worktree add /tmp/base <commit>`)
+  the same requests go to that code's worker too, in the same rounds, interleaved: before /
+  after on the same box at the same time. An older worker that sends no `stage_ms` is read
+  from its own per-stage medians (its last log line; one worker process per point count);
+- a peer's DepthClient end to end (its JPEG encode included) with PEER_POINTS points;
+- one wildcard query on coplanar/depth/** is answered once (the model runs once);
+- fairness (three peers on one worker), sharing (two workers, six peers), failover.
 
-Prints a table and writes bench/results/depth.json. Timings on a shared machine are
-inflated by the other processes: the JSON records the load average.
+The rounds interleave every target (bare, this code, the baseline) and point count, so a
+change in the box's load hits them alike. Prints tables and writes bench/results/depth.json
+(medians; ratios this code / baseline). Timings on a shared machine are inflated by the other
+processes: the JSON records the load average.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform
@@ -40,8 +48,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from depth_worker.model import DepthModel  # noqa: E402
-from depth_worker.server import DepthPipeline  # noqa: E402
 from depth_worker.testmodel import TEST_MODEL_PATH  # noqa: E402
 from peer.depth_client import JPEG_QUALITY, DepthClient  # noqa: E402
 from shared.net import free_port, loopback_config, open_session  # noqa: E402
@@ -49,27 +55,60 @@ from shared.procs import stop_processes  # noqa: E402
 from shared.protocol import DepthReply, DepthRequest, decode_depth_reply, key_depth  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "depth.json"
+# Points a peer sends with a frame: `coplanar peer --id alice --source <room-a orbit, 630 frames> --depth-model
+# coplanar-test-luma-256 --ar-video ... --record peer.mcap` against `coplanar depth-worker` (SLAM tracker, the
+# marker-anchored start), its recorded DepthRequests: 316 requests, all with points, median 546 (p10 394,
+# p90 731, max 802).
+PEER_POINTS = 546
+POINT_COUNTS = (0, 200, PEER_POINTS, 2000, 20000)
+WORKER_STAGES = ("wait", "request", "decode", "preprocess", "infer", "postprocess", "align", "encode")
+BARE_KEY = "bench/bare-depth"
 
 
-def frame_640x480() -> np.ndarray:
-    """A rendered room frame when the simulator is there (realistic JPEG size), else textured noise."""
-    try:
-        from shared.sim import SequenceRenderer, room_spec
+def room_frame() -> np.ndarray:
+    """A rendered room frame (a realistic JPEG size)."""
+    from shared.sim import SequenceRenderer, room_spec
 
-        return SequenceRenderer(room_spec("room-a", frames=30)).render(15).image
-    except ImportError:
-        rng = np.random.default_rng(0)
-        return cv2.GaussianBlur((rng.random((480, 640, 3)) * 255).astype(np.uint8), (0, 0), 2)
+    return SequenceRenderer(room_spec("room-a", frames=30)).render(15).image
+
+
+def model_depth(model: Path, jpeg: bytes) -> np.ndarray:
+    """Depth the model's own prediction for the request implies, 1/(2·pred + 0.25): what a map point's depth is
+    to a model that gets the scene right (the test model does not estimate depth; its points must still fit)."""
+    from depth_worker.model import DepthModel
+
+    pred, _ = DepthModel(model, device="cpu").predict(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
+    return 1.0 / (2.0 * pred.astype(np.float64) + 0.25)
+
+
+def peer_points(image: np.ndarray, depth: np.ndarray, n: int, seed: int = 0) -> np.ndarray | None:
+    """(n, 3) float64 [u, v, z] as a peer's map points give them: at corners, sub-pixel, z with noise and outliers."""
+    if n == 0:
+        return None
+    rng = np.random.default_rng(seed)
+    kps = cv2.ORB_create(nfeatures=n).detect(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), None)
+    uv = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)[:n].astype(np.float64)
+    h, w = depth.shape
+    if len(uv) < n:
+        uv = np.concatenate([uv, rng.uniform((0, 0), (w - 1, h - 1), (n - len(uv), 2))])
+    z = depth[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)].astype(np.float64)
+    z *= 1.0 + 0.01 * rng.standard_normal(n)
+    bad = rng.random(n) < 0.1  # wrong matches
+    z[bad] = rng.uniform(0.3, 5.0, int(bad.sum()))
+    return np.column_stack([uv, z])
 
 
 def stats(values) -> dict:
     a = np.asarray(values, dtype=np.float64)
+    if not a.size:
+        return {"n": 0}
     return {"n": int(a.size), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
             "mean": float(a.mean()), "min": float(a.min()), "max": float(a.max())}
 
 
 def spawn_worker(model: Path, name: str, listen: int, connect: list[int], threads: int,
-                 worker_id: str | None = None) -> tuple[subprocess.Popen, str]:
+                 worker_id: str | None = None, root: Path = ROOT) -> tuple[subprocess.Popen, str]:
+    """`coplanar depth-worker` of the checkout at `root` (its own code: it runs there)."""
     cmd = [sys.executable, "-m", "peer.cli", "depth-worker", "--model", str(model), "--name", name,
            "--device", "auto", "--threads", str(threads), "--status-every", "0", "--no-multicast",
            "--listen", f"tcp/127.0.0.1:{listen}"]
@@ -77,8 +116,8 @@ def spawn_worker(model: Path, name: str, listen: int, connect: list[int], thread
         cmd += ["--worker-id", worker_id]
     for p in connect:
         cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    proc = subprocess.Popen(cmd, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(root)))
     zid: list[str] = []
     ready = threading.Event()
     provider: list[str] = []
@@ -99,7 +138,7 @@ def spawn_worker(model: Path, name: str, listen: int, connect: list[int], thread
     threading.Thread(target=read, daemon=True).start()
     if not ready.wait(60):
         proc.kill()
-        raise RuntimeError("depth worker did not start")
+        raise RuntimeError(f"depth worker ({root}) did not start: {''.join(lines)[-2000:]}")
     proc.provider = provider[0] if provider else "?"  # type: ignore[attr-defined]
     proc.lines = lines  # type: ignore[attr-defined]
     return proc, zid[0]
@@ -110,101 +149,160 @@ def stop(proc: subprocess.Popen) -> dict[str, float]:
     stop_processes([proc])
     time.sleep(0.2)  # the reader thread takes the last line
     last = next((line for line in reversed(proc.lines) if "stopped;" in line), "")  # type: ignore[attr-defined]
-    medians = last.split("median ms:", 1)[1] if "median ms:" in last else ""
+    medians = last.split("median ms:", 1)[1].split(";", 1)[0] if "median ms:" in last else ""
     return {k: float(v) for k, v in re.findall(r"(\w+) ([0-9.]+|nan)", medians)}
 
 
-def bench_stages(model_path: Path, jpeg: bytes, n: int) -> dict:
-    model = DepthModel(model_path, device="auto")
-    model.warm_up()
-    pipe = DepthPipeline(model, "bench")
-    req = DepthRequest("bench", 0, time.time(), "jpeg", jpeg)
-    acc: dict[str, list[float]] = {}
-    for _ in range(n):
-        r = pipe.process(req)
-        for k, v in r.stage_ms.items():
-            acc.setdefault(k, []).append(v)
-    return {"provider": model.provider, **{k: stats(v) for k, v in acc.items()}}
-
-
-def bench_many_points(model_path: Path, image: np.ndarray, jpeg: bytes, n: int) -> dict:
-    model = DepthModel(model_path, device="auto")
-    pred, _ = model.predict(image)
-    rng = np.random.default_rng(0)
-    u, v = rng.uniform(0, 639, 65536), rng.uniform(0, 479, 65536)
-    z = 1.0 / (2.0 * pred[v.astype(int), u.astype(int)] + 0.25)
-    bad = rng.random(65536) < 0.2  # outliers, as wrong map-point matches give
-    z[bad] = rng.uniform(0.3, 8.0, int(bad.sum()))
-    payload = DepthRequest("bench", 0, time.time(), "jpeg", jpeg,
-                           tuple(map(tuple, np.stack([u, v, z], axis=1).tolist()))).encode()
-    pipe = DepthPipeline(model, "bench")
-    decode, align = [], []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        req = DepthRequest.decode(payload)
-        decode.append((time.perf_counter() - t0) * 1e3)
-        align.append(pipe.process(req).stage_ms["align"])
-    return {"points": 65536, "request_bytes": len(payload), "decode_request_ms": stats(decode),
-            "align_ms": stats(align)}
-
-
-def bench_transport(session, name: str, payload: bytes, seconds: float) -> dict:
-    rtt, transport, overhead, infer, worker_rest = [], [], [], [], []
-    querier = session.declare_querier(key_depth(name), timeout=5.0)
-    end = time.monotonic() + seconds
+def bare_child(port: int, reply_bytes: int) -> None:
+    """A bare zenoh-python queryable: answers every query on BARE_KEY with reply_bytes bytes, nothing else."""
+    session = open_session(loopback_config(port))
+    reply = bytes(reply_bytes)
+    q = session.declare_queryable(BARE_KEY, lambda query: query.reply(BARE_KEY, reply), complete=True)
     try:
-        while time.monotonic() < end:
-            t0 = time.perf_counter()
-            got = None
-            for reply in querier.get(payload=payload):
-                if reply.ok is not None:
-                    t1 = time.perf_counter()
-                    got = decode_depth_reply(reply.ok.payload.to_bytes())
-                    break
-            if not isinstance(got, DepthReply):
-                continue
-            ms = (t1 - t0) * 1e3
-            rtt.append(ms)
-            transport.append(ms - got.total_ms)
-            overhead.append(ms - got.infer_ms)
-            infer.append(got.infer_ms)
-            worker_rest.append(got.total_ms - got.infer_ms)
+        sys.stdin.read()  # until the parent closes our stdin
     finally:
-        querier.undeclare()
-    return {"round_trip_ms": stats(rtt), "transport_ms": stats(transport),
-            "overhead_ms": stats(overhead), "worker_infer_ms": stats(infer),
-            "worker_total_minus_infer_ms": stats(worker_rest), "throughput_hz": len(rtt) / seconds}
+        q.undeclare()
+        session.close()
 
 
-@contextlib.contextmanager
-def served(model: Path, name: str, threads: int, worker_stages: dict | None = None):
-    """A Zenoh session connected to a fresh worker process serving `name`; the worker's own
-    per-stage medians go into `worker_stages` when it is stopped."""
-    wp = free_port()
-    worker, _ = spawn_worker(model, name, wp, [], threads)
+def spawn_bare(port: int, reply_bytes: int) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, __file__, "--bare-child", str(port), str(reply_bytes)],
+                            stdin=subprocess.PIPE, cwd=ROOT)
+
+
+def ask(querier, payload: bytes) -> tuple[float, bytes | None]:
+    """(round trip ms, the reply's bytes): the request already encoded, until the reply is in hand."""
+    t0 = time.perf_counter()
+    for reply in querier.get(payload=payload):
+        if reply.ok is not None:
+            data = reply.ok.payload.to_bytes()
+            return (time.perf_counter() - t0) * 1e3, data
+    return (time.perf_counter() - t0) * 1e3, None
+
+
+class Target:
+    """Somewhere to send the requests: a worker (of this code or the baseline's) or the bare queryable."""
+
+    def __init__(self, name: str, session, key: str, proc=None) -> None:
+        self.name, self.key, self.proc = name, key, proc
+        self.querier = session.declare_querier(key, timeout=10.0)
+
+    def close(self) -> None:
+        self.querier.undeclare()
+
+
+def measure_round(target: Target, payload: bytes, k: int, acc: dict) -> None:
+    """k requests back to back; per request: round trip, and from a depth reply its own timings."""
+    for _ in range(k):
+        ms, data = ask(target.querier, payload)
+        if data is None:
+            acc.setdefault("lost", []).append(1)
+            continue
+        acc.setdefault("rtt", []).append(ms)
+        if target.name == "bare":
+            continue
+        t0 = time.perf_counter()
+        reply = decode_depth_reply(data)
+        acc.setdefault("client_decode", []).append((time.perf_counter() - t0) * 1e3)
+        if not isinstance(reply, DepthReply):
+            acc.setdefault("errors", []).append(reply.error)
+            continue
+        acc.setdefault("infer", []).append(reply.infer_ms)
+        acc.setdefault("total", []).append(reply.total_ms)
+        acc.setdefault("total_minus_infer", []).append(reply.total_ms - reply.infer_ms)
+        acc.setdefault("rtt_minus_infer", []).append(ms - reply.infer_ms)
+        acc.setdefault("rtt_minus_total", []).append(ms - reply.total_ms)
+        acc.setdefault("kind", []).append(reply.kind)
+        for stage, v in (reply.stage_ms or {}).items():
+            acc.setdefault(f"stage_{stage}", []).append(v)
+
+
+def summarize(acc: dict) -> dict:
+    out = {k: stats(v) for k, v in acc.items() if k not in ("kind", "errors", "lost")}
+    out["kinds"] = sorted(set(acc.get("kind", [])))
+    out["errors"] = len(acc.get("errors", []))
+    out["lost"] = len(acc.get("lost", []))
+    return out
+
+
+def bench_requests(model: Path, threads: int, baseline: Path | None, rounds: int, per_round: int,
+                   payloads: dict[int, bytes], reply_bytes: int) -> dict:
+    """Every point count against bare Zenoh, this code's worker and the baseline's, interleaved in rounds."""
+    own_port, bare_port = free_port(), free_port()
+    procs: list[tuple[str, int, subprocess.Popen]] = []
+    result: dict = {"rounds": rounds, "per_round": per_round}
+    bare = spawn_bare(bare_port, reply_bytes)
     try:
-        s = open_session(loopback_config(free_port(), [wp]))
+        new_proc, _ = spawn_worker(model, "bench-new", free_port(), [own_port], threads, "new")
+        procs.append(("new", -1, new_proc))
+        if baseline is not None:
+            # One baseline worker per point count: its own per-stage medians are then that count's.
+            for n in payloads:
+                p, _ = spawn_worker(model, f"bench-base-{n}", free_port(), [own_port], threads, f"base{n}",
+                                    root=baseline)
+                procs.append(("base", n, p))
+        session = open_session(loopback_config(own_port, [bare_port]))
+        try:
+            time.sleep(1.5)
+            targets = {"bare": Target("bare", session, BARE_KEY), "new": Target("new", session, key_depth("bench-new"))}
+            base_targets = {n: Target("base", session, key_depth(f"bench-base-{n}")) for _, n, _ in procs if n >= 0}
+            acc: dict = {}
+            # Warm every path (first replies pay for lazy set-up on both sides).
+            for n, payload in payloads.items():
+                for t in [targets["bare"], targets["new"], *([base_targets[n]] if n in base_targets else [])]:
+                    measure_round(t, payload, 2, {})
+            for r in range(rounds):
+                print(f"  round {r + 1}/{rounds}", file=sys.stderr)
+                for n, payload in payloads.items():
+                    order = [targets["bare"], targets["new"], *([base_targets[n]] if n in base_targets else [])]
+                    if r % 2:
+                        order.reverse()
+                    for t in order:
+                        measure_round(t, payload, per_round, acc.setdefault((t.name, n), {}))
+            for t in [*targets.values(), *base_targets.values()]:
+                t.close()
+        finally:
+            session.close()
+    finally:
+        stopped = {}
+        for who, n, p in procs:
+            stopped[(who, n)] = stop(p)
+        bare.stdin.close()
+        bare.wait(timeout=10)
+    result["provider"] = new_proc.provider  # type: ignore[attr-defined]
+    for n in payloads:
+        row = {"request_bytes": len(payloads[n]), "bare": summarize(acc[("bare", n)]),
+               "new": summarize(acc[("new", n)])}
+        if baseline is not None:
+            row["base"] = summarize(acc[("base", n)])
+            # The baseline's replies carry no stages: its worker's own medians over this count's requests.
+            row["base"]["worker_log_stage_medians_ms"] = stopped[("base", n)]
+        result[str(n)] = row
+    result["new_worker_log_stage_medians_ms_all_counts"] = stopped[("new", -1)]
+    return result
+
+
+def bench_wildcard(model: Path, threads: int, payload: bytes) -> dict:
+    """One query on coplanar/depth/** to a worker: how many replies, and how many inferences the worker ran."""
+    import zenoh
+
+    own = free_port()
+    proc, _ = spawn_worker(model, "bench-wild", free_port(), [own], threads, "wild")
+    try:
+        s = open_session(loopback_config(own))
         try:
             time.sleep(1.0)
-            yield s, worker
+            replies = list(s.get("coplanar/depth/**", payload=payload, timeout=10.0,
+                                 consolidation=zenoh.ConsolidationMode.NONE))
+            keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
         finally:
             s.close()
     finally:
-        medians = stop(worker)
-        if worker_stages is not None:
-            worker_stages.update(medians)
-
-
-def bench_transport_in_fresh_worker(model: Path, name: str, jpeg: bytes, threads: int, seconds: float) -> float:
-    """The overhead p50 (rtt - inference, ms) against a worker process of its own.
-
-    On this 2-core VM a worker process serves in one of two modes, the same code either
-    way (older commits re-run show both): its own stages at hot-loop speed, or 30-80 %
-    slower (decode 2.5 instead of 1.9 ms). One process is one draw; these are several.
-    """
-    with served(model, name, threads) as (s, _):
-        payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
-        return bench_transport(s, name, payload, seconds)["overhead_ms"]["median"]
+        medians = stop(proc)
+    last = next((line for line in reversed(proc.lines) if "stopped;" in line), "")  # type: ignore[attr-defined]
+    m = re.search(r"(\d+) replies", last)
+    return {"replies": len(replies), "reply_keys": keys, "worker_replies": int(m.group(1)) if m else None,
+            "duplicates_dropped": "wildcard duplicates dropped" in last, "worker_stage_medians_ms": medians}
 
 
 def bench_client_stages(image: np.ndarray, reply: bytes, n: int) -> dict:
@@ -368,117 +466,200 @@ def bench_failover(model: Path, image: np.ndarray, threads: int) -> dict:
         peer.close()
 
 
+def bench_depth_client(session_port_of: dict, image: np.ndarray, points: np.ndarray, n: int) -> dict:
+    """A peer's DepthClient, its JPEG and request encode included, submitting a frame with points, n times."""
+    out = {}
+    for name, port in session_port_of.items():
+        s = open_session(loopback_config(free_port(), [port]))
+        try:
+            time.sleep(1.0)
+            client = DepthClient(s, name, deadline_ms=2000, peer="bench")
+            rtts, rest = [], []
+            for i in range(n):
+                client.submit(i, image, points)
+                t0 = time.monotonic()
+                while time.monotonic() - t0 < 5 and (client.latest() is None or client.latest().frame != i):
+                    time.sleep(0.0005)
+                r = client.latest()
+                if r is not None and r.frame == i:
+                    rtts.append(r.rtt_ms)
+                    rest.append(r.rtt_ms - r.infer_ms)
+            client.close()
+            out[name] = {"round_trip_ms": stats(rtts), "round_trip_minus_infer_ms": stats(rest)}
+        finally:
+            s.close()
+    return out
+
+
+def med(row: dict, key: str) -> float:
+    v = row.get(key, {})
+    return v.get("median", float("nan")) if isinstance(v, dict) else float("nan")
+
+
+def print_requests(res: dict, baseline: bool) -> None:
+    head = (f"\n{'points':>6s} {'req KiB':>7s} {'bare rtt':>8s} | {'worker total-infer':>18s} {'rtt-infer':>10s} "
+            f"{'(rtt-infer)-bare':>16s} {'kind':>8s}")
+    print(head + ("   [baseline: total-infer, rtt-infer, new/base]" if baseline else ""))
+    for n in POINT_COUNTS:
+        row = res[str(n)]
+        bare = med(row["bare"], "rtt")
+        new = row["new"]
+        line = (f"{n:6d} {row['request_bytes'] / 1024:7.0f} {bare:8.2f} | {med(new, 'total_minus_infer'):18.2f} "
+                f"{med(new, 'rtt_minus_infer'):10.2f} {med(new, 'rtt_minus_infer') - bare:16.2f} "
+                f"{','.join(k[:8] for k in new['kinds']):>8s}")
+        if baseline:
+            base = row["base"]
+            line += (f"   [{med(base, 'total_minus_infer'):6.2f}, {med(base, 'rtt_minus_infer'):6.2f}, "
+                     f"{med(new, 'total_minus_infer') / med(base, 'total_minus_infer'):.2f}x]")
+        print(line)
+    print("\nworker stages, medians (ms): this code from each reply's stage_ms"
+          + ("; baseline from its worker's own log (one process per count)" if baseline else ""))
+    print(f"{'points':>6s} {'code':>4s} " + " ".join(f"{s:>11s}" for s in WORKER_STAGES))
+    for n in POINT_COUNTS:
+        row = res[str(n)]
+        print(f"{n:6d} {'new':>4s} " + " ".join(f"{med(row['new'], 'stage_' + s):11.2f}" for s in WORKER_STAGES))
+        if baseline:
+            logm = row["base"]["worker_log_stage_medians_ms"]
+            print(f"{n:6d} {'base':>4s} " + " ".join(f"{logm.get(s, float('nan')):11.2f}" for s in WORKER_STAGES))
+
+
+def targets(res: dict) -> dict:
+    """The issue's targets, from this run's medians."""
+    out = {}
+    for n, bound in ((200, 4.0), (2000, 6.0)):
+        v = med(res[str(n)]["new"], "total_minus_infer")
+        out[f"worker_total_minus_infer_{n}_points_ms"] = {"median": v, "target": bound, "met": bool(v <= bound)}
+    for n in POINT_COUNTS:
+        row = res[str(n)]
+        v, bare = med(row["new"], "rtt_minus_infer"), med(row["bare"], "rtt")
+        out[f"rtt_minus_infer_vs_bare_{n}_points_ms"] = {"median": v, "bare_median": bare, "target": bare + 5.0,
+                                                          "met": bool(v <= bare + 5.0)}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bare-child", nargs=2, type=int, help=argparse.SUPPRESS)
     ap.add_argument("--model", type=Path, default=TEST_MODEL_PATH)
-    ap.add_argument("--seconds", type=float, default=8.0, help="length of each network measurement")
-    ap.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads of the worker process")
-    ap.add_argument("--process-runs", type=int, default=5,
-                    help="more worker processes the transport overhead is measured against, one after another")
+    ap.add_argument("--baseline-root", type=Path, default=None,
+                    help="a checkout of older code whose worker gets the same requests, interleaved (before/after)")
+    ap.add_argument("--rounds", type=int, default=6, help="rounds over every target and point count")
+    ap.add_argument("--per-round", type=int, default=8, help="requests per target, point count and round")
+    ap.add_argument("--seconds", type=float, default=8.0, help="length of the fairness and sharing runs")
+    ap.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads of the worker processes")
+    ap.add_argument("--requests-only", action="store_true", help="skip fairness, sharing and failover")
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--note", default="", help="stored in the JSON: the conditions of this run (machine, load)")
     args = ap.parse_args()
+    if args.bare_child:
+        bare_child(*args.bare_child)
+        return 0
 
-    image = frame_640x480()
+    image = room_frame()
     jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
-    print(f"request: 640x480 JPEG, {len(jpeg) / 1024:.0f} KiB; model {args.model.name}", file=sys.stderr)
+    depth = model_depth(args.model, jpeg)
+    points = {n: peer_points(image, depth, n) for n in POINT_COUNTS}
+    payloads = {n: DepthRequest("bench", 1, time.time(), "jpeg", jpeg, points[n]).encode() for n in POINT_COUNTS}
+    reply_bytes = len(DepthReply("bench-new", 1, 640, 480, "metric", "f16", bytes(640 * 480 * 2), 1.0, 0.0, 1.0, 2.0,
+                                 {s: 1.0 for s in WORKER_STAGES}).encode())
+    baseline_commit = None
+    if args.baseline_root is not None:
+        baseline_commit = subprocess.run(["git", "-C", str(args.baseline_root), "rev-parse", "HEAD"],
+                                         capture_output=True, text=True).stdout.strip() or None
+    own_commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True
+                                ).stdout.strip()
+    print(f"requests: 640x480 JPEG q{JPEG_QUALITY}, {len(jpeg) / 1024:.0f} KiB, with "
+          f"{', '.join(map(str, POINT_COUNTS))} points; replies {reply_bytes / 1024:.0f} KiB; model {args.model.name}",
+          file=sys.stderr)
     result: dict = {"note": args.note, "model": args.model.name, "jpeg_bytes": len(jpeg), "image": [640, 480],
+                    "jpeg_quality": JPEG_QUALITY, "peer_points": PEER_POINTS, "point_counts": list(POINT_COUNTS),
+                    "reply_bytes": reply_bytes, "commit": own_commit, "baseline_root": str(args.baseline_root),
+                    "baseline_commit": baseline_commit,
                     "host": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg(),
                              "python": platform.python_version()}}
-    result["stages_in_process"] = bench_stages(args.model, jpeg, 60)
-    model = DepthModel(args.model, device="auto")
-    reply = DepthPipeline(model, "bench").process(DepthRequest("bench", 0, time.time(), "jpeg", jpeg)).payload
-    result["client_stages_in_process"] = bench_client_stages(image, reply, 60)
-    result["many_points"] = bench_many_points(args.model, image, jpeg, 5)
+    print("requests: bare zenoh, this code" + (", the baseline" if args.baseline_root else "") + " ...",
+          file=sys.stderr)
+    res = bench_requests(args.model, args.threads, args.baseline_root, args.rounds, args.per_round, payloads,
+                         reply_bytes)
+    result["requests"] = res
+    result["targets"] = targets(res)
+    if args.baseline_root is not None:
+        result["ratios_new_over_base"] = {
+            str(n): {k: med(res[str(n)]["new"], k) / med(res[str(n)]["base"], k)
+                     for k in ("total_minus_infer", "rtt_minus_infer", "rtt")} for n in POINT_COUNTS}
+    print("wildcard ...", file=sys.stderr)
+    result["wildcard"] = bench_wildcard(args.model, args.threads, payloads[PEER_POINTS])
 
-    name = "bench-depth"
-    # The worker's own medians over the transport and DepthClient runs: where its non-inference time goes.
-    result["worker_process_stages_ms"] = {}
-    with served(args.model, name, args.threads, result["worker_process_stages_ms"]) as (s, worker):
-        result["worker_provider"] = worker.provider  # type: ignore[attr-defined]
-        payload = DepthRequest("bench", 1, time.time(), "jpeg", jpeg).encode()
-        print("transport ...", file=sys.stderr)
-        result["transport"] = bench_transport(s, name, payload, args.seconds)
-        client = DepthClient(s, name, deadline_ms=1000)
-        rtts = []
-        for i in range(40):
-            client.submit(i, image)
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < 2 and (client.latest() is None or client.latest().frame != i):
-                time.sleep(0.001)
-            if client.latest() is not None and client.latest().frame == i:
-                rtts.append(client.latest().rtt_ms)
-        client.close()
-        result["depth_client_round_trip_ms"] = stats(rtts)
-    print(f"transport in {args.process_runs} more worker processes ...", file=sys.stderr)
-    result["overhead_p50_per_process_ms"] = [
-        bench_transport_in_fresh_worker(args.model, name, jpeg, args.threads, args.seconds / 2)
-        for _ in range(args.process_runs)]
-    wp = free_port()
-    worker, _ = spawn_worker(args.model, name, wp, [], args.threads)
+    # A peer's DepthClient with a peer's points, against this code's worker (and the baseline's).
+    ports: dict[str, int] = {}
+    procs = []
     try:
-        print("fairness ...", file=sys.stderr)
-        result["fairness_3_peers"] = bench_fairness(wp, name, image, args.seconds)
+        p, _ = spawn_worker(args.model, "bench-client-new", (port := free_port()), [], args.threads, "cnew")
+        procs.append(p)
+        ports["bench-client-new"] = port
+        if args.baseline_root is not None:
+            p, _ = spawn_worker(args.model, "bench-client-base", (port := free_port()), [], args.threads, "cbase",
+                                root=args.baseline_root)
+            procs.append(p)
+            ports["bench-client-base"] = port
+        print("DepthClient ...", file=sys.stderr)
+        result["depth_client_peer_points"] = bench_depth_client(ports, image, points[PEER_POINTS], 40)
     finally:
-        stop(worker)
-    print("sharing ...", file=sys.stderr)
-    result["sharing_2_workers"] = bench_sharing(args.model, image, args.threads, args.seconds)
-    print("failover ...", file=sys.stderr)
-    result["failover"] = bench_failover(args.model, image, args.threads)
+        for p in procs:
+            stop(p)
+    reply = DepthReply("x", 0, 640, 480, "metric", "f16", bytes(640 * 480 * 2), 1.0, 0.0, 1.0, 2.0).encode()
+    result["client_stages_in_process"] = bench_client_stages(image, reply, 60)
+
+    if not args.requests_only:
+        name = "bench-depth"
+        wp = free_port()
+        worker, _ = spawn_worker(args.model, name, wp, [], args.threads)
+        try:
+            print("fairness ...", file=sys.stderr)
+            result["fairness_3_peers"] = bench_fairness(wp, name, image, args.seconds)
+        finally:
+            stop(worker)
+        print("sharing ...", file=sys.stderr)
+        result["sharing_2_workers"] = bench_sharing(args.model, image, args.threads, args.seconds)
+        print("failover ...", file=sys.stderr)
+        result["failover"] = bench_failover(args.model, image, args.threads)
     result["host"]["load_avg_end"] = os.getloadavg()
 
-    st = result["stages_in_process"]
-    tr = result["transport"]
-    fa = result["fairness_3_peers"]
-    rows = [(k, f"{st[k]['median']:.2f}", f"{st[k]['p90']:.2f}")
-            for k in ("decode", "preprocess", "infer", "postprocess", "align", "encode")]
-    mp = result["many_points"]
-    rows += [("65536 points: DepthRequest.decode", f"{mp['decode_request_ms']['median']:.2f}",
-              f"{mp['decode_request_ms']['p90']:.2f}"),
-             ("65536 points: align", f"{mp['align_ms']['median']:.2f}", f"{mp['align_ms']['p90']:.2f}")]
+    print(f"\ndepth service, {args.model.name}, provider {res['provider']}, load avg "
+          f"{result['host']['load_avg_start'][0]:.1f} at start, {result['host']['load_avg_end'][0]:.1f} at end "
+          "(2-core machine: others' load inflates every number); medians over "
+          f"{args.rounds} x {args.per_round} requests per row")
+    print_requests(res, args.baseline_root is not None)
+    print("\ntargets (this run):")
+    for k, v in result["targets"].items():
+        print(f"  {k}: {v['median']:.2f} ms (target {v['target']:.2f}) {'met' if v['met'] else 'NOT met'}")
+    wc = result["wildcard"]
+    print(f"wildcard coplanar/depth/**: {wc['replies']} reply ({', '.join(wc['reply_keys'])}), the worker served "
+          f"{wc['worker_replies']} request(s)")
+    for name, v in result["depth_client_peer_points"].items():
+        print(f"DepthClient, {PEER_POINTS} points, worker {name}: round trip "
+              f"{v['round_trip_ms'].get('median', 0):.2f} ms, minus inference "
+              f"{v['round_trip_minus_infer_ms'].get('median', 0):.2f} ms (its JPEG encode included)")
     cs = result["client_stages_in_process"]
-    rows += [("peer: JPEG + request encode", f"{cs['encode_request_ms']['median']:.2f}",
-              f"{cs['encode_request_ms']['p90']:.2f}"),
-             ("peer: reply decode + f16 -> f32", f"{cs['decode_reply_ms']['median']:.2f}",
-              f"{cs['decode_reply_ms']['p90']:.2f}")]
-    rows += [("worker process: total - inference", f"{tr['worker_total_minus_infer_ms']['median']:.2f}",
-              f"{tr['worker_total_minus_infer_ms']['p90']:.2f}"),
-             ("transport (rtt - worker total)", f"{tr['transport_ms']['median']:.2f}",
-              f"{tr['transport_ms']['p90']:.2f}"),
-             ("overhead (rtt - inference)", f"{tr['overhead_ms']['median']:.2f}", f"{tr['overhead_ms']['p90']:.2f}"),
-             ("round trip (querier)", f"{tr['round_trip_ms']['median']:.2f}", f"{tr['round_trip_ms']['p90']:.2f}"),
-             ("round trip (DepthClient, incl. JPEG encode)",
-              f"{result['depth_client_round_trip_ms']['median']:.2f}",
-              f"{result['depth_client_round_trip_ms']['p90']:.2f}")]
-    print(f"\ndepth service, {args.model.name}, provider {st['provider']}, 640x480 JPEG q{JPEG_QUALITY} "
-          f"({len(jpeg) // 1024} KiB), load avg {result['host']['load_avg_start'][0]:.1f} at start, "
-          f"{result['host']['load_avg_end'][0]:.1f} at end (2-core machine: others' load inflates every number)")
-    print(f"{'stage':46s} {'p50 ms':>8s} {'p90 ms':>8s}")
-    for name_, p50, p90 in rows:
-        print(f"{name_:46s} {p50:>8s} {p90:>8s}")
-    ws = result["worker_process_stages_ms"]
-    print("worker process, medians over the transport runs (ms): "
-          + ", ".join(f"{k} {v:.2f}" for k, v in ws.items()))
-    runs = result["overhead_p50_per_process_ms"]
-    if runs:
-        print(f"overhead p50 against {len(runs)} more worker processes: "
-              f"{', '.join(f'{v:.2f}' for v in runs)} ms (median {float(np.median(runs)):.2f})")
-    print(f"\nthroughput, one worker, one peer back to back: {tr['throughput_hz']:.1f} replies/s")
-    print(f"three peers sharing one worker: replies {fa['replies']}, max deviation from mean "
-          f"{100 * fa['max_deviation']:.1f} % (target 10 %), total {fa['total_hz']:.1f} replies/s")
-    sh = result["sharing_2_workers"]
-    base = sh["shared_key_only_6_peers"]
-    print(f"two workers, shared key only (Zenoh's routing), 6 peers x 12 queries: replies per worker "
-          f"{base['replies_per_worker']}, {base['peers_pinned_to_one_worker']} of 6 peers always on one worker")
-    for peers in (3, 6):
-        c = sh[f"clients_{peers}_peers"]
-        print(f"two workers, {peers} DepthClients: replies per worker {c['replies_per_worker']} "
-              f"(share {', '.join(f'{w} {100 * v:.1f} %' for w, v in c['share'].items())}), smallest per-peer "
-              f"share {100 * c['min_peer_share']:.1f} %, {c['total_hz']:.1f} replies/s, {c['timeouts']} timeouts, "
-              f"{c['refusals']} refusals")
-    fo = result["failover"]
-    rec = "never" if fo["recovered_s"] is None else f"{1e3 * fo['recovered_s']:.0f} ms"
-    print(f"failover: serving worker SIGKILLed, other worker answered after {rec} ({fo['timeouts']} timeouts)")
+    print(f"peer side: JPEG + request encode {cs['encode_request_ms']['median']:.2f} ms, reply decode + f16 -> f32 "
+          f"{cs['decode_reply_ms']['median']:.2f} ms")
+    if not args.requests_only:
+        fa = result["fairness_3_peers"]
+        print(f"three peers sharing one worker: replies {fa['replies']}, max deviation from mean "
+              f"{100 * fa['max_deviation']:.1f} % (target 10 %), total {fa['total_hz']:.1f} replies/s")
+        sh = result["sharing_2_workers"]
+        base = sh["shared_key_only_6_peers"]
+        print(f"two workers, shared key only (Zenoh's routing), 6 peers x 12 queries: replies per worker "
+              f"{base['replies_per_worker']}, {base['peers_pinned_to_one_worker']} of 6 peers always on one worker")
+        for peers in (3, 6):
+            c = sh[f"clients_{peers}_peers"]
+            print(f"two workers, {peers} DepthClients: replies per worker {c['replies_per_worker']} "
+                  f"(share {', '.join(f'{w} {100 * v:.1f} %' for w, v in c['share'].items())}), smallest per-peer "
+                  f"share {100 * c['min_peer_share']:.1f} %, {c['total_hz']:.1f} replies/s, {c['timeouts']} timeouts, "
+                  f"{c['refusals']} refusals")
+        fo = result["failover"]
+        rec = "never" if fo["recovered_s"] is None else f"{1e3 * fo['recovered_s']:.0f} ms"
+        print(f"failover: serving worker SIGKILLed, other worker answered after {rec} ({fo['timeouts']} timeouts)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

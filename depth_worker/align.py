@@ -16,7 +16,7 @@ the refinement uses every point.
 
 Cost: the fit reads the prediction at the points only, at the model's own resolution:
 `sample_resized` evaluates the bicubic interpolant that resizing the prediction to the
-request's size samples (16 pixels a point), so no full-size map is needed to fit, and the
+request's size samples (cv2.remap, 16 pixels a point), so no full-size map is needed to fit, and the
 scoring matrix of the hypotheses is float32 (its residuals are only compared with a
 threshold of 0.1 and summed). A fitted disparity `s·pred + t` is affine, so it is taken at
 the model's resolution too (`disparity`) and resized afterwards (resizing is linear); only
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 MIN_POINTS = 6
@@ -57,27 +58,17 @@ class Alignment:
     far: float
 
 
-_CUBIC_A = -0.75  # OpenCV's bicubic kernel (cv2.INTER_CUBIC)
-
-
-def _cubic_weights(t: np.ndarray) -> np.ndarray:
-    """(n, 4) weights of the taps at offsets -1, 0, 1, 2 for fractional positions t, as OpenCV computes them."""
-    a = _CUBIC_A
-    t1 = t + 1.0
-    u = 1.0 - t
-    w0 = ((a * t1 - 5.0 * a) * t1 + 8.0 * a) * t1 - 4.0 * a
-    w1 = ((a + 2.0) * t - (a + 3.0)) * t * t + 1.0
-    w2 = ((a + 2.0) * u - (a + 3.0)) * u * u + 1.0
-    return np.stack([w0, w1, w2, 1.0 - w0 - w1 - w2], axis=1)
+_REMAP_WIDTH = 4096  # cv2.remap's maps are at most 32767 a side: long point lists go in rows of this many
 
 
 def sample_resized(pred: np.ndarray, size: tuple[int, int], u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """pred resized to `size` (h, w) by cv2.resize's bicubic, at sub-pixel (u, v) of that size; float64.
 
     The resized map holds samples, at the pixel centres (integers), of one bicubic interpolant
-    of pred; this evaluates that interpolant at the points, so at a pixel it is the resized
-    map's value (to float32 rounding) without resizing anything: 16 pixels of pred a point.
-    NaN outside [0, w-1] x [0, h-1].
+    of pred (OpenCV's kernel, borders replicated); this evaluates that interpolant at the
+    points with cv2.remap, reading 16 pixels of pred a point and resizing nothing. At a pixel
+    it is the resized map's value (OpenCV 5: to float32 rounding; OpenCV 4 places remap's
+    positions to 1/32 of a pred pixel). NaN outside [0, w-1] x [0, h-1].
     """
     hl, wl = pred.shape
     h, w = size
@@ -85,20 +76,19 @@ def sample_resized(pred: np.ndarray, size: tuple[int, int], u: np.ndarray, v: np
     v = np.asarray(v, dtype=np.float64)
     out = np.full(u.shape, np.nan)
     ok = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)  # NaN compares False: non-finite points are out
-    if not ok.any():
+    n = int(np.count_nonzero(ok))
+    if not n:
         return out
-    # cv2.resize's source coordinate of a destination pixel, and its border rule (replicate).
-    fx = (u[ok] + 0.5) * (wl / w) - 0.5
-    fy = (v[ok] + 0.5) * (hl / h) - 0.5
-    x0 = np.floor(fx)
-    y0 = np.floor(fy)
-    wx = _cubic_weights(fx - x0)
-    wy = _cubic_weights(fy - y0)
-    taps = np.arange(-1, 3)
-    xs = np.clip(x0.astype(np.intp)[:, None] + taps, 0, wl - 1)
-    ys = np.clip(y0.astype(np.intp)[:, None] + taps, 0, hl - 1)
-    patch = pred[ys[:, :, None], xs[:, None, :]].astype(np.float64)  # (n, 4 rows, 4 columns)
-    out[ok] = ((patch * wx[:, None, :]).sum(axis=2) * wy).sum(axis=1)
+    cols = min(n, _REMAP_WIDTH)
+    rows = -(-n // cols)
+    maps = np.zeros((2, rows * cols), np.float32)
+    # cv2.resize's source coordinates of destination pixels.
+    maps[0, :n] = (u[ok] + 0.5) * (wl / w) - 0.5
+    maps[1, :n] = (v[ok] + 0.5) * (hl / h) - 0.5
+    src = np.asarray(pred, dtype=np.float32)
+    got = cv2.remap(src, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols), cv2.INTER_CUBIC,
+                    borderMode=cv2.BORDER_REPLICATE)
+    out[ok] = got.reshape(-1)[:n]
     return out
 
 
@@ -125,13 +115,18 @@ def _usable(pred: np.ndarray, points_uvz, size: tuple[int, int] | None) -> tuple
     return p[keep], z[keep], near, far
 
 
-def _median(x: np.ndarray) -> float:
-    """np.median of a finite 1-D array, without its overhead (a quarter of the IRLS step on few points)."""
+def _median(x: np.ndarray, scratch: bool = False) -> float:
+    """np.median of a finite 1-D array, without its overhead (a quarter of the IRLS step on few points).
+
+    scratch: x is a temporary the caller drops, partitioned in place instead of copied.
+    """
     n = len(x)
     k = n // 2
+    part = x if scratch else x.copy()
     if n % 2:
-        return float(np.partition(x, k)[k])
-    part = np.partition(x, (k - 1, k))
+        part.partition(k)
+        return float(part[k])
+    part.partition((k - 1, k))
     return 0.5 * (float(part[k - 1]) + float(part[k]))
 
 
@@ -149,10 +144,18 @@ def huber_weights(r: np.ndarray, k: float = 1.345) -> np.ndarray:
 
     Sigma is the MAD of at most RANSAC_POINTS evenly strided residuals: the median is the costly part.
     """
+    return _huber(np.abs(r), _huber_scale(r, k))
+
+
+def _huber_scale(r: np.ndarray, k: float) -> float:
+    """k robust sigmas of residuals r (their MAD, over at most RANSAC_POINTS strided ones)."""
     rs = r if len(r) <= RANSAC_POINTS else r[_strided(len(r), RANSAC_POINTS)]
-    sigma = 1.4826 * _median(np.abs(rs - _median(rs))) + 1e-12
-    ar = np.abs(r)
-    return np.minimum(1.0, k * sigma / np.maximum(ar, 1e-15))
+    return k * (1.4826 * _median(np.abs(rs - _median(rs)), scratch=True) + 1e-12)
+
+
+def _huber(abs_r: np.ndarray, ks: float) -> np.ndarray:
+    """min(1, ks/|r|): 1 within ks, ks/|r| beyond."""
+    return ks / np.maximum(abs_r, ks)
 
 
 def _strided(n: int, m: int) -> np.ndarray:
@@ -160,14 +163,24 @@ def _strided(n: int, m: int) -> np.ndarray:
     return np.arange(n) if n <= m else np.linspace(0, n - 1, m).round().astype(int)
 
 
-def _weighted_line(p: np.ndarray, d: np.ndarray, w: np.ndarray) -> tuple[float, float]:
-    """Weighted least squares for d ≈ s·p + t (normal equations about the weighted means: well conditioned)."""
-    # Plain reductions, not BLAS dot products: those wake BLAS threads that a busy machine makes slow.
-    sw = float(w.sum())
-    pm, dm = float((w * p).sum()) / sw, float((w * d).sum()) / sw
-    wpc = w * (p - pm)
-    s = float((wpc * (d - dm)).sum()) / float((wpc * (p - pm)).sum())
-    return s, dm - s * pm
+class _Lines:
+    """Weighted least squares for d ≈ s·p + t with any weights over fixed points, from five moments.
+
+    The moments are taken about the points' medians, so that they stay well conditioned (the
+    weighted means are near the centres); one pass over the points per fit, zero weights
+    leaving a point out.
+    """
+
+    def __init__(self, p: np.ndarray, d: np.ndarray) -> None:
+        self.pc, self.dc = _median(p), _median(d)
+        pp, dd = p - self.pc, d - self.dc
+        self.m = np.stack([np.ones_like(pp), pp, dd, pp * pp, pp * dd])
+
+    def fit(self, w: np.ndarray) -> tuple[float, float]:
+        # Plain reductions, not BLAS dot products: those wake BLAS threads that a busy machine makes slow.
+        _, sp, sd, spp, spd = ((self.m * w).sum(axis=1) / float(w.sum())).tolist()
+        s = (spd - sp * sd) / (spp - sp * sp)
+        return s, self.dc + sd - s * (self.pc + sp)
 
 
 def _best_pair_hypothesis(p: np.ndarray, d: np.ndarray, z: np.ndarray, threshold: float, iterations: int,
@@ -185,15 +198,15 @@ def _best_pair_hypothesis(p: np.ndarray, d: np.ndarray, z: np.ndarray, threshold
     hs, ht = hs[ok], ht[ok]
     if not len(hs):
         return None
-    # |(s·p + t)·z − 1| = |s·p + t − d|·z, built in one float32 matrix, in place.
-    r = np.multiply.outer(hs.astype(np.float32), p.astype(np.float32))
-    r += ht.astype(np.float32)[:, None]
-    r -= d.astype(np.float32)
+    # Relative residuals (s·p + t)·z − 1 = [s, t, −1]·[p·z, z, 1] of every hypothesis at every point: one
+    # float32 product (OpenCV's own gemm, no BLAS threads), then |·|, the MSAC cap and the row sums in place.
+    hyp = np.stack([hs, ht, np.full_like(hs, -1.0)], axis=1).astype(np.float32)
+    pts = np.stack([p * z, z, np.ones_like(z)]).astype(np.float32)
+    r = cv2.gemm(hyp, pts, 1.0, None, 0.0)
     np.abs(r, out=r)
-    r *= z.astype(np.float32)
-    np.minimum(r, np.float32(threshold), out=r)
+    cv2.threshold(r, threshold, 0.0, cv2.THRESH_TRUNC, dst=r)
     # MSAC cost: inliers pay their residual, outliers the threshold; the first best wins ties.
-    k = int(np.argmin(r.sum(axis=1, dtype=np.float64)))
+    k = int(np.argmin(cv2.reduce(r, 1, cv2.REDUCE_SUM, dtype=cv2.CV_64F)))
     return float(hs[k]), float(ht[k])
 
 
@@ -213,24 +226,33 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | N
         raise AlignmentError("the prediction is flat at the sparse points; scale cannot be fitted")
     d = 1.0 / z
     z2 = z * z
+    pz = p * z
     rng = rng if rng is not None else np.random.default_rng(0)
 
     def rel_residual(s: float, t: float) -> np.ndarray:
-        return (s * p + t) * z - 1.0
+        r = s * pz + t * z
+        r -= 1.0
+        return r
 
     best = _best_pair_hypothesis(p, d, z, threshold, iterations, rng)
     inl = np.zeros(n, dtype=bool) if best is None else np.abs(rel_residual(*best)) < threshold
-    if inl.sum() < MIN_POINTS:
+    if np.count_nonzero(inl) < MIN_POINTS:
         raise AlignmentError(f"no scale/shift with a positive scale explains {MIN_POINTS} or more sparse points")
 
-    s, t = _weighted_line(p[inl], d[inl], z2[inl])
+    lines = _Lines(p, d)
+    # Weight z² turns the disparity residual into the relative one; outliers weigh nothing.
+    s, t = lines.fit(z2 * inl)
     for _ in range(irls_steps):
         r = rel_residual(s, t)
-        inl = np.abs(r) < threshold
-        if inl.sum() < MIN_POINTS:
+        abs_r = np.abs(r)
+        inl = abs_r < threshold
+        if np.count_nonzero(inl) < MIN_POINTS:
             break
-        # Weight z² turns the disparity residual into the relative one; Huber damps the tails.
-        s_new, t_new = _weighted_line(p[inl], d[inl], huber_weights(r[inl]) * z2[inl])
+        # Huber damps the tails; its scale is the inliers' MAD.
+        w = _huber(abs_r, _huber_scale(r[inl], 1.345))
+        w *= inl
+        w *= z2
+        s_new, t_new = lines.fit(w)
         converged = (abs(s_new - s) <= IRLS_TOLERANCE * abs(s)
                      and abs(t_new - t) <= IRLS_TOLERANCE * max(abs(t), 1e-9))
         s, t = s_new, t_new
@@ -245,7 +267,7 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | N
     return Alignment(
         scale=s, shift=t,
         residual=float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan"),
-        median_rel_error=_median(np.abs(z_fit - z[inl]) / z[inl]) if inl.any() else float("nan"),
+        median_rel_error=_median(np.abs(z_fit - z[inl]) / z[inl], scratch=True) if inl.any() else float("nan"),
         n_points=n, n_inliers=int(inl.sum()), space="disparity", near=near, far=far,
     )
 
@@ -261,7 +283,7 @@ def fit_depth_scale(pred_depth: np.ndarray, points_uvz, *, size: tuple[int, int]
     if n < MIN_POINTS:
         raise AlignmentError(f"only {n} sparse points fall on the image with a valid depth (need {MIN_POINTS})")
     q_all = p / z
-    s = _median(z / p)
+    s = _median(z / p, scratch=True)
     for _ in range(irls_steps):
         r = s * q_all - 1.0
         inl = np.abs(r) < threshold
@@ -277,7 +299,7 @@ def fit_depth_scale(pred_depth: np.ndarray, points_uvz, *, size: tuple[int, int]
         raise AlignmentError("no positive scale explains the sparse points")
     return Alignment(
         scale=s, shift=0.0, residual=float(np.sqrt(np.mean(r[inl] ** 2))),
-        median_rel_error=_median(np.abs(r[inl])), n_points=n, n_inliers=int(inl.sum()), space="depth",
+        median_rel_error=_median(np.abs(r[inl]), scratch=True), n_points=n, n_inliers=int(inl.sum()), space="depth",
         near=near, far=far,
     )
 
@@ -325,7 +347,8 @@ def clamp_disparity(disp: np.ndarray, alignment: Alignment) -> np.ndarray:
 
     Their reciprocal is then depth within [near, far] (to one float32 rounding), far for no disparity.
     """
-    return np.clip(disp, _floor_for(alignment.far), _ceiling_for(alignment.near), out=disp)
+    cv2.max(disp, float(_floor_for(alignment.far)), dst=disp)
+    return cv2.min(disp, float(_ceiling_for(alignment.near)), dst=disp)
 
 
 def inverse_to_metric(pred: np.ndarray, alignment: Alignment, out: np.ndarray | None = None) -> np.ndarray:

@@ -141,8 +141,11 @@ class DepthModel:
         self.input_shape = inp.shape
         self.kind = self.preset.kind
         self.runs = 0  # inferences run, warm-up included
-        self._mean_rgb = tuple(float(m) * 255.0 for m in self.preset.mean)
-        self._inv_std = (1.0 / (np.asarray(self.preset.std, dtype=np.float32) * 255.0)).reshape(1, 3, 1, 1)
+        self._blob_params = cv2.dnn.Image2BlobParams()
+        self._blob_params.mean = tuple(float(m) * 255.0 for m in self.preset.mean)  # RGB, as is the output
+        self._blob_params.scalefactor = tuple(1.0 / (float(sd) * 255.0) for sd in self.preset.std)
+        self._blob_params.swapRB = True
+        self._blob_params.ddepth = cv2.CV_32F
 
     @property
     def is_gpu(self) -> bool:
@@ -167,9 +170,8 @@ class DepthModel:
         resized = cv2.resize(image_bgr, (net_w, net_h), interpolation=cv2.INTER_CUBIC)
         if self.input_dtype == np.uint8:
             return np.ascontiguousarray(resized[:, :, ::-1].transpose(2, 0, 1)[None])
-        # blobFromImage does BGR->RGB, mean subtraction and HWC->NCHW in one pass (8x faster than numpy).
-        x = cv2.dnn.blobFromImage(resized, 1.0, None, self._mean_rgb, swapRB=True, crop=False)
-        x *= self._inv_std
+        # One pass for BGR->RGB, mean, the per-channel 1/std and HWC->NCHW (8x faster than numpy).
+        x = cv2.dnn.blobFromImageWithParams(resized, self._blob_params)
         return x if self.input_dtype == np.float32 else x.astype(self.input_dtype)
 
     def infer(self, x: np.ndarray) -> np.ndarray:

@@ -177,11 +177,10 @@ def _points_array(m: dict, key: str, dim: int, max_points: int, limit: float) ->
     # a 65536-point DepthRequest validates in milliseconds, not a third of a second.
     if set(map(type, value)) != {list} or set(map(len, value)) != {dim}:
         raise ProtocolError(f"{key!r} points must be lists of {dim} numbers")
-    flat = list(itertools.chain.from_iterable(value))
-    if not set(map(type, flat)) <= {float, int}:
+    if not set(map(type, itertools.chain.from_iterable(value))) <= {float, int}:
         raise ProtocolError(f"{key!r} coordinates must be numbers")
     try:
-        arr = np.array(flat, dtype=np.float64)
+        arr = np.fromiter(itertools.chain.from_iterable(value), dtype=np.float64, count=len(value) * dim)
     except OverflowError:
         raise ProtocolError(f"{key!r} coordinate beyond {limit:g}") from None
     if not np.isfinite(arr).all():
