@@ -184,8 +184,11 @@ class Target:
     """Somewhere to send the requests: a worker (of this code or the baseline's) or the bare queryable."""
 
     def __init__(self, name: str, session, key: str, proc=None) -> None:
+        import zenoh
+
         self.name, self.key, self.proc = name, key, proc
-        self.querier = session.declare_querier(key, timeout=10.0)
+        # As the DepthClient asks: no consolidation, so a reply is handed over when it comes, not at the query's end.
+        self.querier = session.declare_querier(key, timeout=10.0, consolidation=zenoh.ConsolidationMode.NONE)
 
     def close(self) -> None:
         self.querier.undeclare()
@@ -584,9 +587,14 @@ def main() -> int:
     result["requests"] = res
     result["targets"] = targets(res)
     if args.baseline_root is not None:
-        result["ratios_new_over_base"] = {
-            str(n): {k: med(res[str(n)]["new"], k) / med(res[str(n)]["base"], k)
-                     for k in ("total_minus_infer", "rtt_minus_infer", "rtt")} for n in POINT_COUNTS}
+        ratios = {}
+        for n in POINT_COUNTS:
+            new, base = res[str(n)]["new"], res[str(n)]["base"]
+            logm = base["worker_log_stage_medians_ms"]
+            ratios[str(n)] = {k: med(new, k) / med(base, k) for k in ("total_minus_infer", "rtt_minus_infer", "rtt")}
+            ratios[str(n)].update({f"stage_{s}": med(new, f"stage_{s}") / logm[s] for s in WORKER_STAGES
+                                   if logm.get(s, 0) > 0.05})  # stages that take no time have no ratio
+        result["ratios_new_over_base"] = ratios
     print("wildcard ...", file=sys.stderr)
     result["wildcard"] = bench_wildcard(args.model, args.threads, payloads[PEER_POINTS])
 
