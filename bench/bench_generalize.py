@@ -318,7 +318,7 @@ def main() -> int:
     label = "custom" if args.seeds else args.half
     rows = []
     print(f"{'seed':>5} {'trajectory':12} {'marker':7} {'w':>5} {'tracked':>7} {'metric@':>7} {'scale%':>7} "
-          f"{'table':>5} {'n°':>5} {'IoU':>5} {'ATE cm':>6} {'ms':>5} {'gt-table':>8}  reason")
+          f"{'table':>5} {'n°':>5} {'n°cam':>5} {'IoU':>5} {'ATE cm':>6} {'ms':>5} {'gt-table':>8}  reason")
     for seed in seeds:
         r = run_room(seed, args.frames, args.cache, paced=not args.back_to_back)
         rows.append(r)
@@ -327,7 +327,8 @@ def main() -> int:
         ate_cm = None if r.get("ate_se3_m") is None else 100 * r["ate_se3_m"]
         print(f"{seed:>5} {r['trajectory']:12} {str(r['marker_kind']):7} {r['marker_width']:5.2f} "
               f"{r['tracked']:7.1%} {metric:>7} {_fmt(scale_pct, '.2f'):>7} {_fmt(r.get('table_picked')):>5} "
-              f"{_fmt(r.get('normal_err_deg'), '.2f'):>5} {_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
+              f"{_fmt(r.get('normal_err_deg'), '.2f'):>5} {_fmt(r.get('normal_err_cam_deg'), '.2f'):>5} "
+              f"{_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
               f"{r['median_ms']:5.1f} {_fmt(r.get('gt_table_picked')):>8}  {r['reason'] or ''}", flush=True)
     summary = summarize(rows)
     print("\nsummary (" + label + " half" * (not args.seeds) + "):")
