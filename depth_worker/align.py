@@ -26,6 +26,7 @@ the clamp and the reciprocal run at the request's size (`clamp_disparity`, then
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -37,8 +38,9 @@ RANSAC_POINTS = 2000
 # map to far; nearer than near is clamped to near.
 NEAR_FACTOR = 0.005
 FAR_FACTOR = 50.0
-# IRLS stops when scale and shift change by less than this, relatively: far below the reply's f16 precision.
-IRLS_TOLERANCE = 1e-6
+# IRLS stops when scale and shift change by less than this, relatively: the depth then moves by at most
+# 3e-6 of itself (against running on to 1e-9), 80 times below a half-float step (2.4e-4 of the value).
+IRLS_TOLERANCE = 1e-5
 
 
 class AlignmentError(ValueError):
@@ -70,25 +72,34 @@ def sample_resized(pred: np.ndarray, size: tuple[int, int], u: np.ndarray, v: np
     it is the resized map's value (OpenCV 5: to float32 rounding; OpenCV 4 places remap's
     positions to 1/32 of a pred pixel). NaN outside [0, w-1] x [0, h-1].
     """
+    uv = np.empty((len(u), 2))
+    uv[:, 0] = u
+    uv[:, 1] = v
+    return _sample_resized(pred, size, uv)
+
+
+def _sample_resized(pred: np.ndarray, size: tuple[int, int], uv: np.ndarray) -> np.ndarray:
+    """sample_resized at the (n, 2) points uv (any layout)."""
     hl, wl = pred.shape
     h, w = size
-    u = np.asarray(u, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    out = np.full(u.shape, np.nan)
-    ok = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)  # NaN compares False: non-finite points are out
-    n = int(np.count_nonzero(ok))
+    n = len(uv)
     if not n:
-        return out
-    cols = min(n, _REMAP_WIDTH)
-    rows = -(-n // cols)
-    maps = np.zeros((2, rows * cols), np.float32)
-    # cv2.resize's source coordinates of destination pixels.
-    maps[0, :n] = (u[ok] + 0.5) * (wl / w) - 0.5
-    maps[1, :n] = (v[ok] + 0.5) * (hl / h) - 0.5
-    src = np.asarray(pred, dtype=np.float32)
-    got = cv2.remap(src, maps[0].reshape(rows, cols), maps[1].reshape(rows, cols), cv2.INTER_CUBIC,
-                    borderMode=cv2.BORDER_REPLICATE)
-    out[ok] = got.reshape(-1)[:n]
+        return np.empty(0)
+    # cv2.resize's source coordinates of destination pixels, as one 2-channel float32 map.
+    src_xy = uv * np.array([wl / w, hl / h]) + np.array([0.5 * wl / w - 0.5, 0.5 * hl / h - 0.5])
+    if n <= _REMAP_WIDTH:
+        xy = src_xy.astype(np.float32).reshape(1, n, 2)
+    else:
+        rows = -(-n // _REMAP_WIDTH)
+        xy = np.zeros((rows * _REMAP_WIDTH, 2), np.float32)
+        xy[:n] = src_xy
+        xy = xy.reshape(rows, _REMAP_WIDTH, 2)
+    got = cv2.remap(np.asarray(pred, dtype=np.float32), xy, None, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    out = got.reshape(-1)[:n].astype(np.float64)
+    # On the image: u in [0, w-1] and v in [0, h-1] (NaN is in no range).
+    on = cv2.inRange(np.ascontiguousarray(uv, dtype=np.float64).reshape(n, 1, 2), (0.0, 0.0), (w - 1.0, h - 1.0))
+    if not cv2.countNonZero(on) == n:
+        out[on.reshape(-1) == 0] = np.nan
     return out
 
 
@@ -107,9 +118,9 @@ def _usable(pred: np.ndarray, points_uvz, size: tuple[int, int] | None) -> tuple
                                                                                  float]:
     """(prediction, depth) at the points on the image with a plausible depth, and (near, far)."""
     pts = points_array(points_uvz)
-    p = sample_resized(pred, pred.shape if size is None else size, pts[:, 0], pts[:, 1])
+    p = _sample_resized(pred, pred.shape if size is None else size, pts[:, :2])
     z = pts[:, 2]
-    ok = np.isfinite(p) & np.isfinite(z) & (z > 0)
+    ok = np.isfinite(p * z) & (z > 0)  # p is NaN off the image
     near, far = depth_range(z[ok])
     keep = ok & (z > near) & (z < far)
     return p[keep], z[keep], near, far
@@ -147,10 +158,13 @@ def huber_weights(r: np.ndarray, k: float = 1.345) -> np.ndarray:
     return _huber(np.abs(r), _huber_scale(r, k))
 
 
-def _huber_scale(r: np.ndarray, k: float) -> float:
-    """k robust sigmas of residuals r (their MAD, over at most RANSAC_POINTS strided ones)."""
-    rs = r if len(r) <= RANSAC_POINTS else r[_strided(len(r), RANSAC_POINTS)]
-    return k * (1.4826 * _median(np.abs(rs - _median(rs)), scratch=True) + 1e-12)
+def _huber_scale(r: np.ndarray, k: float, scratch: bool = False) -> float:
+    """k robust sigmas of residuals r (their MAD, over at most RANSAC_POINTS strided ones); scratch as for
+    _median (the order of r may change)."""
+    if len(r) > RANSAC_POINTS:
+        r, scratch = r[_strided(len(r), RANSAC_POINTS)], True
+    dev = r - _median(r, scratch)
+    return k * (1.4826 * _median(np.abs(dev, out=dev), scratch=True) + 1e-12)
 
 
 def _huber(abs_r: np.ndarray, ks: float) -> np.ndarray:
@@ -163,51 +177,68 @@ def _strided(n: int, m: int) -> np.ndarray:
     return np.arange(n) if n <= m else np.linspace(0, n - 1, m).round().astype(int)
 
 
+@functools.lru_cache(maxsize=64)
+def _pairs(m: int, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """The RANSAC pairs default_rng(0) draws for m points: the same every time, so drawn once per m."""
+    i, j = np.random.default_rng(0).integers(0, m, size=(2, iterations))
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
+
+
 class _Lines:
     """Weighted least squares for d ≈ s·p + t with any weights over fixed points, from five moments.
 
     The moments are taken about the points' medians, so that they stay well conditioned (the
-    weighted means are near the centres); one pass over the points per fit, zero weights
-    leaving a point out.
+    weighted means are near the centres); one product per fit (OpenCV's gemm: no BLAS threads),
+    zero weights leaving a point out.
     """
 
     def __init__(self, p: np.ndarray, d: np.ndarray) -> None:
         self.pc, self.dc = _median(p), _median(d)
-        pp, dd = p - self.pc, d - self.dc
-        self.m = np.stack([np.ones_like(pp), pp, dd, pp * pp, pp * dd])
+        m = np.empty((5, len(p)))
+        m[0] = 1.0
+        np.subtract(p, self.pc, out=m[1])
+        np.subtract(d, self.dc, out=m[2])
+        np.multiply(m[1], m[1], out=m[3])
+        np.multiply(m[1], m[2], out=m[4])
+        self.m = m
 
     def fit(self, w: np.ndarray) -> tuple[float, float]:
-        # Plain reductions, not BLAS dot products: those wake BLAS threads that a busy machine makes slow.
-        _, sp, sd, spp, spd = ((self.m * w).sum(axis=1) / float(w.sum())).tolist()
+        sw, sp, sd, spp, spd = cv2.gemm(self.m, w.reshape(-1, 1), 1.0, None, 0.0).reshape(-1).tolist()
+        sp, sd, spp, spd = sp / sw, sd / sw, spp / sw, spd / sw
         s = (spd - sp * sd) / (spp - sp * sp)
         return s, self.dc + sd - s * (self.pc + sp)
 
 
-def _best_pair_hypothesis(p: np.ndarray, d: np.ndarray, z: np.ndarray, threshold: float, iterations: int,
-                          rng: np.random.Generator) -> tuple[float, float] | None:
+def _best_pair_hypothesis(p: np.ndarray, d: np.ndarray, z: np.ndarray, pz: np.ndarray, threshold: float,
+                          iterations: int, rng: np.random.Generator | None) -> tuple[float, float] | None:
     """RANSAC on pairs, all hypotheses at once, scored (MSAC) on at most RANSAC_POINTS strided points."""
     if len(p) > RANSAC_POINTS:
         sub = _strided(len(p), RANSAC_POINTS)
-        p, d, z = p[sub], d[sub], z[sub]
-    i, j = rng.integers(0, len(p), size=(2, iterations))
-    dp = p[i] - p[j]
-    ok = np.abs(dp) >= 1e-9 * np.maximum(1.0, np.abs(p[i]))
-    hs = (d[i][ok] - d[j][ok]) / dp[ok]
-    ht = d[i][ok] - hs * p[i][ok]
+        p, d, z, pz = p[sub], d[sub], z[sub], pz[sub]
+    i, j = _pairs(len(p), iterations) if rng is None else rng.integers(0, len(p), size=(2, iterations))
+    pi, di = p[i], d[i]
+    dp = pi - p[j]
+    ok = np.abs(dp) >= 1e-9 * np.maximum(1.0, np.abs(pi))
+    hs = (di - d[j])[ok] / dp[ok]
+    ht = di[ok] - hs * pi[ok]
     ok = hs > 0
-    hs, ht = hs[ok], ht[ok]
-    if not len(hs):
+    k = int(np.count_nonzero(ok))
+    if not k:
         return None
+    hs, ht = hs[ok], ht[ok]
     # Relative residuals (s·p + t)·z − 1 = [s, t, −1]·[p·z, z, 1] of every hypothesis at every point: one
     # float32 product (OpenCV's own gemm, no BLAS threads), then |·|, the MSAC cap and the row sums in place.
-    hyp = np.stack([hs, ht, np.full_like(hs, -1.0)], axis=1).astype(np.float32)
-    pts = np.stack([p * z, z, np.ones_like(z)]).astype(np.float32)
-    r = cv2.gemm(hyp, pts, 1.0, None, 0.0)
+    hyp = np.empty((k, 3), np.float32)
+    hyp[:, 0], hyp[:, 1], hyp[:, 2] = hs, ht, -1.0
+    at = np.empty((3, len(p)), np.float32)
+    at[0], at[1], at[2] = pz, z, 1.0
+    r = cv2.gemm(hyp, at, 1.0, None, 0.0)
     np.abs(r, out=r)
     cv2.threshold(r, threshold, 0.0, cv2.THRESH_TRUNC, dst=r)
     # MSAC cost: inliers pay their residual, outliers the threshold; the first best wins ties.
-    k = int(np.argmin(cv2.reduce(r, 1, cv2.REDUCE_SUM, dtype=cv2.CV_64F)))
-    return float(hs[k]), float(ht[k])
+    best = int(np.argmin(cv2.reduce(r, 1, cv2.REDUCE_SUM, dtype=cv2.CV_64F)))
+    return float(hs[best]), float(ht[best])
 
 
 def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | None = None, threshold: float = 0.1,
@@ -216,6 +247,7 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | N
 
     `size`: the (h, w) of the image the points' pixels are in, when pred is at another
     resolution (the model's): pred is read as resized to it (`sample_resized`). Default: pred's.
+    `rng` draws the RANSAC pairs (default: the same pairs every call, as default_rng(0) draws them).
     """
     p, z, near, far = _usable(pred, points_uvz, size)
     n = len(p)
@@ -226,15 +258,17 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | N
         raise AlignmentError("the prediction is flat at the sparse points; scale cannot be fitted")
     d = 1.0 / z
     z2 = z * z
-    pz = p * z
-    rng = rng if rng is not None else np.random.default_rng(0)
+    # Relative residuals (s·p + t)·z − 1 as one product [s, t, −1]·[p·z, z, 1] (OpenCV's gemm).
+    at = np.empty((3, n))
+    np.multiply(p, z, out=at[0])
+    at[1], at[2] = z, 1.0
+    coef = np.array([[0.0, 0.0, -1.0]])
 
     def rel_residual(s: float, t: float) -> np.ndarray:
-        r = s * pz + t * z
-        r -= 1.0
-        return r
+        coef[0, 0], coef[0, 1] = s, t
+        return cv2.gemm(coef, at, 1.0, None, 0.0).reshape(-1)
 
-    best = _best_pair_hypothesis(p, d, z, threshold, iterations, rng)
+    best = _best_pair_hypothesis(p, d, z, at[0], threshold, iterations, rng)
     inl = np.zeros(n, dtype=bool) if best is None else np.abs(rel_residual(*best)) < threshold
     if np.count_nonzero(inl) < MIN_POINTS:
         raise AlignmentError(f"no scale/shift with a positive scale explains {MIN_POINTS} or more sparse points")
@@ -249,7 +283,7 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | N
         if np.count_nonzero(inl) < MIN_POINTS:
             break
         # Huber damps the tails; its scale is the inliers' MAD.
-        w = _huber(abs_r, _huber_scale(r[inl], 1.345))
+        w = _huber(abs_r, _huber_scale(r[inl], 1.345, scratch=True))
         w *= inl
         w *= z2
         s_new, t_new = lines.fit(w)
@@ -262,13 +296,18 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | N
         raise AlignmentError(f"the fitted scale {s:.3g} is not positive; the prediction does not match the points")
     r = rel_residual(s, t)
     inl = np.abs(r) < threshold
-    disp_fit = s * p[inl] + t
-    z_fit = 1.0 / np.maximum(disp_fit, 1.0 / far)
+    k = int(np.count_nonzero(inl))
+    if not k:
+        return Alignment(scale=s, shift=t, residual=float("nan"), median_rel_error=float("nan"), n_points=n,
+                         n_inliers=0, space="disparity", near=near, far=far)
+    r_in, z_in = r[inl], z[inl]
+    z_fit = 1.0 / np.maximum(s * p[inl] + t, 1.0 / far)
+    z_fit -= z_in
+    np.abs(z_fit, out=z_fit)
+    z_fit /= z_in
     return Alignment(
-        scale=s, shift=t,
-        residual=float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan"),
-        median_rel_error=_median(np.abs(z_fit - z[inl]) / z[inl], scratch=True) if inl.any() else float("nan"),
-        n_points=n, n_inliers=int(inl.sum()), space="disparity", near=near, far=far,
+        scale=s, shift=t, residual=float(np.sqrt((r_in * r_in).sum() / k)), median_rel_error=_median(z_fit, True),
+        n_points=n, n_inliers=k, space="disparity", near=near, far=far,
     )
 
 
