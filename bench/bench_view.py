@@ -248,9 +248,9 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
                                          lambda s: poses.append(Pose.decode(s.payload.to_bytes()).t))
         assert wait_until(lambda: len(poses) > 30, 20.0, 0.2), "the peer sends no poses"
         time.sleep(1.0)
-        b0 = time.time()
+        b0, bcpu0 = time.time(), _cpu_s(peer.pid)
         time.sleep(baseline_s)
-        b1 = time.time()
+        b1, bcpu1 = time.time(), _cpu_s(peer.pid)
         driver, profile = _browser()
         driver.get(f"http://127.0.0.1:{ar_port}/")
         assert wait_until(lambda: driver.execute_script("return window.coplanarAR.drawn") >= 10, 20.0, 0.2), \
@@ -280,8 +280,14 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
 
     def cpu_percent(pids: list[int]) -> float:
         return 100.0 * sum(cpu1[p] - cpu0[p] for p in pids if p in cpu0 and p in cpu1) / (t1 - t0)
+    fps_no_page, fps_page = _rate(poses, b0, b1), _rate(poses, t0, t1)
+    cpu_no_page, cpu_page = 100.0 * (bcpu1 - bcpu0) / (b1 - b0), cpu_percent([peer.pid])
     return {"size": drawn["size"], "seconds": seconds, "source_fps": 30.0,
-            "peer_fps_no_page": _rate(poses, b0, b1), "peer_fps_page_open": _rate(poses, t0, t1),
+            # The peer's own CPU per frame it tracked: what the AR view costs the frame loop, whatever the
+            # box's load leaves it (its rate falls when the compositor and the browser take a core's share).
+            "peer_cpu_ms_per_frame_no_page": 10.0 * cpu_no_page / fps_no_page if fps_no_page else None,
+            "peer_cpu_ms_per_frame_page_open": 10.0 * cpu_page / fps_page if fps_page else None,
+            "peer_fps_no_page": fps_no_page, "peer_fps_page_open": fps_page,
             "page_fps": _rate(times, t0, t1), "behind_frame_ms": _pcts(delays),
             "peer_compose_ms_p50": state.get("compose_ms_p50"),
             "peer_compose_cpu_ms_p50": state.get("compose_cpu_ms_p50"),
@@ -289,9 +295,9 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
             "frames_in": state.get("frames_in"), "frames_dropped": state.get("frames_dropped"),
             "frames_sent": state.get("frames"), "composer_starts": state.get("composer_starts"),
             # CPU over the measured window, in % of one core: the box has two, shared with other jobs.
-            "peer_cpu_percent": cpu_percent([peer.pid]), "composer_cpu_percent": cpu_percent(composer),
-            "browser_cpu_percent": cpu_percent(browser), "loadavg": os.getloadavg(),
-            "page_bad_frames": drawn["bad"]}
+            "peer_cpu_percent_no_page": cpu_no_page, "peer_cpu_percent": cpu_page,
+            "composer_cpu_percent": cpu_percent(composer), "browser_cpu_percent": cpu_percent(browser),
+            "loadavg": os.getloadavg(), "page_bad_frames": drawn["bad"]}
 
 
 def _median_row(runs: list[dict], keys: list[tuple[str, ...]]) -> dict:
@@ -317,7 +323,8 @@ DASH_KEYS = [("drawn_per_peer_hz",), ("latency_ms", "p50"), ("latency_ms", "p90"
              ("view_cpu_percent_per_peer",), *((("stages_ms", name, "p50")) for name, _, _ in STAGES)]
 AR_KEYS = [("peer_fps_no_page",), ("peer_fps_page_open",), ("page_fps",), ("behind_frame_ms", "p50"),
            ("behind_frame_ms", "p90"), ("behind_frame_ms", "p99"), ("peer_compose_ms_p50",),
-           ("peer_compose_cpu_ms_p50",), ("peer_behind_ms_p50",), ("peer_cpu_percent",),
+           ("peer_compose_cpu_ms_p50",), ("peer_behind_ms_p50",), ("peer_cpu_percent_no_page",), ("peer_cpu_percent",),
+           ("peer_cpu_ms_per_frame_no_page",), ("peer_cpu_ms_per_frame_page_open",),
            ("composer_cpu_percent",), ("browser_cpu_percent",)]
 
 
@@ -332,16 +339,23 @@ def _print_dashboard(title: str, rows: list[dict]) -> None:
               + " ".join(f"{r['stages_ms'][n]['p50']:>10.1f}" for n, _, _ in STAGES))
 
 
+def _num(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
 def _print_ar(title: str, rows: list[dict]) -> None:
     print(f"{title}\n{'peer fps, no page':>17} {'page open':>9} {'page fps':>8} {'behind p50':>10} {'p90':>6} "
-          f"{'p99':>6} {'compose p50':>11}   CPU % of a core: {'peer':>5} {'composer':>8} {'browser':>7}")
+          f"{'p99':>6} {'compose p50':>11} {'(CPU)':>6}   CPU % of a core: {'peer':>5} {'composer':>8} {'browser':>7}"
+          f"   peer CPU ms/frame: {'no page':>7} {'page':>5}")
     for r in rows:
         b = r["behind_frame_ms"]
         compose = r["peer_compose_ms_p50"]
         print(f"{r['peer_fps_no_page']:>17.1f} {r['peer_fps_page_open']:>9.1f} {r['page_fps']:>8.1f} "
               f"{b['p50']:>10.1f} {b['p90']:>6.1f} {b['p99']:>6.1f} "
-              f"{'-' if compose is None else f'{compose:.1f}':>11}                    {r['peer_cpu_percent']:>5.0f} "
-              f"{r['composer_cpu_percent']:>8.0f} {r['browser_cpu_percent']:>7.0f}")
+              f"{'-' if compose is None else f'{compose:.1f}':>11} {_num(r['peer_compose_cpu_ms_p50']):>6}"
+              f"                    {r['peer_cpu_percent']:>5.0f} {r['composer_cpu_percent']:>8.0f} "
+              f"{r['browser_cpu_percent']:>7.0f}                      {_num(r['peer_cpu_ms_per_frame_no_page']):>7} "
+              f"{_num(r['peer_cpu_ms_per_frame_page_open']):>5}")
 
 
 def main() -> int:

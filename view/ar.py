@@ -4,11 +4,12 @@ The frame loop (peer/node.py) takes what the AR frame shows — the camera image
 table, the others' avatars, the shared area, the depth — into a `ComposeRequest` (copies of
 small arrays; the image is the frame's own) and hands it over with `ARView.submit_compose`, into
 a one-slot mailbox. This module's thread sends the newest request to the compositor's own process
-(view/composer.py: composing is numpy in many small steps that would hold the GIL against the
-frame loop), which composes and encodes it as JPEG; the thread sends the JPEG to every open page
-(view/web.py, latest-only per page). A request that comes while the previous one is being
+(view/composer.py: on a thread, composing would hold the GIL against the frame loop for a quarter
+of its CPU time), which composes and encodes it as JPEG; the thread sends the JPEG to every open
+page (view/web.py, latest-only per page). A request that comes while the previous one is being
 composed replaces the one waiting (counted as dropped): a slow compose costs the view frames,
-never the frame loop its time, and a page never gets a frame more than one compose old. With
+never the frame loop its time, and a frame reaches the page at most two composes after the camera
+took it (one waiting, one composing). With
 --ar-video the frame loop composes every frame itself (the video must have them all) and hands
 the result over with `ARView.submit`. With --preview a small JPEG is also published on
 `coplanar/<room>/peer/<peer>/preview` at most HZ times a second (PROTOCOL.md, "Previews").
