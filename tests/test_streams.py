@@ -85,7 +85,11 @@ def test_a_stream_that_drops_is_reconnected_and_the_outage_is_said_and_counted(r
         cam.stop()
         t_stop = time.monotonic()
         threading.Timer(2.0, cam.start).start()  # the same port, 2 s later
-        after = next(frames)
+        last = before[-1]
+        for after in frames:
+            if after.t - last.t > 1.0:
+                break
+            last = after  # a frame that was on its way when the server stopped
         t_back = time.monotonic()
         stats = src.stats()
         stop.set()
@@ -101,7 +105,7 @@ def test_a_stream_that_drops_is_reconnected_and_the_outage_is_said_and_counted(r
     gap = stats["gaps"][0]
     assert gap["end"] == pytest.approx(after.t)
     assert 1.9 <= gap["s"] <= 2.0 + datasets.RETRY_MAX_S + 1.0 and gap["retries"] >= 2
-    assert after.t - before[-1].t == pytest.approx(gap["s"])
+    assert after.t - last.t == pytest.approx(gap["s"])
     assert cam.connections == 2
 
 
