@@ -570,7 +570,8 @@ def _start_recorder(session, room: str, path: Path, peer_id: str):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", required=True, help="this peer's id (A-Z a-z 0-9 _ -, at most 64)")
     parser.add_argument("--source", required=True,
-                        help="TUM RGB-D folder, image folder, video file or camera index")
+                        help="TUM RGB-D folder, image folder, video file, camera index or stream URL "
+                             "(http://…/video.mjpg, rtsp://…: reconnected when it drops)")
     parser.add_argument("--camera", type=Path, help="camera intrinsics yaml (ORB-SLAM2 or OpenCV format)")
     parser.add_argument("--marker", type=Path, help="marker image for the one-off scale calibration")
     parser.add_argument("--marker-width", type=float, help="printed marker width in metres")
