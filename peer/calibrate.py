@@ -57,8 +57,8 @@ GUIDANCE_EVERY_S = 2.0
 CELL_NAMES = {(0, 0): "the top-left corner", (1, 0): "the top edge", (2, 0): "the top-right corner",
               (0, 1): "the left edge", (1, 1): "the centre", (2, 1): "the right edge",
               (0, 2): "the bottom-left corner", (1, 2): "the bottom edge", (2, 2): "the bottom-right corner"}
-BOARD_HELP = ("chessboard:COLSxROWS:SQUARE_M (inner corners, e.g. chessboard:9x6:0.025 for a board of 10x7 "
-              "squares) or charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT (squares, e.g. charuco:7x5:0.04:0.03:5X5_100)")
+BOARD_HELP = ("chessboard:COLSxROWS:SQUARE_M (inner corners, e.g. chessboard:9x6:0.02 for 10x7 squares of "
+              "20 mm) or charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT (squares, e.g. charuco:7x5:0.04:0.03:5X5_100)")
 
 
 # ---------------------------------------------------------------------------- the board
@@ -543,7 +543,7 @@ def run(args: argparse.Namespace) -> int:
               f"to something flat")
         return 0
     if args.source is None or args.out is None:
-        raise UserError("coplanar calibrate needs --source SRC and --out camera.yaml (or --print BOARD.pdf)")
+        raise UserError("--source SRC and --out camera.yaml are needed (or --print BOARD.pdf to print the board)")
     if args.views < MIN_VIEWS:
         raise UserError(f"--views {args.views} is fewer than the {MIN_VIEWS} a calibration needs")
     out = Path(args.out)
