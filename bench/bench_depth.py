@@ -1,6 +1,6 @@
 """Depth service benchmark: what a request with a peer's sparse points costs, stage by stage, against bare Zenoh.
 
-    .venv/bin/python bench/bench_depth.py [--baseline-root DIR] [--rounds 6] [--per-round 8] [--seconds 8]
+    .venv/bin/python bench/bench_depth.py [--baseline-root DIR] [--runs 3] [--rounds 6] [--per-round 8]
 
 - requests as peers send them: a 640x480 JPEG (q80, a rendered room) with 0, 200, PEER_POINTS
   (a real `coplanar peer` run's median, see below), 2000 and 20000 sparse points, each
@@ -135,19 +135,21 @@ def spawn_worker(model: Path, name: str, listen: int, connect: list[int], thread
                 zid.append(m.group(1))
                 ready.set()
 
-    threading.Thread(target=read, daemon=True).start()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
     if not ready.wait(60):
         proc.kill()
         raise RuntimeError(f"depth worker ({root}) did not start: {''.join(lines)[-2000:]}")
     proc.provider = provider[0] if provider else "?"  # type: ignore[attr-defined]
     proc.lines = lines  # type: ignore[attr-defined]
+    proc.reader = reader  # type: ignore[attr-defined]
     return proc, zid[0]
 
 
 def stop(proc: subprocess.Popen) -> dict[str, float]:
     """Stop a worker; the per-stage medians (ms) it served with, from its last line."""
     stop_processes([proc])
-    time.sleep(0.2)  # the reader thread takes the last line
+    proc.reader.join(timeout=10.0)  # type: ignore[attr-defined]  # until it has read the last line
     last = next((line for line in reversed(proc.lines) if "stopped;" in line), "")  # type: ignore[attr-defined]
     medians = last.split("median ms:", 1)[1].split(";", 1)[0] if "median ms:" in last else ""
     return {k: float(v) for k, v in re.findall(r"(\w+) ([0-9.]+|nan)", medians)}
@@ -470,27 +472,58 @@ def bench_failover(model: Path, image: np.ndarray, threads: int) -> dict:
 
 
 def bench_depth_client(session_port_of: dict, image: np.ndarray, points: np.ndarray, n: int) -> dict:
-    """A peer's DepthClient, its JPEG and request encode included, submitting a frame with points, n times."""
-    out = {}
-    for name, port in session_port_of.items():
-        s = open_session(loopback_config(free_port(), [port]))
-        try:
-            time.sleep(1.0)
-            client = DepthClient(s, name, deadline_ms=2000, peer="bench")
-            rtts, rest = [], []
-            for i in range(n):
+    """A peer's DepthClient per worker, its JPEG and request encode included, submitting a frame with points and
+    waiting for its depth, n times each, the workers taking turns frame by frame."""
+    sessions, clients = [], {}
+    try:
+        for name, port in session_port_of.items():
+            sessions.append(s := open_session(loopback_config(free_port(), [port])))
+            clients[name] = DepthClient(s, name, deadline_ms=2000, peer="bench")
+        time.sleep(1.0)
+        rtts: dict[str, list[float]] = {name: [] for name in clients}
+        rest: dict[str, list[float]] = {name: [] for name in clients}
+        for i in range(n):
+            for name, client in clients.items():
                 client.submit(i, image, points)
                 t0 = time.monotonic()
                 while time.monotonic() - t0 < 5 and (client.latest() is None or client.latest().frame != i):
                     time.sleep(0.0005)
                 r = client.latest()
-                if r is not None and r.frame == i:
-                    rtts.append(r.rtt_ms)
-                    rest.append(r.rtt_ms - r.infer_ms)
+                if r is not None and r.frame == i and i > 0:  # the first pays for the client's set-up
+                    rtts[name].append(r.rtt_ms)
+                    rest[name].append(r.rtt_ms - r.infer_ms)
+        return {name: {"round_trip_ms": stats(rtts[name]), "round_trip_minus_infer_ms": stats(rest[name])}
+                for name in clients}
+    finally:
+        for client in clients.values():
             client.close()
-            out[name] = {"round_trip_ms": stats(rtts), "round_trip_minus_infer_ms": stats(rest)}
-        finally:
+        for s in sessions:
             s.close()
+
+
+def combine(runs: list[dict]) -> dict:
+    """Several runs of bench_requests as one: each figure the median of the runs' medians, with the runs'."""
+    out: dict = {"runs": len(runs), "provider": runs[0]["provider"]}
+    for n in POINT_COUNTS:
+        row: dict = {"request_bytes": runs[0][str(n)]["request_bytes"]}
+        for who in ("bare", "new", "base"):
+            if who not in runs[0][str(n)]:
+                continue
+            rows = [r[str(n)][who] for r in runs]
+            keys = {k for r in rows for k, v in r.items() if isinstance(v, dict) and "median" in v}
+            agg: dict = {k: {"median": float(np.median([r[k]["median"] for r in rows if k in r])),
+                             "per_run": [r[k]["median"] for r in rows if k in r],
+                             "min": float(min(r[k]["min"] for r in rows if k in r)),
+                             "n": int(sum(r[k]["n"] for r in rows if k in r))} for k in sorted(keys)}
+            agg["kinds"] = sorted({k for r in rows for k in r["kinds"]})
+            agg["errors"] = sum(r["errors"] for r in rows)
+            agg["lost"] = sum(r["lost"] for r in rows)
+            if who == "base":
+                logs = [r["worker_log_stage_medians_ms"] for r in rows]
+                agg["worker_log_stage_medians_ms"] = {
+                    k: float(np.median([m[k] for m in logs if k in m])) for k in logs[0]}
+            row[who] = agg
+        out[str(n)] = row
     return out
 
 
@@ -546,7 +579,10 @@ def main() -> int:
     ap.add_argument("--model", type=Path, default=TEST_MODEL_PATH)
     ap.add_argument("--baseline-root", type=Path, default=None,
                     help="a checkout of older code whose worker gets the same requests, interleaved (before/after)")
-    ap.add_argument("--rounds", type=int, default=6, help="rounds over every target and point count")
+    ap.add_argument("--runs", type=int, default=3,
+                    help="runs of the request measurements, each with fresh worker processes; figures are the "
+                         "median of the runs' medians")
+    ap.add_argument("--rounds", type=int, default=6, help="rounds over every target and point count, per run")
     ap.add_argument("--per-round", type=int, default=8, help="requests per target, point count and round")
     ap.add_argument("--seconds", type=float, default=8.0, help="length of the fairness and sharing runs")
     ap.add_argument("--threads", type=int, default=1, help="ONNX Runtime threads of the worker processes")
@@ -582,9 +618,14 @@ def main() -> int:
                              "python": platform.python_version()}}
     print("requests: bare zenoh, this code" + (", the baseline" if args.baseline_root else "") + " ...",
           file=sys.stderr)
-    res = bench_requests(args.model, args.threads, args.baseline_root, args.rounds, args.per_round, payloads,
-                         reply_bytes)
+    runs = []
+    for run in range(args.runs):
+        print(f" run {run + 1}/{args.runs} (fresh worker processes)", file=sys.stderr)
+        runs.append(bench_requests(args.model, args.threads, args.baseline_root, args.rounds, args.per_round,
+                                   payloads, reply_bytes))
+    res = combine(runs)
     result["requests"] = res
+    result["requests_each_run"] = runs
     result["targets"] = targets(res)
     if args.baseline_root is not None:
         ratios = {}
@@ -635,8 +676,8 @@ def main() -> int:
 
     print(f"\ndepth service, {args.model.name}, provider {res['provider']}, load avg "
           f"{result['host']['load_avg_start'][0]:.1f} at start, {result['host']['load_avg_end'][0]:.1f} at end "
-          "(2-core machine: others' load inflates every number); medians over "
-          f"{args.rounds} x {args.per_round} requests per row")
+          "(2-core machine: others' load inflates every number); medians of "
+          f"{args.runs} runs' medians over {args.rounds} x {args.per_round} requests per row")
     print_requests(res, args.baseline_root is not None)
     print("\ntargets (this run):")
     for k, v in result["targets"].items():

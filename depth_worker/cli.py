@@ -103,11 +103,13 @@ def run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     session = open_session(config_from_args(args))
     try:
+        # Warmed up with requests with points, so the first peer's request is served at speed.
         server = DepthServer(session, model, name, worker_id=worker_id, metric_scale_fit=args.metric_scale_fit,
-                             max_wait_ms=args.max_wait_ms)
+                             max_wait_ms=args.max_wait_ms, warm_up=True)
         try:
             print(f"depth-worker: serving {key_depth(name)} and {key_depth_worker(name, worker_id)} "
-                  f"as zenoh id {session.info.zid()}; Ctrl-C stops", file=sys.stderr, flush=True)
+                  f"as zenoh id {session.info.zid()} (pipeline warm-up {server.warm_up_ms:.0f} ms); Ctrl-C stops",
+                  file=sys.stderr, flush=True)
             last, last_text = time.monotonic(), ""
             while not stop.wait(0.2):
                 if args.status_every > 0 and time.monotonic() - last >= args.status_every:

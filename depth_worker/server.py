@@ -190,6 +190,21 @@ class DepthPipeline:
                            total_ms=(t7 - received) * 1e3, stage_ms=stage_ms)
         return PipelineResult(reply, reply.encode(), stage_ms, None, fit.alignment, fit.error)
 
+    def warm_up(self, height: int = 480, width: int = 640, runs: int = 2) -> PipelineResult:
+        """Serve synthetic requests with points (a JPEG ramp, points on the model's own output), so that the
+        first peer's request does not pay for the alignment path's first run; the last one's result."""
+        ramp = np.linspace(30, 225, width)[None, :, None] * np.ones((height, 1, 3))
+        image = (ramp + 20 * np.sin(np.arange(height) / 9.0)[:, None, None]).clip(0, 255).astype(np.uint8)
+        jpeg = cv2.imencode(".jpg", image)[1].tobytes()
+        pred, _ = self.model.predict(image)
+        v, u = np.mgrid[10:height - 10:20, 10:width - 10:20].reshape(2, -1).astype(np.float64)
+        p = pred[v.astype(int), u.astype(int)].astype(np.float64)
+        z = p if self.model.kind == METRIC else 1.0 / (2.0 * (p - p.min()) + 0.25)
+        request = DepthRequest("warm-up", 0, time.time(), "jpeg", jpeg, np.column_stack([u, v, z]))
+        for _ in range(runs):
+            result = self.process(request)
+        return result
+
     def _error(self, message: str, reason: str) -> PipelineResult:
         err = DepthError(message)
         return PipelineResult(err, err.encode(), {}, reason)
@@ -234,7 +249,8 @@ class DepthServer:
 
     def __init__(self, session: zenoh.Session, model: DepthModel, name: str, *,
                  worker_id: str | None = None, metric_scale_fit: bool = False, queue_size: int = QUEUE_SIZE,
-                 max_wait_ms: float = MAX_WAIT_MS) -> None:
+                 max_wait_ms: float = MAX_WAIT_MS, warm_up: bool = False) -> None:
+        """warm_up: serve synthetic requests with points first (DepthPipeline.warm_up), before serving."""
         self.session = session
         self.model = model
         self.name = name
@@ -246,6 +262,10 @@ class DepthServer:
         self._key_expr = zenoh.KeyExpr(self.key)
         self._worker_key_expr = zenoh.KeyExpr(self.worker_key)
         self.pipeline = DepthPipeline(model, name, metric_scale_fit)
+        t0 = time.perf_counter()
+        if warm_up:
+            self.pipeline.warm_up()
+        self.warm_up_ms = (time.perf_counter() - t0) * 1e3
         self.max_wait_ms = float(max_wait_ms)
         self.stats = ServerStats()
         self._queue: queue.Queue[_Job] = queue.Queue(maxsize=queue_size)

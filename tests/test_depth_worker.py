@@ -322,6 +322,17 @@ def test_a_wildcard_query_on_both_of_a_workers_keys_is_answered_once_and_runs_th
     assert model.runs - runs == 3
 
 
+def test_the_pipeline_warm_up_runs_the_alignment_path(model):
+    """What `coplanar depth-worker` serves first: a request with points that the model's output aligns to."""
+    from depth_worker.server import DepthPipeline
+
+    runs = model.runs
+    result = DepthPipeline(model, MODEL).warm_up(runs=2)
+    assert model.runs - runs == 1 + 2  # the prediction its points are taken from, then the two requests
+    assert isinstance(result.reply, DepthReply) and result.reply.kind == "metric" and result.alignment is not None
+    assert result.alignment.n_inliers == result.alignment.n_points
+
+
 def test_a_reply_says_its_time_per_stage(network):
     _, peer, _ = network
     img = ramp_image()
