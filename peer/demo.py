@@ -43,8 +43,10 @@ DEMO_ROOM = "demo"
 FPS = 30.0
 # The demo stops every peer itself at the same moment; --duration is only a safety net.
 STOP_GRACE_S = 60.0
-# Avatars and the shared area are scored over at least this long with every table shared.
+# Avatars and the shared area are scored over at least this long with every table shared and the
+# shared area within SETTLED_CHANGE (of its area) of what it was when that time began.
 SHARED_S = 8.0
+SETTLED_CHANGE = 0.02
 VIDEO_FPS = 10.0
 
 
@@ -54,13 +56,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how long the peers run at least (default 20); the session goes on until "
                              "every table has been in the shared area for --shared-seconds")
     parser.add_argument("--shared-seconds", type=float, default=SHARED_S,
-                        help=f"how long every table must have been shared before the stop (default {SHARED_S:g})")
-    parser.add_argument("--max-seconds", type=float, default=90.0,
-                        help="stop the peers after this long even if a table is missing (default 90)")
+                        help=f"how long every table must have been shared, the shared area settled, before the stop "
+                             f"(default {SHARED_S:g})")
+    parser.add_argument("--max-seconds", type=float, default=120.0,
+                        help="stop the peers after this long even if a table is missing (default 120)")
     parser.add_argument("--tracker", choices=("slam", "groundtruth"), default="slam",
                         help="slam (default) or the rooms' ground truth poses (network and plane only)")
     parser.add_argument("--mode", choices=("collaboration", "classroom"), default="collaboration",
                         help="seats around the table (default) or everyone on one side")
+    parser.add_argument("--table-frame", choices=("edges", "paper"), default="edges",
+                        help="the peers' table frame: their table's fitted rectangle (default) or the paper's")
     parser.add_argument("--cache", type=Path, default=Path(".cache/coplanar/rooms"),
                         help="where rendered rooms are kept between runs (default .cache/coplanar/rooms)")
     parser.add_argument("--frames", type=int, help="frames per room (default: enough for --seconds at 30 fps)")
@@ -106,7 +111,12 @@ class StatusBoard:
         self.lock = threading.Lock()
         self.latest: dict[str, Status] = {}
         self.members: tuple[str, ...] = ()
+        self.area = 0.0
         self.t_all_members: float | None = None  # monotonic time the shared area first had every user
+        # Monotonic time since which the shared area has had every user and changed by less than
+        # SETTLED_CHANGE: the tables' rectangles are refined as the peers see more of them.
+        self.t_settled: float | None = None
+        self._settled_area = 0.0
         self.subs = [
             session.declare_subscriber(key_peer_all(DEMO_ROOM, "status"), self._on_status),
             zext.declare_advanced_subscriber(session, key_intersection(DEMO_ROOM), self._on_intersection,
@@ -128,17 +138,25 @@ class StatusBoard:
         except ProtocolError:
             return
         with self.lock:
+            now = time.monotonic()
+            everyone = len(inter.members) == len(USERS)
+            if not everyone:
+                self.t_settled = None
+            elif self.t_settled is None or abs(inter.area - self._settled_area) > SETTLED_CHANGE * self._settled_area:
+                self.t_settled, self._settled_area = now, float(inter.area)
             self.members = tuple(inter.members)
-            if self.t_all_members is None and len(self.members) == len(USERS):
-                self.t_all_members = time.monotonic()
+            self.area = float(inter.area)
+            if self.t_all_members is None and everyone:
+                self.t_all_members = now
 
     def line(self) -> str:
         with self.lock:
             parts = [f"{p} {s.state} {s.fps:4.1f} fps" for p, s in sorted(self.latest.items())]
             leaders = {s.leader for s in self.latest.values()}
             tables = len(self.members)
+            area = self.area
         lead = f" | leader {leaders.pop()}" if len(leaders) == 1 else ""
-        shared = f" | tables in the shared area: {tables}/{len(USERS)}"
+        shared = f" | tables in the shared area: {tables}/{len(USERS)}, {area:.2f} m²"
         return " · ".join(parts) + lead + shared if parts else "waiting for the peers' status"
 
     def close(self) -> None:
@@ -153,7 +171,7 @@ def start_peers(args, rooms: dict[str, Path], out: Path,
     procs = {}
     for i, (user, _, _) in enumerate(USERS):
         cmd = [sys.executable, "-m", "peer", "peer", "--id", user, "--source", str(rooms[user]),
-               "--tracker", args.tracker, "--mode", args.mode, "--room", DEMO_ROOM,
+               "--tracker", args.tracker, "--mode", args.mode, "--table-frame", args.table_frame, "--room", DEMO_ROOM,
                "--duration", str(args.max_seconds + STOP_GRACE_S), "--no-multicast",
                "--listen", f"tcp/127.0.0.1:{ports[i]}", "--stats-json", str(out / f"{user}.json")]
         for p in [*connect, *ports[:i]]:
@@ -171,13 +189,14 @@ def start_peers(args, rooms: dict[str, Path], out: Path,
 
 
 def _session_done(board: StatusBoard, t0: float, args) -> bool:
-    """--seconds have passed and every table has been in the shared area for --shared-seconds
-    (SLAM must first calibrate the scale and lock its table), or --max-seconds have passed."""
+    """--seconds have passed and the shared area has had every table, changing by less than
+    SETTLED_CHANGE, for --shared-seconds (SLAM must first calibrate the scale and lock its table, and
+    each table's rectangle grows as its peer sees more of it), or --max-seconds have passed."""
     now = time.monotonic()
     if now - t0 >= args.max_seconds:
         return True
     with board.lock:
-        shared_since = board.t_all_members
+        shared_since = board.t_settled
     return now - t0 >= args.seconds and shared_since is not None and now - shared_since >= args.shared_seconds
 
 
@@ -248,7 +267,7 @@ def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict
     return {u: json.loads((out / f"{u}.json").read_text()) for u, _, _ in USERS}, t_stop
 
 
-def score(stats: dict[str, dict], rooms: dict[str, Path], at: float) -> dict:
+def score(stats: dict[str, dict], rooms: dict[str, Path], at: float, mode: str = "collaboration") -> dict:
     """The demo table, scored at wall time `at` (all users still in the session)."""
     from peer.session_eval import (
         avatar_errors,
@@ -256,6 +275,7 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float) -> dict:
         intersection_at,
         intersection_iou,
         load_truth,
+        shared_area_scores,
         true_intersection,
     )
 
@@ -268,7 +288,7 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float) -> dict:
         row = rows[u]
         row["intersection_iou"] = intersection_iou(st, truth_inter, at=at)
         others = {s: (stats[s], evals[s], truths[s]) for s in stats if s != u}
-        row["avatars"] = avatar_errors(st, evals[u], others, skip_s=1.0, until=at)
+        row["avatars"] = avatar_errors(st, evals[u], others, skip_s=1.0, until=at, receiver_truth=truths[u])
         net = st["network"]
         sent = np.asarray([p["t"] for p in st["poses"] if p["t"] <= at], dtype=float)
         row["frame_period_ms"] = float(np.median(np.diff(sent)) * 1e3) if len(sent) > 2 else None
@@ -282,7 +302,8 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float) -> dict:
             row["intersection_area"] = held["area"]
             row["intersection_members"] = held["members"]
     return {"rows": rows, "true_intersection": truth_inter.tolist(),
-            "true_intersection_area": _area(truth_inter), "evals": evals}
+            "true_intersection_area": _area(truth_inter), "evals": evals,
+            "shared": shared_area_scores(stats, evals, truths, truth_inter, mode, at)}
 
 
 def _area(pts: np.ndarray) -> float:
@@ -294,6 +315,10 @@ def _area(pts: np.ndarray) -> float:
 
 def _fmt(v, spec: str, none: str = "—") -> str:
     return none if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def _pct(v) -> str:
+    return _fmt(None if v is None else 100 * v, ".0f") + " %"
 
 
 def print_table(result: dict) -> None:
@@ -322,6 +347,13 @@ def print_table(result: dict) -> None:
     print()
     print(f"true intersection area {result['true_intersection_area']:.3f} m²; "
           + ", ".join(f"{u}: {_fmt(r.get('intersection_area'), '.3f')} m²" for u, r in rows.items()))
+    sh = result.get("shared")
+    if sh:
+        print(f"shared area {sh['area']:.3f} m²: {_pct(sh['of_smallest'])} of the smallest table "
+              f"({_fmt(sh['smallest_table'], '.3f')} m²), {_pct(sh['of_best'])} of the best the true tables allow "
+              f"with these seats ({_fmt(sh['best_seated'], '.3f')} m²; turned freely "
+              f"{_fmt(sh['best_any'], '.3f')} m²); {sh['valid_area']:.3f} m² of it on every true table; "
+              f"IoU with the true intersection {_fmt(sh['iou'], '.2f')}")
 
 
 def plot_topdown(stats: dict[str, dict], result: dict, path: Path, at: float) -> None:
@@ -456,17 +488,18 @@ def run(args: argparse.Namespace) -> int:
     frames = args.frames or int(math.ceil(args.seconds * FPS)) + 30
     _progress(f"demo: rooms ({frames} frames each) in {args.cache}")
     rooms = render_rooms(Path(args.cache), frames)
-    _progress(f"demo: starting {len(USERS)} peers ({args.tracker} tracker, {args.mode} mode) for {args.seconds:g} s")
+    _progress(f"demo: starting {len(USERS)} peers ({args.tracker} tracker, {args.mode} mode, {args.table_frame} table "
+              f"frames) for {args.seconds:g} s")
     stats, t_stop = run_session(args, rooms, out)
     # Scored just before the first peer stopped publishing (the demo's stop, or a source that
     # ran out): every user still in the session, seats unchanged.
     last_pose = min(max((p["t"] for p in st["poses"]), default=t_stop) for st in stats.values())
     at = min(t_stop, last_pose) - 0.2
-    result = score(stats, rooms, at)
+    result = score(stats, rooms, at, args.mode)
     print_table(result)
-    report = {"tracker": args.tracker, "mode": args.mode, "seconds": args.seconds, "frames": frames,
-              "rows": result["rows"], "true_intersection": result["true_intersection"],
-              "true_intersection_area": result["true_intersection_area"]}
+    report = {"tracker": args.tracker, "mode": args.mode, "table_frame": args.table_frame, "seconds": args.seconds,
+              "frames": frames, "rows": result["rows"], "true_intersection": result["true_intersection"],
+              "true_intersection_area": result["true_intersection_area"], "shared": result["shared"]}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     plot_topdown(stats, result, out / "topdown.png", at)
     written = [out / "report.json", out / "topdown.png"]

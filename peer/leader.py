@@ -8,15 +8,27 @@ arrives within milliseconds and the next smallest id takes over.
 This module is pure logic (no Zenoh, no clock, no I/O) so that the peer and
 `coplanar replay --offline` compute exactly the same seats and intersections.
 
-Seats: a peer keeps its seat index for as long as it is live; a leaver frees its index and
-the next joiner takes the smallest free one. `n`, the number of places around the table
-(the N of the paper's θ = 360°/N · i), is the highest occupied index + 1: a hole left by a
-leaver keeps the others' angles unchanged until someone fills it, and n grows only when a
-joiner finds every place taken.
+Seats (`decide_seats`): a peer keeps its seat index for as long as it is live; nobody seated is
+ever moved to make room for someone else. θ = 360°/n · seat. Two rules pick the newcomers' seats:
+* seats at the edges (collaboration mode, at most four peers, every table known so far a
+  rectangle in its own edge-aligned frame, peer/table.py): n = 4, so the seats are the table's four
+  edges (θ in multiples of 90°), and a newcomer is seated once its table is known, on the free
+  edge (or, several newcomers at once, the free edges) that makes the shared area largest; equal
+  areas go to the seat farthest from the others (two users face each other), then the smallest
+  index. Its table decides its seat, so until its Hull arrives it has none (nor an avatar: a peer
+  without a table sends no `ok` pose);
+* otherwise (classroom mode, a fifth peer, a table that is not a rectangle, or a leader whose own
+  table frame is the paper's, `seating="paper"`) the paper's
+  θ = 360°/N · i (`assign_seats`): a newcomer takes the smallest free index as soon as it is live,
+  and `n` is the highest occupied index + 1, so a hole left by a leaver keeps the others' angles
+  until someone fills it, and n grows only when a joiner finds every place taken.
+A change of rule (a fifth peer joins four, a round table joins) changes n, which turns the seated
+peers as the paper's rule does whenever N changes.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Mapping
 
 import numpy as np
@@ -57,8 +69,100 @@ def assign_seats(previous: Mapping[str, int], live: Iterable[str]) -> dict[str, 
 
 
 def seat_count(seats: Mapping[str, int]) -> int:
-    """n: the number of places around the table (highest index + 1, holes included)."""
+    """n under the paper's rule: the number of places around the table (highest index + 1, holes included)."""
     return max(seats.values()) + 1 if seats else 0
+
+
+EDGE_SEATS = 4  # a rectangle's edges: θ = 90° · seat
+SEATINGS = ("edges", "paper")
+# Shared areas this close (m², relative) are equal when choosing seats: rounding must not decide.
+AREA_TIE = 1e-9
+
+
+def table_rectangle(hull_P) -> tuple[float, float, float, float] | None:
+    """(x0, x1, z0, z1) when a table outline, in its own table frame P, is a rectangle with sides
+    along P's axes (what an edge-aligned table frame gives out, peer/table.py), else None."""
+    pts = np.asarray(hull_P, dtype=float).reshape(-1, 2)
+    if len(pts) != 4 or not np.all(np.isfinite(pts)):
+        return None
+    x0, z0 = pts.min(axis=0)
+    x1, z1 = pts.max(axis=0)
+    tol = 1e-6 * max(float(np.max(np.abs(pts))), 1.0)
+    if x1 - x0 <= tol or z1 - z0 <= tol:
+        return None
+    on_x = np.minimum(np.abs(pts[:, 0] - x0), np.abs(pts[:, 0] - x1)) <= tol
+    on_z = np.minimum(np.abs(pts[:, 1] - z0), np.abs(pts[:, 1] - z1)) <= tol
+    corners = {(bool(abs(x - x0) <= tol), bool(abs(z - z0) <= tol)) for x, z in pts}
+    if not (np.all(on_x) and np.all(on_z)) or len(corners) != 4:
+        return None
+    return float(x0), float(x1), float(z0), float(z1)
+
+
+def seating_rule(mode: str, live: Iterable[str], tables: Mapping[str, np.ndarray], seating: str = "edges") -> str:
+    """"edges" or "paper" (see the module docstring) for these live peers and known tables (in P);
+    a leader told `seating="paper"` (one whose own table frame is the paper's) always uses the paper's."""
+    if seating == "paper" or mode != "collaboration" or len(set(live)) > EDGE_SEATS:
+        return "paper"
+    if any(table_rectangle(t) is None for t in tables.values()):
+        return "paper"
+    return "edges"
+
+
+def shared_area(tables: Mapping[str, np.ndarray], seats: Mapping[str, int], n: int) -> float:
+    """The area the tables (each in its own P) share with each rotated by its seat's θ."""
+    rotated = {p: hull_to_shared(t, seat_angle(seats[p], n, "collaboration")) for p, t in tables.items() if p in seats}
+    return compute_intersection(rotated)[1]
+
+
+def _spread(seats: Mapping[str, int], n: int) -> int:
+    """The smallest gap (in seats) between two seated peers around the table: larger is more apart."""
+    taken = sorted(set(seats.values()))
+    if len(taken) < 2:
+        return n
+    return min((b - a) % n for a, b in zip(taken, taken[1:] + taken[:1], strict=True))
+
+
+def assign_edge_seats(previous: Mapping[str, int], live: Iterable[str],
+                      tables: Mapping[str, np.ndarray]) -> dict[str, int]:
+    """Seats at a rectangle's edges (n = EDGE_SEATS): live seated peers keep theirs; newcomers with a
+    known table (outline in its own P) take the free edges that make the shared area largest.
+
+    Ties (equal areas within AREA_TIE) go to the assignment that keeps the peers farthest apart,
+    then to the smallest seats in id order, so every leader computes the same. More newcomers
+    than free edges: the first in id order are seated, the others wait.
+    """
+    live_ids = sorted(set(live))
+    seats = {p: int(previous[p]) for p in live_ids if p in previous and 0 <= int(previous[p]) < EDGE_SEATS}
+    taken: dict[int, str] = {}
+    for p in sorted(seats):
+        if seats[p] in taken:
+            del seats[p]
+        else:
+            taken[seats[p]] = p
+    free = [k for k in range(EDGE_SEATS) if k not in taken]
+    waiting = [p for p in live_ids if p not in seats and p in tables][:len(free)]
+    if not waiting:
+        return seats
+    options = []
+    for choice in itertools.permutations(free, len(waiting)):
+        trial = {**seats, **dict(zip(waiting, choice, strict=True))}
+        area = shared_area({p: tables[p] for p in trial if p in tables}, trial, EDGE_SEATS)
+        options.append((area, _spread(trial, EDGE_SEATS), tuple(-k for k in choice), trial))
+    top = max(o[0] for o in options)
+    near = [o for o in options if o[0] >= top * (1 - AREA_TIE) - AREA_TIE]
+    return max(near, key=lambda o: (o[1], o[2]))[3]
+
+
+def decide_seats(previous: Mapping[str, int], live: Iterable[str], tables: Mapping[str, np.ndarray],
+                 mode: str, seating: str = "edges") -> tuple[dict[str, int], int]:
+    """(seats, n) for the live peers given the seats before and the tables known (outlines in each
+    peer's own P): the rule of the module docstring."""
+    live = sorted(set(live))
+    if seating_rule(mode, live, tables, seating) == "paper":
+        seats = assign_seats(previous, live)
+        return seats, seat_count(seats)
+    seats = assign_edge_seats(previous, live, tables)
+    return seats, EDGE_SEATS if seats else 0
 
 
 def compute_intersection(
@@ -97,13 +201,17 @@ class Coordination:
     the leader, what to publish next (with a strictly increasing epoch).
     """
 
-    def __init__(self, self_id: str, mode: str = "collaboration") -> None:
+    def __init__(self, self_id: str, mode: str = "collaboration", seating: str = "edges") -> None:
+        if seating not in SEATINGS:
+            raise ValueError(f"seating must be one of {SEATINGS}, got {seating!r}")
         self.self_id = self_id
         self.mode = mode
+        self.seating = seating
         self.live: set[str] = {self_id}
         self.leader: str | None = self_id
         self.max_epoch_seen = 0
         self.seats: dict[str, int] = {}
+        self.seats_n = 0  # n of the seats we hold (the Seats message's: not always the highest index + 1)
         self.seats_epoch: tuple[str, int] | None = None  # (leader, epoch) of the seats we hold
         self.intersection = None  # the newest accepted Intersection message (or our own)
         # peer -> (hull in the P' it was sent in, the θ the sender applied, the seq of its Hull
@@ -118,6 +226,7 @@ class Coordination:
         # than the pose itself.
         self._live_changed = True
         self._hulls_changed = True
+        self._tables_changed = True  # a table the seats may depend on arrived or changed
 
     # --- membership -------------------------------------------------------------------
     def set_live(self, live: Iterable[str]) -> bool:
@@ -169,10 +278,12 @@ class Coordination:
             # A dead or superseded leader's seats still seed the next leader's assignment.
             if self.seats_epoch is None:
                 self.seats = dict(msg.seats)
+                self.seats_n = int(msg.n)
             return False
         if self.seats_epoch is not None and self.seats_epoch[0] == msg.leader and msg.epoch <= self.seats_epoch[1]:
             return False
         self.seats = dict(msg.seats)
+        self.seats_n = int(msg.n)
         self.seats_epoch = (msg.leader, int(msg.epoch))
         return True
 
@@ -204,6 +315,7 @@ class Coordination:
         self.hulls[peer] = (np.asarray(pts_shared, dtype=float).reshape(-1, 2), theta, seq)
         (self.unscaled.discard if scaled else self.unscaled.add)(peer)
         self._hulls_changed = True
+        self._tables_changed = True
 
     def theta_of(self, peer: str, fallback: float) -> float:
         """The θ the current seats give `peer`; `fallback` (what it used itself) when unseated."""
@@ -227,23 +339,39 @@ class Coordination:
         return self.seats.get(peer)
 
     def n(self) -> int:
-        return seat_count(self.seats)
+        """n of the seats held: the Seats message's (seats set without one: the paper's, highest index + 1)."""
+        if not self.seats:
+            return 0
+        return self.seats_n or seat_count(self.seats)
+
+    def tables(self) -> dict[str, np.ndarray]:
+        """The live peers' table outlines, each in its own table frame P (the θ it sent undone); while
+        any peer is calibrated, only the calibrated ones (areas in metres)."""
+        live = [p for p in sorted(self.hulls) if p in self.live]
+        if any(p not in self.unscaled for p in live):
+            live = [p for p in live if p not in self.unscaled]
+        out = {}
+        for p in live:
+            pts, theta, _ = self.hulls[p]
+            if len(pts) >= 3:
+                out[p] = pts if theta is None else hull_from_shared(pts, theta)
+        return out
 
     # --- what a leader publishes --------------------------------------------------------
     def leader_seats(self, now: float) -> Seats | None:
         """New Seats when this peer leads and the live set changed the assignment, else None."""
-        if not self.is_leader or not self._live_changed:
+        if not self.is_leader or not (self._live_changed or self._tables_changed):
             return None
-        self._live_changed = False
-        seats = assign_seats(self.seats, self.live)
+        self._live_changed = self._tables_changed = False
+        seats, n = decide_seats(self.seats, self.live, self.tables(), self.mode, self.seating)
         held_by_us = self.seats_epoch is not None and self.seats_epoch[0] == self.self_id
-        if held_by_us and seats == self.seats:
+        if held_by_us and seats == self.seats and n == self.n():
             return None
         epoch = self.next_epoch()
-        self.seats = seats
+        self.seats, self.seats_n = seats, n
         self.seats_epoch = (self.self_id, epoch)
         self._hulls_changed = True  # new seats rotate the hulls into a new P'
-        return Seats(leader=self.self_id, epoch=epoch, n=seat_count(seats), seats=dict(seats), t=now)
+        return Seats(leader=self.self_id, epoch=epoch, n=n, seats=dict(seats), t=now)
 
     def leader_intersection(self, now: float) -> Intersection | None:
         """A new Intersection when this peer leads and the hulls changed it, else None."""

@@ -416,9 +416,10 @@ class CoordinationLoop(threading.Thread):
     """Owner of the network state: drains the event queue; see the module docstring."""
 
     def __init__(self, net: PeerNetwork, mode: str, *, keep_avatars: bool = True,
-                 keep_events: bool | None = None, t_open: float | None = None) -> None:
+                 keep_events: bool | None = None, t_open: float | None = None, seating: str = "edges") -> None:
         """`keep_avatars`: a record per avatar (for --stats-json); `keep_events`: every leader, seats,
-        intersection and liveliness event rather than the newest EVENTS_KEPT (default: as keep_avatars).
+        intersection and liveliness event rather than the newest EVENTS_KEPT (default: as keep_avatars);
+        `seating`: how this peer seats the room when it leads (peer/leader.py: "edges" or "paper").
         """
         super().__init__(name=f"coordination-{net.peer_id}", daemon=True)
         self.net = net
@@ -426,7 +427,7 @@ class CoordinationLoop(threading.Thread):
         self.mode = mode
         self.keep_avatars = keep_avatars
         self.inbox = net.inbox
-        self.coord = Coordination(net.peer_id, mode)
+        self.coord = Coordination(net.peer_id, mode, seating)
         self.stats = NetStats(t_open=time.time() if t_open is None else t_open)
         if keep_avatars if keep_events is None else keep_events:
             self.stats.events = []

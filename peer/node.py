@@ -30,9 +30,10 @@ import numpy as np
 from peer.depth_client import depth_for_render
 from peer.marker import DETECT_EVERY_CALIBRATED, DETECT_EVERY_UNCALIBRATED, PRIOR_GOOD_PX, MarkerPlane
 from peer.network import CoordinationLoop, LocalState, PeerNetwork
-from peer.plane import PlaneConfig, PlaneEstimator
+from peer.plane import PlaneConfig
 from peer.render import ORACLE_LABEL, ARRenderer
 from peer.render import Avatar as RenderAvatar
+from peer.table import TableConfig, TableEstimator
 from shared.datasets import Intrinsics, open_source, read_groundtruth
 from shared.errors import UserError
 from shared.geometry import camera_in_shared, inv_se3, polygon_area, to_pq
@@ -239,7 +240,10 @@ class PeerProcess:
                 marker = root / "marker.png"
                 width = width or json.loads((root / "scene.json").read_text()).get("marker", {}).get("width_m")
             self.tracker = SlamTracker(self.intrinsics, marker, width)
-        self.plane = PlaneEstimator(plane_config_for(self.tracker.name))
+        # The table frame: the table's rectangle (edges; in classroom mode its origin on the user's edge, so
+        # the tables line up there) or the paper's.
+        self.plane = TableEstimator(plane_config_for(self.tracker.name), TableConfig(
+            frame=args.table_frame, anchor="front" if args.mode == "classroom" else "centre"))
         self.hull_version = 0
         self.stop_event = threading.Event()
         self.records: list[dict] = []
@@ -272,7 +276,8 @@ class PeerProcess:
         try:
             net = PeerNetwork(session, self.room, self.peer_id)
             # Per-pose records are for --stats-json only: a live session of hours must not grow.
-            coord = CoordinationLoop(net, args.mode, t_open=t_open, keep_avatars=args.stats_json is not None)
+            coord = CoordinationLoop(net, args.mode, t_open=t_open, keep_avatars=args.stats_json is not None,
+                                     seating=args.table_frame)
             if args.record is not None:
                 recorder = _start_recorder(session, self.room, args.record, self.peer_id)
             if args.depth_model is not None:
@@ -378,7 +383,9 @@ class PeerProcess:
                 state = tr.state if tr.state in self.states else "init"
                 self.states[state] += 1
                 if state == "ok" and self.tracker.ready_for_plane:
-                    upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3], prior=self.tracker.plane_prior)
+                    upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3], prior=self.tracker.plane_prior,
+                                            image=frame.image, K=self.intrinsics.K, dist=self.intrinsics.dist,
+                                            T_SC=tr.T_SC)
                     if upd.frame_changed or upd.hull_changed:
                         self.hull_version += 1
                     if upd.frame_changed:
@@ -526,7 +533,7 @@ class PeerProcess:
                 "hull_xz": self.plane.hull.tolist(), "inliers": self.plane.inliers, "rms": self.plane.rms,
                 "estimates": self.plane.estimates, "relocks": self.plane.relocks,
                 "refines": self.plane.refines, "t_lock": self.t_lock,
-                "history": self.plane_history,
+                "history": self.plane_history, "frame": self.args.table_frame, "shape": self.plane.shape,
             },
             "network": coord.summary(),
             "depth": None if self.depth is None else {
@@ -592,6 +599,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     parser.add_argument("--mode", choices=("classroom", "collaboration"), default="collaboration",
                         help="classroom: everyone on one side; collaboration: seats around the table (default)")
+    parser.add_argument("--table-frame", choices=("edges", "paper"), default="edges",
+                        help="edges: the table frame of the table's fitted rectangle (default); paper: origin at "
+                             "the plane's centroid, x toward the camera")
     add_view_arguments(parser)
     add_zenoh_arguments(parser)
 

@@ -411,8 +411,19 @@ class PlaneEstimator:
 
     def _table_hull(self) -> np.ndarray:
         """Convex hull of the largest connected group of occupied cells (cell means as points)."""
+        return self._group_hull(0.0, self.config.link_cells)
+
+    def core_hull(self, min_fraction: float = 0.05, link_cells: int = 1) -> np.ndarray:
+        """The hull of the table's well-seen part: cells holding at least `min_fraction` of the median
+        cell's points, linked across at most `link_cells`, so that a few stray points near the plane
+        beside the table (a mistriangulated map point) do not pull it out (for the table's rectangle)."""
+        return self._group_hull(min_fraction, link_cells)
+
+    def _group_hull(self, min_fraction: float, link_cells: int) -> np.ndarray:
         sums = self._sums.reshape(self._size, self._size, 3)
         occupied = sums[:, :, 2] > 0
+        if min_fraction > 0.0 and occupied.any():
+            occupied &= sums[:, :, 2] >= min_fraction * float(np.median(sums[:, :, 2][occupied]))
         rows = np.flatnonzero(occupied.any(axis=1))
         cols = np.flatnonzero(occupied.any(axis=0))
         if not len(rows):
@@ -421,11 +432,10 @@ class PlaneEstimator:
         grid = occupied[box]
         vals = sums[box]
         linked = grid
-        if self.config.link_cells > 0:
-            linked = ndimage.binary_dilation(np.pad(grid, self.config.link_cells), structure=np.ones((3, 3), bool),
-                                             iterations=self.config.link_cells)
-            k = self.config.link_cells
-            linked = linked[k:-k, k:-k]
+        if link_cells > 0:
+            linked = ndimage.binary_dilation(np.pad(grid, link_cells), structure=np.ones((3, 3), bool),
+                                             iterations=link_cells)
+            linked = linked[link_cells:-link_cells, link_cells:-link_cells]
         labels, count = ndimage.label(linked, structure=np.ones((3, 3), bool))
         labels = np.where(grid, labels, 0)
         if count > 1:

@@ -18,6 +18,7 @@ rectangles mapped through each peer's (true) table frame and seat into P'.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass
@@ -202,24 +203,48 @@ def intersection_iou(stats: dict, truth_inter: np.ndarray, at: float | None = No
     return _iou(np.asarray(inter["pts"], dtype=float).reshape(-1, 2), truth_inter)
 
 
+def frame_at(stats: dict, t: float) -> list | None:
+    """The table frame T_SP the peer had at wall time `t` (its plane history; its final frame when
+    the history says nothing)."""
+    history = stats["plane"].get("history", [])
+    before = [h for h in history if h["t"] <= t]
+    if before:
+        return before[-1]["T_SP"]
+    return stats["plane"]["T_SP"] if not history else None
+
+
+def _true_frame_at(stats: dict, ev: PeerEval, truth: RoomTruth, t: float, cache: dict) -> np.ndarray | None:
+    T_SP = frame_at(stats, t)
+    if T_SP is None or ev.A_WS is None:
+        return None
+    key = id(T_SP)
+    if key not in cache:
+        cache[key] = true_table_frame(_to_world(ev.A_WS, ev.s, np.asarray(T_SP)), truth)
+    return cache[key]
+
+
 def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, PeerEval, RoomTruth]],
-                  skip_s: float = 0.0, until: float | None = None) -> dict[str, dict]:
+                  skip_s: float = 0.0, until: float | None = None, receiver_truth: RoomTruth | None = None) -> dict:
     """Position (cm) and rotation (°) error of every avatar `receiver` computed, per sender.
 
     Truth (in the receiver's world): T_WPr_true · R_y(θr)⁻¹ · R_y(θs) · T_WPs_true⁻¹ · T_WCs(true),
     with the θs the receiver used for that pose (its own, and the one its seats give the
-    sender, into which it re-expressed the pose); the estimate is the avatar mapped to
-    the receiver's world through its alignment. Avatars in the first `skip_s` seconds after
-    the receiver's session opened are skipped (seats still settling), and any after `until`.
+    sender, into which it re-expressed the pose) and the table frames each had then (the sender's
+    when it sent the pose, the receiver's when it computed the avatar; with `receiver_truth` the
+    receiver's history is followed too, else its frame of `rev`); the estimate is the avatar mapped
+    to the receiver's world through its alignment. Avatars in the first `skip_s` seconds after the
+    receiver's session opened are skipped (seats still settling), and any after `until`.
     """
     out: dict[str, dict] = {}
     if rev.A_WS is None or rev.T_WP_true is None:
         return out
     t0 = receiver["network"]["t_open"] + skip_s
+    rcache: dict = {}
     for peer, (sstats, sev, struth) in senders.items():
         if sev.T_WP_true is None:
             continue
         by_seq = {p["seq"]: p for p in sstats["poses"]}
+        scache: dict = {}
         pos, rot = [], []
         for av in receiver["network"]["avatars"]:
             if av["peer"] != peer or av["t_recv"] < t0 or (until is not None and av["t_recv"] > until):
@@ -230,9 +255,14 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
             gt = _gt_at(struth, sent["frame_t"])
             if gt is None:
                 continue
+            T_s = _true_frame_at(sstats, sev, struth, sent["t"], scache)
+            T_r = rev.T_WP_true if receiver_truth is None else \
+                _true_frame_at(receiver, rev, receiver_truth, av["t_recv"], rcache)
+            if T_s is None or T_r is None:
+                continue
             # The receiver re-expresses a pose in the P' of its current seats (protocol v2).
             theta_s = av.get("theta_sender", sent["theta"])
-            T_true = rev.T_WP_true @ _ry(-av["theta"]) @ _ry(theta_s) @ np.linalg.inv(sev.T_WP_true) @ gt
+            T_true = T_r @ _ry(-av["theta"]) @ _ry(theta_s) @ np.linalg.inv(T_s) @ gt
             T_est = _to_world(rev.A_WS, rev.s, np.asarray(av["T_SC"]))
             pos.append(float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
             rot.append(_angle_deg(T_est[:3, :3].T @ T_true[:3, :3]))
@@ -240,4 +270,72 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
             out[peer] = {"n": len(pos), "pos_cm_median": 100 * float(np.median(pos)),
                          "pos_cm_p95": 100 * float(np.percentile(pos, 95)),
                          "rot_deg_median": float(np.median(rot)), "rot_deg_p95": float(np.percentile(rot, 95))}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the shared area against what the true tables allow
+
+
+def table_extents(ev: PeerEval, truth: RoomTruth) -> tuple[float, float] | None:
+    """(depth, width) of the true table as this peer's frame sees it: the table's side that P's x
+    axis is nearer to perpendicular to is its depth, the other its width."""
+    if ev.T_WP_est is None:
+        return None
+    c = truth.corners_W
+    e1, e2 = c[1] - c[0], c[3] - c[0]
+    x = ev.T_WP_est[:3, 0]
+    a, b = float(np.linalg.norm(e1)), float(np.linalg.norm(e2))
+    return (a, b) if abs(x @ e1) / a >= abs(x @ e2) / b else (b, a)
+
+
+def best_shared_area(extents: list[tuple[float, float]], mode: str) -> dict[str, float]:
+    """The largest area aligned, centred rectangles of these (depth, width) share in P'.
+
+    `seated`: with the seats the leader may give (collaboration: up to four users on distinct edges,
+    θ = 90° · seat, so at most two users with either parity; classroom: θ = 0 for all, tables
+    lined up at the users' edges), `any`: each table turned either way, seats aside."""
+    if not extents:
+        return {"seated": 0.0, "any": 0.0}
+    if mode == "classroom":
+        a = min(d for d, _ in extents) * min(w for _, w in extents)
+        return {"seated": a, "any": a}
+    def area(turned):
+        xs = [w if t else d for (d, w), t in zip(extents, turned, strict=True)]
+        zs = [d if t else w for (d, w), t in zip(extents, turned, strict=True)]
+        return min(xs) * min(zs)
+    every = list(itertools.product((False, True), repeat=len(extents)))
+    best_any = max(area(t) for t in every)
+    if len(extents) > 4:
+        seated = area([False] * len(extents))  # θ = 360°/N · i: not multiples of 90°, no rectangle bound
+    else:
+        seated = max(area(t) for t in every if sum(t) <= 2 and len(t) - sum(t) <= 2)
+    return {"seated": seated, "any": best_any}
+
+
+def shared_area_scores(stats: dict[str, dict], evals: dict[str, PeerEval], truths: dict[str, RoomTruth],
+                       truth_inter: np.ndarray, mode: str, at: float | None) -> dict:
+    """The leader's shared area at `at` against the true tables: its area, the part of it on every
+    true table, the true intersection's IoU, the smallest table and the best achievable areas."""
+    inter = None
+    for st in stats.values():
+        inter = intersection_at(st, at)
+        if inter:
+            break
+    pts = np.asarray(inter["pts"], dtype=float).reshape(-1, 2) if inter else np.zeros((0, 2))
+    area = float(inter["area"]) if inter else 0.0
+    valid = 0.0
+    if len(pts) >= 3 and len(truth_inter) >= 3:
+        valid = float(intersect_convex([pts, truth_inter])[1])
+    extents = [table_extents(evals[u], truths[u]) for u in stats]
+    sizes = [e for e in extents if e is not None]
+    best = best_shared_area(sizes, mode) if len(sizes) == len(stats) else {"seated": None, "any": None}
+    smallest = min(d * w for d, w in sizes) if sizes else None
+    out = {"area": area, "valid_area": valid, "true_area": float(polygon_area(truth_inter)) if len(truth_inter) >= 3
+           else 0.0, "iou": _iou(pts, truth_inter) if len(pts) >= 3 else None,
+           "members": list(inter["members"]) if inter else [], "smallest_table": smallest,
+           "best_seated": best["seated"], "best_any": best["any"]}
+    for key, den in (("of_smallest", smallest), ("of_best", best["seated"]), ("of_best_any", best["any"])):
+        out[key] = area / den if den else None
+        out["valid_" + key] = valid / den if den else None
     return out

@@ -8,9 +8,13 @@ re-running them over the recorded inputs must give the recorded outputs bit for 
   member published before it); `pts` and `area` must be equal exactly, and every member
   must be a live peer with a recorded hull (the leader may lack a hull the recorder
   already has, which is counted but is no difference);
-- at each recorded Seats: `assign_seats(previous seats, the peers it seats)` and `n` must
-  give the recorded assignment (a Seats lists exactly the peers its leader saw live, so the
-  leader's input is in the message), and the leader must be the smallest of them.
+- at each recorded Seats: the leader's seating rule (peer/leader.py `decide_seats`) must give the
+  recorded assignment and `n`, and the leader must be the smallest of the peers it seats. Under
+  the paper's rule a Seats lists exactly the peers its leader saw live, so `assign_seats(previous
+  seats, the peers it seats)` is the leader's input; seats at a rectangle's edges (n = 4) are re-run
+  with `assign_edge_seats` on the seated peers' recorded tables (each peer's newest Hull before the
+  Seats, the one before it, or one logged at most HULL_LOOKAHEAD_NS after it, as for
+  Intersections), since a peer without a table is not seated yet.
 
 The recorder receives a hull, a liveliness change and the leader's reaction over separate
 links, so a hull published before an Intersection may reach the recorder after it. An
@@ -32,7 +36,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from peer.leader import assign_seats, compute_intersection, elect_leader, seat_count
+from peer.leader import (
+    EDGE_SEATS,
+    assign_edge_seats,
+    assign_seats,
+    compute_intersection,
+    elect_leader,
+    seat_count,
+)
 from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
 from shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, decode_for_key, parse_key
 from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
@@ -120,6 +131,8 @@ def check_recording(recording: Recording) -> OfflineReport:
     changed_at: dict[str, int] = {}  # log time of each peer's last join, leave or first hull
     seats_before: dict[str, int] | None = None  # the last Seats of any leader; None before the first
     seats_by_leader: dict[str, dict[str, int]] = {}
+    n_by_leader: dict[str, int] = {}  # each leader's last Seats' n (edge seats: 4, not the highest index + 1)
+    n_before: int | None = None
     modes: dict[str, str] = {}  # per peer, from its Poses: classroom peers are never rotated
     upcoming = _hulls_by_log_time(recording)
     by_seq = _hulls_by_seq(upcoming)
@@ -161,12 +174,16 @@ def check_recording(recording: Recording) -> OfflineReport:
             if not saw_liveliness:
                 live.add(decoded.peer)
         elif isinstance(decoded, Seats):
-            _check_seats(report, decoded, seats_before, seats_by_leader, live if saw_liveliness else None, t_s)
+            tables = {m: _table_candidates(hulls.get(m, []), upcoming.get(m), msg.log_time_ns) for m in decoded.seats}
+            _check_seats(report, decoded, seats_before, seats_by_leader, live if saw_liveliness else None, t_s, tables)
             seats_before = dict(decoded.seats)
             seats_by_leader[decoded.leader] = dict(decoded.seats)
+            n_by_leader[decoded.leader] = n_before = int(decoded.n)
         elif isinstance(decoded, Intersection):
             leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
-            in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader))
+            leader_n = n_by_leader.get(decoded.leader, n_before)
+            in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader),
+                                         n=leader_n)
             if decoded.hull_seqs is not None:
                 named = _named_hulls(decoded, upcoming, by_seq, msg.log_time_ns)
                 if all(named.values()):
@@ -184,13 +201,14 @@ def check_recording(recording: Recording) -> OfflineReport:
 
 
 def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | None, last_by_leader: dict[str, dict],
-                 live: set[str] | None, t_s: float) -> None:
-    """Seats name exactly the peers their leader saw live, so its logic can be re-run from them.
+                 live: set[str] | None, t_s: float, tables: dict[str, list[np.ndarray]] | None = None) -> None:
+    """Seats name the peers their leader seated, so its logic can be re-run from them.
 
     The previous assignment the leader started from is its own last Seats, or the last one
     it heard from another leader (a new leader seeds from the old one), or none, but only
     for a leader's first Seats: at startup it may decide before any other leader's Seats
-    reaches it. A leader that forgot its own seats is a difference.
+    reaches it. A leader that forgot its own seats is a difference. `tables`: per seated peer,
+    the recorded outlines (in its own P) the leader may have had, for seats at the edges.
     """
     report.seats += 1
     seen_live = set(msg.seats)
@@ -210,19 +228,46 @@ def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | N
         if expected == dict(msg.seats) and seat_count(expected) == msg.n:
             report.seats_equal += 1
             return
+        if msg.n == EDGE_SEATS and _edge_seats_reproduced(msg, previous, tables or {}):
+            report.seats_equal += 1
+            return
     expected = assign_seats(own or last_any or {}, seen_live)
     report.differences.append({"what": "seats", "log_time_s": t_s, "epoch": msg.epoch,
                                "recorded": {"n": msg.n, "seats": dict(msg.seats)},
                                "recomputed": {"n": seat_count(expected), "seats": expected}})
 
 
-def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None) -> np.ndarray:
+def _edge_seats_reproduced(msg: Seats, previous: dict[str, int], tables: dict[str, list[np.ndarray]]) -> bool:
+    """Whether `assign_edge_seats` on some combination of the seated peers' candidate tables gives the
+    recorded seats (a peer the previous seats kept needs no table)."""
+    peers = sorted(msg.seats)
+    choices = [tables.get(p) or [None] for p in peers]
+    for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
+        known = {p: t for p, t in zip(peers, combo, strict=True) if t is not None}
+        if assign_edge_seats(previous, peers, known) == dict(msg.seats):
+            return True
+    return False
+
+
+def _table_candidates(seen: list[Hull], logged: tuple[list[int], list[Hull]] | None, t_ns: int) -> list[np.ndarray]:
+    """The outlines (in the peer's own P) the leader may have held for a peer at `t_ns`: its newest
+    recorded hulls before, then those logged just after (a race of two links)."""
+    later = _logged_within(logged, t_ns, HULL_LOOKAHEAD_NS, seen) if logged is not None else []
+    out = []
+    for h in list(reversed(seen)) + later:
+        pts = np.asarray(h.pts, dtype=float)
+        out.append(pts if h.theta is None else hull_from_shared(pts, h.theta))
+    return out
+
+
+def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None, n: int | None = None) -> np.ndarray:
     """The hull in the P' of the leader's seats, as peer.leader.Coordination re-expresses it.
 
     A sender may lag a seat change; its `theta` says which P' it used. `mode` is the
     leader's (it rotates by its own mode, as Coordination.theta_of does: a classroom leader
     to θ = 0); unknown (no Pose of the leader recorded) counts as collaboration when the
-    hull's theta is not 0, and as no rotation when it is.
+    hull's theta is not 0, and as no rotation when it is. `n`: the leader's Seats' (unknown: the
+    paper's, highest index + 1).
     """
     pts = np.asarray(hull.pts, dtype=float)
     if mode == "classroom":
@@ -230,7 +275,7 @@ def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None) -> np
     elif (mode is None and hull.theta == 0.0) or hull.peer not in seats:
         return pts
     else:
-        current = seat_angle(seats[hull.peer], seat_count(seats), "collaboration")
+        current = seat_angle(seats[hull.peer], n or seat_count(seats), "collaboration")
     return pts if current == hull.theta else hull_to_shared(hull_from_shared(pts, hull.theta), current)
 
 

@@ -1,0 +1,316 @@
+"""The table's rectangle and the edge-aligned table frame (peer/table.py), on a planar scene drawn here.
+
+A table top (a textured rectangle, or a disc) lies on the plane y = 0 of the world, whose y axis is up;
+the floor (another texture) 0.75 m below it. A view of it is two homographies (floor, then table top),
+exact for planes, so many views cost milliseconds; the "map points" of a view are points of the table
+top the camera sees, with noise. The SLAM frame S is the world here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from peer.plane import PlaneConfig
+from peer.table import (
+    PlaneMosaic,
+    TableConfig,
+    TableEstimator,
+    TableRectangle,
+    fit_rectangle,
+    min_area_rectangle,
+)
+from shared.geometry import intersect_convex, polygon_area
+
+W, H = 320, 240
+K = np.array([[260.0, 0.0, W / 2], [0.0, 260.0, H / 2], [0.0, 0.0, 1.0]])
+FLOOR = -0.75
+TEX = 0.004  # m per texture pixel
+
+
+def texture(rng, shape, base, contrast):
+    t = rng.normal(0, 1, shape + (3,)).astype(np.float32)
+    t = cv2.GaussianBlur(t, (0, 0), 2.0) * contrast * 4 + np.asarray(base, np.float32)
+    for _ in range(shape[0] * shape[1] // 4000):  # a few blots, so the texture has edges of its own
+        c = (int(rng.integers(0, shape[1])), int(rng.integers(0, shape[0])))
+        cv2.circle(t, c, int(rng.integers(3, 12)), tuple(float(x) for x in rng.uniform(0, 255, 3)), -1)
+    return np.clip(t, 0, 255).astype(np.uint8)
+
+
+class Scene:
+    def __init__(self, size=(1.2, 0.8), yaw_deg=20.0, centre=(0.1, -0.05), round_table=False, seed=0):
+        rng = np.random.default_rng(seed)
+        self.size, self.centre, self.round = size, np.asarray(centre, float), round_table
+        self.yaw = math.radians(yaw_deg)
+        self.u = np.array([math.cos(self.yaw), math.sin(self.yaw)])  # the table's first axis in (x, z)
+        self.v = np.array([-self.u[1], self.u[0]])
+        half = max(size) * 0.75
+        self.top_origin = self.centre - half
+        n = int(2 * half / TEX)
+        self.top = texture(rng, (n, n), (150, 120, 90), 25)
+        # The floor reaches farther than the plane is ever warped (max_range, min_view_deg), so its own
+        # end is never in view.
+        self.floor_origin = self.centre - 7.0
+        self.floor = texture(rng, (700, 700), (70, 90, 60), 30)
+        self.top_mask = self._mask(n)
+
+    def _mask(self, n):
+        # Texture pixel (col a, row b) is (x, z) = top_origin + TEX · (a, b).
+        a, b = np.meshgrid(np.arange(n), np.arange(n))
+        p = np.stack([a, b], -1) * TEX + self.top_origin - self.centre
+        if self.round:
+            inside = np.hypot(p[..., 0], p[..., 1]) <= self.size[0] / 2
+        else:
+            inside = (np.abs(p @ self.u) <= self.size[0] / 2) & (np.abs(p @ self.v) <= self.size[1] / 2)
+        return inside.astype(np.uint8)
+
+    def corners(self):
+        a, b = self.size[0] / 2, self.size[1] / 2
+        c = self.centre
+        return np.array([c - a * self.u - b * self.v, c + a * self.u - b * self.v, c + a * self.u + b * self.v,
+                         c - a * self.u + b * self.v])
+
+    def render(self, T_WC, noise=0.0, rng=None):
+        T_CW = np.linalg.inv(T_WC)
+        img = np.full((H, W, 3), 200, np.uint8)
+        # Rays that go down: the planes below the camera are in front of it along them.
+        uu, vv = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        rays = np.stack([uu, vv, np.ones_like(uu)], -1) @ np.linalg.inv(K).T @ T_WC[:3, :3].T
+        down = (rays[..., 1] < -1e-6).astype(np.uint8)
+        for y, tex, origin, step, mask in ((FLOOR, self.floor, self.floor_origin, 0.02, None),
+                                           (0.0, self.top, self.top_origin, TEX, self.top_mask)):
+            A = np.array([[step, 0, origin[0]], [0, 0, y], [0, step, origin[1]]])
+            Hm = K @ (T_CW[:3, :3] @ A + np.outer(T_CW[:3, 3], [0, 0, 1]))
+            warped = cv2.warpPerspective(tex, Hm, (W, H), flags=cv2.INTER_LINEAR)
+            cover = cv2.warpPerspective(np.ones(tex.shape[:2], np.uint8) if mask is None else mask, Hm, (W, H),
+                                        flags=cv2.INTER_NEAREST)
+            sel = (cover > 0) & (down > 0)
+            img[sel] = warped[sel]
+        if noise:
+            img = np.clip(img + rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8)
+        return img
+
+    def points(self, T_WC, rng, n=400, noise=0.002, visible_only=True):
+        """Map points on the table top that the camera sees (SLAM's points of a frame)."""
+        a, b = self.size[0] / 2, self.size[1] / 2
+        if self.round:
+            r = np.sqrt(rng.uniform(0, 1, n)) * a
+            t = rng.uniform(0, 2 * np.pi, n)
+            xz = self.centre + np.column_stack([r * np.cos(t), r * np.sin(t)])
+        else:
+            xz = self.centre + np.outer(rng.uniform(-a, a, n), self.u) + np.outer(rng.uniform(-b, b, n), self.v)
+        P = np.column_stack([xz[:, 0], rng.normal(0, noise, n), xz[:, 1]])
+        if visible_only:
+            T_CW = np.linalg.inv(T_WC)
+            pc = P @ T_CW[:3, :3].T + T_CW[:3, 3]
+            px = pc @ K.T
+            ok = (pc[:, 2] > 0.05) & (px[:, 0] > 0) & (px[:, 0] < W * pc[:, 2]) & (px[:, 1] > 0) & \
+                 (px[:, 1] < H * pc[:, 2])
+            P = P[ok]
+        return P
+
+
+def look_at(eye, target):
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    f = target - eye
+    f /= np.linalg.norm(f)
+    right = np.cross(f, [0.0, 1.0, 0.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([right, down, f])
+    T[:3, 3] = eye
+    return T
+
+
+def seated_views(scene, n=64, back=0.45, height=0.45, sway=0.12, side=-1):
+    """A user seated at the table's -v edge (side=-1), swaying, looking over the table."""
+    edge = scene.centre + side * (scene.size[1] / 2 + back) * scene.v
+    out = []
+    for k in range(n):
+        s = math.sin(2 * math.pi * k / n)
+        c = math.cos(2 * math.pi * k / n)
+        eye = edge + sway * s * scene.u + 0.5 * sway * c * scene.v
+        target = scene.centre + 0.25 * s * scene.u - side * 0.1 * scene.v
+        out.append(look_at([eye[0], height, eye[1]], [target[0], 0.0, target[1]]))
+    return out
+
+
+def run(scene, views, rng, config=None, noise=0.0, pose_noise=0.0, with_images=True):
+    est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), config or TableConfig())
+    for T in views:
+        T_used = T.copy()
+        if pose_noise:
+            T_used[:3, 3] += rng.normal(0, pose_noise, 3)
+        img = scene.render(T, noise, rng) if with_images else None
+        est.update(scene.points(T, rng), T_used[:3, 3], image=img, K=K if with_images else None,
+                   dist=(0.0,) * 5, T_SC=T_used if with_images else None)
+    return est
+
+
+def in_frame(T_SP, xz):
+    """World (x, z) points on the table plane in the table frame T_SP's (x, z)."""
+    T_PW = np.linalg.inv(T_SP)
+    return (np.column_stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]]) @ T_PW[:3, :3].T + T_PW[:3, 3])[:, [0, 2]]
+
+
+def iou(a, b):
+    inter = intersect_convex([a, b])[1]
+    return inter / (abs(polygon_area(a)) + abs(polygon_area(b)) - inter)
+
+
+def test_the_smallest_bounding_rectangle_of_points():
+    rng = np.random.default_rng(1)
+    u = np.array([math.cos(0.3), math.sin(0.3)])
+    v = np.array([-u[1], u[0]])
+    pts = np.outer(rng.uniform(-0.6, 0.6, 500), u) + np.outer(rng.uniform(-0.4, 0.4, 500), v) + [0.2, -0.1]
+    r = min_area_rectangle(pts)
+    assert math.degrees(abs((r.angle - 0.3 + math.pi / 4) % (math.pi / 2) - math.pi / 4)) < 1.0
+    assert sorted(r.half) == pytest.approx([0.4, 0.6], abs=0.01)
+    assert iou(r.corners(), TableRectangle(np.array([0.2, -0.1]), 0.3, (0.6, 0.4)).corners()) > 0.97
+
+
+def test_a_partial_view_finds_the_edges_beyond_the_points_seen():
+    rng = np.random.default_rng(2)
+    scene = Scene()
+    views = seated_views(scene)
+    # The map's points cover only the near part of the table: what a sparse SLAM map has early on.
+    est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig())
+    near = lambda P: P[(P[:, [0, 2]] - scene.centre) @ scene.v < 0.1]  # noqa: E731
+    for T in views:
+        est.update(near(scene.points(T, rng)), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
+    assert est.shape == "rectangle"
+    hull_P = est.plane.hull  # the points' own hull: a part of the table
+    truth_F = in_frame(est.plane.T_SP, scene.corners())
+    assert iou(hull_P, truth_F) < 0.75
+    truth = in_frame(est.T_SP, scene.corners())
+    assert iou(est.hull, truth) > 0.93
+    # The frame: x along the outward normal of the user's edge (-v), origin at the table's centre.
+    x_W = est.T_SP[:3, 0][[0, 2]]
+    assert x_W @ -scene.v > math.cos(math.radians(1.0))
+    assert np.linalg.norm(est.T_SP[:3, 3][[0, 2]] - scene.centre) < 0.02
+    assert abs(est.T_SP[1, 3]) < 0.01 and est.T_SP[:3, 1] @ [0, 1, 0] > math.cos(math.radians(1.0))
+    # Its outline is the rectangle in its own frame: depth along x, width along z.
+    assert est.hull[:, 0].max() == pytest.approx(scene.size[1] / 2, abs=0.02)
+    assert est.hull[:, 1].max() == pytest.approx(scene.size[0] / 2, abs=0.02)
+
+
+def test_noise_in_the_images_and_the_poses():
+    rng = np.random.default_rng(3)
+    scene = Scene(size=(1.0, 0.7), yaw_deg=-35.0, seed=3)
+    est = run(scene, seated_views(scene, n=48), rng, noise=6.0, pose_noise=0.002)
+    assert est.shape == "rectangle"
+    assert iou(est.hull, in_frame(est.T_SP, scene.corners())) > 0.9
+
+
+def test_a_round_table_keeps_the_papers_frame():
+    rng = np.random.default_rng(4)
+    scene = Scene(size=(1.0, 1.0), round_table=True, seed=4)
+    est = run(scene, seated_views(scene, n=48), rng)
+    assert est.shape == "round"
+    assert np.array_equal(est.T_SP, est.plane.T_SP) and np.array_equal(est.hull, est.plane.hull)
+
+
+def test_no_hull_is_given_out_until_the_table_is_known_to_be_a_rectangle_or_not():
+    rng = np.random.default_rng(5)
+    scene = Scene(seed=5)
+    views = seated_views(scene)
+    est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig())
+    decided_at = None
+    for k, T in enumerate(views):
+        est.update(scene.points(T, rng), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
+        if est.shape is None:
+            assert len(est.hull) == 0
+            if est.locked:
+                assert np.array_equal(est.T_SP, est.plane.T_SP)
+        elif decided_at is None:
+            decided_at = k
+    assert decided_at is not None and len(est.hull) == 4
+
+
+def test_a_re_estimate_that_barely_moves_the_frame_is_no_change():
+    rng = np.random.default_rng(6)
+    scene = Scene(seed=6)
+    views = seated_views(scene, n=40)
+    est = run(scene, views, rng)
+    assert est.shape == "rectangle"
+    T0, changes = est.T_SP.copy(), est.frame_changes
+    # The user goes on looking at the same table, the poses jittering by a millimetre.
+    for T in seated_views(scene, n=40, sway=0.1):
+        J = T.copy()
+        J[:3, 3] += rng.normal(0, 0.001, 3)
+        upd = est.update(scene.points(T, rng), J[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=J)
+        assert not upd.frame_changed
+    assert est.frame_changes == changes and np.array_equal(est.T_SP, T0)
+
+
+def test_the_frame_keeps_the_users_edge_as_the_rectangle_is_refined():
+    rng = np.random.default_rng(7)
+    scene = Scene(seed=7)
+    est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig())
+    views = seated_views(scene, n=30)
+    for T in views:
+        est.update(scene.points(T, rng), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
+    x0 = est.T_SP[:3, 0].copy()
+    # The user walks to the table's +u end and looks on: x stays the outward normal of the first edge.
+    end = scene.centre + (scene.size[0] / 2 + 0.45) * scene.u
+    for k in range(20):
+        eye = end + 0.1 * math.sin(k / 3) * scene.v
+        T = look_at([eye[0], 0.45, eye[1]], [scene.centre[0], 0.0, scene.centre[1]])
+        est.update(scene.points(T, rng), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
+    assert est.T_SP[:3, 0] @ x0 > math.cos(math.radians(1.0))
+
+
+def test_in_classroom_mode_the_origin_is_the_middle_of_the_users_edge():
+    rng = np.random.default_rng(8)
+    scene = Scene(seed=8)
+    est = run(scene, seated_views(scene), rng, config=TableConfig(anchor="front"))
+    front = scene.centre - scene.size[1] / 2 * scene.v
+    assert np.linalg.norm(est.T_SP[:3, 3][[0, 2]] - front) < 0.02
+    assert est.hull[:, 0].max() == pytest.approx(0.0, abs=1e-12)
+    assert est.hull[:, 0].min() == pytest.approx(-scene.size[1], abs=0.03)
+
+
+def test_without_images_the_points_bounding_rectangle_is_the_table():
+    rng = np.random.default_rng(9)
+    scene = Scene(seed=9)
+    views = seated_views(scene, n=20)
+    est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig())
+    for T in views:
+        est.update(scene.points(T, rng, visible_only=False), T[:3, 3])
+    assert est.shape == "rectangle"
+    assert iou(est.hull, in_frame(est.T_SP, scene.corners())) > 0.93
+
+
+def test_the_table_is_rescaled_with_the_map():
+    rng = np.random.default_rng(10)
+    scene = Scene(seed=10)
+    est = run(scene, seated_views(scene, n=40), rng)
+    T, hull = est.T_SP.copy(), est.hull.copy()
+    est.rescale(1.05)
+    assert np.allclose(est.T_SP[:3, 3], 1.05 * T[:3, 3]) and np.allclose(est.T_SP[:3, :3], T[:3, :3])
+    assert np.allclose(est.hull, 1.05 * hull)
+    assert est.mosaic.cell == pytest.approx(1.05 * TableConfig().cell)
+
+
+def test_the_paper_frame_is_the_plane_estimators():
+    rng = np.random.default_rng(11)
+    scene = Scene(seed=11)
+    est = run(scene, seated_views(scene, n=12), rng, config=TableConfig(frame="paper"))
+    assert est.shape is None and est.mosaic is None
+    assert np.array_equal(est.T_SP, est.plane.T_SP) and np.array_equal(est.hull, est.plane.hull)
+
+
+def test_a_mosaic_view_puts_the_plane_where_it_is():
+    scene = Scene(seed=12)
+    T = seated_views(scene, n=4)[0]
+    mos = PlaneMosaic(np.eye(4), 0.01, 2.5, 3.0, 12.0)
+    assert mos.add(scene.render(T), K, (0.0,) * 5, T)
+    # A cell of the table top seen in the view holds the table top's texture colour there.
+    seen = np.argwhere(mos.count > 0)
+    assert len(seen) > 1000
+    rect = fit_rectangle(scene.corners(), None, TableConfig())
+    assert iou(rect.corners(), scene.corners()) > 0.99
