@@ -29,6 +29,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -204,6 +206,9 @@ def main() -> None:
     ap.add_argument("--devices", type=int, nargs="+", default=[8, 32])
     ap.add_argument("--seconds", type=float, default=6.0)
     ap.add_argument("--setups", nargs="+", default=list(SETUPS), choices=SETUPS)
+    ap.add_argument("--runs", type=int, default=1,
+                    help="repeat every case this many times (the set-ups of one size back to back in each run); "
+                         "the table shows medians over runs")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--receiver", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--ids", help=argparse.SUPPRESS)
@@ -215,32 +220,53 @@ def main() -> None:
         return worker(args)
     if args.receiver:
         return receiver(args)
-    rows = []
+    runs: list[list[dict]] = []
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
-        for n in args.devices:
-            for setup in args.setups:
-                row = run_setup(setup, n, args.seconds, Path(tmp))
-                rows.append(row)
-                lat = row["latency_ms"]
-                cpu = "" if row["router_cpu_per_device_pct"] is None else f"{row['router_cpu_per_device_pct']:.2f}"
-                print(f"{n:>3} {setup:<18} p50 {lat['p50']:6.2f} ms  p99 {lat['p99']:7.2f} ms  "
-                      f"lost {row['lost']:>5} of {row['sent']:>6}  router CPU/device {cpu:>5} %", flush=True)
-    direct = {r["devices"]: r["latency_ms"]["p50"] for r in rows if r["setup"] == "direct"}
-    for r in rows:
-        r["p50_vs_direct"] = r["latency_ms"]["p50"] / direct[r["devices"]] if r["devices"] in direct else None
-    print("\n| devices | set-up | p50 ms | p99 ms | p50 / direct | lost / sent | router CPU per device |")
+        for run in range(args.runs):
+            rows = []
+            for n in args.devices:
+                for setup in args.setups:
+                    row = run_setup(setup, n, args.seconds, Path(tmp))
+                    row["run"] = run + 1
+                    rows.append(row)
+                    lat = row["latency_ms"]
+                    cpu = "" if row["router_cpu_per_device_pct"] is None else f"{row['router_cpu_per_device_pct']:.2f}"
+                    print(f"run {run + 1} {n:>3} {setup:<18} p50 {lat['p50']:6.2f} ms  p99 {lat['p99']:7.2f} ms  "
+                          f"lost {row['lost']:>5} of {row['sent']:>6}  router CPU/device {cpu:>5} %", flush=True)
+            direct = {r["devices"]: r["latency_ms"]["p50"] for r in rows if r["setup"] == "direct"}
+            for r in rows:
+                r["p50_vs_direct"] = r["latency_ms"]["p50"] / direct[r["devices"]] if r["devices"] in direct else None
+            runs.append(rows)
+    medians = []
+    for n in args.devices:
+        for setup in args.setups:
+            same = [r for rows in runs for r in rows if r["devices"] == n and r["setup"] == setup]
+
+            def med(get, rows=same):
+                vals = [v for v in map(get, rows) if v is not None]
+                return float(np.median(vals)) if vals else None
+
+            medians.append({"setup": setup, "devices": n, "runs": len(same),
+                            "p50_ms": med(lambda r: r["latency_ms"]["p50"]),
+                            "p99_ms": med(lambda r: r["latency_ms"]["p99"]),
+                            "p50_vs_direct": med(lambda r: r["p50_vs_direct"]),
+                            "lost": [r["lost"] for r in same], "sent": [r["sent"] for r in same],
+                            "router_cpu_per_device_pct": med(lambda r: r["router_cpu_per_device_pct"])})
+    print(f"\n| devices | set-up | p50 ms | p99 ms | p50 / direct | lost / sent | router CPU per device |  "
+          f"(medians of {args.runs} run{'s' if args.runs != 1 else ''}; lost: every run)")
     print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        cpu = "—" if r["router_cpu_per_device_pct"] is None else f"{r['router_cpu_per_device_pct']:.2f} % of a core"
-        ratio = "—" if r["p50_vs_direct"] is None else f"{r['p50_vs_direct']:.2f}×"
-        print(f"| {r['devices']} | {r['setup']} | {r['latency_ms']['p50']:.2f} | {r['latency_ms']['p99']:.2f} | "
-              f"{ratio} | {r['lost']} / {r['sent']} | {cpu} |")
+    for m in medians:
+        cpu = "—" if m["router_cpu_per_device_pct"] is None else f"{m['router_cpu_per_device_pct']:.2f} % of a core"
+        ratio = "—" if m["p50_vs_direct"] is None else f"{m['p50_vs_direct']:.2f}×"
+        lost = ", ".join(f"{lo} / {se}" for lo, se in zip(m["lost"], m["sent"], strict=True))
+        print(f"| {m['devices']} | {m['setup']} | {m['p50_ms']:.2f} | {m['p99_ms']:.2f} | {ratio} | {lost} | {cpu} |")
     out = ROOT / "bench" / "results" / "router.json"
     out.write_text(json.dumps({"rate_hz": RATE_HZ, "seconds": args.seconds, "warm_s": WARM_S, "workers": WORKERS,
                                "cpus": os.cpu_count(), "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
-                               "note": "one machine, loopback; the receiver decodes every pose in Python",
-                               "rows": rows}, indent=2) + "\n")
+                               "note": "one machine, loopback; the receiver decodes every pose in Python; the 2 cores "
+                                       "were shared with other engineers' jobs",
+                               "medians": medians, "rows": [r for rows in runs for r in rows]}, indent=2) + "\n")
     print(f"\nwrote {out}")
 
 

@@ -232,8 +232,10 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
     room = _jpeg_room(tmp)
     common = ["--room", ROOM + "-ar", "--no-multicast"]
     peer = subprocess.Popen([sys.executable, "-m", "peer", "peer", "--id", "ar", "--source", str(room), *common,
-                             "--tracker", "groundtruth", "--realtime", "--loop", "--view", str(ar_port),
-                             "--listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT, stderr=subprocess.DEVNULL)
+                             # the paper's table (plane and hull): this measures the view, not the table
+                             "--tracker", "groundtruth", "--table-frame", "paper", "--realtime", "--loop",
+                             "--view", str(ar_port), "--listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT,
+                            stderr=subprocess.DEVNULL)
     other = None
     driver, profile = None, None
     poses: list[float] = []

@@ -36,6 +36,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from shared.errors import UserError
+from shared.security import ROUTER_WAIT_BEFORE_DROP_US
 
 log = logging.getLogger("coplanar.router")
 
@@ -218,6 +219,10 @@ def build_config(config: Path | None, listen: list[str], lease_ms: int | None):
         conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("timestamping/enabled", "true")
+    if config is None or "wait_before_drop" not in Path(config).read_text(errors="replace"):
+        # Not said by the config: coplanar's router waits longer than zenoh's 1 ms before it drops (why: there).
+        conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+                          str(ROUTER_WAIT_BEFORE_DROP_US))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if lease_ms is not None:

@@ -58,6 +58,12 @@ LEAF_DAYS = 825  # the longest validity browsers and most TLS stacks accept for 
 RECONNECT_INIT_MS = 250
 RECONNECT_MAX_MS = 1000
 CONNECT_TIMEOUT_MS = 5000
+# How long the router waits for room in a full queue before it drops a droppable message (a pose):
+# zenoh's 1 ms default dropped poses whenever the router's process missed a few milliseconds of CPU
+# (bench_router, 32 devices × 30 Hz on a shared 2-core box: lost in 7 of 10 runs, in 1 of 7 with
+# 20 ms). A stuck client costs one such wait: zenoh then marks its queue congested and drops at once
+# until it drains. Devices keep zenoh's default: a longer wait would hold a device's frame loop.
+ROUTER_WAIT_BEFORE_DROP_US = 20_000
 
 ROLES = ("peer", "worker", "observer", "replayer")
 
@@ -284,6 +290,7 @@ def router_config(roster: Roster, ca: Pem, server: Pem, *, port: int, dictionary
                 "protocols": ["tls"],
                 "tls": {"root_ca_certificate_base64": _b64(ca.cert), "listen_certificate_base64": _b64(server.cert),
                         "listen_private_key_base64": _b64(server.key), "enable_mtls": True},
+                "tx": {"queue": {"congestion_control": {"drop": {"wait_before_drop": ROUTER_WAIT_BEFORE_DROP_US}}}},
             },
             # A path relative to this file's folder: `coplanar router` resolves it (zenoh itself reads it
             # relative to the working directory).

@@ -27,6 +27,10 @@ from shared.protocol import Seats, Status, key_alive_all, key_peer_all, key_seat
 from shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
+# The table as the paper estimates it (plane, hull): these tests are about the network and the views,
+# not the table's rectangle (issue 14's --table-frame edges, tested on its own), which gives no hull on
+# these short rooms for many seconds.
+TABLE = ("--table-frame", "paper")
 ROOM = "bldg"
 PEERS = {"alice": "room-a", "bob": "room-b", "carol": "room-c"}
 
@@ -111,7 +115,7 @@ def room(tmp_path_factory):
         for peer, name in PEERS.items():
             procs[peer] = subprocess.Popen(
                 [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(cache / f"{name}-45"),
-                 "--tracker", "groundtruth", "--room", ROOM, "--realtime", "--loop", "--config",
+                 "--tracker", "groundtruth", *TABLE, "--room", ROOM, "--realtime", "--loop", "--config",
                  str(keys / f"{peer}.json5"), "--lease-ms", "1000", "--stats-json", str(tmp / f"{peer}.json")],
                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         state.update(procs=procs, observer=observer)

@@ -31,6 +31,10 @@ from shared.recording import Recording
 from shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
+# The table as the paper estimates it (plane, hull): these tests are about the network and the views,
+# not the table's rectangle (issue 14's --table-frame edges, tested on its own), which gives no hull on
+# these short rooms for many seconds.
+TABLE = ("--table-frame", "paper")
 ROOM = "tools"
 PEERS = {"alice": "room-a", "bob": "room-b"}
 
@@ -138,8 +142,8 @@ def test_record_view_and_replay_through_the_router(keys, tmp_path):
     rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(mcap), "--room", ROOM, "--config",
                             str(out / "rec.json5")], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     peers = {p: subprocess.Popen([sys.executable, "-m", "peer", "peer", "--id", p, "--source", str(rooms / f"{r}-45"),
-                                  "--tracker", "groundtruth", "--room", ROOM, "--realtime", "--loop", "--config",
-                                  str(out / f"{p}.json5")], cwd=ROOT, stdout=subprocess.DEVNULL,
+                                  "--tracker", "groundtruth", *TABLE, "--room", ROOM, "--realtime", "--loop",
+                                  "--config", str(out / f"{p}.json5")], cwd=ROOT, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True)
              for p, r in PEERS.items()}
     replay = None

@@ -32,6 +32,10 @@ from shared.procs import wait_until
 from shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
+# The table as the paper estimates it (plane, hull): these tests are about the network and the views,
+# not the table's rectangle (issue 14's --table-frame edges, tested on its own), which gives no hull on
+# these short rooms for many seconds.
+TABLE = ("--table-frame", "paper")
 ROOM = "viewtest"
 FRAMES = 45
 # (room, seconds, camera frames/s). a's AR view is streamed: its room is filmed at 5 frames/s, a rate
@@ -74,7 +78,7 @@ def room(tmp_path_factory):
         assert wait_listening(zport) and wait_listening(rport) and wait_listening(web)
         for i, (peer, (_, seconds, _fps)) in enumerate(PEERS.items()):
             cmd = [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(rooms[peer]), *common,
-                   "--tracker", "groundtruth", "--realtime", "--loop", "--duration", str(seconds),
+                   "--tracker", "groundtruth", *TABLE, "--realtime", "--loop", "--duration", str(seconds),
                    "--listen", f"tcp/127.0.0.1:{ports[i]}"]
             for p in [zport, rport, *ports[:i]]:
                 cmd += ["--connect", f"tcp/127.0.0.1:{p}"]

@@ -44,6 +44,7 @@ PREVIEW_WIDTH = 320
 PREVIEW_QUALITIES = (60, 40, 25)  # tried in turn until the preview fits its 64 KiB
 PREVIEW_ENVELOPE = 256  # a Preview's bytes besides the JPEG (keys, a 64-character id, numbers), rounded up
 COMPOSER_RESTART_S = 5.0  # a compositor process that died is started again at most this often
+WARN_EVERY_S = 10.0
 
 
 @dataclass
@@ -111,7 +112,8 @@ def open_ar_view(args: argparse.Namespace, session: zenoh.Session, room: str, pe
 
 
 class _Composer:
-    """The compositor process (view/composer.py), started on the first request, restarted if it dies."""
+    """The compositor process (view/composer.py), started with the view; one that died is started again
+    with the first request `restart_s` after."""
 
     def __init__(self, intrinsics, peer: str) -> None:
         self.intrinsics = intrinsics
@@ -189,6 +191,7 @@ class ARView:
         # (a ComposeRequest or an already composed BGR image, the camera frame's time)
         self._slot: tuple[ComposeRequest | np.ndarray, float] | None = None
         self._stopped = False
+        self._warned: dict[str, float] = {}
         self._last_preview = 0.0
         self._preview_seq = 0
         self.web = None
@@ -267,7 +270,14 @@ class ARView:
                 self._send(item, t)
             except Exception as exc:  # a frame that cannot be composed or encoded is skipped, never the view
                 if not self._stopped:
-                    log.warning("%s: AR view frame skipped: %s", self.peer, exc)
+                    self._warn(f"{self.peer}: AR view frame skipped: {exc}")
+
+    def _warn(self, text: str) -> None:
+        """Log a warning at most once every WARN_EVERY_S per text (a dead compositor fails every frame)."""
+        now = time.monotonic()
+        if now - self._warned.get(text, -1e9) >= WARN_EVERY_S:
+            self._warned[text] = now
+            log.warning("%s", text)
 
     def _send(self, item: ComposeRequest | np.ndarray, t: float) -> None:
         from view.web import KIND_AR_FRAME
