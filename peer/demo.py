@@ -64,8 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="slam (default) or the rooms' ground truth poses (network and plane only)")
     parser.add_argument("--mode", choices=("collaboration", "classroom"), default="collaboration",
                         help="seats around the table (default) or everyone on one side")
-    parser.add_argument("--table-frame", choices=("edges", "paper"), default="edges",
-                        help="the peers' table frame: their table's fitted rectangle (default) or the paper's")
+    parser.add_argument("--table-frame", choices=("edges", "paper"), default="paper",
+                        help="the peers' table frame: the paper's (default) or their table's fitted rectangle")
     parser.add_argument("--cache", type=Path, default=Path(".cache/coplanar/rooms"),
                         help="where rendered rooms are kept between runs (default .cache/coplanar/rooms)")
     parser.add_argument("--frames", type=int, help="frames per room (default: enough for --seconds at 30 fps)")
