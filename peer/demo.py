@@ -33,7 +33,7 @@ import zenoh.ext as zext
 from shared.errors import UserError
 from shared.net import free_port, free_ports, loopback_config, open_session, wait_listening
 from shared.procs import stop_processes
-from shared.protocol import Intersection, ProtocolError, Status, key_intersection, key_peer_all
+from shared.protocol import Intersection, Pose, ProtocolError, Status, key_intersection, key_peer_all
 
 # (user, room, trajectory). Carol wanders in front of her square table (handheld): on the
 # room-c orbit the map initialises only after the camera has leaned away from the marker,
@@ -43,9 +43,9 @@ DEMO_ROOM = "demo"
 FPS = 30.0
 # The demo stops every peer itself at the same moment; --duration is only a safety net.
 STOP_GRACE_S = 60.0
-# Avatars and the shared area are scored over at least this long with every table shared and the
-# shared area within SETTLED_CHANGE (of its area) of what it was when that time began.
-SHARED_S = 8.0
+# The session stops once every peer has tracked this much of its video (at FPS) with every table
+# shared and the shared area within SETTLED_CHANGE (of its area) of what it was when that began.
+SHARED_S = 4.0
 SETTLED_CHANGE = 0.02
 VIDEO_FPS = 10.0
 
@@ -56,10 +56,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how long the peers run at least (default 20); the session goes on until "
                              "every table has been in the shared area for --shared-seconds")
     parser.add_argument("--shared-seconds", type=float, default=SHARED_S,
-                        help=f"how long every table must have been shared, the shared area settled, before the stop "
-                             f"(default {SHARED_S:g})")
-    parser.add_argument("--max-seconds", type=float, default=120.0,
-                        help="stop the peers after this long even if a table is missing (default 120)")
+                        help=f"how much of its video every peer must have tracked with every table shared and the "
+                             f"shared area settled before the stop (default {SHARED_S:g} s of video)")
+    parser.add_argument("--max-seconds", type=float, default=240.0,
+                        help="stop the peers after this long even if a table is missing or the shared area still "
+                             "grows (default 240)")
     parser.add_argument("--tracker", choices=("slam", "groundtruth"), default="slam",
                         help="slam (default) or the rooms' ground truth poses (network and plane only)")
     parser.add_argument("--mode", choices=("collaboration", "classroom"), default="collaboration",
@@ -105,7 +106,8 @@ def render_rooms(cache: Path, frames: int) -> dict[str, Path]:
 
 
 class StatusBoard:
-    """The demo's own Zenoh session: the peers' 1 Hz Status and the leader's shared area."""
+    """The demo's own Zenoh session: the peers' 1 Hz Status, how far each is through its video (the
+    seq of its Poses: one a frame) and the leader's shared area."""
 
     def __init__(self, session) -> None:
         self.lock = threading.Lock()
@@ -113,12 +115,15 @@ class StatusBoard:
         self.members: tuple[str, ...] = ()
         self.area = 0.0
         self.t_all_members: float | None = None  # monotonic time the shared area first had every user
-        # Monotonic time since which the shared area has had every user and changed by less than
-        # SETTLED_CHANGE: the tables' rectangles are refined as the peers see more of them.
-        self.t_settled: float | None = None
+        self.frames: dict[str, int] = {}  # per peer, the frames it has tracked (its last Pose's seq)
+        # Each peer's frame count when the shared area last changed by more than SETTLED_CHANGE (or
+        # first had every user): the tables' rectangles grow as the peers see more of them, which
+        # takes video, not wall time (a slow machine tracks fewer frames a second).
+        self.settled_at: dict[str, int] | None = None
         self._settled_area = 0.0
         self.subs = [
             session.declare_subscriber(key_peer_all(DEMO_ROOM, "status"), self._on_status),
+            session.declare_subscriber(key_peer_all(DEMO_ROOM, "pose"), self._on_pose),
             zext.declare_advanced_subscriber(session, key_intersection(DEMO_ROOM), self._on_intersection,
                                              history=zext.HistoryConfig(detect_late_publishers=True,
                                                                         max_samples=1)),
@@ -132,6 +137,14 @@ class StatusBoard:
         with self.lock:
             self.latest[st.peer] = st
 
+    def _on_pose(self, sample) -> None:
+        try:
+            pose = Pose.decode(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        with self.lock:
+            self.frames[pose.peer] = int(pose.seq)
+
     def _on_intersection(self, sample) -> None:
         try:
             inter = Intersection.decode(sample.payload.to_bytes())
@@ -141,9 +154,9 @@ class StatusBoard:
             now = time.monotonic()
             everyone = len(inter.members) == len(USERS)
             if not everyone:
-                self.t_settled = None
-            elif self.t_settled is None or abs(inter.area - self._settled_area) > SETTLED_CHANGE * self._settled_area:
-                self.t_settled, self._settled_area = now, float(inter.area)
+                self.settled_at = None
+            elif self.settled_at is None or abs(inter.area - self._settled_area) > SETTLED_CHANGE * self._settled_area:
+                self.settled_at, self._settled_area = dict(self.frames), float(inter.area)
             self.members = tuple(inter.members)
             self.area = float(inter.area)
             if self.t_all_members is None and everyone:
@@ -190,14 +203,18 @@ def start_peers(args, rooms: dict[str, Path], out: Path,
 
 def _session_done(board: StatusBoard, t0: float, args) -> bool:
     """--seconds have passed and the shared area has had every table, changing by less than
-    SETTLED_CHANGE, for --shared-seconds (SLAM must first calibrate the scale and lock its table, and
-    each table's rectangle grows as its peer sees more of it), or --max-seconds have passed."""
+    SETTLED_CHANGE, while every peer tracked --shared-seconds of its video (SLAM must first calibrate
+    the scale and lock its table, and each table's rectangle grows as its peer sees more of it), or
+    --max-seconds have passed."""
     now = time.monotonic()
     if now - t0 >= args.max_seconds:
         return True
     with board.lock:
-        shared_since = board.t_settled
-    return now - t0 >= args.seconds and shared_since is not None and now - shared_since >= args.shared_seconds
+        since, frames = board.settled_at, dict(board.frames)
+    if now - t0 < args.seconds or since is None:
+        return False
+    need = args.shared_seconds * FPS
+    return all(frames.get(u, 0) - since.get(u, 0) >= need for u, _, _ in USERS)
 
 
 def start_observers(args, out: Path) -> tuple[dict[str, subprocess.Popen], tuple[int, ...]]:

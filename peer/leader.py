@@ -13,13 +13,15 @@ ever moved to make room for someone else. θ = 360°/n · seat. Two rules pick t
 * seats at the edges (collaboration mode, at most four peers, every table known so far a
   rectangle in its own edge-aligned frame, peer/table.py): n = 4, so the seats are the table's four
   edges (θ in multiples of 90°), and a newcomer is seated once its table is known, on the free
-  edge (or, several newcomers at once, the free edges) that makes the shared area largest; equal
-  areas go to the seat farthest from the others (two users face each other), then the smallest
-  index. Its table decides its seat, so until its Hull arrives it has none (nor an avatar: a peer
-  without a table sends no `ok` pose);
+  edge (or, several newcomers at once, the free edges) that makes the shared area largest; of
+  those within 3 % of it, the seat that leaves both kinds of edges free for whoever comes next,
+  then the larger area, then the seat farthest from the others (two users face each other), then
+  the largest index (the first user takes seat 3: n is then also the highest index + 1). Its
+  table decides its seat, so until its Hull arrives it has none (nor an avatar: a peer without a
+  table sends no `ok` pose);
 * otherwise (classroom mode, a fifth peer, a table that is not a rectangle, or a leader whose own
-  table frame is the paper's, `seating="paper"`) the paper's
-  θ = 360°/N · i (`assign_seats`): a newcomer takes the smallest free index as soon as it is live,
+  table frame is the paper's, `seating="paper"`) the paper's θ = 360°/N · i (`assign_seats`): a
+  newcomer takes the smallest free index as soon as it is live,
   and `n` is the highest occupied index + 1, so a hole left by a leaver keeps the others' angles
   until someone fills it, and n grows only when a joiner finds every place taken.
 A change of rule (a fifth peer joins four, a round table joins) changes n, which turns the seated
@@ -75,8 +77,11 @@ def seat_count(seats: Mapping[str, int]) -> int:
 
 EDGE_SEATS = 4  # a rectangle's edges: θ = 90° · seat
 SEATINGS = ("edges", "paper")
-# Shared areas this close (m², relative) are equal when choosing seats: rounding must not decide.
-AREA_TIE = 1e-9
+# Shared areas within this fraction of the best are nearly as good when choosing seats: a table's
+# rectangle is known to a few percent when its user is seated, and keeping edges of both kinds free
+# for the next user is worth more than that.
+AREA_NEAR = 0.03
+AREA_TIE = 1e-9  # m²: rounding
 
 
 def table_rectangle(hull_P) -> tuple[float, float, float, float] | None:
@@ -127,9 +132,13 @@ def assign_edge_seats(previous: Mapping[str, int], live: Iterable[str],
     """Seats at a rectangle's edges (n = EDGE_SEATS): live seated peers keep theirs; newcomers with a
     known table (outline in its own P) take the free edges that make the shared area largest.
 
-    Ties (equal areas within AREA_TIE) go to the assignment that keeps the peers farthest apart,
-    then to the smallest seats in id order, so every leader computes the same. More newcomers
-    than free edges: the first in id order are seated, the others wait.
+    Among the assignments within AREA_NEAR of the largest area, the one that leaves free edges of
+    both parities wins (a later user can then still sit along or across the tables seated so far:
+    the area with the next table may depend on it), then the larger area, then the one that keeps
+    the peers farthest apart, then the largest seats in id order, so every leader computes the same.
+    The first peer takes seat 3, so that n = 4 is also the highest seat + 1 (what readers older than
+    edge seats took n to be) for as long as it stays. More newcomers than free edges: the first in id
+    order are seated, the others wait.
     """
     live_ids = sorted(set(live))
     seats = {p: int(previous[p]) for p in live_ids if p in previous and 0 <= int(previous[p]) < EDGE_SEATS}
@@ -147,10 +156,12 @@ def assign_edge_seats(previous: Mapping[str, int], live: Iterable[str],
     for choice in itertools.permutations(free, len(waiting)):
         trial = {**seats, **dict(zip(waiting, choice, strict=True))}
         area = shared_area({p: tables[p] for p in trial if p in tables}, trial, EDGE_SEATS)
-        options.append((area, _spread(trial, EDGE_SEATS), tuple(-k for k in choice), trial))
+        # Edges left of both parities keep a later user free to sit along or across the others.
+        left = {k % 2 for k in free if k not in choice}
+        options.append((area, len(left), _spread(trial, EDGE_SEATS), tuple(choice), trial))
     top = max(o[0] for o in options)
-    near = [o for o in options if o[0] >= top * (1 - AREA_TIE) - AREA_TIE]
-    return max(near, key=lambda o: (o[1], o[2]))[3]
+    near = [o for o in options if o[0] >= top * (1 - AREA_NEAR) - AREA_TIE]
+    return max(near, key=lambda o: (o[1], o[0] * (1 + AREA_TIE), o[2], o[3]))[4]
 
 
 def decide_seats(previous: Mapping[str, int], live: Iterable[str], tables: Mapping[str, np.ndarray],

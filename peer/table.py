@@ -14,11 +14,11 @@ kinds of evidence, both kept in the locked plane's frame:
   it is table, so each side of the rectangle lies at least as far out as the hull;
 * the table's boundary in the image: each view the camera gives (every few frames, when it has
   moved) is warped onto the plane into a top-down mosaic (`PlaneMosaic`). What lies on the plane
-  lands on the same cell from every view, so the mosaic's mean is sharp there and its spread over
-  views small; whatever is seen beyond the table's edge (the floor below, a chair) moves with the
-  camera, blurred in the mean, spread wide. The table's edges are long straight lines of the mean
-  (found by a Radon transform of its gradient: the orientation; then one profile per side) with
-  the spread stepping up across them.
+  lands on the same cell from every view, so the mosaic's mean is sharp there; whatever is seen
+  beyond the table's edge (the floor below, a chair) moves with the camera and is blurred. The
+  table's edges are long straight lines of the mean (a Radon transform of its gradient gives the
+  orientation, then one profile per side the line): the innermost straight, sharp line beyond the
+  points on each side, since further out come the slab's lower edge, its side and the floor.
 
 A table whose mosaic shows no straight edges after many views (a round table) keeps the paper's
 frame and hull. Until the estimate has decided either way no hull is given out, so the leader
@@ -61,8 +61,10 @@ class TableConfig:
     min_view_deg: float = 12.0  # nor those seen at a shallower angle to the plane
     view_move: float = 0.01  # a frame is a new view once the camera moved this far ...
     view_turn_deg: float = 2.0  # ... or turned this much since the last view
-    view_every: int = 2  # and at most every this many frames
-    fit_every: int = 4  # refit the rectangle every this many views
+    view_every: int = 3  # and at most every this many frames
+    fit_every: int = 4  # refit the rectangle every this many views (or, slow movers, one view and
+    fit_frames: int = 30  # this many frames after the last fit) ...
+    fit_every_steady: int = 12  # ... or this many once the last fits agree (the table is known; spare the CPU)
     search_every: int = 4  # and look at every orientation every this many fits (else near the frame's)
     min_count: int = 3  # a mosaic cell is evidence once seen in this many views
     reach: float = 1.2  # edges are looked for up to this far beyond the table's points
@@ -77,10 +79,11 @@ class TableConfig:
     edge_straight: float = 0.6  # ... and straight: this fraction of its pieces peak at the same place
     decide_edges: int = 3  # the table is a rectangle once this many of its sides are seen as edges ...
     decide_views: int = 16  # ... or two of them after this many views ...
-    decide_fits: int = 3  # ... and this many fits in a row agree (the rectangle is no longer growing):
+    decide_fits: int = 2  # ... and this many fits in a row agree (the rectangle is no longer growing):
     agree: float = 0.03  # sides within this ...
     agree_deg: float = 2.0  # ... and orientations within this
-    give_up_views: int = 40  # then: a rectangle with two edges seen, else not one (a round table)
+    late_views: int = 40  # after this many views two edges seen are enough, steady or not
+    give_up_views: int = 120  # no two edges after this many: not a rectangle (a round table)
     corners_like: float = 0.15  # nor is a table whose rectangle's corners look much less like it than its sides
     points_fill: float = 0.9  # without images: a rectangle when the hull fills this much of its bounding one
     points_updates: int = 8  # ... decided after this many plane updates with a hull
@@ -174,8 +177,7 @@ class PlaneMosaic:
     """Views of the table plane warped top-down onto a grid in the plane frame M and averaged.
 
     Grid axis 0 is M's x, axis 1 its z; cell (i, j) is centred on x = (i + ½)·cell − extent,
-    z = (j + ½)·cell − extent. Per cell: the sum and the sum of squares of the colour seen (BGR),
-    and how many views saw it.
+    z = (j + ½)·cell − extent. Per cell: the sum of the colours seen (BGR) and how many views saw it.
     """
 
     def __init__(self, T_SM: np.ndarray, cell: float, extent: float, max_range: float, min_view_deg: float) -> None:
@@ -186,7 +188,6 @@ class PlaneMosaic:
         self.min_view = math.radians(min_view_deg)
         self.n = int(round(2 * extent / cell))
         self.sum = np.zeros((self.n, self.n, 3), np.float32)
-        self.sq = np.zeros((self.n, self.n, 3), np.float32)
         self.count = np.zeros((self.n, self.n), np.float32)
         self.views = 0
         self._undistort: tuple[tuple, np.ndarray, np.ndarray] | None = None
@@ -262,22 +263,16 @@ class PlaneMosaic:
         ok = seen & (depth > 1e-3) & ((xs[:, None] - c[0]) ** 2 + (zs[None, :] - c[2]) ** 2 <= radius ** 2)
         if not ok.any():
             return False
-        f = warped.astype(np.float32) * ok[..., None]
         box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]))
-        self.sum[box] += f
-        self.sq[box] += f * f
+        self.sum[box] += warped.astype(np.float32) * ok[..., None]
         self.count[box] += ok
         self.views += 1
         return True
 
-    def mean_spread(self, box: tuple[slice, slice], min_count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(mean colour, spread = RMS over channels of the standard deviation, valid mask) in a box."""
+    def mean(self, box: tuple[slice, slice], min_count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(mean colour, cells seen in at least `min_count` views) in a box of the grid."""
         cnt = self.count[box]
-        valid = cnt >= min_count
-        c = np.maximum(cnt, 1.0)[..., None]
-        mean = self.sum[box] / c
-        var = np.maximum(self.sq[box] / c - mean * mean, 0.0)
-        return mean, np.sqrt(var.mean(axis=-1)), valid
+        return self.sum[box] / np.maximum(cnt, 1.0)[..., None], cnt >= min_count
 
 
 # ---------------------------------------------------------------------------------------------
@@ -377,7 +372,7 @@ def fit_rectangle(hull_M: np.ndarray, mosaic: PlaneMosaic | None, config: TableC
     hi = np.ceil((hull_M.max(axis=0) + cfg.reach + mosaic.extent) / cell).astype(int)
     lo, hi = np.clip(lo, 0, mosaic.n), np.clip(hi, 0, mosaic.n)
     box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]))
-    mean, spread, valid = mosaic.mean_spread(box, cfg.min_count)
+    mean, valid = mosaic.mean(box, cfg.min_count)
     gx, gz, inner = _gradients(mean, valid)
     ii, jj = np.nonzero(inner)
     if len(ii) < 100:
@@ -395,7 +390,6 @@ def fit_rectangle(hull_M: np.ndarray, mosaic: PlaneMosaic | None, config: TableC
     pv = np.column_stack([vx, vz])
     inner_v = inner[vi, vj]
     gv = np.stack([gx[vi, vj], gz[vi, vj]], axis=1)
-    sv = spread[vi, vj]
     like = _table_like(mean[vi, vj], pv, hull_M, cfg)
     best = None
     for angle, _ in options:
@@ -404,7 +398,7 @@ def fit_rectangle(hull_M: np.ndarray, mosaic: PlaneMosaic | None, config: TableC
         for k in range(4):
             n, t = rect.normal(k), rect.normal(k + 1)
             along = hull_M @ t
-            sides.append(_side_edge(pv, gv, sv, inner_v, like, n, t, float(np.max(hull_M @ n)),
+            sides.append(_side_edge(pv, gv, inner_v, like, n, t, float(np.max(hull_M @ n)),
                                     (float(along.min()), float(along.max())), cell, cfg))
         weight = sum(s_["strength"] * s_["cover"] for s_ in sides if s_["edge"] is not None)
         if best is None or weight > best[0]:
@@ -478,10 +472,12 @@ def _table_like(colour: np.ndarray, p: np.ndarray, hull: np.ndarray, cfg: TableC
     return np.all(np.abs(colour - med) <= cfg.like_mads * mad + cfg.like_grey, axis=1)
 
 
-def _side_edge(p, g, spread, inner, like, n, t, rho_hull, span, cell, cfg: TableConfig) -> dict:
-    """The edge of one side: among the lines ⊥ n from just inside the hull out to `reach` beyond it,
-    those along which the mean's gradient across them is coherent over the side's span (`strength`,
-    grey levels per cell) and seen over enough of it (`cover`); see `_pick_edge` for the choice."""
+def _side_edge(p, g, inner, like, n, t, rho_hull, span, cell, cfg: TableConfig) -> dict:
+    """The edge of one side. Candidates: the lines ⊥ n from just inside the hull out to `reach` beyond
+    it along which the mean's gradient across them is coherent over the side's span (`strength`, grey
+    levels per cell), with `cover` (the fraction of the span seen), `sharp` (against the lines 3-5 cells
+    to either side), `straight` (the fraction of its pieces peaking there) and `band_like` (the
+    table-like fraction of the cells between the hull and it); `_pick_edge` chooses."""
     along = p @ t
     rho = p @ n
     origin = rho_hull - cfg.inside_tol - 6 * cell
@@ -494,10 +490,8 @@ def _side_edge(p, g, spread, inner, like, n, t, rho_hull, span, cell, cfg: Table
     w = inner[sel].astype(float)
     proj = g[sel, 0, :] * n[0] + g[sel, 1, :] * n[1]
     coh = np.sqrt(sum(np.bincount(b, weights=proj[:, k] * w, minlength=nb) ** 2 for k in range(3)))
-    energy = np.bincount(b, weights=np.sqrt((proj ** 2).sum(axis=1)) * w, minlength=nb)
     cnt = np.bincount(b, weights=w, minlength=nb)
     seen_n = np.bincount(b, minlength=nb).astype(float)
-    sp = np.bincount(b, weights=spread[sel], minlength=nb)
     liked = np.bincount(b, weights=like[sel].astype(float), minlength=nb)
     span_cells = max((span[1] - span[0]) / cell, 1.0)
     strength = coh / np.maximum(cnt, 1.0)
@@ -541,11 +535,7 @@ def _side_edge(p, g, spread, inner, like, n, t, rho_hull, span, cell, cfg: Table
             "rho": float(centres[i] + shift * cell), "beyond": float(centres[i] + shift * cell - rho_hull),
             "strength": float(strength[i]), "cover": float(cover[i]), "straight": straight(i),
             "sharp": float(strength[i] / max(float(np.mean(side)) if len(side) else 0.0, 1e-6)),
-            "cover_out": float(cnt[i + 2:i + 6].mean() / span_cells) if i + 2 < nb else 0.0,
-            "energy_in": strip(energy, cnt, i - 5, i - 1), "energy_out": strip(energy, cnt, i + 2, i + 6),
-            "band": strip(sp, seen_n, int(np.floor((rho_hull - origin) / cell)), i - 1),
-            "band_like": strip(liked, seen_n, int(np.floor((rho_hull - origin) / cell)), i - 1),
-            "spread_in": strip(sp, seen_n, i - 5, i - 1), "spread_out": strip(sp, seen_n, i + 2, i + 6)})
+            "band_like": strip(liked, seen_n, int(np.floor((rho_hull - origin) / cell)), i - 1)})
     pick = _pick_edge(out["candidates"], cfg)
     if pick is not None:
         out.update(edge=pick["rho"], **{k: v for k, v in pick.items() if k != "rho"})
@@ -684,6 +674,8 @@ class TableEstimator:
         self._last_view: np.ndarray | None = None
         self._frames_since_view = 0
         self._views_at_fit = 0
+        self._frames_at_fit = 0
+        self._frames = 0  # updates since the plane locked
         self._updates_with_hull = 0
         self._recent: list[TableRectangle] = []  # the last fits' rectangles, in the plane frame
         self._event: str | None = None
@@ -725,13 +717,17 @@ class TableEstimator:
             # A new plane (locked, re-locked): what was seen of the old one says nothing about it.
             self._clear()
         self._event = None
+        self._frames += 1
         viewed = False
         if image is not None and K is not None and T_SC is not None:
             viewed = self._add_view(image, K, dist if dist is not None else (0.0,) * 5, T_SC)
         before = (self.shape, None if self._T_SP is None else self._T_SP.copy(), self._hull.copy())
         if len(self.plane.hull) >= 3:
             self._updates_with_hull += 1
-            due = (self.mosaic is not None and viewed and self.mosaic.views - self._views_at_fit >= cfg.fit_every) \
+            every = cfg.fit_every_steady if self._steady() else cfg.fit_every
+            new_views = 0 if self.mosaic is None else self.mosaic.views - self._views_at_fit
+            slow = not self._steady() and self._frames - self._frames_at_fit >= cfg.fit_frames
+            due = (self.mosaic is not None and viewed and (new_views >= every or slow)) \
                 or (self.mosaic is None and (upd.hull_changed or self.shape is None))
             if due or upd.frame_changed:
                 self._fit(np.asarray(camera_center_S, float).reshape(3))
@@ -743,6 +739,11 @@ class TableEstimator:
             frame_changed |= before[1] is None or not np.array_equal(before[1], self._T_SP)
             hull_changed |= not np.array_equal(before[2], self._hull)
         return PlaneUpdate(upd.locked, frame_changed, hull_changed or frame_changed)
+
+    def _steady(self) -> bool:
+        cfg = self.config
+        return self.shape is not None and len(self._recent) == cfg.decide_fits and all(
+            _same_rect(r, self._recent[-1], cfg.agree, cfg.agree_deg) for r in self._recent)
 
     def _add_view(self, image, K, dist, T_SC) -> bool:
         cfg = self.config
@@ -775,6 +776,7 @@ class TableEstimator:
         # The whole range of orientations is searched while the table is new, then every few fits.
         rect_M = fit_rectangle(hull_M, self.mosaic, cfg, self.evidence, prior,
                                search=prior is None or self.fits % cfg.search_every == 1)
+        self._frames_at_fit = self._frames
         if self.mosaic is not None:
             self._views_at_fit = self.mosaic.views
         if rect_M is None:
@@ -792,7 +794,7 @@ class TableEstimator:
             edges = rect.edges_seen >= cfg.decide_edges or (rect.edges_seen >= 2 and views >= cfg.decide_views)
             late = views >= cfg.give_up_views
             cornered = rect.corners_like is None or rect.corners_like >= cfg.corners_like
-            enough = (edges and steady) or (late and rect.edges_seen >= 2)
+            enough = (edges and steady) or (views >= cfg.late_views and rect.edges_seen >= 2)
             is_rect = self.shape == "rectangle" or (cornered and enough)
             # Round: no edges for long, or fit after fit an outline whose corners are not table.
             uncornered = all(r.corners_like is not None and r.corners_like < cfg.corners_like for r in self._recent)
@@ -810,7 +812,9 @@ class TableEstimator:
             self._event = f"the table is a rectangle ({rect.edges_seen} edges seen): its frame is the rectangle's"
             self.shape = "rectangle"
             self._side = None
-        self._take(rect, cam_S)
+        merged = _merge(self.rect, rect, cfg.agree_deg)
+        if merged is not None:
+            self._take(merged, cam_S)
 
     def _take(self, rect: TableRectangle, cam_S: np.ndarray) -> None:
         """Make `rect` the table's unless it is no change (see the module docstring)."""
@@ -849,6 +853,34 @@ class TableEstimator:
                            f"({rect.edges_seen} edges seen)")
         self._T_SP, self._side, self.rect = T_SP, side, rect
         self._hull = _outline(depth, width, cfg.anchor)
+
+
+def _merge(old: TableRectangle | None, new: TableRectangle, turn_deg: float) -> TableRectangle | None:
+    """A fit, with what earlier fits saw: a side this fit did not find as an edge keeps the edge found
+    before (or the points' extent, when they now reach farther), so one fit that misses an edge does
+    not shrink the table. A fit turned more than `turn_deg` from the rectangle in use replaces it only
+    with as many edges seen; else it is ignored (None)."""
+    if old is None:
+        return new
+    d = (new.angle - old.angle + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    if abs(math.degrees(d)) >= turn_deg:
+        return new if new.edges_seen >= old.edges_seen else None
+    dist, seen = [], []
+    for k in range(4):
+        n = new.normal(k)
+        j = int(np.argmax([float(n @ old.normal(i)) for i in range(4)]))
+        e_new = float(new.centre @ n) + new.extent(k)
+        e_old = float(old.centre @ old.normal(j)) + old.extent(j)
+        if new.seen[k] or not old.seen[j]:
+            dist.append(e_new)
+            seen.append(new.seen[k])
+        else:
+            dist.append(max(e_old, e_new))
+            seen.append(True)
+    u, v = new.normal(0), new.normal(1)
+    a, b = (dist[0] + dist[2]) / 2, (dist[1] + dist[3]) / 2
+    centre = u * (dist[0] - dist[2]) / 2 + v * (dist[1] - dist[3]) / 2
+    return dataclasses.replace(new, centre=centre, half=(a, b), seen=tuple(seen))
 
 
 def _same_rect(a: TableRectangle, b: TableRectangle, tol: float, turn_deg: float) -> bool:

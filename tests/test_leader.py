@@ -213,7 +213,8 @@ def test_the_demo_tables_share_their_best_area_with_seats_at_the_edges():
         before = dict(seats)
         seats = assign_edge_seats(seats, joined, {p: tables[p] for p in joined})
         assert {p: seats[p] for p in before} == before  # nobody seated moves
-    assert seats["alice"] == 0 and seats["bob"] == 2  # two users face each other, long edges aligned
+    assert seats["alice"] == 3 and seats["bob"] == 1  # two users face each other, long edges aligned
+    assert max(seats.values()) + 1 == EDGE_SEATS  # the first user's seat 3: n is also the highest index + 1
     assert shared_area(tables, seats, EDGE_SEATS) == pytest.approx(1.0 * 0.8)
     # The paper's 120° shares less of the same (centred, edge-aligned) tables.
     paper = {p: hull_to_shared(t, 2 * math.pi * i / 3) for i, (p, t) in enumerate(sorted(tables.items()))}
@@ -279,11 +280,11 @@ def test_the_leader_seats_a_peer_once_its_table_is_known():
     assert first is not None and first.seats == {} and first.n == 0
     c.set_hull("a", table(0.8, 1.2), theta=0.0)
     s1 = c.leader_seats(1.1)
-    assert s1.seats == {"a": 0} and s1.n == EDGE_SEATS and c.seat_of("b") is None
+    assert s1.seats == {"a": 3} and s1.n == EDGE_SEATS and c.seat_of("b") is None
     # b sent its table before it had a seat (θ = 0); the leader seats it where the area is largest.
     c.set_hull("b", table(1.6, 0.9), theta=0.0)
     s2 = c.leader_seats(1.2)
-    assert s2.epoch > s1.epoch and s2.seats["a"] == 0 and s2.seats["b"] in (1, 3) and s2.n == EDGE_SEATS
+    assert s2.epoch > s1.epoch and s2.seats["a"] == 3 and s2.seats["b"] in (0, 2) and s2.n == EDGE_SEATS
     assert c.theta_of("b", 0.0) == pytest.approx(math.pi / 2 * s2.seats["b"])
     inter = c.leader_intersection(1.3)
     assert inter.area == pytest.approx(0.8 * 1.2)
@@ -292,3 +293,14 @@ def test_the_leader_seats_a_peer_once_its_table_is_known():
     f = Coordination("b")
     f.set_live(["a", "b"])
     assert f.accept_seats(s2) and f.n() == EDGE_SEATS
+
+
+def test_a_tie_leaves_both_kinds_of_edges_for_whoever_comes_next():
+    # carol's square comes first, then alice's table: any edge shares the same with carol, but
+    # across from carol only edges of one kind would be left, and bob could not align with alice.
+    tables = {"alice": table(0.8, 1.2), "bob": table(0.9, 1.6), "carol": table(1.0, 1.0)}
+    seats = assign_edge_seats({}, ["carol"], {"carol": tables["carol"]})
+    seats = assign_edge_seats(seats, ["carol", "alice"], {p: tables[p] for p in ("carol", "alice")})
+    assert (seats["alice"] - seats["carol"]) % 2 == 1
+    seats = assign_edge_seats(seats, ["carol", "alice", "bob"], tables)
+    assert shared_area(tables, seats, EDGE_SEATS) == pytest.approx(1.0 * 0.8)

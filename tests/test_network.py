@@ -206,7 +206,9 @@ def test_survivors_exit_cleanly_and_leader_was_killed(session_run):
 def test_seats_and_intersection_agree_and_match_hulls(session_run):
     seats_msgs, inters = session_run["before_kill"]
     last_seats = [s for _, s in seats_msgs if s.leader == "a"][-1]
-    assert last_seats.seats == {"a": 0, "b": 1, "c": 2} and last_seats.n == 3
+    # Rectangular tables: seats at the table's edges (peer/leader.py), one each.
+    assert sorted(last_seats.seats) == ["a", "b", "c"] and last_seats.n == 4
+    assert len(set(last_seats.seats.values())) == 3
     last_inter = [i for _, i in inters if i.leader == "a"][-1]
     t_kill = session_run["t_kill"]
     # b and c accepted exactly what a published last before it died.
@@ -223,7 +225,7 @@ def test_seats_and_intersection_agree_and_match_hulls(session_run):
     for p in ("b", "c"):
         ev = session_run["peer_stats"][p]["network"]["events"]
         seats = [e for e in ev if e["kind"] == "seats" and t_kill < e["t"] < t_term][-1]
-        assert seats["leader"] == "b" and seats["seats"] == {"b": 1, "c": 2}
+        assert seats["leader"] == "b" and seats["seats"] == {q: last_seats.seats[q] for q in ("b", "c")}
     # The last intersection is the intersection of b's and c's hulls in P'.
     hulls = []
     for p in ("b", "c"):
