@@ -38,10 +38,12 @@ ROOT = Path(__file__).resolve().parents[1]
 TABLE = ("--table-frame", "paper")
 ROOM = "viewtest"
 FRAMES = 45
-# (room, seconds, camera frames/s). a's AR view is streamed: its room is filmed at 5 frames/s, a rate
-# its compositor sustains on a 2-core box (composing one 640x480 frame costs 100-180 ms of CPU there),
-# so that the stream test below tests delivery; how fast the AR view can go is bench_view's question.
-PEERS = {"a": ("room-a", 34.0, 5.0), "b": ("room-b", 24.0, 30.0)}
+# (room, seconds, camera frames/s). a's AR view is streamed: its room is filmed at 2 frames/s, a rate
+# its compositor sustains on the 2-core box even when the whole suite loads it (composing one 640x480
+# frame costs 50-180 ms of CPU there, more than a's own frame, so at 5 frames/s under load the
+# compositor fell behind the peer), so that the stream test below tests delivery; how fast the AR
+# view can go is bench_view's question.
+PEERS = {"a": ("room-a", 34.0, 2.0), "b": ("room-b", 24.0, 30.0)}
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 
