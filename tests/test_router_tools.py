@@ -152,8 +152,9 @@ def test_record_view_and_replay_through_the_router(keys, tmp_path):
         # Live: the viewer's dashboard shows both peers tracking, and their shared area.
         def together():
             s = _state(web)
-            return (all(v == "ok" for v in _shown(web).values()) and len(s["peers"]) == 2
-                    and s["shared_area"] is not None and sorted(s["shared_area"]["members"]) == sorted(PEERS))
+            # (the page's state is "{}" until the view's first snapshot)
+            return (all(v == "ok" for v in _shown(web).values()) and len(s.get("peers", [])) == 2
+                    and s.get("shared_area") is not None and sorted(s["shared_area"]["members"]) == sorted(PEERS))
 
         assert wait_until(together, 40.0, 0.2), (_state(web), {p: q.poll() for p, q in peers.items()})
         time.sleep(2.0)  # a little of the session for the recording
@@ -180,7 +181,8 @@ def test_record_view_and_replay_through_the_router(keys, tmp_path):
 
         def back():
             s = _state(web)
-            fresh = {p["id"] for p in s["peers"] if p["shown"] == "ok" and p["pose"] and p["pose"]["recv"] > t_replay}
+            fresh = {p["id"] for p in s.get("peers", []) if p["shown"] == "ok" and p["pose"]
+                     and p["pose"]["recv"] > t_replay}
             return fresh == set(PEERS)
 
         assert wait_until(back, 30.0, 0.1), _state(web)
