@@ -42,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peer.leader import EDGE_SEATS, assign_seats, compute_intersection, decide_seats, seat_count  # noqa: E402
+from peer.leader import compute_intersection, decide_seats  # noqa: E402
 from peer.node import GroundTruthTracker, SlamTracker, plane_config_for  # noqa: E402
 from peer.session_eval import best_shared_area, load_truth, true_table_frame  # noqa: E402
 from peer.table import TableConfig, TableEstimator  # noqa: E402
@@ -103,10 +103,10 @@ def run_room(path: Path, tracker_name: str) -> dict:
             ms.append((time.perf_counter() - t0) * 1e3)
             if table.locked:
                 tracker.plane_centre_only = False
-            now = None if table.T_SP is None or len(table.hull) < 3 else (table.shape, table.T_SP.tolist(),
+            now = None if table.T_SP is None or len(table.hull) < 3 else (table.table_kind, table.T_SP.tolist(),
                                                                            table.hull.tolist())
             if now != given and now is not None:
-                events.append({"frame": i, "shape": now[0], "T_SP": now[1], "hull": now[2],
+                events.append({"frame": i, "table": now[0], "T_SP": now[1], "hull": now[2],
                                "paper_T_SP": table.plane.T_SP.tolist(), "paper_hull": table.plane.hull.tolist()})
             given = now
     finally:
@@ -173,37 +173,27 @@ def _front(T_SP: np.ndarray, hull: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def session(rooms: list[dict], paths: list[Path], mode: str, frame: str) -> dict:
-    """Three users at these rooms: seats as the leader gives them (in the order their tables were first
-    given out), the shared area at the end against the true tables."""
+    """Three users at these rooms, started together: the leader's seats as it decides them on each
+    table it is given (peer/leader.py, in the order of the rooms' frames), the shared area of the
+    tables as they are at the end, against the true tables."""
     users = [f"u{k}" for k in range(len(rooms))]
-    final, first = {}, []
+    timeline = []
     for u, r in zip(users, rooms, strict=True):
-        ev = r["events"]
-        if not ev:
-            continue
-        if frame == "paper":
-            T, h = np.asarray(ev[-1]["paper_T_SP"]), np.asarray(ev[-1]["paper_hull"])
-            h0 = np.asarray(ev[0]["paper_hull"])
-        else:
-            T, h = np.asarray(ev[-1]["T_SP"]), np.asarray(ev[-1]["hull"])
-            h0 = np.asarray(ev[0]["hull"])
-            if mode == "classroom" and ev[-1]["shape"] == "rectangle":
-                T, h = _front(T, h)
-                h0 = _front(np.asarray(ev[0]["T_SP"]), h0)[1]
-        final[u] = (T, h)
-        first.append((ev[0]["frame"], u, h0))
-    # The leader seats users as their tables arrive (the paper's rule: as they are live, all at once).
-    seats: dict[str, int] = {}
-    if frame == "paper" or mode == "classroom":
-        seats = assign_seats({}, users)
-        n = seat_count(seats)
-    else:
-        known = {}
-        for _, u, h0 in sorted(first):
-            known[u] = h0
-            seats, n = decide_seats(seats, users, known, mode)
-        n = EDGE_SEATS if seats else 0
-    theta = {u: seat_angle(seats.get(u), n, mode) if u in seats else 0.0 for u in users}
+        for ev in r["events"]:
+            if frame == "paper":
+                T, h, kind = np.asarray(ev["paper_T_SP"]), np.asarray(ev["paper_hull"]), "points"
+            else:
+                T, h, kind = np.asarray(ev["T_SP"]), np.asarray(ev["hull"]), ev["table"]
+                if mode == "classroom" and kind == "rectangle":
+                    T, h = _front(T, h)
+            timeline.append((ev["frame"], u, T, h, kind))
+    timeline.sort(key=lambda e: (e[0], e[1]))
+    tables, kinds, final = {}, {}, {}
+    seats, n = decide_seats({}, users, {}, mode, "paper" if frame == "paper" else "edges")
+    for _, u, T, h, kind in timeline:
+        tables[u], kinds[u], final[u] = h, kind, (T, h)
+        seats, n = decide_seats(seats, users, tables, mode, "paper" if frame == "paper" else "edges", kinds)
+    theta = {u: seat_angle(seats[u], n, mode) if u in seats else 0.0 for u in users}
     shared = {u: hull_to_shared(h, theta[u]) for u, (_, h) in final.items()}
     pts, area, members = compute_intersection(shared)
     true_tables, extents = [], []
@@ -220,9 +210,10 @@ def session(rooms: list[dict], paths: list[Path], mode: str, frame: str) -> dict
     best = best_shared_area(extents, mode) if len(extents) == len(users) else {"seated": 0.0, "any": 0.0}
     sizes = [table_size(p) for p in paths]
     smallest = min(a * b for a, b in sizes)
-    return {"rooms": [r["room"] for r in rooms], "members": members, "seats": seats, "area": area,
+    return {"rooms": [r["room"] for r in rooms], "members": members, "seats": seats, "n": n, "area": area,
             "valid": valid, "true_area": true_area, "iou": valid / union if union > 0 else None,
             "best": best["seated"], "best_any": best["any"], "smallest": smallest,
+            "kinds": {u: kinds.get(u) for u in users},
             "of_best": area / best["seated"] if best["seated"] else None,
             "valid_of_best": valid / best["seated"] if best["seated"] else None,
             "of_smallest": area / smallest}
@@ -261,14 +252,17 @@ def main() -> int:
             room["wall_s"] = time.time() - t0
             f.write_text(json.dumps(room))
         ev = room["events"]
-        print(f"{path.name:34s} {room['shape'] or '-':9s} table given out at frame "
-              f"{ev[0]['frame'] if ev else '-'}; table estimator {room['table_ms_median'] or 0:.0f} ms/frame",
-              file=sys.stderr, flush=True)
+        rect = next((e["frame"] for e in ev if e.get("table") == "rectangle"), None)
+        print(f"{path.name:34s} {room['shape'] or '-':9s} table given out at frame {ev[0]['frame'] if ev else '-'}, "
+              f"a rectangle from frame {rect if rect is not None else '-'}; table estimator "
+              f"{room['table_ms_median'] or 0:.0f} ms/frame", file=sys.stderr, flush=True)
         rooms.append(room)
         paths.append(path)
     results = {"tracker": args.tracker, "frames": args.frames, "seeds": args.seeds, "version": version,
                "rooms": [{k: r[k] for k in ("room", "shape", "scaled", "table_ms_median")} |
-                         {"given_at": r["events"][0]["frame"] if r["events"] else None} for r in rooms]}
+                         {"given_at": r["events"][0]["frame"] if r["events"] else None,
+                          "rectangle_at": next((e["frame"] for e in r["events"] if e.get("table") == "rectangle"),
+                                               None)} for r in rooms]}
     m = len(rooms)
     for name, mode, frame in (("collaboration", "collaboration", "edges"), ("classroom", "classroom", "edges"),
                               ("paper", "collaboration", "paper")):

@@ -65,8 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="slam (default) or the rooms' ground truth poses (network and plane only)")
     parser.add_argument("--mode", choices=("collaboration", "classroom"), default="collaboration",
                         help="seats around the table (default) or everyone on one side")
-    parser.add_argument("--table-frame", choices=("edges", "paper"), default="paper",
-                        help="the peers' table frame: the paper's (default) or their table's fitted rectangle")
+    parser.add_argument("--table-frame", choices=("edges", "paper"), default="edges",
+                        help="the peers' table frame: their table's fitted rectangle (default) or the paper's")
     parser.add_argument("--cache", type=Path, default=Path(".cache/coplanar/rooms"),
                         help="where rendered rooms are kept between runs (default .cache/coplanar/rooms)")
     parser.add_argument("--frames", type=int, help="frames per room (default: enough for --seconds at 30 fps)")
@@ -305,7 +305,7 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float, mode: str =
         row = rows[u]
         row["intersection_iou"] = intersection_iou(st, truth_inter, at=at)
         others = {s: (stats[s], evals[s], truths[s]) for s in stats if s != u}
-        row["avatars"] = avatar_errors(st, evals[u], others, skip_s=1.0, until=at, receiver_truth=truths[u])
+        row["avatars"] = avatar_errors(st, evals[u], others, skip_s=1.0, until=at)
         net = st["network"]
         sent = np.asarray([p["t"] for p in st["poses"] if p["t"] <= at], dtype=float)
         row["frame_period_ms"] = float(np.median(np.diff(sent)) * 1e3) if len(sent) > 2 else None

@@ -10,20 +10,21 @@ This module is pure logic (no Zenoh, no clock, no I/O) so that the peer and
 
 Seats (`decide_seats`): a peer keeps its seat index for as long as it is live; nobody seated is
 ever moved to make room for someone else. θ = 360°/n · seat. Two rules pick the newcomers' seats:
-* seats at the edges (collaboration mode, at most four peers, every table known so far a
-  rectangle in its own edge-aligned frame, peer/table.py): n = 4, so the seats are the table's four
-  edges (θ in multiples of 90°), and a newcomer is seated once its table is known, on the free
-  edge (or, several newcomers at once, the free edges) that makes the shared area largest; of
-  those within 3 % of it, the seat that leaves both kinds of edges free for whoever comes next,
-  then the larger area, then the seat farthest from the others (two users face each other), then
-  the largest index (the first user takes seat 3: n is then also the highest index + 1). Its
-  table decides its seat, so until its Hull arrives it has none (nor an avatar: a peer without a
-  table sends no `ok` pose);
+* seats at the edges (collaboration mode, at most four peers, no table known that is not a
+  rectangle in its own edge-aligned frame, peer/table.py — a Hull says what it is in its `table`
+  key; from a peer that does not say, one with four corners on P's axes is a rectangle): n = 4, so
+  the seats are the table's four edges (θ in multiples of 90°). A newcomer is seated once its
+  table is known to be a rectangle (a Hull marked "unknown" waits, its peer unseated at θ = 0),
+  on the free edge (or, several newcomers at once, the free edges) that makes the shared area
+  largest; of those within 3 % of it (15 % while other live users still wait for their tables),
+  the seat that leaves both kinds of edges free for whoever comes next, then the larger area, then
+  the seat farthest from the others (two users face each other), then the largest index (the
+  first user takes seat 3: n is then also the highest index + 1);
 * otherwise (classroom mode, a fifth peer, a table that is not a rectangle, or a leader whose own
   table frame is the paper's, `seating="paper"`) the paper's θ = 360°/N · i (`assign_seats`): a
-  newcomer takes the smallest free index as soon as it is live,
-  and `n` is the highest occupied index + 1, so a hole left by a leaver keeps the others' angles
-  until someone fills it, and n grows only when a joiner finds every place taken.
+  newcomer takes the smallest free index as soon as it is live, and `n` is the highest occupied
+  index + 1, so a hole left by a leaver keeps the others' angles until someone fills it, and n
+  grows only when a joiner finds every place taken.
 A change of rule (a fifth peer joins four, a round table joins) changes n, which turns the seated
 peers as the paper's rule does whenever N changes.
 """
@@ -36,7 +37,7 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 
 from shared.geometry import hull_from_shared, hull_to_shared, intersect_convex, polygon_area, seat_angle
-from shared.protocol import Intersection, Seats
+from shared.protocol import TABLE_KINDS, Intersection, Seats
 
 
 def elect_leader(live: Iterable[str]) -> str | None:
@@ -81,6 +82,7 @@ SEATINGS = ("edges", "paper")
 # rectangle is known to a few percent when its user is seated, and keeping edges of both kinds free
 # for the next user is worth more than that.
 AREA_NEAR = 0.03
+AREA_NEAR_WAITING = 0.15  # the same while other live users still wait for their tables
 AREA_TIE = 1e-9  # m²: rounding
 
 
@@ -103,12 +105,22 @@ def table_rectangle(hull_P) -> tuple[float, float, float, float] | None:
     return float(x0), float(x1), float(z0), float(z1)
 
 
-def seating_rule(mode: str, live: Iterable[str], tables: Mapping[str, np.ndarray], seating: str = "edges") -> str:
-    """"edges" or "paper" (see the module docstring) for these live peers and known tables (in P);
-    a leader told `seating="paper"` (one whose own table frame is the paper's) always uses the paper's."""
+def table_kind(hull_P, said: str | None = None) -> str:
+    """What a table outline (in its own P) is: what its Hull said (`table`: "rectangle", "points",
+    "unknown"), or, from a peer that does not say, "rectangle" when it is one along P's axes, else
+    "points"."""
+    if said in TABLE_KINDS:
+        return said
+    return "rectangle" if table_rectangle(hull_P) is not None else "points"
+
+
+def seating_rule(mode: str, live: Iterable[str], kinds: Mapping[str, str], seating: str = "edges") -> str:
+    """"edges" or "paper" (see the module docstring) for these live peers and the kinds of their known
+    tables; a leader told `seating="paper"` (one whose own table frame is the paper's) always uses the
+    paper's."""
     if seating == "paper" or mode != "collaboration" or len(set(live)) > EDGE_SEATS:
         return "paper"
-    if any(table_rectangle(t) is None for t in tables.values()):
+    if any(k == "points" for k in kinds.values()):
         return "paper"
     return "edges"
 
@@ -132,7 +144,8 @@ def assign_edge_seats(previous: Mapping[str, int], live: Iterable[str],
     """Seats at a rectangle's edges (n = EDGE_SEATS): live seated peers keep theirs; newcomers with a
     known table (outline in its own P) take the free edges that make the shared area largest.
 
-    Among the assignments within AREA_NEAR of the largest area, the one that leaves free edges of
+    Among the assignments within AREA_NEAR of the largest area (AREA_NEAR_WAITING while other live
+    peers still wait for their tables: they will need edges too), the one that leaves free edges of
     both parities wins (a later user can then still sit along or across the tables seated so far:
     the area with the next table may depend on it), then the larger area, then the one that keeps
     the peers farthest apart, then the largest seats in id order, so every leader computes the same.
@@ -160,19 +173,25 @@ def assign_edge_seats(previous: Mapping[str, int], live: Iterable[str],
         left = {k % 2 for k in free if k not in choice}
         options.append((area, len(left), _spread(trial, EDGE_SEATS), tuple(choice), trial))
     top = max(o[0] for o in options)
-    near = [o for o in options if o[0] >= top * (1 - AREA_NEAR) - AREA_TIE]
+    # Users still waiting for their table will need edges too: keep both kinds free at a larger cost.
+    still_waiting = any(p not in seats and p not in waiting for p in live_ids)
+    near = [o for o in options if o[0] >= top * (1 - (AREA_NEAR_WAITING if still_waiting else AREA_NEAR)) - AREA_TIE]
     return max(near, key=lambda o: (o[1], o[0] * (1 + AREA_TIE), o[2], o[3]))[4]
 
 
 def decide_seats(previous: Mapping[str, int], live: Iterable[str], tables: Mapping[str, np.ndarray],
-                 mode: str, seating: str = "edges") -> tuple[dict[str, int], int]:
+                 mode: str, seating: str = "edges", kinds: Mapping[str, str | None] | None = None,
+                 ) -> tuple[dict[str, int], int]:
     """(seats, n) for the live peers given the seats before and the tables known (outlines in each
-    peer's own P): the rule of the module docstring."""
+    peer's own P, and what their Hulls said they are, `kinds`): the rule of the module docstring.
+    A table still "unknown" waits for a seat at the edges; only rectangles take one."""
     live = sorted(set(live))
-    if seating_rule(mode, live, tables, seating) == "paper":
+    kind = {p: table_kind(t, (kinds or {}).get(p)) for p, t in tables.items()}
+    if seating_rule(mode, live, kind, seating) == "paper":
         seats = assign_seats(previous, live)
         return seats, seat_count(seats)
-    seats = assign_edge_seats(previous, live, tables)
+    rectangles = {p: t for p, t in tables.items() if kind[p] == "rectangle"}
+    seats = assign_edge_seats(previous, live, rectangles)
     return seats, EDGE_SEATS if seats else 0
 
 
@@ -229,6 +248,7 @@ class Coordination:
         # message; θ and seq None when unknown)
         self.hulls: dict[str, tuple[np.ndarray, float | None, int | None]] = {}
         self.unscaled: set[str] = set()  # peers whose hull is in SLAM units, not metres
+        self.table_kinds: dict[str, str | None] = {}  # what each peer's Hull said its outline is (or None)
         # The newest Seats/Intersection of every sender, also those not (yet) our leader: a new
         # leader's first message can arrive before the DELETE of the old leader's token does.
         self._pending_seats: dict[str, Seats] = {}
@@ -316,14 +336,17 @@ class Coordination:
         """A peer left: its hull no longer counts (its seat is freed by the next leader_seats)."""
         if self.hulls.pop(peer, None) is not None:
             self._hulls_changed = True
+        self.table_kinds.pop(peer, None)
         self.unscaled.discard(peer)
         self._pending_seats.pop(peer, None)
         self._pending_inter.pop(peer, None)
 
     def set_hull(self, peer: str, pts_shared, theta: float | None = None, scaled: bool = True,
-                 seq: int | None = None) -> None:
-        """A peer's hull in P' as sent, with the θ it was rotated by (protocol v2) and its Hull seq, if known."""
+                 seq: int | None = None, table: str | None = None) -> None:
+        """A peer's hull in P' as sent, with the θ it was rotated by (protocol v2), its Hull seq and what
+        the Hull said the outline is (`table`), if known."""
         self.hulls[peer] = (np.asarray(pts_shared, dtype=float).reshape(-1, 2), theta, seq)
+        self.table_kinds[peer] = table
         (self.unscaled.discard if scaled else self.unscaled.add)(peer)
         self._hulls_changed = True
         self._tables_changed = True
@@ -374,7 +397,9 @@ class Coordination:
         if not self.is_leader or not (self._live_changed or self._tables_changed):
             return None
         self._live_changed = self._tables_changed = False
-        seats, n = decide_seats(self.seats, self.live, self.tables(), self.mode, self.seating)
+        tables = self.tables()
+        seats, n = decide_seats(self.seats, self.live, tables, self.mode, self.seating,
+                                {p: self.table_kinds.get(p) for p in tables})
         held_by_us = self.seats_epoch is not None and self.seats_epoch[0] == self.self_id
         if held_by_us and seats == self.seats and n == self.n():
             return None

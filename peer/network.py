@@ -128,6 +128,7 @@ class LocalState:
     scale: float | None
     reason: str | None = None
     detail: str | None = None
+    table: str | None = None  # what hull_xz is (Hull.table: "rectangle", "points", "unknown")
 
     def __post_init__(self) -> None:
         if self.reason is not None:
@@ -506,7 +507,8 @@ class CoordinationLoop(threading.Thread):
             # A hull may arrive (history) before its sender's liveliness token; the leader only
             # intersects the hulls of live peers, so keep it either way.
             if msg.peer != self.peer_id:
-                self.coord.set_hull(msg.peer, np.asarray(msg.pts, dtype=float), msg.theta, msg.scaled, msg.seq)
+                self.coord.set_hull(msg.peer, np.asarray(msg.pts, dtype=float), msg.theta, msg.scaled, msg.seq,
+                                    table=msg.table)
                 self.stats.events.append({"t": t_recv, "kind": "hull", "peer": msg.peer, "seq": msg.seq})
         elif isinstance(msg, Seats):
             if self.coord.accept_seats(msg):
@@ -708,9 +710,9 @@ class CoordinationLoop(threading.Thread):
         self._hull_seq += 1
         hull = Hull(peer=self.peer_id, seq=self._hull_seq, t=now, pts=tuple((float(x), float(z)) for x, z in pts),
                     inliers=int(local.hull_inliers), rms=float(local.hull_rms), scaled=bool(local.scaled),
-                    theta=float(theta))
+                    theta=float(theta), table=local.table)
         self.net.put_hull(hull)
-        self.coord.set_hull(self.peer_id, pts, theta, bool(local.scaled), hull.seq)
+        self.coord.set_hull(self.peer_id, pts, theta, bool(local.scaled), hull.seq, table=local.table)
         self._published_hull = key
         self.stats.hulls_published += 1
 

@@ -410,7 +410,7 @@ class PeerProcess:
                     T_SP=None if T_SP is None else T_SP.copy(), hull_xz=self.plane.hull.copy(),
                     hull_inliers=self.plane.inliers, hull_rms=self.plane.rms, hull_version=self.hull_version,
                     state=state, fps=fps, scaled=bool(self.tracker.scaled), scale=self.tracker.scale,
-                    reason=reason, detail=detail[:200])
+                    reason=reason, detail=detail[:200], table=self.plane.table_kind)
                 coord.set_local(self._local)
                 sf = coord.shared_frame
                 seq += 1
@@ -599,12 +599,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
     parser.add_argument("--mode", choices=("classroom", "collaboration"), default="collaboration",
                         help="classroom: everyone on one side; collaboration: seats around the table (default)")
-    # paper stays the default until edges is measured end to end: with edges, no hull is given out
-    # until the rectangle is decided, and on the test rooms that took 20 s and more (CI: the network,
-    # demo and marker-peer tests saw no hull).
-    parser.add_argument("--table-frame", choices=("edges", "paper"), default="paper",
-                        help="paper: origin at the plane's centroid, x toward the camera (default); edges: the "
-                             "table frame of the table's fitted rectangle (issue 14, not yet measured end to end)")
+    parser.add_argument("--table-frame", choices=("edges", "paper"), default="edges",
+                        help="edges: the table frame of the table's fitted rectangle (default); paper: origin at "
+                             "the plane's centroid, x toward the camera")
     add_view_arguments(parser)
     add_zenoh_arguments(parser)
 

@@ -129,6 +129,7 @@ class PeerEval:
     T_WP_true: np.ndarray | None
     true_table_xz: np.ndarray  # true table in this peer's estimated table frame (x, z)
     theta: float
+    truth: RoomTruth | None = None  # its room's truth (for the frames it had before `T_WP_est`)
 
 
 def state_at(stats: dict, at: float | None) -> tuple[list | None, float]:
@@ -158,7 +159,7 @@ def evaluate_peer(stats: dict, truth: RoomTruth, at: float | None = None) -> tup
            "fps": stats.get("fps"), "scaled": stats["scaled"], "scale": stats["scale"]}
     al = alignment(stats, truth)
     T_SP, theta = state_at(stats, at)
-    ev = PeerEval(stats["id"], None, 1.0, None, None, np.zeros((0, 2)), theta)
+    ev = PeerEval(stats["id"], None, 1.0, None, None, np.zeros((0, 2)), theta, truth)
     if al is None or T_SP is None:
         return ev, row
     A, s = al
@@ -224,15 +225,14 @@ def _true_frame_at(stats: dict, ev: PeerEval, truth: RoomTruth, t: float, cache:
 
 
 def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, PeerEval, RoomTruth]],
-                  skip_s: float = 0.0, until: float | None = None, receiver_truth: RoomTruth | None = None) -> dict:
+                  skip_s: float = 0.0, until: float | None = None) -> dict:
     """Position (cm) and rotation (°) error of every avatar `receiver` computed, per sender.
 
     Truth (in the receiver's world): T_WPr_true · R_y(θr)⁻¹ · R_y(θs) · T_WPs_true⁻¹ · T_WCs(true),
     with the θs the receiver used for that pose (its own, and the one its seats give the
     sender, into which it re-expressed the pose) and the table frames each had then (the sender's
-    when it sent the pose, the receiver's when it computed the avatar; with `receiver_truth` the
-    receiver's history is followed too, else its frame of `rev`); the estimate is the avatar mapped
-    to the receiver's world through its alignment. Avatars in the first `skip_s` seconds after the
+    when it sent the pose, the receiver's when it computed the avatar); the estimate is the avatar
+    mapped to the receiver's world through its alignment. Avatars in the first `skip_s` seconds after the
     receiver's session opened are skipped (seats still settling), and any after `until`.
     """
     out: dict[str, dict] = {}
@@ -256,8 +256,7 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
             if gt is None:
                 continue
             T_s = _true_frame_at(sstats, sev, struth, sent["t"], scache)
-            T_r = rev.T_WP_true if receiver_truth is None else \
-                _true_frame_at(receiver, rev, receiver_truth, av["t_recv"], rcache)
+            T_r = rev.T_WP_true if rev.truth is None else _true_frame_at(receiver, rev, rev.truth, av["t_recv"], rcache)
             if T_s is None or T_r is None:
                 continue
             # The receiver re-expresses a pose in the P' of its current seats (protocol v2).

@@ -20,9 +20,12 @@ kinds of evidence, both kept in the locked plane's frame:
   orientation, then one profile per side the line): the innermost straight, sharp line beyond the
   points on each side, since further out come the slab's lower edge, its side and the floor.
 
-A table whose mosaic shows no straight edges after many views (a round table) keeps the paper's
-frame and hull. Until the estimate has decided either way no hull is given out, so the leader
-never seats a user on a table it has half seen; the poses meanwhile are in the paper's frame.
+A table is a rectangle once two fits in a row agree with three of its edges seen (or two, after
+`late_views` views), and, so that nobody waits long for a seat, after `decide_frames` frames on
+the plane in any case. It is not (a round table: it keeps the paper's frame and hull) when, before
+that, fit after fit its rectangle's corners, where two edges meet, do not look like table top. Until the
+first decision its Hull is the points' hull in the paper's frame, marked "unknown" (`table_kind`),
+and the leader does not seat a user on a table it has only glimpsed.
 
 Stability: a re-estimate that moves the frame's origin by less than `move` (5 mm) and turns it by
 less than `turn` (1°) is no change: the frame stays, only the rectangle's size is updated. A change
@@ -83,7 +86,7 @@ class TableConfig:
     agree: float = 0.03  # sides within this ...
     agree_deg: float = 2.0  # ... and orientations within this
     late_views: int = 40  # after this many views two edges seen are enough, steady or not
-    give_up_views: int = 120  # no two edges after this many: not a rectangle (a round table)
+    decide_frames: int = 60  # and after this many frames on the plane it is a rectangle anyway
     corners_like: float = 0.15  # nor is a table whose rectangle's corners look much less like it than its sides
     points_fill: float = 0.9  # without images: a rectangle when the hull fills this much of its bounding one
     points_updates: int = 8  # ... decided after this many plane updates with a hull
@@ -428,14 +431,25 @@ def fit_rectangle(hull_M: np.ndarray, mosaic: PlaneMosaic | None, config: TableC
 
 
 def _corners_like(rect: TableRectangle, p: np.ndarray, like: np.ndarray) -> float | None:
-    """The table-like fraction of the cells seen in the rectangle's corners over that near its sides'
-    middles: about 1 for a rectangular table, near 0 for the square around a round one (its corners
-    are floor). None when too little of either was seen."""
+    """The table-like fraction of the cells seen in the rectangle's corners between two edges it
+    found, over that near those edges' middles: about 1 for a rectangular table, near 0 for the
+    square around a round one (its corners are floor). None when too little of either was seen (a
+    corner next to a side that is only the points' extent says nothing: the points may not reach it).
+    """
     q = p - rect.centre
-    s = np.abs(q @ rect.normal(0)) / rect.half[0]
-    t = np.abs(q @ rect.normal(1)) / rect.half[1]
-    corner = (s > 0.8) & (s < 0.97) & (t > 0.8) & (t < 0.97)
-    middle = ((s > 0.8) & (s < 0.97) & (t < 0.4)) | ((t > 0.8) & (t < 0.97) & (s < 0.4))
+    s = (q @ rect.normal(0)) / rect.half[0]
+    t = (q @ rect.normal(1)) / rect.half[1]
+    corner = np.zeros(len(p), bool)
+    middle = np.zeros(len(p), bool)
+    band = lambda x: (x > 0.8) & (x < 0.97)  # noqa: E731
+    for k in range(4):
+        if not (rect.seen[k] and rect.seen[(k + 1) % 4]):
+            continue
+        # Side k's outward coordinate and side k+1's: s for 0 and 2, t for 1 and 3 (signs by side).
+        a = (s, t, -s, -t)[k]
+        b = (s, t, -s, -t)[(k + 1) % 4]
+        corner |= band(a) & band(b)
+        middle |= (band(a) & (np.abs(b) < 0.4)) | (band(b) & (np.abs(a) < 0.4))
     if np.count_nonzero(corner) < CORNER_CELLS or np.count_nonzero(middle) < CORNER_CELLS:
         return None
     m = float(np.mean(like[middle]))
@@ -606,8 +620,8 @@ class TableEstimator:
 
     `T_SP` and `hull` are the table frame and outline of the configured kind: with `frame="paper"`
     the plane estimator's own; with `frame="edges"` the rectangle's frame and the rectangle itself
-    once the table is known to be one, the plane estimator's frame and hull once it is known not to
-    be (a round table), and the plane estimator's frame without a hull while that is undecided.
+    once the table is known to be one, else (a round table, or not decided yet) the plane
+    estimator's frame and hull; `table_kind` says which.
     `update` takes what `PlaneEstimator.update` takes and, for the table's boundary in the image,
     the frame (`image`, with `K` and `dist`) whose camera pose `T_SC` it was tracked at.
     """
@@ -627,11 +641,20 @@ class TableEstimator:
 
     @property
     def hull(self) -> np.ndarray:
-        if self.config.frame == "paper" or self.shape == "round":
+        if self.config.frame == "paper" or self.shape != "rectangle":
             return self.plane.hull
-        if self.shape == "rectangle":
-            return self._hull
-        return np.zeros((0, 2))
+        return self._hull
+
+    @property
+    def table_kind(self) -> str | None:
+        """What `hull` is, for the Hull message's `table` (PROTOCOL.md): "rectangle" (the rectangle, in
+        its frame), "points" (the points' hull in the paper's frame: a round table, or the paper's frame
+        for everyone) or "unknown" (the points' hull while it is not decided yet); None before a plane."""
+        if not self.plane.locked:
+            return None
+        if self.config.frame == "paper" or self.shape == "round":
+            return "points"
+        return "rectangle" if self.shape == "rectangle" else "unknown"
 
     @property
     def locked(self) -> bool:
@@ -727,12 +750,14 @@ class TableEstimator:
             every = cfg.fit_every_steady if self._steady() else cfg.fit_every
             new_views = 0 if self.mosaic is None else self.mosaic.views - self._views_at_fit
             slow = not self._steady() and self._frames - self._frames_at_fit >= cfg.fit_frames
-            due = (self.mosaic is not None and viewed and (new_views >= every or slow)) \
+            overdue = self.shape is None and self._frames >= cfg.decide_frames and \
+                self._frames - self._frames_at_fit >= cfg.fit_every
+            due = overdue or (self.mosaic is not None and viewed and (new_views >= every or slow)) \
                 or (self.mosaic is None and (upd.hull_changed or self.shape is None))
             if due or upd.frame_changed:
                 self._fit(np.asarray(camera_center_S, float).reshape(3))
         frame_changed = upd.frame_changed and self.shape != "rectangle"
-        hull_changed = upd.hull_changed and self.shape == "round"
+        hull_changed = upd.hull_changed and self.shape != "rectangle"
         if self.shape != before[0]:
             frame_changed = hull_changed = True
         elif self.shape == "rectangle":
@@ -792,21 +817,29 @@ class TableEstimator:
             steady = len(self._recent) == cfg.decide_fits and all(
                 _same_rect(r, rect, cfg.agree, cfg.agree_deg) for r in self._recent)
             edges = rect.edges_seen >= cfg.decide_edges or (rect.edges_seen >= 2 and views >= cfg.decide_views)
-            late = views >= cfg.give_up_views
             cornered = rect.corners_like is None or rect.corners_like >= cfg.corners_like
-            enough = (edges and steady) or (views >= cfg.late_views and rect.edges_seen >= 2)
-            is_rect = self.shape == "rectangle" or (cornered and enough)
-            # Round: no edges for long, or fit after fit an outline whose corners are not table.
-            uncornered = all(r.corners_like is not None and r.corners_like < cfg.corners_like for r in self._recent)
-            decided = is_rect or late or (len(self._recent) == cfg.decide_fits and uncornered)
+            uncornered = len(self._recent) == cfg.decide_fits and all(
+                r.corners_like is not None and r.corners_like < cfg.corners_like for r in self._recent)
+            if self.shape == "rectangle":
+                # Its users are seated by it: it stays one (corners that do not look like table top
+                # then say a side is too far out, and later fits move it).
+                is_rect, decided = True, True
+            elif uncornered:
+                is_rect, decided = False, True
+            else:
+                # Evidence, or else the deadline: most tables are rectangles, and a user must not wait
+                # long for the shared area; a round one is told by its corners later.
+                is_rect = cornered and ((edges and steady) or (views >= cfg.late_views and rect.edges_seen >= 2)
+                                        or self._frames >= cfg.decide_frames)
+                decided = is_rect
         if self.shape is None and not decided:
             return
         if not is_rect:
-            if self.shape is None:
+            if self.shape != "round":
                 self.shape = "round"
-                why = "its outline has no corners" if rect.corners_like is not None and \
-                    rect.corners_like < cfg.corners_like else f"no straight edges in {views} views"
-                self._event = f"{why}: not a rectangle, so the table frame stays the paper's (a round table)"
+                why = "its outline has no corners" if uncornered else "it is not a rectangle"
+                self._event = f"{why}: the table frame is the paper's (a round table)"
+                self.rect, self._T_SP, self._hull, self._side, self._pending = None, None, np.zeros((0, 2)), None, None
             return
         if self.shape != "rectangle":
             self._event = f"the table is a rectangle ({rect.edges_seen} edges seen): its frame is the rectangle's"

@@ -43,6 +43,7 @@ from peer.leader import (
     compute_intersection,
     elect_leader,
     seat_count,
+    table_kind,
 )
 from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
 from shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, decode_for_key, parse_key
@@ -136,6 +137,7 @@ def check_recording(recording: Recording) -> OfflineReport:
     modes: dict[str, str] = {}  # per peer, from its Poses: classroom peers are never rotated
     upcoming = _hulls_by_log_time(recording)
     by_seq = _hulls_by_seq(upcoming)
+    seats_log = _seats_by_log_time(recording)
     gone_at: dict[str, int] = {}  # log time of each peer's last leave
     for msg in recording.messages():
         if msg.kind == KIND_LIVELINESS:
@@ -180,12 +182,16 @@ def check_recording(recording: Recording) -> OfflineReport:
             seats_by_leader[decoded.leader] = dict(decoded.seats)
             n_by_leader[decoded.leader] = n_before = int(decoded.n)
         elif isinstance(decoded, Intersection):
-            leader_seats = seats_by_leader.get(decoded.leader, seats_before or {})
-            leader_n = n_by_leader.get(decoded.leader, n_before)
-            in_frame = functools.partial(_in_current_frame, seats=leader_seats, mode=modes.get(decoded.leader),
-                                         n=leader_n)
+            # The leader's seats: its last recorded Seats, or one it published just after (the two go
+            # out on their own publishers in the same tick, so the recorder may log them either way).
+            frames = [(seats_by_leader.get(decoded.leader, seats_before or {}),
+                       n_by_leader.get(decoded.leader, n_before))]
+            frames += _seats_within(seats_log.get(decoded.leader), msg.log_time_ns, HULL_LOOKAHEAD_NS)
+            in_frames = [functools.partial(_in_current_frame, seats=st, mode=modes.get(decoded.leader), n=n)
+                         for st, n in frames]
+            named = _named_hulls(decoded, upcoming, by_seq, msg.log_time_ns) if decoded.hull_seqs is not None else None
+            in_frame = _frame_that_reproduces(decoded, in_frames, named, upcoming, hulls)
             if decoded.hull_seqs is not None:
-                named = _named_hulls(decoded, upcoming, by_seq, msg.log_time_ns)
                 if all(named.values()):
                     _check_named_intersection(report, decoded, live if saw_liveliness else None, gone_at,
                                               msg.log_time_ns, in_frame, named, upcoming)
@@ -250,13 +256,16 @@ def _edge_seats_reproduced(msg: Seats, previous: dict[str, int], tables: dict[st
 
 
 def _table_candidates(seen: list[Hull], logged: tuple[list[int], list[Hull]] | None, t_ns: int) -> list[np.ndarray]:
-    """The outlines (in the peer's own P) the leader may have held for a peer at `t_ns`: its newest
+    """The rectangles (in the peer's own P) the leader may have held for a peer at `t_ns`: its newest
     recorded hulls before, then those logged just after (a race of two links)."""
     later = _logged_within(logged, t_ns, HULL_LOOKAHEAD_NS, seen) if logged is not None else []
     out = []
     for h in list(reversed(seen)) + later:
         pts = np.asarray(h.pts, dtype=float)
-        out.append(pts if h.theta is None else hull_from_shared(pts, h.theta))
+        pts = pts if h.theta is None else hull_from_shared(pts, h.theta)
+        # Only a rectangle takes a seat at the edges (peer/leader.py decide_seats).
+        if table_kind(pts, h.table) == "rectangle":
+            out.append(pts)
     return out
 
 
@@ -295,6 +304,55 @@ def _hulls_by_log_time(recording: Recording) -> dict[str, tuple[list[int], list[
         times.append(msg.log_time_ns)
         kept.append(hull)
     return out
+
+
+def _seats_by_log_time(recording: Recording) -> dict[str, tuple[list[int], list[tuple[dict, int]]]]:
+    """Every decodable Seats of the recording per leader: (log times, (seats, n)), in log order."""
+    out: dict[str, tuple[list[int], list[tuple[dict, int]]]] = {}
+    for msg in recording.messages():
+        if msg.kind != KIND_PUBLICATION:
+            continue
+        try:
+            if parse_key(msg.topic).topic != "seats":
+                continue
+            seats = decode_for_key(msg.topic, msg.data)
+        except ProtocolError:
+            continue
+        times, kept = out.setdefault(seats.leader, ([], []))
+        times.append(msg.log_time_ns)
+        kept.append((dict(seats.seats), int(seats.n)))
+    return out
+
+
+def _seats_within(logged, t_ns: int, window_ns: int) -> list[tuple[dict, int]]:
+    """A leader's Seats logged in (t_ns, t_ns + window_ns]."""
+    if logged is None:
+        return []
+    times, kept = logged
+    return kept[bisect.bisect_right(times, t_ns):bisect.bisect_right(times, t_ns + window_ns)]
+
+
+def _frame_that_reproduces(msg: Intersection, in_frames: list, named: dict[str, list[int]] | None,
+                           logged: dict[str, tuple[list[int], list[Hull]]], hulls: dict[str, list[Hull]]):
+    """Of the leader's possible seats (as `in_frame` functions), the first under which the members'
+    named (else newest) hulls give the recorded polygon; the first when none does (the check then
+    reports the difference)."""
+    if len(in_frames) == 1:
+        return in_frames[0]
+    for in_frame in in_frames:
+        polygons = {}
+        for m in msg.members:
+            if named and named.get(m):
+                polygons[m] = in_frame(logged[m][1][named[m][0]])
+            elif hulls.get(m):
+                polygons[m] = in_frame(hulls[m][-1])
+            else:
+                break
+        else:
+            pts, area, _ = compute_intersection(polygons)
+            if _same(pts, area, msg):
+                return in_frame
+    return in_frames[0]
 
 
 def _logged_within(logged: tuple[list[int], list[Hull]], t_ns: int, window_ns: int, seen: list[Hull]) -> list[Hull]:

@@ -285,6 +285,11 @@ MAX_STAGES = 16
 STAGE_PATTERN = "^[a-z_]{1,32}$"
 _STAGE_RE = re.compile(STAGE_PATTERN)
 
+# Hull.table (optional): what the outline is (PROTOCOL.md, "Frames and units"): the table's fitted
+# rectangle in its edge-aligned P; the hull of its points in the paper's P, final (a table that is no
+# rectangle, or a peer with the paper's frame); or the hull of its points while the peer has not told yet.
+TABLE_KINDS = ("rectangle", "points", "unknown")
+
 # Size limits per message type (bytes on the wire). A Pose is ~150 bytes; a 4096-point
 # polygon ~80 KiB; a 640x480 f16 depth map 600 KiB and a 4K PNG request a few MiB.
 MESSAGES: dict[str, MessageSpec] = {spec.name: spec for spec in (
@@ -298,6 +303,7 @@ MESSAGES: dict[str, MessageSpec] = {spec.name: spec for spec in (
     MessageSpec("Hull", 128 * 1024, (
         _V, Field("peer", _ID), Field("seq", _UINT), Field("t", _NUM), Field("pts", _POLY, budget=128 * 1024),
         Field("inliers", _UINT), Field("rms", _NUM), Field("scaled", _BOOL), Field("theta", _NUM),
+        Field("table", {"enum": list(TABLE_KINDS)}, optional=True),
     )),
     MessageSpec("Status", 1024, (
         _V, Field("peer", _ID), Field("t", _NUM), Field("state", _STATE), Field("fps", _NUM),
@@ -544,12 +550,13 @@ class Hull:
     rms: float
     scaled: bool
     theta: float = 0.0  # radians: the seat rotation that took the table-frame hull into P'
+    table: str | None = None  # optional: "rectangle", "points" or "unknown" (TABLE_KINDS); None: not said
 
     def encode(self) -> bytes:
         return encode_fields(MESSAGES[self.TYPE], {
             "peer": self.peer, "seq": int(self.seq), "t": float(self.t),
             "pts": [_fl(p) for p in self.pts], "inliers": int(self.inliers), "rms": float(self.rms),
-            "scaled": bool(self.scaled), "theta": float(self.theta),
+            "scaled": bool(self.scaled), "theta": float(self.theta), "table": self.table,
         })
 
     @classmethod
@@ -564,6 +571,7 @@ class Hull:
             rms=_float(m, "rms", 0.0),
             scaled=_bool(m, "scaled"),
             theta=_float(m, "theta", -MAX_THETA, MAX_THETA),
+            table=_enum(m, "table", TABLE_KINDS) if m.get("table") is not None else None,
         )
 
 

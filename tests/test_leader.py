@@ -304,3 +304,21 @@ def test_a_tie_leaves_both_kinds_of_edges_for_whoever_comes_next():
     assert (seats["alice"] - seats["carol"]) % 2 == 1
     seats = assign_edge_seats(seats, ["carol", "alice", "bob"], tables)
     assert shared_area(tables, seats, EDGE_SEATS) == pytest.approx(1.0 * 0.8)
+
+
+def test_a_table_still_unknown_waits_and_points_mean_the_papers_rule():
+    c = Coordination("a")
+    c.set_live(["a", "b"])
+    c.set_hull("a", table(0.8, 1.2), theta=0.0, table="rectangle")
+    blob = np.array([[0.0, 0.0], [0.5, -0.1], [0.6, 0.4], [0.1, 0.5], [-0.2, 0.3]])
+    c.set_hull("b", blob, theta=0.0, table="unknown")  # b's peer has not told its table yet
+    s = c.leader_seats(1.0)
+    assert s.seats == {"a": 3} and s.n == EDGE_SEATS
+    c.set_hull("b", table(0.9, 1.6), theta=0.0, table="rectangle")
+    s = c.leader_seats(1.1)
+    assert s.seats == {"a": 3, "b": 1} and s.n == EDGE_SEATS
+    # A table that is not a rectangle (said, or, from a peer that does not say, seen) seats by the paper.
+    assert decide_seats({}, ["a", "b"], {"a": table(1, 1), "b": blob}, "collaboration",
+                        kinds={"a": "rectangle", "b": "points"}) == ({"a": 0, "b": 1}, 2)
+    assert decide_seats({}, ["a", "b"], {"a": table(1, 1), "b": blob}, "collaboration")[1] == 2
+    assert decide_seats({}, ["a", "b"], {"a": table(1, 1), "b": table(1, 2)}, "collaboration")[1] == EDGE_SEATS

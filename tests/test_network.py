@@ -165,6 +165,9 @@ def session_run(tmp_path_factory):
         procs["c"] = _start_peer("c", rooms["c"], ports["c"], [ports["a"], ports["b"]], info["stats"]["c"])
         obs.wait(lambda o: any(i.leader == "a" and set(i.members) == set(PEERS) for _, i in o.inters), 60,
                  "an intersection of all three tables")
+        # With seats at the edges a peer is seated once its table is known to be a rectangle.
+        obs.wait(lambda o: any(s.leader == "a" and set(s.seats) == set(PEERS) for _, s in o.seats), 60,
+                 "seats for all three")
         time.sleep(3.0)  # poses and avatars flow between all three
         with obs.lock:
             info["before_kill"] = (list(obs.seats), list(obs.inters))

@@ -242,6 +242,7 @@ FULL = {
     **GOLDEN,
     "Seats": GOLDEN["Seats"],
     "Intersection": dataclasses.replace(GOLDEN["Intersection"], hull_seqs=(3, 4)),
+    "Hull": dataclasses.replace(GOLDEN["Hull"], table="rectangle"),
 }
 
 

@@ -92,11 +92,11 @@ def test_a_round_table_keeps_the_papers_frame():
     rng = np.random.default_rng(4)
     scene = Scene(size=(1.0, 1.0), round_table=True, seed=4)
     est = run(scene, seated_views(scene, n=48), rng)
-    assert est.shape == "round"
+    assert est.shape == "round" and est.table_kind == "points"
     assert np.array_equal(est.T_SP, est.plane.T_SP) and np.array_equal(est.hull, est.plane.hull)
 
 
-def test_no_hull_is_given_out_until_the_table_is_known_to_be_a_rectangle_or_not():
+def test_until_it_is_known_to_be_a_rectangle_the_table_is_its_points_in_the_papers_frame():
     rng = np.random.default_rng(5)
     scene = Scene(seed=5)
     views = seated_views(scene)
@@ -105,12 +105,12 @@ def test_no_hull_is_given_out_until_the_table_is_known_to_be_a_rectangle_or_not(
     for k, T in enumerate(views):
         est.update(scene.points(T, rng), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
         if est.shape is None:
-            assert len(est.hull) == 0
+            assert est.table_kind == ("unknown" if est.locked else None)
             if est.locked:
-                assert np.array_equal(est.T_SP, est.plane.T_SP)
+                assert np.array_equal(est.T_SP, est.plane.T_SP) and np.array_equal(est.hull, est.plane.hull)
         elif decided_at is None:
             decided_at = k
-    assert decided_at is not None and len(est.hull) == 4
+    assert decided_at is not None and len(est.hull) == 4 and est.table_kind == "rectangle"
 
 
 def test_a_re_estimate_that_barely_moves_the_frame_is_no_change():
@@ -182,7 +182,7 @@ def test_the_paper_frame_is_the_plane_estimators():
     rng = np.random.default_rng(11)
     scene = Scene(seed=11)
     est = run(scene, seated_views(scene, n=12), rng, config=TableConfig(frame="paper"))
-    assert est.shape is None and est.mosaic is None
+    assert est.shape is None and est.mosaic is None and est.table_kind == "points"
     assert np.array_equal(est.T_SP, est.plane.T_SP) and np.array_equal(est.hull, est.plane.hull)
 
 
