@@ -397,10 +397,20 @@ def main() -> int:
           "<= 100 ms behind the frame")
     out = ROOT / "bench" / "results" / "bench_view.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"medians": medians, "runs": runs, "rate_hz": RATE_HZ, "seconds": args.seconds,
-                               "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
-                               "cpus": os.cpu_count(),
-                               "note": "shared machine: other engineers' jobs ran on the same 2 cores"}, indent=2))
+    result = {"medians": medians, "runs": runs, "rate_hz": RATE_HZ, "seconds": args.seconds,
+              "loadavg_before": load_before, "loadavg_after": os.getloadavg(), "cpus": os.cpu_count(),
+              "note": "shared machine: other engineers' jobs ran on the same 2 cores"}
+    if not args.peers and out.exists():
+        # An AR-only run keeps the dashboard's last measured medians, marked as such, rather than losing them.
+        try:
+            before = json.loads(out.read_text())
+        except ValueError:
+            before = {}
+        kept = before.get("medians", {}).get("dashboard") or before.get("dashboard_kept", {}).get("medians")
+        if kept:
+            result["dashboard_kept"] = {"medians": kept, "note": "not re-run with this AR-only run (--peers with "
+                                        "no cases): the dashboard's medians from the file's previous run"}
+    out.write_text(json.dumps(result, indent=2))
     print(f"wrote {out}")
     return 0
 

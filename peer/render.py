@@ -5,12 +5,20 @@ camera at the SLAM pose, and a fragment shader keeps the real image wherever the
 map says a real surface is nearer than the virtual one. Here the same happens in numpy:
 
 1. every mesh is moved into the camera frame (T_CS · T_SO), its back faces culled, the
-   rest clipped against the near plane and rasterised with a z-buffer: a vectorised
-   barycentric fill over each triangle's bounding box (small triangles all in one pass),
-   depth interpolated perspective-correctly; the shared area, flat on the table, is
-   filled by OpenCV with its depth from the plane equation;
+   rest clipped against the near plane, and the house and the avatars rasterised together
+   with a z-buffer. For all faces at once: the bounding box (off-screen faces dropped),
+   the barycentric weights as affine functions of the pixel, the depth plane (1/z is affine
+   in screen space: perspective-correct depth), and each row's covered span (exactly the
+   pixel centres where all three weights are >= 0). Per face, only its tight box is
+   touched: the plane, the z-test, OpenCV's masked copies of depth and colour. The shared
+   area, flat on the table, is filled by OpenCV with its depth from the plane equation;
 2. per pixel the virtual colour wins only where its depth is smaller than the real
-   metric depth (no depth map: no occlusion, as in a plain AR overlay).
+   metric depth (no depth map: no occlusion, as in a plain AR overlay), tested only in
+   the window the virtual content covers.
+
+At 640×480 with the house, three avatars, the shared area and a depth map this takes
+~12 ms of CPU a frame on the project's 2-core box, against 44-63 ms for the barycentric
+fill over whole bounding boxes it replaces (the same pixels: tests/test_render_reference.py).
 
 Geometry is in the table frame P of PROTOCOL.md (y = table normal toward the camera,
 x toward the camera at plane estimation): the house stands on y = 0 at the table origin
@@ -37,7 +45,6 @@ AREA_EDGE_PX = 3
 AREA_FILL_COLOR = (60, 200, 60)
 AREA_EDGE_COLOR = (60, 230, 90)
 LOST_COLOR = (150, 150, 150)
-SMALL_TRIANGLE_PX = 4096     # bounding boxes up to this many pixels are filled together
 
 
 @dataclass
@@ -169,11 +176,30 @@ class Layer:
     color: np.ndarray             # (H, W, 3) uint8
     depth: np.ndarray             # (H, W) float32, camera z in SLAM units (inf: nothing)
     alpha: np.ndarray | None = None
-    window: tuple[slice, slice] | None = None   # where anything was drawn (None: anywhere)
+    window: tuple[slice, slice] | None = None   # a box round all that was drawn (None: anywhere)
 
     @property
     def mask(self) -> np.ndarray:
         return np.isfinite(self.depth)
+
+    def grow(self, y0: int, y1: int, x0: int, x1: int) -> None:
+        """Widen `window` to take in rows y0:y1, columns x0:x1 (a window of None stays anywhere)."""
+        if self.window is None:
+            return
+        ys, xs = self.window
+        if ys.stop > ys.start and xs.stop > xs.start:
+            y0, y1 = min(y0, ys.start), max(y1, ys.stop)
+            x0, x1 = min(x0, xs.start), max(x1, xs.stop)
+        self.window = (slice(y0, y1), slice(x0, x1))
+
+
+@dataclass
+class AreaOverlay:
+    """The shared area in the window its projection covers: depth (inf off the area) and its outline."""
+
+    window: tuple[slice, slice]
+    depth: np.ndarray             # (h, w) float32, camera z in SLAM units
+    edge: np.ndarray              # (h, w) bool: the outline (the rest of the finite depth is fill)
 
 
 @dataclass
@@ -197,11 +223,13 @@ class Rasterizer:
         self.fx, self.fy, self.cx, self.cy = float(fx), float(fy), float(cx), float(cy)
         self.width, self.height = int(width), int(height)
         self.near = float(near)
+        self._cols = np.arange(self.width, dtype=np.int16)
+        self._ramp = np.arange(max(self.width, self.height), dtype=np.float64)
 
     def new_layer(self, with_alpha: bool = False) -> Layer:
         h, w = self.height, self.width
         return Layer(np.zeros((h, w, 3), np.uint8), np.full((h, w), np.inf, np.float32),
-                     np.zeros((h, w), np.float32) if with_alpha else None)
+                     np.zeros((h, w), np.float32) if with_alpha else None, (slice(0, 0), slice(0, 0)))
 
     def clip_polygon_near(self, poly: np.ndarray) -> np.ndarray:
         """A convex camera-frame polygon (K, 3) cut to z >= near (Sutherland–Hodgman)."""
@@ -242,95 +270,92 @@ class Rasterizer:
         zs = tris_all[:, :, 2]
         us = self.fx * tris_all[:, :, 0] / zs + self.cx
         vs = self.fy * tris_all[:, :, 1] / zs + self.cy
-        span = (np.ceil(us.max(axis=1)) - np.floor(us.min(axis=1)) + 1) * (
-            np.ceil(vs.max(axis=1)) - np.floor(vs.min(axis=1)) + 1)
-        # Small triangles in one vectorised pass (per-call numpy overhead dominates them); big ones alone.
-        small = span <= SMALL_TRIANGLE_PX
-        if small.any():
-            self._fill_many(layer, us[small], vs[small], zs[small], cols_all[small], alpha)
-        for i in np.flatnonzero(~small):
-            self._fill(layer, tris_all[i], cols_all[i], alpha)
-
-    def _fill_many(self, layer: Layer, us: np.ndarray, vs: np.ndarray, zs: np.ndarray, colors: np.ndarray,
-                   alpha: float | None) -> None:
-        """The same fill as `_fill` for (N, 3) projected triangles at once, z-resolved among themselves."""
-        x0 = np.maximum(np.ceil(us.min(axis=1)), 0).astype(np.int64)
-        x1 = np.minimum(np.floor(us.max(axis=1)), self.width - 1).astype(np.int64)
-        y0 = np.maximum(np.ceil(vs.min(axis=1)), 0).astype(np.int64)
-        y1 = np.minimum(np.floor(vs.max(axis=1)), self.height - 1).astype(np.int64)
+        # Everything a face needs, for all faces at once; the per-face loop below only touches pixels.
+        x0 = np.maximum(np.ceil(us.min(axis=1)), 0)
+        x1 = np.minimum(np.floor(us.max(axis=1)), self.width - 1)
+        y0 = np.maximum(np.ceil(vs.min(axis=1)), 0)
+        y1 = np.minimum(np.floor(vs.max(axis=1)), self.height - 1)
         area = (us[:, 1] - us[:, 0]) * (vs[:, 2] - vs[:, 0]) - (us[:, 2] - us[:, 0]) * (vs[:, 1] - vs[:, 0])
-        w = x1 - x0 + 1
-        h = y1 - y0 + 1
-        ok = (w > 0) & (h > 0) & (np.abs(area) >= 1e-12)
-        counts = np.where(ok, w * h, 0)
-        total = int(counts.sum())
-        if total == 0:
+        # Off-screen and degenerate faces cost nothing.
+        keep = (x0 <= x1) & (y0 <= y1) & (np.abs(area) >= 1e-12)
+        if not keep.any():
             return
-        t = np.repeat(np.arange(len(us)), counts)
-        off = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-        px = x0[t] + off % w[t]
-        py = y0[t] + off // w[t]
-        fx, fy = px.astype(np.float64), py.astype(np.float64)
-        u, v, a = us[t], vs[t], area[t]
-        w0 = ((u[:, 1] - fx) * (v[:, 2] - fy) - (u[:, 2] - fx) * (v[:, 1] - fy)) / a
-        w1 = ((u[:, 2] - fx) * (v[:, 0] - fy) - (u[:, 0] - fx) * (v[:, 2] - fy)) / a
-        w2 = 1.0 - w0 - w1
-        eps = -1e-9
-        cover = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
-        if not cover.any():
-            return
-        z = zs[t[cover]]
-        depth = (1.0 / (w0[cover] / z[:, 0] + w1[cover] / z[:, 1] + w2[cover] / z[:, 2])).astype(np.float32)
-        pix = py[cover] * self.width + px[cover]
-        tri = t[cover]
-        # Nearest candidate per pixel (stable: an earlier triangle wins a tie, as in sequential drawing).
-        order = np.lexsort((depth, pix))
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = pix[order][1:] != pix[order][:-1]
-        sel = order[first]
-        pix, depth, tri = pix[sel], depth[sel], tri[sel]
-        zflat = layer.depth.reshape(-1)
-        win = depth < zflat[pix]
-        pix, depth, tri = pix[win], depth[win], tri[win]
-        zflat[pix] = depth
-        layer.color.reshape(-1, 3)[pix] = colors[tri]
-        if layer.alpha is not None:
-            layer.alpha.reshape(-1)[pix] = 1.0 if alpha is None else alpha
+        # Barycentric weight of vertex i, affine in the pixel (u, v): λi = A[i]·u + B[i]·v + C[i], from the edge
+        # (j, k) opposite it, normalised by the signed area (so λi >= 0 inside, whatever the winding).
+        j, k = (1, 2, 0), (2, 0, 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            A = (vs[:, j] - vs[:, k]) / area[:, None]
+            B = (us[:, k] - us[:, j]) / area[:, None]
+            C = (us[:, j] * vs[:, k] - us[:, k] * vs[:, j]) / area[:, None]
+            # 1/z is affine in screen space (the face's depth plane): 1/z = P·u + Q·v + R.
+            inv_z = 1.0 / zs
+        P, Q, R = (A * inv_z).sum(axis=1), (B * inv_z).sum(axis=1), (C * inv_z).sum(axis=1)
+        idx = np.flatnonzero(keep)
+        spans = self._spans(idx, x0, x1, y0, y1, A, B, C)
+        for i, (bx0, bx1, by0, lo, hi) in zip(idx, spans, strict=True):
+            if len(lo):
+                self._fill(layer, bx0, bx1, by0, lo, hi, (P[i], Q[i], R[i]), cols_all[i], alpha)
 
-    def _fill(self, layer: Layer, tri: np.ndarray, color, alpha: float | None) -> None:
-        zs = tri[:, 2]
-        us = self.fx * tri[:, 0] / zs + self.cx
-        vs = self.fy * tri[:, 1] / zs + self.cy
-        x0 = max(int(np.ceil(us.min())), 0)
-        x1 = min(int(np.floor(us.max())), self.width - 1)
-        y0 = max(int(np.ceil(vs.min())), 0)
-        y1 = min(int(np.floor(vs.max())), self.height - 1)
-        if x0 > x1 or y0 > y1:
-            return
-        area = (us[1] - us[0]) * (vs[2] - vs[0]) - (us[2] - us[0]) * (vs[1] - vs[0])
-        if abs(area) < 1e-12:
-            return
-        px = np.arange(x0, x1 + 1, dtype=np.float64)[None, :]
-        py = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
-        # Barycentric weights from the edge functions, normalised by the signed area.
-        w0 = ((us[1] - px) * (vs[2] - py) - (us[2] - px) * (vs[1] - py)) / area
-        w1 = ((us[2] - px) * (vs[0] - py) - (us[0] - px) * (vs[2] - py)) / area
-        w2 = 1.0 - w0 - w1
-        eps = -1e-9
-        cover = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
-        if not cover.any():
-            return
-        # 1/z is affine in screen space: interpolate it, not z.
-        inv_z = w0 / zs[0] + w1 / zs[1] + w2 / zs[2]
-        depth = np.where(cover, 1.0 / np.where(cover, inv_z, 1.0), np.inf).astype(np.float32)
-        zbuf = layer.depth[y0:y1 + 1, x0:x1 + 1]
-        win = depth < zbuf
-        if not win.any():
-            return
-        zbuf[win] = depth[win]
-        layer.color[y0:y1 + 1, x0:x1 + 1][win] = color
+    @staticmethod
+    def _spans(idx, x0, x1, y0, y1, A, B, C) -> list[tuple[int, int, int, np.ndarray, np.ndarray]]:
+        """Each face's covered span on each row: exactly the pixel centres where every λi >= 0, computed
+        for the rows of all faces at once. Per face (x0, x1, y0 of its tight box, lo, hi: (rows, 1) int16
+        first and last covered column of each row; an empty row has lo > hi)."""
+        n = (y1[idx] - y0[idx] + 1).astype(np.int64)
+        face = np.repeat(np.arange(len(idx)), n)
+        first = np.cumsum(n) - n
+        rows = y0[idx][face] + (np.arange(n.sum()) - first[face])
+        a, b, c = A[idx][face], B[idx][face], C[idx][face]
+        s = b * rows[:, None] + c  # λi = a·u + s on a row
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = -s / a
+        lo = np.maximum(np.where(a > 0, bound, -np.inf).max(axis=1), x0[idx][face])
+        hi = np.minimum(np.where(a < 0, bound, np.inf).min(axis=1), x1[idx][face])
+        # An edge along the rows (a = 0) has a row all in or all out.
+        hi[((a == 0) & (s < 0)).any(axis=1)] = -np.inf
+        # The same tolerance as a barycentric test with λ >= -1e-9 (pixel centres on an edge are in).
+        lo = np.ceil(lo - 1e-7)
+        hi = np.floor(hi + 1e-7)
+        full = lo <= hi
+        lo[~full], hi[~full] = 32000, -32000
+        # Each face's tight box: its first and last covered row, its leftmost and rightmost covered column.
+        at = np.arange(len(rows))
+        r0 = np.minimum.reduceat(np.where(full, at, len(rows)), first)
+        r1 = np.maximum.reduceat(np.where(full, at, -1), first) + 1
+        bx0, bx1 = np.minimum.reduceat(lo, first), np.maximum.reduceat(hi, first)
+        lo16, hi16 = lo.astype(np.int16)[:, None], hi.astype(np.int16)[:, None]
+        return [(int(bx0[k]), int(bx1[k]), int(rows[r0[k]]), lo16[r0[k]:r1[k]], hi16[r0[k]:r1[k]]) if r1[k] > 0
+                else (0, -1, 0, lo16[:0], hi16[:0]) for k in range(len(idx))]
+
+    def _fill(self, layer: Layer, x0: int, x1: int, y0: int, lo: np.ndarray, hi: np.ndarray,
+              plane: tuple[float, float, float], color, alpha: float | None) -> None:
+        """One triangle, given its spans: the depth plane and the z-test only inside its tight box."""
+        y1 = y0 + len(lo) - 1
+        # int16 compares: numpy's broadcast compares are its slowest step here, and images are < 32768 wide.
+        cols = self._cols[x0:x1 + 1][None, :]
+        cover = cols >= lo
+        cover &= cols <= hi
+        # The plane relative to the box's corner keeps float32 exact enough far from the image origin.
+        p, q, r = plane
+        r_corner = p * x0 + q * y0 + r
+        du = (p * self._ramp[:x1 - x0 + 1])[None, :].astype(np.float32)
+        dv = (q * self._ramp[:y1 - y0 + 1] + r_corner)[:, None].astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            depth = np.add(du, dv)
+            np.divide(np.float32(1.0), depth, out=depth)
+        box = (slice(y0, y1 + 1), slice(x0, x1 + 1))
+        zbuf = layer.depth[box]
+        win = np.less(depth, zbuf)
+        win &= cover
+        # OpenCV's masked copies write into the layer's views in place (numpy's copyto(where=) is ~20x slower).
+        mask = win.view(np.uint8)
+        cv2.copyTo(depth, mask, zbuf)
+        # One row of the colour repeated: np.full of a 3-channel colour is ~50x slower.
+        solid = np.repeat(np.full((1, win.shape[1], 3), color, np.uint8), win.shape[0], axis=0)
+        cv2.copyTo(solid, mask, layer.color[box])
         if layer.alpha is not None:
-            layer.alpha[y0:y1 + 1, x0:x1 + 1][win] = 1.0 if alpha is None else alpha
+            np.copyto(layer.alpha[box], np.float32(1.0 if alpha is None else alpha), where=win)
+        layer.grow(y0, y1 + 1, x0, x1 + 1)
 
 
 def _transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -361,6 +386,7 @@ class ARRenderer:
         # SLAM units per metre: meshes are sized in metres; a peer not yet scale-calibrated passes its estimate.
         self.scale = float(scale)
         self._avatar_meshes: dict[tuple[int, int, int], Mesh] = {}
+        self._solids: dict[tuple[int, int, int], np.ndarray] = {}
 
     # ------------------------------------------------------------------ virtual layers
 
@@ -371,13 +397,13 @@ class ARRenderer:
         k = 0.45 + 0.55 * np.clip(mesh.normals @ light_O, 0.0, 1.0)
         return np.clip(mesh.colors.astype(np.float64) * k[:, None], 0, 255).astype(np.uint8)
 
-    def _draw_mesh(self, layer: Layer, mesh: Mesh, T_CO: np.ndarray, colors: np.ndarray,
-                   alpha: float | None = None) -> None:
+    def _front_faces(self, mesh: Mesh, T_CO: np.ndarray, colors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mesh's faces that face the camera, as camera-frame triangles, and their colours."""
         v = _transform(T_CO, mesh.vertices * self.scale)
         tris = v[mesh.faces]
         # Back faces of the closed, outward-oriented parts can never be seen: skip half the work.
         facing = np.einsum("ij,ij->i", mesh.normals @ T_CO[:3, :3].T, tris.mean(axis=1)) < 0
-        self.raster.draw(layer, tris[facing], colors[facing], alpha)
+        return tris[facing], colors[facing]
 
     def _avatar_mesh(self, color) -> Mesh:
         key = tuple(int(c) for c in color)
@@ -385,25 +411,27 @@ class ARRenderer:
             self._avatar_meshes[key] = avatar_mesh(key)
         return self._avatar_meshes[key]
 
-    def render_layers(self, T_SC, T_SP, avatars=(), area_xz=None) -> tuple[Layer, Layer | None]:
-        """(opaque layer: house + avatars, overlay layer: shared area or None)."""
+    def render_layers(self, T_SC, T_SP, avatars=(), area_xz=None) -> tuple[Layer, AreaOverlay | None]:
+        """(opaque layer: house + avatars, the shared area's overlay or None)."""
         T_SC = np.asarray(T_SC, dtype=np.float64)
         T_SP = np.asarray(T_SP, dtype=np.float64)
         T_CS = np.linalg.inv(T_SC)
         T_CP = T_CS @ T_SP
-        opaque = self.raster.new_layer()
-        self._draw_mesh(opaque, self.house, T_CP, self._shade(self.house, T_SP[:3, :3], T_SP[:3, :3]))
+        faces = [self._front_faces(self.house, T_CP, self._shade(self.house, T_SP[:3, :3], T_SP[:3, :3]))]
         for av in avatars:
             T_SA = np.asarray(av.T_SC, dtype=np.float64)
             mesh = self._avatar_mesh(LOST_COLOR if av.lost else peer_color(av.peer))
-            self._draw_mesh(opaque, mesh, T_CS @ T_SA, self._shade(mesh, T_SA[:3, :3], T_SP[:3, :3]))
+            faces.append(self._front_faces(mesh, T_CS @ T_SA, self._shade(mesh, T_SA[:3, :3], T_SP[:3, :3])))
+        # The house and every avatar in one z-buffered pass: one set of per-face arrays, not one per mesh.
+        opaque = self.raster.new_layer()
+        self.raster.draw(opaque, np.concatenate([t for t, _ in faces]), np.concatenate([c for _, c in faces]))
         overlay = None
         if area_xz is not None and len(area_xz) >= 3:
-            overlay = self._area_layer(T_CP, area_xz)
+            overlay = self._area_overlay(T_CP, area_xz)
         return opaque, overlay
 
-    def _area_layer(self, T_CP: np.ndarray, area_xz) -> Layer | None:
-        """The shared area as a translucent layer with an outline.
+    def _area_overlay(self, T_CP: np.ndarray, area_xz) -> AreaOverlay | None:
+        """The shared area and its outline, in the window they cover.
 
         It lies in the table plane, so OpenCV fills its projection and each pixel's depth
         comes from the plane equation: exact, and far cheaper than rasterising a polygon
@@ -431,17 +459,21 @@ class ARRenderer:
         # Ray of pixel (u, v) is ((u − cx)/fx, (v − cy)/fy, 1); it meets the plane n·X = offset at z = offset / (n·ray).
         ru = ((np.arange(x, x + w, dtype=np.float32) - r.cx) / r.fx)[None, :]
         rv = ((np.arange(y, y + h, dtype=np.float32) - r.cy) / r.fy)[:, None]
-        denom = np.float32(n[0]) * ru + np.float32(n[1]) * rv + np.float32(n[2])
+        denom = np.float32(n[0]) * ru + (np.float32(n[1]) * rv + np.float32(n[2]))
         with np.errstate(divide="ignore", invalid="ignore"):
-            z = np.float32(offset) / denom
-        on = ((fill[win] | edge[win]) > 0) & np.isfinite(z) & (z >= r.near)
-        on_edge = on & (edge[win] > 0)
-        layer = r.new_layer(with_alpha=True)
-        layer.depth[win] = np.where(on, z, np.float32(np.inf))
-        layer.color[win] = np.where(on_edge[:, :, None], np.uint8(AREA_EDGE_COLOR), np.uint8(AREA_FILL_COLOR))
-        layer.alpha[win] = np.where(on_edge, np.float32(AREA_EDGE_ALPHA), np.where(on, np.float32(AREA_ALPHA), 0))
-        layer.window = win
-        return layer
+            z = np.divide(np.float32(offset), denom, out=denom)
+        on_edge = edge[win] > 0
+        on = (fill[win] > 0) | on_edge
+        on &= z >= r.near  # also false where z is nan (the ray runs along the plane)
+        on_edge &= on
+        return AreaOverlay(win, np.where(on, z, np.float32(np.inf)), on_edge)
+
+    def _solid(self, color) -> np.ndarray:
+        """A frame-sized image of one colour (cached): what the area is blended with."""
+        key = tuple(int(c) for c in color)
+        if key not in self._solids:
+            self._solids[key] = np.full((self.raster.height, self.raster.width, 3), key, np.uint8)
+        return self._solids[key]
 
     # ------------------------------------------------------------------ occlusion + composite
 
@@ -451,8 +483,9 @@ class ARRenderer:
         mask = np.isfinite(virtual_depth)
         if real_depth is None:
             return mask
-        real = np.where(np.isfinite(real_depth) & (real_depth > 0), real_depth, np.inf)
-        return mask & (virtual_depth < real + bias)
+        # `~(real > 0)`: no real surface there (0 = unknown in TUM files, or nan); inf compares as far.
+        mask &= (virtual_depth < real_depth + np.float32(bias)) | ~(real_depth > 0)
+        return mask
 
     def _fit_depth(self, depth: np.ndarray | None) -> np.ndarray | None:
         if depth is None:
@@ -469,15 +502,12 @@ class ARRenderer:
         opaque, overlay = self.render_layers(T_SC, T_SP, avatars, area_xz)
         out = np.array(image, dtype=np.uint8, copy=True)
         if overlay is not None:
-            win = overlay.window if overlay.window is not None else (slice(None), slice(None))
-            shown = self.visible(overlay.depth[win], None if real is None else real[win],
-                                 AREA_OCCLUSION_BIAS_M * self.scale)
-            shown &= overlay.depth[win] < opaque.depth[win]
-            a = np.where(shown, overlay.alpha[win], np.float32(0.0))[:, :, None]
-            base = out[win].astype(np.float32)
-            out[win] = (base + (overlay.color[win] - base) * a + np.float32(0.5)).astype(np.uint8)
-        vis = self.visible(opaque.depth, real)
-        out[vis] = opaque.color[vis]
+            self._blend_area(out, overlay, opaque, real)
+        # Only the window the virtual content covers is tested and copied: mostly a small part of the frame.
+        ow = opaque.window
+        vis = np.zeros(opaque.depth.shape, bool)
+        vis[ow] = self.visible(opaque.depth[ow], None if real is None else real[ow])
+        cv2.copyTo(opaque.color[ow], vis[ow].view(np.uint8), out[ow])
         labels = self._draw_labels(out, T_SC, avatars)
         if depth_label:
             status = f"depth: {depth_label}"
@@ -486,6 +516,18 @@ class ARRenderer:
         _text(out, status, (8, out.shape[0] - 10), (255, 255, 255))
         labels.append(status)
         return RenderResult(out, opaque.depth, opaque.mask, vis, labels)
+
+    def _blend_area(self, out: np.ndarray, overlay: AreaOverlay, opaque: Layer, real: np.ndarray | None) -> None:
+        """The translucent area over the camera image, where the real scene and the opaque content leave it seen."""
+        win = overlay.window
+        shown = self.visible(overlay.depth, None if real is None else real[win], AREA_OCCLUSION_BIAS_M * self.scale)
+        shown &= overlay.depth < opaque.depth[win]
+        base = out[win]
+        for mask, color, a in ((shown & ~overlay.edge, AREA_FILL_COLOR, AREA_ALPHA),
+                               (shown & overlay.edge, AREA_EDGE_COLOR, AREA_EDGE_ALPHA)):
+            # base·(1 − a) + colour·a, rounded: OpenCV's SIMD blend of the window, kept where the mask is.
+            blend = cv2.addWeighted(base, 1.0 - a, self._solid(color)[win], a, 0.0)
+            cv2.copyTo(blend, mask.view(np.uint8), base)
 
     def _draw_labels(self, out: np.ndarray, T_SC, avatars) -> list[str]:
         labels = []

@@ -1,11 +1,13 @@
 """The AR compositor's own process: `coplanar peer --view` composes its live AR frames here.
 
 Composing a 640×480 AR frame (peer/render.py: rasterising the house and the avatars, the shared
-area, the occlusion test) took 96-182 ms of CPU on this 2-core box (median 125 ms, room-a at
-0.5 m from its table), a quarter of it holding the GIL (py-spy --gil): on a thread of the peer's
-process that is ~30 ms a composed frame that the frame loop cannot run. In a process of its own
-it takes no GIL from the frame loop; the hand-over costs the peer one pickle of the frame and its
-depth (2.1 MB, 3.3 ms), and only for frames this process takes, never for those replaced.
+area, the occlusion test) takes 12-18 ms of CPU on this 2-core box, and its JPEG 6-7 ms (it took
+52-125 ms before the rasteriser's spans and OpenCV's masked copies, issue 11), much of it in numpy
+calls that hold the GIL: on a thread of the peer's process that is time the frame loop cannot run.
+In a process of its own it takes no GIL from the frame loop; the hand-over costs the peer one pickle
+of the frame and its depth (2.1 MB, 3-4 ms), and only for frames this process takes, never for those
+replaced. The loop is strictly one frame at a time: the parent sends the next request only after
+this reply, taking the newest frame then (view/ar.py), so nothing queues here.
 
 Wire, both ways over the process's stdin/stdout: u64 LE length, then a pickle. The parent sends
 the camera intrinsics first (a dict: fx, fy, cx, cy, width, height), then one
