@@ -7,7 +7,14 @@ every pose it draws for the first time the pose's t and performance.timeOrigin +
 at the draw (window.coplanarView.drawn). Latency = draw time − t (one machine, one clock). CPU is
 the view process's user+system time over the measured window (/proc), per peer.
 
-    .venv/bin/python bench/bench_view.py [--seconds 10] [--peers 3 8]
+The AR view of `coplanar peer --view` (run_ar_case): a ground-truth peer on room-a at 30 frames/s
+(--realtime) and Chromium on its AR page: page frames/s and how far each drawn frame is behind its
+camera frame, with the peer's own rate with and without the page. --ar-feed HZ (run_ar_feed_case):
+the AR view alone (view.ar.ARView, its compositor process, its web server, Chromium), fed a frame of
+room-a with its true depth, 3 avatars and the shared area every 1/HZ s, as by a peer that tracks at
+HZ: what the view does at that rate, apart from how fast this box lets a peer track.
+
+    .venv/bin/python bench/bench_view.py [--seconds 10] [--peers 3 8] [--no-ar] [--ar-feed 15 30] [--runs N]
 
 Prints a table and writes bench/results/bench_view.json (with the load average: the machine is
 shared).
@@ -302,6 +309,103 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
             "loadavg": os.getloadavg(), "page_bad_frames": drawn["bad"]}
 
 
+def _orbit_frames(n: int):
+    """(k, T_SP, frames [(image, depth, T_SC)], avatars, area) of room-a seen from a camera orbiting its table
+    0.9 m out and 0.45 m up: the world frame is the SLAM frame, the table frame P has y up."""
+    from peer.render import Avatar
+    from shared.sim import SequenceRenderer, room_spec
+    from shared.sim.sequence import intrinsics
+
+    def look_at(C, L) -> np.ndarray:
+        C = np.asarray(C, float)
+        f = np.asarray(L, float) - C
+        f /= np.linalg.norm(f)
+        r = np.cross(f, (0.0, 0.0, 1.0))
+        r /= np.linalg.norm(r)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([r, np.cross(f, r), f], axis=1)
+        T[:3, 3] = C
+        return T
+
+    seq = SequenceRenderer(room_spec(AR_ROOM, frames=2))
+    k, z = intrinsics(seq.spec), seq.spec.table_height
+    T_SP = np.eye(4)
+    T_SP[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    T_SP[:3, 3] = (0.0, 0.0, z)
+    frames = []
+    for i in range(n):
+        a = 0.6 * np.pi * i / n
+        T_SC = look_at((0.9 * np.cos(a), 0.9 * np.sin(a), z + 0.45), (0.0, 0.0, z + 0.05))
+        image, depth = seq.renderer.render(T_SC)
+        frames.append((image, depth, T_SC))
+    avatars = [Avatar(f"p{i}", look_at((1.0 * np.cos(b), 1.0 * np.sin(b), z + 0.4), (0.0, 0.0, z)))
+               for i, b in enumerate((2.2, 3.4, 4.6))]
+    area = np.array([(-0.4, -0.3), (0.4, -0.3), (0.4, 0.3), (-0.4, 0.3)])
+    return k, T_SP, frames, avatars, area
+
+
+def run_ar_feed_case(rate_hz: float, seconds: float) -> dict:
+    """The AR view alone, fed like a peer that tracks at `rate_hz`: view.ar.ARView in this process (as in the
+    peer's) with its compositor process and its web server, a frame of room-a (its true depth as the occlusion
+    depth, 3 avatars, the shared area) handed over every 1/rate_hz s with t = now, a headless Chromium on the
+    page. What the view does with frames that come at that rate, whatever the peer's own speed on this box."""
+    from peer.render import ORACLE_LABEL
+    from view.ar import ARView, ComposeRequest
+
+    k, T_SP, frames, avatars, area = _orbit_frames(30)
+    (ar_port,) = free_ports(1)
+    view = ARView(None, ROOM + "-feed", "feed", port=ar_port, intrinsics=k)
+    driver, profile = None, None
+
+    def feed(until: float, sent: list[float]) -> None:
+        i = 0
+        start = time.monotonic()
+        while time.monotonic() < until:
+            image, depth, T_SC = frames[i % len(frames)]
+            t = time.time()
+            view.submit_compose(ComposeRequest(image, T_SC, T_SP, avatars, area, depth, ORACLE_LABEL), t)
+            sent.append(t)
+            i += 1
+            time.sleep(max(0.0, start + i / rate_hz - time.monotonic()))
+
+    try:
+        driver, profile = _browser()
+        driver.get(f"http://127.0.0.1:{ar_port}/")
+        assert wait_until(lambda: view.wanted, 20.0, 0.1), "the AR page did not connect"
+        feed(time.monotonic() + 2.0, [])  # warm up: the compositor's imports, the page's first frames
+        composer = [view._composer.proc.pid]
+        browser = _children(driver.service.process.pid)
+        in0, sent0, drop0 = view.frames_in, view.frames_sent, view.frames_dropped
+        sent: list[float] = []
+        t0, cpu0 = time.time(), _cpus_s([os.getpid(), *composer, *browser])
+        feed(time.monotonic() + seconds, sent)
+        t1, cpu1 = time.time(), _cpus_s([os.getpid(), *composer, *browser])
+        time.sleep(0.5)  # the last frames' way to the page
+        drawn = driver.execute_script("return {times: window.coplanarAR.times, delays: window.coplanarAR.delays, "
+                                      "bad: coplanar.bad}")
+        state = json.loads(view._state_json())
+    finally:
+        if driver is not None:
+            driver.quit()
+            shutil.rmtree(profile, ignore_errors=True)
+        view.close()
+    times = [t / 1e3 for t in drawn["times"]]
+    delays = [d for t, d in zip(times, drawn["delays"], strict=True) if t0 <= t < t1 + 0.5]
+
+    def cpu_percent(pids: list[int]) -> float:
+        return 100.0 * sum(cpu1[p] - cpu0[p] for p in pids if p in cpu0 and p in cpu1) / (t1 - t0)
+    return {"size": [k.width, k.height], "seconds": seconds, "fed_fps": len(sent) / (t1 - t0),
+            "page_fps": _rate(times, t0, t1), "behind_frame_ms": _pcts(delays),
+            "peer_compose_ms_p50": state.get("compose_ms_p50"),
+            "peer_compose_cpu_ms_p50": state.get("compose_cpu_ms_p50"),
+            "peer_behind_ms_p50": state.get("behind_ms_p50"),
+            "frames_in": view.frames_in - in0, "frames_sent": view.frames_sent - sent0,
+            "frames_dropped": view.frames_dropped - drop0,
+            # % of one core: this process (the feeder, the view's thread, its web server), the compositor, the browser
+            "feeder_cpu_percent": cpu_percent([os.getpid()]), "composer_cpu_percent": cpu_percent(composer),
+            "browser_cpu_percent": cpu_percent(browser), "loadavg": os.getloadavg(), "page_bad_frames": drawn["bad"]}
+
+
 def _median_row(runs: list[dict], keys: list[tuple[str, ...]]) -> dict:
     """The median over runs of each numeric field named by a key path."""
     out: dict = {}
@@ -345,6 +449,23 @@ def _num(v: float | None) -> str:
     return "-" if v is None else f"{v:.1f}"
 
 
+FEED_KEYS = [("fed_fps",), ("page_fps",), ("behind_frame_ms", "p50"), ("behind_frame_ms", "p90"),
+             ("behind_frame_ms", "p99"), ("peer_compose_ms_p50",), ("peer_compose_cpu_ms_p50",),
+             ("peer_behind_ms_p50",), ("frames_dropped",), ("feeder_cpu_percent",), ("composer_cpu_percent",),
+             ("browser_cpu_percent",)]
+
+
+def _print_feed(title: str, rows: list[dict]) -> None:
+    print(f"{title}\n{'fed fps':>7} {'page fps':>8} {'behind p50':>10} {'p90':>6} {'p99':>6} {'compose p50':>11} "
+          f"{'(CPU)':>6} {'dropped':>7}   CPU % of a core: {'feeder':>6} {'composer':>8} {'browser':>7}")
+    for r in rows:
+        b = r["behind_frame_ms"]
+        print(f"{r['fed_fps']:>7.1f} {r['page_fps']:>8.1f} {b['p50']:>10.1f} {b['p90']:>6.1f} {b['p99']:>6.1f} "
+              f"{_num(r['peer_compose_ms_p50']):>11} {_num(r['peer_compose_cpu_ms_p50']):>6} "
+              f"{r['frames_dropped']:>7.0f}                    {r['feeder_cpu_percent']:>6.0f} "
+              f"{r['composer_cpu_percent']:>8.0f} {r['browser_cpu_percent']:>7.0f}")
+
+
 def _print_ar(title: str, rows: list[dict]) -> None:
     print(f"{title}\n{'peer fps, no page':>17} {'page open':>9} {'page fps':>8} {'behind p50':>10} {'p90':>6} "
           f"{'p99':>6} {'compose p50':>11} {'(CPU)':>6}   CPU % of a core: {'peer':>5} {'composer':>8} {'browser':>7}"
@@ -365,6 +486,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per case (default 10)")
     ap.add_argument("--peers", type=int, nargs="*", default=[3, 8], help="dashboard cases (default 3 8; none: skip)")
     ap.add_argument("--no-ar", action="store_true", help="skip the AR view case")
+    ap.add_argument("--ar-feed", type=float, nargs="*", default=[], metavar="HZ",
+                    help="also the AR view alone, fed frames at each HZ as by a peer tracking at that rate")
     ap.add_argument("--runs", type=int, default=1, help="repeat every case this many times; medians are reported")
     ap.add_argument("--sender", help=argparse.SUPPRESS)
     ap.add_argument("--room", default=ROOM, help=argparse.SUPPRESS)
@@ -379,20 +502,28 @@ def main() -> int:
         # The cases of one run back to back, so that 3 and 8 peers (and the AR view) meet the same load.
         rows = [run_case(n, args.seconds) for n in args.peers]
         ar = None if args.no_ar else run_ar_case(args.seconds)
-        runs.append({"dashboard": rows, "ar": ar, "loadavg": os.getloadavg()})
+        feeds = [run_ar_feed_case(hz, args.seconds) for hz in args.ar_feed]
+        runs.append({"dashboard": rows, "ar": ar, "ar_feed": feeds, "loadavg": os.getloadavg()})
         if rows:
             _print_dashboard(f"run {run + 1}: room dashboard (pose t at the sender -> drawn in the browser)", rows)
         if ar is not None:
             _print_ar(f"run {run + 1}: AR view of coplanar peer --view, 640x480 at 30 frames/s", [ar])
+        if feeds:
+            _print_feed(f"run {run + 1}: the AR view alone, fed at {', '.join(f'{hz:g}' for hz in args.ar_feed)} "
+                        "frames/s", feeds)
     medians = {"dashboard": [{"peers": n, **_median_row([r["dashboard"][i] for r in runs], DASH_KEYS)}
                              for i, n in enumerate(args.peers)],
-               "ar": None if args.no_ar else _median_row([r["ar"] for r in runs], AR_KEYS)}
+               "ar": None if args.no_ar else _median_row([r["ar"] for r in runs], AR_KEYS),
+               "ar_feed": [{"rate_hz": hz, **_median_row([r["ar_feed"][i] for r in runs], FEED_KEYS)}
+                           for i, hz in enumerate(args.ar_feed)]}
     if args.runs > 1:
         print(f"\nmedians of {args.runs} runs")
         if medians["dashboard"]:
             _print_dashboard("room dashboard", medians["dashboard"])
         if medians["ar"] is not None:
             _print_ar("AR view", [medians["ar"]])
+        if medians["ar_feed"]:
+            _print_feed("the AR view alone", medians["ar_feed"])
     print("targets: dashboard p50 <= 50 ms, p99 <= 150 ms; AR view >= 15 frames/s when the peer tracks at >= 15, "
           "<= 100 ms behind the frame")
     out = ROOT / "bench" / "results" / "bench_view.json"

@@ -261,3 +261,15 @@ def test_unscaled_slam_units_give_the_same_picture():
     np.testing.assert_allclose(two.virtual_depth[one.virtual_mask], 2 * one.virtual_depth[one.virtual_mask],
                                rtol=1e-5)
     assert np.abs(one.image.astype(int) - two.image.astype(int)).max() <= 2
+
+
+def test_nothing_in_view_leaves_the_camera_image_as_it_was():
+    """House and avatars behind the camera, the area out of view: only the status line is drawn."""
+    ren = ARRenderer(K)
+    image = np.full((480, 640, 3), 77, np.uint8)
+    T_SC = look_at((0.8, 0.45, 0.1), (3.0, 0.45, 0.1))  # looking away from the table
+    area = [(-0.3, 0.3), (0.3, 0.3), (0.3, -0.3), (-0.3, -0.3)]
+    res = ren.render(image, T_SC, np.eye(4), [Avatar("alice", look_at((-0.4, 0.35, 0.25), (0, 0.05, 0)))], area,
+                     depth=np.ones((480, 640), np.float32))
+    assert not res.virtual_mask.any() and not res.visible_mask.any()
+    assert (res.image[:440] == 77).all()
