@@ -413,11 +413,17 @@ class PlaneEstimator:
         """Convex hull of the largest connected group of occupied cells (cell means as points)."""
         return self._group_hull(0.0, self.config.link_cells)
 
-    def core_hull(self, min_fraction: float = 0.05, link_cells: int = 1) -> np.ndarray:
+    def core_hull(self, min_fraction: float = 0.05, link_cells: int | None = None) -> np.ndarray:
         """The hull of the table's well-seen part: cells holding at least `min_fraction` of the median
-        cell's points, linked across at most `link_cells`, so that a few stray points near the plane
-        beside the table (a mistriangulated map point) do not pull it out (for the table's rectangle)."""
-        return self._group_hull(min_fraction, link_cells)
+        cell's points, linked across at most `link_cells` (default: the configured linking), so that a
+        few stray points near the plane beside the table (a mistriangulated map point) do not pull it
+        out (for the table's rectangle).
+
+        The linking must be the configured one: a SLAM map's points are sparse (plane config for
+        "slam": 5 cm cells linked across 3), and linked across one cell the largest group of them was
+        often only the textured patch around the marker. A rectangle fitted to that (generalization
+        tuning room 1007, walk-up) was 0.31 m² for a 1.28 m² table whose points' hull was 0.85 m²."""
+        return self._group_hull(min_fraction, self.config.link_cells if link_cells is None else link_cells)
 
     def _group_hull(self, min_fraction: float, link_cells: int) -> np.ndarray:
         sums = self._sums.reshape(self._size, self._size, 3)
