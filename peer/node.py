@@ -49,6 +49,67 @@ DEPTH_STRIDE = 10
 CENTRE_FRACTION = 0.6
 MAX_DROPS_IN_ROW = 4
 GIL_SWITCH_S = 0.0005
+# The frame loop's stages, in order (--stats-json "stages"): what one frame costs beyond tracking.
+STAGES = ("read", "track", "plane", "publish", "ar", "other")
+
+
+class StageClock:
+    """CPU time of the frame loop's thread (time.thread_time) and wall time per stage of each frame.
+
+    `lap(stage)` charges the time since the previous lap to `stage`; `frame_done()` closes a frame
+    (what was not charged goes to "other"). Two clock reads a lap: cheap enough to run always. The
+    per-frame values are kept only with `keep` (--stats-json), like the pose records. CPU spent on
+    other threads of the process (the source's prefetch, Zenoh's, the coordination thread) is not a
+    stage's: `summary()` gives the whole process's CPU per frame beside them.
+    """
+
+    def __init__(self, keep: bool) -> None:
+        self.keep = keep
+        self.cpu: dict[str, list[float]] = {s: [] for s in STAGES}
+        self.wall: dict[str, list[float]] = {s: [] for s in STAGES}
+        self.frames = 0
+        self._cpu_now = dict.fromkeys(STAGES, 0.0)
+        self._wall_now = dict.fromkeys(STAGES, 0.0)
+        self._process0 = time.process_time()
+        self._process_s = 0.0
+        self.start()
+
+    def start(self) -> None:
+        self._c, self._w = time.thread_time(), time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        c, w = time.thread_time(), time.perf_counter()
+        self._cpu_now[stage] += c - self._c
+        self._wall_now[stage] += w - self._w
+        self._c, self._w = c, w
+
+    def frame_done(self) -> None:
+        self.lap("other")
+        self.frames += 1
+        self._process_s = time.process_time() - self._process0
+        for s in STAGES:
+            if self.keep:
+                self.cpu[s].append(self._cpu_now[s])
+                self.wall[s].append(self._wall_now[s])
+            self._cpu_now[s] = self._wall_now[s] = 0.0
+
+    def summary(self) -> dict:
+        """Per stage: median, p95 and mean CPU and wall ms a frame; the process's CPU ms a frame."""
+        def stats(values: list[float]) -> dict[str, float]:
+            if not values:
+                return {}
+            a = np.asarray(values) * 1e3
+            return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "mean": float(a.mean())}
+
+        out = {"frames": self.frames, "process_cpu_ms_per_frame": 1e3 * self._process_s / max(self.frames, 1),
+               "cpu_ms": {s: stats(self.cpu[s]) for s in STAGES},
+               "wall_ms": {s: stats(self.wall[s]) for s in STAGES}}
+        if self.keep and self.frames:
+            beyond = np.sum([self.cpu[s] for s in STAGES if s != "track"], axis=0)
+            out["cpu_ms"]["beyond_tracking"] = stats(list(beyond))
+            out["cpu_ms"]["total"] = stats(list(np.sum([self.cpu[s] for s in STAGES], axis=0)))
+            out["cpu_ms_per_frame"] = {s: [round(1e3 * v, 4) for v in self.cpu[s]] for s in STAGES}
+        return out
 
 
 @dataclass
@@ -259,6 +320,7 @@ class PeerProcess:
         self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
         self._status: tuple[str | None, str | None] = (None, None)  # (reason, sentence) of the last frame
         self._local: LocalState | None = None  # the last state handed to the coordination thread
+        self.clock = StageClock(keep=args.stats_json is not None)
 
     def run(self) -> int:
         try:
@@ -357,14 +419,19 @@ class PeerProcess:
         t_start = time.monotonic()
         seq = 0
         fps_window: list[float] = []
+        clock = self.clock
+        clock.start()
         try:
             for frame in self._frames(coord):
+                clock.lap("read")
                 t_frame = time.time()  # when the loop took the frame: the AR view's lag counts from here
                 if args.frames is not None and self.frames_done >= args.frames:
                     break
                 if args.duration is not None and time.monotonic() - t_start >= args.duration:
                     break
+                clock.lap("other")
                 tr = self.tracker.track(frame)
+                clock.lap("track")
                 if tr.state == "rescaled":
                     # The map changed units (calibration, or its refinement from later views): the
                     # table goes with it.
@@ -382,6 +449,7 @@ class PeerProcess:
                     log.warning("%s: table re-estimate forced (SIGUSR1)", self.peer_id)
                 state = tr.state if tr.state in self.states else "init"
                 self.states[state] += 1
+                clock.lap("other")
                 if state == "ok" and self.tracker.ready_for_plane:
                     upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3], prior=self.tracker.plane_prior,
                                             image=frame.image, K=self.intrinsics.K, dist=self.intrinsics.dist,
@@ -398,6 +466,7 @@ class PeerProcess:
                             self.t_lock = time.time()
                     if self.plane.locked:
                         self.tracker.plane_centre_only = False
+                clock.lap("plane")
                 reason, detail = self._status_reason(state)
                 if reason != self._status[0]:
                     (log.info if reason == "ok" else log.warning)("%s: %s", self.peer_id, detail)
@@ -431,6 +500,7 @@ class PeerProcess:
                                          "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
                                          "scaled": bool(self.tracker.scaled),
                                          "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
+                clock.lap("publish")
                 # The AR view. --ar-video needs every frame: composed here. The live view (only while a
                 # page is open or a preview is due) is composed in a process of its own (view/ar.py), the
                 # newest frame first, so that a slow compose costs it frames, never the frame loop its time.
@@ -446,6 +516,8 @@ class PeerProcess:
                         self.view.submit(image, t_frame)
                 elif self.view is not None and self.view.wanted:
                     self.view.submit_compose(self._ar_request(frame, tr, coord), t_frame)
+                clock.lap("ar")
+                clock.frame_done()
         finally:
             self.wall_s = time.monotonic() - t_start
             if video is not None:
@@ -536,6 +608,8 @@ class PeerProcess:
                 "history": self.plane_history, "frame": self.args.table_frame, "shape": self.plane.shape,
             },
             "network": coord.summary(),
+            # CPU of the frame loop's thread per frame, by stage (StageClock), ms: median, p95, mean.
+            "stages": self.clock.summary(),
             "depth": None if self.depth is None else {
                 "model": self.depth.model, **asdict(self.depth.stats),
                 "by_worker": dict(self.depth.stats.by_worker)},
