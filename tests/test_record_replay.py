@@ -18,6 +18,7 @@ import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -78,8 +79,22 @@ def _start_peers(recorder_port: int | None, durations: dict[str, float]) -> tupl
         connect = ([] if recorder_port is None else [recorder_port]) + ports[:i]
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "tests.test_record_replay", peer, ROOM, str(ports[i]), str(seconds),
-             *map(str, connect)], cwd=ROOT))
+             *map(str, connect)], cwd=ROOT, stdout=subprocess.PIPE, text=True))
     return procs, ports
+
+
+def _wait_publishing(procs: list[subprocess.Popen], timeout: float = 60.0) -> None:
+    """Until every peer says it has published its first hull. A fixed sleep is not enough: on a box
+    loaded by other jobs starting Python and Zenoh took longer than the 2.5 s once allowed."""
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        ready = queue.SimpleQueue()
+        threading.Thread(target=lambda p=p, ready=ready: ready.put(p.stdout.readline()), daemon=True).start()
+        try:
+            line = ready.get(timeout=max(deadline - time.monotonic(), 0.1))
+        except queue.Empty:
+            line = ""
+        assert line.strip() == "publishing", f"peer process {p.args[3]} did not start publishing"
 
 
 def _wait_all(procs: list[subprocess.Popen], timeout: float = 60.0) -> None:
@@ -322,9 +337,10 @@ def test_foxglove_export_validates_against_the_published_schemas(recording, tmp_
 def test_a_late_recorder_gets_the_last_hull_seats_and_intersection_from_history(tmp_path):
     out = tmp_path / "late.mcap"
     rec = None
-    peers, ports = _start_peers(None, {"pa": 10.0, "pb": 10.0})  # their hulls change at 5 s
+    peers, ports = _start_peers(None, {"pa": 20.0, "pb": 20.0})  # their hulls change at 10 s
     try:
-        time.sleep(2.5)  # the hulls, seats and intersection are published by now, before the recorder exists
+        _wait_publishing(peers)
+        time.sleep(1.0)  # the seats and intersection follow the hulls: published too, before the recorder exists
         started_ns = time.time_ns()
         connect = [arg for p in ports for arg in ("--connect", f"tcp/127.0.0.1:{p}")]
         rec = _coplanar("record", out, "--room", ROOM, "--no-multicast", *connect, "--duration", "3.0",
@@ -351,8 +367,9 @@ def test_sigkilled_recorder_leaves_a_readable_file_missing_at_most_one_second(tm
     peers = []
     try:
         _wait_listening(port)
-        peers, _ = _start_peers(port, {"pa": 4.0, "pb": 4.0})
-        time.sleep(2.5)
+        peers, _ = _start_peers(port, {"pa": 8.0, "pb": 8.0})
+        _wait_publishing(peers)
+        time.sleep(1.5)
         killed_at = time.time_ns()
         os.kill(rec.pid, signal.SIGKILL)
         rec.wait(timeout=10)
@@ -421,6 +438,7 @@ def run_peer(peer: str, room: str, port: int, duration: float, connect_ports: li
 
     start = time.monotonic()
     publish_hull(0, grown=False)
+    print("publishing", flush=True)  # the tests wait for this, not for a fixed time
     grown = False
     seq = 0
     next_status = start
