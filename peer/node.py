@@ -286,7 +286,10 @@ class PeerProcess:
         # view's oracle occlusion (a depth worker replaces the latter with --depth-model).
         wants_ar = args.ar_video is not None or args.view is not None or bool(args.preview)  # --view: view/ar.py
         needs_depth = args.tracker == "groundtruth" or (wants_ar and args.depth_model is None)
-        self.source = open_source(args.source, args.camera, with_depth=needs_depth)
+        # A ground-truth peer without a marker or an AR view reads a frame's colour only for the table's
+        # mosaic views (every few frames): a TUM folder's colour PNGs are decoded then, not every frame.
+        now_and_then = args.tracker == "groundtruth" and args.marker is None and not wants_ar
+        self.source = open_source(args.source, args.camera, with_depth=needs_depth, deferred_image=now_and_then)
         self.intrinsics = self.source.intrinsics
         root = Path(args.source)
         if args.tracker == "groundtruth":
@@ -452,7 +455,8 @@ class PeerProcess:
                 clock.lap("other")
                 if state == "ok" and self.tracker.ready_for_plane:
                     upd = self.plane.update(tr.points_S, tr.T_SC[:3, 3], prior=self.tracker.plane_prior,
-                                            image=frame.image, K=self.intrinsics.K, dist=self.intrinsics.dist,
+                                            image=lambda f=frame: f.image, K=self.intrinsics.K,
+                                            dist=self.intrinsics.dist,
                                             T_SC=tr.T_SC)
                     if upd.frame_changed or upd.hull_changed:
                         self.hull_version += 1

@@ -35,8 +35,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 from shared.geometry import PlaneFit, convex_hull, fit_plane, plane_pose, points_to_table, polygon_area
 
@@ -128,6 +128,8 @@ class PlaneEstimator:
         self._half = int(math.ceil(self.config.max_extent / self.config.cell))
         self._size = 2 * self._half
         self._sums = np.zeros((self._size * self._size, 3))
+        self._groups = None  # the table hull's cell groups while no cell is newly occupied (_label_cells)
+        self._occupied_box: list[int] | None = None  # [row0, row1, col0, col1] (inclusive) of occupied cells
         self._sq_sum = 0.0
         self._hits = 0
         self.hull = np.zeros((0, 2))  # (M,2) x-z in the table frame, CCW
@@ -294,6 +296,8 @@ class PlaneEstimator:
 
     def _clear_hull(self) -> None:
         self._sums[:] = 0.0
+        self._groups = None
+        self._occupied_box = None
         self._sq_sum = 0.0
         self._hits = 0
         self.hull = np.zeros((0, 2))
@@ -389,7 +393,16 @@ class PlaneEstimator:
             return False
         self._sq_sum += float(np.sum(dist[mask][near] ** 2))
         flat = cells[:, 0] * self._size + cells[:, 1]
-        np.add.at(self._sums, flat, np.column_stack([xz, np.ones(len(xz))]))
+        if self._groups is not None and not np.all(self._sums[flat, 2] > 0):
+            self._groups = None  # a cell newly occupied: the groups may have changed
+        lo, hi = cells.min(axis=0), cells.max(axis=0)
+        b = self._occupied_box
+        self._occupied_box = [int(lo[0]), int(hi[0]), int(lo[1]), int(hi[1])] if b is None else \
+            [min(b[0], int(lo[0])), max(b[1], int(hi[0])), min(b[2], int(lo[1])), max(b[3], int(hi[1]))]
+        # One column at a time: numpy's fast path for 1-D add.at, the same sums in the same order.
+        np.add.at(self._sums[:, 0], flat, xz[:, 0])
+        np.add.at(self._sums[:, 1], flat, xz[:, 1])
+        np.add.at(self._sums[:, 2], flat, 1.0)
         self._hits += len(xz)
         self.rms = math.sqrt(self._sq_sum / self._hits)
         return True
@@ -427,37 +440,59 @@ class PlaneEstimator:
 
     def _group_hull(self, min_fraction: float, link_cells: int) -> np.ndarray:
         sums = self._sums.reshape(self._size, self._size, 3)
-        occupied = sums[:, :, 2] > 0
-        if min_fraction > 0.0 and occupied.any():
-            occupied &= sums[:, :, 2] >= min_fraction * float(np.median(sums[:, :, 2][occupied]))
-        rows = np.flatnonzero(occupied.any(axis=1))
-        cols = np.flatnonzero(occupied.any(axis=0))
-        if not len(rows):
+        if min_fraction > 0.0:
+            groups = self._label_cells(sums, min_fraction, link_cells)
+        else:
+            # Which cells are occupied changes far less often than their counts (every frame adds
+            # points to cells already seen): the labelling is kept until a cell is newly occupied.
+            if self._groups is None or self._groups[0] != link_cells:
+                self._groups = (link_cells, self._label_cells(sums, 0.0, link_cells))
+            groups = self._groups[1]
+        if groups is None:
             return np.zeros((0, 2))
-        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        grid = occupied[box]
+        box, grid, labels, count, outline = groups
         vals = sums[box]
-        linked = grid
-        if link_cells > 0:
-            linked = ndimage.binary_dilation(np.pad(grid, link_cells), structure=np.ones((3, 3), bool),
-                                             iterations=link_cells)
-            linked = linked[link_cells:-link_cells, link_cells:-link_cells]
-        labels, count = ndimage.label(linked, structure=np.ones((3, 3), bool))
-        labels = np.where(grid, labels, 0)
         if count > 1:
             weight = np.bincount(labels.ravel(), weights=vals[:, :, 2].ravel(), minlength=count + 1)
             weight[0] = 0.0
-            keep = labels == int(np.argmax(weight))
+            label = int(np.argmax(weight))
+            keep = labels == label
+            if np.count_nonzero(keep) < 3:
+                return np.zeros((0, 2))
+            edge = keep & ~_eroded(keep)
         else:
-            keep = grid
-        kept = vals[keep]
+            if count == 0 or np.count_nonzero(grid) < 3:
+                return np.zeros((0, 2))
+            edge = outline
+        # Only the group's outer cells can hold hull vertices: a cell whose eight neighbours are all in
+        # the group has a cell mean in each quadrant around any point of it, so its own mean lies in
+        # their hull. The hull of the outer cells' means is the hull of all of them.
+        kept = vals[edge]
         means = kept[:, :2] / kept[:, 2:3]
-        if len(means) < 3:
-            return np.zeros((0, 2))
         hull = np.asarray(convex_hull(means), dtype=float).reshape(-1, 2)
         if len(hull) < 3 or polygon_area(hull) <= 0.0:
             return np.zeros((0, 2))
         return hull
+
+    def _label_cells(self, sums: np.ndarray, min_fraction: float, link_cells: int):
+        """The occupied cells' groups in their bounding box: (box, occupied, labels, count, the outer
+        cells of the group when there is one), or None without any occupied cell."""
+        if self._occupied_box is None:
+            return None
+        # Only the occupied cells' bounding box (kept as cells are added) is looked at.
+        r0, r1, c0, c1 = self._occupied_box
+        counts = sums[r0:r1 + 1, c0:c1 + 1, 2]
+        occupied = counts > 0
+        if min_fraction > 0.0 and occupied.any():
+            occupied &= counts >= min_fraction * float(np.median(counts[occupied]))
+        rows = np.flatnonzero(occupied.any(axis=1))
+        cols = np.flatnonzero(occupied.any(axis=0))
+        if not len(rows):
+            return None
+        grid = occupied[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+        box = (slice(r0 + rows[0], r0 + rows[-1] + 1), slice(c0 + cols[0], c0 + cols[-1] + 1))
+        labels, count = _label(grid, link_cells)
+        return box, grid, labels, count, (grid & ~_eroded(grid)) if count <= 1 else None
 
     def _hull_differs(self, a: np.ndarray, b: np.ndarray) -> bool:
         if len(a) < 3:
@@ -469,3 +504,29 @@ class PlaneEstimator:
             return True
         box = np.concatenate([a.min(axis=0) - b.min(axis=0), a.max(axis=0) - b.max(axis=0)])
         return bool(np.max(np.abs(box)) > self.config.hull_change_dist)
+
+
+def _eroded(mask: np.ndarray) -> np.ndarray:
+    """Cells of `mask` whose eight neighbours are all in it (outside the array counts as not)."""
+    out = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                    borderValue=0)
+    return out.astype(bool)
+
+
+def _label(grid: np.ndarray, link_cells: int) -> tuple[np.ndarray, int]:
+    """Groups of the cells of `grid` linked across at most `link_cells` (8-connected once dilated by
+    that many), numbered from 1 in the order their first cell comes row by row (as scipy.ndimage.label
+    numbers them: the largest group's ties go to the first); 0 outside `grid`."""
+    linked = grid.astype(np.uint8)
+    if link_cells > 0:
+        linked = cv2.dilate(np.pad(linked, link_cells), np.ones((3, 3), np.uint8), iterations=link_cells,
+                            borderType=cv2.BORDER_CONSTANT, borderValue=0)
+        linked = linked[link_cells:-link_cells, link_cells:-link_cells]
+    n, labels = cv2.connectedComponents(np.ascontiguousarray(linked), connectivity=8, ltype=cv2.CV_32S)
+    if n > 2:
+        found, first = np.unique(labels.ravel(), return_index=True)
+        order = np.argsort(first[found > 0], kind="stable")
+        number = np.zeros(n, np.int32)
+        number[found[found > 0][order]] = np.arange(1, len(order) + 1, dtype=np.int32)
+        labels = number[labels]
+    return np.where(grid, labels, 0), n - 1

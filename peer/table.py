@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -194,6 +195,7 @@ class PlaneMosaic:
         self.count = np.zeros((self.n, self.n), np.float32)
         self.views = 0
         self._undistort: tuple[tuple, np.ndarray, np.ndarray] | None = None
+        self._inside: np.ndarray | None = None  # the image's pixels away from its border, for warping
 
     def rescale(self, factor: float) -> None:
         """The map's units changed: the same views, in the new units."""
@@ -255,8 +257,10 @@ class PlaneMosaic:
         img = self._undistorted(image, K, dist)
         warped = cv2.warpPerspective(img, M, (cols, rows), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        inside = np.zeros((H, W), np.uint8)
-        inside[2:-2, 2:-2] = 1  # bilinear samples next to the border mix in the constant
+        if self._inside is None or self._inside.shape != (H, W):
+            self._inside = np.zeros((H, W), np.uint8)
+            self._inside[2:-2, 2:-2] = 1  # bilinear samples next to the border mix in the constant
+        inside = self._inside
         seen = cv2.warpPerspective(inside, M, (cols, rows), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
         xs = (np.arange(rows, dtype=np.float32) + 0.5) * self.cell + (x0 - 0.5 * self.cell)
@@ -701,6 +705,7 @@ class TableEstimator:
         self._frames = 0  # updates since the plane locked
         self._updates_with_hull = 0
         self._recent: list[TableRectangle] = []  # the last fits' rectangles, in the plane frame
+        self._steady_memo: bool | None = None  # _steady() until the next fit (it reads only shape and _recent)
         self._event: str | None = None
         self.fits = 0
         self.frame_changes = 0
@@ -725,8 +730,11 @@ class TableEstimator:
         self._last_view = None
 
     # --- per frame -------------------------------------------------------------------------
-    def update(self, points_S: np.ndarray, camera_center_S: np.ndarray, prior=None, *, image: np.ndarray | None = None,
-               K: np.ndarray | None = None, dist=None, T_SC: np.ndarray | None = None) -> PlaneUpdate:
+    def update(self, points_S: np.ndarray, camera_center_S: np.ndarray, prior=None, *,
+               image: np.ndarray | Callable[[], np.ndarray] | None = None, K: np.ndarray | None = None, dist=None,
+               T_SC: np.ndarray | None = None) -> PlaneUpdate:
+        """One frame (see the class docstring); `image` may be a function giving it, called only for a
+        frame that becomes a view of the mosaic (decoding a frame's colour is most of what it costs)."""
         cfg = self.config
         was = self.plane.T_SP
         upd = self.plane.update(points_S, camera_center_S, prior)
@@ -756,6 +764,7 @@ class TableEstimator:
                 or (self.mosaic is None and (upd.hull_changed or self.shape is None))
             if due or upd.frame_changed:
                 self._fit(np.asarray(camera_center_S, float).reshape(3))
+                self._steady_memo = None
         frame_changed = upd.frame_changed and self.shape != "rectangle"
         hull_changed = upd.hull_changed and self.shape != "rectangle"
         if self.shape != before[0]:
@@ -766,9 +775,11 @@ class TableEstimator:
         return PlaneUpdate(upd.locked, frame_changed, hull_changed or frame_changed)
 
     def _steady(self) -> bool:
-        cfg = self.config
-        return self.shape is not None and len(self._recent) == cfg.decide_fits and all(
-            _same_rect(r, self._recent[-1], cfg.agree, cfg.agree_deg) for r in self._recent)
+        if self._steady_memo is None:
+            cfg = self.config
+            self._steady_memo = self.shape is not None and len(self._recent) == cfg.decide_fits and all(
+                _same_rect(r, self._recent[-1], cfg.agree, cfg.agree_deg) for r in self._recent)
+        return self._steady_memo
 
     def _add_view(self, image, K, dist, T_SC) -> bool:
         cfg = self.config
@@ -782,6 +793,8 @@ class TableEstimator:
                 return False
         if self.mosaic is None:
             self.mosaic = PlaneMosaic(self.plane.T_SP, cfg.cell, cfg.extent, cfg.max_range, cfg.min_view_deg)
+        if callable(image):
+            image = image()
         if not self.mosaic.add(image, np.asarray(K, float), dist, T_SC):
             return False
         self._last_view = T_SC.copy()

@@ -14,10 +14,11 @@ from __future__ import annotations
 import abc
 import dataclasses
 import os
+import queue
 import re
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -31,6 +32,8 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pg
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 TUM_DEPTH_FACTOR = 5000.0
 CAMERA_HINT = "pass an ORB-SLAM2 settings yaml or an OpenCV calibration yaml with --camera"
+# Image files are decoded this many frames ahead of the consumer, on a thread of their own.
+PREFETCH_FRAMES = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +58,26 @@ class Frame:
     t: float
     image: np.ndarray                   # (H, W, 3) BGR uint8
     depth: np.ndarray | None = None     # (H, W) float32 metres, 0 = unknown
+
+
+class DeferredFrame(Frame):
+    """A frame of a file source whose colour image is decoded when it is first read (`image`).
+
+    A ground-truth peer reads a frame's colour only now and then (a view for the table's mosaic),
+    and decoding it is most of what a frame costs; its depth is decoded ahead as always. The file
+    was there when the frame was listed; one that cannot be decoded raises the same UserError,
+    when it is read."""
+
+    def __init__(self, index: int, t: float, path: Path, depth: np.ndarray | None = None) -> None:
+        self.index, self.t, self.depth = index, t, depth
+        self._path = path
+        self._image: np.ndarray | None = None
+
+    @property
+    def image(self) -> np.ndarray:
+        if self._image is None:
+            self._image = _imread(self._path)
+        return self._image
 
 
 # ---------------------------------------------------------------------------- camera files
@@ -259,6 +282,99 @@ class FrameSource(abc.ABC):
         self.close()
 
 
+class Prefetch:
+    """Frames of `decode()` decoded ahead on a thread of their own, at most `depth` waiting.
+
+    Decoding a frame's PNGs costs the consumer ~12 ms a frame on its own thread (cv2.imread), but
+    OpenCV releases the GIL while it decodes, so another thread can do it meanwhile. The frames come
+    in order, none lost; an error (a missing or broken file) is raised to the consumer in its turn,
+    after the frames before it, as the same UserError. `close()` stops the thread (it never blocks
+    on a consumer that went away) and waits for it.
+    """
+
+    def __init__(self, decode: Callable[[], Iterator[Frame]], name: str, depth: int = PREFETCH_FRAMES) -> None:
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(decode,), name=f"prefetch {name}", daemon=True)
+        self._thread.start()
+
+    def _run(self, decode: Callable[[], Iterator[Frame]]) -> None:
+        try:
+            for frame in decode():
+                if not self._put(("frame", frame)):
+                    return
+            self._put(("end", None))
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer, raised there
+            self._put(("error", exc))
+
+    def _put(self, item) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def __iter__(self) -> Iterator[Frame]:
+        try:
+            while True:
+                try:
+                    kind, value = self._queue.get(timeout=0.1)
+                except queue.Empty:
+                    if self._stop.is_set():
+                        return  # closed (from another thread) while this one waited
+                    continue
+                if kind == "frame":
+                    yield value
+                elif kind == "end":
+                    return
+                else:
+                    raise value
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join()
+        while True:  # the frames decoded for nobody
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+
+
+class _PrefetchedFiles(FrameSource):
+    """A source of image files: its frames are decoded ahead (`Prefetch`), each pass with its own
+    thread; `close()` stops those still running."""
+
+    def __init__(self) -> None:
+        self._passes: set[Prefetch] = set()
+        self._passes_lock = threading.Lock()
+
+    @abc.abstractmethod
+    def _decode(self) -> Iterator[Frame]:
+        """The frames in order, decoded (on the prefetch thread)."""
+
+    def __iter__(self) -> Iterator[Frame]:
+        ahead = Prefetch(self._decode, self.name)
+        with self._passes_lock:
+            self._passes.add(ahead)
+        try:
+            yield from ahead
+        finally:
+            ahead.close()
+            with self._passes_lock:
+                self._passes.discard(ahead)
+
+    def close(self) -> None:
+        with self._passes_lock:
+            passes = list(self._passes)
+        for ahead in passes:
+            ahead.close()
+
+
 def _imread(path: Path) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
@@ -295,13 +411,17 @@ def _depth_factor(camera: Path | None) -> float:
         fs.release()
 
 
-class TumSource(FrameSource):
+class TumSource(_PrefetchedFiles):
     """A TUM RGB-D folder: rgb.txt (+ depth.txt associated within `max_difference` s)."""
 
-    def __init__(self, root: Path, camera: Path | None, max_difference: float = 0.02, with_depth: bool = True):
+    def __init__(self, root: Path, camera: Path | None, max_difference: float = 0.02, with_depth: bool = True,
+                 deferred_image: bool = False):
+        super().__init__()
         self.root = root
         # Decoding a 640x480 16-bit PNG costs ~15 ms a frame; a SLAM peer that uses no depth skips it.
         self.with_depth = with_depth
+        # The colour PNG costs more still: a consumer that reads it only now and then decodes it then.
+        self.deferred_image = deferred_image
         self.name = root.name
         self.rgb = _read_list(root / "rgb.txt", "rgb.txt")
         cam = camera or root / "camera.yaml"
@@ -319,7 +439,7 @@ class TumSource(FrameSource):
     def __len__(self) -> int:
         return len(self.rgb)
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _decode(self) -> Iterator[Frame]:
         for i, (t, name) in enumerate(self.rgb):
             depth = None
             if self.with_depth and i in self.depth_for:
@@ -333,7 +453,13 @@ class TumSource(FrameSource):
                     raise UserError(f"depth image {p} is a {bits}-bit PNG, but TUM depth is 16-bit (metres x "
                                     f"{self.depth_factor:g}); re-export the depth images as 16-bit PNGs")
                 depth = raw.astype(np.float32) / self.depth_factor
-            yield Frame(i, t, _imread(self.root / name), depth)
+            if self.deferred_image:
+                path = self.root / name
+                if not path.is_file():
+                    raise UserError(f"image {path} is missing or not a readable image; re-export or remove it")
+                yield DeferredFrame(i, t, path, depth)
+            else:
+                yield Frame(i, t, _imread(self.root / name), depth)
 
 
 def _natural_key(p: Path):
@@ -351,10 +477,11 @@ def _stamps_from_names(files: list[Path], fps: float) -> list[float]:
     return [i / fps for i in range(len(files))]
 
 
-class ImageFolderSource(FrameSource):
+class ImageFolderSource(_PrefetchedFiles):
     """A folder of images; timestamps from TUM-style `seconds.fraction` names, else index / fps."""
 
     def __init__(self, root: Path, camera: Path | None, needs_camera: bool = True):
+        super().__init__()
         self.root = root
         self.name = root.name
         self.files = sorted((p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
@@ -370,7 +497,7 @@ class ImageFolderSource(FrameSource):
     def __len__(self) -> int:
         return len(self.files)
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _decode(self) -> Iterator[Frame]:
         for i, (t, p) in enumerate(zip(self.stamps, self.files, strict=True)):
             yield Frame(i, t, _imread(p))
 
@@ -672,11 +799,12 @@ class StreamSource(LiveSource):
 
 def open_source(path_or_index: str | int | Path, camera: str | Path | None = None, *,
                 with_depth: bool = True, needs_camera: bool = True,
-                size: tuple[int, int] | None = None) -> FrameSource:
+                size: tuple[int, int] | None = None, deferred_image: bool = False) -> FrameSource:
     """Open a TUM RGB-D folder, an image folder, a video file, a camera index (int or digits) or a
     stream URL (`http://…`, `rtsp://…`).
 
-    `with_depth=False` leaves a TUM folder's depth images unread (`Frame.depth` is None).
+    `with_depth=False` leaves a TUM folder's depth images unread (`Frame.depth` is None);
+    `deferred_image=True` decodes a TUM folder's colour images only when read (`DeferredFrame`).
     `needs_camera=False` opens a source without intrinsics (`.intrinsics` is None then), for
     calibrating it; `size` is the (width, height) a camera index is asked for then.
     """
@@ -691,7 +819,7 @@ def open_source(path_or_index: str | int | Path, camera: str | Path | None = Non
                         f"a video file, a camera index or a stream URL (http://…, rtsp://…)")
     if path.is_dir():
         if (path / "rgb.txt").is_file():
-            return TumSource(path, cam, with_depth=with_depth)
+            return TumSource(path, cam, with_depth=with_depth, deferred_image=deferred_image)
         if (path / "rgb").is_dir():
             raise UserError(f"{path} looks like a TUM RGB-D folder (it has rgb/) but {path / 'rgb.txt'} is missing; "
                             f"restore it ('timestamp rgb/NAME.png' per line) or give {path / 'rgb'} as an image folder")
