@@ -45,6 +45,7 @@ from peer.calibration import MarkerScale  # noqa: E402
 from peer.node import GroundTruthTracker, plane_config_for  # noqa: E402
 from peer.plane import PlaneConfig, PlaneEstimator  # noqa: E402
 from peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
+from peer.table import TableConfig, TableEstimator  # noqa: E402
 from peer.track import load_marker  # noqa: E402
 from shared.datasets import open_source, read_groundtruth  # noqa: E402
 from shared.geometry import intersect_convex, polygon_area  # noqa: E402
@@ -55,9 +56,11 @@ from shared.sim import random_room, render_room  # noqa: E402
 # shaped rule changes, so they joined the tuning half and the report moved to fresh seeds.
 TUNE = tuple(range(1000, 1024))
 REPORT = tuple(range(2000, 2012))
-HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "tracked_median", "tracked_min"}
+HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "given_iou_median", "tracked_median",
+                    "tracked_min"}
 TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02, "table_picked": 1.0,
-           "hull_iou_median": 0.8, "normal_err_median_deg": 0.5, "normal_err_cam_median_deg": 0.5,
+           "hull_iou_median": 0.8, "given_iou_median": 0.8,
+           "normal_err_median_deg": 0.5, "normal_err_cam_median_deg": 0.5,
            "tracked_median": 0.97, "tracked_min": 0.90,
            "ate_se3_median_m": 0.01, "thirds_scale_change_max": 0.02}
 
@@ -91,7 +94,10 @@ def slam_room(path: Path, paced: bool) -> dict:
     intr = src.intrinsics
     calibration = MarkerScale(load_marker(path / "marker.png", scene["marker"]["width_m"]), intr)
     system = System(intr, Settings())
-    plane = PlaneEstimator(plane_config_for("slam"))
+    # The peer's table: the plane estimator (its points' hull, the paper's frame) inside the table
+    # estimator that gives out the rectangle (`--table-frame edges`, the default), fed the frames.
+    table = TableEstimator(plane_config_for("slam"), TableConfig())
+    plane = table.plane
     stamps, poses, states, ms = [], [], [], []
     scaled_at = None
     try:
@@ -107,14 +113,15 @@ def slam_room(path: Path, paced: bool) -> dict:
                 factor = calibration.last_factor
                 poses = [None if T is None else _scaled(T, factor) for T in poses]
                 T_SC = None if T_SC is None else _scaled(T_SC, factor)
-                plane.rescale(factor)
+                table.rescale(factor)
             if calibration.scale is not None and scaled_at is None:
                 scaled_at = i
             stamps.append(fr.t)
             states.append(r.state)
             poses.append(T_SC)
             if r.state == "ok" and system.scale is not None and not applied:
-                plane.update(r.points_S, r.T_SC[:3, 3], prior=calibration.plane)
+                table.update(r.points_S, r.T_SC[:3, 3], prior=calibration.plane, image=fr.image, K=intr.K,
+                             dist=intr.dist, T_SC=r.T_SC)
     finally:
         system.close()
         src.close()
@@ -144,6 +151,7 @@ def slam_room(path: Path, paced: bool) -> dict:
     out["scale_err_run"] = float(abs(ev.scale - 1.0))
     if len(metric) < 30:
         out.update(score_table(plane, ev_run.S[:3, :3], ev_run.S[:3, 3], scene))
+        out.update(_given(table, ev_run.S, scene))
         return out
     t, T = t[metric], T[metric]
     ev_m = evaluate(gt_t, gt, t, T, align="se3")
@@ -157,10 +165,29 @@ def slam_room(path: Path, paced: bool) -> dict:
         s_first = evaluate(gt_t, gt, t[:third], T[:third], align="sim3").scale
         s_last = evaluate(gt_t, gt, t[-third:], T[-third:], align="sim3").scale
         out["thirds_scale_change"] = float(abs(s_last / s_first - 1.0))
+        # What a third's Sim(3) scale can resolve: its residual over the spread of its path (a
+        # third of a marker-first run may move a few centimetres, where a few millimetres of
+        # ATE are a few percent of scale), the two thirds' added in quadrature.
+        out["thirds_scale_resolution"] = float(math.hypot(_scale_resolution(gt_t, gt, t[:third], T[:third]),
+                                                          _scale_resolution(gt_t, gt, t[-third:], T[-third:])))
     # The table: the plane and hull taken to the world with the SE(3) alignment.
     out.update(score_table(plane, ev_m.S[:3, :3], ev_m.S[:3, 3], scene))
     out.update(score_table_seen(plane, t, T, gt_t, gt, scene))
+    out.update(_given(table, ev_m.S, scene))
     return out
+
+
+def _given(table: TableEstimator, S: np.ndarray, scene: dict) -> dict:
+    """What the peer gives out (`table_kind`: rectangle, or the points' hull while undecided / round)."""
+    scored = score_table(table, S[:3, :3], S[:3, 3], scene)
+    return {"given_table": table.table_kind, "given_iou": scored["hull_iou"], "given_m2": scored["hull_m2"]}
+
+
+def _scale_resolution(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray, T: np.ndarray) -> float:
+    ev = evaluate(gt_t, gt, t, T, align="sim3")
+    p = T[:, :3, 3]
+    spread = float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) * ev.scale
+    return ev.ate.rmse / max(spread, 1e-9)
 
 
 def score_table_seen(plane: PlaneEstimator, t: np.ndarray, T_SC: np.ndarray, gt_t: np.ndarray, gt: np.ndarray,
@@ -289,6 +316,11 @@ def summarize(rows: list[dict]) -> dict:
         "thirds_scale_change_median": med([r["thirds_scale_change"] for r in rows if "thirds_scale_change" in r]),
         "thirds_scale_change_max": max([r["thirds_scale_change"] for r in rows if "thirds_scale_change" in r],
                                        default=None),
+        "thirds_scale_resolution_median": med([r["thirds_scale_resolution"] for r in rows
+                                               if "thirds_scale_resolution" in r]),
+        "given_iou_median": med([r["given_iou"] for r in rows if r.get("metric_from") is not None
+                                 and "given_iou" in r]),
+        "given_rectangles": sum(r.get("given_table") == "rectangle" for r in metric_rows),
         "gt_table_picked": sum(bool(r.get("gt_table_picked")) for r in rows) / max(len(rows), 1),
         "gt_normal_err_median_deg": med([r["gt_normal_err_deg"] for r in rows
                                          if r.get("gt_normal_err_deg") is not None]),
@@ -318,7 +350,8 @@ def main() -> int:
     label = "custom" if args.seeds else args.half
     rows = []
     print(f"{'seed':>5} {'trajectory':12} {'marker':7} {'w':>5} {'tracked':>7} {'metric@':>7} {'scale%':>7} "
-          f"{'table':>5} {'n°':>5} {'n°cam':>5} {'IoU':>5} {'ATE cm':>6} {'ms':>5} {'gt-table':>8}  reason")
+          f"{'table':>5} {'n°':>5} {'n°cam':>5} {'IoU':>5} {'given':>5} {'ATE cm':>6} {'ms':>5} {'gt-table':>8}"
+          "  reason")
     for seed in seeds:
         r = run_room(seed, args.frames, args.cache, paced=not args.back_to_back)
         rows.append(r)
@@ -328,7 +361,7 @@ def main() -> int:
         print(f"{seed:>5} {r['trajectory']:12} {str(r['marker_kind']):7} {r['marker_width']:5.2f} "
               f"{r['tracked']:7.1%} {metric:>7} {_fmt(scale_pct, '.2f'):>7} {_fmt(r.get('table_picked')):>5} "
               f"{_fmt(r.get('normal_err_deg'), '.2f'):>5} {_fmt(r.get('normal_err_cam_deg'), '.2f'):>5} "
-              f"{_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
+              f"{_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(r.get('given_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
               f"{r['median_ms']:5.1f} {_fmt(r.get('gt_table_picked')):>8}  {r['reason'] or ''}", flush=True)
     summary = summarize(rows)
     print("\nsummary (" + label + " half" * (not args.seeds) + "):")
