@@ -10,9 +10,10 @@ or gets a scale-only fit `z = s·pred`.
 
 The points are in the requester's units (SLAM units, metres only once the peer is
 scaled), so the plausible depth range follows the points: NEAR_FACTOR and FAR_FACTOR
-times their median depth (0.01 and 100 at a median of 2 m). RANSAC scores its pair
-hypotheses on at most RANSAC_POINTS evenly strided points (each hypothesis costs O(n));
-the refinement uses every point.
+times their median depth (0.01 and 100 at a median of 2 m). RANSAC draws and scores its
+pair hypotheses on at most SCORE_POINTS evenly strided points (each hypothesis costs
+O(n)); medians that only place things (the depth range, the moments' centres, the Huber
+scale) are taken over at most RANSAC_POINTS strided points; the refinement uses every point.
 
 Cost: the fit reads the prediction at the points only, at the model's own resolution:
 `sample_resized` evaluates the bicubic interpolant that resizing the prediction to the
@@ -34,6 +35,9 @@ import numpy as np
 
 MIN_POINTS = 6
 RANSAC_POINTS = 2000
+# Pair hypotheses are drawn from and scored on at most this many strided points (a quarter of the scoring
+# matrix of 2000): the pair only seeds the inliers, and the IRLS on every point refines it to the same fit.
+SCORE_POINTS = 500
 # Relative to the median point depth. Beyond far is "far": disparities below 1/far (and non-positive ones)
 # map to far; nearer than near is clamped to near.
 NEAR_FACTOR = 0.005
@@ -85,27 +89,32 @@ def _sample_resized(pred: np.ndarray, size: tuple[int, int], uv: np.ndarray) -> 
     n = len(uv)
     if not n:
         return np.empty(0)
-    # cv2.resize's source coordinates of destination pixels, as one 2-channel float32 map.
-    src_xy = uv * np.array([wl / w, hl / h]) + np.array([0.5 * wl / w - 0.5, 0.5 * hl / h - 0.5])
-    if n <= _REMAP_WIDTH:
-        xy = src_xy.astype(np.float32).reshape(1, n, 2)
-    else:
-        rows = -(-n // _REMAP_WIDTH)
-        xy = np.zeros((rows * _REMAP_WIDTH, 2), np.float32)
-        xy[:n] = src_xy
-        xy = xy.reshape(rows, _REMAP_WIDTH, 2)
-    got = cv2.remap(np.asarray(pred, dtype=np.float32), xy, None, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    # cv2.resize's source coordinates of destination pixels (in float64, then to float32), as one 2-channel map
+    # of rows of _REMAP_WIDTH (a single column would cost OpenCV a row loop a point). Column by column: numpy
+    # broadcasts over the (n, 2) layout at a pair per inner loop, ten times slower at 20000 points.
+    rows = 1 if n <= _REMAP_WIDTH else -(-n // _REMAP_WIDTH)
+    width = n if rows == 1 else _REMAP_WIDTH
+    xy = np.empty((rows * width, 2), np.float32)
+    xy[n:] = 0.0
+    u, v = uv[:, 0], uv[:, 1]
+    for col, c, scale in ((0, u, wl / w), (1, v, hl / h)):
+        src = c * scale
+        src += 0.5 * scale - 0.5
+        xy[:n, col] = src
+    got = cv2.remap(np.asarray(pred, dtype=np.float32), xy.reshape(rows, width, 2), None, cv2.INTER_CUBIC,
+                    borderMode=cv2.BORDER_REPLICATE)
     out = got.reshape(-1)[:n].astype(np.float64)
     # On the image: u in [0, w-1] and v in [0, h-1] (NaN is in no range).
-    on = cv2.inRange(np.ascontiguousarray(uv, dtype=np.float64).reshape(n, 1, 2), (0.0, 0.0), (w - 1.0, h - 1.0))
-    if not cv2.countNonZero(on) == n:
-        out[on.reshape(-1) == 0] = np.nan
+    on = (u >= 0.0) & (u <= w - 1.0) & (v >= 0.0) & (v <= h - 1.0)
+    if not on.all():
+        out[~on] = np.nan
     return out
 
 
 def depth_range(z: np.ndarray) -> tuple[float, float]:
-    """(near, far) for points whose positive depths are z, in their units."""
-    med = _median(z) if len(z) else 1.0
+    """(near, far) for points whose positive depths are z, in their units: about their median (of at most
+    RANSAC_POINTS strided ones; the range spans a factor 10⁴ around it)."""
+    med = _median(z[_strided(len(z), RANSAC_POINTS)], scratch=True) if len(z) else 1.0
     return med * NEAR_FACTOR, med * FAR_FACTOR
 
 
@@ -134,11 +143,11 @@ def _median(x: np.ndarray, scratch: bool = False) -> float:
     n = len(x)
     k = n // 2
     part = x if scratch else x.copy()
+    part.partition(k)
     if n % 2:
-        part.partition(k)
         return float(part[k])
-    part.partition((k - 1, k))
-    return 0.5 * (float(part[k - 1]) + float(part[k]))
+    # The lower middle is the largest below k: one pass over half, where a second kth costs a partition.
+    return 0.5 * (float(part[:k].max()) + float(part[k]))
 
 
 def _quantiles(x: np.ndarray, *qs: float) -> list[float]:
@@ -172,9 +181,12 @@ def _huber(abs_r: np.ndarray, ks: float) -> np.ndarray:
     return ks / np.maximum(abs_r, ks)
 
 
+@functools.lru_cache(maxsize=64)
 def _strided(n: int, m: int) -> np.ndarray:
-    """At most m indices spread evenly over range(n), deterministic."""
-    return np.arange(n) if n <= m else np.linspace(0, n - 1, m).round().astype(int)
+    """At most m indices spread evenly over range(n), deterministic (read-only: drawn once per n and m)."""
+    idx = np.arange(n) if n <= m else np.linspace(0, n - 1, m).round().astype(np.intp)
+    idx.flags.writeable = False
+    return idx
 
 
 @functools.lru_cache(maxsize=64)
@@ -194,7 +206,8 @@ class _Lines:
     """
 
     def __init__(self, p: np.ndarray, d: np.ndarray) -> None:
-        self.pc, self.dc = _median(p), _median(d)
+        sub = _strided(len(p), RANSAC_POINTS)  # centres need only be near the data: medians of a sample
+        self.pc, self.dc = _median(p[sub], scratch=True), _median(d[sub], scratch=True)
         m = np.empty((5, len(p)))
         m[0] = 1.0
         np.subtract(p, self.pc, out=m[1])
@@ -212,9 +225,9 @@ class _Lines:
 
 def _best_pair_hypothesis(p: np.ndarray, d: np.ndarray, z: np.ndarray, pz: np.ndarray, threshold: float,
                           iterations: int, rng: np.random.Generator | None) -> tuple[float, float] | None:
-    """RANSAC on pairs, all hypotheses at once, scored (MSAC) on at most RANSAC_POINTS strided points."""
-    if len(p) > RANSAC_POINTS:
-        sub = _strided(len(p), RANSAC_POINTS)
+    """RANSAC on pairs, all hypotheses at once, scored (MSAC) on at most SCORE_POINTS strided points."""
+    if len(p) > SCORE_POINTS:
+        sub = _strided(len(p), SCORE_POINTS)
         p, d, z, pz = p[sub], d[sub], z[sub], pz[sub]
     i, j = _pairs(len(p), iterations) if rng is None else rng.integers(0, len(p), size=(2, iterations))
     pi, di = p[i], d[i]
@@ -253,7 +266,7 @@ def fit_inverse_depth(pred: np.ndarray, points_uvz, *, size: tuple[int, int] | N
     n = len(p)
     if n < MIN_POINTS:
         raise AlignmentError(f"only {n} sparse points fall on the image with a valid depth (need {MIN_POINTS})")
-    p10, p90 = _quantiles(p, 0.1, 0.9)
+    p10, p90 = _quantiles(p[_strided(n, RANSAC_POINTS)], 0.1, 0.9)
     if not p90 - p10 > 1e-6 * max(1.0, float(np.abs(p).max())):
         raise AlignmentError("the prediction is flat at the sparse points; scale cannot be fitted")
     d = 1.0 / z

@@ -39,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "it alive (default: <host>-<pid>; two workers must not share one; `reply` is reserved)")
     parser.add_argument("--threads", type=int, default=0,
                         help="ONNX Runtime intra-op threads on CPU (default 0: ONNX Runtime decides)")
+    parser.add_argument("--cv-threads", type=int, default=1, metavar="N",
+                        help="OpenCV threads for decoding and resizing (default 1: each call is under a "
+                             "millisecond, and splitting it waits on a second core that the model, Zenoh and "
+                             "other processes want; 0: OpenCV decides)")
     parser.add_argument("--metric-scale-fit", action="store_true",
                         help="for metric models: also fit a scale to the request's sparse points")
     parser.add_argument("--max-wait-ms", type=float, default=MAX_WAIT_MS, metavar="MS",
@@ -85,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
               "(blurred luminance, not a depth estimator)", file=sys.stderr, flush=True)
     if args.threads < 0:
         raise UserError(f"--threads {args.threads} is negative; pass 0 (automatic) or a thread count")
+    if args.cv_threads < 0:
+        raise UserError(f"--cv-threads {args.cv_threads} is negative; pass 0 (automatic) or a thread count")
     if not args.max_wait_ms > 0:
         raise UserError(f"--max-wait-ms {args.max_wait_ms} must be positive")
     name = model_key_name(model_path, args.name)
@@ -94,6 +100,11 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(f"{exc}; pick another --worker-id") from None
     model = DepthModel(model_path, preset=args.preset, device=args.device, threads=args.threads)
+    import cv2
+
+    # A process-wide setting, so the entry point's to make, once the model has loaded: OpenCV's default is
+    # every core.
+    cv2.setNumThreads(args.cv_threads if args.cv_threads else -1)
     warm_ms = model.warm_up()
     print(f"depth-worker: {model.describe()}", file=sys.stderr, flush=True)
     print(f"depth-worker: provider {model.provider} (available: {', '.join(model.providers)}); "

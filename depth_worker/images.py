@@ -1,10 +1,15 @@
 """Request image decoding: read the size from the header, decode JPEG no larger than the network needs.
 
 A 640×480 JPEG takes a few milliseconds to decode, more than a small model takes to run.
-libjpeg can decode at 1/2, 1/4 or 1/8 scale for a fraction of the cost (the IDCT scaling
-is itself a proper downsampling filter), so when the network's input is at most that
-small, the worker decodes reduced and still answers at the request's full size. It never
-decodes below the network size, so the model sees no upsampled input.
+libjpeg can decode at 1/2, 1/4 or 1/8 scale for less (the IDCT scaling is itself a proper
+downsampling filter), so when the network's input is about that small, the worker decodes
+reduced and still answers at the request's full size. A reduced image may fall short of
+the network input by up to MIN_COVER a side (a 640×480 frame at 1/2 is 320×240, for a
+256×256 model): the model then sees 240 band-limited rows stretched to 256, where a full
+decode would give it 480 rows cubic-sampled to 256 without a low-pass (OpenCV's cubic
+resize does not filter when it shrinks). On the bundled test model the two outputs differ
+by a median 0.0012 on values in [0.05, 0.97], against 0.0015 between the full decode's and
+the original image's (tests/test_depth_images.py); the decode and resize cost a third less.
 
 Nothing is decoded before its header has been read and found within MAX_SIDE a side and
 MAX_PIXELS in all: an image whose header this reader cannot parse is refused, since libjpeg
@@ -35,6 +40,7 @@ _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 
 _STANDALONE = {0x01, 0xD8, *range(0xD0, 0xD8)}
 _REDUCED = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
 _KEEP_GRID = cv2.IMREAD_IGNORE_ORIENTATION
+MIN_COVER = 0.9  # a reduced decode has at least this share of the network input's rows and columns
 
 
 class ImageRefused(ValueError):
@@ -69,11 +75,11 @@ def header_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def reduction_for(size: tuple[int, int], network_hw: tuple[int, int]) -> int:
-    """The largest JPEG decode scale 1/r whose image still covers the network input."""
+def reduction_for(size: tuple[int, int], network_hw: tuple[int, int], min_cover: float = MIN_COVER) -> int:
+    """The largest JPEG decode scale 1/r whose image has at least min_cover of the network input a side."""
     h, w = size
     for r in (8, 4, 2):
-        if math.ceil(h / r) >= network_hw[0] and math.ceil(w / r) >= network_hw[1]:
+        if math.ceil(h / r) >= min_cover * network_hw[0] and math.ceil(w / r) >= min_cover * network_hw[1]:
             return r
     return 1
 

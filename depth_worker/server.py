@@ -1,8 +1,8 @@
 """The depth worker's queryable: DepthRequest in, DepthReply (or DepthError) out.
 
 The Zenoh callback only checks the payload's size and hands the query and its raw bytes
-to a bounded queue (decoding a request with 65536 points takes about half a second, far
-too long for Zenoh's thread); one serving thread decodes the request and the image, runs
+to a bounded queue (decoding a request's points, even by numpy, is not Zenoh's thread's
+work); one serving thread decodes the request and the image, runs
 the model, aligns to metric and replies. A malformed, oversized or undecodable request gets a `DepthError` reply and
 is counted; nothing a client sends stops the worker.
 
@@ -45,6 +45,7 @@ from depth_worker.align import (
 from depth_worker.images import ImageRefused, decode_image
 from depth_worker.model import DepthModel
 from depth_worker.presets import INVERSE_RELATIVE, METRIC
+from depth_worker.request import decode_request
 from shared.protocol import (
     MAX_BYTES,
     DepthError,
@@ -343,7 +344,7 @@ class DepthServer:
         t0 = time.perf_counter()
         try:
             # The points as one float64 array: what the alignment computes with, no tuple per point.
-            request = DepthRequest.decode(job.data, points_array=True)
+            request = decode_request(job.data)
         except ProtocolError as exc:
             self._reply_error(job.query, job.reply_key, f"malformed DepthRequest: {exc}", "malformed")
             return

@@ -14,7 +14,7 @@ import pytest
 from depth_worker.images import ImageRefused, decode_image, header_size, reduction_for
 from depth_worker.model import DepthModel
 from depth_worker.server import DepthPipeline
-from depth_worker.testmodel import write_test_model
+from depth_worker.testmodel import TEST_MODEL_PATH, write_test_model
 from shared.protocol import DepthError, DepthReply, DepthRequest
 
 
@@ -38,9 +38,12 @@ def test_header_size_rejects_garbage():
     assert header_size(b"\xff\xd8" + b"\x00" * 40) is None
 
 
-def test_reduction_never_goes_below_the_network_size():
-    assert reduction_for((480, 640), (256, 256)) == 1   # 240 rows would be fewer than 256
+def test_reduction_keeps_nine_tenths_of_the_network_size_a_side():
+    assert reduction_for((480, 640), (256, 256)) == 2   # 240 rows for 256: 0.94 of them
+    assert reduction_for((480, 640), (288, 288)) == 1   # 240 rows for 288: 0.83
+    assert reduction_for((480, 640), (256, 256), min_cover=1.0) == 1
     assert reduction_for((480, 640), (192, 256)) == 2
+    assert reduction_for((480, 640), (120, 160)) == 4
     assert reduction_for((1080, 1920), (518, 921)) == 2
     assert reduction_for((2160, 3840), (256, 256)) == 8
 
@@ -52,13 +55,30 @@ def test_reduced_decode_answers_at_full_size(tmp_path):
     data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
     image, size = decode_image(data, "jpeg", model.network_size)
     assert size == (1080, 1920)
-    assert image.shape[:2] == (270, 480)  # MiDaS small wants 256x160 (w x h): 1/4 scale still covers it
+    assert image.shape[:2] == (135, 240)  # MiDaS small wants 256x128 (w x h): 1/8 scale has 240 of its 256 columns
     reply = DepthPipeline(model, "luma-dyn").process(DepthRequest("a", 5, time.time(), "jpeg", data)).reply
     assert isinstance(reply, DepthReply) and (reply.w, reply.h) == (1920, 1080)
     out = np.frombuffer(reply.data, "<f2").reshape(1080, 1920).astype(np.float32)
     full, _ = model.predict(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
     # Same model input up to the decoder's downsampling filter: the outputs agree closely.
     assert np.median(np.abs(out - full)) < 0.01
+
+
+def test_a_reduced_decode_short_of_the_network_input_gives_the_full_decodes_output():
+    """The bundled 256x256 model on a 640x480 room frame: decoded at 1/2 (320x240), its output at full size is
+    as close to the full decode's as the full decode's is to the output on the image before JPEG."""
+    from shared.sim import SequenceRenderer, room_spec
+
+    model = DepthModel(TEST_MODEL_PATH)
+    img = SequenceRenderer(room_spec("room-a", frames=30)).render(15).image
+    data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])[1].tobytes()
+    image, size = decode_image(data, "jpeg", model.network_size)
+    assert image.shape[:2] == (240, 320) and size == (480, 640)
+    reduced, _ = model.predict(image, size)
+    full, _ = model.predict(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
+    original, _ = model.predict(img)
+    assert np.median(np.abs(reduced - full)) < 0.002
+    assert np.median(np.abs(reduced - original)) < 1.5 * np.median(np.abs(full - original))
 
 
 def test_oversized_image_is_refused_from_its_header(tmp_path):
