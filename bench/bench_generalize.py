@@ -18,10 +18,12 @@ marker's plane), fed at the camera's rate on the threaded system:
 and, as a second column set, the ground-truth tracker's plane without a marker (rendered
 depth, the no-marker table rule): table picked, normal error.
 
-Seeds 1000–1023 are the tuning half (settings may be chosen looking at them), 2000–2011 the
-report half (never looked at while tuning). The README's figures are the report half.
+Seeds 1000–1023 are the tuning half (settings may be chosen looking at them), 2100–2111 the
+report half (never looked at while tuning; 2000–2011, the report half before, were looked at
+and are `--half seen`). The README's figures are the report half.
 
     .venv/bin/python bench/bench_generalize.py                  # report half, 12 rooms × 300 frames
+    .venv/bin/python bench/bench_generalize.py --half seen      # the previous report half
     .venv/bin/python bench/bench_generalize.py --half tune
     .venv/bin/python bench/bench_generalize.py --seeds 1003 1017 --back-to-back
 """
@@ -53,9 +55,12 @@ from shared.metrics import evaluate  # noqa: E402
 from shared.sim import random_room, render_room  # noqa: E402
 
 # Seeds 1012-1023 were the first report half; four of them (1014, 1015, 1021, 1022) then
-# shaped rule changes, so they joined the tuning half and the report moved to fresh seeds.
+# shaped rule changes, so they joined the tuning half and the report moved to fresh seeds,
+# 2000-2011. One of those (2001: a marker's border taken for the table's edges) then showed a
+# fault that was fixed, so they are looked-at rooms too and the report moved again, to 2100-2111.
 TUNE = tuple(range(1000, 1024))
-REPORT = tuple(range(2000, 2012))
+SEEN = tuple(range(2000, 2012))
+REPORT = tuple(range(2100, 2112))
 HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "given_iou_median", "tracked_median",
                     "tracked_min"}
 TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02, "table_picked": 1.0,
@@ -337,7 +342,7 @@ def _fmt(x, spec: str = ".3f") -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--half", choices=("tune", "report", "all"), default="report")
+    ap.add_argument("--half", choices=("tune", "report", "seen", "all"), default="report")
     ap.add_argument("--seeds", type=int, nargs="*", help="run these seeds instead of a half")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--back-to-back", action="store_true",
@@ -346,7 +351,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, help="JSON results (default bench/results/generalize_<half>.json)")
     args = ap.parse_args()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    seeds = args.seeds or {"tune": TUNE, "report": REPORT, "all": TUNE + REPORT}[args.half]
+    seeds = args.seeds or {"tune": TUNE, "report": REPORT, "seen": SEEN, "all": TUNE + SEEN + REPORT}[args.half]
     label = "custom" if args.seeds else args.half
     rows = []
     print(f"{'seed':>5} {'trajectory':12} {'marker':7} {'w':>5} {'tracked':>7} {'metric@':>7} {'scale%':>7} "

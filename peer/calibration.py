@@ -20,7 +20,6 @@ view, and by the time local bundle adjustment has settled it the camera may have
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -486,8 +485,7 @@ class MarkerScale:
                                "from": "refine", "sigma": sigma, "size_px": self.calibrated_px})
         system.apply_scale(factor)
         if self.plane is not None:
-            self.plane = dataclasses.replace(self.plane, offset=self.plane.offset * factor,
-                                             centre=self.plane.centre * factor)
+            self.plane = self.plane.scaled(factor)
         return True
 
     def _apply_from_poses(self, i: int, system) -> bool:

@@ -27,6 +27,7 @@ its height (down), z = x × y into the table; metres. `T_CM` maps M to the camer
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -71,6 +72,7 @@ class MarkerPlane:
     centre: np.ndarray  # marker centre in S
     size_px: float  # of the sighting it came from
     frame: int
+    corners: np.ndarray | None = None  # (4,3) the marker's corners in S: it lies on the table
 
     @classmethod
     def seen(cls, finder, sighting, T_SC: np.ndarray, frame: int) -> MarkerPlane:
@@ -78,7 +80,15 @@ class MarkerPlane:
         T_SM = np.asarray(T_SC, np.float64) @ sighting.T_CM
         n = -T_SM[:3, 2]
         centre = T_SM[:3, :3] @ finder.centre_m + T_SM[:3, 3]
-        return cls(n, -float(n @ centre), centre, sighting.size_px, frame)
+        w, h = 2.0 * finder.centre_m[0], 2.0 * finder.centre_m[1]
+        corners_M = np.array([[0.0, 0.0, 0.0], [w, 0.0, 0.0], [w, h, 0.0], [0.0, h, 0.0]])
+        corners = corners_M @ T_SM[:3, :3].T + T_SM[:3, 3]
+        return cls(n, -float(n @ centre), centre, sighting.size_px, frame, corners)
+
+    def scaled(self, factor: float) -> MarkerPlane:
+        """The same plane after the map's units changed by `factor`."""
+        return dataclasses.replace(self, offset=self.offset * factor, centre=self.centre * factor,
+                                   corners=None if self.corners is None else self.corners * factor)
 
     def improved_by(self, sighting) -> bool:
         """A larger view of the marker than the one this plane came from."""

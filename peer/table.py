@@ -73,6 +73,7 @@ class TableConfig:
     min_count: int = 3  # a mosaic cell is evidence once seen in this many views
     reach: float = 1.2  # edges are looked for up to this far beyond the table's points
     inside_tol: float = 0.05  # an edge may lie this far inside the points' hull
+    marker_margin: float = 0.07  # the table holds the marker and this much around it (> inside_tol: no edge)
     like_mads: float = 3.0  # a cell looks like the table top within this many robust deviations of its colours ...
     like_grey: float = 8.0  # ... plus this many grey levels
     like_beyond: float = 0.03  # an edge farther than this beyond the points ...
@@ -359,7 +360,7 @@ def _orientation(p: np.ndarray, g: np.ndarray, cell: float, seeds: list[float],
 
 def fit_rectangle(hull_M: np.ndarray, mosaic: PlaneMosaic | None, config: TableConfig,
                   evidence: EdgeEvidence | None = None, prior_angle: float | None = None,
-                  search: bool = True) -> TableRectangle | None:
+                  search: bool = True, marker_M: np.ndarray | None = None) -> TableRectangle | None:
     """The table's rectangle in the mosaic's plane frame, from the points' hull and the mosaic.
 
     Without a mosaic (or without enough of one) it is the points' smallest bounding rectangle, no
@@ -367,7 +368,8 @@ def fit_rectangle(hull_M: np.ndarray, mosaic: PlaneMosaic | None, config: TableC
     points' bounding rectangle's and `prior_angle` among them; without `search` only those) is tried:
     each side is the edge
     `_side_edge` finds from just inside the hull out to `reach` beyond it, or the hull where it
-    finds none; the orientation whose edges are the strongest wins.
+    finds none; the orientation whose edges are the strongest wins. `marker_M` (the marker's grown
+    outline, when one lies on the table) is table, but its colours are not the table's.
     """
     cfg = config
     hull_M = np.asarray(hull_M, float).reshape(-1, 2)
@@ -397,7 +399,7 @@ def fit_rectangle(hull_M: np.ndarray, mosaic: PlaneMosaic | None, config: TableC
     pv = np.column_stack([vx, vz])
     inner_v = inner[vi, vj]
     gv = np.stack([gx[vi, vj], gz[vi, vj]], axis=1)
-    like = _table_like(mean[vi, vj], pv, hull_M, cfg)
+    like = _table_like(mean[vi, vj], pv, hull_M, cfg, marker_M)
     best = None
     for angle, _ in options:
         rect = _fit_to(TableRectangle(np.zeros(2), angle, (0.0, 0.0)), hull_M)
@@ -474,14 +476,24 @@ def _rect_from(angle: float, sides: list[dict]) -> TableRectangle | None:
     return TableRectangle(centre, angle, (a, b), seen)
 
 
-def _table_like(colour: np.ndarray, p: np.ndarray, hull: np.ndarray, cfg: TableConfig) -> np.ndarray:
-    """Which cells look like the table top: their mean colour within the spread of the colours
-    inside the table's points' hull (median ± `like_mads` robust deviations, per channel)."""
-    h = np.asarray(convex_hull(hull), float)
+def _inside(p: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Which points lie inside the convex hull of `polygon`."""
+    h = np.asarray(convex_hull(polygon), float)
     inside = np.ones(len(p), bool)
     for a, b in zip(h, np.roll(h, -1, axis=0), strict=True):
         e = b - a
         inside &= e[0] * (p[:, 1] - a[1]) - e[1] * (p[:, 0] - a[0]) >= 0
+    return inside
+
+
+def _table_like(colour: np.ndarray, p: np.ndarray, hull: np.ndarray, cfg: TableConfig,
+                marker: np.ndarray | None = None) -> np.ndarray:
+    """Which cells look like the table top: their mean colour within the spread of the colours
+    inside the table's points' hull (median ± `like_mads` robust deviations, per channel), the
+    marker's own cells (`marker`, its grown outline) left out: they are the marker's, not the table's."""
+    inside = _inside(p, hull)
+    if marker is not None and len(marker) >= 3:
+        inside &= ~_inside(p, marker)
     if np.count_nonzero(inside) < 20:
         return np.ones(len(p), bool)
     ref = colour[inside]
@@ -634,6 +646,7 @@ class TableEstimator:
                  rng: np.random.Generator | None = None) -> None:
         self.config = config or TableConfig()
         self.plane = PlaneEstimator(plane_config, rng)
+        self._marker_S: np.ndarray | None = None  # the marker's corners in S once seen: the table holds it
         self._clear()
 
     # --- what the peer reads ---------------------------------------------------------------
@@ -716,6 +729,8 @@ class TableEstimator:
 
     def rescale(self, factor: float) -> None:
         self.plane.rescale(factor)
+        if self._marker_S is not None:
+            self._marker_S = self._marker_S * factor
         if self.mosaic is not None:
             self.mosaic.rescale(factor)
         if self.rect is not None:
@@ -740,6 +755,9 @@ class TableEstimator:
         upd = self.plane.update(points_S, camera_center_S, prior)
         if cfg.frame == "paper":
             return upd
+        corners = getattr(prior, "corners", None)
+        if corners is not None:
+            self._marker_S = np.asarray(corners, float).reshape(-1, 3)
         if not self.plane.locked:
             if was is not None:
                 self._clear()
@@ -802,6 +820,16 @@ class TableEstimator:
         return True
 
     # --- the rectangle and the frame -------------------------------------------------------
+    def _marker_in(self, T_SM: np.ndarray) -> np.ndarray | None:
+        """The marker's outline grown by `marker_margin`, in plane frame M's (x, z), or None."""
+        if self._marker_S is None:
+            return None
+        T = inv_se3(T_SM)
+        c = (self._marker_S @ T[:3, :3].T + T[:3, 3])[:, [0, 2]]
+        a = np.arange(8) * (math.pi / 4)
+        ring = self.config.marker_margin * np.column_stack([np.cos(a), np.sin(a)])
+        return (c[:, None, :] + ring[None, :, :]).reshape(-1, 2)
+
     def _fit(self, cam_S: np.ndarray) -> None:
         cfg = self.config
         self.fits += 1
@@ -809,11 +837,20 @@ class TableEstimator:
         T_SM = T_SF if self.mosaic is None else self.mosaic.T_SM
         core = self.plane.core_hull()
         hull_M = _plane_map(T_SF, T_SM, core if len(core) >= 3 else self.plane.hull)
+        marker_M = self._marker_in(T_SM)
+        if marker_M is not None:
+            # The marker lies on the table, so the table holds it, with its border: a marker is a
+            # sharp, straight-edged rectangle on the plane, and fitted to the few points of a young
+            # map its edges were taken for the table's (report room 2001: a 0.09 m² "table" around a
+            # 0.25 m marker, kept while the points grew to 1.0 m²). Grown by `marker_margin`, its
+            # border lies farther inside the hull than an edge is looked for (`inside_tol`).
+            hull_M = np.asarray(convex_hull(np.vstack([hull_M, marker_M])), float).reshape(-1, 2) \
+                if len(hull_M) else marker_M
         self.evidence = EdgeEvidence()
         prior = None if self.rect is None else _rect_in(self.rect, T_SF, T_SM).angle
         # The whole range of orientations is searched while the table is new, then every few fits.
         rect_M = fit_rectangle(hull_M, self.mosaic, cfg, self.evidence, prior,
-                               search=prior is None or self.fits % cfg.search_every == 1)
+                               search=prior is None or self.fits % cfg.search_every == 1, marker_M=marker_M)
         self._frames_at_fit = self._frames
         if self.mosaic is not None:
             self._views_at_fit = self.mosaic.views

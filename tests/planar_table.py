@@ -36,7 +36,11 @@ def texture(rng, shape, base, contrast):
 
 
 class Scene:
-    def __init__(self, size=(1.2, 0.8), yaw_deg=20.0, centre=(0.1, -0.05), round_table=False, seed=0):
+    def __init__(self, size=(1.2, 0.8), yaw_deg=20.0, centre=(0.1, -0.05), round_table=False, seed=0,
+                 marker=None):
+        """`marker` (centre (x, z), width m): a printed square marker on the table top, axis-aligned
+        with the table: a black border around a black-and-white pattern, the sharpest straight edges
+        on the table."""
         rng = np.random.default_rng(seed)
         self.size, self.centre, self.round = size, np.asarray(centre, float), round_table
         self.yaw = math.radians(yaw_deg)
@@ -51,6 +55,18 @@ class Scene:
         self.floor_origin = self.centre - 7.0
         self.floor = texture(rng, (700, 700), (70, 90, 60), 30)
         self.top_mask = self._mask(n)
+        self.marker = None
+        if marker is not None:
+            (mx, mz), w = marker
+            self.marker = (np.array([mx, mz], float), float(w))
+            a, b = np.meshgrid(np.arange(n), np.arange(n))
+            q = np.stack([a, b], -1) * TEX + self.top_origin - self.marker[0]
+            qu, qv = q @ self.u, q @ self.v
+            inside = (np.abs(qu) <= w / 2) & (np.abs(qv) <= w / 2)
+            border = inside & ((np.abs(qu) > 0.4 * w) | (np.abs(qv) > 0.4 * w))
+            cells = ((np.floor(qu / (w / 8)) + np.floor(qv / (w / 8))) % 2 == 0) & inside & ~border
+            self.top[inside] = 255
+            self.top[border | cells] = 0
 
     def _mask(self, n):
         # Texture pixel (col a, row b) is (x, z) = top_origin + TEX · (a, b).
@@ -109,6 +125,12 @@ class Scene:
                     hit &= self.on_table(np.where(hit[..., None], xz, 0.0))
                 out = np.where(hit, t, out)
         return out.astype(np.float32)
+
+    def marker_corners(self):
+        """The marker's corners in the world (x, y=0, z)."""
+        c, w = self.marker
+        xz = np.array([c + w / 2 * (su * self.u + sv * self.v) for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        return np.column_stack([xz[:, 0], np.zeros(4), xz[:, 1]])
 
     def points(self, T_WC, rng, n=400, noise=0.002, visible_only=True):
         """Map points on the table top that the camera sees (SLAM's points of a frame)."""

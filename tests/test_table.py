@@ -80,6 +80,53 @@ def test_a_partial_view_finds_the_edges_beyond_the_points_seen():
     assert est.hull[:, 1].max() == pytest.approx(scene.size[0] / 2, abs=0.02)
 
 
+class _MarkerPrior:
+    """The marker's plane (the table's: y = 0, normal up toward the camera) and outline, as a peer's
+    marker calibration gives them (peer.marker.MarkerPlane)."""
+
+    def __init__(self, scene):
+        self.normal = np.array([0.0, 1.0, 0.0])
+        self.offset = 0.0
+        self.corners = scene.marker_corners()
+        self.centre = self.corners.mean(axis=0)
+
+
+def test_the_markers_border_is_not_taken_for_the_tables_edges():
+    """A young SLAM map has points mostly on the textured marker (random room 2001: a 0.09 m² "table"
+    around a 0.25 m marker, kept while the map's points grew to 1.0 m²). The marker lies on the table,
+    so the table holds it: its sharp border is no edge of the table's."""
+    scene = Scene(size=(1.2, 0.8), yaw_deg=20.0, seed=6, marker=((0.15, -0.1), 0.25))
+    prior = _MarkerPrior(scene)
+    views = seated_views(scene)
+    # The map's points: on the marker and a few cm around it only.
+    def near_marker(P):
+        q = P[:, [0, 2]] - scene.marker[0]
+        return P[(np.abs(q @ scene.u) < 0.16) & (np.abs(q @ scene.v) < 0.16)]
+    got = {}
+    for with_marker in (False, True):
+        rng = np.random.default_rng(6)
+        est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig())
+        for T in views:
+            P = near_marker(scene.points(T, rng, n=1500))
+            est.update(P, T[:3, 3], prior=prior if with_marker else None, image=scene.render(T), K=K,
+                       dist=(0.0,) * 5, T_SC=T)
+        got[with_marker] = est
+    truth_area = scene.size[0] * scene.size[1]
+    # Without the marker's outline the rectangle is about the marker's (the failure).
+    lone = got[False]
+    assert lone.shape == "rectangle" and abs(polygon_area(lone.hull)) < 0.25 * truth_area
+    est = got[True]
+    assert est.shape == "rectangle"
+    # With it the rectangle reaches past the marker to edges of the table (its depth, 0.8 m, is found
+    # from these few points; its width only in part): most of the table, and nothing off it.
+    truth = in_frame(est.T_SP, scene.corners())
+    assert iou(est.hull, truth) > 0.55 and abs(polygon_area(est.hull)) > 0.5 * truth_area
+    assert intersect_convex([est.hull, truth])[1] > 0.95 * abs(polygon_area(est.hull))
+    # And the marker is inside the table's rectangle.
+    inside = in_frame(est.T_SP, prior.corners[:, [0, 2]])
+    assert np.all(np.abs(inside) <= np.abs(est.hull).max(axis=0) + 1e-9)
+
+
 def test_noise_in_the_images_and_the_poses():
     rng = np.random.default_rng(3)
     scene = Scene(size=(1.0, 0.7), yaw_deg=-35.0, seed=3)
