@@ -18,8 +18,8 @@ marker's plane), fed at the camera's rate on the threaded system:
 and, as a second column set, the ground-truth tracker's plane without a marker (rendered
 depth, the no-marker table rule): table picked, normal error.
 
-Seeds 1000–1023 are the tuning half (settings may be chosen looking at them), 2100–2111 the
-report half (never looked at while tuning; 2000–2011, the report half before, were looked at
+Seeds 1000–1023 are the tuning half (settings may be chosen looking at them), 2200–2211 the
+report half (never looked at while tuning; 2000–2011, a report half before, were looked at
 and are `--half seen`). The README's figures are the report half.
 
     .venv/bin/python bench/bench_generalize.py                  # report half, 12 rooms × 300 frames
@@ -57,10 +57,12 @@ from shared.sim import random_room, render_room  # noqa: E402
 # Seeds 1012-1023 were the first report half; four of them (1014, 1015, 1021, 1022) then
 # shaped rule changes, so they joined the tuning half and the report moved to fresh seeds,
 # 2000-2011. One of those (2001: a marker's border taken for the table's edges) then showed a
-# fault that was fixed, so they are looked-at rooms too and the report moved again, to 2100-2111.
+# fault that was fixed, so they are looked-at rooms too and the report moved again, to 2100-2111,
+# whose first two rooms showed another (a growing table's rectangle never taken): fixed, and the
+# report moved to 2200-2211.
 TUNE = tuple(range(1000, 1024))
 SEEN = tuple(range(2000, 2012))
-REPORT = tuple(range(2100, 2112))
+REPORT = tuple(range(2200, 2212))
 HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "given_iou_median", "tracked_median",
                     "tracked_min"}
 TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02, "table_picked": 1.0,

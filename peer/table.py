@@ -926,7 +926,8 @@ class TableEstimator:
                     self._hull = hull
                     self.rect = rect
                 return
-            if self._pending is None or not _same_frame(self._pending, T_SP, 2 * cfg.move, 2 * cfg.turn_deg):
+            if self._pending is None or not (_same_frame(self._pending, T_SP, 2 * cfg.move, 2 * cfg.turn_deg)
+                                             or self._grew(rect, T_SP)):
                 self._pending = T_SP
                 return
         self._pending = None
@@ -936,6 +937,17 @@ class TableEstimator:
                            f"({rect.edges_seen} edges seen)")
         self._T_SP, self._side, self.rect = T_SP, side, rect
         self._hull = _outline(depth, width, cfg.anchor)
+
+    def _grew(self, rect: TableRectangle, T_SP: np.ndarray) -> bool:
+        """Whether this fit, after one that also moved the frame, is the table seen growing: the two
+        agree in orientation and this rectangle is larger than the one in use. A growing table moves
+        its centre with every fit, so two fits in a row never give the same frame, and the rule that a
+        change be seen twice kept the first rectangle while the points grew to four times its area
+        (report room 2100: 0.44 m² kept to the end, points' hull 1.7 m²)."""
+        cos = float(np.clip(T_SP[:3, 0] @ self._pending[:3, 0], -1.0, 1.0))
+        if math.degrees(math.acos(cos)) >= 2 * self.config.turn_deg:
+            return False
+        return self.rect is None or rect.half[0] * rect.half[1] > self.rect.half[0] * self.rect.half[1]
 
 
 def _merge(old: TableRectangle | None, new: TableRectangle, turn_deg: float) -> TableRectangle | None:
