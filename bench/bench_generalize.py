@@ -50,6 +50,7 @@ from peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
 from peer.table import TableConfig, TableEstimator  # noqa: E402
 from peer.track import load_marker  # noqa: E402
 from shared.datasets import open_source, read_groundtruth  # noqa: E402
+from shared.errors import UserError  # noqa: E402
 from shared.geometry import intersect_convex, polygon_area  # noqa: E402
 from shared.metrics import evaluate  # noqa: E402
 from shared.sim import random_room, render_room  # noqa: E402
@@ -99,7 +100,14 @@ def slam_room(path: Path, paced: bool) -> dict:
     scene = json.loads((path / "scene.json").read_text())
     src = open_source(path, with_depth=False)
     intr = src.intrinsics
-    calibration = MarkerScale(load_marker(path / "marker.png", scene["marker"]["width_m"]), intr)
+    try:
+        marker = load_marker(path / "marker.png", scene["marker"]["width_m"])
+    except UserError as exc:
+        # A marker the peer refuses (one sentence, at start): no metric map, no table. Said, scored.
+        src.close()
+        return {"frames": 0, "tracked": None, "median_ms": None, "metric_from": None, "anchored": False,
+                "marker_first_seen": None, "reason": str(exc)}
+    calibration = MarkerScale(marker, intr)
     system = System(intr, Settings())
     # The peer's table: the plane estimator (its points' hull, the paper's frame) inside the table
     # estimator that gives out the rectangle (`--table-frame edges`, the default), fed the frames.
@@ -301,7 +309,7 @@ def summarize(rows: list[dict]) -> dict:
     iou = [r["hull_iou"] for r in rows if r.get("metric_from") is not None]
     normal = [r["normal_err_deg"] for r in rows if r.get("normal_err_deg") is not None]
     normal_cam = [r["normal_err_cam_deg"] for r in rows if r.get("normal_err_cam_deg") is not None]
-    tracked = [r["tracked"] for r in rows]
+    tracked = [r["tracked"] for r in rows if r["tracked"] is not None]
     ate = [r["ate_se3_m"] for r in rows if r.get("ate_se3_m") is not None]
 
     def med(x):
@@ -319,7 +327,7 @@ def summarize(rows: list[dict]) -> dict:
         "table_dist_err_cam_median_m": med([r["table_dist_err_cam_m"] for r in rows
                                             if r.get("table_dist_err_cam_m") is not None]),
         "tracked_median": med(tracked), "tracked_min": min(tracked) if tracked else None,
-        "ate_se3_median_m": med(ate), "median_ms": med([r["median_ms"] for r in rows]),
+        "ate_se3_median_m": med(ate), "median_ms": med([r["median_ms"] for r in rows if r["median_ms"] is not None]),
         "thirds_scale_change_median": med([r["thirds_scale_change"] for r in rows if "thirds_scale_change" in r]),
         "thirds_scale_change_max": max([r["thirds_scale_change"] for r in rows if "thirds_scale_change" in r],
                                        default=None),
@@ -366,10 +374,11 @@ def main() -> int:
         scale_pct = None if r.get("scale_err") is None else 100 * r["scale_err"]
         ate_cm = None if r.get("ate_se3_m") is None else 100 * r["ate_se3_m"]
         print(f"{seed:>5} {r['trajectory']:12} {str(r['marker_kind']):7} {r['marker_width']:5.2f} "
-              f"{r['tracked']:7.1%} {metric:>7} {_fmt(scale_pct, '.2f'):>7} {_fmt(r.get('table_picked')):>5} "
+              f"{_fmt(r['tracked'], '7.1%'):>7} {metric:>7} {_fmt(scale_pct, '.2f'):>7} "
+              f"{_fmt(r.get('table_picked')):>5} "
               f"{_fmt(r.get('normal_err_deg'), '.2f'):>5} {_fmt(r.get('normal_err_cam_deg'), '.2f'):>5} "
               f"{_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(r.get('given_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
-              f"{r['median_ms']:5.1f} {_fmt(r.get('gt_table_picked')):>8}  {r['reason'] or ''}", flush=True)
+              f"{_fmt(r['median_ms'], '5.1f'):>5} {_fmt(r.get('gt_table_picked')):>8}  {r['reason'] or ''}", flush=True)
     summary = summarize(rows)
     print("\nsummary (" + label + " half" * (not args.seeds) + "):")
     for k, v in summary.items():
