@@ -44,6 +44,19 @@ def keys(tmp_path_factory) -> tuple[Path, int]:
     return out, port
 
 
+def on_own_port(keys: tuple[Path, int], tmp_path: Path) -> tuple[Path, int]:
+    """The room's bundle, copied, with a port of this test's own in every config: a router the last
+    test stopped may leave its port unusable for a while (connections in TIME_WAIT when the router's
+    side closed first, which a loaded box makes likely), and its successor on the same port failed."""
+    out, old = keys
+    (port,) = free_ports(1)
+    copy = tmp_path / "keys"
+    subprocess.run(["cp", "-a", str(out), str(copy)], check=True)
+    for conf in copy.glob("*.json5"):
+        conf.write_text(conf.read_text().replace(f"127.0.0.1:{old}", f"127.0.0.1:{port}"))
+    return copy, port
+
+
 def start_router(keys_dir: Path, port: int, stats: Path | None = None, *extra: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "peer", "router", "--config", str(keys_dir / "router.json5"),
            "--listen", f"tls/127.0.0.1:{port}", *extra]
@@ -107,7 +120,7 @@ def test_bad_roster_is_one_sentence(tmp_path):
 @pytest.mark.parametrize("detail", [False, True], ids=["counted", "per-identity"])
 def test_the_acl_lets_a_peer_speak_only_for_itself(keys, tmp_path, detail):
     """alice's credentials on bob's pose key and bob's token: dropped at the router; alice's own traffic flows."""
-    out, port = keys
+    out, port = on_own_port(keys, tmp_path)
     stats = tmp_path / "router.json"
     router = start_router(out, port, stats, *(["--deny-detail"] if detail else []))
     sessions = []
@@ -172,7 +185,7 @@ def test_the_acl_lets_a_peer_speak_only_for_itself(keys, tmp_path, detail):
 
 def test_refused_links_say_so_naming_the_config(keys, tmp_path):
     """No credentials, a wrong password, another CA's certificate: refused; the peer says why in one sentence."""
-    out, port = keys
+    out, port = on_own_port(keys, tmp_path)
     router = start_router(out, port)
     base = json.loads((out / "alice.json5").read_text())
     bare = json.loads(json.dumps(base))

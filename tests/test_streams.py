@@ -67,9 +67,11 @@ def test_stream_frames_are_stamped_on_arrival_and_late_ones_dropped_and_counted(
     t = np.array([f.t for f in got])
     assert np.all(np.diff(t) > 0)
     # Frame 4 is the newest at the end of the pause, not the one after frame 3: about ten frames of
-    # the pause were dropped, each counted, none queued.
-    assert got[3].index - got[2].index >= 6 and got[3].t - got[2].t >= 0.45
-    assert stats["dropped_late"] >= 6
+    # the pause were dropped, each counted, none queued (a queued one would be the next index, 0.05 s
+    # on). The bounds leave two frame periods of slack: on a loaded box the camera's thread sends
+    # fewer frames in the pause, and frame 3's stamp may fall a little after its arrival (0.449 s seen).
+    assert got[3].index - got[2].index >= 4 and got[3].t - got[2].t >= 0.40
+    assert stats["dropped_late"] >= 4
     assert stats["received"] - stats["delivered"] - stats["dropped_late"] in (0, 1)
     assert stats["outages"] == 0 and src.status() is None
 
