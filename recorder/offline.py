@@ -135,9 +135,8 @@ def check_recording(recording: Recording) -> OfflineReport:
     n_by_leader: dict[str, int] = {}  # each leader's last Seats' n (edge seats: 4, not the highest index + 1)
     n_before: int | None = None
     modes: dict[str, str] = {}  # per peer, from its Poses: classroom peers are never rotated
-    upcoming = _hulls_by_log_time(recording)
+    upcoming, seats_log = _by_log_time(recording)
     by_seq = _hulls_by_seq(upcoming)
-    seats_log = _seats_by_log_time(recording)
     gone_at: dict[str, int] = {}  # log time of each peer's last leave
     for msg in recording.messages():
         if msg.kind == KIND_LIVELINESS:
@@ -288,40 +287,30 @@ def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None, n: in
     return pts if current == hull.theta else hull_to_shared(hull_from_shared(pts, hull.theta), current)
 
 
-def _hulls_by_log_time(recording: Recording) -> dict[str, tuple[list[int], list[Hull]]]:
-    """Every decodable Hull of the recording per peer: (log times, hulls), in log order."""
-    out: dict[str, tuple[list[int], list[Hull]]] = {}
+def _by_log_time(recording: Recording) -> tuple[dict[str, tuple[list[int], list[Hull]]],
+                                                dict[str, tuple[list[int], list[tuple[dict, int]]]]]:
+    """Every decodable Hull of the recording per peer and every Seats per leader, each as (log
+    times, items) in log order; one read of the file for both."""
+    hulls: dict[str, tuple[list[int], list[Hull]]] = {}
+    seats: dict[str, tuple[list[int], list[tuple[dict, int]]]] = {}
     for msg in recording.messages():
         if msg.kind != KIND_PUBLICATION:
             continue
         try:
-            if parse_key(msg.topic).topic != "hull":
+            topic = parse_key(msg.topic).topic
+            if topic not in ("hull", "seats"):
                 continue
-            hull = decode_for_key(msg.topic, msg.data)
+            decoded = decode_for_key(msg.topic, msg.data)
         except ProtocolError:
             continue
-        times, kept = out.setdefault(hull.peer, ([], []))
+        if topic == "hull":
+            times, kept = hulls.setdefault(decoded.peer, ([], []))
+            kept.append(decoded)
+        else:
+            times, kept = seats.setdefault(decoded.leader, ([], []))
+            kept.append((dict(decoded.seats), int(decoded.n)))
         times.append(msg.log_time_ns)
-        kept.append(hull)
-    return out
-
-
-def _seats_by_log_time(recording: Recording) -> dict[str, tuple[list[int], list[tuple[dict, int]]]]:
-    """Every decodable Seats of the recording per leader: (log times, (seats, n)), in log order."""
-    out: dict[str, tuple[list[int], list[tuple[dict, int]]]] = {}
-    for msg in recording.messages():
-        if msg.kind != KIND_PUBLICATION:
-            continue
-        try:
-            if parse_key(msg.topic).topic != "seats":
-                continue
-            seats = decode_for_key(msg.topic, msg.data)
-        except ProtocolError:
-            continue
-        times, kept = out.setdefault(seats.leader, ([], []))
-        times.append(msg.log_time_ns)
-        kept.append((dict(seats.seats), int(seats.n)))
-    return out
+    return hulls, seats
 
 
 def _seats_within(logged, t_ns: int, window_ns: int) -> list[tuple[dict, int]]:
