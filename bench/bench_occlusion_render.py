@@ -24,20 +24,11 @@ sys.path.insert(0, str(ROOT))
 from peer.render import ORACLE_LABEL, ARRenderer, Avatar  # noqa: E402
 from shared.sim import SequenceRenderer, room_spec  # noqa: E402
 from shared.sim.sequence import intrinsics  # noqa: E402
+from shared.sim.trajectories import pose_looking_at as look_at  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "occlusion_render.json"
 
 
-def look_at(C, L) -> np.ndarray:
-    C = np.asarray(C, float)
-    f = np.asarray(L, float) - C
-    f /= np.linalg.norm(f)
-    r = np.cross(f, (0.0, 0.0, 1.0))
-    r /= np.linalg.norm(r)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([r, np.cross(f, r), f], axis=1)
-    T[:3, 3] = C
-    return T
 
 
 def main() -> int:

@@ -315,17 +315,8 @@ def _orbit_frames(n: int):
     from peer.render import Avatar
     from shared.sim import SequenceRenderer, room_spec
     from shared.sim.sequence import intrinsics
+    from shared.sim.trajectories import pose_looking_at as look_at
 
-    def look_at(C, L) -> np.ndarray:
-        C = np.asarray(C, float)
-        f = np.asarray(L, float) - C
-        f /= np.linalg.norm(f)
-        r = np.cross(f, (0.0, 0.0, 1.0))
-        r /= np.linalg.norm(r)
-        T = np.eye(4)
-        T[:3, :3] = np.stack([r, np.cross(f, r), f], axis=1)
-        T[:3, 3] = C
-        return T
 
     seq = SequenceRenderer(room_spec(AR_ROOM, frames=2))
     k, z = intrinsics(seq.spec), seq.spec.table_height

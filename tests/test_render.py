@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 import pytest
@@ -15,21 +17,13 @@ from peer.render import (
     peer_color,
 )
 from shared.datasets import Intrinsics
+from shared.sim.trajectories import pose_looking_at
 
+# Table frames here have y up (the plane's normal).
+look_at = functools.partial(pose_looking_at, up=(0.0, 1.0, 0.0))
 K = Intrinsics(500.0, 500.0, 319.5, 239.5, (0.0, 0.0, 0.0, 0.0, 0.0), 640, 480)
 
 
-def look_at(C, L, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """Camera-to-world pose (OpenCV axes) at C looking at L with `up` up."""
-    C = np.asarray(C, float)
-    f = np.asarray(L, float) - C
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([r, np.cross(f, r), f], axis=1)
-    T[:3, 3] = C
-    return T
 
 
 def pixel_triangle(pts_uv, z=2.0, k=K) -> np.ndarray:

@@ -14,6 +14,7 @@ boundary), and there in a small fraction of the pixels.
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 
 import cv2
@@ -33,21 +34,13 @@ from peer.render import (
     Avatar,
     peer_color,
 )
+from shared.sim.trajectories import pose_looking_at
 
+# The table frame has y up (the plane's normal).
+look_at = functools.partial(pose_looking_at, up=(0.0, 1.0, 0.0))
 K = SimpleNamespace(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
 
 
-def look_at(C, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """A camera (OpenCV axes: z forward, y down) at C in the table frame, looking at `target`."""
-    C = np.asarray(C, float)
-    z = np.asarray(target, float) - C
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    T[:3, 3] = C
-    return T
 
 
 def rays(k) -> np.ndarray:

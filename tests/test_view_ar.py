@@ -25,6 +25,7 @@ import pytest
 
 from peer.render import ARRenderer, Avatar
 from shared.procs import wait_until
+from shared.sim.trajectories import pose_looking_at
 from view.ar import ARView, ComposeRequest, compose_ar
 
 pytestmark = pytest.mark.timeout(60)
@@ -32,17 +33,9 @@ pytestmark = pytest.mark.timeout(60)
 K = SimpleNamespace(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
 
 
-def _look_at(C, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """A camera (OpenCV axes: z forward, y down) at C in the table frame, looking at `target`."""
-    C = np.asarray(C, float)
-    z = np.asarray(target, float) - C
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    T[:3, 3] = C
-    return T
+def _look_at(C, target=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """A camera at C in the table frame (y up), looking at `target`."""
+    return pose_looking_at(C, target, up=(0.0, 1.0, 0.0))
 
 
 def _request(shade: int = 90) -> ComposeRequest:

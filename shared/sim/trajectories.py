@@ -26,12 +26,11 @@ LEAN_UP = 0.40            # eye height above the table when leaning over the mar
 LEAN_HOLD = 1.0           # s spent leaning over the marker before a seated trajectory moves on
 
 
-def look_at(C: np.ndarray, L: np.ndarray, roll: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) camera-to-world poses looking from C to L with world z up, plus roll."""
+def look_at(C: np.ndarray, L: np.ndarray, roll: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """(N, 4, 4) camera-to-world poses (OpenCV axes) looking from C to L with `up` up (world z), plus roll."""
     f = L - C
     f /= np.linalg.norm(f, axis=1, keepdims=True)
-    up = np.array([0.0, 0.0, 1.0])
-    right = np.cross(f, up)
+    right = np.cross(f, np.asarray(up, float))
     right /= np.linalg.norm(right, axis=1, keepdims=True)
     down = np.cross(f, right)
     cr, sr = np.cos(roll)[:, None], np.sin(roll)[:, None]
@@ -40,6 +39,12 @@ def look_at(C: np.ndarray, L: np.ndarray, roll: np.ndarray) -> np.ndarray:
     T = np.tile(np.eye(4), (len(C), 1, 1))
     T[:, :3, 0], T[:, :3, 1], T[:, :3, 2], T[:, :3, 3] = x, y, f, C
     return T
+
+
+def pose_looking_at(C, L, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """One camera-to-world pose (OpenCV axes) at C looking at L with `up` up: `look_at` for one camera."""
+    C = np.asarray(C, float).reshape(1, 3)
+    return look_at(C, np.asarray(L, float).reshape(1, 3), np.zeros(1), up)[0]
 
 
 def _wiggle(t: np.ndarray, rng: np.random.Generator, amp: float, freqs: tuple[float, float], n: int = 3):
