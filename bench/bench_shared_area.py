@@ -44,7 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 from peer.leader import compute_intersection, decide_seats  # noqa: E402
 from peer.node import GroundTruthTracker, SlamTracker, plane_config_for  # noqa: E402
-from peer.session_eval import best_shared_area, load_truth, true_table_frame  # noqa: E402
+from peer.session_eval import best_shared_area, load_truth, to_world, true_table_frame  # noqa: E402
 from peer.table import TableConfig, TableEstimator  # noqa: E402
 from shared.datasets import open_source, read_groundtruth  # noqa: E402
 from shared.geometry import hull_to_shared, intersect_convex, seat_angle  # noqa: E402
@@ -140,13 +140,6 @@ def alignment(room: dict, path: Path) -> tuple[np.ndarray, float]:
     return A, float(s)
 
 
-def _to_world(A: np.ndarray, s: float, T_S: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = A[:3, :3] @ T_S[:3, :3]
-    out[:3, 3] = s * A[:3, :3] @ T_S[:3, 3] + A[:3, 3]
-    return out
-
-
 def true_table(path: Path, T_WP_est: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
     """The true table in the peer's frame moved onto the true plane (x, z), and its (depth, width) as
     that frame sees it (session_eval's truth)."""
@@ -201,7 +194,7 @@ def session(rooms: list[dict], paths: list[Path], mode: str, frame: str) -> dict
         if u not in final:
             continue
         A, s = alignment(r, p)
-        xz, ext = true_table(p, _to_world(A, s, final[u][0]))
+        xz, ext = true_table(p, to_world(A, s, final[u][0]))
         true_tables.append(hull_to_shared(xz, theta[u]))
         extents.append(ext)
     true_pts, true_area = intersect_convex(true_tables) if true_tables else (np.zeros((0, 2)), 0.0)

@@ -76,7 +76,7 @@ def alignment(stats: dict, truth: RoomTruth) -> tuple[np.ndarray, float] | None:
     return A, float(s)
 
 
-def _to_world(A: np.ndarray, s: float, T_S: np.ndarray) -> np.ndarray:
+def to_world(A: np.ndarray, s: float, T_S: np.ndarray) -> np.ndarray:
     """A pose in S as a rigid pose in W (the similarity's scale applies to the translation)."""
     out = np.eye(4)
     out[:3, :3] = A[:3, :3] @ T_S[:3, :3]
@@ -166,7 +166,7 @@ def evaluate_peer(stats: dict, truth: RoomTruth, at: float | None = None) -> tup
     ev.A_WS, ev.s = A, s
     # With the map in metres, the Sim(3) alignment's scale is the remaining scale error.
     row["scale_error"] = abs(s - 1.0) if stats["scaled"] else None
-    T_WP = _to_world(A, s, np.asarray(T_SP))
+    T_WP = to_world(A, s, np.asarray(T_SP))
     ev.T_WP_est = T_WP
     ev.T_WP_true = true_table_frame(T_WP, truth)
     row["normal_error_deg"] = math.degrees(math.acos(float(np.clip(abs(T_WP[:3, 1] @ truth.normal_W), -1, 1))))
@@ -220,7 +220,7 @@ def _true_frame_at(stats: dict, ev: PeerEval, truth: RoomTruth, t: float, cache:
         return None
     key = id(T_SP)
     if key not in cache:
-        cache[key] = true_table_frame(_to_world(ev.A_WS, ev.s, np.asarray(T_SP)), truth)
+        cache[key] = true_table_frame(to_world(ev.A_WS, ev.s, np.asarray(T_SP)), truth)
     return cache[key]
 
 
@@ -262,7 +262,7 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
             # The receiver re-expresses a pose in the P' of its current seats (protocol v2).
             theta_s = av.get("theta_sender", sent["theta"])
             T_true = T_r @ _ry(-av["theta"]) @ _ry(theta_s) @ np.linalg.inv(T_s) @ gt
-            T_est = _to_world(rev.A_WS, rev.s, np.asarray(av["T_SC"]))
+            T_est = to_world(rev.A_WS, rev.s, np.asarray(av["T_SC"]))
             pos.append(float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
             rot.append(_angle_deg(T_est[:3, :3].T @ T_true[:3, :3]))
         if pos:
