@@ -177,14 +177,14 @@ def slam_room(path: Path, paced: bool) -> dict:
     # Scale drift: the Sim(3) scales of the first and last thirds of the metric part, apart.
     third = len(t) // 3
     if third >= 10:
-        s_first = evaluate(gt_t, gt, t[:third], T[:third], align="sim3").scale
-        s_last = evaluate(gt_t, gt, t[-third:], T[-third:], align="sim3").scale
-        out["thirds_scale_change"] = float(abs(s_last / s_first - 1.0))
+        first = evaluate(gt_t, gt, t[:third], T[:third], align="sim3")
+        last = evaluate(gt_t, gt, t[-third:], T[-third:], align="sim3")
+        out["thirds_scale_change"] = float(abs(last.scale / first.scale - 1.0))
         # What a third's Sim(3) scale can resolve: its residual over the spread of its path (a
         # third of a marker-first run may move a few centimetres, where a few millimetres of
         # ATE are a few percent of scale), the two thirds' added in quadrature.
-        out["thirds_scale_resolution"] = float(math.hypot(_scale_resolution(gt_t, gt, t[:third], T[:third]),
-                                                          _scale_resolution(gt_t, gt, t[-third:], T[-third:])))
+        out["thirds_scale_resolution"] = float(math.hypot(_scale_resolution(first, T[:third]),
+                                                          _scale_resolution(last, T[-third:])))
     # The table: the plane and hull taken to the world with the SE(3) alignment.
     out.update(score_table(plane, ev_m.S[:3, :3], ev_m.S[:3, 3], scene))
     out.update(score_table_seen(plane, t, T, gt_t, gt, scene))
@@ -198,8 +198,8 @@ def _given(table: TableEstimator, S: np.ndarray, scene: dict) -> dict:
     return {"given_table": table.table_kind, "given_iou": scored["hull_iou"], "given_m2": scored["hull_m2"]}
 
 
-def _scale_resolution(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray, T: np.ndarray) -> float:
-    ev = evaluate(gt_t, gt, t, T, align="sim3")
+def _scale_resolution(ev, T: np.ndarray) -> float:
+    """A Sim(3) evaluation's residual over the spread of the path it aligned (T, in S)."""
     p = T[:, :3, 3]
     spread = float(np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))) * ev.scale
     return ev.ate.rmse / max(spread, 1e-9)
