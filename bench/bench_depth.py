@@ -48,11 +48,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from depth_worker.testmodel import TEST_MODEL_PATH  # noqa: E402
-from peer.depth_client import JPEG_QUALITY, DepthClient  # noqa: E402
-from shared.net import free_port, loopback_config, open_session  # noqa: E402
-from shared.procs import stop_processes  # noqa: E402
-from shared.protocol import DepthReply, DepthRequest, decode_depth_reply, key_depth  # noqa: E402
+from coplanar.depth_worker.testmodel import TEST_MODEL_PATH  # noqa: E402
+from coplanar.peer.depth_client import JPEG_QUALITY, DepthClient  # noqa: E402
+from coplanar.shared.net import free_port, loopback_config, open_session  # noqa: E402
+from coplanar.shared.procs import stop_processes  # noqa: E402
+from coplanar.shared.protocol import DepthReply, DepthRequest, decode_depth_reply, key_depth  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "depth.json"
 # Points a peer sends with a frame: `coplanar peer --id alice --source <room-a orbit, 630 frames> --depth-model
@@ -67,7 +67,7 @@ BARE_KEY = "bench/bare-depth"
 
 def room_frame() -> np.ndarray:
     """A rendered room frame (a realistic JPEG size)."""
-    from shared.sim import SequenceRenderer, room_spec
+    from coplanar.shared.sim import SequenceRenderer, room_spec
 
     return SequenceRenderer(room_spec("room-a", frames=30)).render(15).image
 
@@ -75,7 +75,7 @@ def room_frame() -> np.ndarray:
 def model_depth(model: Path, jpeg: bytes) -> np.ndarray:
     """Depth the model's own prediction for the request implies, 1/(2·pred + 0.25): what a map point's depth is
     to a model that gets the scene right (the test model does not estimate depth; its points must still fit)."""
-    from depth_worker.model import DepthModel
+    from coplanar.depth_worker.model import DepthModel
 
     pred, _ = DepthModel(model, device="cpu").predict(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
     return 1.0 / (2.0 * pred.astype(np.float64) + 0.25)
@@ -109,7 +109,7 @@ def stats(values) -> dict:
 def spawn_worker(model: Path, name: str, listen: int, connect: list[int], threads: int,
                  worker_id: str | None = None, root: Path = ROOT) -> tuple[subprocess.Popen, str]:
     """`coplanar depth-worker` of the checkout at `root` (its own code: it runs there)."""
-    cmd = [sys.executable, "-m", "peer.cli", "depth-worker", "--model", str(model), "--name", name,
+    cmd = [sys.executable, "-m", "coplanar", "depth-worker", "--model", str(model), "--name", name,
            "--device", "auto", "--threads", str(threads), "--status-every", "0", "--no-multicast",
            "--listen", f"tcp/127.0.0.1:{listen}"]
     if worker_id is not None:
@@ -312,7 +312,7 @@ def bench_wildcard(model: Path, threads: int, payload: bytes) -> dict:
 
 def bench_client_stages(image: np.ndarray, reply: bytes, n: int) -> dict:
     """The peer's own costs around a round trip: JPEG encode + request encode, reply decode + f16 -> f32."""
-    from peer.depth_client import reply_depth
+    from coplanar.peer.depth_client import reply_depth
 
     enc, dec = [], []
     for _ in range(n):

@@ -43,17 +43,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peer.calibration import MarkerScale  # noqa: E402
-from peer.node import GroundTruthTracker, plane_config_for  # noqa: E402
-from peer.plane import PlaneConfig, PlaneEstimator  # noqa: E402
-from peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
-from peer.table import TableConfig, TableEstimator  # noqa: E402
-from peer.track import load_marker  # noqa: E402
-from shared.datasets import open_source, read_groundtruth  # noqa: E402
-from shared.errors import UserError  # noqa: E402
-from shared.geometry import intersect_convex, polygon_area  # noqa: E402
-from shared.metrics import evaluate  # noqa: E402
-from shared.sim import random_room, render_room  # noqa: E402
+from coplanar.peer.calibration import MarkerScale  # noqa: E402
+from coplanar.peer.node import GroundTruthTracker, plane_config_for  # noqa: E402
+from coplanar.peer.plane import PlaneConfig, PlaneEstimator  # noqa: E402
+from coplanar.peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
+from coplanar.peer.table import TableConfig, TableEstimator  # noqa: E402
+from coplanar.peer.track import load_marker  # noqa: E402
+from coplanar.shared.datasets import open_source, read_groundtruth  # noqa: E402
+from coplanar.shared.errors import UserError  # noqa: E402
+from coplanar.shared.geometry import intersect_convex, polygon_area  # noqa: E402
+from coplanar.shared.metrics import evaluate  # noqa: E402
+from coplanar.shared.sim import random_room, render_room  # noqa: E402
 
 # Seeds 1012-1023 were the first report half; four of them (1014, 1015, 1021, 1022) then
 # shaped rule changes, so they joined the tuning half and the report moved to fresh seeds,

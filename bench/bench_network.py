@@ -29,11 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peer.avatars import percentiles_ms  # noqa: E402
-from peer.network import CoordinationLoop, LocalState, PeerNetwork  # noqa: E402
-from shared.geometry import rot_y, se3, to_pq  # noqa: E402
-from shared.net import free_port, make_config, open_session  # noqa: E402
-from shared.protocol import Pose  # noqa: E402
+from coplanar.peer.avatars import percentiles_ms  # noqa: E402
+from coplanar.peer.network import CoordinationLoop, LocalState, PeerNetwork  # noqa: E402
+from coplanar.shared.geometry import rot_y, se3, to_pq  # noqa: E402
+from coplanar.shared.net import free_port, make_config, open_session  # noqa: E402
+from coplanar.shared.protocol import Pose  # noqa: E402
 
 RATE_HZ = 30.0
 

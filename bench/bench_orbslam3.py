@@ -156,7 +156,7 @@ def settings_yaml(intr, path: Path, n_features: int = ORB_FEATURES) -> Path:
 def run_orbslam3(py: Path, path: Path, vocabulary: Path, work: Path, back_to_back: bool,
                  n_features: int) -> dict:
     """Track one sequence with ORB-SLAM3 in a child process; its raw per-frame record."""
-    from shared.datasets import open_source
+    from coplanar.shared.datasets import open_source
 
     src = open_source(path, with_depth=False)
     work.mkdir(parents=True, exist_ok=True)
@@ -188,9 +188,9 @@ def run_orbslam3(py: Path, path: Path, vocabulary: Path, work: Path, back_to_bac
 
 def run_ours(path: Path, back_to_back: bool, anchor: bool) -> dict:
     """Track one sequence with `coplanar track`'s system; the same per-frame record as the child's."""
-    from peer.slam import Settings, System
-    from peer.track import load_marker, marker_width_from_scene, track_sequence
-    from shared.datasets import open_source
+    from coplanar.peer.slam import Settings, System
+    from coplanar.peer.track import load_marker, marker_width_from_scene, track_sequence
+    from coplanar.shared.datasets import open_source
 
     src = open_source(path, with_depth=False)
     calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
@@ -218,8 +218,8 @@ def maps_of(states: list[str]) -> np.ndarray:
 
 def metrics(rec: dict, path: Path) -> dict:
     """Timing, tracked fraction and Sim(3) ATE / per-frame RPE of one system on one sequence."""
-    from shared.datasets import read_groundtruth
-    from shared.metrics import MetricsError, evaluate
+    from coplanar.shared.datasets import read_groundtruth
+    from coplanar.shared.metrics import MetricsError, evaluate
 
     gt_t, gt = read_groundtruth(path / "groundtruth.txt")
     states = rec["state"]
@@ -336,7 +336,7 @@ def main() -> int:
     from bench_slam import ROOMS, render
     from orb_vocabulary import cached as vocabulary_path
 
-    from peer.slam import SWITCH_INTERVAL_S
+    from coplanar.peer.slam import SWITCH_INTERVAL_S
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # as `coplanar track` does at its entry
     frames = args.frames or (300 if args.quick else 600)

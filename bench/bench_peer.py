@@ -31,9 +31,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peer.node import STAGES  # noqa: E402
-from shared.net import free_port  # noqa: E402
-from shared.sim import render_room, room_spec  # noqa: E402
+from coplanar.peer.node import STAGES  # noqa: E402
+from coplanar.shared.net import free_port  # noqa: E402
+from coplanar.shared.sim import render_room, room_spec  # noqa: E402
 
 CACHE = ROOT / ".cache" / "coplanar" / "bench-peer"
 ROOMS = ("room-a", "room-b", "room-c")
@@ -47,7 +47,7 @@ def rooms() -> dict[str, Path]:
 
 def _peer_cmd(code: Path, peer: str, room: Path, port: int, connect: list[int], stats: Path,
               extra: list[str]) -> list[str]:
-    cmd = [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(room), "--room", "benchpeer",
+    cmd = [sys.executable, "-m", "coplanar", "peer", "--id", peer, "--source", str(room), "--room", "benchpeer",
            "--no-multicast", "--listen", f"tcp/127.0.0.1:{port}", "--stats-json", str(stats), *extra]
     for p in connect:
         cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
@@ -87,7 +87,7 @@ def rate_run(code: Path, room_dirs: list[Path], seconds: float, tmp: Path, recor
                 cwd=code, env=_env(code), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         rec = None
         if recorder:
-            cmd = [sys.executable, "-m", "peer", "record", str(tmp / f"rate-{len(room_dirs)}.mcap"), "--room",
+            cmd = [sys.executable, "-m", "coplanar", "record", str(tmp / f"rate-{len(room_dirs)}.mcap"), "--room",
                    "benchpeer", "--no-multicast", "--duration", str(seconds + 2),
                    *sum((["--connect", f"tcp/127.0.0.1:{p}"] for p in ports), [])]
             rec = subprocess.Popen(cmd, cwd=code, env=_env(code), stdout=subprocess.DEVNULL,

@@ -35,8 +35,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shared.net import free_port, loopback_config, wait_listening  # noqa: E402
-from shared.protocol import (  # noqa: E402
+from coplanar.shared.net import free_port, loopback_config, wait_listening  # noqa: E402
+from coplanar.shared.protocol import (  # noqa: E402
     Hull,
     Intersection,
     Pose,
@@ -48,7 +48,7 @@ from shared.protocol import (  # noqa: E402
     key_seats,
     key_status,
 )
-from shared.recording import Recording, SessionWriter  # noqa: E402
+from coplanar.shared.recording import Recording, SessionWriter  # noqa: E402
 
 ROOM = "bench"
 PEERS = [f"peer{i:02d}" for i in range(10)]
@@ -106,7 +106,7 @@ def _wait_listening(port: int, timeout: float = 20.0) -> None:
 def bench_live(rate: float, seconds: float, tmp: Path) -> dict:
     out = tmp / f"live-{int(rate)}.mcap"
     rport, pport = free_port(), free_port()
-    rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(out), "--room", ROOM, "--no-multicast",
+    rec = subprocess.Popen([sys.executable, "-m", "coplanar", "record", str(out), "--room", ROOM, "--no-multicast",
                             "--listen", f"tcp/127.0.0.1:{rport}"], cwd=ROOT, stderr=subprocess.DEVNULL)
     try:
         _wait_listening(rport)

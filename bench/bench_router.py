@@ -34,10 +34,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peer.avatars import percentiles_ms  # noqa: E402
-from shared.net import free_ports, make_config, wait_listening  # noqa: E402
-from shared.protocol import Pose, key_peer_all, key_pose  # noqa: E402
-from shared.security import Roster, write_bundle  # noqa: E402
+from coplanar.peer.avatars import percentiles_ms  # noqa: E402
+from coplanar.shared.net import free_ports, make_config, wait_listening  # noqa: E402
+from coplanar.shared.protocol import Pose, key_peer_all, key_pose  # noqa: E402
+from coplanar.shared.security import Roster, write_bundle  # noqa: E402
 
 RATE_HZ = 30.0
 WARM_S = 1.5  # discovery and first-put effects: sequence numbers sent in this time are not counted
@@ -141,13 +141,13 @@ def run_setup(setup: str, n: int, seconds: float, tmp: Path) -> dict:
         endpoint, mode = f"tcp/127.0.0.1:{port}", "direct"
     elif setup == "router tcp":
         endpoint, mode = f"tcp/127.0.0.1:{port}", "client"
-        router = subprocess.Popen([sys.executable, "-m", "peer", "router", "--listen", endpoint], cwd=ROOT,
+        router = subprocess.Popen([sys.executable, "-m", "coplanar", "router", "--listen", endpoint], cwd=ROOT,
                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     else:
         endpoint, mode = f"tls/127.0.0.1:{port}", "client"
         keys = tmp / f"keys-{n}"
         write_bundle(keys, Roster(ROOM, tuple(ids), observers=("rx",)), hosts=["127.0.0.1"], port=port, new_ca=True)
-        cmd = [sys.executable, "-m", "peer", "router", "--config", str(keys / "router.json5"), "--listen", endpoint]
+        cmd = [sys.executable, "-m", "coplanar", "router", "--config", str(keys / "router.json5"), "--listen", endpoint]
         if setup.endswith("detail"):
             cmd.append("--deny-detail")
         router = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)

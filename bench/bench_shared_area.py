@@ -42,14 +42,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peer.leader import compute_intersection, decide_seats  # noqa: E402
-from peer.node import GroundTruthTracker, SlamTracker, plane_config_for  # noqa: E402
-from peer.session_eval import best_shared_area, load_truth, to_world, true_table_frame  # noqa: E402
-from peer.table import TableConfig, TableEstimator  # noqa: E402
-from shared.datasets import open_source, read_groundtruth  # noqa: E402
-from shared.geometry import hull_to_shared, intersect_convex, seat_angle  # noqa: E402
-from shared.metrics import umeyama  # noqa: E402
-from shared.sim import random_room, render_room  # noqa: E402
+from coplanar.peer.leader import compute_intersection, decide_seats  # noqa: E402
+from coplanar.peer.node import GroundTruthTracker, SlamTracker, plane_config_for  # noqa: E402
+from coplanar.peer.table import TableConfig, TableEstimator  # noqa: E402
+from coplanar.session_eval import best_shared_area, load_truth, to_world, true_table_frame  # noqa: E402
+from coplanar.shared.datasets import open_source, read_groundtruth  # noqa: E402
+from coplanar.shared.geometry import hull_to_shared, intersect_convex, seat_angle  # noqa: E402
+from coplanar.shared.metrics import umeyama  # noqa: E402
+from coplanar.shared.sim import random_room, render_room  # noqa: E402
 
 SEEDS = tuple(range(3000, 3020))
 USERS = 3

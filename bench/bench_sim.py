@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.sim import TRAJECTORIES, SequenceRenderer, room_spec
+from coplanar.shared.sim import TRAJECTORIES, SequenceRenderer, room_spec
 
 TARGET_FPS = 20.0
 

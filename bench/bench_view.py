@@ -38,8 +38,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shared.net import free_ports, make_config, wait_listening  # noqa: E402
-from shared.procs import stop_processes, wait_until  # noqa: E402
+from coplanar.shared.net import free_ports, make_config, wait_listening  # noqa: E402
+from coplanar.shared.procs import stop_processes, wait_until  # noqa: E402
 
 ROOM = "benchview"
 RATE_HZ = 30.0
@@ -50,7 +50,7 @@ def sender(peer: str, connect: list[str], seconds: float, index: int, room: str 
     import zenoh
     import zenoh.ext as zext
 
-    from shared.protocol import Hull, Pose, Status, key_alive, key_hull, key_pose, key_status
+    from coplanar.shared.protocol import Hull, Pose, Status, key_alive, key_hull, key_pose, key_status
 
     session = zenoh.open(make_config(connect=connect, multicast=False))
     token = session.liveliness().declare_token(key_alive(room, peer))
@@ -142,7 +142,7 @@ def _browser():
 
 def run_case(n: int, seconds: float) -> dict:
     zport, web, *sport = free_ports(2 + n)
-    view = subprocess.Popen([sys.executable, "-m", "peer", "view", "--room", ROOM, "--port", str(web),
+    view = subprocess.Popen([sys.executable, "-m", "coplanar", "view", "--room", ROOM, "--port", str(web),
                              "--no-multicast", "--listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT,
                             stderr=subprocess.DEVNULL)
     senders = []
@@ -196,7 +196,7 @@ def _jpeg_room(tmp: Path) -> Path:
     at the 15 frames/s the target is stated for. Depth and ground truth stay as rendered."""
     import cv2
 
-    from shared.sim import render_room, room_spec
+    from coplanar.shared.sim import render_room, room_spec
 
     src = render_room(room_spec(AR_ROOM, frames=AR_FRAMES), ROOT / ".cache" / "coplanar" / "test-rooms"
                       / f"{AR_ROOM}-{AR_FRAMES}")
@@ -232,13 +232,13 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
 
     import zenoh
 
-    from shared.protocol import Pose, key_pose
+    from coplanar.shared.protocol import Pose, key_pose
 
     zport, ar_port, sport = free_ports(3)
     tmp = Path(tempfile.mkdtemp(prefix="coplanar-bench-ar-"))
     room = _jpeg_room(tmp)
     common = ["--room", ROOM + "-ar", "--no-multicast"]
-    peer = subprocess.Popen([sys.executable, "-m", "peer", "peer", "--id", "ar", "--source", str(room), *common,
+    peer = subprocess.Popen([sys.executable, "-m", "coplanar", "peer", "--id", "ar", "--source", str(room), *common,
                              # the paper's table (plane and hull): this measures the view, not the table
                              "--tracker", "groundtruth", "--table-frame", "paper", "--realtime", "--loop",
                              "--view", str(ar_port), "--listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT,
@@ -312,10 +312,10 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
 def _orbit_frames(n: int):
     """(k, T_SP, frames [(image, depth, T_SC)], avatars, area) of room-a seen from a camera orbiting its table
     0.9 m out and 0.45 m up: the world frame is the SLAM frame, the table frame P has y up."""
-    from peer.render import Avatar
-    from shared.sim import SequenceRenderer, room_spec
-    from shared.sim.sequence import intrinsics
-    from shared.sim.trajectories import pose_looking_at as look_at
+    from coplanar.peer.render import Avatar
+    from coplanar.shared.sim import SequenceRenderer, room_spec
+    from coplanar.shared.sim.sequence import intrinsics
+    from coplanar.shared.sim.trajectories import pose_looking_at as look_at
 
 
     seq = SequenceRenderer(room_spec(AR_ROOM, frames=2))
@@ -340,8 +340,8 @@ def run_ar_feed_case(rate_hz: float, seconds: float) -> dict:
     peer's) with its compositor process and its web server, a frame of room-a (its true depth as the occlusion
     depth, 3 avatars, the shared area) handed over every 1/rate_hz s with t = now, a headless Chromium on the
     page. What the view does with frames that come at that rate, whatever the peer's own speed on this box."""
-    from peer.render import ORACLE_LABEL
-    from view.ar import ARView, ComposeRequest
+    from coplanar.peer.render import ORACLE_LABEL
+    from coplanar.view.ar import ARView, ComposeRequest
 
     k, T_SP, frames, avatars, area = _orbit_frames(30)
     (ar_port,) = free_ports(1)

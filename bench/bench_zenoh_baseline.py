@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shared.net import free_port, loopback_config, open_session  # noqa: E402
+from coplanar.shared.net import free_port, loopback_config, open_session  # noqa: E402
 
 KEY = "bench/baseline/{}"
 RATE_HZ = 30.0

@@ -254,7 +254,7 @@ def read_text(path: Path) -> Vocabulary:
 
 def training_frames(rooms: int, frames_per_room: int, first_seed: int = FIRST_SEED):
     """(seed, frame index, BGR image) spread evenly over each randomized room's path."""
-    from shared.sim import SequenceRenderer, random_room  # the project's renderer (not needed to read files)
+    from coplanar.shared.sim import SequenceRenderer, random_room  # the project's renderer (not needed to read files)
 
     for seed in range(first_seed, first_seed + rooms):
         renderer = SequenceRenderer(random_room(seed, frames=300))
@@ -265,7 +265,7 @@ def training_frames(rooms: int, frames_per_room: int, first_seed: int = FIRST_SE
 def cached(rooms: int = 12, frames_per_room: int = 25, k: int = 10, levels: int = 6, n_features: int = 1000,
            cache: Path = CACHE, log=print) -> Path:
     """The path of the vocabulary for these settings, built on first use."""
-    from shared.sim.sequence import RENDER_VERSION
+    from coplanar.shared.sim.sequence import RENDER_VERSION
 
     key = json.dumps({"rooms": rooms, "frames": frames_per_room, "k": k, "L": levels, "features": n_features,
                       "first_seed": FIRST_SEED, "render": RENDER_VERSION, "v": 1}, sort_keys=True)

@@ -16,12 +16,12 @@ import threading
 import time
 
 # Nothing here imports OpenCV: run() sets its process-wide cap before the worker's modules load it.
-from depth_worker import DEVICES, MAX_PIXELS, MAX_WAIT_MS
-from depth_worker.presets import PRESETS
-from depth_worker.testmodel import TEST_MODEL_PATH
-from shared.errors import UserError
-from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import check_id, check_worker_id, key_depth, key_depth_worker
+from coplanar.depth_worker import DEVICES, MAX_PIXELS, MAX_WAIT_MS
+from coplanar.depth_worker.presets import PRESETS
+from coplanar.depth_worker.testmodel import TEST_MODEL_PATH
+from coplanar.shared.errors import UserError
+from coplanar.shared.net import add_zenoh_arguments, config_from_args, open_session
+from coplanar.shared.protocol import check_id, check_worker_id, key_depth, key_depth_worker
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -78,8 +78,8 @@ def limit_opencv_decoder() -> bool:
 
 def run(args: argparse.Namespace) -> int:
     limit_opencv_decoder()
-    from depth_worker.model import DepthModel
-    from depth_worker.server import DepthServer, default_worker_id
+    from coplanar.depth_worker.model import DepthModel
+    from coplanar.depth_worker.server import DepthServer, default_worker_id
 
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")

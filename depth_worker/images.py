@@ -30,7 +30,7 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from depth_worker import MAX_PIXELS, MAX_SIDE
+from coplanar.depth_worker import MAX_PIXELS, MAX_SIDE
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8"

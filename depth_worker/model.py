@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from depth_worker import DEVICES
-from depth_worker.presets import Preset, resolve_preset
-from shared.errors import UserError
+from coplanar.depth_worker import DEVICES
+from coplanar.depth_worker.presets import Preset, resolve_preset
+from coplanar.shared.errors import UserError
 
 INPUT_TYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8)": np.uint8}
 TRT_CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coplanar" / "tensorrt"

@@ -18,7 +18,7 @@ import dataclasses
 
 import numpy as np
 
-from shared.protocol import MAX_DEPTH_POINTS, DepthRequest
+from coplanar.shared.protocol import MAX_DEPTH_POINTS, DepthRequest
 
 POINT_LIMIT = 1e6  # |coordinate| at most this: DepthRequest.decode's limit
 _POINT_BYTES = 28

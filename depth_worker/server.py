@@ -32,8 +32,8 @@ import cv2
 import numpy as np
 import zenoh
 
-from depth_worker import MAX_WAIT_MS
-from depth_worker.align import (
+from coplanar.depth_worker import MAX_WAIT_MS
+from coplanar.depth_worker.align import (
     Alignment,
     AlignmentError,
     clamp_disparity,
@@ -42,11 +42,11 @@ from depth_worker.align import (
     fit_inverse_depth,
     scale_depth,
 )
-from depth_worker.images import ImageRefused, decode_image
-from depth_worker.model import DepthModel
-from depth_worker.presets import INVERSE_RELATIVE, METRIC
-from depth_worker.request import decode_request
-from shared.protocol import (
+from coplanar.depth_worker.images import ImageRefused, decode_image
+from coplanar.depth_worker.model import DepthModel
+from coplanar.depth_worker.presets import INVERSE_RELATIVE, METRIC
+from coplanar.depth_worker.request import decode_request
+from coplanar.shared.protocol import (
     MAX_BYTES,
     DepthError,
     DepthReply,

@@ -9,7 +9,7 @@ is in its name and metadata.
 
 The generated file is checked in under depth_worker/models/ so the runtime needs only
 onnxruntime; the `onnx` package is needed only to rebuild it
-(`python -m depth_worker.testmodel`), and a test checks the file equals a fresh build.
+(`python -m coplanar.depth_worker.testmodel`), and a test checks the file equals a fresh build.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from depth_worker.presets import IMAGENET_MEAN, IMAGENET_STD
+from coplanar.depth_worker.presets import IMAGENET_MEAN, IMAGENET_STD
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 TEST_MODEL_NAME = "coplanar-test-luma-256"

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.geometry import avatar_in_slam, table_to_shared
+from coplanar.shared.geometry import avatar_in_slam, table_to_shared
 
 # A peer whose last pose is older than this is drawn as lost (PROTOCOL: poses every tracked frame).
 STALE_S = 1.0

@@ -31,8 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.datasets import Intrinsics, is_stream_url, open_source, write_camera_yaml
-from shared.errors import UserError
+from coplanar.shared.datasets import Intrinsics, is_stream_url, open_source, write_camera_yaml
+from coplanar.shared.errors import UserError
 
 MIN_VIEWS = 8
 LIVE_VIEWS = 20  # a live source stops collecting at this many views (--views)
@@ -536,7 +536,7 @@ def _size(text: str | None) -> tuple[int, int] | None:
 def run(args: argparse.Namespace) -> int:
     board = Board.parse(args.board)
     if args.print_pdf is not None:
-        from peer.marker_sheet import write_board_sheet
+        from coplanar.peer.marker_sheet import write_board_sheet
 
         write_board_sheet(args.print_pdf, board, args.paper)
         print(f"wrote {args.print_pdf}: the {board} board; print it at 100 % (check the 100 mm bar) and fix it "

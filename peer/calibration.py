@@ -26,9 +26,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from peer.marker import DETECT_EVERY_CALIBRATED, DETECT_EVERY_UNCALIBRATED, PRIOR_GOOD_PX, MarkerFinder, MarkerPlane
-from peer.slam.frame import undistort_pixels
-from peer.slam.matcher import TH_LOW, knn_ratio
+from coplanar.peer.marker import (
+    DETECT_EVERY_CALIBRATED,
+    DETECT_EVERY_UNCALIBRATED,
+    PRIOR_GOOD_PX,
+    MarkerFinder,
+    MarkerPlane,
+)
+from coplanar.peer.slam.frame import undistort_pixels
+from coplanar.peer.slam.matcher import TH_LOW, knn_ratio
 
 
 @dataclass

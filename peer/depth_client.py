@@ -41,9 +41,9 @@ import cv2
 import numpy as np
 import zenoh
 
-from peer.render import ORACLE_LABEL
-from shared.errors import UserError
-from shared.protocol import (
+from coplanar.peer.render import ORACLE_LABEL
+from coplanar.shared.errors import UserError
+from coplanar.shared.protocol import (
     DepthError,
     DepthReply,
     DepthRequest,

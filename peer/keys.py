@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from shared.security import DEFAULT_ROUTER_PORT, Roster, write_bundle
+from coplanar.shared.security import DEFAULT_ROUTER_PORT, Roster, write_bundle
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

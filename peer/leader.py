@@ -36,8 +36,8 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-from shared.geometry import hull_from_shared, hull_to_shared, intersect_convex, polygon_area, seat_angle
-from shared.protocol import TABLE_KINDS, Intersection, Seats
+from coplanar.shared.geometry import hull_from_shared, hull_to_shared, intersect_convex, polygon_area, seat_angle
+from coplanar.shared.protocol import TABLE_KINDS, Intersection, Seats
 
 
 def elect_leader(live: Iterable[str]) -> str | None:

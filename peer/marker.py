@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.geometry import polygon_area
+from coplanar.shared.geometry import polygon_area
 
 # Views of the marker image: widths (px) of the scaled copies, and the simulated tilts
 # (foreshortening factor, direction of the squeeze in degrees).

@@ -25,8 +25,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.errors import UserError
-from shared.pdf import MM, PAPERS_MM, PdfPage
+from coplanar.shared.errors import UserError
+from coplanar.shared.pdf import MM, PAPERS_MM, PdfPage
 
 MARGIN_MM = 10.0  # most printers print to within 5 mm of the edge
 CHECK_BAR_MM = 100.0
@@ -140,10 +140,10 @@ def _finder_trials(image: np.ndarray) -> tuple[int, int]:
     """Views of the image lying on a desk, rendered through a 640x480 camera (sizes 100-220 px,
     tilts up to 55°, one blurred), and how many of them the project's finder finds it in, at the
     right place (corners within 5 % of its size)."""
-    from peer.marker import MarkerFinder
-    from shared.sim import textures
-    from shared.sim.planar import PlanarRenderer, PlanarTarget, look_at_target
-    from shared.sim.renderer import Camera
+    from coplanar.peer.marker import MarkerFinder
+    from coplanar.shared.sim import textures
+    from coplanar.shared.sim.planar import PlanarRenderer, PlanarTarget, look_at_target
+    from coplanar.shared.sim.renderer import Camera
 
     marker = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
     marker = cv2.resize(marker, (RATE_WIDTH, max(1, round(marker.shape[0] * RATE_WIDTH / marker.shape[1]))),
@@ -191,7 +191,7 @@ def _finder_trials(image: np.ndarray) -> tuple[int, int]:
 
 def drawn_marker(seed: int) -> np.ndarray:
     """The default marker: the synthetic rooms' marker texture, 4:3, from `seed`."""
-    from shared.sim.textures import marker_image
+    from coplanar.shared.sim.textures import marker_image
 
     return marker_image(np.random.default_rng(seed), DEFAULT_WIDTH_PX, DEFAULT_WIDTH_PX * 3 // 4)
 

@@ -38,10 +38,10 @@ import numpy as np
 import zenoh
 import zenoh.ext as zext
 
-from peer.avatars import Avatar, AvatarMapper, percentiles_ms
-from peer.leader import Coordination
-from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
-from shared.protocol import (
+from coplanar.peer.avatars import Avatar, AvatarMapper, percentiles_ms
+from coplanar.peer.leader import Coordination
+from coplanar.shared.geometry import hull_from_shared, hull_to_shared, seat_angle
+from coplanar.shared.protocol import (
     MAX_BYTES,
     MESSAGE_CLASSES,
     Hull,

@@ -27,19 +27,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from peer.depth_client import depth_for_render
-from peer.marker import DETECT_EVERY_CALIBRATED, DETECT_EVERY_UNCALIBRATED, PRIOR_GOOD_PX, MarkerPlane
-from peer.network import CoordinationLoop, LocalState, PeerNetwork
-from peer.plane import PlaneConfig
-from peer.render import ORACLE_LABEL, ARRenderer
-from peer.render import Avatar as RenderAvatar
-from peer.table import TableConfig, TableEstimator
-from shared.datasets import Intrinsics, open_source, read_groundtruth
-from shared.errors import UserError
-from shared.geometry import camera_in_shared, inv_se3, polygon_area, to_pq
-from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import Pose, check_id, check_room
-from view.ar import ComposeRequest, add_view_arguments, compose_ar, open_ar_view
+from coplanar.peer.depth_client import depth_for_render
+from coplanar.peer.marker import DETECT_EVERY_CALIBRATED, DETECT_EVERY_UNCALIBRATED, PRIOR_GOOD_PX, MarkerPlane
+from coplanar.peer.network import CoordinationLoop, LocalState, PeerNetwork
+from coplanar.peer.plane import PlaneConfig
+from coplanar.peer.render import ORACLE_LABEL, ARRenderer
+from coplanar.peer.render import Avatar as RenderAvatar
+from coplanar.peer.table import TableConfig, TableEstimator
+from coplanar.shared.datasets import Intrinsics, open_source, read_groundtruth
+from coplanar.shared.errors import UserError
+from coplanar.shared.geometry import camera_in_shared, inv_se3, polygon_area, to_pq
+from coplanar.shared.net import add_zenoh_arguments, config_from_args, open_session
+from coplanar.shared.protocol import Pose, check_id, check_room
+from coplanar.view.ar import ComposeRequest, add_view_arguments, compose_ar, open_ar_view
 
 log = logging.getLogger("coplanar.peer")
 
@@ -148,8 +148,8 @@ class GroundTruthTracker:
         # in S through the true pose); without one the plane estimator's own rule picks it.
         self.finder = None
         if marker is not None:
-            from peer.marker import MarkerFinder
-            from peer.track import load_marker
+            from coplanar.peer.marker import MarkerFinder
+            from coplanar.peer.track import load_marker
 
             cal = load_marker(Path(marker), marker_width)
             self.finder = MarkerFinder(cal.image, cal.width_m, intrinsics.K, intrinsics.dist,
@@ -209,9 +209,9 @@ class SlamTracker:
     def __init__(self, intrinsics: Intrinsics, marker: Path | None, marker_width: float | None,
                  anchor: bool = True) -> None:
         # The SLAM stack is heavy; the groundtruth tracker never loads it.
-        from peer.calibration import MarkerScale
-        from peer.slam import System
-        from peer.track import load_marker
+        from coplanar.peer.calibration import MarkerScale
+        from coplanar.peer.slam import System
+        from coplanar.peer.track import load_marker
 
         self.intrinsics = intrinsics
         self.system = System(intrinsics)
@@ -346,7 +346,7 @@ class PeerProcess:
             if args.record is not None:
                 recorder = _start_recorder(session, self.room, args.record, self.peer_id)
             if args.depth_model is not None:
-                from peer.depth_client import DepthClient
+                from coplanar.peer.depth_client import DepthClient
 
                 self.depth = DepthClient(session, args.depth_model, peer=self.peer_id,
                                          recorder=None if recorder is None else recorder[0])
@@ -638,8 +638,8 @@ def _open_video(path: Path, w: int, h: int, fps: float):
 def _start_recorder(session, room: str, path: Path, peer_id: str):
     """Record everything this peer sees in its room (wire bytes, liveliness) to MCAP; its DepthClient
     adds the depth queries it sends and the replies it gets."""
-    from shared.protocol import key_alive_all, key_room_all
-    from shared.recording import SessionWriter
+    from coplanar.shared.protocol import key_alive_all, key_room_all
+    from coplanar.shared.recording import SessionWriter
 
     writer = SessionWriter(path, room, {"recorder": f"coplanar peer {peer_id}"})
     sub = session.declare_subscriber(

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.geometry import PlaneFit, convex_hull, fit_plane, plane_pose, points_to_table, polygon_area
+from coplanar.shared.geometry import PlaneFit, convex_hull, fit_plane, plane_pose, points_to_table, polygon_area
 
 
 @dataclass(frozen=True)

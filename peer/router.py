@@ -35,8 +35,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from shared.errors import UserError
-from shared.security import ROUTER_WAIT_BEFORE_DROP_US
+from coplanar.shared.errors import UserError
+from coplanar.shared.security import ROUTER_WAIT_BEFORE_DROP_US
 
 log = logging.getLogger("coplanar.router")
 

@@ -43,8 +43,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from peer.plane import PlaneConfig, PlaneEstimator, PlaneUpdate
-from shared.geometry import convex_hull, inv_se3, polygon_area
+from coplanar.peer.plane import PlaneConfig, PlaneEstimator, PlaneUpdate
+from coplanar.shared.geometry import convex_hull, inv_se3, polygon_area
 
 TABLE_FRAMES = ("edges", "paper")
 # The strongest gradients of the mosaic that vote for the orientation (enough for every edge's cells).

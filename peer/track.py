@@ -22,10 +22,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from peer.calibration import MarkerCalibrator, MarkerScale
-from peer.slam import SWITCH_INTERVAL_S, Settings, System
-from shared.datasets import is_stream_url, load_camera, open_source, write_tum
-from shared.errors import UserError
+from coplanar.peer.calibration import MarkerCalibrator, MarkerScale
+from coplanar.peer.slam import SWITCH_INTERVAL_S, Settings, System
+from coplanar.shared.datasets import is_stream_url, load_camera, open_source, write_tum
+from coplanar.shared.errors import UserError
 
 
 @dataclass

@@ -32,9 +32,9 @@ from pathlib import Path
 
 from mcap.writer import Writer
 
-from shared.errors import UserError
-from shared.protocol import Hull, Intersection, Pose, Preview, ProtocolError, decode_for_key
-from shared.recording import KIND_FRAME, KIND_PUBLICATION, METADATA_NAME, Recording, decode_map
+from coplanar.shared.errors import UserError
+from coplanar.shared.protocol import Hull, Intersection, Pose, Preview, ProtocolError, decode_for_key
+from coplanar.shared.recording import KIND_FRAME, KIND_PUBLICATION, METADATA_NAME, Recording, decode_map
 
 SCHEMA_DIR = Path(__file__).with_name("foxglove_schemas")
 SHARED_FRAME = "shared"

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from recorder.output import writing
-from shared.errors import UserError
-from shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, Status, decode_for_key
-from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
+from coplanar.recorder.output import writing
+from coplanar.shared.errors import UserError
+from coplanar.shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, Status, decode_for_key
+from coplanar.shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

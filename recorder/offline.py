@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from peer.leader import (
+from coplanar.peer.leader import (
     EDGE_SEATS,
     assign_edge_seats,
     assign_seats,
@@ -45,9 +45,9 @@ from peer.leader import (
     seat_count,
     table_kind,
 )
-from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
-from shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, decode_for_key, parse_key
-from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
+from coplanar.shared.geometry import hull_from_shared, hull_to_shared, seat_angle
+from coplanar.shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, decode_for_key, parse_key
+from coplanar.shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
 
 # Per member, how many of its latest hulls may stand in for the one the leader had.
 HULL_CANDIDATES = 2

@@ -6,7 +6,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from shared.errors import UserError
+from coplanar.shared.errors import UserError
 
 
 @contextmanager

@@ -25,10 +25,10 @@ from pathlib import Path
 import zenoh
 import zenoh.ext
 
-from shared.errors import UserError
-from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import check_room, key_alive_all, key_room_all
-from shared.recording import SessionWriter
+from coplanar.shared.errors import UserError
+from coplanar.shared.net import add_zenoh_arguments, config_from_args, open_session
+from coplanar.shared.protocol import check_room, key_alive_all, key_room_all
+from coplanar.shared.recording import SessionWriter
 
 DEPTH_ALL = "coplanar/depth/**"
 

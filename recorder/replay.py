@@ -31,12 +31,12 @@ from pathlib import Path
 import zenoh
 import zenoh.ext
 
-from recorder.offline import check_recording, is_depth_worker_token
-from recorder.output import writing
-from shared.errors import UserError
-from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import ProtocolError, parse_key
-from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
+from coplanar.recorder.offline import check_recording, is_depth_worker_token
+from coplanar.recorder.output import writing
+from coplanar.shared.errors import UserError
+from coplanar.shared.net import add_zenoh_arguments, config_from_args, open_session
+from coplanar.shared.protocol import ProtocolError, parse_key
+from coplanar.shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
 
 HISTORY_TOPICS = ("hull", "seats", "intersection")
 

@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from shared.errors import UserError
-from shared.metrics import associate
+from coplanar.shared.errors import UserError
+from coplanar.shared.metrics import associate
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")

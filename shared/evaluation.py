@@ -12,9 +12,9 @@ import argparse
 import json
 from pathlib import Path
 
-from shared import metrics
-from shared.datasets import read_groundtruth
-from shared.errors import UserError
+from coplanar.shared import metrics
+from coplanar.shared.datasets import read_groundtruth
+from coplanar.shared.errors import UserError
 
 ROWS = (("RMSE", "rmse"), ("Mean", "mean"), ("Median", "median"), ("Max", "max"), ("Min", "min"), ("S.D.", "std"))
 PLANES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import zenoh
 
-from shared.errors import UserError
-from shared.procs import wait_until
+from coplanar.shared.errors import UserError
+from coplanar.shared.procs import wait_until
 
 # A SIGKILLed peer's sockets close at once, but a silent loss (Wi-Fi, power) is only
 # noticed when the link lease runs out; 10 s by default is too slow for leader takeover.

@@ -52,8 +52,8 @@ from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from shared.errors import UserError
-from shared.protocol import (
+from coplanar.shared.errors import UserError
+from coplanar.shared.protocol import (
     MAX_BYTES,
     SCHEMAS,
     TOPIC_SCHEMA,

@@ -46,8 +46,8 @@ import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from shared.errors import UserError
-from shared.protocol import check_id, check_room
+from coplanar.shared.errors import UserError
+from coplanar.shared.protocol import check_id, check_room
 
 DEFAULT_ROUTER_PORT = 7447
 CA_DAYS = 3650

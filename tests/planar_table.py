@@ -17,8 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.datasets import Intrinsics, write_camera_yaml
-from shared.datasets import write_tum as write_poses
+from coplanar.shared.datasets import Intrinsics, write_camera_yaml
+from coplanar.shared.datasets import write_tum as write_poses
 
 W, H = 320, 240
 K = np.array([[260.0, 0.0, W / 2], [0.0, 260.0, H / 2], [0.0, 0.0, 1.0]])

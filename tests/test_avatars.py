@@ -6,9 +6,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from peer.avatars import STALE_S, AvatarMapper, percentiles_ms
-from shared.geometry import avatar_in_slam, from_pq, rotation_about, se3, table_to_shared, to_pq
-from shared.protocol import Pose
+from coplanar.peer.avatars import STALE_S, AvatarMapper, percentiles_ms
+from coplanar.shared.geometry import avatar_in_slam, from_pq, rotation_about, se3, table_to_shared, to_pq
+from coplanar.shared.protocol import Pose
 
 unit = st.floats(-1.0, 1.0, allow_nan=False)
 

@@ -21,11 +21,11 @@ import cv2
 import numpy as np
 import pytest
 
-from peer.calibrate import MIN_VIEWS, Board, ViewCollector, calibrate
-from shared.datasets import load_camera
-from shared.errors import UserError
-from shared.sim.planar import PlanarRenderer, PlanarTarget, look_at_target
-from shared.sim.renderer import Camera
+from coplanar.peer.calibrate import MIN_VIEWS, Board, ViewCollector, calibrate
+from coplanar.shared.datasets import load_camera
+from coplanar.shared.errors import UserError
+from coplanar.shared.sim.planar import PlanarRenderer, PlanarTarget, look_at_target
+from coplanar.shared.sim.renderer import Camera
 from tests.mjpeg_camera import MjpegCamera, jpegs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -157,7 +157,7 @@ def test_a_charuco_board_in_the_legacy_layout_is_found_too():
 
 
 def _coplanar(*args: str, timeout: float = 90) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "peer", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "coplanar", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
 
 

@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from peer.calibration import MarkerCalibrator
-from peer.slam import Settings, System
-from shared.datasets import open_source
-from shared.sim import render_room, room_spec
+from coplanar.peer.calibration import MarkerCalibrator
+from coplanar.peer.slam import Settings, System
+from coplanar.shared.datasets import open_source
+from coplanar.shared.sim import render_room, room_spec
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +84,8 @@ def test_bad_marker_inputs_are_rejected():
 def test_the_camera_path_scale_fit_recovers_a_similarity_despite_outliers():
     """The fallback for markers with too few map points on them: where the camera was, in metres
     (marker pose) and in SLAM units (tracking), related by one similarity."""
-    from peer.calibration import _fit_similarity_scale
-    from shared.geometry import rotation_about
+    from coplanar.peer.calibration import _fit_similarity_scale
+    from coplanar.shared.geometry import rotation_about
 
     rng = np.random.default_rng(4)
     C_M = rng.normal(0.0, 0.06, (60, 3)) + np.array([0.1, -0.2, 0.5])  # a lean over the marker: cm

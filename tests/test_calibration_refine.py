@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import peer.track as track_module
-from peer.calibration import MarkerScale
-from peer.plane import PlaneConfig, PlaneEstimator
-from peer.slam import Settings, System
-from peer.track import load_marker, marker_width_from_scene, track_sequence
-from shared.datasets import open_source, read_groundtruth
-from shared.geometry import polygon_area
-from shared.metrics import evaluate
-from shared.sim import random_room, render_room
+import coplanar.peer.track as track_module
+from coplanar.peer.calibration import MarkerScale
+from coplanar.peer.plane import PlaneConfig, PlaneEstimator
+from coplanar.peer.slam import Settings, System
+from coplanar.peer.track import load_marker, marker_width_from_scene, track_sequence
+from coplanar.shared.datasets import open_source, read_groundtruth
+from coplanar.shared.geometry import polygon_area
+from coplanar.shared.metrics import evaluate
+from coplanar.shared.sim import random_room, render_room
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 1001  # the same room as tests/test_peer_marker.py (one render for both)

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from shared import geometry as g
+from coplanar.shared import geometry as g
 
 TOL = 1e-9
 

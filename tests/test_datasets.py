@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from shared import datasets
-from shared.errors import UserError
-from shared.sim import render_room, room_spec
+from coplanar.shared import datasets
+from coplanar.shared.errors import UserError
+from coplanar.shared.sim import render_room, room_spec
 
 
 @pytest.fixture(scope="module")
@@ -205,7 +205,7 @@ def test_a_tum_folder_without_rgb_txt_names_it(tum, tmp_path):
 
 
 def test_a_folder_given_as_trajectory_file_says_it_is_a_folder(tmp_path, capsys):
-    from peer import cli
+    from coplanar import cli
 
     good = tmp_path / "g.txt"
     datasets.write_tum(good, np.arange(5) / 30, np.tile(np.eye(4), (5, 1, 1)))
@@ -216,8 +216,8 @@ def test_a_folder_given_as_trajectory_file_says_it_is_a_folder(tmp_path, capsys)
 
 
 def test_tum_depth_can_be_left_unread(tmp_path):
-    from shared.datasets import open_source as _open
-    from shared.sim import render_room, room_spec
+    from coplanar.shared.datasets import open_source as _open
+    from coplanar.shared.sim import render_room, room_spec
 
     root = render_room(room_spec("room-a", frames=2), tmp_path / "r")
     with_depth = next(iter(_open(root)))

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from depth_worker.align import (
+from coplanar.depth_worker.align import (
     FAR_FACTOR,
     RANSAC_POINTS,
     AlignmentError,
@@ -88,7 +88,7 @@ def test_guards_against_too_few_points_flat_prediction_and_negative_scale():
 
 
 def test_near_zero_and_negative_disparities_become_far_not_infinite():
-    from depth_worker.align import Alignment
+    from coplanar.depth_worker.align import Alignment
 
     a = Alignment(scale=1.0, shift=-0.5, residual=0.0, median_rel_error=0.0, n_points=10, n_inliers=10,
                   space="disparity", near=0.01, far=100.0)
@@ -148,7 +148,7 @@ def test_a_fit_at_the_model_resolution_equals_the_fit_on_the_resized_map():
 
 
 def test_non_finite_predictions_become_far():
-    from depth_worker.align import Alignment
+    from coplanar.depth_worker.align import Alignment
 
     a = Alignment(scale=2.0, shift=0.1, residual=0.0, median_rel_error=0.0, n_points=10, n_inliers=10,
                   space="disparity", near=0.01, far=100.0)

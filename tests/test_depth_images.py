@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from depth_worker.images import ImageRefused, decode_image, header_size, reduction_for
-from depth_worker.model import DepthModel
-from depth_worker.server import DepthPipeline
-from depth_worker.testmodel import TEST_MODEL_PATH, write_test_model
-from shared.protocol import DepthError, DepthReply, DepthRequest
+from coplanar.depth_worker.images import ImageRefused, decode_image, header_size, reduction_for
+from coplanar.depth_worker.model import DepthModel
+from coplanar.depth_worker.server import DepthPipeline
+from coplanar.depth_worker.testmodel import TEST_MODEL_PATH, write_test_model
+from coplanar.shared.protocol import DepthError, DepthReply, DepthRequest
 
 
 def textured(h, w, seed=0):
@@ -67,7 +67,7 @@ def test_reduced_decode_answers_at_full_size(tmp_path):
 def test_a_reduced_decode_short_of_the_network_input_gives_the_full_decodes_output():
     """The bundled 256x256 model on a 640x480 room frame: decoded at 1/2 (320x240), its output at full size is
     as close to the full decode's as the full decode's is to the output on the image before JPEG."""
-    from shared.sim import SequenceRenderer, room_spec
+    from coplanar.shared.sim import SequenceRenderer, room_spec
 
     model = DepthModel(TEST_MODEL_PATH)
     img = SequenceRenderer(room_spec("room-a", frames=30)).render(15).image

@@ -9,16 +9,16 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from depth_worker.model import DepthModel, providers_for
-from depth_worker.presets import PRESETS, get_preset, guess_preset, resolve_preset, round_to_multiple
-from depth_worker.testmodel import (
+from coplanar.depth_worker.model import DepthModel, providers_for
+from coplanar.depth_worker.presets import PRESETS, get_preset, guess_preset, resolve_preset, round_to_multiple
+from coplanar.depth_worker.testmodel import (
     TEST_MODEL_NAME,
     TEST_MODEL_PATH,
     build_test_model_bytes,
     reference_output,
     write_test_model,
 )
-from shared.errors import UserError
+from coplanar.shared.errors import UserError
 
 
 def test_checked_in_test_model_equals_a_fresh_build():
@@ -156,8 +156,8 @@ def test_preprocessing_is_rgb_normalised_nchw():
 def test_metric_models_pass_through_or_get_a_scale_fit(tmp_path):
     import time
 
-    from depth_worker.server import DepthPipeline
-    from shared.protocol import DepthReply, DepthRequest
+    from coplanar.depth_worker.server import DepthPipeline
+    from coplanar.shared.protocol import DepthReply, DepthRequest
 
     path = write_test_model(tmp_path / "luma-metric.onnx", size=None, name="luma-metric",
                             preset="depth_anything_v2_metric_small")

@@ -8,9 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from depth_worker import request as worker_request
-from depth_worker.request import decode_request
-from shared.protocol import MAX_DEPTH_POINTS, VERSION, DepthRequest, ProtocolError
+from coplanar.depth_worker import request as worker_request
+from coplanar.depth_worker.request import decode_request
+from coplanar.shared.protocol import MAX_DEPTH_POINTS, VERSION, DepthRequest, ProtocolError
 
 
 def _outcome(data: bytes):

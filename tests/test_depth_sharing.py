@@ -19,13 +19,13 @@ from contextlib import ExitStack
 import numpy as np
 import pytest
 
-from depth_worker.model import DepthModel
-from depth_worker.server import DepthServer
-from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH, ramp_image
-from peer.depth_client import DepthClient
-from shared.net import free_ports, loopback_config, open_session
-from shared.procs import stop_processes, wait_until
-from shared.protocol import key_depth_worker
+from coplanar.depth_worker.model import DepthModel
+from coplanar.depth_worker.server import DepthServer
+from coplanar.depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH, ramp_image
+from coplanar.peer.depth_client import DepthClient
+from coplanar.shared.net import free_ports, loopback_config, open_session
+from coplanar.shared.procs import stop_processes, wait_until
+from coplanar.shared.protocol import key_depth_worker
 
 pytestmark = pytest.mark.timeout(120)
 MODEL = TEST_MODEL_NAME
@@ -188,7 +188,7 @@ def test_a_hung_worker_costs_one_deadline_then_the_other_covers(model):
 
 
 def _spawn(listen: int, connect: list[int], worker_id: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "peer.cli", "depth-worker", "--model", str(TEST_MODEL_PATH), "--device", "cpu",
+    cmd = [sys.executable, "-m", "coplanar", "depth-worker", "--model", str(TEST_MODEL_PATH), "--device", "cpu",
            "--threads", "1", "--status-every", "0", "--no-multicast", "--listen", f"tcp/127.0.0.1:{listen}",
            "--worker-id", worker_id]
     for p in connect:
@@ -253,7 +253,7 @@ def test_a_worker_killed_mid_run_loses_at_most_the_request_in_flight():
 
 def test_a_token_under_the_reserved_worker_id_is_never_chosen(model):
     """An old worker may still call itself `reply`; no key can be built for it, so it is skipped."""
-    from shared.protocol import key_depth
+    from coplanar.shared.protocol import key_depth
 
     with ExitStack() as stack:
         workers = Workers(stack, model, 1)

@@ -19,14 +19,14 @@ import pytest
 import zenoh
 from onnx import TensorProto, helper, numpy_helper
 
-from depth_worker.model import DepthModel
-from depth_worker.server import MAX_WAIT_MS, DepthServer
-from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH, ramp_image
-from peer.cli import main as coplanar_main
-from peer.depth_client import DEFAULT_DEADLINE_MS, DepthClient, DepthResult, depth_for_render
-from shared.net import free_port, loopback_config, open_session
-from shared.procs import stop_processes, wait_until
-from shared.protocol import (
+from coplanar.cli import main as coplanar_main
+from coplanar.depth_worker.model import DepthModel
+from coplanar.depth_worker.server import MAX_WAIT_MS, DepthServer
+from coplanar.depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH, ramp_image
+from coplanar.peer.depth_client import DEFAULT_DEADLINE_MS, DepthClient, DepthResult, depth_for_render
+from coplanar.shared.net import free_port, loopback_config, open_session
+from coplanar.shared.procs import stop_processes, wait_until
+from coplanar.shared.protocol import (
     MAX_BYTES,
     VERSION,
     DepthError,
@@ -197,7 +197,7 @@ def test_client_submit_never_waits_and_the_newest_frame_wins(network):
 def _spawn_worker(listen: int, connect: int) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(
-        [sys.executable, "-m", "peer.cli", "depth-worker", "--model", str(TEST_MODEL_PATH), "--device", "cpu",
+        [sys.executable, "-m", "coplanar", "depth-worker", "--model", str(TEST_MODEL_PATH), "--device", "cpu",
          "--threads", "1", "--status-every", "0", "--no-multicast", "--listen", f"tcp/127.0.0.1:{listen}",
          "--connect", f"tcp/127.0.0.1:{connect}"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
@@ -324,7 +324,7 @@ def test_a_wildcard_query_on_both_of_a_workers_keys_is_answered_once_and_runs_th
 
 def test_the_pipeline_warm_up_runs_the_alignment_path(model):
     """What `coplanar depth-worker` serves first: a request with points that the model's output aligns to."""
-    from depth_worker.server import DepthPipeline
+    from coplanar.depth_worker.server import DepthPipeline
 
     runs = model.runs
     result = DepthPipeline(model, MODEL).warm_up(runs=2)
@@ -364,9 +364,9 @@ def test_client_downscales_on_request_and_answers_at_the_submitted_size(network)
 
 
 def test_depth_for_render_labels_oracle_relative_and_missing_depth():
-    from peer.depth_client import depth_for_render, oracle_depth
-    from peer.render import ORACLE_LABEL
-    from shared.errors import UserError
+    from coplanar.peer.depth_client import depth_for_render, oracle_depth
+    from coplanar.peer.render import ORACLE_LABEL
+    from coplanar.shared.errors import UserError
 
     depth, label = depth_for_render(None)
     assert depth is None and "no occlusion" in label
@@ -452,7 +452,7 @@ def test_worker_default_max_wait_is_the_clients_default_deadline():
 
 
 def _spawn_help() -> str:
-    run = subprocess.run([sys.executable, "-m", "peer.cli", "depth-worker", "--help"], capture_output=True,
+    run = subprocess.run([sys.executable, "-m", "coplanar", "depth-worker", "--help"], capture_output=True,
                          text=True, timeout=60)
     return " ".join(run.stdout.split())
 
@@ -532,7 +532,7 @@ def test_a_request_with_the_most_points_the_protocol_allows_is_aligned(network, 
 
 def test_f16_bytes_rounds_exactly_as_numpy_does():
     """The reply's half floats come from OpenCV's conversion; they must be numpy's '<f2', bit for bit."""
-    from depth_worker.server import f16_bytes
+    from coplanar.depth_worker.server import f16_bytes
 
     rng = np.random.default_rng(5)
     special = [0.0, -0.0, 1e-8, 6e-5, 65504.0, 65519.0, 65520.0, 1e9, -1e9, np.inf, -np.inf, np.nan]
@@ -555,8 +555,8 @@ def test_a_peer_renders_with_a_depth_worker_and_records_its_queries_and_replies(
     import json
     from pathlib import Path
 
-    from shared.recording import KIND_DEPTH_REPLY, KIND_DEPTH_REQUEST, Recording
-    from shared.sim import render_room, room_spec
+    from coplanar.shared.recording import KIND_DEPTH_REPLY, KIND_DEPTH_REQUEST, Recording
+    from coplanar.shared.sim import render_room, room_spec
 
     root = Path(__file__).resolve().parents[1]
     room = render_room(room_spec("room-a", frames=30), root / ".cache" / "coplanar" / "test-rooms" / "room-a-30")
@@ -566,7 +566,8 @@ def test_a_peer_renders_with_a_depth_worker_and_records_its_queries_and_replies(
     try:
         rec, stats = tmp_path / "alice.mcap", tmp_path / "alice.json"
         result = subprocess.run(
-            [sys.executable, "-m", "peer", "peer", "--id", "alice", "--source", str(room), "--tracker", "groundtruth",
+            [sys.executable, "-m", "coplanar",
+             "peer", "--id", "alice", "--source", str(room), "--tracker", "groundtruth",
              "--depth-model", MODEL, "--ar-video", str(tmp_path / "ar.mp4"), "--record", str(rec),
              "--stats-json", str(stats), "--realtime", "--loop", "--duration", "3", "--no-multicast",
              "--listen", f"tcp/127.0.0.1:{pp}",

@@ -11,10 +11,10 @@ from evo.core import sync
 from evo.core.trajectory import PoseTrajectory3D
 from scipy.spatial.transform import Rotation
 
-from peer import cli
-from shared import datasets, metrics
-from shared.sim import room_spec
-from shared.sim import trajectories as sim_traj
+from coplanar import cli
+from coplanar.shared import datasets, metrics
+from coplanar.shared.sim import room_spec
+from coplanar.shared.sim import trajectories as sim_traj
 
 
 def perturbed(T: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_r_deg: float,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from peer.leader import (
+from coplanar.peer.leader import (
     EDGE_SEATS,
     Coordination,
     assign_edge_seats,
@@ -21,8 +21,8 @@ from peer.leader import (
     shared_area,
     table_rectangle,
 )
-from shared.geometry import hull_to_shared
-from shared.protocol import Intersection, Seats
+from coplanar.shared.geometry import hull_to_shared
+from coplanar.shared.protocol import Intersection, Seats
 
 
 def rect(cx, cz, w, d):

@@ -9,12 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
-from peer.calibration import MarkerCalibrator, MarkerScale
-from peer.marker import MarkerFinder
-from peer.slam import Settings, System
-from shared.datasets import open_source, read_groundtruth
-from shared.sim import SequenceRenderer, random_room, render_room, room_spec
-from shared.sim.trajectories import look_at
+from coplanar.peer.calibration import MarkerCalibrator, MarkerScale
+from coplanar.peer.marker import MarkerFinder
+from coplanar.peer.slam import Settings, System
+from coplanar.shared.datasets import open_source, read_groundtruth
+from coplanar.shared.sim import SequenceRenderer, random_room, render_room, room_spec
+from coplanar.shared.sim.trajectories import look_at
 
 
 @pytest.fixture(scope="module")

@@ -17,8 +17,8 @@ import cv2
 import numpy as np
 import pytest
 
-from peer.marker_sheet import drawn_marker, rate
-from shared.sim import textures
+from coplanar.peer.marker_sheet import drawn_marker, rate
+from coplanar.shared.sim import textures
 
 ROOT = Path(__file__).resolve().parents[1]
 DPI = 300
@@ -28,7 +28,7 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def coplanar(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "peer", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "coplanar", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=90)
 
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from shared import metrics
+from coplanar.shared import metrics
 
 
 def _associate_py(first, second, offset, max_difference):

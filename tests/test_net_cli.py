@@ -8,9 +8,9 @@ import time
 
 import pytest
 
-from peer import cli
-from shared import net
-from shared.errors import UserError
+from coplanar import cli
+from coplanar.shared import net
+from coplanar.shared.errors import UserError
 
 
 def _args(*argv):
@@ -77,14 +77,15 @@ def test_two_loopback_sessions_talk():
 
 
 def test_every_registered_command_answers_help():
-    out = subprocess.run([sys.executable, "-m", "peer", "--help"], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-m", "coplanar",
+                          "--help"], capture_output=True, text=True, check=True).stdout
     for name, _, _ in cli.COMMANDS:
         assert name in out
-        sub = subprocess.run([sys.executable, "-m", "peer", name, "--help"], capture_output=True, text=True)
+        sub = subprocess.run([sys.executable, "-m", "coplanar", name, "--help"], capture_output=True, text=True)
         assert sub.returncode == 0, f"coplanar {name} --help failed: {sub.stderr[-500:]}"
         assert "usage: coplanar " + name in sub.stdout
 
 
 def test_unknown_command_is_a_usage_error():
-    r = subprocess.run([sys.executable, "-m", "peer", "teleport"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "coplanar", "teleport"], capture_output=True, text=True)
     assert r.returncode == 2 and "invalid choice" in r.stderr

@@ -25,10 +25,10 @@ import zenoh
 import zenoh.ext as zext
 from shapely.geometry import Polygon
 
-from peer.session_eval import avatar_errors, evaluate_peer, intersection_at, load_truth, state_at
-from shared.geometry import hull_to_shared
-from shared.net import free_port, loopback_config, open_session
-from shared.protocol import (
+from coplanar.session_eval import avatar_errors, evaluate_peer, intersection_at, load_truth, state_at
+from coplanar.shared.geometry import hull_to_shared
+from coplanar.shared.net import free_port, loopback_config, open_session
+from coplanar.shared.protocol import (
     Hull,
     Intersection,
     Pose,
@@ -39,7 +39,7 @@ from shared.protocol import (
     key_pose,
     key_seats,
 )
-from shared.sim import render_room, room_spec
+from coplanar.shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "nettest"
@@ -60,7 +60,8 @@ def _rooms() -> dict[str, Path]:
 
 
 def _start_peer(peer: str, room_dir: Path, port: int, connect: list[int], stats: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(room_dir), "--tracker", "groundtruth",
+    cmd = [sys.executable, "-m", "coplanar",
+           "peer", "--id", peer, "--source", str(room_dir), "--tracker", "groundtruth",
            "--mode", "collaboration", "--room", ROOM, "--realtime", "--loop", "--duration", "120",
            "--no-multicast", "--listen", f"tcp/127.0.0.1:{port}", "--stats-json", str(stats)]
     for p in connect:

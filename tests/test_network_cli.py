@@ -14,7 +14,7 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def coplanar(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "peer", *args], cwd=ROOT, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "coplanar", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=50)
 
 

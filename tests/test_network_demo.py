@@ -18,7 +18,7 @@ def test_demo_writes_report_picture_and_videos(tmp_path):
     out = tmp_path / "demo"
     # The same cache as tests/test_network.py: 45-frame rooms are rendered once for both.
     cache = ROOT / ".cache" / "coplanar" / "test-rooms"
-    r = subprocess.run([sys.executable, "-m", "peer", "demo", "--tracker", "groundtruth", "--seconds", "3",
+    r = subprocess.run([sys.executable, "-m", "coplanar", "demo", "--tracker", "groundtruth", "--seconds", "3",
                         "--shared-seconds", "3", "--max-seconds", "30", "--frames", "45", "--out", str(out),
                         "--cache", str(cache)],
                        cwd=ROOT, capture_output=True, text=True, timeout=280)

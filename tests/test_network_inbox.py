@@ -15,10 +15,10 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from peer.network import EVENTS_KEPT, CoordinationLoop, EventInbox, LocalState, PeerNetwork
-from shared.geometry import hull_from_shared, hull_to_shared, seat_angle
-from shared.net import free_ports, loopback_config, open_session
-from shared.protocol import Hull, Intersection, Pose, Seats, Status, key_hull, key_pose, key_status
+from coplanar.peer.network import EVENTS_KEPT, CoordinationLoop, EventInbox, LocalState, PeerNetwork
+from coplanar.shared.geometry import hull_from_shared, hull_to_shared, seat_angle
+from coplanar.shared.net import free_ports, loopback_config, open_session
+from coplanar.shared.protocol import Hull, Intersection, Pose, Seats, Status, key_hull, key_pose, key_status
 
 pytestmark = pytest.mark.timeout(120)
 ROOM = "inboxtest"

@@ -22,7 +22,7 @@ from orb_vocabulary import (  # noqa: E402
     write_text,
 )
 
-from shared.sim import SequenceRenderer, random_room  # noqa: E402
+from coplanar.shared.sim import SequenceRenderer, random_room  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from shared.net import free_ports, wait_listening
-from shared.protocol import Hull, Pose, Status, key_hull, key_pose, key_status
-from shared.recording import KIND_PUBLICATION, Recording
-from shared.sim import random_room, render_room
+from coplanar.shared.net import free_ports, wait_listening
+from coplanar.shared.protocol import Hull, Pose, Status, key_hull, key_pose, key_status
+from coplanar.shared.recording import KIND_PUBLICATION, Recording
+from coplanar.shared.sim import random_room, render_room
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "unseen"
@@ -35,12 +35,12 @@ def session(tmp_path_factory):
                        ROOT / ".cache" / "coplanar" / "test-rooms" / f"random-{SEED}-marker-first-150")
     out, stats = tmp / "room.mcap", tmp / "alice.json"
     rport, pport = free_ports(2)
-    rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(out), "--room", ROOM, "--no-multicast",
+    rec = subprocess.Popen([sys.executable, "-m", "coplanar", "record", str(out), "--room", ROOM, "--no-multicast",
                             "--listen", f"tcp/127.0.0.1:{rport}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     peer = None
     try:
         assert wait_listening(rport), f"the recorder never listened on port {rport}"
-        peer = subprocess.Popen([sys.executable, "-m", "peer", "peer", "--id", "alice", "--source", str(room),
+        peer = subprocess.Popen([sys.executable, "-m", "coplanar", "peer", "--id", "alice", "--source", str(room),
                                  "--room", ROOM, "--realtime", "--duration", "10", "--stats-json", str(stats),
                                  "--no-multicast", "--listen", f"tcp/127.0.0.1:{pport}",
                                  "--connect", f"tcp/127.0.0.1:{rport}"],

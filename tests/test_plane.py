@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from peer.plane import PlaneConfig, PlaneEstimator
-from shared.geometry import rotation_about, se3
+from coplanar.peer.plane import PlaneConfig, PlaneEstimator
+from coplanar.shared.geometry import rotation_about, se3
 
 # A tilted table in an arbitrary SLAM frame: T_S_table maps table coords (x, y up, z) to S.
 R_TABLE = rotation_about(np.array([1.0, 0.3, -0.2]), 0.7)

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.datasets import PREFETCH_FRAMES, Frame, Intrinsics, Prefetch, open_source, write_camera_yaml
-from shared.errors import UserError
+from coplanar.shared.datasets import PREFETCH_FRAMES, Frame, Intrinsics, Prefetch, open_source, write_camera_yaml
+from coplanar.shared.errors import UserError
 
 N = 8
 

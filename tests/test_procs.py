@@ -7,7 +7,7 @@ import subprocess
 import sys
 import time
 
-from shared.procs import stop_processes, wait_until
+from coplanar.shared.procs import stop_processes, wait_until
 
 IGNORES_TERM = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print('ready', flush=True); " \
     "time.sleep(60)"

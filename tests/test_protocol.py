@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shared import protocol as P
+from coplanar.shared import protocol as P
 
 GOLDEN_DIR = Path(__file__).parent / "golden"
 

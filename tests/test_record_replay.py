@@ -28,9 +28,9 @@ import pytest
 import zenoh
 import zenoh.ext
 
-from peer.leader import Coordination
-from shared.net import free_ports, loopback_config, wait_listening
-from shared.protocol import (
+from coplanar.peer.leader import Coordination
+from coplanar.shared.net import free_ports, loopback_config, wait_listening
+from coplanar.shared.protocol import (
     VERSION,
     Hull,
     Pose,
@@ -48,7 +48,7 @@ from shared.protocol import (
     key_status,
     parse_key,
 )
-from shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map, seconds_to_ns
+from coplanar.shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map, seconds_to_ns
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "rectest"
@@ -62,11 +62,11 @@ def _wait_listening(port: int, timeout: float = 20.0) -> None:
 
 
 def _coplanar(*args: str | Path, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "peer", *map(str, args)], cwd=ROOT, **kw)
+    return subprocess.Popen([sys.executable, "-m", "coplanar", *map(str, args)], cwd=ROOT, **kw)
 
 
 def _run_coplanar(*args: str | Path, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "peer", *map(str, args)], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "coplanar", *map(str, args)], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -263,8 +263,8 @@ def test_offline_rerun_reproduces_recorded_intersections_and_seats(recording, tm
 
 def test_offline_reports_a_tampered_intersection(recording, tmp_path):
     """Change one recorded Intersection's area; the offline re-run must point at it."""
-    from shared.protocol import Intersection
-    from shared.recording import SessionWriter
+    from coplanar.shared.protocol import Intersection
+    from coplanar.shared.recording import SessionWriter
 
     tampered = tmp_path / "tampered.mcap"
     changed = False
@@ -309,7 +309,7 @@ def test_foxglove_export_validates_against_the_published_schemas(recording, tmp_
     import jsonschema
     from mcap.reader import make_reader
 
-    from recorder.export import load_schema
+    from coplanar.recorder.export import load_schema
 
     out = tmp_path / "foxglove.mcap"
     result = _run_coplanar("export", recording, out, "--foxglove")
@@ -491,8 +491,8 @@ if __name__ == "__main__":
 
 def test_replay_declares_recorded_peer_tokens_but_not_depth_worker_tokens(tmp_path):
     """A replayed worker token would send live depth clients to a worker that is not there."""
-    from shared.protocol import key_depth_worker
-    from shared.recording import SessionWriter
+    from coplanar.shared.protocol import key_depth_worker
+    from coplanar.shared.recording import SessionWriter
 
     path = tmp_path / "with-worker.mcap"
     t0 = time.time_ns()

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import pytest
 
-from shared.net import free_ports, wait_listening
-from shared.protocol import Pose, decode_for_key, key_hull, key_intersection, key_pose, key_status
-from shared.recording import KIND_PUBLICATION, Recording
-from shared.sim import render_room, room_spec
+from coplanar.shared.net import free_ports, wait_listening
+from coplanar.shared.protocol import Pose, decode_for_key, key_hull, key_intersection, key_pose, key_status
+from coplanar.shared.recording import KIND_PUBLICATION, Recording
+from coplanar.shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "recpeers"
@@ -41,13 +41,13 @@ def session(tmp_path_factory) -> tuple[Path, Path]:
         rooms[peer] = cache / f"{name}-{FRAMES}"
         render_room(room_spec(name, frames=FRAMES), rooms[peer])
     rport, *ports = free_ports(1 + len(PEERS))
-    rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(out), "--room", ROOM, "--no-multicast",
+    rec = subprocess.Popen([sys.executable, "-m", "coplanar", "record", str(out), "--room", ROOM, "--no-multicast",
                             "--listen", f"tcp/127.0.0.1:{rport}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     procs = []
     try:
         assert wait_listening(rport), f"the recorder never listened on port {rport}"
         for i, (peer, (_, seconds)) in enumerate(PEERS.items()):
-            cmd = [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(rooms[peer]),
+            cmd = [sys.executable, "-m", "coplanar", "peer", "--id", peer, "--source", str(rooms[peer]),
                    "--tracker", "groundtruth", "--room", ROOM, "--realtime", "--loop", "--duration", str(seconds),
                    "--no-multicast", "--listen", f"tcp/127.0.0.1:{ports[i]}"]
             for p in [rport, *ports[:i]]:
@@ -87,7 +87,7 @@ def test_real_peers_are_recorded_complete_and_decodable(session):
 def test_offline_reproduces_the_real_leaders_intersections(session, tmp_path):
     out, _ = session
     report_path = tmp_path / "offline.json"
-    result = subprocess.run([sys.executable, "-m", "peer", "replay", str(out), "--offline", "--json",
+    result = subprocess.run([sys.executable, "-m", "coplanar", "replay", str(out), "--offline", "--json",
                              str(report_path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(report_path.read_text())

@@ -15,9 +15,9 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from shared.errors import UserError
-from shared.net import free_port
-from shared.protocol import (
+from coplanar.shared.errors import UserError
+from coplanar.shared.net import free_port
+from coplanar.shared.protocol import (
     SCHEMAS,
     VERSION,
     Hull,
@@ -31,7 +31,7 @@ from shared.protocol import (
     key_seats,
     key_status,
 )
-from shared.recording import (
+from coplanar.shared.recording import (
     KIND_DEPTH_REPLY,
     KIND_DEPTH_REQUEST,
     KIND_FRAME,
@@ -236,7 +236,7 @@ def test_a_full_queue_drops_and_counts_instead_of_blocking(tmp_path):
 
 def test_cli_tools_answer_bad_input_with_one_sentence(tmp_path):
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "peer", *map(str, args)], cwd=ROOT, capture_output=True,
+        return subprocess.run([sys.executable, "-m", "coplanar", *map(str, args)], cwd=ROOT, capture_output=True,
                               text=True, timeout=60)
 
     (tmp_path / "notes.mcap").write_text("just text")
@@ -251,7 +251,7 @@ def test_cli_tools_answer_bad_input_with_one_sentence(tmp_path):
 def test_record_stops_cleanly_on_sigterm_and_closes_the_file(tmp_path):
     out = tmp_path / "term.mcap"
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "peer", "record", str(out), "--room", ROOM, "--no-multicast",
+    proc = subprocess.Popen([sys.executable, "-m", "coplanar", "record", str(out), "--room", ROOM, "--no-multicast",
                              "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 20

@@ -11,9 +11,9 @@ from pathlib import Path
 import jsonschema
 from mcap.reader import make_reader
 
-from recorder.export import load_schema
-from shared.protocol import Hull, Intersection, Pose, key_hull, key_intersection, key_pose
-from shared.recording import SessionWriter
+from coplanar.recorder.export import load_schema
+from coplanar.shared.protocol import Hull, Intersection, Pose, key_hull, key_intersection, key_pose
+from coplanar.shared.recording import SessionWriter
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "fox"
@@ -38,7 +38,7 @@ def _recording(path: Path) -> None:
 def test_export_converts_poses_tables_areas_and_frames_and_validates(tmp_path):
     src, out = tmp_path / "session.mcap", tmp_path / "foxglove.mcap"
     _recording(src)
-    result = subprocess.run([sys.executable, "-m", "peer", "export", str(src), str(out), "--foxglove"], cwd=ROOT,
+    result = subprocess.run([sys.executable, "-m", "coplanar", "export", str(src), str(out), "--foxglove"], cwd=ROOT,
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     validators = {}

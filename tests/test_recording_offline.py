@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from recorder.offline import check_recording
-from shared.protocol import Seats, key_alive, key_seats
-from shared.recording import Recording, SessionWriter
+from coplanar.recorder.offline import check_recording
+from coplanar.shared.protocol import Seats, key_alive, key_seats
+from coplanar.shared.recording import Recording, SessionWriter
 
 ROOM = "offline"
 T0 = 1_700_000_000_000_000_000
@@ -54,10 +54,10 @@ def test_offline_re_expresses_a_lagging_hull_exactly_as_the_leader_does():
 
     import numpy as np
 
-    from peer.leader import Coordination
-    from recorder.offline import _in_current_frame
-    from shared.geometry import hull_to_shared
-    from shared.protocol import Hull
+    from coplanar.peer.leader import Coordination
+    from coplanar.recorder.offline import _in_current_frame
+    from coplanar.shared.geometry import hull_to_shared
+    from coplanar.shared.protocol import Hull
 
     table = np.array([[-0.6, -0.4], [0.6, -0.4], [0.6, 0.4], [-0.6, 0.4]])
     stale_theta = math.pi  # b rotated its table for seat 1 of 2; the leader now seats 3
@@ -78,7 +78,7 @@ def test_offline_re_expresses_a_lagging_hull_exactly_as_the_leader_does():
 
 
 def test_a_recorded_depth_worker_token_is_neither_a_peer_nor_undecodable(tmp_path):
-    from shared.protocol import key_depth_worker
+    from coplanar.shared.protocol import key_depth_worker
 
     path = tmp_path / "worker.mcap"
     seats = Seats("a", 1, 2, {"a": 0, "b": 1})
@@ -100,8 +100,8 @@ def _square(cx: float, half: float) -> tuple[tuple[float, float], ...]:
 def _racing_recording(tmp_path, lag_ns: int, hull_seqs: tuple[int, ...] | None = None) -> Recording:
     """a leads (classroom, theta 0); b's second hull reaches the recorder `lag_ns` after the
     Intersection the leader computed from it. `hull_seqs`: what the Intersection says it used."""
-    from peer.leader import compute_intersection
-    from shared.protocol import Hull, Intersection, key_hull, key_intersection
+    from coplanar.peer.leader import compute_intersection
+    from coplanar.shared.protocol import Hull, Intersection, key_hull, key_intersection
 
     a = Hull("a", 1, 1.0, _square(0.0, 0.5), 100, 0.01, True, 0.0)
     b1 = Hull("b", 1, 1.0, _square(0.3, 0.5), 100, 0.01, True, 0.0)
@@ -147,7 +147,7 @@ def test_an_intersection_that_does_not_follow_from_the_hulls_it_names_is_a_diffe
 
 def _named_recording(tmp_path, events) -> Recording:
     """A hand-made recording of (log offset ns, what) with a and b live; `what` is a Hull or an Intersection."""
-    from shared.protocol import Hull, key_hull, key_intersection
+    from coplanar.shared.protocol import Hull, key_hull, key_intersection
 
     path = tmp_path / "named.mcap"
     with SessionWriter(path, ROOM) as w:
@@ -164,14 +164,14 @@ def _named_recording(tmp_path, events) -> Recording:
 
 
 def _hull(peer: str, seq: int, cx: float):
-    from shared.protocol import Hull
+    from coplanar.shared.protocol import Hull
 
     return Hull(peer, seq, 1.0, _square(cx, 0.5), 100, 0.01, True, 0.0)
 
 
 def _inter_of(*hulls, seqs=None):
-    from peer.leader import compute_intersection
-    from shared.protocol import Intersection
+    from coplanar.peer.leader import compute_intersection
+    from coplanar.shared.protocol import Intersection
 
     pts, area, members = compute_intersection({h.peer: h.pts for h in hulls})
     return Intersection("a", 1, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area,

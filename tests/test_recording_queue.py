@@ -8,9 +8,9 @@ import tracemalloc
 
 import pytest
 
-from shared.errors import UserError
-from shared.protocol import key_depth
-from shared.recording import Recording, SessionWriter
+from coplanar.shared.errors import UserError
+from coplanar.shared.protocol import key_depth
+from coplanar.shared.recording import Recording, SessionWriter
 
 ROOM = "queuetest"
 REPLY = 600 * 1024  # a 640x480 f16 depth map

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.net import free_port, loopback_config
-from shared.protocol import Pose, key_pose, key_room_all
-from shared.recording import SessionWriter
+from coplanar.shared.net import free_port, loopback_config
+from coplanar.shared.protocol import Pose, key_pose, key_room_all
+from coplanar.shared.recording import SessionWriter
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "tools"
@@ -42,7 +42,7 @@ def recording(tmp_path_factory) -> Path:
 
 
 def _coplanar(*args, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "peer", *map(str, args)], cwd=ROOT, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "coplanar", *map(str, args)], cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
 
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from peer.render import (
+from coplanar.peer.render import (
     ORACLE_LABEL,
     ARRenderer,
     Avatar,
@@ -16,8 +16,8 @@ from peer.render import (
     house_mesh,
     peer_color,
 )
-from shared.datasets import Intrinsics
-from shared.sim.trajectories import pose_looking_at
+from coplanar.shared.datasets import Intrinsics
+from coplanar.shared.sim.trajectories import pose_looking_at
 
 # Table frames here have y up (the plane's normal).
 look_at = functools.partial(pose_looking_at, up=(0.0, 1.0, 0.0))
@@ -191,8 +191,8 @@ def ray_cast_depth(mesh_vertices_c: np.ndarray, faces: np.ndarray, k: Intrinsics
 
 @pytest.fixture(scope="module")
 def room():
-    from shared.sim import SequenceRenderer, room_spec
-    from shared.sim.sequence import intrinsics
+    from coplanar.shared.sim import SequenceRenderer, room_spec
+    from coplanar.shared.sim.sequence import intrinsics
 
     seq = SequenceRenderer(room_spec("room-a", frames=2))
     return seq, intrinsics(seq.spec)

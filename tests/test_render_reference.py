@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 import pytest
 
-from peer import render
-from peer.render import (
+from coplanar.peer import render
+from coplanar.peer.render import (
     AREA_ALPHA,
     AREA_EDGE_ALPHA,
     AREA_EDGE_COLOR,
@@ -34,7 +34,7 @@ from peer.render import (
     Avatar,
     peer_color,
 )
-from shared.sim.trajectories import pose_looking_at
+from coplanar.shared.sim.trajectories import pose_looking_at
 
 # The table frame has y up (the plane's normal).
 look_at = functools.partial(pose_looking_at, up=(0.0, 1.0, 0.0))

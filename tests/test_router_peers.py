@@ -21,10 +21,10 @@ import pytest
 import zenoh
 import zenoh.ext as zext
 
-from shared.net import free_ports
-from shared.procs import stop_processes, wait_until
-from shared.protocol import Seats, Status, key_alive_all, key_peer_all, key_seats, parse_key
-from shared.sim import render_room, room_spec
+from coplanar.shared.net import free_ports
+from coplanar.shared.procs import stop_processes, wait_until
+from coplanar.shared.protocol import Seats, Status, key_alive_all, key_peer_all, key_seats, parse_key
+from coplanar.shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 # The table as the paper estimates it (plane, hull): these tests are about the network and the views,
@@ -90,7 +90,7 @@ class Observer:
 
 
 def start_router(keys: Path, port: int) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "peer", "router", "--config", str(keys / "router.json5"),
+    proc = subprocess.Popen([sys.executable, "-m", "coplanar", "router", "--config", str(keys / "router.json5"),
                              "--listen", f"tls/127.0.0.1:{port}"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     assert "listening on" in proc.stdout.readline()
@@ -102,7 +102,7 @@ def room(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bldg")
     keys = tmp / "keys"
     (port,) = free_ports(1)
-    subprocess.run([sys.executable, "-m", "peer", "keys", ROOM, "--peers", *PEERS, "--observers", "rec",
+    subprocess.run([sys.executable, "-m", "coplanar", "keys", ROOM, "--peers", *PEERS, "--observers", "rec",
                     "--router-host", "127.0.0.1", "--port", str(port), "--out", str(keys)],
                    cwd=ROOT, check=True, capture_output=True, timeout=30)
     cache = ROOT / ".cache" / "coplanar" / "test-rooms"
@@ -114,7 +114,7 @@ def room(tmp_path_factory):
     try:
         for peer, name in PEERS.items():
             procs[peer] = subprocess.Popen(
-                [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(cache / f"{name}-45"),
+                [sys.executable, "-m", "coplanar", "peer", "--id", peer, "--source", str(cache / f"{name}-45"),
                  "--tracker", "groundtruth", *TABLE, "--room", ROOM, "--realtime", "--loop", "--config",
                  str(keys / f"{peer}.json5"), "--lease-ms", "1000", "--stats-json", str(tmp / f"{peer}.json")],
                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

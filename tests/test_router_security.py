@@ -20,11 +20,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from peer.router import ANONYMOUS, DenialCounter
-from shared.net import free_ports, wait_listening
-from shared.procs import stop_processes, wait_until
-from shared.protocol import Pose, key_alive, key_pose
-from shared.security import Roster, acl_config, write_bundle
+from coplanar.peer.router import ANONYMOUS, DenialCounter
+from coplanar.shared.net import free_ports, wait_listening
+from coplanar.shared.procs import stop_processes, wait_until
+from coplanar.shared.protocol import Pose, key_alive, key_pose
+from coplanar.shared.security import Roster, acl_config, write_bundle
 
 ROOT = Path(__file__).resolve().parents[1]
 ROOM = "sec"
@@ -36,7 +36,7 @@ pytestmark = pytest.mark.timeout(60)
 def keys(tmp_path_factory) -> tuple[Path, int]:
     out = tmp_path_factory.mktemp("keys") / "room"
     (port,) = free_ports(1)
-    result = subprocess.run([sys.executable, "-m", "peer", "keys", ROOM, "--peers", "alice", "bob", "carol",
+    result = subprocess.run([sys.executable, "-m", "coplanar", "keys", ROOM, "--peers", "alice", "bob", "carol",
                              "--workers", "gpu1", "--observers", "rec", "--router-host", "127.0.0.1",
                              "--router-host", "localhost", "--port", str(port), "--out", str(out)],
                             cwd=ROOT, capture_output=True, text=True, timeout=30)
@@ -58,7 +58,7 @@ def on_own_port(keys: tuple[Path, int], tmp_path: Path) -> tuple[Path, int]:
 
 
 def start_router(keys_dir: Path, port: int, stats: Path | None = None, *extra: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "peer", "router", "--config", str(keys_dir / "router.json5"),
+    cmd = [sys.executable, "-m", "coplanar", "router", "--config", str(keys_dir / "router.json5"),
            "--listen", f"tls/127.0.0.1:{port}", *extra]
     if stats is not None:
         cmd += ["--stats-json", str(stats)]
@@ -111,7 +111,7 @@ def test_adding_a_user_keeps_the_ca_and_everyone_elses_credentials(keys, tmp_pat
 
 
 def test_bad_roster_is_one_sentence(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "peer", "keys", ROOM, "--peers", "alice", "alice",
+    result = subprocess.run([sys.executable, "-m", "coplanar", "keys", ROOM, "--peers", "alice", "alice",
                              "--out", str(tmp_path / "k")], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "listed twice" in result.stderr and result.stderr.count("\n") == 1
@@ -203,7 +203,7 @@ def test_refused_links_say_so_naming_the_config(keys, tmp_path):
     paths["other_ca"] = other / "alice.json5"
     room = ROOT / ".cache" / "coplanar" / "test-rooms" / "room-a-45"
     _render(room, "room-a")
-    procs = {name: subprocess.Popen([sys.executable, "-m", "peer", "peer", "--id", "alice", "--source", str(room),
+    procs = {name: subprocess.Popen([sys.executable, "-m", "coplanar", "peer", "--id", "alice", "--source", str(room),
                                      "--tracker", "groundtruth", "--room", ROOM, "--duration", "2",
                                      "--config", str(path)], cwd=ROOT, stdout=subprocess.DEVNULL,
                                     stderr=subprocess.PIPE, text=True)
@@ -221,7 +221,7 @@ def test_refused_links_say_so_naming_the_config(keys, tmp_path):
 
 
 def _render(path: Path, name: str) -> None:
-    from shared.sim import render_room, room_spec
+    from coplanar.shared.sim import render_room, room_spec
 
     render_room(room_spec(name, frames=45), path)
 
@@ -273,19 +273,19 @@ def test_acl_rules_per_role():
 
 
 def test_router_needs_a_config_or_a_listen_endpoint():
-    result = subprocess.run([sys.executable, "-m", "peer", "router"], cwd=ROOT, capture_output=True, text=True,
+    result = subprocess.run([sys.executable, "-m", "coplanar", "router"], cwd=ROOT, capture_output=True, text=True,
                             timeout=30)
     assert result.returncode == 2 and "Traceback" not in result.stderr and "--config" in result.stderr
 
 
 def test_a_plain_router_carries_plain_clients():
     (port,) = free_ports(1)
-    router = subprocess.Popen([sys.executable, "-m", "peer", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+    router = subprocess.Popen([sys.executable, "-m", "coplanar", "router", "--listen", f"tcp/127.0.0.1:{port}"],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sessions = []
     try:
         assert wait_listening(port)
-        from shared.net import make_config
+        from coplanar.shared.net import make_config
 
         for _ in range(2):
             sessions.append(zenoh.open(make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"],

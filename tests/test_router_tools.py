@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
-from peer.depth_client import DepthClient
-from shared.net import free_ports, wait_listening
-from shared.procs import stop_processes, wait_until
-from shared.protocol import key_depth_worker
-from shared.recording import Recording
-from shared.sim import render_room, room_spec
+from coplanar.depth_worker.testmodel import TEST_MODEL_NAME, TEST_MODEL_PATH
+from coplanar.peer.depth_client import DepthClient
+from coplanar.shared.net import free_ports, wait_listening
+from coplanar.shared.procs import stop_processes, wait_until
+from coplanar.shared.protocol import key_depth_worker
+from coplanar.shared.recording import Recording
+from coplanar.shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 # The table as the paper estimates it (plane, hull): these tests are about the network and the views,
@@ -45,7 +45,7 @@ pytestmark = pytest.mark.timeout(120)
 def keys(tmp_path_factory) -> tuple[Path, int]:
     out = tmp_path_factory.mktemp("toolkeys") / "room"
     (port,) = free_ports(1)
-    result = subprocess.run([sys.executable, "-m", "peer", "keys", ROOM, "--peers", *PEERS, "--workers", "gpu1",
+    result = subprocess.run([sys.executable, "-m", "coplanar", "keys", ROOM, "--peers", *PEERS, "--workers", "gpu1",
                              "--observers", "rec", "viewer", "--replayers", "replay", "--router-host", "127.0.0.1",
                              "--port", str(port), "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
                             timeout=30)
@@ -59,7 +59,8 @@ class Router:
 
     def __init__(self, keys: Path, port: int, stats: Path) -> None:
         self.stats = stats
-        self.proc = subprocess.Popen([sys.executable, "-m", "peer", "router", "--config", str(keys / "router.json5"),
+        self.proc = subprocess.Popen([sys.executable, "-m", "coplanar",
+                                      "router", "--config", str(keys / "router.json5"),
                                       "--listen", f"tls/127.0.0.1:{port}", "--deny-detail", "--stats-json",
                                       str(stats)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
@@ -79,7 +80,7 @@ def _session(keys: Path, ident: str) -> zenoh.Session:
 def test_a_depth_query_through_the_router(keys, tmp_path):
     out, port = keys
     router = Router(out, port, tmp_path / "router.json")
-    worker = subprocess.Popen([sys.executable, "-m", "peer", "depth-worker", "--model", str(TEST_MODEL_PATH),
+    worker = subprocess.Popen([sys.executable, "-m", "coplanar", "depth-worker", "--model", str(TEST_MODEL_PATH),
                                "--device", "cpu", "--threads", "1", "--status-every", "0", "--worker-id", "gpu1",
                                "--config", str(out / "gpu1.json5")], cwd=ROOT, stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True)
@@ -137,11 +138,12 @@ def test_record_view_and_replay_through_the_router(keys, tmp_path):
         render_room(room_spec(name, frames=45), rooms / f"{name}-45")
     (web,) = free_ports(1)
     mcap = tmp_path / "room.mcap"
-    view = subprocess.Popen([sys.executable, "-m", "peer", "view", "--room", ROOM, "--port", str(web), "--config",
+    view = subprocess.Popen([sys.executable, "-m", "coplanar", "view", "--room", ROOM, "--port", str(web), "--config",
                              str(out / "viewer.json5")], cwd=ROOT, stderr=subprocess.PIPE, text=True)
-    rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(mcap), "--room", ROOM, "--config",
+    rec = subprocess.Popen([sys.executable, "-m", "coplanar", "record", str(mcap), "--room", ROOM, "--config",
                             str(out / "rec.json5")], cwd=ROOT, stderr=subprocess.PIPE, text=True)
-    peers = {p: subprocess.Popen([sys.executable, "-m", "peer", "peer", "--id", p, "--source", str(rooms / f"{r}-45"),
+    peers = {p: subprocess.Popen([sys.executable, "-m", "coplanar",
+                                  "peer", "--id", p, "--source", str(rooms / f"{r}-45"),
                                   "--tracker", "groundtruth", *TABLE, "--room", ROOM, "--realtime", "--loop",
                                   "--config", str(out / f"{p}.json5")], cwd=ROOT, stdout=subprocess.DEVNULL,
                                  stderr=subprocess.PIPE, text=True)
@@ -166,7 +168,7 @@ def test_record_view_and_replay_through_the_router(keys, tmp_path):
         for p in PEERS:
             assert f"coplanar/{ROOM}/peer/{p}/pose" in topics and f"coplanar/{ROOM}/peer/{p}/hull" in topics, topics
         # Replay with a peer's credentials: alice may speak only for herself, so bob never comes back.
-        replay = subprocess.Popen([sys.executable, "-m", "peer", "replay", str(mcap), "--config",
+        replay = subprocess.Popen([sys.executable, "-m", "coplanar", "replay", str(mcap), "--config",
                                    str(out / "alice.json5")], cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE, text=True)
         assert wait_until(lambda: _shown(web).get("alice") == "ok", 20.0, 0.1), _state(web)
@@ -175,7 +177,7 @@ def test_record_view_and_replay_through_the_router(keys, tmp_path):
         assert wait_until(lambda: _shown(web)["alice"] == "lost", 10.0, 0.1), _shown(web)
         # The replayer's credentials: both peers come back.
         t_replay = time.time()
-        replay = subprocess.Popen([sys.executable, "-m", "peer", "replay", str(mcap), "--config",
+        replay = subprocess.Popen([sys.executable, "-m", "coplanar", "replay", str(mcap), "--config",
                                    str(out / "replay.json5")], cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE, text=True)
 

@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 import zenoh.ext as zext
 
-from peer.leader import EDGE_SEATS
-from peer.session_eval import evaluate_peer, load_truth, shared_area_scores, true_intersection
-from recorder.offline import check_recording
-from shared.net import free_port, loopback_config, open_session, wait_listening
-from shared.protocol import Intersection, ProtocolError, Seats, key_intersection, key_seats
-from shared.recording import Recording
+from coplanar.peer.leader import EDGE_SEATS
+from coplanar.recorder.offline import check_recording
+from coplanar.session_eval import evaluate_peer, load_truth, shared_area_scores, true_intersection
+from coplanar.shared.net import free_port, loopback_config, open_session, wait_listening
+from coplanar.shared.protocol import Intersection, ProtocolError, Seats, key_intersection, key_seats
+from coplanar.shared.recording import Recording
 from tests.planar_table import Scene, seated_views, write_tum
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,12 +81,13 @@ def session(tmp_path_factory):
     stats = {p: tmp / f"{p}.json" for p in TABLES}
     recording = tmp / "room.mcap"
     rport = free_port()
-    rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(recording), "--room", ROOM, "--no-multicast",
+    rec = subprocess.Popen([sys.executable, "-m", "coplanar",
+                            "record", str(recording), "--room", ROOM, "--no-multicast",
                             "--listen", f"tcp/127.0.0.1:{rport}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     try:
         assert wait_listening(rport), f"the recorder never listened on port {rport}"
         for i, p in enumerate(TABLES):
-            cmd = [sys.executable, "-m", "peer", "peer", "--id", p, "--source", str(rooms[p]), "--tracker",
+            cmd = [sys.executable, "-m", "coplanar", "peer", "--id", p, "--source", str(rooms[p]), "--tracker",
                    "groundtruth", "--mode", "collaboration", "--table-frame", "edges", "--room", ROOM, "--realtime",
                    "--loop", "--duration", "150", "--no-multicast", "--listen", f"tcp/127.0.0.1:{ports[p]}",
                    "--stats-json", str(stats[p])]

@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from peer import cli
-from shared import datasets
-from shared.sim import TRAJECTORIES, SequenceRenderer, render_room, room_spec
-from shared.sim import trajectories as traj
-from shared.sim.renderer import undistort_normalised
+from coplanar import cli
+from coplanar.shared import datasets
+from coplanar.shared.sim import TRAJECTORIES, SequenceRenderer, render_room, room_spec
+from coplanar.shared.sim import trajectories as traj
+from coplanar.shared.sim.renderer import undistort_normalised
 
 
 @pytest.fixture(scope="module")

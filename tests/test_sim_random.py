@@ -13,11 +13,11 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.sim import SequenceRenderer, room_spec, scene, trajectories
-from shared.sim.generator import random_room
-from shared.sim.scene import MARKER_KINDS, TABLE_TOPS, marker_geometry
-from shared.sim.sequence import exposure_steps, spec_hash
-from shared.sim.visibility import best_frame, marker_visibility
+from coplanar.shared.sim import SequenceRenderer, room_spec, scene, trajectories
+from coplanar.shared.sim.generator import random_room
+from coplanar.shared.sim.scene import MARKER_KINDS, TABLE_TOPS, marker_geometry
+from coplanar.shared.sim.sequence import exposure_steps, spec_hash
+from coplanar.shared.sim.visibility import best_frame, marker_visibility
 
 GUARANTEED = ("marker-first", "walk-up", "orbit")
 
@@ -158,7 +158,7 @@ def test_jpeg_and_exposure_steps_change_the_image():
 
 def test_cli_random_writes_a_complete_folder(tmp_path):
     out = tmp_path / "r3"
-    res = subprocess.run([sys.executable, "-m", "peer.cli", "sim", "random", str(out), "--seed", "3", "--frames", "5"],
+    res = subprocess.run([sys.executable, "-m", "coplanar", "sim", "random", str(out), "--seed", "3", "--frames", "5"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     for f in ("rgb.txt", "depth.txt", "groundtruth.txt", "camera.yaml", "marker.png", "scene.json"):

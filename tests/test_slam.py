@@ -9,12 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
-from peer import track as track_cmd
-from peer.slam import Settings, System
-from shared.datasets import open_source, read_groundtruth
-from shared.errors import UserError
-from shared.metrics import evaluate
-from shared.sim import render_room, room_spec
+from coplanar.peer import track as track_cmd
+from coplanar.peer.slam import Settings, System
+from coplanar.shared.datasets import open_source, read_groundtruth
+from coplanar.shared.errors import UserError
+from coplanar.shared.metrics import evaluate
+from coplanar.shared.sim import render_room, room_spec
 
 N_BEFORE = 60  # frames tracked before the blackout
 N_BLACK = 30  # one second of black frames
@@ -238,8 +238,8 @@ def test_mapping_gives_way_to_a_tracked_frame_within_its_budget():
     import threading
     import time
 
-    from peer.slam.map import Map
-    from peer.slam.mapping import LocalMapping
+    from coplanar.peer.slam.map import Map
+    from coplanar.peer.slam.mapping import LocalMapping
 
     mapper = LocalMapping(Map(1.2, 8), np.eye(3), 1.2 ** np.arange(8), Settings(mapping_yield_ms=300.0), True)
     try:
@@ -352,7 +352,7 @@ def test_unreadable_marker_is_a_user_error(orbit, tmp_path):
 def test_the_peers_slam_tracker_is_metric_and_tracks_in_metres(orbit, anchor):
     """The marker is in view from the start: the map starts from it (metric from frame 0, no
     rescale); without the anchored start the map is calibrated once (one rescale)."""
-    from peer.node import SlamTracker
+    from coplanar.peer.node import SlamTracker
 
     src = open_source(orbit)
     width = json.loads((orbit / "scene.json").read_text())["marker"]["width_m"]

@@ -8,11 +8,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from peer.slam import Settings, System
-from peer.slam import mapping as mapping_mod
-from shared.datasets import open_source, read_groundtruth
-from shared.metrics import evaluate
-from shared.sim import render_room, room_spec
+from coplanar.peer.slam import Settings, System
+from coplanar.peer.slam import mapping as mapping_mod
+from coplanar.shared.datasets import open_source, read_groundtruth
+from coplanar.shared.metrics import evaluate
+from coplanar.shared.sim import render_room, room_spec
 
 N_FRAMES = 150  # the walk-in initialises after about 70 frames, then adds a keyframe every few frames
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from peer.slam.initializer import Initializer
-from peer.slam.matcher import hamming_matrix, hamming_pairs, rotation_consistent
-from peer.slam.optimizer import bundle_adjust, optimize_pose, project, rodrigues, rotvec
+from coplanar.peer.slam.initializer import Initializer
+from coplanar.peer.slam.matcher import hamming_matrix, hamming_pairs, rotation_consistent
+from coplanar.peer.slam.optimizer import bundle_adjust, optimize_pose, project, rodrigues, rotvec
 
 K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
 
@@ -113,7 +113,7 @@ def test_bundle_adjustment_refines_poses_and_points():
 
 
 def test_batched_point_update_picks_the_median_descriptor_and_mean_normal():
-    from peer.slam.map import Map
+    from coplanar.peer.slam.map import Map
 
     class _Frame:
         def __init__(self, i, desc):

@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from peer.calibration import MarkerCalibrator
-from peer.slam import Settings, System
-from peer.slam.initializer import Initializer
-from peer.slam.optimizer import project, rodrigues, rotvec
-from peer.track import load_marker, marker_width_from_scene, track_sequence
-from shared.datasets import open_source, read_groundtruth
-from shared.metrics import evaluate
-from shared.sim import render_room, room_spec
+from coplanar.peer.calibration import MarkerCalibrator
+from coplanar.peer.slam import Settings, System
+from coplanar.peer.slam.initializer import Initializer
+from coplanar.peer.slam.optimizer import project, rodrigues, rotvec
+from coplanar.peer.track import load_marker, marker_width_from_scene, track_sequence
+from coplanar.shared.datasets import open_source, read_groundtruth
+from coplanar.shared.metrics import evaluate
+from coplanar.shared.sim import render_room, room_spec
 
 K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
 # Camera motions of 3 cm, mostly along the viewing axis (leaning back from the marker), whose

@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared import datasets
-from shared.errors import UserError
-from shared.net import free_ports, make_config, wait_listening
-from shared.procs import stop_processes, wait_until
-from shared.protocol import Status, key_status
-from shared.sim import render_room, room_spec
+from coplanar.shared import datasets
+from coplanar.shared.errors import UserError
+from coplanar.shared.net import free_ports, make_config, wait_listening
+from coplanar.shared.procs import stop_processes, wait_until
+from coplanar.shared.protocol import Status, key_status
+from coplanar.shared.sim import render_room, room_spec
 from tests.mjpeg_camera import MjpegCamera, jpegs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,7 +136,8 @@ def test_coplanar_track_reads_a_stream_until_ctrl_c_and_writes_the_run(room, roo
     cam = MjpegCamera(room_jpegs, fps=15).start()
     out = tmp_path / "traj.txt"
     try:
-        track = subprocess.Popen([sys.executable, "-m", "peer", "track", cam.url, "--camera", str(room / "camera.yaml"),
+        track = subprocess.Popen([sys.executable, "-m", "coplanar",
+                                  "track", cam.url, "--camera", str(room / "camera.yaml"),
                                   "--no-calibration", "--out", str(out)],
                                  cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         assert wait_until(lambda: cam.connections >= 1, 30), "track never connected to the stream"
@@ -171,7 +172,7 @@ def test_a_peer_on_a_stream_survives_a_2_s_outage_says_so_and_counts_it(room, ro
     (zport,) = free_ports(1)
     stats_path = tmp_path / "cam.json"
     peer = subprocess.Popen(
-        [sys.executable, "-m", "peer", "peer", "--id", "cam", "--room", ROOM, "--source", cam.url,
+        [sys.executable, "-m", "coplanar", "peer", "--id", "cam", "--room", ROOM, "--source", cam.url,
          "--camera", str(room / "camera.yaml"), "--duration", "60", "--stats-json", str(stats_path),
          "--log-level", "INFO", "--no-multicast", "--listen", f"tcp/127.0.0.1:{zport}"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from peer.plane import PlaneConfig
-from peer.table import (
+from coplanar.peer.plane import PlaneConfig
+from coplanar.peer.table import (
     PlaneMosaic,
     TableConfig,
     TableEstimator,
@@ -17,7 +17,7 @@ from peer.table import (
     fit_rectangle,
     min_area_rectangle,
 )
-from shared.geometry import intersect_convex, polygon_area
+from coplanar.shared.geometry import intersect_convex, polygon_area
 from tests.planar_table import K, Scene, look_at, seated_views
 
 

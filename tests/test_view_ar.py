@@ -23,10 +23,10 @@ import cv2
 import numpy as np
 import pytest
 
-from peer.render import ARRenderer, Avatar
-from shared.procs import wait_until
-from shared.sim.trajectories import pose_looking_at
-from view.ar import ARView, ComposeRequest, compose_ar
+from coplanar.peer.render import ARRenderer, Avatar
+from coplanar.shared.procs import wait_until
+from coplanar.shared.sim.trajectories import pose_looking_at
+from coplanar.view.ar import ARView, ComposeRequest, compose_ar
 
 pytestmark = pytest.mark.timeout(60)
 

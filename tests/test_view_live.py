@@ -26,10 +26,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from recorder.export import load_schema
-from shared.net import free_ports, make_config, wait_listening
-from shared.procs import wait_until
-from shared.sim import render_room, room_spec
+from coplanar.recorder.export import load_schema
+from coplanar.shared.net import free_ports, make_config, wait_listening
+from coplanar.shared.procs import wait_until
+from coplanar.shared.sim import render_room, room_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 # The table as the paper estimates it (plane, hull): these tests are about the network and the views,
@@ -71,15 +71,16 @@ def room(tmp_path_factory):
         render_room(room_spec(name, frames=FRAMES, fps=fps), rooms[peer])
     zport, rport, web, fox, ar, *ports = free_ports(5 + len(PEERS))
     common = ["--no-multicast", "--room", ROOM]
-    view = subprocess.Popen([sys.executable, "-m", "peer", "view", *common, "--port", str(web), "--foxglove", str(fox),
+    view = subprocess.Popen([sys.executable, "-m", "coplanar",
+                             "view", *common, "--port", str(web), "--foxglove", str(fox),
                              "--listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
-    rec = subprocess.Popen([sys.executable, "-m", "peer", "record", str(tmp / "room.mcap"), *common,
+    rec = subprocess.Popen([sys.executable, "-m", "coplanar", "record", str(tmp / "room.mcap"), *common,
                             "--listen", f"tcp/127.0.0.1:{rport}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     procs = {}
     try:
         assert wait_listening(zport) and wait_listening(rport) and wait_listening(web)
         for i, (peer, (_, seconds, _fps)) in enumerate(PEERS.items()):
-            cmd = [sys.executable, "-m", "peer", "peer", "--id", peer, "--source", str(rooms[peer]), *common,
+            cmd = [sys.executable, "-m", "coplanar", "peer", "--id", peer, "--source", str(rooms[peer]), *common,
                    "--tracker", "groundtruth", *TABLE, "--realtime", "--loop", "--duration", str(seconds),
                    "--listen", f"tcp/127.0.0.1:{ports[i]}"]
             for p in [zport, rport, *ports[:i]]:
@@ -191,7 +192,7 @@ def test_hostile_messages_are_counted_and_the_page_goes_on(room, browser):
             time.sleep(0.1)
         session.put(f"coplanar/{ROOM}/peer/a/preview", b"\x00" * 70_000)  # over the size limit
         # A valid Preview whose bytes are no JPEG of the size it claims.
-        from shared.protocol import Preview
+        from coplanar.shared.protocol import Preview
         session.put(f"coplanar/{ROOM}/peer/a/preview",
                     Preview(peer="a", seq=1, t=time.time(), w=64, h=48, img=b"\xff\xd8 no jpeg").encode())
         want = before + 3 * len(bad) + 2
@@ -269,7 +270,7 @@ async def _ar_frames(port: int, seconds: float) -> list[tuple[float, float, byte
 
 def test_the_peers_ar_stream_keeps_up_with_its_fps(room):
     """Frames arrive, decode, and their count over 3 s matches the peer's fps within 20 %."""
-    from shared.protocol import Pose, key_pose
+    from coplanar.shared.protocol import Pose, key_pose
 
     sent: list[float] = []  # the peer's own frame times: one Pose per frame it handled
     session = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{room['zport']}"], multicast=False))
@@ -323,12 +324,13 @@ def test_a_replayed_recording_shows_the_same_peers(room):
     rec.send_signal(signal.SIGINT)
     assert rec.wait(timeout=20) == 0, rec.stderr.read()
     zport, web = free_ports(2)
-    view = subprocess.Popen([sys.executable, "-m", "peer", "view", "--no-multicast", "--room", ROOM, "--port", str(web),
+    view = subprocess.Popen([sys.executable, "-m", "coplanar",
+                             "view", "--no-multicast", "--room", ROOM, "--port", str(web),
                              "--listen", f"tcp/127.0.0.1:{zport}"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     replay = None
     try:
         assert wait_listening(zport) and wait_listening(web)
-        replay = subprocess.Popen([sys.executable, "-m", "peer", "replay", str(room["recording"]), "--no-multicast",
+        replay = subprocess.Popen([sys.executable, "-m", "coplanar", "replay", str(room["recording"]), "--no-multicast",
                                    "--connect", f"tcp/127.0.0.1:{zport}"], cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.PIPE, text=True)
 

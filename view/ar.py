@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from shared.protocol import MAX_BYTES, Preview, key_preview
+from coplanar.shared.protocol import MAX_BYTES, Preview, key_preview
 
 log = logging.getLogger("coplanar.view")
 
@@ -126,14 +126,14 @@ class _Composer:
 
     def start(self) -> None:
         """Start the process if it is not running (and was not just found dead)."""
-        from view.composer import write_message
+        from coplanar.view.composer import write_message
 
         if self.proc is None:
             if self._closed:
                 raise RuntimeError("the AR view is closing")
             if time.monotonic() - self._failed_at < self.restart_s:
                 raise RuntimeError("the AR compositor process is down; it is started again shortly")
-            self.proc = subprocess.Popen([sys.executable, "-m", "view.composer"], stdin=subprocess.PIPE,
+            self.proc = subprocess.Popen([sys.executable, "-m", "coplanar.view.composer"], stdin=subprocess.PIPE,
                                          stdout=subprocess.PIPE)
             self.started += 1
             # Plain numbers: unpickling the Intrinsics class would import shared.datasets (and scipy) there.
@@ -142,7 +142,7 @@ class _Composer:
                                             "cy": float(k.cy), "width": int(k.width), "height": int(k.height)})
 
     def compose(self, req: ComposeRequest) -> tuple[bytes, tuple[bytes, int, int] | None, float, float, float]:
-        from view.composer import read_message, write_message
+        from coplanar.view.composer import read_message, write_message
 
         self.start()
         try:
@@ -175,7 +175,7 @@ class ARView:
         self.peer = peer
         self.preview_hz = float(preview_hz) if preview_hz else None
         if self.preview_hz is not None and not 0 < self.preview_hz <= 30:
-            from shared.errors import UserError
+            from coplanar.shared.errors import UserError
 
             raise UserError(f"--preview must be in (0, 30] Hz, got {preview_hz:g}")
         self.frames_in = 0  # frames handed over
@@ -196,14 +196,14 @@ class ARView:
         self._preview_seq = 0
         self.web = None
         if port is not None:
-            from view.web import WebServer
+            from coplanar.view.web import WebServer
 
             self.web = WebServer("ar", host, port, title=f"coplanar · {peer}'s AR view",
                                  state_json=self._state_json)
             try:
                 self.web.start()
             except OSError as exc:
-                from shared.errors import UserError
+                from coplanar.shared.errors import UserError
 
                 raise UserError(f"cannot serve the AR view on {host}:{port} ({exc}); pick a free --view port") from None
             log.warning("%s: AR view at %s", peer, self.web.url)
@@ -280,7 +280,7 @@ class ARView:
             log.warning("%s", text)
 
     def _send(self, item: ComposeRequest | np.ndarray, t: float) -> None:
-        from view.web import KIND_AR_FRAME
+        from coplanar.view.web import KIND_AR_FRAME
 
         preview_due = self._pub is not None and time.monotonic() - self._last_preview >= 1.0 / self.preview_hz
         if isinstance(item, ComposeRequest):

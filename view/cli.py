@@ -15,9 +15,9 @@ import sys
 import threading
 import time
 
-from shared.errors import UserError
-from shared.net import add_zenoh_arguments, config_from_args, open_session
-from shared.protocol import check_room
+from coplanar.shared.errors import UserError
+from coplanar.shared.net import add_zenoh_arguments, config_from_args, open_session
+from coplanar.shared.protocol import check_room
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,8 +39,8 @@ class LiveView:
 
     def __init__(self, session, room: str, *, host: str = "127.0.0.1", port: int | None = 8080,
                  foxglove_port: int | None = None) -> None:
-        from view.room import RoomModel
-        from view.web import KIND_PREVIEW, WebServer
+        from coplanar.view.room import RoomModel
+        from coplanar.view.web import KIND_PREVIEW, WebServer
 
         self.model = RoomModel(session, room)
         self.web = None
@@ -54,7 +54,7 @@ class LiveView:
                 self.model.preview_listeners.append(
                     lambda msg: self.web.publish_image(KIND_PREVIEW, msg.peer, msg.t, msg.seq, msg.img))
             if foxglove_port is not None:
-                from view.foxglove_live import FoxgloveLive
+                from coplanar.view.foxglove_live import FoxgloveLive
 
                 self.fox = FoxgloveLive(room, host, foxglove_port)
                 self.model.listeners.append(self.fox.on_snapshot)

@@ -78,8 +78,8 @@ def main() -> int:
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
     inp = sys.stdin.buffer
-    from peer.render import ARRenderer
-    from view.ar import compose_ar, encode_jpeg, preview_jpeg
+    from coplanar.peer.render import ARRenderer
+    from coplanar.view.ar import compose_ar, encode_jpeg, preview_jpeg
 
     try:
         renderer = ARRenderer(SimpleNamespace(**read_message(inp)))

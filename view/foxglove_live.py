@@ -22,9 +22,9 @@ import logging
 import threading
 import time
 
-from recorder.export import FoxgloveMapping, load_schema, stamp
-from shared.protocol import Preview
-from shared.recording import seconds_to_ns
+from coplanar.recorder.export import FoxgloveMapping, load_schema, stamp
+from coplanar.shared.protocol import Preview
+from coplanar.shared.recording import seconds_to_ns
 
 log = logging.getLogger("coplanar.view")
 

@@ -26,12 +26,12 @@ import numpy as np
 import zenoh
 import zenoh.ext as zext
 
-from depth_worker.images import JPEG_MAGIC, header_size
-from peer.avatars import STALE_S
-from peer.leader import Coordination
-from peer.network import ENTRY_OVERHEAD, EventInbox
-from shared.geometry import seat_angle, table_to_shared
-from shared.protocol import (
+from coplanar.depth_worker.images import JPEG_MAGIC, header_size
+from coplanar.peer.avatars import STALE_S
+from coplanar.peer.leader import Coordination
+from coplanar.peer.network import ENTRY_OVERHEAD, EventInbox
+from coplanar.shared.geometry import seat_angle, table_to_shared
+from coplanar.shared.protocol import (
     Hull,
     Intersection,
     Pose,

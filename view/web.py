@@ -27,7 +27,7 @@ log = logging.getLogger("coplanar.view")
 
 KIND_PREVIEW = 1
 KIND_AR_FRAME = 2
-STATIC = Path(str(resources.files("view") / "static"))
+STATIC = Path(str(resources.files("coplanar.view") / "static"))
 PAGES = {"dashboard": "dashboard.html", "ar": "ar.html"}
 # Text a page sends is only ever a short report (see dashboard.js); anything longer is refused.
 MAX_CLIENT_MESSAGE = 64 * 1024

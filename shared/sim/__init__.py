@@ -8,11 +8,11 @@ marker kind and size, furniture, camera, effects and path drawn from the seed);
 `coplanar sim` is the command-line face of the same calls.
 """
 
-from shared.sim.generator import random_room
-from shared.sim.scene import PRESETS, RoomSpec
-from shared.sim.sequence import SequenceRenderer, render_room, room_spec
-from shared.sim.trajectories import RANDOM_TRAJECTORIES, TRAJECTORIES
-from shared.sim.visibility import best_frame, marker_visibility
+from coplanar.shared.sim.generator import random_room
+from coplanar.shared.sim.scene import PRESETS, RoomSpec
+from coplanar.shared.sim.sequence import SequenceRenderer, render_room, room_spec
+from coplanar.shared.sim.trajectories import RANDOM_TRAJECTORIES, TRAJECTORIES
+from coplanar.shared.sim.visibility import best_frame, marker_visibility
 
 __all__ = ["PRESETS", "RANDOM_TRAJECTORIES", "TRAJECTORIES", "RoomSpec", "SequenceRenderer", "best_frame",
            "marker_visibility", "random_room", "render_room", "room_spec"]

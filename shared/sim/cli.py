@@ -9,11 +9,11 @@ import argparse
 import dataclasses
 import sys
 
-from shared.errors import UserError
-from shared.sim.generator import random_room
-from shared.sim.scene import PRESETS
-from shared.sim.sequence import render_room, room_spec
-from shared.sim.trajectories import ALL_TRAJECTORIES, RANDOM_TRAJECTORIES, TRAJECTORIES
+from coplanar.shared.errors import UserError
+from coplanar.shared.sim.generator import random_room
+from coplanar.shared.sim.scene import PRESETS
+from coplanar.shared.sim.sequence import render_room, room_spec
+from coplanar.shared.sim.trajectories import ALL_TRAJECTORIES, RANDOM_TRAJECTORIES, TRAJECTORIES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

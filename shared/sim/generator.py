@@ -23,8 +23,8 @@ import math
 
 import numpy as np
 
-from shared.sim import trajectories, visibility
-from shared.sim.scene import RoomSpec, marker_geometry, marker_px
+from coplanar.shared.sim import trajectories, visibility
+from coplanar.shared.sim.scene import RoomSpec, marker_geometry, marker_px
 
 MARKER_ASPECTS = {"photo": (0.75, 0.6667, 1.0, 1.3333), "text": (1.4142, 0.7071), "logo": (1.0, 0.75, 1.4142),
                   "pattern": (0.75, 1.0, 1.4142)}

@@ -16,7 +16,7 @@ import math
 import cv2
 import numpy as np
 
-from shared.sim.renderer import Camera, distortion_maps
+from coplanar.shared.sim.renderer import Camera, distortion_maps
 
 
 @dataclasses.dataclass(frozen=True)

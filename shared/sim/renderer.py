@@ -16,7 +16,7 @@ import math
 import cv2
 import numpy as np
 
-from shared.sim.scene import Quad, Scene
+from coplanar.shared.sim.scene import Quad, Scene
 
 NEAR = 0.05
 CELL_M = 1.5           # world size of a cell (levels and clipping are chosen per cell)

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from shared.sim import textures
+from coplanar.shared.sim import textures
 
 TABLE_THICKNESS = 0.04
 LEG_SIZE = 0.05

@@ -44,10 +44,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared import datasets
-from shared.sim import trajectories, visibility
-from shared.sim.renderer import Camera, Renderer, distortion_maps
-from shared.sim.scene import PRESETS, RoomSpec, build_scene, planes
+from coplanar.shared import datasets
+from coplanar.shared.sim import trajectories, visibility
+from coplanar.shared.sim.renderer import Camera, Renderer, distortion_maps
+from coplanar.shared.sim.scene import PRESETS, RoomSpec, build_scene, planes
 
 # Bump when the renderer's output changes, so caches made by older code are redone.
 RENDER_VERSION = 3

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from shared.sim.scene import RoomSpec
+from coplanar.shared.sim.scene import RoomSpec
 
 TRAJECTORIES = ("orbit", "handheld", "walk-in")
 # Paths of randomized rooms (`shared.sim.generator`); "orbit" is the preset one with drawn

@@ -14,8 +14,8 @@ import math
 
 import numpy as np
 
-from shared.sim import trajectories
-from shared.sim.scene import RoomSpec, marker_geometry
+from coplanar.shared.sim import trajectories
+from coplanar.shared.sim.scene import RoomSpec, marker_geometry
 
 GRID = 16
 NEAR = 0.05

@@ -3,7 +3,7 @@
 Renders (once, cached) three rooms whose tables differ in size, starts three
 `coplanar peer` processes on loopback Zenoh (explicit endpoints, no multicast) in
 collaboration mode, lets them run, then scores the session against the rooms' ground
-truth (peer/session_eval.py) and writes, under --out:
+truth (coplanar/session_eval.py) and writes, under --out:
 
     report.json                 every number of the table below, per user
     <user>_ar.mp4               each user's AR view: the others' avatars, the shared area, the house
@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 import zenoh.ext as zext
 
-from shared.errors import UserError
-from shared.net import free_port, free_ports, loopback_config, open_session, wait_listening
-from shared.procs import stop_processes
-from shared.protocol import Intersection, Pose, ProtocolError, Status, key_intersection, key_peer_all
+from coplanar.shared.errors import UserError
+from coplanar.shared.net import free_port, free_ports, loopback_config, open_session, wait_listening
+from coplanar.shared.procs import stop_processes
+from coplanar.shared.protocol import Intersection, Pose, ProtocolError, Status, key_intersection, key_peer_all
 
 # (user, room, trajectory). Carol wanders in front of her square table (handheld): on the
 # room-c orbit the map initialises only after the camera has leaned away from the marker,
@@ -84,7 +84,7 @@ def _progress(text: str) -> None:
 
 def render_rooms(cache: Path, frames: int) -> dict[str, Path]:
     """Render (or reuse) the three rooms; returns user -> TUM folder."""
-    from shared.sim import render_room, room_spec
+    from coplanar.shared.sim import render_room, room_spec
 
     out = {}
     for user, name, trajectory in USERS:
@@ -183,7 +183,7 @@ def start_peers(args, rooms: dict[str, Path], out: Path,
     ports = [p for p in free_ports(len(USERS) + len(connect)) if p not in connect][:len(USERS)]
     procs = {}
     for i, (user, _, _) in enumerate(USERS):
-        cmd = [sys.executable, "-m", "peer", "peer", "--id", user, "--source", str(rooms[user]),
+        cmd = [sys.executable, "-m", "coplanar", "peer", "--id", user, "--source", str(rooms[user]),
                "--tracker", args.tracker, "--mode", args.mode, "--table-frame", args.table_frame, "--room", DEMO_ROOM,
                "--duration", str(args.max_seconds + STOP_GRACE_S), "--no-multicast",
                "--listen", f"tcp/127.0.0.1:{ports[i]}", "--stats-json", str(out / f"{user}.json")]
@@ -226,7 +226,7 @@ def start_observers(args, out: Path) -> tuple[dict[str, subprocess.Popen], tuple
     if args.recording is not None:
         port = free_port()
         log = open(out / "record.log", "w")
-        procs["record"] = subprocess.Popen([sys.executable, "-m", "peer", "record", str(args.recording), "--depth",
+        procs["record"] = subprocess.Popen([sys.executable, "-m", "coplanar", "record", str(args.recording), "--depth",
                                             *common, "--listen", f"tcp/127.0.0.1:{port}"],
                                            stdout=log, stderr=subprocess.STDOUT)
         log.close()
@@ -234,7 +234,7 @@ def start_observers(args, out: Path) -> tuple[dict[str, subprocess.Popen], tuple
     if args.view is not None:
         port = free_port()
         log = open(out / "view.log", "w")
-        procs["view"] = subprocess.Popen([sys.executable, "-m", "peer", "view", *common, "--port", str(args.view),
+        procs["view"] = subprocess.Popen([sys.executable, "-m", "coplanar", "view", *common, "--port", str(args.view),
                                           "--listen", f"tcp/127.0.0.1:{port}"], stdout=log, stderr=subprocess.STDOUT)
         log.close()
         ports.append(port)
@@ -286,7 +286,7 @@ def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict
 
 def score(stats: dict[str, dict], rooms: dict[str, Path], at: float, mode: str = "collaboration") -> dict:
     """The demo table, scored at wall time `at` (all users still in the session)."""
-    from peer.session_eval import (
+    from coplanar.session_eval import (
         avatar_errors,
         evaluate_peer,
         intersection_at,
@@ -379,7 +379,7 @@ def plot_topdown(stats: dict[str, dict], result: dict, path: Path, at: float) ->
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from shared.geometry import camera_in_shared, hull_to_shared
+    from coplanar.shared.geometry import camera_in_shared, hull_to_shared
 
     fig, ax = plt.subplots(figsize=(7, 7))
     colors = {"alice": "tab:blue", "bob": "tab:orange", "carol": "tab:purple"}
@@ -402,7 +402,7 @@ def plot_topdown(stats: dict[str, dict], result: dict, path: Path, at: float) ->
             ax.plot(pos[0], pos[2], "o", color=c, ms=9)
             ax.arrow(pos[0], pos[2], 0.25 * fwd[0], 0.25 * fwd[2], color=c, width=0.008)
             ax.annotate(u, (pos[0], pos[2]), textcoords="offset points", xytext=(8, 8), color=c)
-    from peer.session_eval import intersection_at
+    from coplanar.session_eval import intersection_at
 
     inter = next((i for i in (intersection_at(s, at) for s in stats.values()) if i), None)
     if inter and len(inter["pts"]) >= 3:
@@ -432,11 +432,11 @@ def render_ar_videos(stats: dict[str, dict], rooms: dict[str, Path], out: Path, 
     """
     import cv2
 
-    from peer.avatars import STALE_S
-    from peer.render import ORACLE_LABEL, ARRenderer
-    from peer.render import Avatar as RenderAvatar
-    from shared.datasets import open_source
-    from shared.geometry import hull_from_shared
+    from coplanar.peer.avatars import STALE_S
+    from coplanar.peer.render import ORACLE_LABEL, ARRenderer
+    from coplanar.peer.render import Avatar as RenderAvatar
+    from coplanar.shared.datasets import open_source
+    from coplanar.shared.geometry import hull_from_shared
 
     written = []
     for user, st in stats.items():

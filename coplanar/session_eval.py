@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.datasets import read_groundtruth
-from shared.geometry import convex_hull, hull_to_shared, intersect_convex, polygon_area, rot_y
-from shared.metrics import umeyama
+from coplanar.shared.datasets import read_groundtruth
+from coplanar.shared.geometry import convex_hull, hull_to_shared, intersect_convex, polygon_area, rot_y
+from coplanar.shared.metrics import umeyama
 
 
 @dataclass
