@@ -121,7 +121,7 @@ class LocalState:
     hull_xz: np.ndarray  # (M,2) table frame
     hull_inliers: int
     hull_rms: float
-    hull_version: int  # bumped by the frame loop whenever the hull or T_SP changed
+    hull_version: int  # bumped whenever the hull or T_SP changed (keys the hull's republish)
     state: str
     fps: float
     scaled: bool
@@ -129,6 +129,9 @@ class LocalState:
     reason: str | None = None
     detail: str | None = None
     table: str | None = None  # what hull_xz is (Hull.table: "rectangle", "points", "unknown")
+    # The version of T_SP alone (the plane's frame), bumped when T_SP changed but not when only the
+    # hull grew: avatars are re-mapped on it. None: not told apart, hull_version stands for both.
+    frame_version: int | None = None
 
     def __post_init__(self) -> None:
         if self.reason is not None:
@@ -532,7 +535,8 @@ class CoordinationLoop(threading.Thread):
         local = self.local
         if msg.state != "ok" or msg.peer not in self.coord.live or local is None or local.T_SP is None:
             return
-        key = (local.hull_version, self.shared_frame.theta)
+        frame = local.hull_version if local.frame_version is None else local.frame_version
+        key = (frame, self.shared_frame.theta)
         if self._mapper_key != key:
             self._mapper = AvatarMapper(local.T_SP, self.shared_frame.theta)
             self._mapper_key = key
