@@ -146,21 +146,22 @@ def _python(code: str, stdin: bytes = b"") -> list[str]:
 def test_importing_the_worker_changes_nothing_process_wide():
     # OpenCV reads its cap when cv2 loads: an import that sets it does nothing in a process that loaded
     # cv2 first (any process that imports peer code first) and changes what every other user of cv2 gets.
-    out = _python("import os, sys, depth_worker, depth_worker.cli; print('cv2' in sys.modules); "
-                  "import depth_worker.server; print(os.environ.get('OPENCV_IO_MAX_IMAGE_PIXELS', 'unset'))")
+    out = _python("import os, sys, coplanar.depth_worker, coplanar.depth_worker.cli; print('cv2' in sys.modules); "
+                  "import coplanar.depth_worker.server; print(os.environ.get('OPENCV_IO_MAX_IMAGE_PIXELS', 'unset'))")
     assert out == ["False", "unset"]  # the CLI loads no cv2 before run(); nothing sets the variable
 
 
 def test_the_worker_entry_point_caps_opencv_before_cv2_loads():
     """The backstop: `coplanar depth-worker` sets OpenCV's cap first, so OpenCV itself refuses the bomb."""
-    code = ("import sys, numpy as np; import peer.cli; import depth_worker.cli as c; print(c.limit_opencv_decoder()); "
+    code = ("import sys, numpy as np; import coplanar.cli; import coplanar.depth_worker.cli as c; "
+            "print(c.limit_opencv_decoder()); "
             "import cv2, os; print(os.environ['OPENCV_IO_MAX_IMAGE_PIXELS']); bomb = sys.stdin.buffer.read()"
             "\ntry:\n  out = cv2.imdecode(np.frombuffer(bomb, np.uint8), cv2.IMREAD_COLOR)\n"
             "  print('decoded' if out is not None else 'none')\nexcept cv2.error:\n  print('refused')")
     took, cap, outcome = _python(code, _bomb())
     assert took == "True" and int(cap) == 4096 * 4096 and outcome in ("refused", "none")
     # Too late once cv2 is loaded: it says so, and the worker's own header checks are the limit.
-    assert _python("import cv2, depth_worker.cli as c; print(c.limit_opencv_decoder())") == ["False"]
+    assert _python("import cv2, coplanar.depth_worker.cli as c; print(c.limit_opencv_decoder())") == ["False"]
 
 
 def test_the_pixel_limit_holds_where_cv2_was_loaded_first(pipe):
