@@ -33,6 +33,17 @@ from coplanar.peer.network import CoordinationLoop, LocalState, PeerNetwork
 from coplanar.peer.plane import PlaneConfig
 from coplanar.peer.render import ORACLE_LABEL, ARRenderer
 from coplanar.peer.render import Avatar as RenderAvatar
+from coplanar.peer.report import (
+    DepthReport,
+    IntrinsicsReport,
+    NetworkSummary,
+    PeerReport,
+    PlaneChange,
+    PlaneReport,
+    PoseRecord,
+    StageSummary,
+    StatusReport,
+)
 from coplanar.peer.table import TableConfig, TableEstimator
 from coplanar.shared.datasets import Intrinsics, open_source, read_groundtruth
 from coplanar.shared.errors import UserError
@@ -310,7 +321,7 @@ class PeerProcess:
             frame=args.table_frame, anchor="front" if args.mode == "classroom" else "centre"))
         self.hull_version = 0
         self.stop_event = threading.Event()
-        self.records: list[dict] = []
+        self.records: list[PoseRecord] = []
         self.states = {"init": 0, "ok": 0, "lost": 0}
         self.frames_done = 0
         self.frames_dropped = 0
@@ -320,7 +331,7 @@ class PeerProcess:
         self.depth = None  # DepthClient with --depth-model
         self.view = None  # view.ar.ARView with --view/--preview: the AR frames go there live
         self.reestimate = threading.Event()  # set by SIGUSR1: the user forces a new table estimate
-        self.plane_history: list[dict] = []  # every (re)lock of T_SP, for scoring and offline AR views
+        self.plane_history: list[PlaneChange] = []  # every (re)lock of T_SP, for scoring and offline AR views
         self._status: tuple[str | None, str | None] = (None, None)  # (reason, sentence) of the last frame
         self._local: LocalState | None = None  # the last state handed to the coordination thread
         self.clock = StageClock(keep=args.stats_json is not None)
@@ -441,14 +452,14 @@ class PeerProcess:
                     self.plane.rescale(self.tracker.last_factor)
                     self.hull_version += 1
                     T_SP_now = self.plane.T_SP
-                    self.plane_history.append({"t": time.time(),
-                                               "T_SP": None if T_SP_now is None else T_SP_now.tolist()})
+                    self.plane_history.append(PlaneChange(t=time.time(),
+                                                          T_SP=None if T_SP_now is None else T_SP_now.tolist()))
                     tr = Tracked("init", None, np.zeros((0, 3)), np.zeros((0, 2)))
                 if self.reestimate.is_set():
                     self.reestimate.clear()
                     self.plane.reset()
                     self.hull_version += 1
-                    self.plane_history.append({"t": time.time(), "T_SP": None})
+                    self.plane_history.append(PlaneChange(t=time.time(), T_SP=None))
                     log.warning("%s: table re-estimate forced (SIGUSR1)", self.peer_id)
                 state = tr.state if tr.state in self.states else "init"
                 self.states[state] += 1
@@ -462,9 +473,9 @@ class PeerProcess:
                         self.hull_version += 1
                     if upd.frame_changed:
                         T_SP_now = self.plane.T_SP
-                        self.plane_history.append({"t": time.time(),
-                                                   "T_SP": None if T_SP_now is None else T_SP_now.tolist(),
-                                                   "event": self.plane.last_event})
+                        self.plane_history.append(PlaneChange(t=time.time(),
+                                                              T_SP=None if T_SP_now is None else T_SP_now.tolist(),
+                                                              event=self.plane.last_event))
                         log.warning("%s: table %s", self.peer_id, self.plane.last_event)
                         if self.t_lock is None and T_SP_now is not None:
                             self.t_lock = time.time()
@@ -500,10 +511,10 @@ class PeerProcess:
                                   theta=float(sf.theta)))
                 self.frames_done += 1
                 if args.stats_json is not None:
-                        self.records.append({"seq": seq, "t": t_send, "frame": frame.index, "frame_t": frame.t,
-                                         "state": wire_state, "seat": sf.seat, "n": sf.n, "theta": sf.theta,
-                                         "scaled": bool(self.tracker.scaled),
-                                         "T_SC": None if tr.T_SC is None else tr.T_SC.tolist()})
+                    self.records.append(PoseRecord(seq=seq, t=t_send, frame=frame.index, frame_t=frame.t,
+                                                   state=wire_state, seat=sf.seat, n=sf.n, theta=sf.theta,
+                                                   scaled=bool(self.tracker.scaled),
+                                                   T_SC=None if tr.T_SC is None else tr.T_SC.tolist()))
                 clock.lap("publish")
                 # The AR view. --ar-video needs every frame: composed here. The live view (only while a
                 # page is open or a preview is due) is composed in a process of its own (view/ar.py), the
@@ -592,38 +603,31 @@ class PeerProcess:
     # --- stats -------------------------------------------------------------------------------
     def _write_stats(self, path: Path, coord: CoordinationLoop) -> None:
         T_SP = self.plane.T_SP
-        stats = {
-            "id": self.peer_id, "room": self.room, "mode": self.args.mode, "tracker": self.tracker.name,
-            "source": str(self.args.source),
-            "intrinsics": {"fx": self.intrinsics.fx, "fy": self.intrinsics.fy, "cx": self.intrinsics.cx,
-                           "cy": self.intrinsics.cy, "width": self.intrinsics.width,
-                           "height": self.intrinsics.height, "fps": self.intrinsics.fps},
-            "frames": self.frames_done, "dropped": self.frames_dropped, "states": self.states,
-            "source_stats": self.source.stats(),
-            "wall_s": self.wall_s, "fps": self.frames_done / self.wall_s if self.wall_s > 0 else 0.0,
-            "scaled": bool(self.tracker.scaled), "scale": self.tracker.scale,
-            "status": {"reason": self._status[0], "detail": self._status[1]},
-            "anchored_frame": getattr(getattr(self.tracker, "calibration", None), "anchored_frame", None),
-            "plane": {
-                "locked": T_SP is not None, "T_SP": None if T_SP is None else T_SP.tolist(),
-                "hull_xz": self.plane.hull.tolist(), "inliers": self.plane.inliers, "rms": self.plane.rms,
-                "estimates": self.plane.estimates, "relocks": self.plane.relocks,
-                "refines": self.plane.refines, "t_lock": self.t_lock,
-                "history": self.plane_history, "frame": self.args.table_frame, "shape": self.plane.shape,
-            },
-            "network": coord.summary(),
+        K = self.intrinsics
+        PeerReport(
+            id=self.peer_id, room=self.room, mode=self.args.mode, tracker=self.tracker.name,
+            source=str(self.args.source),
+            intrinsics=IntrinsicsReport(fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy, width=K.width, height=K.height,
+                                        fps=K.fps),
+            frames=self.frames_done, dropped=self.frames_dropped, states=self.states,
+            source_stats=self.source.stats(),
+            wall_s=self.wall_s, fps=self.frames_done / self.wall_s if self.wall_s > 0 else 0.0,
+            scaled=bool(self.tracker.scaled), scale=self.tracker.scale,
+            status=StatusReport(reason=self._status[0], detail=self._status[1]),
+            anchored_frame=getattr(getattr(self.tracker, "calibration", None), "anchored_frame", None),
+            plane=PlaneReport(
+                locked=T_SP is not None, T_SP=None if T_SP is None else T_SP.tolist(),
+                hull_xz=self.plane.hull.tolist(), inliers=self.plane.inliers, rms=self.plane.rms,
+                estimates=self.plane.estimates, relocks=self.plane.relocks, refines=self.plane.refines,
+                t_lock=self.t_lock, history=self.plane_history, frame=self.args.table_frame,
+                shape=self.plane.shape),
+            network=NetworkSummary.from_dict(coord.summary()),
             # CPU of the frame loop's thread per frame, by stage (StageClock), ms: median, p95, mean.
-            "stages": self.clock.summary(),
-            "depth": None if self.depth is None else {
-                "model": self.depth.model, **asdict(self.depth.stats),
-                "by_worker": dict(self.depth.stats.by_worker)},
-            "poses": self.records,
-        }
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(stats))
-        tmp.replace(path)
+            stages=StageSummary.from_dict(self.clock.summary()),
+            depth=None if self.depth is None else DepthReport.from_dict(
+                {"model": self.depth.model, **asdict(self.depth.stats), "by_worker": dict(self.depth.stats.by_worker)}),
+            poses=self.records,
+        ).write(path)
 
 
 def _open_video(path: Path, w: int, h: int, fps: float):
