@@ -422,13 +422,33 @@ def plot_topdown(stats: dict[str, dict], result: dict, path: Path, at: float) ->
     plt.close(fig)
 
 
+def _frames_at(src, indices):
+    """The frames of a file source at `indices`, in turn; a new pass over the source whenever an index goes
+    back (a peer that loops over its room starts again from the first frame). Their colour images are
+    decoded only when read (the source is opened with `deferred_image`)."""
+    frames, frame = None, None
+    try:
+        for i in indices:
+            if frames is None or i < frame.index:
+                if frames is not None:
+                    frames.close()
+                frames, frame = iter(src), None
+            while frame is None or frame.index < i:
+                frame = next(frames)
+            yield frame
+    finally:
+        if frames is not None:
+            frames.close()
+
+
 def render_ar_videos(stats: dict[str, dict], rooms: dict[str, Path], out: Path, until: float) -> list[Path]:
     """Each user's AR view, rendered after the session from what that peer had at each frame.
 
     The peers run at the camera's pace on this machine's few cores, so they record (poses,
-    table frames, received avatars, accepted intersections) and the views are drawn here:
-    the frame image, the user's camera pose, the avatars it had computed by then (lost after
-    1 s without a pose), the shared area it held, occluded by the room's rendered depth.
+    table frames, received avatars, accepted intersections) and the views are drawn here, by the
+    compositor the live view uses (view.ar.compose_ar): the frame image, the user's camera pose, the
+    avatars it had computed by then (lost after 1 s without a pose), the shared area it held,
+    occluded by the room's rendered depth.
     """
     import cv2
 
@@ -437,54 +457,47 @@ def render_ar_videos(stats: dict[str, dict], rooms: dict[str, Path], out: Path, 
     from coplanar.peer.render import Avatar as RenderAvatar
     from coplanar.shared.datasets import open_source
     from coplanar.shared.geometry import hull_from_shared
+    from coplanar.view.ar import ComposeRequest, compose_ar
 
     written = []
     for user, st in stats.items():
-        src = open_source(rooms[user])
-        renderer = ARRenderer(src.intrinsics)
         path = out / f"{user}_ar.mp4"
-        video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS,
-                                (src.intrinsics.width, src.intrinsics.height))
-        if not video.isOpened():
-            raise UserError(f"cannot write the AR video {path}; check that {out} is writable")
-        history = st["plane"].get("history", [])
-        avatars = sorted(st["network"]["avatars"], key=lambda a: a["t_recv"])
-        inters = [e for e in st["network"]["events"] if e["kind"] == "intersection"]
-        chosen, last_t = [], -math.inf
-        for rec in st["poses"]:
-            if rec["t"] <= until and rec["t"] - last_t >= 1.0 / VIDEO_FPS:
-                chosen.append(rec)
-                last_t = rec["t"]
-        latest: dict[str, dict] = {}
-        ai = 0
-        for k, rec in enumerate(chosen):
-            if k % 20 == 0:
-                _progress(f"demo: AR view of {user}: frame {k + 1}/{len(chosen)}")
-            image = cv2.imread(str(src.root / src.rgb[rec["frame"]][1]), cv2.IMREAD_COLOR)
-            depth = None
-            if rec["frame"] in src.depth_for:
-                raw = cv2.imread(str(src.root / src.depth_for[rec["frame"]]), cv2.IMREAD_UNCHANGED)
-                depth = raw.astype(np.float32) / src.depth_factor if raw is not None else None
-            while ai < len(avatars) and avatars[ai]["t_recv"] <= rec["t"]:
-                latest[avatars[ai]["peer"]] = avatars[ai]
-                ai += 1
-            planes = [h for h in history if h["t"] <= rec["t"]]
-            T_SP = planes[-1]["T_SP"] if planes else None
-            if rec["T_SC"] is None or T_SP is None:
-                cv2.putText(image, f"{user}: {rec['state']}, no table yet", (10, 24), cv2.FONT_HERSHEY_SIMPLEX,
-                            0.6, (0, 255, 255), 2)
-                video.write(image)
-                continue
-            held = [e for e in inters if e["t"] <= rec["t"]]
-            area = None
-            if held and len(held[-1]["pts"]) >= 3:
-                area = hull_from_shared(np.asarray(held[-1]["pts"], dtype=float), rec["theta"])
-            avs = [RenderAvatar(peer=p, T_SC=np.asarray(a["T_SC"]), lost=rec["t"] - a["t_recv"] > STALE_S)
-                   for p, a in sorted(latest.items())]
-            res = renderer.render(image, np.asarray(rec["T_SC"]), np.asarray(T_SP), avs, area, depth=depth,
-                                  depth_label=ORACLE_LABEL if depth is not None else None)
-            video.write(res.image)
-        video.release()
+        with open_source(rooms[user], deferred_image=True) as src:
+            renderer = ARRenderer(src.intrinsics)
+            video = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS,
+                                    (src.intrinsics.width, src.intrinsics.height))
+            if not video.isOpened():
+                raise UserError(f"cannot write the AR video {path}; check that {out} is writable")
+            history = st["plane"].get("history", [])
+            avatars = sorted(st["network"]["avatars"], key=lambda a: a["t_recv"])
+            inters = [e for e in st["network"]["events"] if e["kind"] == "intersection"]
+            chosen, last_t = [], -math.inf
+            for rec in st["poses"]:
+                if rec["t"] <= until and rec["t"] - last_t >= 1.0 / VIDEO_FPS:
+                    chosen.append(rec)
+                    last_t = rec["t"]
+            latest: dict[str, dict] = {}
+            ai = 0
+            for k, (rec, frame) in enumerate(zip(chosen, _frames_at(src, [r["frame"] for r in chosen]), strict=True)):
+                if k % 20 == 0:
+                    _progress(f"demo: AR view of {user}: frame {k + 1}/{len(chosen)}")
+                while ai < len(avatars) and avatars[ai]["t_recv"] <= rec["t"]:
+                    latest[avatars[ai]["peer"]] = avatars[ai]
+                    ai += 1
+                planes = [h for h in history if h["t"] <= rec["t"]]
+                T_SP = np.asarray(planes[-1]["T_SP"]) if planes else None
+                T_SC = None if rec["T_SC"] is None else np.asarray(rec["T_SC"])
+                held = [e for e in inters if e["t"] <= rec["t"]]
+                area = None
+                if T_SC is not None and T_SP is not None and held and len(held[-1]["pts"]) >= 3:
+                    area = hull_from_shared(np.asarray(held[-1]["pts"], dtype=float), rec["theta"])
+                avs = [RenderAvatar(peer=p, T_SC=np.asarray(a["T_SC"]), lost=rec["t"] - a["t_recv"] > STALE_S)
+                       for p, a in sorted(latest.items())]
+                req = ComposeRequest(frame.image, T_SC, T_SP, avs, area, frame.depth,
+                                     ORACLE_LABEL if frame.depth is not None else None,
+                                     note=f"{user}: {rec['state']}, no table yet")
+                video.write(compose_ar(renderer, req))
+            video.release()
         written.append(path)
     return written
 
