@@ -78,11 +78,18 @@ MODES = ("classroom", "collaboration")
 # input checks
 
 
-def _array(x, shape: tuple[int | None, ...], name: str) -> np.ndarray:
-    """``x`` as a finite float64 array of ``shape`` (None = any length), else ValueError."""
+def _array(x, shape: tuple, name: str) -> np.ndarray:
+    """``x`` as a finite float64 array of ``shape``, else ValueError.
+
+    In ``shape`` None is any length, and a leading ``...`` any number of leading dimensions (a stack).
+    """
     a = np.asarray(x, dtype=np.float64)
-    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape, strict=True)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+    stacked = len(shape) > 0 and shape[0] is Ellipsis
+    dims = shape[1:] if stacked else shape
+    tail = a.shape[a.ndim - len(dims):] if a.ndim >= len(dims) else None
+    if (tail is None or (not stacked and a.ndim != len(dims))
+            or any(s is not None and s != d for s, d in zip(dims, tail, strict=True))):
+        want = "(" + ", ".join("..." if s is Ellipsis else "N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {want}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} contains a non-finite value (nan or inf)")
@@ -102,12 +109,16 @@ def se3(R, t) -> np.ndarray:
 
 
 def inv_se3(T) -> np.ndarray:
-    """The inverse of a rigid transform, using Rᵀ instead of a general matrix inverse."""
-    T = _array(T, (4, 4), "T")
-    R = T[:3, :3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
+    """The inverse of a rigid transform (4, 4), or of each one of a stack (..., 4, 4).
+
+    Uses Rᵀ instead of a general matrix inverse.
+    """
+    T = _array(T, (..., 4, 4), "T")
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1.0
     return out
 
 

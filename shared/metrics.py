@@ -18,6 +18,8 @@ import dataclasses
 
 import numpy as np
 
+from coplanar.shared.geometry import inv_se3
+
 ALIGNMENTS = ("none", "se3", "sim3")
 
 
@@ -170,23 +172,14 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.arctan2(np.linalg.norm(axis, axis=-1), cos2)
 
 
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def rpe(ref: np.ndarray, est: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-pair relative errors E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j): (translation m, rotation deg)."""
     if len(pairs) == 0:
         raise MetricsError("no pose pairs for RPE: the trajectory is shorter than delta")
     i, j = pairs[:, 0], pairs[:, 1]
-    dq = _inv(ref[i]) @ ref[j]
-    dp = _inv(est[i]) @ est[j]
-    E = _inv(dq) @ dp
+    dq = inv_se3(ref[i]) @ ref[j]
+    dp = inv_se3(est[i]) @ est[j]
+    E = inv_se3(dq) @ dp
     return np.linalg.norm(E[:, :3, 3], axis=1), np.degrees(rotation_angle(E[:, :3, :3]))
 
 

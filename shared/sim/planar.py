@@ -16,6 +16,7 @@ import math
 import cv2
 import numpy as np
 
+from coplanar.shared.geometry import inv_se3, se3
 from coplanar.shared.sim.renderer import Camera, distortion_maps
 
 
@@ -48,11 +49,7 @@ def look_at_target(centre_B: np.ndarray, eye_B: np.ndarray, roll: float = 0.0) -
     y = np.cross(z, x)
     c, s = math.cos(roll), math.sin(roll)
     x, y = c * x + s * y, -s * x + c * y
-    R_BC = np.stack([x, y, z], axis=1)
-    T_CB = np.eye(4)
-    T_CB[:3, :3] = R_BC.T
-    T_CB[:3, 3] = -R_BC.T @ np.asarray(eye_B, float)
-    return T_CB
+    return inv_se3(se3(np.stack([x, y, z], axis=1), eye_B))
 
 
 class PlanarRenderer:
