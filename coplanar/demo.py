@@ -295,6 +295,7 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float, mode: str =
         shared_area_scores,
         true_intersection,
     )
+    from coplanar.shared.geometry import polygon_area
 
     truths = {u: load_truth(rooms[u]) for u in stats}
     evals, rows = {}, {}
@@ -319,15 +320,8 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float, mode: str =
             row["intersection_area"] = held["area"]
             row["intersection_members"] = held["members"]
     return {"rows": rows, "true_intersection": truth_inter.tolist(),
-            "true_intersection_area": _area(truth_inter), "evals": evals,
+            "true_intersection_area": abs(polygon_area(truth_inter)), "evals": evals,
             "shared": shared_area_scores(stats, evals, truths, truth_inter, mode, at)}
-
-
-def _area(pts: np.ndarray) -> float:
-    if len(pts) < 3:
-        return 0.0
-    x, z = pts[:, 0], pts[:, 1]
-    return 0.5 * float(abs(np.dot(x, np.roll(z, -1)) - np.dot(np.roll(x, -1), z)))
 
 
 def _fmt(v, spec: str, none: str = "—") -> str:

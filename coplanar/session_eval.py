@@ -27,7 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from coplanar.shared.datasets import read_groundtruth
-from coplanar.shared.geometry import convex_hull, hull_to_shared, intersect_convex, polygon_area, rot_y
+from coplanar.shared.geometry import (
+    avatar_in_slam,
+    camera_in_shared,
+    convex_hull,
+    hull_to_shared,
+    intersect_convex,
+    polygon_area,
+)
 from coplanar.shared.metrics import umeyama
 
 
@@ -82,12 +89,6 @@ def to_world(A: np.ndarray, s: float, T_S: np.ndarray) -> np.ndarray:
     out[:3, :3] = A[:3, :3] @ T_S[:3, :3]
     out[:3, 3] = s * A[:3, :3] @ T_S[:3, 3] + A[:3, 3]
     return out
-
-
-def _ry(theta: float) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rot_y(theta)
-    return T
 
 
 def true_table_frame(T_WP_est: np.ndarray, truth: RoomTruth) -> np.ndarray:
@@ -261,7 +262,7 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
                 continue
             # The receiver re-expresses a pose in the P' of its current seats (protocol v2).
             theta_s = av.get("theta_sender", sent["theta"])
-            T_true = T_r @ _ry(-av["theta"]) @ _ry(theta_s) @ np.linalg.inv(T_s) @ gt
+            T_true = avatar_in_slam(T_r, av["theta"], camera_in_shared(T_s, gt, theta_s))  # eq. 5, true poses
             T_est = to_world(rev.A_WS, rev.s, np.asarray(av["T_SC"]))
             pos.append(float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
             rot.append(_angle_deg(T_est[:3, :3].T @ T_true[:3, :3]))
