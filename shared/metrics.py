@@ -82,8 +82,15 @@ def associate(first: np.ndarray, second: np.ndarray, offset: float = 0.0,
     return np.array(out, int).reshape(-1, 2)
 
 
-def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray, np.ndarray, float]:
-    """R (3,3), t (3,), s minimising Σ‖y − (s R x + t)‖² for point sets x, y (N, 3)."""
+def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool,
+            rank_rtol: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """R (3,3), t (3,), s minimising Σ‖y − (s R x + t)‖² for point sets x, y (N, 3).
+
+    The fit is undefined (MetricsError) unless two singular values of the cross-covariance
+    count as non-zero: above machine epsilon by default, which suits positions in metres; with
+    `rank_rtol`, above `rank_rtol` times the largest one, which suits points in any unit (a SLAM
+    map's), whatever their scale.
+    """
     x = np.asarray(x, float)
     y = np.asarray(y, float)
     if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3:
@@ -96,7 +103,8 @@ def umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray,
     var_x = float(np.sum(xc ** 2)) / n
     cov = yc.T @ xc / n
     U, d, Vt = np.linalg.svd(cov)
-    if np.count_nonzero(d > np.finfo(float).eps) < 2:
+    floor = np.finfo(float).eps if rank_rtol is None else rank_rtol * d[0]
+    if np.count_nonzero(d > floor) < 2:
         raise MetricsError("the positions are (nearly) collinear or identical: alignment is not defined")
     S = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:

@@ -69,6 +69,26 @@ def test_umeyama_rejects_degenerate_input():
         metrics.umeyama(line, line, True)
 
 
+def test_umeyama_relative_rank_test_is_scale_free():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(20, 3))
+    R = Rotation.from_rotvec([0.5, 0.1, -0.7]).as_matrix()
+    y = 3.0 * x @ R.T + [0.2, 0.0, 1.0]
+    # Where both tests pass, the fit is the same to the bit.
+    for a, b in zip(metrics.umeyama(x, y, True), metrics.umeyama(x, y, True, rank_rtol=1e-12), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Points in tiny units: the absolute test calls them degenerate, the relative one fits them.
+    tiny_x, tiny_y = 1e-9 * x, 1e-9 * y
+    with pytest.raises(metrics.MetricsError, match="collinear"):
+        metrics.umeyama(tiny_x, tiny_y, True)
+    R2, _, s2 = metrics.umeyama(tiny_x, tiny_y, True, rank_rtol=1e-12)
+    np.testing.assert_allclose(R2, R, atol=1e-9)
+    assert s2 == pytest.approx(3.0)
+    line = np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)]
+    with pytest.raises(metrics.MetricsError, match="collinear"):
+        metrics.umeyama(line, line, True, rank_rtol=1e-12)
+
+
 def test_rpe_and_ate_of_known_errors():
     rng = np.random.default_rng(4)
     ref = _random_poses(30, rng)
