@@ -15,7 +15,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from coplanar.peer.network import EVENTS_KEPT, CoordinationLoop, EventInbox, LocalState, PeerNetwork
+from coplanar.peer.coordination import EVENTS_KEPT, LocalState
+from coplanar.peer.network import CoordinationLoop, EventInbox, PeerNetwork
 from coplanar.shared.geometry import hull_from_shared, hull_to_shared, seat_angle
 from coplanar.shared.net import free_ports, loopback_config, open_session
 from coplanar.shared.protocol import Hull, Intersection, Pose, Seats, Status, key_hull, key_pose, key_status
