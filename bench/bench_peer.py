@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coplanar.peer.node import STAGES  # noqa: E402
+from coplanar.peer.report import PeerReport  # noqa: E402
 from coplanar.shared.net import free_port  # noqa: E402
 from coplanar.shared.sim import render_room, room_spec  # noqa: E402
 
@@ -64,14 +65,14 @@ def stage_run(code: Path, room: Path, tracker: str, frames: int, tmp: Path) -> d
     cmd = _peer_cmd(code, "a", room, free_port(), [], stats, ["--tracker", tracker, "--frames", str(frames)])
     subprocess.run(cmd, cwd=code, env=_env(code), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                    timeout=900)
-    s = json.loads(stats.read_text())
-    st = s["stages"]
-    plane = s["plane"]
-    return {"tracker": tracker, "frames": st["frames"], "cpu_ms": st["cpu_ms"],
-            "process_cpu_ms_per_frame": st["process_cpu_ms_per_frame"], "fps_flat_out": s["fps"],
+    report = PeerReport.load(stats)
+    st = report.stages
+    plane = report.plane
+    return {"tracker": tracker, "frames": st.frames, "cpu_ms": st.cpu_ms,
+            "process_cpu_ms_per_frame": st.process_cpu_ms_per_frame, "fps_flat_out": report.fps,
             # What the table came out as, to compare before and after (the same frames, the same table).
-            "table": {"T_SP": plane["T_SP"], "hull_xz": plane["hull_xz"], "shape": plane["shape"],
-                      "events": [h.get("event") for h in plane["history"]]}}
+            "table": {"T_SP": plane.T_SP, "hull_xz": plane.hull_xz, "shape": plane.shape,
+                      "events": [h.event for h in plane.history]}}
 
 
 def rate_run(code: Path, room_dirs: list[Path], seconds: float, tmp: Path, recorder: bool) -> dict:
@@ -102,14 +103,14 @@ def rate_run(code: Path, room_dirs: list[Path], seconds: float, tmp: Path, recor
                 p.kill()
     out = {}
     for path in stats:
-        s = json.loads(path.read_text())
-        t = np.array([r["t"] for r in s["poses"]])
+        report = PeerReport.load(path)
+        t = np.array([r.t for r in report.poses])
         # The steady part: past the start-up (Zenoh, first frames) and before the end.
         sel = t[(t >= t[0] + 3.0) & (t <= t[-1] - 0.5)] if len(t) > 10 else t
         rate = (len(sel) - 1) / (sel[-1] - sel[0]) if len(sel) > 1 else 0.0
-        out[s["id"]] = {"publish_hz": float(rate), "frames": s["frames"], "dropped": s["dropped"],
-                        "loop_cpu_ms_median": {k: v.get("median") for k, v in s["stages"]["cpu_ms"].items()},
-                        "process_cpu_ms_per_frame": s["stages"]["process_cpu_ms_per_frame"]}
+        out[report.id] = {"publish_hz": float(rate), "frames": report.frames, "dropped": report.dropped,
+                          "loop_cpu_ms_median": {k: v.get("median") for k, v in report.stages.cpu_ms.items()},
+                          "process_cpu_ms_per_frame": report.stages.process_cpu_ms_per_frame}
     return out
 
 

@@ -9,7 +9,7 @@ truth (coplanar/session_eval.py) and writes, under --out:
     <user>_ar.mp4               each user's AR view: the others' avatars, the shared area, the house
                                 (drawn after the session from what each peer recorded, at 10 fps)
     topdown.png                 tables, hulls, intersection and users in the shared frame P'
-    <user>.json                 each peer's own stats (poses, avatars, timings, plane)
+    <user>.json                 each peer's own stats (poses, avatars, timings, plane): its PeerReport
 
 and records the session (`coplanar record`, depth traffic included) to
 recordings/demo-<time>.mcap; `--view PORT` serves the room's live dashboard while it runs.
@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import zenoh.ext as zext
 
+from coplanar.peer.report import AvatarRecord, PeerReport
 from coplanar.shared.errors import UserError
 from coplanar.shared.net import free_port, free_ports, loopback_config, open_session, wait_listening
 from coplanar.shared.procs import stop_processes
@@ -247,8 +248,8 @@ def start_observers(args, out: Path) -> tuple[dict[str, subprocess.Popen], tuple
     return procs, tuple(ports)
 
 
-def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict], float]:
-    """Run the peers for --seconds, stop them together; (stats per user, wall time of the stop)."""
+def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, PeerReport], float]:
+    """Run the peers for --seconds, stop them together; (each user's report, wall time of the stop)."""
     observers, observer_ports = start_observers(args, out)
     procs, ports = start_peers(args, rooms, out, observer_ports)
     session = open_session(loopback_config(free_port(), ports))
@@ -281,10 +282,10 @@ def run_session(args, rooms: dict[str, Path], out: Path) -> tuple[dict[str, dict
     if failed:
         tail = (out / f"{failed[0]}.log").read_text(errors="replace").strip().splitlines()[-3:]
         raise UserError(f"peer {failed[0]} failed ({' / '.join(tail)}); see {out / (failed[0] + '.log')}")
-    return {u: json.loads((out / f"{u}.json").read_text()) for u, _, _ in USERS}, t_stop
+    return {u: PeerReport.load(out / f"{u}.json") for u, _, _ in USERS}, t_stop
 
 
-def score(stats: dict[str, dict], rooms: dict[str, Path], at: float, mode: str = "collaboration") -> dict:
+def score(stats: dict[str, PeerReport], rooms: dict[str, Path], at: float, mode: str = "collaboration") -> dict:
     """The demo table, scored at wall time `at` (all users still in the session)."""
     from coplanar.session_eval import (
         avatar_errors,
@@ -307,14 +308,14 @@ def score(stats: dict[str, dict], rooms: dict[str, Path], at: float, mode: str =
         row["intersection_iou"] = intersection_iou(st, truth_inter, at=at)
         others = {s: (stats[s], evals[s], truths[s]) for s in stats if s != u}
         row["avatars"] = avatar_errors(st, evals[u], others, skip_s=1.0, until=at)
-        net = st["network"]
-        sent = np.asarray([p["t"] for p in st["poses"] if p["t"] <= at], dtype=float)
+        net = st.network
+        sent = np.asarray([p.t for p in st.poses if p.t <= at], dtype=float)
         row["frame_period_ms"] = float(np.median(np.diff(sent)) * 1e3) if len(sent) > 2 else None
-        row["latency_ms"] = net["latency_ms_all"]
-        row["interval_ms"] = {p: v for p, v in net["interval_ms"].items()}
-        row["leader"] = net["leader"]
-        row["seat"] = net["seat"]
-        row["rejected"] = net["rejected"]
+        row["latency_ms"] = net.latency_ms_all
+        row["interval_ms"] = dict(net.interval_ms)
+        row["leader"] = net.leader
+        row["seat"] = net.seat
+        row["rejected"] = net.rejected
         held = intersection_at(st, at)
         if held:
             row["intersection_area"] = held["area"]
@@ -367,7 +368,7 @@ def print_table(result: dict) -> None:
               f"IoU with the true intersection {_fmt(sh['iou'], '.2f')}")
 
 
-def plot_topdown(stats: dict[str, dict], result: dict, path: Path, at: float) -> None:
+def plot_topdown(stats: dict[str, PeerReport], result: dict, path: Path, at: float) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -384,14 +385,14 @@ def plot_topdown(stats: dict[str, dict], result: dict, path: Path, at: float) ->
         if len(ev.true_table_xz) >= 3:
             t = hull_to_shared(ev.true_table_xz, theta)
             ax.fill(t[:, 0], t[:, 1], fill=False, ls="--", ec=c, lw=1, label=f"{u}: true table")
-        hull = np.asarray(st["plane"]["hull_xz"], dtype=float).reshape(-1, 2)
+        hull = st.plane.hull
         if len(hull) >= 3:
             h = hull_to_shared(hull, theta)
             ax.fill(h[:, 0], h[:, 1], fill=False, ec=c, lw=2, label=f"{u}: hull")
-        T_SP = st["plane"]["T_SP"]
-        last = [p for p in st["poses"] if p["state"] == "ok" and p["T_SC"] is not None and p["t"] <= at]
+        T_SP = st.plane.T_SP_array
+        last = [p for p in st.poses if p.state == "ok" and p.T_SC is not None and p.t <= at]
         if T_SP is not None and last:
-            T = camera_in_shared(np.asarray(T_SP), np.asarray(last[-1]["T_SC"]), last[-1]["theta"])
+            T = camera_in_shared(T_SP, last[-1].T_SC_array, last[-1].theta)
             pos, fwd = T[:3, 3], T[:3, 2]
             ax.plot(pos[0], pos[2], "o", color=c, ms=9)
             ax.arrow(pos[0], pos[2], 0.25 * fwd[0], 0.25 * fwd[2], color=c, width=0.008)
@@ -435,7 +436,7 @@ def _frames_at(src, indices):
             frames.close()
 
 
-def render_ar_videos(stats: dict[str, dict], rooms: dict[str, Path], out: Path, until: float) -> list[Path]:
+def render_ar_videos(stats: dict[str, PeerReport], rooms: dict[str, Path], out: Path, until: float) -> list[Path]:
     """Each user's AR view, rendered after the session from what that peer had at each frame.
 
     The peers run at the camera's pace on this machine's few cores, so they record (poses,
@@ -462,34 +463,33 @@ def render_ar_videos(stats: dict[str, dict], rooms: dict[str, Path], out: Path, 
                                     (src.intrinsics.width, src.intrinsics.height))
             if not video.isOpened():
                 raise UserError(f"cannot write the AR video {path}; check that {out} is writable")
-            history = st["plane"].get("history", [])
-            avatars = sorted(st["network"]["avatars"], key=lambda a: a["t_recv"])
-            inters = [e for e in st["network"]["events"] if e["kind"] == "intersection"]
+            avatars = sorted(st.network.avatars, key=lambda a: a.t_recv)
+            inters = st.network.events_of("intersection")
             chosen, last_t = [], -math.inf
-            for rec in st["poses"]:
-                if rec["t"] <= until and rec["t"] - last_t >= 1.0 / VIDEO_FPS:
+            for rec in st.poses:
+                if rec.t <= until and rec.t - last_t >= 1.0 / VIDEO_FPS:
                     chosen.append(rec)
-                    last_t = rec["t"]
-            latest: dict[str, dict] = {}
+                    last_t = rec.t
+            latest: dict[str, AvatarRecord] = {}
             ai = 0
-            for k, (rec, frame) in enumerate(zip(chosen, _frames_at(src, [r["frame"] for r in chosen]), strict=True)):
+            for k, (rec, frame) in enumerate(zip(chosen, _frames_at(src, [r.frame for r in chosen]), strict=True)):
                 if k % 20 == 0:
                     _progress(f"demo: AR view of {user}: frame {k + 1}/{len(chosen)}")
-                while ai < len(avatars) and avatars[ai]["t_recv"] <= rec["t"]:
-                    latest[avatars[ai]["peer"]] = avatars[ai]
+                while ai < len(avatars) and avatars[ai].t_recv <= rec.t:
+                    latest[avatars[ai].peer] = avatars[ai]
                     ai += 1
-                planes = [h for h in history if h["t"] <= rec["t"]]
-                T_SP = np.asarray(planes[-1]["T_SP"]) if planes else None
-                T_SC = None if rec["T_SC"] is None else np.asarray(rec["T_SC"])
-                held = [e for e in inters if e["t"] <= rec["t"]]
+                planes = [h for h in st.plane.history if h.t <= rec.t]
+                T_SP = planes[-1].T_SP_array if planes else None
+                T_SC = rec.T_SC_array
+                held = [e for e in inters if e["t"] <= rec.t]
                 area = None
                 if T_SC is not None and T_SP is not None and held and len(held[-1]["pts"]) >= 3:
-                    area = hull_from_shared(np.asarray(held[-1]["pts"], dtype=float), rec["theta"])
-                avs = [RenderAvatar(peer=p, T_SC=np.asarray(a["T_SC"]), lost=rec["t"] - a["t_recv"] > STALE_S)
+                    area = hull_from_shared(np.asarray(held[-1]["pts"], dtype=float), rec.theta)
+                avs = [RenderAvatar(peer=p, T_SC=a.T_SC_array, lost=rec.t - a.t_recv > STALE_S)
                        for p, a in sorted(latest.items())]
                 req = ComposeRequest(frame.image, T_SC, T_SP, avs, area, frame.depth,
                                      ORACLE_LABEL if frame.depth is not None else None,
-                                     note=f"{user}: {rec['state']}, no table yet")
+                                     note=f"{user}: {rec.state}, no table yet")
                 video.write(compose_ar(renderer, req))
             video.release()
         written.append(path)
@@ -517,7 +517,7 @@ def run(args: argparse.Namespace) -> int:
     stats, t_stop = run_session(args, rooms, out)
     # Scored just before the first peer stopped publishing (the demo's stop, or a source that
     # ran out): every user still in the session, seats unchanged.
-    last_pose = min(max((p["t"] for p in st["poses"]), default=t_stop) for st in stats.values())
+    last_pose = min(max((p.t for p in st.poses), default=t_stop) for st in stats.values())
     at = min(t_stop, last_pose) - 0.2
     result = score(stats, rooms, at, args.mode)
     print_table(result)

@@ -1,8 +1,9 @@
 """Scoring a multi-peer session against the rendered rooms' ground truth (the demo table, the tests).
 
-Inputs are what each `coplanar peer --stats-json` wrote (its poses with seq and frame
-time, its locked table frame T_SP and hull, the avatars it computed, its network timings)
-and each room's `groundtruth.txt` + `scene.json`.
+Inputs are what each `coplanar peer --stats-json` wrote, as a `PeerReport` (its poses with seq
+and frame time, its locked table frame T_SP and hull, the avatars it computed, its network
+timings), and each room's `groundtruth.txt` + `scene.json`. Every function that takes a peer's
+report also takes the dict `json.load` gives of its file (`as_report`).
 
 Each peer's SLAM frame S is tied to the world by an alignment A_WS (a similarity): the
 first camera pose for `--tracker groundtruth` (S is the first camera's frame), an Umeyama
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from coplanar.peer.report import PeerReport
 from coplanar.shared.datasets import read_groundtruth
 from coplanar.shared.geometry import (
     avatar_in_slam,
@@ -57,22 +59,28 @@ def load_truth(room_dir: Path) -> RoomTruth:
                      normal_W=n / np.linalg.norm(n), offset_W=float(table["plane"]["offset"]))
 
 
+def as_report(stats: PeerReport | dict) -> PeerReport:
+    """A peer's report, from the report itself or from the dict `json.load` gives of its --stats-json."""
+    return stats if isinstance(stats, PeerReport) else PeerReport.from_dict(stats)
+
+
 def _gt_at(truth: RoomTruth, frame_t: float) -> np.ndarray | None:
     i = int(np.argmin(np.abs(truth.t - frame_t)))
     return truth.T_WC[i] if abs(truth.t[i] - frame_t) <= 0.02 else None
 
 
-def alignment(stats: dict, truth: RoomTruth) -> tuple[np.ndarray, float] | None:
+def alignment(stats: PeerReport | dict, truth: RoomTruth) -> tuple[np.ndarray, float] | None:
     """A_WS as (4x4 with rotation R and translation t, scale s): x_W = s·R·x_S + t."""
-    if stats["tracker"] == "groundtruth":
+    report = as_report(stats)
+    if report.tracker == "groundtruth":
         return truth.T_WC[0].copy(), 1.0
     # Poses from before the scale calibration are in other units: align the metric ones.
-    poses = [p for p in stats["poses"] if p["T_SC"] is not None and p.get("scaled", True) == stats["scaled"]]
+    poses = [p for p in report.poses if p.T_SC is not None and p.scaled == report.scaled]
     est, ref = [], []
     for p in poses:
-        gt = _gt_at(truth, p["frame_t"])
+        gt = _gt_at(truth, p.frame_t)
         if gt is not None:
-            est.append(np.asarray(p["T_SC"])[:3, 3])
+            est.append(p.T_SC_array[:3, 3])
             ref.append(gt[:3, 3])
     if len(est) < 10:
         return None
@@ -133,40 +141,42 @@ class PeerEval:
     truth: RoomTruth | None = None  # its room's truth (for the frames it had before `T_WP_est`)
 
 
-def state_at(stats: dict, at: float | None) -> tuple[list | None, float]:
+def state_at(stats: PeerReport | dict, at: float | None) -> tuple[list | None, float]:
     """The table frame T_SP and seat angle θ the peer had at wall time `at` (None: at the end)."""
-    T_SP = stats["plane"]["T_SP"]
-    theta = float(stats["network"].get("theta") or 0.0)
+    report = as_report(stats)
+    T_SP = report.plane.T_SP
+    theta = float(report.network.theta or 0.0)
     if at is None:
         return T_SP, theta
-    history = [h for h in stats["plane"].get("history", []) if h["t"] <= at]
+    history = [h for h in report.plane.history if h.t <= at]
     if history:
-        T_SP = history[-1]["T_SP"]
-    before = [p for p in stats["poses"] if p["t"] <= at]
+        T_SP = history[-1].T_SP
+    before = [p for p in report.poses if p.t <= at]
     if before:
-        theta = float(before[-1]["theta"])
+        theta = float(before[-1].theta)
     return T_SP, theta
 
 
-def evaluate_peer(stats: dict, truth: RoomTruth, at: float | None = None) -> tuple[PeerEval, dict]:
+def evaluate_peer(stats: PeerReport | dict, truth: RoomTruth, at: float | None = None) -> tuple[PeerEval, dict]:
     """Per-peer numbers: tracking, scale error, plane normal error, hull IoU vs the true table.
 
     `at` (wall time) picks the table frame and seat the peer had then, e.g. while everyone
     was still in the session; None takes the peer's final state.
     """
-    frames = max(1, stats["frames"])
-    row = {"id": stats["id"], "tracker": stats["tracker"], "frames": stats["frames"],
-           "ok_fraction": stats["states"].get("ok", 0) / frames, "dropped": stats.get("dropped", 0),
-           "fps": stats.get("fps"), "scaled": stats["scaled"], "scale": stats["scale"]}
-    al = alignment(stats, truth)
-    T_SP, theta = state_at(stats, at)
-    ev = PeerEval(stats["id"], None, 1.0, None, None, np.zeros((0, 2)), theta, truth)
+    report = as_report(stats)
+    frames = max(1, report.frames)
+    row = {"id": report.id, "tracker": report.tracker, "frames": report.frames,
+           "ok_fraction": report.states.get("ok", 0) / frames, "dropped": report.dropped,
+           "fps": report.fps, "scaled": report.scaled, "scale": report.scale}
+    al = alignment(report, truth)
+    T_SP, theta = state_at(report, at)
+    ev = PeerEval(report.id, None, 1.0, None, None, np.zeros((0, 2)), theta, truth)
     if al is None or T_SP is None:
         return ev, row
     A, s = al
     ev.A_WS, ev.s = A, s
     # With the map in metres, the Sim(3) alignment's scale is the remaining scale error.
-    row["scale_error"] = abs(s - 1.0) if stats["scaled"] else None
+    row["scale_error"] = abs(s - 1.0) if report.scaled else None
     T_WP = to_world(A, s, np.asarray(T_SP))
     ev.T_WP_est = T_WP
     ev.T_WP_true = true_table_frame(T_WP, truth)
@@ -174,7 +184,7 @@ def evaluate_peer(stats: dict, truth: RoomTruth, at: float | None = None) -> tup
     inv = np.linalg.inv(T_WP)
     local = truth.corners_W @ inv[:3, :3].T + inv[:3, 3]
     ev.true_table_xz = local[:, [0, 2]]
-    hull = np.asarray(stats["plane"]["hull_xz"], dtype=float).reshape(-1, 2) * s
+    hull = report.plane.hull * s
     row["hull_iou"] = _iou(hull, ev.true_table_xz)
     row["hull_area"] = polygon_area(convex_hull(hull)) if len(hull) >= 3 else 0.0
     row["table_area"] = polygon_area(convex_hull(ev.true_table_xz))
@@ -190,33 +200,35 @@ def true_intersection(evals: list[PeerEval]) -> np.ndarray:
     return pts if area > 0 else np.zeros((0, 2))
 
 
-def intersection_at(stats: dict, at: float | None = None) -> dict | None:
-    """The intersection the peer held at wall time `at` (None: its final one)."""
+def intersection_at(stats: PeerReport | dict, at: float | None = None) -> dict | None:
+    """The intersection the peer held at wall time `at` (None: its final one), as the peer recorded it
+    (leader, epoch, members, pts, area; an event's also t and kind)."""
+    network = as_report(stats).network
     if at is None:
-        return stats["network"].get("intersection")
-    held = [e for e in stats["network"]["events"] if e["kind"] == "intersection" and e["t"] <= at]
+        return None if network.intersection is None else network.intersection.to_dict()
+    held = [e for e in network.events_of("intersection") if e["t"] <= at]
     return held[-1] if held else None
 
 
-def intersection_iou(stats: dict, truth_inter: np.ndarray, at: float | None = None) -> float | None:
+def intersection_iou(stats: PeerReport | dict, truth_inter: np.ndarray, at: float | None = None) -> float | None:
     inter = intersection_at(stats, at)
     if not inter:
         return None
     return _iou(np.asarray(inter["pts"], dtype=float).reshape(-1, 2), truth_inter)
 
 
-def frame_at(stats: dict, t: float) -> list | None:
+def frame_at(stats: PeerReport | dict, t: float) -> list | None:
     """The table frame T_SP the peer had at wall time `t` (its plane history; its final frame when
     the history says nothing)."""
-    history = stats["plane"].get("history", [])
-    before = [h for h in history if h["t"] <= t]
+    plane = as_report(stats).plane
+    before = [h for h in plane.history if h.t <= t]
     if before:
-        return before[-1]["T_SP"]
-    return stats["plane"]["T_SP"] if not history else None
+        return before[-1].T_SP
+    return plane.T_SP if not plane.history else None
 
 
-def _true_frame_at(stats: dict, ev: PeerEval, truth: RoomTruth, t: float, cache: dict) -> np.ndarray | None:
-    T_SP = frame_at(stats, t)
+def _true_frame_at(report: PeerReport, ev: PeerEval, truth: RoomTruth, t: float, cache: dict) -> np.ndarray | None:
+    T_SP = frame_at(report, t)
     if T_SP is None or ev.A_WS is None:
         return None
     key = id(T_SP)
@@ -225,8 +237,9 @@ def _true_frame_at(stats: dict, ev: PeerEval, truth: RoomTruth, t: float, cache:
     return cache[key]
 
 
-def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, PeerEval, RoomTruth]],
-                  skip_s: float = 0.0, until: float | None = None) -> dict:
+def avatar_errors(receiver: PeerReport | dict, rev: PeerEval,
+                  senders: dict[str, tuple[PeerReport | dict, PeerEval, RoomTruth]], skip_s: float = 0.0,
+                  until: float | None = None) -> dict:
     """Position (cm) and rotation (°) error of every avatar `receiver` computed, per sender.
 
     Truth (in the receiver's world): T_WPr_true · R_y(θr)⁻¹ · R_y(θs) · T_WPs_true⁻¹ · T_WCs(true),
@@ -239,31 +252,34 @@ def avatar_errors(receiver: dict, rev: PeerEval, senders: dict[str, tuple[dict, 
     out: dict[str, dict] = {}
     if rev.A_WS is None or rev.T_WP_true is None:
         return out
-    t0 = receiver["network"]["t_open"] + skip_s
+    receiver = as_report(receiver)
+    t0 = receiver.network.t_open + skip_s
     rcache: dict = {}
     for peer, (sstats, sev, struth) in senders.items():
         if sev.T_WP_true is None:
             continue
-        by_seq = {p["seq"]: p for p in sstats["poses"]}
+        sender = as_report(sstats)
+        by_seq = {p.seq: p for p in sender.poses}
         scache: dict = {}
         pos, rot = [], []
-        for av in receiver["network"]["avatars"]:
-            if av["peer"] != peer or av["t_recv"] < t0 or (until is not None and av["t_recv"] > until):
+        for av in receiver.network.avatars:
+            if av.peer != peer or av.t_recv < t0 or (until is not None and av.t_recv > until):
                 continue
-            sent = by_seq.get(av["seq"])
-            if sent is None or sent["state"] != "ok":
+            sent = by_seq.get(av.seq)
+            if sent is None or sent.state != "ok":
                 continue
-            gt = _gt_at(struth, sent["frame_t"])
+            gt = _gt_at(struth, sent.frame_t)
             if gt is None:
                 continue
-            T_s = _true_frame_at(sstats, sev, struth, sent["t"], scache)
-            T_r = rev.T_WP_true if rev.truth is None else _true_frame_at(receiver, rev, rev.truth, av["t_recv"], rcache)
+            T_s = _true_frame_at(sender, sev, struth, sent.t, scache)
+            T_r = rev.T_WP_true if rev.truth is None else _true_frame_at(receiver, rev, rev.truth, av.t_recv, rcache)
             if T_s is None or T_r is None:
                 continue
-            # The receiver re-expresses a pose in the P' of its current seats (protocol v2).
-            theta_s = av.get("theta_sender", sent["theta"])
-            T_true = avatar_in_slam(T_r, av["theta"], camera_in_shared(T_s, gt, theta_s))  # eq. 5, true poses
-            T_est = to_world(rev.A_WS, rev.s, np.asarray(av["T_SC"]))
+            # The receiver re-expresses a pose in the P' of its current seats (protocol v2); a file from
+            # before that has no theta_sender: the sender's own θ.
+            theta_s = sent.theta if av.theta_sender is None else av.theta_sender
+            T_true = avatar_in_slam(T_r, av.theta, camera_in_shared(T_s, gt, theta_s))  # eq. 5, true poses
+            T_est = to_world(rev.A_WS, rev.s, av.T_SC_array)
             pos.append(float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])))
             rot.append(_angle_deg(T_est[:3, :3].T @ T_true[:3, :3]))
         if pos:
@@ -313,7 +329,7 @@ def best_shared_area(extents: list[tuple[float, float]], mode: str) -> dict[str,
     return {"seated": seated, "any": best_any}
 
 
-def shared_area_scores(stats: dict[str, dict], evals: dict[str, PeerEval], truths: dict[str, RoomTruth],
+def shared_area_scores(stats: dict[str, PeerReport | dict], evals: dict[str, PeerEval], truths: dict[str, RoomTruth],
                        truth_inter: np.ndarray, mode: str, at: float | None) -> dict:
     """The leader's shared area at `at` against the true tables: its area, the part of it on every
     true table, the true intersection's IoU, the smallest table and the best achievable areas."""
