@@ -33,6 +33,7 @@ import numpy as np
 
 from coplanar.shared.datasets import Intrinsics, is_stream_url, open_source, write_camera_yaml
 from coplanar.shared.errors import UserError
+from coplanar.shared.geometry import camera_matrix
 
 MIN_VIEWS = 8
 LIVE_VIEWS = 20  # a live source stops collecting at this many views (--views)
@@ -275,7 +276,7 @@ def _outline(board: Board, image_points: np.ndarray, ids: np.ndarray, size: tupl
 def _tilt_deg(board: Board, image_points: np.ndarray, ids: np.ndarray, size: tuple[int, int]) -> float:
     w, h = size
     f = ASSUMED_FOCAL * w
-    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    K = camera_matrix(f, f, (w - 1) / 2, (h - 1) / 2)
     ok, rvec, _ = cv2.solvePnP(board.corners_m[ids], image_points.astype(np.float64), K, None,
                                flags=cv2.SOLVEPNP_IPPE)
     if not ok:

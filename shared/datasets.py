@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from coplanar.shared.errors import UserError
+from coplanar.shared.geometry import camera_matrix
 from coplanar.shared.metrics import associate
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
@@ -49,7 +50,7 @@ class Intrinsics:
 
     @property
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        return camera_matrix(self.fx, self.fy, self.cx, self.cy)
 
 
 @dataclasses.dataclass

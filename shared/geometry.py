@@ -46,9 +46,11 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "MODES",
     "PlaneFit",
     "avatar_in_slam",
     "camera_in_shared",
+    "camera_matrix",
     "compose",
     "convex_hull",
     "fit_plane",
@@ -71,6 +73,7 @@ __all__ = [
     "transform_points",
 ]
 
+# The paper's two ways of seating users (eq. 6); the protocol's Pose carries one of them.
 MODES = ("classroom", "collaboration")
 
 
@@ -217,6 +220,11 @@ def rot_y(angle_rad: float) -> np.ndarray:
     """The right-handed rotation about +y: +x turns toward -z for a positive angle."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """The pinhole intrinsic matrix K (3×3) of focal lengths and principal point, in pixels."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -25,6 +25,8 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from coplanar.shared.geometry import MODES
+
 VERSION = 2
 
 _ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -39,7 +41,6 @@ UINT64_MAX = 2**64 - 1
 MAX_THETA = 2.0 * math.pi + 1e-9  # seat angles are 2π·seat/n, in [0, 2π)
 
 STATES = ("init", "ok", "lost")
-MODES = ("classroom", "collaboration")
 IMAGE_ENCODINGS = ("jpeg", "png")
 DEPTH_KINDS = ("inverse_relative", "metric")
 DEPTH_DTYPES = ("f16",)

@@ -16,6 +16,7 @@ import math
 import cv2
 import numpy as np
 
+from coplanar.shared.geometry import camera_matrix
 from coplanar.shared.sim.scene import Quad, Scene
 
 NEAR = 0.05
@@ -34,7 +35,7 @@ class Camera:
 
     @property
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+        return camera_matrix(self.fx, self.fy, self.cx, self.cy)
 
 
 @dataclasses.dataclass
