@@ -1,6 +1,6 @@
 """Where frames come from: TUM RGB-D folders, image folders, video files, live cameras, network streams.
 
-One interface for all of them (`open_source` → iterable of `Frame`, with `.intrinsics`),
+One interface for all of them (`open_source` → iterable of `SourceFrame`, with `.intrinsics`),
 so the same pipeline runs on a synthetic room, a real TUM sequence, a phone video or a
 phone streaming its camera (MJPEG over HTTP, RTSP). Live sources stamp frames on arrival,
 drop the ones the consumer was too late for, and reconnect by themselves (`LiveSource`).
@@ -54,14 +54,16 @@ class Intrinsics:
 
 
 @dataclasses.dataclass
-class Frame:
+class SourceFrame:
+    """One image (and depth, where the source has it) as a source delivers it, before any tracking."""
+
     index: int
     t: float
     image: np.ndarray                   # (H, W, 3) BGR uint8
     depth: np.ndarray | None = None     # (H, W) float32 metres, 0 = unknown
 
 
-class DeferredFrame(Frame):
+class DeferredSourceFrame(SourceFrame):
     """A frame of a file source whose colour image is decoded when it is first read (`image`).
 
     A ground-truth peer reads a frame's colour only now and then (a view for the table's mosaic),
@@ -246,16 +248,16 @@ def write_tum(path: str | Path, timestamps: np.ndarray, T: np.ndarray) -> None:
 # ---------------------------------------------------------------------------- frame sources
 
 class FrameSource(abc.ABC):
-    """Iterable of `Frame`s with `.intrinsics`; `len()` where the count is known."""
+    """Iterable of `SourceFrame`s with `.intrinsics`; `len()` where the count is known."""
 
     intrinsics: Intrinsics
     name: str
 
     @abc.abstractmethod
-    def __iter__(self) -> Iterator[Frame]:
+    def __iter__(self) -> Iterator[SourceFrame]:
         """Frames in order, from the first each time for files."""
 
-    def frames(self, stop: threading.Event | None = None, on_idle=None) -> Iterator[Frame]:
+    def frames(self, stop: threading.Event | None = None, on_idle=None) -> Iterator[SourceFrame]:
         """The frames, ending early once `stop` is set. A live source that has no frame to give calls
         `on_idle(self.status())` now and then while it waits, in the consumer's thread (a recorded one never
         waits): a consumer can keep saying why nothing comes."""
@@ -293,13 +295,13 @@ class Prefetch:
     on a consumer that went away) and waits for it.
     """
 
-    def __init__(self, decode: Callable[[], Iterator[Frame]], name: str, depth: int = PREFETCH_FRAMES) -> None:
+    def __init__(self, decode: Callable[[], Iterator[SourceFrame]], name: str, depth: int = PREFETCH_FRAMES) -> None:
         self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(decode,), name=f"prefetch {name}", daemon=True)
         self._thread.start()
 
-    def _run(self, decode: Callable[[], Iterator[Frame]]) -> None:
+    def _run(self, decode: Callable[[], Iterator[SourceFrame]]) -> None:
         try:
             for frame in decode():
                 if not self._put(("frame", frame)):
@@ -317,7 +319,7 @@ class Prefetch:
                 continue
         return False
 
-    def __iter__(self) -> Iterator[Frame]:
+    def __iter__(self) -> Iterator[SourceFrame]:
         try:
             while True:
                 try:
@@ -355,10 +357,10 @@ class _PrefetchedFiles(FrameSource):
         self._passes_lock = threading.Lock()
 
     @abc.abstractmethod
-    def _decode(self) -> Iterator[Frame]:
+    def _decode(self) -> Iterator[SourceFrame]:
         """The frames in order, decoded (on the prefetch thread)."""
 
-    def __iter__(self) -> Iterator[Frame]:
+    def __iter__(self) -> Iterator[SourceFrame]:
         ahead = Prefetch(self._decode, self.name)
         with self._passes_lock:
             self._passes.add(ahead)
@@ -440,7 +442,7 @@ class TumSource(_PrefetchedFiles):
     def __len__(self) -> int:
         return len(self.rgb)
 
-    def _decode(self) -> Iterator[Frame]:
+    def _decode(self) -> Iterator[SourceFrame]:
         for i, (t, name) in enumerate(self.rgb):
             depth = None
             if self.with_depth and i in self.depth_for:
@@ -458,9 +460,9 @@ class TumSource(_PrefetchedFiles):
                 path = self.root / name
                 if not path.is_file():
                     raise UserError(f"image {path} is missing or not a readable image; re-export or remove it")
-                yield DeferredFrame(i, t, path, depth)
+                yield DeferredSourceFrame(i, t, path, depth)
             else:
-                yield Frame(i, t, _imread(self.root / name), depth)
+                yield SourceFrame(i, t, _imread(self.root / name), depth)
 
 
 def _natural_key(p: Path):
@@ -498,9 +500,9 @@ class ImageFolderSource(_PrefetchedFiles):
     def __len__(self) -> int:
         return len(self.files)
 
-    def _decode(self) -> Iterator[Frame]:
+    def _decode(self) -> Iterator[SourceFrame]:
         for i, (t, p) in enumerate(zip(self.stamps, self.files, strict=True)):
-            yield Frame(i, t, _imread(p))
+            yield SourceFrame(i, t, _imread(p))
 
 
 class VideoSource(FrameSource):
@@ -528,14 +530,14 @@ class VideoSource(FrameSource):
         n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.count = n if n > 0 else None
 
-    def __iter__(self) -> Iterator[Frame]:
+    def __iter__(self) -> Iterator[SourceFrame]:
         self.cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
         i = 0
         while True:
             ok, img = self.cap.read()
             if not ok:
                 break
-            yield Frame(i, i / self.fps, img)
+            yield SourceFrame(i, i / self.fps, img)
             i += 1
 
     def close(self) -> None:
@@ -571,7 +573,7 @@ def redact_url(url: str) -> str:
 
 @dataclasses.dataclass
 class Outage:
-    """A time a live source sent nothing, on the source's clock (`Frame.t`)."""
+    """A time a live source sent nothing, on the source's clock (`SourceFrame.t`)."""
 
     start: float  # the last frame before it
     end: float | None = None  # the first frame after it; None while it lasts
@@ -583,7 +585,7 @@ class Outage:
 
 class LiveSource(FrameSource):
     """A live camera: a reader thread takes its frames as they come and stamps each on arrival
-    (`Frame.t`: seconds since opening, monotonic clock; `Frame.index` counts the frames received).
+    (`SourceFrame.t`: seconds since opening, monotonic clock; `SourceFrame.index` counts the frames received).
 
     The consumer always gets the newest frame: one that a newer frame replaced before it was
     taken is dropped and counted, since the camera has moved on and a queue would only add
@@ -604,7 +606,7 @@ class LiveSource(FrameSource):
         self.intrinsics = intrinsics
         self._cond = threading.Condition()
         self._closed = threading.Event()
-        self._latest: Frame | None = None
+        self._latest: SourceFrame | None = None
         self._error: str | None = None
         self._outages: list[Outage] = []
         self.received = self.delivered = self.dropped_late = 0
@@ -643,7 +645,7 @@ class LiveSource(FrameSource):
                 self.dropped_late += 1
             if self._outages and self._outages[-1].end is None:
                 self._outages[-1].end = t
-            self._latest = Frame(self.received, t, image)
+            self._latest = SourceFrame(self.received, t, image)
             self.received += 1
             self._first_t = t if self._first_t is None else self._first_t
             self._last_t = t
@@ -682,7 +684,7 @@ class LiveSource(FrameSource):
             if cap is not None:
                 cap.release()
 
-    def frames(self, stop: threading.Event | None = None, on_idle=None) -> Iterator[Frame]:
+    def frames(self, stop: threading.Event | None = None, on_idle=None) -> Iterator[SourceFrame]:
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._latest is not None or self._error is not None
@@ -699,7 +701,7 @@ class LiveSource(FrameSource):
             elif on_idle is not None:
                 on_idle(self.status())
 
-    def __iter__(self) -> Iterator[Frame]:
+    def __iter__(self) -> Iterator[SourceFrame]:
         return self.frames()
 
     def status(self) -> tuple[str, str] | None:
@@ -804,8 +806,8 @@ def open_source(path_or_index: str | int | Path, camera: str | Path | None = Non
     """Open a TUM RGB-D folder, an image folder, a video file, a camera index (int or digits) or a
     stream URL (`http://…`, `rtsp://…`).
 
-    `with_depth=False` leaves a TUM folder's depth images unread (`Frame.depth` is None);
-    `deferred_image=True` decodes a TUM folder's colour images only when read (`DeferredFrame`).
+    `with_depth=False` leaves a TUM folder's depth images unread (`SourceFrame.depth` is None);
+    `deferred_image=True` decodes a TUM folder's colour images only when read (`DeferredSourceFrame`).
     `needs_camera=False` opens a source without intrinsics (`.intrinsics` is None then), for
     calibrating it; `size` is the (width, height) a camera index is asked for then.
     """

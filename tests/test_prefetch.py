@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from coplanar.shared.datasets import PREFETCH_FRAMES, Frame, Intrinsics, Prefetch, open_source, write_camera_yaml
+from coplanar.shared.datasets import PREFETCH_FRAMES, Intrinsics, Prefetch, SourceFrame, open_source, write_camera_yaml
 from coplanar.shared.errors import UserError
 
 N = 8
@@ -80,7 +80,7 @@ def test_never_more_than_a_few_frames_ahead(tmp_path):
     def decode():
         for k, p in enumerate(files):
             decoded.append(k)
-            yield Frame(k, float(k), cv2.imread(str(p)))
+            yield SourceFrame(k, float(k), cv2.imread(str(p)))
 
     ahead = Prefetch(decode, "bound")
     it = iter(ahead)
