@@ -1,20 +1,24 @@
-"""`coplanar replay --offline`: re-run the leader's logic over a recording and compare.
+"""`coplanar replay --offline`: re-run the recorded leader over a recording and compare.
 
-The leader's decisions are pure functions in `peer/leader.py` (`elect_leader`,
-`assign_seats`, `compute_intersection`, which calls `shared.geometry.intersect_convex`), so
-re-running them over the recorded inputs must give the recorded outputs bit for bit:
-- at each recorded Intersection: the members' recorded hulls intersected again (the ones
-  the Intersection names, or, from a leader that does not name them, the newest each
-  member published before it); `pts` and `area` must be equal exactly, and every member
-  must be a live peer with a recorded hull (the leader may lack a hull the recorder
-  already has, which is counted but is no difference);
-- at each recorded Seats: the leader's seating rule (peer/leader.py `decide_seats`) must give the
-  recorded assignment and `n`, and the leader must be the smallest of the peers it seats. Under
-  the paper's rule a Seats lists exactly the peers its leader saw live, so `assign_seats(previous
-  seats, the peers it seats)` is the leader's input; seats at a rectangle's edges (n = 4) are re-run
-  with `assign_edge_seats` on the seated peers' recorded tables (each peer's newest Hull before the
-  Seats, the one before it, or one logged at most HULL_LOOKAHEAD_NS after it, as for
-  Intersections), since a peer without a table is not seated yet.
+The re-run is the peer's own coordination core (peer/coordination.py `CoordinationCore`, the
+object every live peer runs), put in the recorded leader's role at the moment of each recorded
+Seats and Intersection (`rerun_leader`): it is told the peers the leader saw live, the seats it
+held, and the Hulls it had (with their θ, `scaled` and `table`), and after one Tick it holds
+what that leader decides. So the seating rule, the unscaled-hull filter, the re-expression of a
+hull sent under older seats and the mode's effect are the leader's by construction, not a copy:
+- at each recorded Intersection: the core's intersection of the members' recorded hulls must
+  give `pts` and `area` bit for bit, and every member must be a live peer with a recorded hull
+  (the leader may lack a hull the recorder already has, which is counted but is no difference);
+  the seats it held are its last recorded Seats (else any leader's last), or one it published
+  just after (the two go out in the same tick, so the recorder may log them either way);
+- at each recorded Seats: the core, seeded with the seats the leader started from (its own last
+  Seats, the last of any leader, or — for a leader's first Seats — none) and the seated peers'
+  recorded tables, must decide the recorded assignment and `n`, and lead. The wire does not say
+  which seating (peer/leader.py SEATINGS) a leader ran: each is tried.
+
+The leader's mode (`leader_modes`, the one place it is decided): what its recorded Poses say; a
+leader without a recorded Pose is re-run in each mode, and a decision is reproduced when one
+mode reproduces it.
 
 The recorder receives a hull, a liveliness change and the leader's reaction over separate
 links, so a hull published before an Intersection may reach the recorder after it. An
@@ -25,27 +29,21 @@ an Intersection that does not name them (older leaders), or whose named hulls th
 recording lacks (a recorder started late gets only each peer's newest hull), the check
 accepts, for each member, the newest hull recorded before it, the one before that, or one
 the recorder logged at most HULL_LOOKAHEAD_NS (100 ms) after it, and says when it had to.
+The seats check takes the seated peers' tables the same way.
 """
 
 from __future__ import annotations
 
 import bisect
-import functools
 import itertools
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from coplanar.peer.leader import (
-    EDGE_SEATS,
-    assign_edge_seats,
-    assign_seats,
-    compute_intersection,
-    elect_leader,
-    seat_count,
-    table_kind,
-)
-from coplanar.shared.geometry import hull_from_shared, hull_to_shared, seat_angle
+from coplanar.peer.coordination import SETTLE_S, CoordinationCore, MessageIn, OwnHull, PeerSeen, Tick
+from coplanar.peer.leader import SEATINGS
+from coplanar.shared.geometry import MODES
 from coplanar.shared.protocol import Hull, Intersection, Pose, ProtocolError, Seats, decode_for_key, parse_key
 from coplanar.shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording, decode_map
 
@@ -123,6 +121,53 @@ def is_depth_worker_token(key) -> bool:
         return False
 
 
+def rerun_leader(leader: str, mode: str, *, seating: str, t: float, live: Iterable[str],
+                 previous: Seats | None, hulls: Iterable[Hull]) -> CoordinationCore:
+    """The coordination core in `leader`'s role at time `t` (seconds), settled: the peers it saw
+    `live`, the seats it held (`previous`: a recorded Seats, its own or another leader's, which seeds
+    it as it seeds a live leader; None: none yet) and the Hulls it had (its own among them). After
+    one Tick it holds what the leader decides: `coord.seats`, `coord.n()`, `coord.intersection`."""
+    core = CoordinationCore(leader, mode, seating=seating, t_open=t - 2 * SETTLE_S, keep_avatars=False,
+                            keep_events=False)
+    for peer in sorted(set(live) | {leader}):
+        core.step(PeerSeen(peer, True, t))
+    if previous is not None:
+        core.step(MessageIn(previous, t, t))
+    for hull in hulls:
+        core.step(OwnHull(hull) if hull.peer == leader else MessageIn(hull, t, t))
+    core.step(Tick(t))
+    return core
+
+
+def leader_modes(modes: dict[str, str], leader: str) -> tuple[str, ...]:
+    """The modes to re-run `leader` in: the one its recorded Poses say, else each (see the module docstring)."""
+    return (modes[leader],) if leader in modes else MODES
+
+
+@dataclass(frozen=True)
+class _Moment:
+    """What the recorded leader held when it published an Intersection: its mode, seats and live peers."""
+
+    leader: str
+    mode: str
+    seating: str
+    seats: Seats | None
+    t: float
+
+    def rerun(self, hulls: dict[str, Hull]) -> Intersection:
+        live = set(hulls) | set(self.seats.seats if self.seats is not None else ())
+        core = rerun_leader(self.leader, self.mode, seating=self.seating, t=self.t, live=live,
+                            previous=self.seats, hulls=hulls.values())
+        return core.coord.intersection
+
+
+def _moments(msg: Intersection, modes: tuple[str, ...], frames: list[Seats | None], t: float) -> list[_Moment]:
+    """Every way the leader may have stood: each mode, each seats it may have held, each seating
+    (the wire does not say which a leader ran; an empty Seats, say, is the edges' before any table
+    is known, and the paper's would seat everyone)."""
+    return [_Moment(msg.leader, mode, seating, seats, t) for mode in modes for seats in frames for seating in SEATINGS]
+
+
 def check_recording(recording: Recording) -> OfflineReport:
     """Walk the recording once in receive order, re-deciding every Seats and Intersection."""
     report = OfflineReport()
@@ -130,11 +175,9 @@ def check_recording(recording: Recording) -> OfflineReport:
     saw_liveliness = False
     hulls: dict[str, list[Hull]] = {}  # per peer, newest last
     changed_at: dict[str, int] = {}  # log time of each peer's last join, leave or first hull
-    seats_before: dict[str, int] | None = None  # the last Seats of any leader; None before the first
-    seats_by_leader: dict[str, dict[str, int]] = {}
-    n_by_leader: dict[str, int] = {}  # each leader's last Seats' n (edge seats: 4, not the highest index + 1)
-    n_before: int | None = None
-    modes: dict[str, str] = {}  # per peer, from its Poses: classroom peers are never rotated
+    last_seats: Seats | None = None  # the last Seats of any leader
+    seats_by_leader: dict[str, Seats] = {}  # each leader's last Seats
+    modes: dict[str, str] = {}  # per peer, from its Poses
     upcoming, seats_log = _by_log_time(recording)
     by_seq = _hulls_by_seq(upcoming)
     gone_at: dict[str, int] = {}  # log time of each peer's last leave
@@ -175,124 +218,77 @@ def check_recording(recording: Recording) -> OfflineReport:
             if not saw_liveliness:
                 live.add(decoded.peer)
         elif isinstance(decoded, Seats):
-            tables = {m: _table_candidates(hulls.get(m, []), upcoming.get(m), msg.log_time_ns) for m in decoded.seats}
-            _check_seats(report, decoded, seats_before, seats_by_leader, live if saw_liveliness else None, t_s, tables)
-            seats_before = dict(decoded.seats)
-            seats_by_leader[decoded.leader] = dict(decoded.seats)
-            n_by_leader[decoded.leader] = n_before = int(decoded.n)
+            tables = {m: list(reversed(hulls.get(m, []))) + _logged_within(upcoming[m], msg.log_time_ns,
+                                                                          HULL_LOOKAHEAD_NS, hulls.get(m, []))
+                      if m in upcoming else list(reversed(hulls.get(m, []))) for m in decoded.seats}
+            _check_seats(report, decoded, seats_by_leader.get(decoded.leader), last_seats,
+                         leader_modes(modes, decoded.leader), live if saw_liveliness else None, t_s, tables)
+            last_seats = seats_by_leader[decoded.leader] = decoded
         elif isinstance(decoded, Intersection):
-            # The leader's seats: its last recorded Seats, or one it published just after (the two go
-            # out on their own publishers in the same tick, so the recorder may log them either way).
-            frames = [(seats_by_leader.get(decoded.leader, seats_before or {}),
-                       n_by_leader.get(decoded.leader, n_before))]
+            frames = [seats_by_leader.get(decoded.leader, last_seats)]
             frames += _seats_within(seats_log.get(decoded.leader), msg.log_time_ns, HULL_LOOKAHEAD_NS)
-            in_frames = [functools.partial(_in_current_frame, seats=st, mode=modes.get(decoded.leader), n=n)
-                         for st, n in frames]
+            moments = _moments(decoded, leader_modes(modes, decoded.leader), frames, t_s)
             named = _named_hulls(decoded, upcoming, by_seq, msg.log_time_ns) if decoded.hull_seqs is not None else None
-            in_frame = _frame_that_reproduces(decoded, in_frames, named, upcoming, hulls)
+            moment = _moment_that_reproduces(decoded, moments, named, upcoming, hulls)
             if decoded.hull_seqs is not None:
                 if all(named.values()):
                     _check_named_intersection(report, decoded, live if saw_liveliness else None, gone_at,
-                                              msg.log_time_ns, in_frame, named, upcoming)
+                                              msg.log_time_ns, moment, named, upcoming)
                     continue
                 report.named_hulls_not_recorded += 1
             racing = {p for p, t in changed_at.items() if msg.log_time_ns - t <= RACE_WINDOW_NS}
             late = {m: _logged_within(upcoming[m], msg.log_time_ns, HULL_LOOKAHEAD_NS, hulls.get(m, []))
                     for m in decoded.members if m in upcoming}
-            _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, in_frame,
+            _check_intersection(report, decoded, hulls, live if saw_liveliness else None, racing, t_s, moment,
                                 late)
     report.damage = recording.damage
     return report
 
 
-def _check_seats(report: OfflineReport, msg: Seats, last_any: dict[str, int] | None, last_by_leader: dict[str, dict],
-                 live: set[str] | None, t_s: float, tables: dict[str, list[np.ndarray]] | None = None) -> None:
-    """Seats name the peers their leader seated, so its logic can be re-run from them.
+def _check_seats(report: OfflineReport, msg: Seats, own: Seats | None, last_any: Seats | None,
+                 modes: tuple[str, ...], live: set[str] | None, t_s: float, tables: dict[str, list[Hull]]) -> None:
+    """Seats name the peers their leader seated, so its decision can be re-run from them.
 
-    The previous assignment the leader started from is its own last Seats, or the last one
-    it heard from another leader (a new leader seeds from the old one), or none, but only
-    for a leader's first Seats: at startup it may decide before any other leader's Seats
-    reaches it. A leader that forgot its own seats is a difference. `tables`: per seated peer,
-    the recorded outlines (in its own P) the leader may have had, for seats at the edges.
+    The seats the leader started from are its own last Seats, or the last one it heard from
+    another leader (a new leader seeds from the old one), or none, but only for a leader's first
+    Seats: at startup it may decide before any other leader's Seats reaches it. A leader that
+    forgot its own seats is a difference. `tables`: per seated peer, the recorded Hulls the leader
+    may have had (newest first, then those logged just after), for seats at the edges.
     """
     report.seats += 1
-    seen_live = set(msg.seats)
-    leader = elect_leader(seen_live | {msg.leader})
-    if msg.leader != leader:
-        report.leader_differs += 1
-        report.differences.append({"what": "seats leader", "log_time_s": t_s, "recorded": msg.leader,
-                                   "recomputed": leader})
-    if live is not None and seen_live != live:
+    seated = set(msg.seats)
+    if live is not None and seated != live:
         report.seats_from_other_view += 1
-    own = last_by_leader.get(msg.leader)
-    candidates = [own, last_any] + ([{}] if own is None else [])
-    for previous in candidates:
-        if previous is None:
-            continue
-        expected = assign_seats(previous, seen_live)
-        if expected == dict(msg.seats) and seat_count(expected) == msg.n:
-            report.seats_equal += 1
-            return
-        if msg.n == EDGE_SEATS and _edge_seats_reproduced(msg, previous, tables or {}):
-            report.seats_equal += 1
-            return
-    expected = assign_seats(own or last_any or {}, seen_live)
+    peers = sorted(seated)
+    choices = [tables.get(p) or [None] for p in peers]
+    starts = [s for s in (own, last_any) if s is not None] + ([None] if own is None else [])
+    first = None
+    for previous in starts:
+        for mode in modes:
+            for seating in SEATINGS[::-1]:  # the paper's first: a difference is reported against it
+                for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
+                    core = rerun_leader(msg.leader, mode, seating=seating, t=t_s, live=seated, previous=previous,
+                                        hulls=[h for h in combo if h is not None])
+                    if first is None:
+                        first = core
+                        if core.coord.leader != msg.leader:
+                            report.leader_differs += 1
+                            report.differences.append({"what": "seats leader", "log_time_s": t_s,
+                                                       "recorded": msg.leader, "recomputed": core.coord.leader})
+                    if dict(core.coord.seats) == dict(msg.seats) and core.coord.n() == msg.n:
+                        report.seats_equal += 1
+                        return
     report.differences.append({"what": "seats", "log_time_s": t_s, "epoch": msg.epoch,
                                "recorded": {"n": msg.n, "seats": dict(msg.seats)},
-                               "recomputed": {"n": seat_count(expected), "seats": expected}})
-
-
-def _edge_seats_reproduced(msg: Seats, previous: dict[str, int], tables: dict[str, list[np.ndarray]]) -> bool:
-    """Whether `assign_edge_seats` on some combination of the seated peers' candidate tables gives the
-    recorded seats (a peer the previous seats kept needs no table)."""
-    peers = sorted(msg.seats)
-    choices = [tables.get(p) or [None] for p in peers]
-    for combo in itertools.islice(itertools.product(*choices), MAX_COMBINATIONS):
-        known = {p: t for p, t in zip(peers, combo, strict=True) if t is not None}
-        if assign_edge_seats(previous, peers, known) == dict(msg.seats):
-            return True
-    return False
-
-
-def _table_candidates(seen: list[Hull], logged: tuple[list[int], list[Hull]] | None, t_ns: int) -> list[np.ndarray]:
-    """The rectangles (in the peer's own P) the leader may have held for a peer at `t_ns`: its newest
-    recorded hulls before, then those logged just after (a race of two links)."""
-    later = _logged_within(logged, t_ns, HULL_LOOKAHEAD_NS, seen) if logged is not None else []
-    out = []
-    for h in list(reversed(seen)) + later:
-        pts = np.asarray(h.pts, dtype=float)
-        pts = pts if h.theta is None else hull_from_shared(pts, h.theta)
-        # Only a rectangle takes a seat at the edges (peer/leader.py decide_seats).
-        if table_kind(pts, h.table) == "rectangle":
-            out.append(pts)
-    return out
-
-
-def _in_current_frame(hull: Hull, seats: dict[str, int], mode: str | None, n: int | None = None) -> np.ndarray:
-    """The hull in the P' of the leader's seats, as peer.leader.Coordination re-expresses it.
-
-    A sender may lag a seat change; its `theta` says which P' it used. `mode` is the
-    leader's (it rotates by its own mode, as Coordination.theta_of does: a classroom leader
-    to θ = 0); unknown (no Pose of the leader recorded) counts as collaboration when the
-    hull's theta is not 0, and as no rotation when it is. `n`: the leader's Seats' (unknown: the
-    paper's, highest index + 1).
-    """
-    pts = np.asarray(hull.pts, dtype=float)
-    if mode == "classroom":
-        current = 0.0  # a classroom leader puts every table at θ = 0, a collaboration sender's too
-    elif (mode is None and hull.theta == 0.0) or hull.peer not in seats:
-        return pts
-    else:
-        current = seat_angle(seats[hull.peer], n or seat_count(seats), "collaboration")
-    return pts if current == hull.theta else hull_to_shared(hull_from_shared(pts, hull.theta), current)
+                               "recomputed": {"n": first.coord.n(), "seats": dict(first.coord.seats)}})
 
 
 def _by_log_time(recording: Recording) -> tuple[dict[str, tuple[list[int], list[Hull]]],
-                                                dict[str, tuple[list[int], list[tuple[dict, int]]]]]:
+                                                dict[str, tuple[list[int], list[Seats]]]]:
     """Every decodable Hull of the recording per peer and every Seats per leader, each as (log
     times, items) in log order; one read of the file for both."""
     hulls: dict[str, tuple[list[int], list[Hull]]] = {}
-    seats: dict[str, tuple[list[int], list[tuple[dict, int]]]] = {}
+    seats: dict[str, tuple[list[int], list[Seats]]] = {}
     for msg in recording.messages():
         if msg.kind != KIND_PUBLICATION:
             continue
@@ -308,12 +304,12 @@ def _by_log_time(recording: Recording) -> tuple[dict[str, tuple[list[int], list[
             kept.append(decoded)
         else:
             times, kept = seats.setdefault(decoded.leader, ([], []))
-            kept.append((dict(decoded.seats), int(decoded.n)))
+            kept.append(decoded)
         times.append(msg.log_time_ns)
     return hulls, seats
 
 
-def _seats_within(logged, t_ns: int, window_ns: int) -> list[tuple[dict, int]]:
+def _seats_within(logged, t_ns: int, window_ns: int) -> list[Seats]:
     """A leader's Seats logged in (t_ns, t_ns + window_ns]."""
     if logged is None:
         return []
@@ -321,27 +317,24 @@ def _seats_within(logged, t_ns: int, window_ns: int) -> list[tuple[dict, int]]:
     return kept[bisect.bisect_right(times, t_ns):bisect.bisect_right(times, t_ns + window_ns)]
 
 
-def _frame_that_reproduces(msg: Intersection, in_frames: list, named: dict[str, list[int]] | None,
-                           logged: dict[str, tuple[list[int], list[Hull]]], hulls: dict[str, list[Hull]]):
-    """Of the leader's possible seats (as `in_frame` functions), the first under which the members'
-    named (else newest) hulls give the recorded polygon; the first when none does (the check then
-    reports the difference)."""
-    if len(in_frames) == 1:
-        return in_frames[0]
-    for in_frame in in_frames:
-        polygons = {}
-        for m in msg.members:
-            if named and named.get(m):
-                polygons[m] = in_frame(logged[m][1][named[m][0]])
-            elif hulls.get(m):
-                polygons[m] = in_frame(hulls[m][-1])
-            else:
-                break
+def _moment_that_reproduces(msg: Intersection, moments: list[_Moment], named: dict[str, list[int]] | None,
+                            logged: dict[str, tuple[list[int], list[Hull]]], hulls: dict[str, list[Hull]]) -> _Moment:
+    """Of the ways the leader may have stood, the first under which the members' named (else newest)
+    hulls give the recorded polygon; the first when none does (the check then reports the difference)."""
+    if len(moments) == 1:
+        return moments[0]
+    chosen = {}
+    for m in msg.members:
+        if named and named.get(m):
+            chosen[m] = logged[m][1][named[m][0]]
+        elif hulls.get(m):
+            chosen[m] = hulls[m][-1]
         else:
-            pts, area, _ = compute_intersection(polygons)
-            if _same(pts, area, msg):
-                return in_frame
-    return in_frames[0]
+            return moments[0]
+    for moment in moments:
+        if _same_as(moment.rerun(chosen), msg):
+            return moment
+    return moments[0]
 
 
 def _logged_within(logged: tuple[list[int], list[Hull]], t_ns: int, window_ns: int, seen: list[Hull]) -> list[Hull]:
@@ -377,7 +370,7 @@ def _named_hulls(msg: Intersection, logged: dict[str, tuple[list[int], list[Hull
 
 
 def _check_named_intersection(report: OfflineReport, msg: Intersection, live: set[str] | None,
-                              gone_at: dict[str, int], t_ns: int, in_frame,
+                              gone_at: dict[str, int], t_ns: int, moment: _Moment,
                               named: dict[str, list[int]], logged: dict[str, tuple[list[int], list[Hull]]]) -> None:
     """Re-run the leader on the very hulls it names: anything but the recorded polygon is a difference.
 
@@ -394,12 +387,13 @@ def _check_named_intersection(report: OfflineReport, msg: Intersection, live: se
         report.membership_differs += 1
         report.differences.append({"what": "intersection members", "log_time_s": t_s, "epoch": msg.epoch,
                                    "recorded": list(msg.members), "error": f"{dead} had left"})
-    def polygon_of(member: str, i: int) -> np.ndarray:
-        return in_frame(logged[member][1][i])
+    def hull_of(member: str, i: int) -> Hull:
+        return logged[member][1][i]
 
-    found = _reproduce(msg, [named[m] for m in msg.members], polygon_of)
+    found = _reproduce(msg, [named[m] for m in msg.members], hull_of, moment)
     if found is None:
-        report.differences.append(_polygon_difference(msg, t_s, {m: polygon_of(m, named[m][0]) for m in msg.members},
+        first = moment.rerun({m: hull_of(m, named[m][0]) for m in msg.members})
+        report.differences.append(_polygon_difference(msg, t_s, first,
                                                       hull_seqs=dict(zip(msg.members, msg.hull_seqs, strict=True))))
         return
     used = list(zip(msg.members, found[1], strict=True))
@@ -412,22 +406,27 @@ def _check_named_intersection(report: OfflineReport, msg: Intersection, live: se
         report.named_hulls_stale += 1
 
 
-def _reproduce(msg: Intersection, choices: list[list], polygon_of) -> tuple[int, tuple] | None:
-    """The first combination of the members' candidate hulls, in `choices` order, whose
-    intersection is the recorded polygon bit for bit: (its rank, the candidates), or None."""
+def _same_as(recomputed: Intersection | None, msg: Intersection) -> bool:
+    return recomputed is not None and _same(np.asarray(recomputed.pts, dtype=float), recomputed.area, msg)
+
+
+def _reproduce(msg: Intersection, choices: list[list], hull_of, moment: _Moment) -> tuple[int, tuple] | None:
+    """The first combination of the members' candidate hulls, in `choices` order, from which the
+    leader (re-run at `moment`) intersects the recorded polygon bit for bit: (its rank, the
+    candidates), or None."""
     for rank, combo in enumerate(itertools.islice(itertools.product(*choices), MAX_COMBINATIONS)):
-        pts, area, _ = compute_intersection({m: polygon_of(m, c) for m, c in zip(msg.members, combo, strict=True)})
-        if _same(pts, area, msg):
+        hulls = {m: hull_of(m, c) for m, c in zip(msg.members, combo, strict=True)}
+        if _same_as(moment.rerun(hulls), msg):
             return rank, combo
     return None
 
 
-def _polygon_difference(msg: Intersection, t_s: float, polygons: dict[str, np.ndarray], **extra) -> dict:
-    """A difference entry: the recorded Intersection against the one `polygons` give."""
-    pts, area, _ = compute_intersection(polygons)
+def _polygon_difference(msg: Intersection, t_s: float, recomputed: Intersection | None, **extra) -> dict:
+    """A difference entry: the recorded Intersection against the re-run leader's."""
     return {"what": "intersection", "log_time_s": t_s, "epoch": msg.epoch, **extra,
             "recorded": {"area": msg.area, "pts": [list(p) for p in msg.pts]},
-            "recomputed": {"area": area, "pts": pts.tolist()}}
+            "recomputed": None if recomputed is None else {"area": recomputed.area,
+                                                           "pts": [list(p) for p in recomputed.pts]}}
 
 
 def _check_members(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
@@ -447,7 +446,7 @@ def _check_members(report: OfflineReport, msg: Intersection, hulls: dict[str, li
 
 
 def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[str, list[Hull]],
-                        live: set[str] | None, racing: set[str], t_s: float, in_frame,
+                        live: set[str] | None, racing: set[str], t_s: float, moment: _Moment,
                         late: dict[str, list[Hull]]) -> None:
     """An Intersection that does not name its hulls: try the likely ones (see the module docstring)."""
     _check_members(report, msg, hulls, live, racing, t_s)
@@ -459,10 +458,10 @@ def _check_intersection(report: OfflineReport, msg: Intersection, hulls: dict[st
     # Newest hulls first, then earlier ones, then those the recorder logged just after the
     # Intersection (a race of two links).
     choices = [list(reversed(hulls.get(m, []))) + late.get(m, []) for m in msg.members]
-    found = _reproduce(msg, choices, lambda _m, h: in_frame(h))
+    found = _reproduce(msg, choices, lambda _m, h: h, moment)
     if found is None:
-        newest = {m: in_frame(hulls[m][-1] if m in hulls else late[m][0]) for m in msg.members}
-        report.differences.append(_polygon_difference(msg, t_s, newest))
+        newest = {m: hulls[m][-1] if m in hulls else late[m][0] for m in msg.members}
+        report.differences.append(_polygon_difference(msg, t_s, moment.rerun(newest)))
     elif any(any(h is x for x in late.get(m, ())) for m, h in zip(msg.members, found[1], strict=True)):
         report.intersections_exact_with_racing_hull += 1
     elif found[0] == 0:

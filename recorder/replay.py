@@ -11,8 +11,9 @@ Timing: each message is sent when a monotonic clock reaches start + (log_time âˆ
 log_time) / speed. Sleeping until an absolute target, rather than for the gap since the
 previous message, keeps the error of one message from carrying over to the next.
 
-`--offline` publishes nothing: it re-runs the leader's logic over the recorded hulls and
-liveliness (recorder/offline.py) and reports any difference from what was recorded.
+`--offline` publishes nothing: it runs the peer's own coordination core (peer/coordination.py)
+in the recorded leader's role over the recorded hulls and liveliness (recorder/offline.py) and
+reports any difference from what the leader published.
 """
 
 from __future__ import annotations

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from coplanar.recorder.offline import check_recording
 from coplanar.shared.protocol import Seats, key_alive, key_seats
 from coplanar.shared.recording import Recording, SessionWriter
@@ -49,32 +51,98 @@ def test_a_new_leaders_first_seats_may_start_from_nothing_but_not_its_later_ones
     assert diff["epoch"] == 3 and diff["recomputed"] == {"n": 3, "seats": {"a": 0, "c": 2}}
 
 
-def test_offline_re_expresses_a_lagging_hull_exactly_as_the_leader_does():
+def _leader_recording(tmp_path, hulls, inter, seats: Seats | None = None, mode: str | None = None) -> Recording:
+    """a, b and c live; `seats` (if any), the hulls, then the Intersection; `mode`: a Pose of the leader says it."""
+    from coplanar.shared.protocol import Pose, key_hull, key_intersection, key_pose
+
+    path = tmp_path / "leader.mcap"
+    with SessionWriter(path, ROOM) as w:
+        for i, peer in enumerate(("a", "b", "c")):
+            w.write_liveliness(key_alive(ROOM, peer), True, T0 + i)
+        if mode is not None:
+            pose = Pose("a", 1, 1.0, "ok", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True, mode, 0, 0.0)
+            w.write(key_pose(ROOM, "a"), pose.encode(), T0 + 5)
+        if seats is not None:
+            w.write(key_seats(ROOM), seats.encode(), T0 + 10)
+        for k, hull in enumerate(hulls):
+            w.write(key_hull(ROOM, hull.peer), hull.encode(), T0 + 20 + k)
+        w.write(key_intersection(ROOM), inter.encode(), T0 + 1_000_000_000)
+    return Recording(path)
+
+
+def _table_hull(peer: str, table, theta: float, scaled: bool = True):
+    from coplanar.shared.geometry import hull_to_shared
+    from coplanar.shared.protocol import Hull
+
+    return Hull(peer, 1, 1.0, tuple(map(tuple, hull_to_shared(table, theta).tolist())), 100, 0.01, scaled, theta)
+
+
+@pytest.mark.parametrize("mode", ["collaboration", "classroom"])
+def test_offline_re_expresses_a_lagging_hull_as_the_leader_does(tmp_path, mode):
     import math
 
     import numpy as np
 
-    from coplanar.peer.leader import Coordination
-    from coplanar.recorder.offline import _in_current_frame
-    from coplanar.shared.geometry import hull_to_shared
-    from coplanar.shared.protocol import Hull
+    from coplanar.peer.leader import compute_intersection
+    from coplanar.shared.geometry import hull_from_shared, hull_to_shared, seat_angle
+    from coplanar.shared.protocol import Intersection
 
     table = np.array([[-0.6, -0.4], [0.6, -0.4], [0.6, 0.4], [-0.6, 0.4]])
-    stale_theta = math.pi  # b rotated its table for seat 1 of 2; the leader now seats 3
-    hull = Hull("b", 1, 0.0, tuple(map(tuple, hull_to_shared(table, stale_theta))), 100, 0.01, True, stale_theta)
-    seats = {"a": 0, "b": 1, "c": 2}
-    leader = Coordination("a")
-    leader.seats = dict(seats)
-    leader.set_hull("b", hull.pts, hull.theta)
-    ours = _in_current_frame(hull, seats, "collaboration")
-    assert np.array_equal(ours, leader.hull_in_current_frame("b"))
-    assert np.allclose(ours, hull_to_shared(table, 2 * math.pi / 3))
-    # A classroom leader puts every table at θ = 0, also one a collaboration peer rotated.
-    classroom = Coordination("a", mode="classroom")
-    classroom.seats = dict(seats)
-    classroom.set_hull("b", hull.pts, hull.theta)
-    assert np.array_equal(_in_current_frame(hull, seats, "classroom"), classroom.hull_in_current_frame("b"))
-    assert np.allclose(_in_current_frame(hull, seats, "classroom"), table)
+    seats = Seats("a", 1, 3, {"a": 0, "b": 1, "c": 2})
+    # b rotated its table for seat 1 of 2 (θ = π); the leader now seats 3, so b's is re-expressed
+    # (a classroom leader puts every table at θ = 0, also one a collaboration peer rotated).
+    hulls = [_table_hull("a", table, 0.0), _table_hull("b", 0.8 * table + [0.1, 0.0], math.pi),
+             _table_hull("c", 0.9 * table, seat_angle(2, 3, mode))]
+    current = {h.peer: seat_angle(seats.seats[h.peer], 3, mode) for h in hulls}
+    pts, area, members = compute_intersection(
+        {h.peer: hull_to_shared(hull_from_shared(np.asarray(h.pts), h.theta), current[h.peer]) for h in hulls})
+    inter = Intersection("a", 2, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area, (1, 1, 1))
+    report = check_recording(_leader_recording(tmp_path, hulls, inter, seats, mode))
+    assert report.intersections == report.intersections_exact == 1 and report.ok, report.differences
+    # Without the re-expression the polygon differs: the check does see θ.
+    pts, area, members = compute_intersection({h.peer: np.asarray(h.pts) for h in hulls})
+    unturned = Intersection("a", 2, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area, (1, 1, 1))
+    assert not check_recording(_leader_recording(tmp_path, hulls, unturned, seats, mode)).ok
+
+
+def test_offline_leaves_an_uncalibrated_table_out_as_the_leader_does(tmp_path):
+    import numpy as np
+
+    from coplanar.peer.leader import compute_intersection
+    from coplanar.shared.protocol import Intersection
+
+    table = np.array([[-0.6, -0.4], [0.6, -0.4], [0.6, 0.4], [-0.6, 0.4]])
+    seats = Seats("a", 1, 3, {"a": 0, "b": 1, "c": 2})
+    hulls = [_table_hull("a", table, 0.0), _table_hull("b", 0.8 * table, 0.0), _table_hull("c", 0.1 * table, 0.0,
+                                                                                           scaled=False)]
+    pts, area, members = compute_intersection({h.peer: np.asarray(h.pts) for h in hulls[:2]})
+    assert members == ["a", "b"]
+    # A leader that intersected c's table in SLAM units with the others' in metres: the core would not have.
+    with_c, c_area, _ = compute_intersection({h.peer: np.asarray(h.pts) for h in hulls})
+    claimed = Intersection("a", 2, 2.0, ("a", "b", "c"), tuple(map(tuple, with_c.tolist())), c_area, (1, 1, 1))
+    report = check_recording(_leader_recording(tmp_path, hulls, claimed, seats, "classroom"))
+    assert not report.ok and report.differences[0]["recomputed"]["area"] == pytest.approx(area)
+    # What the leader publishes (a and b) is reproduced; c's unscaled table is the filter's, not a difference.
+    inter = Intersection("a", 2, 2.0, tuple(members), tuple(map(tuple, pts.tolist())), area, (1, 1))
+    report = check_recording(_leader_recording(tmp_path, hulls, inter, seats, "classroom"))
+    assert report.intersections_exact == 1 and report.ok, report.differences
+
+
+def test_offline_runs_the_core_the_live_peer_runs(tmp_path, monkeypatch):
+    from coplanar.peer import coordination, network
+    from coplanar.recorder import offline
+
+    assert offline.CoordinationCore is network.CoordinationCore is coordination.CoordinationCore
+    made = []
+    real_init = coordination.CoordinationCore.__init__
+
+    def counting_init(self, *args, **kwargs):
+        made.append(self)
+        real_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(coordination.CoordinationCore, "__init__", counting_init)
+    report = check_recording(_recording(tmp_path, [Seats("a", 1, 3, {"a": 0, "b": 1, "c": 2})]))
+    assert report.ok and made and all(type(c) is coordination.CoordinationCore for c in made)
 
 
 def test_a_recorded_depth_worker_token_is_neither_a_peer_nor_undecodable(tmp_path):
