@@ -45,7 +45,6 @@ from coplanar.depth_worker.align import (
 from coplanar.depth_worker.images import ImageRefused, decode_image
 from coplanar.depth_worker.model import DepthModel
 from coplanar.depth_worker.presets import INVERSE_RELATIVE, METRIC
-from coplanar.depth_worker.request import decode_request
 from coplanar.shared.protocol import (
     MAX_BYTES,
     DepthError,
@@ -344,7 +343,7 @@ class DepthServer:
         t0 = time.perf_counter()
         try:
             # The points as one float64 array: what the alignment computes with, no tuple per point.
-            request = decode_request(job.data)
+            request = DepthRequest.decode(job.data, points_array=True)
         except ProtocolError as exc:
             self._reply_error(job.query, job.reply_key, f"malformed DepthRequest: {exc}", "malformed")
             return

@@ -1,4 +1,5 @@
-"""The worker's DepthRequest decoder gives exactly what DepthRequest.decode gives, request or error."""
+"""DepthRequest.decode's two paths agree: the points read by numpy straight from the bytes (points_array=True)
+are what the generic path, unpacking every value as a Python object, gives, request or error."""
 
 from __future__ import annotations
 
@@ -8,14 +9,13 @@ import msgpack
 import numpy as np
 import pytest
 
-from coplanar.depth_worker import request as worker_request
-from coplanar.depth_worker.request import decode_request
+from coplanar.shared import protocol
 from coplanar.shared.protocol import MAX_DEPTH_POINTS, VERSION, DepthRequest, ProtocolError
 
 
 def _outcome(data: bytes):
     try:
-        r = DepthRequest.decode(data, points_array=True)
+        r = DepthRequest.decode(data)  # the generic path: points as tuples
     except ProtocolError as exc:
         return "error", str(exc)
     return "ok", r
@@ -25,17 +25,17 @@ def _same(data: bytes) -> None:
     kind, want = _outcome(data)
     if kind == "error":
         with pytest.raises(ProtocolError) as info:
-            decode_request(data)
+            DepthRequest.decode(data, points_array=True)
         assert str(info.value) == want
         return
-    got = decode_request(data)
+    got = DepthRequest.decode(data, points_array=True)
     assert (got.peer, got.frame, got.t, got.enc, got.img) == (want.peer, want.frame, want.t, want.enc, want.img)
     if want.points is None:
         assert got.points is None
     else:
-        assert got.points.dtype == np.float64 and got.points.shape == want.points.shape
+        assert got.points.dtype == np.float64 and got.points.shape == (len(want.points), 3)
         assert not got.points.flags.writeable
-        np.testing.assert_array_equal(got.points, want.points)
+        np.testing.assert_array_equal(got.points, np.asarray(want.points, dtype=np.float64).reshape(-1, 3))
 
 
 def _map(points, **extra) -> bytes:
@@ -51,7 +51,7 @@ def test_peers_points_decode_as_the_protocol_decodes_them(n):
     rng = np.random.default_rng(n)
     pts = np.column_stack([rng.uniform(0, 640, n), rng.uniform(0, 480, n), rng.uniform(0.1, 9, n)])
     data = DepthRequest("alice", 7, 12.5, "jpeg", b"\xff\xd8" + bytes(5000), pts).encode()
-    assert worker_request._split(data) is not None  # the fast path, not the fallback
+    assert protocol._split_points(data) is not None  # the fast path, not the generic one
     _same(data)
 
 
@@ -92,7 +92,7 @@ def test_a_key_given_twice_takes_the_protocols_path():
     # Append a second "points" entry by hand (msgpack dicts cannot hold a key twice).
     body = one[1:] + msgpack.packb("points") + msgpack.packb([[4.0, 5.0, 6.0]])
     twice = bytes([one[0] + 1]) + body
-    assert worker_request._split(twice) is None
+    assert protocol._split_points(twice) is None
     _same(twice)
 
 
@@ -104,3 +104,11 @@ def test_random_corruptions_agree():
         for _ in range(rng.integers(1, 4)):
             b[rng.integers(0, len(b))] = rng.integers(0, 256)
         _same(bytes(b))
+
+
+def test_a_payload_over_the_size_limit_is_refused_though_it_fits_without_its_points():
+    limit = protocol.MAX_BYTES["DepthRequest"]
+    img = b"\xff\xd8" + bytes(limit - 1000)
+    data = DepthRequest("alice", 7, 12.5, "jpeg", img, np.ones((MAX_DEPTH_POINTS, 3))).encode()
+    assert len(data) > limit and len(protocol._split_points(data)[0]) <= limit
+    _same(data)
