@@ -5,8 +5,11 @@ set of liveliness tokens (`coplanar/<room>/alive/*`), so "the smallest live id l
 agreed by all without an extra round of messages; when the leader dies its token's DELETE
 arrives within milliseconds and the next smallest id takes over.
 
-This module is pure logic (no Zenoh, no clock, no I/O) so that the peer and
-`coplanar replay --offline` compute exactly the same seats and intersections.
+This module is pure logic (no Zenoh, no clock, no I/O): the rules (`decide_seats`,
+`compute_intersection`, …) and `Coordination`, the state they are applied to (what a follower
+accepts and what a leader publishes). The coordination core (peer/coordination.py) holds one
+`Coordination` and feeds it; the live peer and `coplanar replay --offline` both run that core, so
+they compute exactly the same seats and intersections.
 
 Seats (`decide_seats`): a peer keeps its seat index for as long as it is live; nobody seated is
 ever moved to make room for someone else. θ = 360°/n · seat. Two rules pick the newcomers' seats:
@@ -224,11 +227,12 @@ def same_polygon(a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> bool:
 
 
 class Coordination:
-    """One peer's view of who leads, the seats and the shared area; pure state, fed by the peer loop.
+    """One peer's view of who leads, the seats and the shared area; pure state, as a follower and as a leader.
 
-    The peer feeds it the live set, the Seats/Intersection messages it received and the
-    hulls of the others; it answers whom this peer believes leads and, when this peer is
-    the leader, what to publish next (with a strictly increasing epoch).
+    Its owner (peer/coordination.py `CoordinationCore`; view/room.py's watcher) feeds it the live
+    set, the Seats/Intersection messages it received and the hulls of the others; it answers whom
+    this peer believes leads and, when this peer is the leader, what to publish next (with a
+    strictly increasing epoch).
     """
 
     def __init__(self, self_id: str, mode: str = "collaboration", seating: str = "edges") -> None:
