@@ -15,7 +15,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from coplanar.peer.coordination import EVENTS_KEPT, LocalState
+from coplanar.peer.coordination import EVENTS_KEPT, CoordinationCore, LocalState
 from coplanar.peer.network import CoordinationLoop, EventInbox, PeerNetwork
 from coplanar.shared.geometry import hull_from_shared, hull_to_shared, seat_angle
 from coplanar.shared.net import free_ports, loopback_config, open_session
@@ -300,7 +300,10 @@ def test_events_are_bounded_unless_kept_and_local_state_checks_its_reason(sessio
         coord.stop()
         coord.join(5)
         net.close()
-    assert isinstance(CoordinationLoop(net, "collaboration", keep_avatars=True).stats.events, list)
+    kept = CoordinationLoop(net, "collaboration", keep_avatars=True)
+    assert isinstance(kept.stats.events, list)
+    # The thread runs the pure core that replay --offline runs too (tests/test_recording_offline.py).
+    assert type(kept.core) is CoordinationCore and kept.stats is kept.core.stats
     with pytest.raises(ValueError, match="a-z"):
         _local(reason="Tracking Lost")
 
