@@ -19,6 +19,9 @@ STALE_S = 1.0
 
 @dataclass(frozen=True)
 class Avatar:
+    """Another user's camera as the network computed it from a Pose, with the pose's timing; what the
+    renderer draws of it is a peer.render.Avatar."""
+
     peer: str
     T_SC: np.ndarray  # the other user's camera in this peer's SLAM frame
     t_sent: float  # sender's clock (Pose.t)

@@ -161,7 +161,10 @@ def peer_color(peer: str) -> tuple[int, int, int]:
 
 @dataclass(frozen=True)
 class Avatar:
-    """Another user's camera, already expressed in this peer's SLAM frame (geometry.avatar_in_slam)."""
+    """What the renderer draws of another user: its camera, already expressed in this peer's SLAM frame
+    (geometry.avatar_in_slam), and whether it is drawn as lost. The live peer makes one of each
+    peer.avatars.Avatar the network computed (its `lost(now)` decided at the frame's time), the demo of
+    each avatar its peer recorded."""
 
     peer: str
     T_SC: np.ndarray
