@@ -82,14 +82,14 @@ def _try_keyframe(tracker, F, kf) -> bool:
         if (F.mp >= 0).sum() >= tracker.s.min_tracked_after_reloc:
             break
         # Few inliers: search the candidate's neighbourhood around the pose with a wide window.
-        uv, z = tracker._project(F.T_CW, X)
-        vis = tracker._in_image(uv, z) & ~np.isin(pids, F.mp[F.mp >= 0])
+        uv, z = tracker.project(F.T_CW, X)
+        vis = tracker.in_image(uv, z) & ~np.isin(pids, F.mp[F.mp >= 0])
         q, kp, _ = search_by_projection(
-            tracker._index(F), F.desc, F.octave, F.mp >= 0, uv[vis], np.full(int(vis.sum()), radius), None,
+            tracker.index(F), F.desc, F.octave, F.mp >= 0, uv[vis], np.full(int(vis.sum()), radius), None,
             D[vis], th=TH_HIGH, ratio=0.9, k=8,
         )
         F.mp[kp] = pids[np.flatnonzero(vis)[q]]
-        tracker._optimize(F)
+        tracker.optimize(F)
     if (F.mp >= 0).sum() < tracker.s.min_tracked_after_reloc:
         F.mp[:] = -1
         return False

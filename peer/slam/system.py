@@ -7,11 +7,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from coplanar.shared.geometry import inv_se3
+
 from .frame import OrbExtractor, make_frame
 from .map import Map
 from .mapping import LocalMapping
 from .settings import Settings
-from .tracking import Tracker, inv_T
+from .tracking import Tracker
 
 
 @dataclass
@@ -76,7 +78,7 @@ class System:
             idx = np.flatnonzero(F.mp >= 0)
             with self.map.lock:
                 pts = self.map.pos[F.mp[idx]].copy()
-            result = TrackResult("ok", inv_T(F.T_CW), pts, F.kps[idx].copy(), 0.0, F.desc[idx].copy(),
+            result = TrackResult("ok", inv_se3(F.T_CW), pts, F.kps[idx].copy(), 0.0, F.desc[idx].copy(),
                                  F.mp[idx].copy(), self.scale is not None)
         else:
             empty = np.zeros((0, 3))

@@ -11,6 +11,8 @@ from itertools import chain
 
 import numpy as np
 
+from coplanar.shared.geometry import inv_se3
+
 from .frame import Frame, OrbExtractor
 from .initializer import Initializer
 from .map import KeyFrame, Map
@@ -18,14 +20,6 @@ from .matcher import TH_HIGH, TH_LOW, KeypointIndex, knn_ratio, rotation_consist
 from .optimizer import CHI2_MONO, bundle_adjust, optimize_pose
 from .relocalization import relocalize
 from .settings import Settings
-
-
-def inv_T(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    R = T[:3, :3]
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
 
 
 class Tracker:
@@ -77,7 +71,7 @@ class Tracker:
             self._lose()
             return
         if self.last is not None and self.last.T_CW is not None and self.state == "ok":
-            self.velocity = F.T_CW @ inv_T(self.last.T_CW)
+            self.velocity = F.T_CW @ inv_se3(self.last.T_CW)
         else:
             self.velocity = None
         self.state = "ok"
@@ -198,22 +192,25 @@ class Tracker:
         self._set_init_ref(None)
         self.n_inliers = int(good.sum())
 
-    # -- tracking ----------------------------------------------------------------------------
-    def _index(self, F: Frame) -> KeypointIndex:
+    # -- tracking (public: relocalization's guided search uses them too) ---------------------
+    def index(self, F: Frame) -> KeypointIndex:
+        """F's keypoints indexed for search by position (kept for the frame being tracked)."""
         if not hasattr(self, "_idx_cache") or self._idx_cache[0] is not F:
             self._idx_cache = (F, KeypointIndex(F.kps))
         return self._idx_cache[1]
 
-    def _project(self, T_CW: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def project(self, T_CW: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels and depths of the world points X seen from T_CW."""
         Xc = X @ T_CW[:3, :3].T + T_CW[:3, 3]
         z = np.where(Xc[:, 2] > 1e-6, Xc[:, 2], 1e-6)
         uv = np.stack([self.K[0, 0] * Xc[:, 0] / z + self.K[0, 2], self.K[1, 1] * Xc[:, 1] / z + self.K[1, 2]], 1)
         return uv, Xc[:, 2]
 
-    def _in_image(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+    def in_image(self, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Which projections are in front of the camera and inside the image."""
         return (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < self.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.height)
 
-    def _optimize(self, F: Frame, rounds: int = 4) -> int:
+    def optimize(self, F: Frame, rounds: int = 4) -> int:
         """Pose-only optimisation on F's matches; drops outliers; returns the inlier count."""
         idx = np.flatnonzero(F.mp >= 0)
         if len(idx) < 10:
@@ -240,11 +237,11 @@ class Tracker:
             li, pids = li[keep], pids[keep]
             X = self.map.pos[pids].copy()
             D = self.map.desc[pids].copy()
-        uv, z = self._project(F.T_CW, X)
-        vis = self._in_image(uv, z)
+        uv, z = self.project(F.T_CW, X)
+        vis = self.in_image(uv, z)
         li, pids, uv, D = li[vis], pids[vis], uv[vis], D[vis]
         level = last.octave[li]
-        index = self._index(F)
+        index = self.index(F)
         for factor in factors:
             F.mp[:] = -1
             radius = factor * self.s.motion_search_px * self.ex.scale_factors[level]
@@ -258,7 +255,7 @@ class Tracker:
         if (F.mp >= 0).sum() < 20:
             return False
         # A first estimate only: the local-map step re-optimises with all four rounds.
-        return self._optimize(F, rounds=2) >= 10
+        return self.optimize(F, rounds=2) >= 10
 
     def _track_reference_kf(self, F: Frame) -> bool:
         ref = self.ref_kf
@@ -277,7 +274,7 @@ class Tracker:
         F.mp[:] = -1
         F.mp[b] = pids[a]
         F.T_CW = (self.last.T_CW if self.last is not None and self.last.T_CW is not None else ref.T_CW).copy()
-        return len(b) >= 15 and self._optimize(F) >= 10
+        return len(b) >= 15 and self.optimize(F) >= 10
 
     def local_keyframes(self, F: Frame) -> list[KeyFrame]:
         """Keyframes that see F's matched points, then their best covisible neighbours."""
@@ -317,21 +314,21 @@ class Tracker:
             min_d, max_d = m.min_d[pids].copy(), m.max_d[pids].copy()
         R, t = F.T_CW[:3, :3], F.T_CW[:3, 3]
         Ow = -R.T @ t
-        uv, z = self._project(F.T_CW, X)
+        uv, z = self.project(F.T_CW, X)
         PO = X - Ow
         dist = np.linalg.norm(PO, axis=1)
         cos_view = np.einsum("ij,ij->i", PO, normal) / np.maximum(dist, 1e-12)
-        vis = self._in_image(uv, z) & (dist >= 0.8 * min_d) & (dist <= 1.2 * max_d) & (cos_view >= 0.5)
+        vis = self.in_image(uv, z) & (dist >= 0.8 * min_d) & (dist <= 1.2 * max_d) & (cos_view >= 0.5)
         pids, uv, D, dist, cos_view = pids[vis], uv[vis], D[vis], dist[vis], cos_view[vis]
         with m.lock:
             m.visible[pids] += 1
             level = m.predict_level(pids, dist)
         th = 5.0 if F.id - self.last_reloc_frame < 2 else 1.0
         radius = np.where(cos_view > 0.998, 2.5, 4.0) * th * self.ex.scale_factors[level]
-        q, kp, _ = search_by_projection(self._index(F), F.desc, F.octave, F.mp >= 0, uv, radius, level, D,
+        q, kp, _ = search_by_projection(self.index(F), F.desc, F.octave, F.mp >= 0, uv, radius, level, D,
                                         th=TH_HIGH, ratio=0.8, level_window=(-1, 0), k=8)
         F.mp[kp] = pids[q]
-        n = self._optimize(F)
+        n = self.optimize(F)
         with m.lock:
             matched = F.mp[F.mp >= 0]
             m.found[matched] += 1
