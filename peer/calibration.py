@@ -20,8 +20,10 @@ view, and by the time local bundle adjustment has settled it the camera may have
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -35,6 +37,8 @@ from coplanar.peer.marker import (
 )
 from coplanar.peer.slam.frame import undistort_pixels
 from coplanar.peer.slam.matcher import TH_LOW, knn_ratio
+from coplanar.shared.errors import UserError
+from coplanar.shared.metrics import MetricsError, umeyama
 
 
 @dataclass
@@ -238,8 +242,9 @@ def fit_marker_scale(q: np.ndarray, P: np.ndarray, rounds: int = 4) -> tuple[flo
     for _ in range(rounds):
         if used.sum() < 4:
             return None, used
-        s, R, t = _umeyama(Q[used], P[used])
-        if s is None:
+        try:
+            R, t, s = umeyama(Q[used], P[used], with_scale=True, rank_rtol=1e-12)
+        except MetricsError:
             return None, used
         r = np.linalg.norm(P - (s * Q @ R.T + t), axis=1)
         sigma = 1.4826 * np.median(r[used])
@@ -258,8 +263,9 @@ def _fit_similarity_scale(x: np.ndarray, y: np.ndarray, rounds: int = 4) -> tupl
     for _ in range(rounds):
         if used.sum() < 4:
             return None, int(used.sum())
-        s, R, t = _umeyama(x[used], y[used])
-        if s is None:
+        try:
+            R, t, s = umeyama(x[used], y[used], with_scale=True, rank_rtol=1e-12)
+        except MetricsError:
             return None, int(used.sum())
         r = np.linalg.norm(y - (s * x @ R.T + t), axis=1)
         new = r <= max(3.0 * 1.4826 * np.median(r[used]), 1e-12)
@@ -267,24 +273,6 @@ def _fit_similarity_scale(x: np.ndarray, y: np.ndarray, rounds: int = 4) -> tupl
             break
         used = new
     return s, int(used.sum())
-
-
-def _umeyama(x: np.ndarray, y: np.ndarray):
-    """s, R, t minimising Σ‖y − (s R x + t)‖²; (None, None, None) when x is degenerate."""
-    mx, my = x.mean(0), y.mean(0)
-    xc, yc = x - mx, y - my
-    var_x = float(np.sum(xc**2)) / len(x)
-    if var_x <= 0:
-        return None, None, None
-    U, d, Vt = np.linalg.svd(yc.T @ xc / len(x))
-    if np.count_nonzero(d > 1e-12 * max(d[0], 1e-300)) < 2:
-        return None, None, None
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1.0
-    R = U @ S @ Vt
-    s = float(np.trace(np.diag(d) @ S) / var_x)
-    return s, R, my - s * R @ mx
 
 
 # Calibrate from several views and take the median, so one frame's noise does not decide
@@ -358,9 +346,8 @@ class MarkerScale:
         self.n_views = n_views
         self.min_keyframes = min_keyframes
         self.anchor = anchor
-        K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1]], float)
-        self.finder = MarkerFinder(calibrator.image, calibrator.width_m, K, getattr(intrinsics, "dist", None),
-                                   (int(intrinsics.width), int(intrinsics.height)))
+        self.finder = MarkerFinder(calibrator.image, calibrator.width_m, intrinsics.K,
+                                   getattr(intrinsics, "dist", None), (int(intrinsics.width), int(intrinsics.height)))
         self.views: list[tuple[int, MarkerView]] = []
         self.scale: float | None = None
         self.scale_paper: float | None = None
@@ -555,3 +542,27 @@ class MarkerScale:
             return ("calibrating", "marker found: move the camera a little around it, keeping it in view, "
                                    "to measure the scale")
         return ("waiting_for_marker", self.finder.advice(float(self.intrinsics.fx)))
+
+
+def load_marker(path: Path, width: float | None) -> MarkerCalibrator:
+    """The marker image at `path`, `width` metres wide, ready to calibrate from (UserError if not)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise UserError(f"marker image {path} cannot be read; pass a PNG or JPEG with --marker")
+    if width is None:
+        raise UserError(f"the physical width of marker {path} is unknown; pass --marker-width METRES")
+    try:
+        return MarkerCalibrator(image, width)
+    except ValueError as exc:
+        raise UserError(f"marker {path}: {exc}") from None
+
+
+def marker_width_from_scene(dataset: Path) -> float | None:
+    """The marker's width a rendered room's scene.json gives, or None."""
+    scene = dataset / "scene.json"
+    if not scene.is_file():
+        return None
+    try:
+        return float(json.loads(scene.read_text())["marker"]["width_m"])
+    except (ValueError, KeyError, TypeError):
+        return None

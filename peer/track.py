@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from coplanar.peer.calibration import MarkerCalibrator, MarkerScale
+from coplanar.peer.calibration import MarkerCalibrator, MarkerScale, load_marker, marker_width_from_scene
 from coplanar.peer.slam import SWITCH_INTERVAL_S, Settings, System
 from coplanar.shared.datasets import is_stream_url, load_camera, open_source, write_tum
 from coplanar.shared.errors import UserError
@@ -156,28 +156,6 @@ def draw(image: np.ndarray, r, scale: float | None) -> np.ndarray:
     cv2.putText(out, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(out, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
     return out
-
-
-def load_marker(path: Path, width: float | None) -> MarkerCalibrator:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise UserError(f"marker image {path} cannot be read; pass a PNG or JPEG with --marker")
-    if width is None:
-        raise UserError(f"the physical width of marker {path} is unknown; pass --marker-width METRES")
-    try:
-        return MarkerCalibrator(image, width)
-    except ValueError as exc:
-        raise UserError(f"marker {path}: {exc}") from None
-
-
-def marker_width_from_scene(dataset: Path) -> float | None:
-    scene = dataset / "scene.json"
-    if not scene.is_file():
-        return None
-    try:
-        return float(json.loads(scene.read_text())["marker"]["width_m"])
-    except (ValueError, KeyError, TypeError):
-        return None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import coplanar.peer.track as track_module
-from coplanar.peer.calibration import MarkerScale
+from coplanar.peer.calibration import MarkerScale, load_marker, marker_width_from_scene
 from coplanar.peer.plane import PlaneConfig, PlaneEstimator
 from coplanar.peer.slam import Settings, System
-from coplanar.peer.track import load_marker, marker_width_from_scene, track_sequence
+from coplanar.peer.track import track_sequence
 from coplanar.shared.datasets import open_source, read_groundtruth
 from coplanar.shared.geometry import polygon_area
 from coplanar.shared.metrics import evaluate

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from coplanar.peer.calibration import MarkerCalibrator
+from coplanar.peer.calibration import MarkerCalibrator, load_marker, marker_width_from_scene
 from coplanar.peer.slam import Settings, System
 from coplanar.peer.slam.initializer import Initializer
 from coplanar.peer.slam.optimizer import project, rodrigues, rotvec
-from coplanar.peer.track import load_marker, marker_width_from_scene, track_sequence
+from coplanar.peer.track import track_sequence
 from coplanar.shared.datasets import open_source, read_groundtruth
 from coplanar.shared.metrics import evaluate
 from coplanar.shared.sim import render_room, room_spec
