@@ -640,6 +640,11 @@ class TableEstimator:
     estimator's frame and hull; `table_kind` says which.
     `update` takes what `PlaneEstimator.update` takes and, for the table's boundary in the image,
     the frame (`image`, with `K` and `dist`) whose camera pose `T_SC` it was tracked at.
+
+    Two versions say what changed, so readers re-do only what depends on it: `frame_version` is
+    bumped whenever T_SP changed ((re)locked, refined, rescaled, reset: avatars are re-mapped on
+    it), `hull_version` whenever T_SP or the hull changed (the Hull message is republished on it).
+    A hull that only grew bumps `hull_version` alone.
     """
 
     def __init__(self, plane_config: PlaneConfig | None = None, config: TableConfig | None = None,
@@ -647,6 +652,8 @@ class TableEstimator:
         self.config = config or TableConfig()
         self.plane = PlaneEstimator(plane_config, rng)
         self._marker_S: np.ndarray | None = None  # the marker's corners in S once seen: the table holds it
+        self._frame_version = 0
+        self._hull_version = 0
         self._clear()
 
     # --- what the peer reads ---------------------------------------------------------------
@@ -701,6 +708,20 @@ class TableEstimator:
     def last_event(self) -> str | None:
         return self._event or self.plane.last_event
 
+    @property
+    def frame_version(self) -> int:
+        """Bumped whenever T_SP changed (a new frame, None after a reset, rescaled with the map)."""
+        return self._frame_version
+
+    @property
+    def hull_version(self) -> int:
+        """Bumped whenever the hull or T_SP changed."""
+        return self._hull_version
+
+    def _changed(self, frame: bool, hull: bool) -> None:
+        self._frame_version += frame
+        self._hull_version += frame or hull
+
     # --- lifecycle -------------------------------------------------------------------------
     def _clear(self) -> None:
         self.shape: str | None = None  # None (undecided), "rectangle" or "round"
@@ -726,8 +747,11 @@ class TableEstimator:
     def reset(self) -> None:
         self.plane.reset()
         self._clear()
+        self._changed(frame=True, hull=True)
 
     def rescale(self, factor: float) -> None:
+        """The map's units changed by `factor`: the table goes with it (a new T_SP, the hull scaled)."""
+        self._changed(frame=True, hull=True)
         self.plane.rescale(factor)
         if self._marker_S is not None:
             self._marker_S = self._marker_S * factor
@@ -750,6 +774,13 @@ class TableEstimator:
                T_SC: np.ndarray | None = None) -> PlaneUpdate:
         """One frame (see the class docstring); `image` may be a function giving it, called only for a
         frame that becomes a view of the mosaic (decoding a frame's colour is most of what it costs)."""
+        upd = self._update(points_S, camera_center_S, prior, image=image, K=K, dist=dist, T_SC=T_SC)
+        self._changed(frame=upd.frame_changed, hull=upd.hull_changed)
+        return upd
+
+    def _update(self, points_S: np.ndarray, camera_center_S: np.ndarray, prior, *,
+                image: np.ndarray | Callable[[], np.ndarray] | None, K: np.ndarray | None, dist,
+                T_SC: np.ndarray | None) -> PlaneUpdate:
         cfg = self.config
         was = self.plane.T_SP
         upd = self.plane.update(points_S, camera_center_S, prior)

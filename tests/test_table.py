@@ -243,3 +243,40 @@ def test_a_mosaic_view_puts_the_plane_where_it_is():
     assert len(seen) > 1000
     rect = fit_rectangle(scene.corners(), None, TableConfig())
     assert iou(rect.corners(), scene.corners()) > 0.99
+
+
+def test_the_estimator_owns_its_versions_and_a_growing_hull_leaves_the_frame_alone():
+    """frame_version moves only when T_SP does; hull_version whenever T_SP or the hull does. In the
+    paper's frame a hull that grows over a locked plane is a hull change, never a frame change."""
+    rng = np.random.default_rng(12)
+    scene = Scene(seed=12)
+    est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig(frame="paper"))
+    assert (est.frame_version, est.hull_version) == (0, 0)
+    grew_only = 0
+    for T in seated_views(scene, n=40):
+        frame, hull, T_SP = est.frame_version, est.hull_version, est.T_SP
+        upd = est.update(scene.points(T, rng), T[:3, 3])
+        assert est.frame_version == frame + upd.frame_changed
+        assert est.hull_version == hull + (upd.frame_changed or upd.hull_changed)
+        if upd.hull_changed and not upd.frame_changed:
+            grew_only += 1
+            assert est.frame_version == frame and np.array_equal(T_SP, est.T_SP)
+    assert est.locked and grew_only > 0 and est.hull_version > est.frame_version >= 1
+    frame, hull = est.frame_version, est.hull_version
+    est.rescale(1.05)
+    assert (est.frame_version, est.hull_version) == (frame + 1, hull + 1)
+    est.reset()
+    assert (est.frame_version, est.hull_version) == (frame + 2, hull + 2) and est.T_SP is None
+
+
+def test_the_edges_frame_counts_a_rectangles_changes_in_its_versions():
+    rng = np.random.default_rng(13)
+    scene = Scene(seed=13)
+    est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig())
+    changes = 0
+    for T in seated_views(scene, n=40):
+        frame = est.frame_version
+        upd = est.update(scene.points(T, rng), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
+        changes += upd.frame_changed
+        assert est.frame_version == frame + upd.frame_changed
+    assert est.shape == "rectangle" and est.frame_version == changes >= 1
