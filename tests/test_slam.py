@@ -352,27 +352,33 @@ def test_unreadable_marker_is_a_user_error(orbit, tmp_path):
 def test_the_peers_slam_tracker_is_metric_and_tracks_in_metres(orbit, anchor):
     """The marker is in view from the start: the map starts from it (metric from frame 0, no
     rescale); without the anchored start the map is calibrated once (one rescale)."""
-    from coplanar.peer.node import SlamTracker
+    from coplanar.peer.trackers import SlamTracker, Tracker, TrackState
 
     src = open_source(orbit)
     width = json.loads((orbit / "scene.json").read_text())["marker"]["width_m"]
     tracker = SlamTracker(src.intrinsics, orbit / "marker.png", width, anchor=anchor)
-    states, stamps, poses = [], [], []
+    assert isinstance(tracker, Tracker)
+    states, stamps, poses, rescaled_on = [], [], [], []
+    # The hook says on which frame the map changed units, and by how much.
+    tracker.on_rescale(lambda factor: rescaled_on.append((len(states), factor)))
     try:
         for fr in src:
             out = tracker.track(fr)
             states.append(out.state)
-            if tracker.scaled and out.state == "ok":
+            if tracker.scaled and out.state is TrackState.OK:
                 stamps.append(fr.t)
                 poses.append(out.T_SC)
     finally:
         tracker.close()
-    assert tracker.scaled and not tracker.plane_centre_only
+    assert tracker.scaled
     if anchor:
-        assert states.count("rescaled") == 0 and tracker.calibration.anchored_frame == 0 and states[0] == "ok"
+        assert rescaled_on == [] and tracker.anchored_frame == 0 and states[0] is TrackState.OK
     else:
-        assert states.count("rescaled") == 1 and tracker.calibration.anchored_frame is None
-    assert "lost" not in states and len(poses) > 15
+        # Once, with the calibration's factor; the frame it happened on was tracked in the old units.
+        assert len(rescaled_on) == 1 and tracker.anchored_frame is None
+        frame, factor = rescaled_on[0]
+        assert factor == tracker.scale and states[frame] is TrackState.INIT
+    assert TrackState.LOST not in states and len(poses) > 15
     gt_t, gt = read_groundtruth(orbit / "groundtruth.txt")
     ev = evaluate(gt_t, gt, np.asarray(stamps), np.stack(poses), align="sim3")
     assert abs(ev.scale - 1.0) < 0.02  # metres: what the paper's calibration is for
