@@ -44,8 +44,9 @@ SLAM_PLANE_CONFIG = PlaneConfig(threshold=0.015, min_points=25, stable_estimates
 GROUNDTRUTH_PLANE_CONFIG = PlaneConfig()
 
 
-class TrackState(enum.Enum):
-    """A tracked frame's state, as the wire's Pose and Status name it."""
+class TrackState(enum.StrEnum):
+    """A tracked frame's state; its value (and what it compares equal to) is the wire's name for it
+    in Pose and Status."""
 
     INIT = "init"  # not (yet) tracking in this map: starting, or the frame the map changed units on
     OK = "ok"

@@ -32,7 +32,7 @@ def room():
 
 
 def test_the_states_are_the_wires():
-    assert [s.value for s in TrackState] == ["init", "ok", "lost"]
+    assert [s.value for s in TrackState] == ["init", "ok", "lost"] and TrackState.OK == "ok"
     for s in TrackState:
         Pose("a", 1, 0.0, s.value, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True, "collaboration", 0).encode()
 
