@@ -43,12 +43,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from coplanar.peer.calibration import MarkerScale  # noqa: E402
-from coplanar.peer.node import GroundTruthTracker, plane_config_for  # noqa: E402
-from coplanar.peer.plane import PlaneConfig, PlaneEstimator  # noqa: E402
+from coplanar.peer.calibration import MarkerScale, load_marker  # noqa: E402
+from coplanar.peer.plane import PlaneEstimator  # noqa: E402
 from coplanar.peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
 from coplanar.peer.table import TableConfig, TableEstimator  # noqa: E402
-from coplanar.peer.track import load_marker  # noqa: E402
+from coplanar.peer.trackers import SLAM_PLANE_CONFIG, GroundTruthTracker  # noqa: E402
 from coplanar.shared.datasets import open_source, read_groundtruth  # noqa: E402
 from coplanar.shared.errors import UserError  # noqa: E402
 from coplanar.shared.geometry import intersect_convex, polygon_area  # noqa: E402
@@ -111,7 +110,7 @@ def slam_room(path: Path, paced: bool) -> dict:
     system = System(intr, Settings())
     # The peer's table: the plane estimator (its points' hull, the paper's frame) inside the table
     # estimator that gives out the rectangle (`--table-frame edges`, the default), fed the frames.
-    table = TableEstimator(plane_config_for("slam"), TableConfig())
+    table = TableEstimator(SLAM_PLANE_CONFIG, TableConfig())
     plane = table.plane
     stamps, poses, states, ms = [], [], [], []
     scaled_at = None
@@ -273,14 +272,14 @@ def groundtruth_plane(path: Path) -> dict:
     """The ground-truth tracker's table without a marker (rendered depth; the no-marker rule)."""
     src = open_source(path, with_depth=True)
     tracker = GroundTruthTracker(path, src.intrinsics)
-    plane = PlaneEstimator(PlaneConfig())
+    plane = PlaneEstimator(tracker.plane_config)
     try:
         for fr in src:
             tr = tracker.track(fr)
             if tr.state == "ok":
                 plane.update(tr.points_S, tr.T_SC[:3, 3])
                 if plane.locked:
-                    tracker.plane_centre_only = False
+                    tracker.table_locked()
     finally:
         src.close()
     T_WS = tracker.T_WS

@@ -188,8 +188,9 @@ def run_orbslam3(py: Path, path: Path, vocabulary: Path, work: Path, back_to_bac
 
 def run_ours(path: Path, back_to_back: bool, anchor: bool) -> dict:
     """Track one sequence with `coplanar track`'s system; the same per-frame record as the child's."""
+    from coplanar.peer.calibration import load_marker, marker_width_from_scene
     from coplanar.peer.slam import Settings, System
-    from coplanar.peer.track import load_marker, marker_width_from_scene, track_sequence
+    from coplanar.peer.track import track_sequence
     from coplanar.shared.datasets import open_source
 
     src = open_source(path, with_depth=False)

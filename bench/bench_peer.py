@@ -3,7 +3,7 @@
 Real `coplanar peer` processes on loopback Zenoh (explicit tcp/127.0.0.1 endpoints, multicast
 scouting off) on rooms rendered by `coplanar sim` (cached under .cache/coplanar/bench-peer):
 * stages: one peer at a time, every frame as fast as it goes (no --realtime), ground-truth and SLAM
-  trackers; the loop's own CPU per frame by stage from its --stats-json "stages" (peer/node.py
+  trackers; the loop's own CPU per frame by stage from its --stats-json "stages" (peer/frame_loop.py
   StageClock: thread_time of the frame loop's thread), medians and p95, and the whole process's CPU
   per frame (the source's prefetch thread, Zenoh's and the coordination thread included);
 * rates: 1, then 3 ground-truth peers (rooms a, b, c) at their source's 30 Hz (--realtime --loop)
@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from coplanar.peer.node import STAGES  # noqa: E402
+from coplanar.peer.frame_loop import STAGES  # noqa: E402
 from coplanar.peer.report import PeerReport  # noqa: E402
 from coplanar.shared.net import free_port  # noqa: E402
 from coplanar.shared.sim import render_room, room_spec  # noqa: E402

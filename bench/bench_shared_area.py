@@ -43,8 +43,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coplanar.peer.leader import compute_intersection, decide_seats  # noqa: E402
-from coplanar.peer.node import GroundTruthTracker, SlamTracker, plane_config_for  # noqa: E402
 from coplanar.peer.table import TableConfig, TableEstimator  # noqa: E402
+from coplanar.peer.trackers import GroundTruthTracker, SlamTracker  # noqa: E402
 from coplanar.session_eval import best_shared_area, load_truth, to_world, true_table_frame  # noqa: E402
 from coplanar.shared.datasets import open_source, read_groundtruth  # noqa: E402
 from coplanar.shared.geometry import hull_to_shared, intersect_convex, seat_angle  # noqa: E402
@@ -59,7 +59,7 @@ CACHE = ROOT / ".cache" / "coplanar"
 
 def code_version() -> str:
     h = hashlib.sha256()
-    for f in ("peer/table.py", "peer/plane.py", "peer/node.py"):
+    for f in ("peer/table.py", "peer/plane.py", "peer/trackers.py"):
         h.update((ROOT / f).read_bytes())
     return h.hexdigest()[:16]
 
@@ -81,19 +81,21 @@ def run_room(path: Path, tracker_name: str) -> dict:
         tracker = GroundTruthTracker(path, intr)
     else:
         tracker = SlamTracker(intr, path / "marker.png", scene["marker"]["width_m"])
-    table = TableEstimator(plane_config_for(tracker.name), TableConfig())
+    table = TableEstimator(tracker.plane_config, TableConfig())
     events: list[dict] = []  # every change of what the peer gives out (edges frame)
     cams: list[tuple[float, list]] = []  # (frame time, T_SC) of tracked frames, for the alignment
+
+    def rescaled(factor: float) -> None:
+        """The map changed units (the peer's own hook): the table and the camera path go with it."""
+        table.rescale(factor)
+        cams[:] = [(t, _scaled(T, factor)) for t, T in cams]
+
+    tracker.on_rescale(rescaled)
     given = None
     ms = []
     try:
         for i, fr in enumerate(src.frames()):
             tr = tracker.track(fr)
-            if tr.state == "rescaled":
-                factor = tracker.last_factor
-                table.rescale(factor)
-                cams = [(t, _scaled(T, factor)) for t, T in cams]
-                continue
             if tr.state != "ok" or not tracker.ready_for_plane:
                 continue
             cams.append((fr.t, tr.T_SC.tolist()))
@@ -102,7 +104,7 @@ def run_room(path: Path, tracker_name: str) -> dict:
                          dist=intr.dist, T_SC=tr.T_SC)
             ms.append((time.perf_counter() - t0) * 1e3)
             if table.locked:
-                tracker.plane_centre_only = False
+                tracker.table_locked()
             now = None if table.T_SP is None or len(table.hull) < 3 else (table.table_kind, table.T_SP.tolist(),
                                                                            table.hull.tolist())
             if now != given and now is not None:

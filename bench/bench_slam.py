@@ -27,8 +27,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from coplanar.peer.calibration import load_marker, marker_width_from_scene  # noqa: E402
 from coplanar.peer.slam import SWITCH_INTERVAL_S, Settings, System  # noqa: E402
-from coplanar.peer.track import load_marker, marker_width_from_scene, track_sequence  # noqa: E402
+from coplanar.peer.track import track_sequence  # noqa: E402
 from coplanar.shared.datasets import open_source, read_groundtruth  # noqa: E402
 from coplanar.shared.metrics import evaluate  # noqa: E402
 from coplanar.shared.sim import render_room, room_spec  # noqa: E402
