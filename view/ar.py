@@ -1,6 +1,6 @@
 """`coplanar peer --view PORT [--preview HZ]`: this device's AR view, live, in the browser and as previews.
 
-The frame loop (peer/node.py) takes what the AR frame shows — the camera image, its pose, the
+The frame loop (peer/frame_loop.py) takes what the AR frame shows — the camera image, its pose, the
 table, the others' avatars, the shared area, the depth — into a `ComposeRequest` (copies of
 small arrays; the image is the frame's own) and hands it over with `ARView.submit_compose`, into
 a one-slot mailbox. This module's thread sends the newest request to the compositor's own process
@@ -17,6 +17,9 @@ the result over with `ARView.submit`. With --preview a small JPEG is also publis
 Times: an image's `t` on the wire is when the frame loop took the camera frame, so the page shows
 how far its view is behind the camera (hand-over, compose, encode, send, decode and draw);
 `compose_s` and `behind_s` keep the peer's own part of that.
+
+`compose_ar` is the one compositor: the frame loop's (--ar-video, and the compositor process,
+view/composer.py) and `coplanar demo`'s AR videos, drawn after the session from each peer's report.
 """
 
 from __future__ import annotations
