@@ -126,7 +126,8 @@ def test_the_peer_writes_a_report_with_the_keys_it_always_had(tmp_path):
                     "--listen", f"tcp/127.0.0.1:{port}"], cwd=ROOT, check=True, timeout=150,
                    stdout=subprocess.DEVNULL)
     d = json.loads(stats.read_text())
-    assert set(d) == TOP and set(d["plane"]) == PLANE and set(d["network"]) == NETWORK
+    # The network's summary is the coordination loop's: it may grow, never lose a key.
+    assert set(d) == TOP and set(d["plane"]) == PLANE and NETWORK <= set(d["network"])
     assert d["frames"] == 30 and len(d["poses"]) == 30 and set(d["poses"][0]) == POSE
     assert d["plane"]["locked"] and d["plane"]["history"] and "event" in d["plane"]["history"][0]
     assert PeerReport.from_dict(d).to_dict() == d
