@@ -21,7 +21,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from coplanar.peer.render import ORACLE_LABEL, ARRenderer, Avatar  # noqa: E402
+from coplanar.peer.avatars import Avatar  # noqa: E402
+from coplanar.peer.render import ORACLE_LABEL, ARRenderer  # noqa: E402
 from coplanar.shared.sim import SequenceRenderer, room_spec  # noqa: E402
 from coplanar.shared.sim.sequence import intrinsics  # noqa: E402
 from coplanar.shared.sim.trajectories import pose_looking_at as look_at  # noqa: E402

@@ -312,7 +312,7 @@ def run_ar_case(seconds: float, baseline_s: float = 5.0) -> dict:
 def _orbit_frames(n: int):
     """(k, T_SP, frames [(image, depth, T_SC)], avatars, area) of room-a seen from a camera orbiting its table
     0.9 m out and 0.45 m up: the world frame is the SLAM frame, the table frame P has y up."""
-    from coplanar.peer.render import Avatar
+    from coplanar.peer.avatars import Avatar
     from coplanar.shared.sim import SequenceRenderer, room_spec
     from coplanar.shared.sim.sequence import intrinsics
     from coplanar.shared.sim.trajectories import pose_looking_at as look_at

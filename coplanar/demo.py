@@ -30,8 +30,10 @@ from pathlib import Path
 import numpy as np
 import zenoh.ext as zext
 
+from coplanar.peer.config import TABLE_FRAMES, TRACKERS
 from coplanar.peer.report import AvatarRecord, PeerReport
 from coplanar.shared.errors import UserError
+from coplanar.shared.geometry import MODES
 from coplanar.shared.net import free_port, free_ports, loopback_config, open_session, wait_listening
 from coplanar.shared.procs import stop_processes
 from coplanar.shared.protocol import Intersection, Pose, ProtocolError, Status, key_intersection, key_peer_all
@@ -62,11 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-seconds", type=float, default=240.0,
                         help="stop the peers after this long even if a table is missing or the shared area still "
                              "grows (default 240)")
-    parser.add_argument("--tracker", choices=("slam", "groundtruth"), default="slam",
+    parser.add_argument("--tracker", choices=TRACKERS, default="slam",
                         help="slam (default) or the rooms' ground truth poses (network and plane only)")
-    parser.add_argument("--mode", choices=("collaboration", "classroom"), default="collaboration",
+    parser.add_argument("--mode", choices=MODES, default="collaboration",
                         help="seats around the table (default) or everyone on one side")
-    parser.add_argument("--table-frame", choices=("edges", "paper"), default="edges",
+    parser.add_argument("--table-frame", choices=TABLE_FRAMES, default="edges",
                         help="the peers' table frame: their table's fitted rectangle (default) or the paper's")
     parser.add_argument("--cache", type=Path, default=Path(".cache/coplanar/rooms"),
                         help="where rendered rooms are kept between runs (default .cache/coplanar/rooms)")
@@ -447,9 +449,8 @@ def render_ar_videos(stats: dict[str, PeerReport], rooms: dict[str, Path], out: 
     """
     import cv2
 
-    from coplanar.peer.avatars import STALE_S
+    from coplanar.peer.avatars import STALE_S, Avatar
     from coplanar.peer.render import ORACLE_LABEL, ARRenderer
-    from coplanar.peer.render import Avatar as RenderAvatar
     from coplanar.shared.datasets import open_source
     from coplanar.shared.geometry import hull_from_shared
     from coplanar.view.ar import ComposeRequest, compose_ar
@@ -485,11 +486,12 @@ def render_ar_videos(stats: dict[str, PeerReport], rooms: dict[str, Path], out: 
                 area = None
                 if T_SC is not None and T_SP is not None and held and len(held[-1]["pts"]) >= 3:
                     area = hull_from_shared(np.asarray(held[-1]["pts"], dtype=float), rec.theta)
-                avs = [RenderAvatar(peer=p, T_SC=a.T_SC_array, lost=rec.t - a.t_recv > STALE_S)
+                avs = [Avatar(peer=p, T_SC=a.T_SC_array, t_sent=a.t_sent, t_recv=a.t_recv, seq=a.seq)
                        for p, a in sorted(latest.items())]
                 req = ComposeRequest(frame.image, T_SC, T_SP, avs, area, frame.depth,
                                      ORACLE_LABEL if frame.depth is not None else None,
-                                     note=f"{user}: {rec.state}, no table yet")
+                                     note=f"{user}: {rec.state}, no table yet",
+                                     lost=frozenset(a.peer for a in avs if rec.t - a.t_recv > STALE_S))
                 video.write(compose_ar(renderer, req))
             video.release()
         written.append(path)

@@ -19,16 +19,17 @@ STALE_S = 1.0
 
 @dataclass(frozen=True)
 class Avatar:
-    """Another user's camera as the network computed it from a Pose, with the pose's timing; what the
-    renderer draws of it is a peer.render.Avatar."""
+    """Another user's camera as the network computed it from a Pose, with the pose's timing; the AR
+    renderer (peer/render.py) draws it. The timing fields default for avatars made by hand (a test, a
+    bench, the demo's from a report)."""
 
     peer: str
     T_SC: np.ndarray  # the other user's camera in this peer's SLAM frame
-    t_sent: float  # sender's clock (Pose.t)
-    t_recv: float  # this peer's clock when the avatar was computed
-    seq: int
-    seat: int | None
-    scaled: bool
+    t_sent: float = 0.0  # sender's clock (Pose.t)
+    t_recv: float = 0.0  # this peer's clock when the avatar was computed
+    seq: int = 0
+    seat: int | None = None
+    scaled: bool = True
 
     def lost(self, now: float) -> bool:
         return now - self.t_recv > STALE_S

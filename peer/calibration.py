@@ -38,6 +38,7 @@ from coplanar.peer.marker import (
 from coplanar.peer.slam.frame import undistort_pixels
 from coplanar.peer.slam.matcher import TH_LOW, knn_ratio
 from coplanar.shared.errors import UserError
+from coplanar.shared.geometry import camera_matrix
 from coplanar.shared.metrics import MetricsError, umeyama
 
 
@@ -130,7 +131,7 @@ class MarkerCalibrator:
         kps, desc = self.frame_orb.detectAndCompute(gray, None)
         if desc is None or len(kps) < self.min_inliers:
             return view
-        K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1]], float)
+        K = camera_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         dist = getattr(intrinsics, "dist", None)
         pts = undistort_pixels(cv2.KeyPoint.convert(kps), K, dist)
         a, b = knn_ratio(self.desc, desc, ratio=0.8, th=80)

@@ -26,7 +26,6 @@ from coplanar.peer.config import PeerConfig
 from coplanar.peer.depth_client import depth_for_render
 from coplanar.peer.network import CoordinationLoop, LocalState, PeerNetwork
 from coplanar.peer.render import ORACLE_LABEL, ARRenderer
-from coplanar.peer.render import Avatar as RenderAvatar
 from coplanar.peer.report import (
     DepthReport,
     IntrinsicsReport,
@@ -342,7 +341,8 @@ class FrameLoop:
                                   note=f"{self.peer_id}: {'tracking' if tr.T_SC is not None else tr.state.value}, "
                                        "no table yet")
         now = time.time()
-        avatars = [RenderAvatar(peer=a.peer, T_SC=a.T_SC, lost=a.lost(now)) for a in self.coord.avatars.values()]
+        avatars = list(self.coord.avatars.values())
+        lost = frozenset(a.peer for a in avatars if a.lost(now))
         area = self.coord.intersection_in_table()
         if len(area) < 3:
             area = self.plane.hull.copy()
@@ -360,7 +360,7 @@ class FrameLoop:
             depth = frame.depth if scaled else None
             label = ORACLE_LABEL if depth is not None else None
         return ComposeRequest(frame.image, tr.T_SC, T_SP.copy(), avatars, area if len(area) >= 3 else None,
-                              depth, label)
+                              depth, label, lost=lost)
 
     # --- what it measured --------------------------------------------------------------------
     def report(self, network: dict) -> PeerReport:

@@ -159,19 +159,6 @@ def peer_color(peer: str) -> tuple[int, int, int]:
     return int(b), int(g), int(r)
 
 
-@dataclass(frozen=True)
-class Avatar:
-    """What the renderer draws of another user: its camera, already expressed in this peer's SLAM frame
-    (geometry.avatar_in_slam), and whether it is drawn as lost. The live peer makes one of each
-    peer.avatars.Avatar the network computed (its `lost(now)` decided at the frame's time), the demo of
-    each avatar its peer recorded."""
-
-    peer: str
-    T_SC: np.ndarray
-    lost: bool = False
-    label: str | None = None
-
-
 @dataclass
 class Layer:
     """A rasterised layer: colour, depth (inf where empty) and, for overlays, per-pixel alpha."""
@@ -368,9 +355,10 @@ def _transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
 class ARRenderer:
     """Draws the shared virtual scene over a camera frame with the paper's depth-based occlusion.
 
-    `render(image, T_SC, T_SP, avatars, area_xz, depth, depth_label)`:
+    `render(image, T_SC, T_SP, avatars, area_xz, depth, depth_label, lost)`:
     - T_SC: this camera in its SLAM frame; T_SP: the table frame in the same SLAM frame;
-    - avatars: other users' cameras in this SLAM frame (`Avatar`);
+    - avatars: other users' cameras in this SLAM frame (peer.avatars.Avatar: its `peer` and `T_SC`);
+    - lost: the peers among them drawn as lost (no pose for a while at the frame's time);
     - area_xz: the shared area, a convex (x, z) polygon in the table frame, or None;
     - depth: metric depth (H, W) for the occlusion test in the SLAM frame's units (metres once the
       peer is scale-calibrated; a depth worker aligned to this peer's map points answers in them),
@@ -414,7 +402,8 @@ class ARRenderer:
             self._avatar_meshes[key] = avatar_mesh(key)
         return self._avatar_meshes[key]
 
-    def render_layers(self, T_SC, T_SP, avatars=(), area_xz=None) -> tuple[Layer, AreaOverlay | None]:
+    def render_layers(self, T_SC, T_SP, avatars=(), area_xz=None,
+                      lost: frozenset[str] = frozenset()) -> tuple[Layer, AreaOverlay | None]:
         """(opaque layer: house + avatars, the shared area's overlay or None)."""
         T_SC = np.asarray(T_SC, dtype=np.float64)
         T_SP = np.asarray(T_SP, dtype=np.float64)
@@ -423,7 +412,7 @@ class ARRenderer:
         faces = [self._front_faces(self.house, T_CP, self._shade(self.house, T_SP[:3, :3], T_SP[:3, :3]))]
         for av in avatars:
             T_SA = np.asarray(av.T_SC, dtype=np.float64)
-            mesh = self._avatar_mesh(LOST_COLOR if av.lost else peer_color(av.peer))
+            mesh = self._avatar_mesh(LOST_COLOR if av.peer in lost else peer_color(av.peer))
             faces.append(self._front_faces(mesh, T_CS @ T_SA, self._shade(mesh, T_SA[:3, :3], T_SP[:3, :3])))
         # The house and every avatar in one z-buffered pass: one set of per-face arrays, not one per mesh.
         opaque = self.raster.new_layer()
@@ -500,9 +489,9 @@ class ARRenderer:
         return d
 
     def render(self, image: np.ndarray, T_SC, T_SP, avatars=(), area_xz=None, depth: np.ndarray | None = None,
-               depth_label: str | None = None) -> RenderResult:
+               depth_label: str | None = None, lost: frozenset[str] = frozenset()) -> RenderResult:
         real = self._fit_depth(depth)
-        opaque, overlay = self.render_layers(T_SC, T_SP, avatars, area_xz)
+        opaque, overlay = self.render_layers(T_SC, T_SP, avatars, area_xz, lost)
         out = np.array(image, dtype=np.uint8, copy=True)
         if overlay is not None:
             self._blend_area(out, overlay, opaque, real)
@@ -511,7 +500,7 @@ class ARRenderer:
         vis = np.zeros(opaque.depth.shape, bool)
         vis[ow] = self.visible(opaque.depth[ow], None if real is None else real[ow])
         cv2.copyTo(opaque.color[ow], vis[ow].view(np.uint8), out[ow])
-        labels = self._draw_labels(out, T_SC, avatars)
+        labels = self._draw_labels(out, T_SC, avatars, lost)
         if depth_label:
             status = f"depth: {depth_label}"
         else:
@@ -532,12 +521,12 @@ class ARRenderer:
             blend = cv2.addWeighted(base, 1.0 - a, self._solid(color)[win], a, 0.0)
             cv2.copyTo(blend, mask.view(np.uint8), base)
 
-    def _draw_labels(self, out: np.ndarray, T_SC, avatars) -> list[str]:
+    def _draw_labels(self, out: np.ndarray, T_SC, avatars, lost: frozenset[str]) -> list[str]:
         labels = []
         T_CS = np.linalg.inv(np.asarray(T_SC, dtype=np.float64))
         r = self.raster
         for av in avatars:
-            text = av.label or (f"{av.peer} (lost)" if av.lost else av.peer)
+            text = f"{av.peer} (lost)" if av.peer in lost else av.peer
             # Anchor above the head box (camera -y is up for an upright peer).
             top = _transform(T_CS @ np.asarray(av.T_SC, dtype=np.float64), np.array([[0.0, -0.1 * self.scale, 0.0]]))
             x, y, z = top[0]
@@ -546,7 +535,7 @@ class ARRenderer:
             u, v = r.fx * x / z + r.cx, r.fy * y / z + r.cy
             if not (-40 <= u < r.width + 40 and -r.height <= v < r.height + 60):
                 continue
-            color = LOST_COLOR if av.lost else peer_color(av.peer)
+            color = LOST_COLOR if av.peer in lost else peer_color(av.peer)
             org = (int(np.clip(u - 4 * len(text), 2, r.width - 8 * len(text))), int(np.clip(v - 6, 14, r.height - 24)))
             _text(out, text, org, color)
             labels.append(text)

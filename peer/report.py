@@ -263,7 +263,8 @@ class PoseRecord(_Part):
     seat: int | None = None
     n: int = 0
     theta: float = 0.0
-    scaled: bool = False
+    # Poses of files from before each pose said so were the calibrated ones (readers took them as metric).
+    scaled: bool = True
     T_SC: list | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 

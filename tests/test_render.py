@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
+from coplanar.peer.avatars import Avatar
 from coplanar.peer.render import (
     ORACLE_LABEL,
     ARRenderer,
-    Avatar,
     Rasterizer,
     house_mesh,
     peer_color,
@@ -143,9 +143,9 @@ def test_avatars_area_and_labels():
     img = np.zeros((480, 640, 3), np.uint8)
     T_SC = look_at((1.0, 0.6, 0.0), (0.0, 0.0, 0.0))
     alice = Avatar("alice", look_at((-0.4, 0.35, 0.25), (0.0, 0.05, 0.0)))
-    bob = Avatar("bob", look_at((-0.4, 0.35, -0.3), (0.0, 0.05, 0.0)), lost=True)
+    bob = Avatar("bob", look_at((-0.4, 0.35, -0.3), (0.0, 0.05, 0.0)))
     area = [(-0.3, 0.3), (0.3, 0.3), (0.3, -0.3), (-0.3, -0.3)][::-1]
-    res = ren.render(img, T_SC, np.eye(4), [alice, bob], area)
+    res = ren.render(img, T_SC, np.eye(4), [alice, bob], area, lost=frozenset({"bob"}))
     assert "alice" in res.labels and "bob (lost)" in res.labels
     color = np.array(peer_color("alice"))
     assert (np.abs(res.image.astype(int) - color) <= 60).all(axis=2).sum() > 100

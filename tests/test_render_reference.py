@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from coplanar.peer import render
+from coplanar.peer.avatars import Avatar
 from coplanar.peer.render import (
     AREA_ALPHA,
     AREA_EDGE_ALPHA,
@@ -31,7 +32,6 @@ from coplanar.peer.render import (
     AREA_LIFT_M,
     AREA_OCCLUSION_BIAS_M,
     ARRenderer,
-    Avatar,
     peer_color,
 )
 from coplanar.shared.sim.trajectories import pose_looking_at
@@ -54,14 +54,15 @@ def shaded(colors, normals_P, light_P) -> np.ndarray:
     return np.clip(colors * k[:, None], 0, 255).astype(np.uint8)
 
 
-def reference(ren: ARRenderer, image, T_SC, T_SP, avatars, area_xz, real):
+def reference(ren: ARRenderer, image, T_SC, T_SP, avatars, area_xz, real, lost=frozenset()):
     """(image, opaque depth, face id) of the scene, pixel by pixel."""
     k, near = ren.intrinsics, ren.raster.near
     T_CS = np.linalg.inv(T_SC)
     light = ren.light_P
     tris, colors = [], []
     parts = [(ren.house, T_SP, T_SP)] + [
-        (render.avatar_mesh(render.LOST_COLOR if a.lost else peer_color(a.peer)), a.T_SC, T_SP) for a in avatars]
+        (render.avatar_mesh(render.LOST_COLOR if a.peer in lost else peer_color(a.peer)), a.T_SC, T_SP)
+        for a in avatars]
     for mesh, T_SO, T_SP_ in parts:
         T_CO = T_CS @ T_SO
         v = mesh.vertices @ T_CO[:3, :3].T + T_CO[:3, 3]
@@ -144,7 +145,7 @@ def reference(ren: ARRenderer, image, T_SC, T_SP, avatars, area_xz, real):
     visible = np.isfinite(depth) & (depth < real_ok)
     out[visible] = colors[face[visible]]
     img = np.floor(out + 0.5).astype(np.uint8)
-    ren._draw_labels(img, T_SC, avatars)
+    ren._draw_labels(img, T_SC, avatars, lost)
     render._text(img, "depth: test", (8, img.shape[0] - 10), (255, 255, 255))
     # Labels of the reference's pieces: a change between neighbours is an edge.
     seen = np.where(visible, face, np.where(np.isfinite(depth), -1, -2))  # a face, hidden by the real scene, none
@@ -173,7 +174,7 @@ def test_the_image_matches_a_per_pixel_reference_with_occlusion(camera):
     T_SP[:3, 3] = (0.1, -0.05, 0.2)
     T_SC = T_SP @ T_SC
     avatars = [Avatar("alice", T_SP @ look_at((-0.35, 0.25, 0.3), (0, 0.05, 0))),
-               Avatar("bob", T_SP @ look_at((0.1, 0.3, -0.45), (0, 0.05, 0)), lost=True),
+               Avatar("bob", T_SP @ look_at((0.1, 0.3, -0.45), (0, 0.05, 0))),
                Avatar("carol", T_SP @ look_at((0.45, 0.2, -0.3), (0, 0.05, 0)))]
     area = [(-0.35, -0.3), (0.35, -0.3), (0.4, 0.3), (-0.3, 0.35)]
     # A real surface slanting through the scene's depths: it hides some of the house and the avatars.
@@ -183,8 +184,9 @@ def test_the_image_matches_a_per_pixel_reference_with_occlusion(camera):
     real = (dist - 0.15 + 0.3 * (u / 640.0) + 0.1 * (v / 480.0)).astype(np.float32)
     real[300:380, 40:200] = 0.0  # unknown depth: hides nothing
 
-    got = ren.render(image, T_SC, T_SP, avatars, area, depth=real, depth_label="test")
-    ref, ref_depth, ref_visible, label, drawn = reference(ren, image, T_SC, T_SP, avatars, area, real)
+    lost = frozenset({"bob"})
+    got = ren.render(image, T_SC, T_SP, avatars, area, depth=real, depth_label="test", lost=lost)
+    ref, ref_depth, ref_visible, label, drawn = reference(ren, image, T_SC, T_SP, avatars, area, real, lost)
 
     covered = np.isfinite(ref_depth)
     assert covered.sum() > 8000, "the house and the avatars must be in view"

@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 import pytest
 
-from coplanar.peer.render import ARRenderer, Avatar
+from coplanar.peer.avatars import Avatar
+from coplanar.peer.render import ARRenderer
 from coplanar.shared.procs import wait_until
 from coplanar.shared.sim.trajectories import pose_looking_at
 from coplanar.view.ar import ARView, ComposeRequest, compose_ar

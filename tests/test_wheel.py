@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import site
 import subprocess
 import sys
@@ -28,6 +29,7 @@ from coplanar.shared.net import free_ports
 ROOT = Path(__file__).resolve().parents[1]
 BIN = "Scripts" if os.name == "nt" else "bin"
 ROOM = "wheel"
+PACKAGE_FOLDERS = ("coplanar", "shared", "peer", "depth_worker", "recorder", "view")
 
 
 def _run(cmd: list[str], cwd: Path, timeout: float = 300, **kw) -> subprocess.CompletedProcess:
@@ -40,8 +42,16 @@ def _run(cmd: list[str], cwd: Path, timeout: float = 300, **kw) -> subprocess.Co
 def installed(tmp_path_factory):
     """(the fresh venv's python, its `coplanar`, a working folder with no checkout, the wheel)."""
     base = tmp_path_factory.mktemp("wheel")
+    # Built from a copy of what the wheel is made of: pip builds in the source tree, and its build/
+    # must not land in the checkout (nor race a concurrent build there).
+    src = base / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / name, src / name)
+    for folder in PACKAGE_FOLDERS:
+        shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
     dist = base / "dist"
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(ROOT)], cwd=base, timeout=600)
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(src)], cwd=base, timeout=600)
     wheel = next(dist.glob("coplanar-*.whl"))
     env_dir = base / "env"
     venv.EnvBuilder(with_pip=True).create(env_dir)
@@ -67,7 +77,7 @@ def test_the_wheel_holds_one_namespace_and_its_data(installed):
     schemas = ROOT / "recorder/foxglove_schemas"
     wanted += [f"coplanar/recorder/foxglove_schemas/{p.name}" for p in schemas.glob("*.json")]
     wanted += [f"coplanar/view/static/{p.name}" for p in (ROOT / "view/static").iterdir()]
-    for folder in ("coplanar", "shared", "peer", "depth_worker", "recorder", "view"):
+    for folder in PACKAGE_FOLDERS:
         prefix = "coplanar" if folder == "coplanar" else f"coplanar/{folder}"
         wanted += [f"{prefix}/{p.relative_to(ROOT / folder).as_posix()}" for p in (ROOT / folder).rglob("*.py")]
     assert len(wanted) > 50  # the globs found the tree

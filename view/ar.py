@@ -57,12 +57,13 @@ class ComposeRequest:
     image: np.ndarray                 # the camera frame, BGR
     T_SC: np.ndarray | None           # the camera in S; None: not tracked
     T_SP: np.ndarray | None           # the table in S; None: no table yet
-    avatars: list                     # peer.render.Avatar, in S
+    avatars: list                     # peer.avatars.Avatar, in S
     area_xz: np.ndarray | None        # the shared area (else this peer's table) in P, or None
     depth: np.ndarray | None          # the occlusion depth (SLAM units), or None
     depth_label: str | None
     note: str = ""                    # written on the bare frame when there is no pose or no table
     preview: bool = False             # also make a preview JPEG (set by ARView)
+    lost: frozenset[str] = frozenset()  # the avatars drawn as lost (no pose for STALE_S at the frame's time)
 
 
 def compose_ar(renderer, req: ComposeRequest) -> np.ndarray:
@@ -72,7 +73,7 @@ def compose_ar(renderer, req: ComposeRequest) -> np.ndarray:
         cv2.putText(out, req.note, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 255, 255), 2)
         return out
     return renderer.render(req.image, req.T_SC, req.T_SP, req.avatars, req.area_xz, depth=req.depth,
-                           depth_label=req.depth_label).image
+                           depth_label=req.depth_label, lost=req.lost).image
 
 
 def encode_jpeg(image: np.ndarray) -> bytes:
@@ -101,17 +102,6 @@ def add_view_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preview", type=float, metavar="HZ",
                         help="publish a small JPEG of the AR view HZ times a second (off by default), "
                              "for the room dashboard's thumbnails")
-
-
-def open_ar_view(args: argparse.Namespace, session: zenoh.Session, room: str, peer: str,
-                 intrinsics=None) -> ARView | None:
-    """The ARView the flags ask for, or None (then the peer draws no AR frame for it)."""
-    port = getattr(args, "view", None)
-    hz = getattr(args, "preview", None)
-    if port is None and not hz:
-        return None
-    return ARView(session, room, peer, port=port, host=getattr(args, "view_host", "127.0.0.1"), preview_hz=hz,
-                  intrinsics=intrinsics)
 
 
 class _Composer:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coplanar.shared.geometry import inv_se3
+from coplanar.shared.geometry import camera_matrix, inv_se3
 
 from .frame import OrbExtractor, make_frame
 from .map import Map
@@ -35,7 +35,7 @@ class System:
     def __init__(self, intrinsics, settings: Settings | None = None):
         self.settings = settings or Settings()
         self.intrinsics = intrinsics
-        self.K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1]], float)
+        self.K = camera_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         dist = getattr(intrinsics, "dist", None)
         self.dist = None if dist is None else np.asarray(dist, np.float64)
         self.width, self.height = int(intrinsics.width), int(intrinsics.height)
