@@ -2,8 +2,7 @@
 
 Inputs are what each `coplanar peer --stats-json` wrote, as a `PeerReport` (its poses with seq
 and frame time, its locked table frame T_SP and hull, the avatars it computed, its network
-timings), and each room's `groundtruth.txt` + `scene.json`. Every function that takes a peer's
-report also takes the dict `json.load` gives of its file (`as_report`).
+timings), and each room's `groundtruth.txt` + `scene.json`. Load one with `PeerReport.load(path)`.
 
 Each peer's SLAM frame S is tied to the world by an alignment A_WS (a similarity): the
 first camera pose for `--tracker groundtruth` (S is the first camera's frame), an Umeyama
@@ -59,19 +58,13 @@ def load_truth(room_dir: Path) -> RoomTruth:
                      normal_W=n / np.linalg.norm(n), offset_W=float(table["plane"]["offset"]))
 
 
-def as_report(stats: PeerReport | dict) -> PeerReport:
-    """A peer's report, from the report itself or from the dict `json.load` gives of its --stats-json."""
-    return stats if isinstance(stats, PeerReport) else PeerReport.from_dict(stats)
-
-
 def _gt_at(truth: RoomTruth, frame_t: float) -> np.ndarray | None:
     i = int(np.argmin(np.abs(truth.t - frame_t)))
     return truth.T_WC[i] if abs(truth.t[i] - frame_t) <= 0.02 else None
 
 
-def alignment(stats: PeerReport | dict, truth: RoomTruth) -> tuple[np.ndarray, float] | None:
+def alignment(report: PeerReport, truth: RoomTruth) -> tuple[np.ndarray, float] | None:
     """A_WS as (4x4 with rotation R and translation t, scale s): x_W = s·R·x_S + t."""
-    report = as_report(stats)
     if report.tracker == "groundtruth":
         return truth.T_WC[0].copy(), 1.0
     # Poses from before the scale calibration are in other units: align the metric ones.
@@ -141,9 +134,8 @@ class PeerEval:
     truth: RoomTruth | None = None  # its room's truth (for the frames it had before `T_WP_est`)
 
 
-def state_at(stats: PeerReport | dict, at: float | None) -> tuple[list | None, float]:
+def state_at(report: PeerReport, at: float | None) -> tuple[list | None, float]:
     """The table frame T_SP and seat angle θ the peer had at wall time `at` (None: at the end)."""
-    report = as_report(stats)
     T_SP = report.plane.T_SP
     theta = float(report.network.theta or 0.0)
     if at is None:
@@ -157,13 +149,12 @@ def state_at(stats: PeerReport | dict, at: float | None) -> tuple[list | None, f
     return T_SP, theta
 
 
-def evaluate_peer(stats: PeerReport | dict, truth: RoomTruth, at: float | None = None) -> tuple[PeerEval, dict]:
+def evaluate_peer(report: PeerReport, truth: RoomTruth, at: float | None = None) -> tuple[PeerEval, dict]:
     """Per-peer numbers: tracking, scale error, plane normal error, hull IoU vs the true table.
 
     `at` (wall time) picks the table frame and seat the peer had then, e.g. while everyone
     was still in the session; None takes the peer's final state.
     """
-    report = as_report(stats)
     frames = max(1, report.frames)
     row = {"id": report.id, "tracker": report.tracker, "frames": report.frames,
            "ok_fraction": report.states.get("ok", 0) / frames, "dropped": report.dropped,
@@ -200,27 +191,27 @@ def true_intersection(evals: list[PeerEval]) -> np.ndarray:
     return pts if area > 0 else np.zeros((0, 2))
 
 
-def intersection_at(stats: PeerReport | dict, at: float | None = None) -> dict | None:
+def intersection_at(stats: PeerReport, at: float | None = None) -> dict | None:
     """The intersection the peer held at wall time `at` (None: its final one), as the peer recorded it
     (leader, epoch, members, pts, area; an event's also t and kind)."""
-    network = as_report(stats).network
+    network = stats.network
     if at is None:
         return None if network.intersection is None else network.intersection.to_dict()
     held = [e for e in network.events_of("intersection") if e["t"] <= at]
     return held[-1] if held else None
 
 
-def intersection_iou(stats: PeerReport | dict, truth_inter: np.ndarray, at: float | None = None) -> float | None:
+def intersection_iou(stats: PeerReport, truth_inter: np.ndarray, at: float | None = None) -> float | None:
     inter = intersection_at(stats, at)
     if not inter:
         return None
     return _iou(np.asarray(inter["pts"], dtype=float).reshape(-1, 2), truth_inter)
 
 
-def frame_at(stats: PeerReport | dict, t: float) -> list | None:
+def frame_at(stats: PeerReport, t: float) -> list | None:
     """The table frame T_SP the peer had at wall time `t` (its plane history; its final frame when
     the history says nothing)."""
-    plane = as_report(stats).plane
+    plane = stats.plane
     before = [h for h in plane.history if h.t <= t]
     if before:
         return before[-1].T_SP
@@ -237,8 +228,8 @@ def _true_frame_at(report: PeerReport, ev: PeerEval, truth: RoomTruth, t: float,
     return cache[key]
 
 
-def avatar_errors(receiver: PeerReport | dict, rev: PeerEval,
-                  senders: dict[str, tuple[PeerReport | dict, PeerEval, RoomTruth]], skip_s: float = 0.0,
+def avatar_errors(receiver: PeerReport, rev: PeerEval,
+                  senders: dict[str, tuple[PeerReport, PeerEval, RoomTruth]], skip_s: float = 0.0,
                   until: float | None = None) -> dict:
     """Position (cm) and rotation (°) error of every avatar `receiver` computed, per sender.
 
@@ -252,13 +243,11 @@ def avatar_errors(receiver: PeerReport | dict, rev: PeerEval,
     out: dict[str, dict] = {}
     if rev.A_WS is None or rev.T_WP_true is None:
         return out
-    receiver = as_report(receiver)
     t0 = receiver.network.t_open + skip_s
     rcache: dict = {}
-    for peer, (sstats, sev, struth) in senders.items():
+    for peer, (sender, sev, struth) in senders.items():
         if sev.T_WP_true is None:
             continue
-        sender = as_report(sstats)
         by_seq = {p.seq: p for p in sender.poses}
         scache: dict = {}
         pos, rot = [], []
@@ -329,7 +318,7 @@ def best_shared_area(extents: list[tuple[float, float]], mode: str) -> dict[str,
     return {"seated": seated, "any": best_any}
 
 
-def shared_area_scores(stats: dict[str, PeerReport | dict], evals: dict[str, PeerEval], truths: dict[str, RoomTruth],
+def shared_area_scores(stats: dict[str, PeerReport], evals: dict[str, PeerEval], truths: dict[str, RoomTruth],
                        truth_inter: np.ndarray, mode: str, at: float | None) -> dict:
     """The leader's shared area at `at` against the true tables: its area, the part of it on every
     true table, the true intersection's IoU, the smallest table and the best achievable areas."""

@@ -25,6 +25,7 @@ import zenoh
 import zenoh.ext as zext
 from shapely.geometry import Polygon
 
+from coplanar.peer.report import PeerReport
 from coplanar.session_eval import avatar_errors, evaluate_peer, intersection_at, load_truth, state_at
 from coplanar.shared.geometry import hull_to_shared
 from coplanar.shared.net import free_port, loopback_config, open_session
@@ -196,7 +197,9 @@ def session_run(tmp_path_factory):
         obs.close()
         obs_session.close()
     info["rogue_sent"] = counts["sent"]
+    # The raw files (their keys are the format under test) and the same files as the typed report readers take.
     info["peer_stats"] = {p: json.loads(f.read_text()) for p, f in info["stats"].items() if f.is_file()}
+    info["reports"] = {p: PeerReport.from_dict(d) for p, d in info["peer_stats"].items()}
     return info
 
 
@@ -233,11 +236,11 @@ def test_seats_and_intersection_agree_and_match_hulls(session_run):
     # The last intersection is the intersection of b's and c's hulls in P'.
     hulls = []
     for p in ("b", "c"):
-        st = session_run["peer_stats"][p]
+        st = session_run["reports"][p]
         _, theta = state_at(st, t_term)
-        hulls.append(Polygon(hull_to_shared(np.asarray(st["plane"]["hull_xz"]), theta)))
+        hulls.append(Polygon(hull_to_shared(st.plane.hull, theta)))
     expected = hulls[0].intersection(hulls[1])
-    last = intersection_at(session_run["peer_stats"]["c"], t_term)
+    last = intersection_at(session_run["reports"]["c"], t_term)
     assert last["leader"] == "b" and last["members"] == ["b", "c"]
     got = Polygon(last["pts"])
     assert got.symmetric_difference(expected).area < 0.02 * expected.area
@@ -245,17 +248,17 @@ def test_seats_and_intersection_agree_and_match_hulls(session_run):
 
 def test_hulls_lie_on_the_true_tables(session_run):
     for p in ("b", "c"):
-        st = session_run["peer_stats"][p]
+        st = session_run["reports"][p]
         _, row = evaluate_peer(st, load_truth(session_run["rooms"][p]))
         assert row["normal_error_deg"] < 0.5
-        hull = Polygon(st["plane"]["hull_xz"])
+        hull = Polygon(st.plane.hull)
         assert hull.area > 0.1
         # The hull grows over the table as the camera sees it; what it claims is on the table.
         assert row["hull_iou"] is not None and row["hull_iou"] > 0.25
 
 
 def test_avatars_within_1cm_1deg_of_truth(session_run):
-    stats = session_run["peer_stats"]
+    stats = session_run["reports"]
     evals = {p: evaluate_peer(stats[p], load_truth(session_run["rooms"][p]))[0] for p in ("b", "c")}
     truths = {p: load_truth(session_run["rooms"][p]) for p in ("b", "c")}
     for r, s in (("b", "c"), ("c", "b")):
@@ -263,7 +266,7 @@ def test_avatars_within_1cm_1deg_of_truth(session_run):
         assert s in errs and errs[s]["n"] > 10, errs
         assert errs[s]["pos_cm_p95"] < 1.0 and errs[s]["rot_deg_p95"] < 1.0, errs
     for p in ("b", "c"):
-        peers_seen = {a["peer"] for a in stats[p]["network"]["avatars"]}
+        peers_seen = {a.peer for a in stats[p].network.avatars}
         assert "zz" not in peers_seen and "a" in peers_seen
 
 

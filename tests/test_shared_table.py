@@ -24,6 +24,7 @@ import pytest
 import zenoh.ext as zext
 
 from coplanar.peer.leader import EDGE_SEATS
+from coplanar.peer.report import PeerReport
 from coplanar.recorder.offline import check_recording
 from coplanar.session_eval import evaluate_peer, load_truth, shared_area_scores, true_intersection
 from coplanar.shared.net import free_port, loopback_config, open_session, wait_listening
@@ -138,7 +139,7 @@ def session(tmp_path_factory):
 def test_the_peers_reach_the_shared_area_the_tables_allow(session):
     assert all(rc == 0 for rc in session["rc"].values()), session["errs"]
     assert session["reached"], [(i.members, i.area) for i in session["obs"].inters[-5:]]
-    stats = session["stats"]
+    stats = {p: PeerReport.from_dict(d) for p, d in session["stats"].items()}
     truths = {p: load_truth(session["rooms"][p]) for p in TABLES}
     at = session["t_stop"] - 0.5
     evals = {p: evaluate_peer(stats[p], truths[p], at=at)[0] for p in TABLES}
