@@ -30,6 +30,10 @@ PURE_SHARED = ("coplanar.shared.geometry", "coplanar.shared.errors", "coplanar.s
 PURE_OUTSIDE = {"__future__", "numpy", "math", "dataclasses", "collections", "itertools", "functools", "typing",
                 "enum", "bisect", "msgpack", "re", "types"}
 
+# Inside coplanar.shared, the modules that may touch the network or MCAP: the rest is files and numbers.
+SHARED_IO = {"zenoh": ("coplanar.shared.net", "coplanar.shared.room_recorder"),
+             "mcap": ("coplanar.shared.recording",)}
+
 # (layer: a module or a package prefix, the coplanar prefixes it may import). The first layer that
 # matches a module is its layer; a module may always import its own package's modules.
 RULES: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -117,6 +121,9 @@ def broken_rules(modules: dict[str, Path]) -> list[str]:
             if top != "coplanar":
                 if pure and top not in PURE_OUTSIDE:
                     problems.append(f"{where}:{line}: {module} is pure but imports {name}")
+                elif _under(module, "coplanar.shared") and top in SHARED_IO and module not in SHARED_IO[top]:
+                    problems.append(f"{where}:{line}: {module} imports {top}: in shared only "
+                                    f"{', '.join(SHARED_IO[top])} may")
                 continue
             if not _is_module_or_package(name):
                 continue  # `from coplanar.x import name`: the module itself is checked as its own entry
@@ -150,6 +157,15 @@ def test_a_broken_rule_fails(tmp_path, source, why):
         assert problems == []
     else:
         assert len(problems) == 1 and why in problems[0], problems
+
+
+def test_only_the_network_and_recording_modules_of_shared_touch_zenoh_and_mcap(tmp_path):
+    bad = tmp_path / "datasets.py"
+    bad.write_text("import zenoh\nfrom mcap.writer import Writer\nimport cv2\n")
+    problems = broken_rules({"coplanar.shared.datasets": bad})
+    assert len(problems) == 2 and "imports zenoh" in problems[0] and "imports mcap" in problems[1], problems
+    assert broken_rules({"coplanar.shared.net": bad}) == [problems[1].replace("coplanar.shared.datasets",
+                                                                              "coplanar.shared.net")]
 
 
 def test_the_pure_core_imports_no_zenoh_threads_or_clock(tmp_path):
