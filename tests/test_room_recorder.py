@@ -5,14 +5,16 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
+import zenoh
 import zenoh.ext
 
 from coplanar.shared import net
-from coplanar.shared.protocol import Hull, Pose, key_alive, key_hull, key_pose
+from coplanar.shared.protocol import Hull, Pose, key_alive, key_hull, key_pose, key_status
 from coplanar.shared.recording import KIND_LIVELINESS, KIND_PUBLICATION, Recording
 from coplanar.shared.room_recorder import RoomRecorder
 from coplanar.shared.sim import render_room, room_spec
@@ -86,3 +88,47 @@ def test_the_peers_own_recording_is_the_room_recorders(tmp_path):
     poses = [Pose.decode(m.data) for m in msgs if m.topic == key_pose(ROOM, "a")]
     assert 0 < len(poses) <= 30 and any(m.topic == key_hull(ROOM, "a") for m in msgs)
     assert any(m.kind == KIND_LIVELINESS and m.topic == key_alive(ROOM, "a") for m in msgs)
+
+
+def test_nothing_is_lost_or_doubled_when_one_session_publishes_from_two_threads(tmp_path):
+    """`coplanar peer --record`: the peer records on the session it publishes from, poses from its
+    frame thread and statuses from another, so their timestamps race. zenoh.ext's advanced
+    subscriber alone dropped some of them (92 of 4 000 in one run here, a pose in a CI run); the
+    recorder must keep every one, and the hull from the publisher's cache exactly once."""
+    (port,) = net.free_ports(1)
+    session = net.open_session(net.loopback_config(port))
+    path = tmp_path / "room.mcap"
+    n = 2000
+    # BLOCK: the test is about the subscriber; a full transmit queue must not drop either.
+    block = zenoh.CongestionControl.BLOCK
+    try:
+        hull_pub = zenoh.ext.declare_advanced_publisher(session, key_hull(ROOM, "p"),
+                                                        cache=zenoh.ext.CacheConfig(max_samples=1),
+                                                        publisher_detection=True)
+        hull_pub.put(Hull("p", 1, time.time(), ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0)), 10, 0.01, True).encode())
+        pose_pub = session.declare_publisher(key_pose(ROOM, "p"), express=True, congestion_control=block)
+        status_pub = session.declare_publisher(key_status(ROOM, "p"), congestion_control=block)
+        with RoomRecorder(session, ROOM, path, {"tool": "test"}) as rec:
+            assert _wait(lambda: rec.writer.stats().messages >= 1)  # the cached hull, from history
+
+            def put_all(pub, tag: bytes) -> None:
+                for i in range(n):
+                    pub.put(tag + str(i).encode())
+
+            threads = [threading.Thread(target=put_all, args=(pub, tag))
+                       for pub, tag in ((pose_pub, b"pose "), (status_pub, b"status "))]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            assert _wait(lambda: rec.writer.stats().messages >= 2 * n + 1, timeout=10)
+            time.sleep(0.3)  # a late duplicate would land now
+        hull_pub.undeclare()
+    finally:
+        session.close()
+    msgs = [m for m in Recording(path).messages() if m.kind == KIND_PUBLICATION]
+    by_topic = {k: [m.data for m in msgs if m.topic == k] for k in (key_pose(ROOM, "p"), key_status(ROOM, "p"),
+                                                                     key_hull(ROOM, "p"))}
+    assert sorted(by_topic[key_pose(ROOM, "p")]) == sorted(b"pose " + str(i).encode() for i in range(n))
+    assert sorted(by_topic[key_status(ROOM, "p")]) == sorted(b"status " + str(i).encode() for i in range(n))
+    assert len(by_topic[key_hull(ROOM, "p")]) == 1
