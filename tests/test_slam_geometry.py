@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from coplanar.peer.slam.initializer import Initializer
-from coplanar.peer.slam.matcher import hamming_matrix, hamming_pairs, rotation_consistent
+from coplanar.peer.slam.matcher import (
+    KeypointIndex,
+    hamming_matrix,
+    hamming_pairs,
+    rotation_consistent,
+    search_by_projection,
+)
 from coplanar.peer.slam.optimizer import bundle_adjust, optimize_pose, project, rodrigues, rotvec
 
 K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
@@ -160,3 +166,20 @@ def test_batched_point_update_picks_the_median_descriptor_and_mean_normal():
         ref = kfs[m.ref_kf[pid]]
         level = ref.octave[m.obs[pid][ref.id]]
         assert np.isclose(m.max_d[pid], np.linalg.norm(m.pos[pid] - ref.center) * 1.2**level)
+
+
+def test_guided_search_with_candidates_but_no_good_descriptor_returns_nothing():
+    """Relocalization's guided search on a frame where every candidate near the projections has a
+    far descriptor: no match, not an IndexError (a walk-up room crashed the tracker here)."""
+    rng = np.random.default_rng(3)
+    kps = np.array([[100.0, 100.0], [300.0, 200.0]])
+    frame_desc = rng.integers(0, 256, (2, 32), dtype=np.uint8)
+    mp_desc = np.bitwise_not(frame_desc)  # 256 bits apart: over any threshold
+    uv = kps + 1.0
+    q, kp, d = search_by_projection(KeypointIndex(kps), frame_desc, np.zeros(2, np.int64), np.zeros(2, bool), uv,
+                                    np.full(2, 5.0), None, mp_desc)
+    assert len(q) == len(kp) == len(d) == 0
+    # The same search with matching descriptors finds both.
+    q, kp, d = search_by_projection(KeypointIndex(kps), frame_desc, np.zeros(2, np.int64), np.zeros(2, bool), uv,
+                                    np.full(2, 5.0), None, frame_desc.copy())
+    assert sorted(zip(q.tolist(), kp.tolist(), strict=True)) == [(0, 0), (1, 1)] and np.all(d == 0)

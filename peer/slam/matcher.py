@@ -106,6 +106,8 @@ def search_by_projection(
     qb, kb, db = q[best_pos], kp[best_pos], d[best_pos]
     ok = (db <= th) & (db < ratio * second)
     qb, kb, db = qb[ok], kb[ok], db[ok]
+    if len(qb) == 0:
+        return qb, kb, db
     # One map point per keypoint: the closest descriptor wins.
     order = np.lexsort((db, kb))
     qb, kb, db = qb[order], kb[order], db[order]
