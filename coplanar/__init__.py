@@ -13,4 +13,14 @@ Everything lives under this one namespace; the subpackages sit at the top of the
 docs/ARCHITECTURE.md says which may import which.
 """
 
+import os as _os
+
 __version__ = "0.2.0"
+
+# numpy's OpenBLAS starts a thread per core, and between calls its idle threads spin: a
+# ground-truth peer at 30 Hz on this 2-core box spent 13.0 s of CPU in 12 s, and 5.5 s with one
+# BLAS thread. Our products and solves are 3×3 to about 100×100 (point clouds times a rotation,
+# local BA), where more threads buy nothing: `coplanar track` took the same time either way.
+# It must be set before numpy is first imported, which `coplanar …` and `python -m coplanar` do
+# after this; a value the user set wins.
+_os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
