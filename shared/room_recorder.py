@@ -31,9 +31,10 @@ from coplanar.shared.recording import SessionWriter, WriterStats
 
 DEPTH_ALL = "coplanar/depth/**"
 # How long a live sample's (key, timestamp) is remembered, so that its copy from the history
-# subscriber is not written again: longer than a history query may take (zenoh's default
-# query timeout is 10 s, during which the history subscriber holds live samples back).
-SEEN_FOR_S = 30.0
+# subscriber is not written again: longer than the history subscriber may hold a live sample
+# back (while one of its history queries is pending: at most zenoh's query timeout, 10 s). At
+# the recorder's top rate (~20 000 messages/s) that is ~240 000 entries.
+SEEN_FOR_S = 12.0
 
 
 class _Seen:
