@@ -457,6 +457,12 @@ def _spawn_help() -> str:
     return " ".join(run.stdout.split())
 
 
+def _timed(fn, *args) -> float:
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
+
+
 def _slow_model(path, layers: int = 8, channels: int = 16):
     """A real ONNX model with MiDaS small's signature and a deliberately heavy body (3x3 convolutions)."""
     rng = np.random.default_rng(0)
@@ -483,6 +489,12 @@ def test_a_model_slower_than_the_deadline_gives_late_depth_not_none(tmp_path, ca
     Before, the client stopped listening at its deadline and never had depth; now each late reply is used.
     """
     slow = DepthModel(_slow_model(tmp_path / "heavy.onnx"), device="cpu", threads=1)
+    img = ramp_image(120, 160)
+    # Frames come three times per inference, however fast this machine runs the model: a fixed
+    # 30 ms period raced a ~31 ms inference on a quiet box (no frame then came while one was out).
+    infer_s = float(np.median([_timed(slow.predict, img) for _ in range(5)]))
+    assert infer_s > 0.010, f"the heavy model took {1e3 * infer_s:.1f} ms: not slower than the 5 ms deadline"
+    period = infer_s / 3.0
     pw, pp = free_port(), free_port()
     worker = open_session(loopback_config(pw))
     peer = open_session(loopback_config(pp, [pw]))
@@ -490,13 +502,12 @@ def test_a_model_slower_than_the_deadline_gives_late_depth_not_none(tmp_path, ca
     server = DepthServer(worker, slow, "heavy")  # the default --max-wait-ms
     client = DepthClient(peer, "heavy", deadline_ms=5)
     try:
-        img = ramp_image(120, 160)
         frame = 0
         end = time.monotonic() + 30.0
         while time.monotonic() < end and client.stats.late < 3:
             frame += 1
             client.submit(frame, img)
-            time.sleep(0.03)
+            time.sleep(period)
         st = client.stats
         assert st.late >= 3, st
         r = client.latest()
