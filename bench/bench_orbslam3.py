@@ -28,6 +28,13 @@ as they are tracked). Per frame, both report wall and CPU ms of the tracking cal
     .venv/bin/python bench/bench_orbslam3.py                 # 9 sequences × 600 frames
     .venv/bin/python bench/bench_orbslam3.py --quick         # 3 sequences (seed 1) × 300 frames
     .venv/bin/python bench/bench_orbslam3.py --seeds 1 --trajectories orbit --frames 300 --out /tmp/o.json
+    .venv/bin/python bench/bench_orbslam3.py --generalize    # bench_generalize's report half, 12 × 300 frames
+    .venv/bin/python bench/bench_orbslam3.py --random 1003 1021 --frames 300 --out /tmp/o.json
+
+`--generalize` and `--random` run rooms of `shared.sim.random_room` (bench_generalize's renders
+and cache; their radial distortion goes into ORB-SLAM3's settings), so each room's tracked
+fraction stands beside ORB-SLAM3's on the same frames (issue 15: "within a few points of
+ORB-SLAM3's"). ORB-SLAM3 gets no marker; ours runs as `coplanar track` does, with it.
 
 Should ORB-SLAM3 not run here (no wheel, the library does not load), the bench says why,
 runs ours alone and writes that reason into the JSON.
@@ -192,9 +199,14 @@ def run_ours(path: Path, back_to_back: bool, anchor: bool) -> dict:
     from coplanar.peer.slam import Settings, System
     from coplanar.peer.track import track_sequence
     from coplanar.shared.datasets import open_source
+    from coplanar.shared.errors import UserError
 
     src = open_source(path, with_depth=False)
-    calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
+    try:
+        calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
+    except UserError as exc:  # a random room's marker may be one the peer refuses: track without it
+        print(f"  {exc}: tracking without the marker", file=sys.stderr)
+        calibrator = None
     system = System(src.intrinsics, Settings(threaded_mapping=True))
     try:
         run = track_sequence(paced(((fr.t, fr.image) for fr in src), back_to_back), system, calibrator,
@@ -326,6 +338,9 @@ def main() -> int:
     ap.add_argument("--no-anchor", action="store_true", help="ours without the marker-anchored start")
     ap.add_argument("--orb-features", type=int, default=ORB_FEATURES, help="ORB-SLAM3's nFeatures (default 1000)")
     ap.add_argument("--no-orbslam3", action="store_true", help="run ours only")
+    ap.add_argument("--random", type=int, nargs="+", metavar="SEED",
+                    help="randomized rooms (shared.sim.random_room) instead of bench_slam's")
+    ap.add_argument("--generalize", action="store_true", help="bench_generalize's report half (--random its seeds)")
     args = ap.parse_args()
     if args.orbslam3_child:
         job = json.loads(args.orbslam3_child.read_text())
@@ -340,7 +355,10 @@ def main() -> int:
     from coplanar.peer.slam import SWITCH_INTERVAL_S
 
     sys.setswitchinterval(SWITCH_INTERVAL_S)  # as `coplanar track` does at its entry
-    frames = args.frames or (300 if args.quick else 600)
+    if args.generalize:
+        from bench_generalize import REPORT
+        args.random = list(REPORT)
+    frames = args.frames or (300 if args.quick or args.random else 600)
     seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
     args.cache.mkdir(parents=True, exist_ok=True)
     work = ROOT / ".cache" / "coplanar" / "bench-orbslam3"
@@ -357,27 +375,38 @@ def main() -> int:
     load = os.getloadavg()
     rows = []
     # Room by room (a: orbit, handheld, walk-in; then b, c): a run cut short still covers each path.
-    for seed in seeds:
-        for trajectory in args.trajectories:
-            path = render(args.cache, trajectory, seed, frames)
-            row = {"sequence": path.name, "room": ROOMS.get(seed, "room-a"), "trajectory": trajectory,
-                   "orbslam3": None, "load_before": os.getloadavg()[0]}
-            if unavailable is None:
-                print(f"{path.name}: ORB-SLAM3", file=sys.stderr)
-                try:
-                    rec = run_orbslam3(py, path, vocabulary, work / path.name, args.back_to_back, args.orb_features)
-                    row["orbslam3"] = metrics(rec, path)
-                    row["orbslam3"]["vocabulary_load_s"] = rec["load_s"]
-                except OrbSlamUnavailable as exc:
-                    row["orbslam3_error"] = str(exc)
-                    print(f"  {exc}", file=sys.stderr)
-            else:
-                row["orbslam3_error"] = unavailable
-            print(f"{path.name}: ours", file=sys.stderr)
-            row["ours"] = metrics(run_ours(path, args.back_to_back, not args.no_anchor), path)
-            row["ratio"] = ratios(row["ours"], row["orbslam3"])
-            rows.append(row)
-            write(args, rows, frames, seeds, vocabulary, unavailable, load, complete=False)  # a partial run survives
+    if args.random:
+        from bench_generalize import render as render_random
+
+        from coplanar.shared.sim import random_room
+        seeds = list(args.random)
+        args.trajectories = sorted({random_room(s, frames=frames).trajectory for s in seeds})
+        jobs = [(s, random_room(s, frames=frames).trajectory, "random",
+                 lambda s=s: render_random(s, frames, args.cache)) for s in seeds]
+    else:
+        jobs = [(seed, trajectory, ROOMS.get(seed, "room-a"),
+                 lambda seed=seed, trajectory=trajectory: render(args.cache, trajectory, seed, frames))
+                for seed in seeds for trajectory in args.trajectories]
+    for seed, trajectory, room, rendered in jobs:
+        path = rendered()
+        row = {"sequence": path.name, "room": room, "seed": seed, "trajectory": trajectory,
+               "orbslam3": None, "load_before": os.getloadavg()[0]}
+        if unavailable is None:
+            print(f"{path.name}: ORB-SLAM3", file=sys.stderr)
+            try:
+                rec = run_orbslam3(py, path, vocabulary, work / path.name, args.back_to_back, args.orb_features)
+                row["orbslam3"] = metrics(rec, path)
+                row["orbslam3"]["vocabulary_load_s"] = rec["load_s"]
+            except OrbSlamUnavailable as exc:
+                row["orbslam3_error"] = str(exc)
+                print(f"  {exc}", file=sys.stderr)
+        else:
+            row["orbslam3_error"] = unavailable
+        print(f"{path.name}: ours", file=sys.stderr)
+        row["ours"] = metrics(run_ours(path, args.back_to_back, not args.no_anchor), path)
+        row["ratio"] = ratios(row["ours"], row["orbslam3"])
+        rows.append(row)
+        write(args, rows, frames, seeds, vocabulary, unavailable, load, complete=False)  # a partial run survives
 
     summary = write(args, rows, frames, seeds, vocabulary, unavailable, load, complete=True)
     print(f"\nORB-SLAM3 ({ORB_PACKAGE}, monocular, {args.orb_features} features) and ours (`coplanar track`"
