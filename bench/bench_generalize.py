@@ -63,9 +63,10 @@ from coplanar.shared.sim import random_room, render_room  # noqa: E402
 TUNE = tuple(range(1000, 1024))
 SEEN = tuple(range(2000, 2012))
 REPORT = tuple(range(2200, 2212))
-HIGHER_IS_BETTER = {"calibrated", "table_picked", "hull_iou_median", "given_iou_median", "tracked_median",
-                    "tracked_min"}
-TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02, "table_picked": 1.0,
+HIGHER_IS_BETTER = {"calibrated", "table_picked", "table_picked_cam", "hull_iou_median", "given_iou_median",
+                    "tracked_median", "tracked_min"}
+TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02,
+           "table_picked": 1.0, "table_picked_cam": 1.0,
            "hull_iou_median": 0.8, "given_iou_median": 0.8,
            "normal_err_median_deg": 0.5, "normal_err_cam_median_deg": 0.5,
            "tracked_median": 0.97, "tracked_min": 0.90,
@@ -165,6 +166,7 @@ def slam_room(path: Path, paced: bool) -> dict:
     out["scale_err_run"] = float(abs(ev.scale - 1.0))
     if len(metric) < 30:
         out.update(score_table(plane, ev_run.S[:3, :3], ev_run.S[:3, 3], scene))
+        out.update(score_table_seen(plane, t[metric], T[metric], gt_t, gt, scene))
         out.update(_given(table, ev_run.S, scene))
         return out
     t, T = t[metric], T[metric]
@@ -215,7 +217,7 @@ def score_table_seen(plane: PlaneEstimator, t: np.ndarray, T_SC: np.ndarray, gt_
     own rotation error, which on a seated sway's few centimetres of path is as large as the
     plane's (the trajectory fixes the rotation about as well as ATE / path length)."""
     if plane.T_SP is None or not len(t):
-        return {"normal_err_cam_deg": None, "table_dist_err_cam_m": None}
+        return {"normal_err_cam_deg": None, "table_dist_err_cam_m": None, "table_picked_cam": False}
     n_S = plane.T_SP[:3, 1]
     d_S = -float(n_S @ plane.T_SP[:3, 3])
     k = np.clip(np.searchsorted(gt_t, t), 1, len(gt_t) - 1)
@@ -226,8 +228,24 @@ def score_table_seen(plane: PlaneEstimator, t: np.ndarray, T_SC: np.ndarray, gt_
     cos = np.abs(np.sum(n_C * n_C_true, axis=1))
     dist = np.abs(T_SC[:, :3, 3] @ n_S + d_S)
     dist_true = np.abs(T_WC[:, 2, 3] - scene["table"]["height"])
+    # Table picked, as each camera sees it: the plane's centre (its hull's) taken from S into the
+    # camera, then into the world through the camera's true pose, must stand on the true table top
+    # (inside it, within 3 cm of its height), the plane within 5° of it, on most metric frames.
+    # The world-frame `table_picked` decides the same through the SE(3) alignment, whose rotation
+    # error on a few centimetres of path can tilt or lift a right table out of the bounds.
+    hull = plane.hull
+    c_P = np.array([hull[:, 0].mean(), 0.0, hull[:, 1].mean()]) if len(hull) >= 3 else np.zeros(3)
+    c_S = plane.T_SP[:3, :3] @ c_P + plane.T_SP[:3, 3]
+    T_CS = np.linalg.inv(T_SC)
+    c_C = np.einsum("nij,j->ni", T_CS[:, :3, :3], c_S) + T_CS[:, :3, 3]
+    c_W = np.einsum("nij,nj->ni", T_WC[:, :3, :3], c_C) + T_WC[:, :3, 3]
+    table = np.asarray(scene["table"]["corners"], float)[:, :2]
+    on = [intersect_convex([table, _square(c[:2], 0.01)])[1] > 0 for c in c_W]
+    ok = (np.asarray(on) & (np.abs(c_W[:, 2] - scene["table"]["height"]) < 0.03)
+          & (np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < 5.0))
     return {"normal_err_cam_deg": float(np.median(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))),
-            "table_dist_err_cam_m": float(np.median(np.abs(dist - dist_true)))}
+            "table_dist_err_cam_m": float(np.median(np.abs(dist - dist_true))),
+            "table_picked_cam": bool(ok.mean() > 0.5), "table_picked_cam_frames": float(ok.mean())}
 
 
 def _scaled(T: np.ndarray, s: float) -> np.ndarray:
@@ -321,6 +339,7 @@ def summarize(rows: list[dict]) -> dict:
         "scale_err_median": med(scale), "scale_err_max": max(scale) if scale else None,
         # The table is looked for once the peer is metric: scored over the rooms where it was.
         "table_picked": sum(bool(r.get("table_picked")) for r in metric_rows) / max(len(metric_rows), 1),
+        "table_picked_cam": sum(bool(r.get("table_picked_cam")) for r in metric_rows) / max(len(metric_rows), 1),
         "hull_iou_median": med(iou), "normal_err_median_deg": med(normal),
         "normal_err_cam_median_deg": med(normal_cam),
         "table_dist_err_cam_median_m": med([r["table_dist_err_cam_m"] for r in rows
@@ -364,8 +383,8 @@ def main() -> int:
     label = "custom" if args.seeds else args.half
     rows = []
     print(f"{'seed':>5} {'trajectory':12} {'marker':7} {'w':>5} {'tracked':>7} {'metric@':>7} {'scale%':>7} "
-          f"{'table':>5} {'n°':>5} {'n°cam':>5} {'IoU':>5} {'given':>5} {'ATE cm':>6} {'ms':>5} {'gt-table':>8}"
-          "  reason")
+          f"{'table':>5} {'cam':>3} {'n°':>5} {'n°cam':>5} {'IoU':>5} {'given':>5} {'ATE cm':>6} {'ms':>5} "
+          f"{'gt-table':>8}  reason")
     for seed in seeds:
         r = run_room(seed, args.frames, args.cache, paced=not args.back_to_back)
         rows.append(r)
@@ -374,7 +393,7 @@ def main() -> int:
         ate_cm = None if r.get("ate_se3_m") is None else 100 * r["ate_se3_m"]
         print(f"{seed:>5} {r['trajectory']:12} {str(r['marker_kind']):7} {r['marker_width']:5.2f} "
               f"{_fmt(r['tracked'], '7.1%'):>7} {metric:>7} {_fmt(scale_pct, '.2f'):>7} "
-              f"{_fmt(r.get('table_picked')):>5} "
+              f"{_fmt(r.get('table_picked')):>5} {_fmt(r.get('table_picked_cam')):>3} "
               f"{_fmt(r.get('normal_err_deg'), '.2f'):>5} {_fmt(r.get('normal_err_cam_deg'), '.2f'):>5} "
               f"{_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(r.get('given_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
               f"{_fmt(r['median_ms'], '5.1f'):>5} {_fmt(r.get('gt_table_picked')):>8}  {r['reason'] or ''}", flush=True)

@@ -12,6 +12,15 @@ estimates of the SLAM-to-metre scale are computed from one frame:
   points and two rounds of outlier rejection make it insensitive to the odd wrong match
   that can ruin the two-point formula.
 
+* depth — along each ray: the marker's metric pose (from the homography) puts its plane at a
+  metric depth on every pixel, and the map points seen near the marker (on it, and on the
+  table within half a marker's size around it) have a depth in SLAM units in the same
+  camera; the median ratio is the scale. Its lever is the camera's distance to the marker,
+  not the marker's width: on random rooms 1000, 1004 and 1021 its views scattered 0.02-0.14 %
+  (median absolute deviation) where the similarity's scattered 0.1-2 %, and it needs no
+  texture on the marker itself (a printed page gives ten points on it, forty around it).
+  It is what the scale is taken from once the map has settled (`MarkerScale`).
+
 A view of the marker is kept as marker-plane coordinates paired with map point ids
 (`observe`), not as positions: the map may be too young to calibrate when the marker is in
 view, and by the time local bundle adjustment has settled it the camera may have moved on.
@@ -256,6 +265,59 @@ def fit_marker_scale(q: np.ndarray, P: np.ndarray, rounds: int = 4) -> tuple[flo
     return (1.0 / s if s else None), used
 
 
+# The table around the marker, in marker sizes on each side, whose map points the depth estimate
+# also uses: on the marker's plane, where the homography's plane is still accurate.
+DEPTH_MARGIN = 0.5
+DEPTH_MIN_POINTS = 12
+DEPTH_AGREE = 0.05  # a point's ratio within this of the median counts (boxes on the table do not)
+
+
+@dataclass
+class DepthView:
+    """One frame's depth-along-rays scale (`depth_ray_scale`)."""
+    frame: int
+    scale: float
+    n_points: int
+    size_px: float
+    on_marker_ids: np.ndarray  # map point ids of the agreeing points on the marker itself
+
+
+def depth_ray_scale(H: np.ndarray, T_CM: np.ndarray, track_result, K: np.ndarray, width_px: int,
+                    height_px: int) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """Metres per SLAM unit from one tracked frame in which the marker was seen (homography H,
+    marker pixels → undistorted frame pixels, and its metric pose T_CM).
+
+    Each tracked keypoint near the marker (H⁻¹ puts it within `DEPTH_MARGIN` marker sizes of
+    it) looks along a ray that meets the marker's plane at a metric depth; its map point has a
+    depth in SLAM units in the same camera (T_SC). The ratio of the two is the scale; the
+    median over the points, then again over those within `DEPTH_AGREE` of it (points off the
+    plane drop out). Returns (scale, which keypoints agreed, which of them are on the marker),
+    or None with fewer than `DEPTH_MIN_POINTS` agreeing.
+    """
+    uv = np.asarray(track_result.keypoints, np.float64).reshape(-1, 2)
+    P_S = np.asarray(track_result.points_S, np.float64).reshape(-1, 3)
+    if len(uv) < DEPTH_MIN_POINTS or track_result.T_SC is None:
+        return None
+    back = cv2.perspectiveTransform(uv.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(-1, 2)
+    u, v = back[:, 0] / width_px, back[:, 1] / height_px
+    near = (u > -DEPTH_MARGIN) & (u < 1 + DEPTH_MARGIN) & (v > -DEPTH_MARGIN) & (v < 1 + DEPTH_MARGIN)
+    on = (u > 0.02) & (u < 0.98) & (v > 0.02) & (v < 0.98)
+    T_CS = np.linalg.inv(np.asarray(track_result.T_SC, np.float64))
+    z_slam = P_S @ T_CS[2, :3] + T_CS[2, 3]
+    rays = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T  # z = 1: a ray's parameter is its depth
+    n, t = T_CM[:3, 2], T_CM[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z_metric = float(n @ t) / (rays @ n)
+        ratio = z_metric / z_slam
+    near &= (z_slam > 0) & np.isfinite(ratio) & (ratio > 0)
+    if near.sum() < DEPTH_MIN_POINTS:
+        return None
+    agree = near & (np.abs(ratio / np.median(ratio[near]) - 1.0) < DEPTH_AGREE)
+    if agree.sum() < DEPTH_MIN_POINTS:
+        return None
+    return float(np.median(ratio[agree])), agree, agree & on
+
+
 def _fit_similarity_scale(x: np.ndarray, y: np.ndarray, rounds: int = 4) -> tuple[float | None, int]:
     """s of y ≈ s·R·x + t (Umeyama), refitted without the points whose residual is over three
     robust standard deviations; (s or None, points used)."""
@@ -319,6 +381,9 @@ POSE_PAIRS_SPREAD_M = 0.05
 # marker, so its views measure it against itself.
 REFINE_VIEWS = 20
 REFINE_MIN_CHANGE = 0.005
+# The depth views a calibration takes (every CALIBRATION_EVERY frames, once the map has
+# settled): as many as the similarity's; five suffice once the marker has left the view.
+DEPTH_VIEWS = CALIBRATION_FRAMES
 REFINE_MAX = 3
 REFINE_BETTER = 1.1
 
@@ -331,9 +396,11 @@ class MarkerScale:
     `track(system, i, image, t)` per frame: find the marker (tracked from the last frame,
     else detected now and then); while the map is not initialised, start it from a good
     sighting, in metres (the marker-anchored start); a map started without it is calibrated
-    from marker views (kept as map point ids from initialisation on, measured against the
-    map once it has `min_keyframes` keyframes and either `n_views` views are in or the
-    marker has left the view; the median robust estimate is applied), and refined when
+    once it has `min_keyframes` keyframes from `DEPTH_VIEWS` depth-along-rays views
+    (`depth_ray_scale`, their median), else from marker views (kept as map point ids from
+    initialisation on, measured against the map once it has settled and either `n_views` views
+    are in or the marker has left the view; the median robust estimate is applied), else
+    from the camera's path, and refined when
     clearly better views later agree it is off (`_refine`); and once metric, the plane the
     marker lies on is kept as the table's (`plane`). Every rescale of the map is in
     `rescales`; `track` says when one happened, and `last_factor` by how much.
@@ -350,6 +417,9 @@ class MarkerScale:
         self.finder = MarkerFinder(calibrator.image, calibrator.width_m, intrinsics.K,
                                    getattr(intrinsics, "dist", None), (int(intrinsics.width), int(intrinsics.height)))
         self.views: list[tuple[int, MarkerView]] = []
+        self.depth_views: list[DepthView] = []  # once the map has settled (see depth_ray_scale)
+        self.K = camera_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+        self._last_usable: int | None = None  # the last frame whose sighting a calibration could use
         self.scale: float | None = None
         self.scale_paper: float | None = None
         self.anchored_frame: int | None = None
@@ -429,6 +499,25 @@ class MarkerScale:
             del self.pose_pairs[:-POSE_PAIRS_KEPT]
         if system.n_keyframes < self.min_keyframes:
             return False
+        # The settled map, measured along the rays (the better estimate, see depth_ray_scale): while
+        # the marker gives such views, the similarity's views wait for them.
+        depth_now = None
+        if r.state == "ok" and usable and not s.ambiguous:
+            self._last_usable = i
+            depth_now = self._depth_view(i, s, r)
+            if depth_now is not None and i % CALIBRATION_EVERY == 0:
+                self.depth_views.append(depth_now)
+        if self.depth_views:
+            gone = self._last_usable is None or i - self._last_usable >= CALIBRATION_MARKER_GONE
+            slow = i - self.depth_views[0].frame >= CALIBRATION_PATIENCE
+            if len(self.depth_views) >= DEPTH_VIEWS or (len(self.depth_views) >= CALIBRATION_ENOUGH_VIEWS
+                                                        and (gone or slow)):
+                return self.apply(system)
+            if not gone:
+                return False
+            self.depth_views.clear()  # too few before the marker left: the similarity's views decide
+        elif depth_now is not None:
+            return False
         if self.views and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE
                            or (len(self.views) >= CALIBRATION_ENOUGH_VIEWS
                                and i - self.views[0][0] >= CALIBRATION_PATIENCE)):
@@ -436,6 +525,16 @@ class MarkerScale:
         if not self.views and len(self.pose_pairs) >= POSE_PAIRS_MIN:
             return self._apply_from_poses(i, system)
         return False
+
+    def _depth_view(self, i: int, s, r) -> DepthView | None:
+        cal = self.calibrator
+        got = depth_ray_scale(s.H, s.T_CM, r, self.K, cal.width_px, cal.height_px)
+        if got is None:
+            return None
+        scale, agree, on = got
+        ids = np.asarray(getattr(r, "point_ids", np.zeros(0, np.int64)), np.int64)
+        on_ids = ids[on] if len(ids) == len(on) else np.zeros(0, np.int64)
+        return DepthView(i, scale, int(agree.sum()), float(s.size_px), on_ids)
 
     @property
     def last_factor(self) -> float:
@@ -459,10 +558,14 @@ class MarkerScale:
                   and s.size_px >= self._refine_px)
         if not usable:
             return False
-        est = self.calibrator.view_from_homography(s.H, r).estimate()
-        if est.robust is None or est.n_pairs < CALIBRATION_MIN_POINTS:
-            return False
-        self.refine_views.append((est.robust, s.size_px))
+        depth = None if s.ambiguous else self._depth_view(i, s, r)
+        if depth is not None:
+            self.refine_views.append((depth.scale, s.size_px))
+        else:
+            est = self.calibrator.view_from_homography(s.H, r).estimate()
+            if est.robust is None or est.n_pairs < CALIBRATION_MIN_POINTS:
+                return False
+            self.refine_views.append((est.robust, s.size_px))
         if len(self.refine_views) < REFINE_VIEWS:
             return False
         views = np.asarray([v for v, _ in self.refine_views])
@@ -505,7 +608,11 @@ class MarkerScale:
 
     def apply(self, system) -> bool:
         """Measure the views at hand against the map now and apply their median; False when none
-        gives an estimate any more (their points culled since): those views are not tried again."""
+        gives an estimate any more (their points culled since): those views are not tried again.
+        Depth views (`depth_ray_scale`), where there are any, decide; the similarity's views then
+        give only the paper's two-point estimate, reported beside."""
+        if self.depth_views:
+            return self._apply_depth(system)
         estimates, views_used = [], []
         for i, view in self.views:
             est = view.estimate(system.point_positions)
@@ -528,6 +635,23 @@ class MarkerScale:
         system.anchor_points(np.concatenate([v.point_ids for _, v in views_used]))
         return True
 
+    def _apply_depth(self, system) -> bool:
+        views, self.depth_views = self.depth_views, []
+        papers = [e.paper for _, v in self.views if (e := v.estimate(system.point_positions)).paper is not None]
+        self.views.clear()
+        self.scale = float(np.median([v.scale for v in views]))
+        self.calibrated_px = float(np.median([v.size_px for v in views]))
+        self.scale_paper = float(np.median(papers)) if papers else None
+        spread = 1.4826 * float(np.median(np.abs(np.array([v.scale for v in views]) / self.scale - 1.0)))
+        self.estimates.append({"frame": views[-1].frame, "paper": self.scale_paper, "robust": self.scale,
+                               "from": "depth", "n_views": len(views),
+                               "n_points": int(np.median([v.n_points for v in views])), "sigma": spread,
+                               "size_px": self.calibrated_px})
+        system.apply_scale(self.scale)
+        # As `apply`: the points on the marker are known in metres from now on; local BA holds them.
+        system.anchor_points(np.concatenate([v.on_marker_ids for v in views]))
+        return True
+
     def _update_plane(self, i: int, s, r) -> None:
         """The marker plane in S from this sighting, kept when its view is the best yet."""
         if self.plane is None or self.plane.improved_by(s):
@@ -537,6 +661,9 @@ class MarkerScale:
         """(reason, sentence) while the scale is unknown, else None."""
         if self.scale is not None:
             return None
+        if self.depth_views:
+            return ("calibrating", f"marker found: measuring the scale ({len(self.depth_views)} of {DEPTH_VIEWS} "
+                                   "views)")
         if self.views:
             return ("calibrating", f"marker found: measuring the scale ({len(self.views)} of {self.n_views} views)")
         if self.pose_pairs:

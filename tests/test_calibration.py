@@ -94,3 +94,57 @@ def test_the_camera_path_scale_fit_recovers_a_similarity_despite_outliers():
     C_S[:5] += rng.normal(0.0, 0.3, (5, 3))  # tracking glitches
     s, used = _fit_similarity_scale(C_M, C_S)
     assert s == pytest.approx(3.7, rel=0.01) and 50 <= used <= 56
+
+
+def test_the_depth_along_rays_scale_is_within_half_a_percent_on_rendered_views(tracked):
+    """The estimate the scale is taken from (`depth_ray_scale`), on a marker the finder found,
+    against the rendered depth at the same keypoints: tighter than the similarity's 2 %."""
+    from coplanar.peer.calibration import depth_ray_scale
+    from coplanar.peer.marker import MarkerFinder
+
+    intr = tracked["intrinsics"]
+    cal = MarkerCalibrator(tracked["marker"], tracked["width"])
+    errors = []
+    for fr, r in tracked["frames"]:
+        finder = MarkerFinder(cal.image, cal.width_m, tracked["K"], intr.dist, (intr.width, intr.height))
+        sighting = finder.find(fr.image)
+        assert sighting is not None, f"the marker was not found in frame {fr.index}"
+        got = depth_ray_scale(sighting.H, sighting.T_CM, r, tracked["K"], cal.width_px, cal.height_px)
+        assert got is not None
+        scale, agree, on = got
+        assert agree.sum() >= 12 and on.sum() <= agree.sum()
+        errors.append(scale / true_scale(fr, r, tracked["K"]) - 1)
+    assert np.max(np.abs(errors)) < 0.005, errors
+
+
+def test_the_depth_along_rays_scale_ignores_points_off_the_marker_plane():
+    """A synthetic view: a plane 0.8 m away seen at 50°, its points in a map 2.5x smaller and
+    moved rigidly, a box standing on it beside the marker. The scale is exact; the box's points
+    do not agree."""
+    from types import SimpleNamespace
+
+    from coplanar.peer.calibration import depth_ray_scale
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    rot, _ = cv2.Rodrigues(np.array([np.radians(50.0), 0.0, 0.0]))
+    T_CM = np.eye(4)
+    T_CM[:3, :3], T_CM[:3, 3] = rot, [-0.1, -0.08, 0.8]  # marker 0.2 x 0.15 m, its corner here
+    rng = np.random.default_rng(3)
+    on_plane = np.c_[rng.uniform(-0.08, 0.28, 60), rng.uniform(-0.06, 0.21, 60), np.zeros(60)]  # marker, table by it
+    box = np.c_[rng.uniform(0.21, 0.27, 15), rng.uniform(0.0, 0.15, 15), -rng.uniform(0.05, 0.08, 15)]  # a box
+    X_M = np.vstack([on_plane, box])
+    X_C = X_M @ T_CM[:3, :3].T + T_CM[:3, 3]
+    uv = X_C[:, :2] / X_C[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+    scale = 2.5  # metres per SLAM unit
+    T_SC = np.eye(4)
+    T_SC[:3, :3], _ = cv2.Rodrigues(np.array([0.2, -0.4, 0.1]))
+    T_SC[:3, 3] = [0.3, -1.0, 2.0]
+    P_S = (X_C / scale) @ T_SC[:3, :3].T + T_SC[:3, 3]  # the camera at T_SC, in SLAM units
+    r = SimpleNamespace(keypoints=uv, points_S=P_S, T_SC=T_SC)
+    marker_px = (400, 300)  # 0.2 x 0.15 m at 2000 px per metre
+    H = K @ np.c_[T_CM[:3, :2], T_CM[:3, 3]] @ np.diag([0.2 / 400, 0.15 / 300, 1.0])
+    got = depth_ray_scale(H, T_CM, r, K, *marker_px)
+    assert got is not None
+    s, agree, _ = got
+    assert abs(s / scale - 1) < 1e-9
+    assert agree[:60].all() and not agree[60:].any()
