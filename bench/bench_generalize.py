@@ -66,6 +66,7 @@ REPORT = tuple(range(2200, 2212))
 HIGHER_IS_BETTER = {"calibrated", "table_picked", "table_picked_cam", "hull_iou_median", "given_iou_median",
                     "tracked_median", "tracked_min"}
 TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02,
+           "map_scale_err_median": 0.005, "map_scale_err_max": 0.02,
            "table_picked": 1.0, "table_picked_cam": 1.0,
            "hull_iou_median": 0.8, "given_iou_median": 0.8,
            "normal_err_median_deg": 0.5, "normal_err_cam_median_deg": 0.5,
@@ -115,6 +116,7 @@ def slam_room(path: Path, paced: bool) -> dict:
     plane = table.plane
     stamps, poses, states, ms = [], [], [], []
     scaled_at = None
+    map_scale = []  # (frame, rendered depth over the map's metric depth at its tracked keypoints)
     try:
         for i, fr in enumerate(_paced(src, paced)):
             t0 = time.perf_counter()
@@ -129,6 +131,11 @@ def slam_room(path: Path, paced: bool) -> dict:
                 poses = [None if T is None else _scaled(T, factor) for T in poses]
                 T_SC = None if T_SC is None else _scaled(T_SC, factor)
                 table.rescale(factor)
+                map_scale = [(k, v / factor) for k, v in map_scale]
+            if calibration.scale is not None and r.state == "ok" and i % MAP_SCALE_EVERY == 0:
+                got = _map_scale(path, src.rgb[i][1], r, intr, src.depth_factor)
+                if got is not None:
+                    map_scale.append((i, got))
             if calibration.scale is not None and scaled_at is None:
                 scaled_at = i
             stamps.append(fr.t)
@@ -147,6 +154,10 @@ def slam_room(path: Path, paced: bool) -> dict:
     why = calibration.status()
     if why is not None:
         out["reason"] = why[1]
+    if map_scale:
+        ratios = np.array([v for _, v in map_scale])
+        out["map_scale_err"] = float(abs(np.median(ratios) - 1.0))
+        out["map_scale_frames"] = len(ratios)
     gt_t, gt = read_groundtruth(path / "groundtruth.txt")
     ok = [i for i, T in enumerate(poses) if T is not None]
     if len(ok) < 10:
@@ -191,6 +202,33 @@ def slam_room(path: Path, paced: bool) -> dict:
     out.update(score_table_seen(plane, t, T, gt_t, gt, scene))
     out.update(_given(table, ev_m.S, scene))
     return out
+
+
+# The map's own scale, against the rendered depth: a metric frame's tracked map points, their
+# depth in the camera against the depth the renderer wrote at their keypoints (median ratio), every
+# few frames. Free of the trajectory alignment, whose Sim(3) scale a few centimetres of path
+# (a seated sway's, a marker-first start's thirds) cannot pin down.
+MAP_SCALE_EVERY = 5
+
+
+def _map_scale(path: Path, rgb_name: str, r, intr, depth_factor: float) -> float | None:
+    import cv2
+
+    depth = cv2.imread(str(path / "depth" / Path(rgb_name).name), cv2.IMREAD_UNCHANGED)
+    if depth is None or not len(r.points_S):
+        return None
+    depth = depth.astype(np.float64) / depth_factor
+    T_CS = np.linalg.inv(np.asarray(r.T_SC, float))
+    z = np.asarray(r.points_S, float) @ T_CS[2, :3] + T_CS[2, 3]
+    rays = np.c_[np.asarray(r.keypoints, float), np.ones(len(z))] @ np.linalg.inv(intr.K).T
+    px, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), intr.K, np.asarray(intr.dist, float))
+    px = np.round(px.reshape(-1, 2)).astype(int)
+    h, w = depth.shape
+    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+    z_true = np.zeros(len(z))
+    z_true[inside] = depth[px[inside, 1], px[inside, 0]]
+    good = (z_true > 0) & (z > 0)
+    return float(np.median(z_true[good] / z[good])) if good.sum() >= 20 else None
 
 
 def _given(table: TableEstimator, S: np.ndarray, scene: dict) -> dict:
@@ -337,6 +375,8 @@ def summarize(rows: list[dict]) -> dict:
         "calibrated": len(calibrated) / max(len(eligible), 1),
         "anchored": sum(r["anchored"] for r in rows),
         "scale_err_median": med(scale), "scale_err_max": max(scale) if scale else None,
+        "map_scale_err_median": med(mapped := [r["map_scale_err"] for r in rows if "map_scale_err" in r]),
+        "map_scale_err_max": max(mapped) if mapped else None,
         # The table is looked for once the peer is metric: scored over the rooms where it was.
         "table_picked": sum(bool(r.get("table_picked")) for r in metric_rows) / max(len(metric_rows), 1),
         "table_picked_cam": sum(bool(r.get("table_picked_cam")) for r in metric_rows) / max(len(metric_rows), 1),
@@ -383,16 +423,18 @@ def main() -> int:
     label = "custom" if args.seeds else args.half
     rows = []
     print(f"{'seed':>5} {'trajectory':12} {'marker':7} {'w':>5} {'tracked':>7} {'metric@':>7} {'scale%':>7} "
+          f"{'map%':>5} "
           f"{'table':>5} {'cam':>3} {'n°':>5} {'n°cam':>5} {'IoU':>5} {'given':>5} {'ATE cm':>6} {'ms':>5} "
           f"{'gt-table':>8}  reason")
     for seed in seeds:
         r = run_room(seed, args.frames, args.cache, paced=not args.back_to_back)
+        map_pct = None if r.get("map_scale_err") is None else 100 * r["map_scale_err"]
         rows.append(r)
         metric = ("a" if r["anchored"] else "c") + str(r["metric_from"]) if r["metric_from"] is not None else "—"
         scale_pct = None if r.get("scale_err") is None else 100 * r["scale_err"]
         ate_cm = None if r.get("ate_se3_m") is None else 100 * r["ate_se3_m"]
         print(f"{seed:>5} {r['trajectory']:12} {str(r['marker_kind']):7} {r['marker_width']:5.2f} "
-              f"{_fmt(r['tracked'], '7.1%'):>7} {metric:>7} {_fmt(scale_pct, '.2f'):>7} "
+              f"{_fmt(r['tracked'], '7.1%'):>7} {metric:>7} {_fmt(scale_pct, '.2f'):>7} {_fmt(map_pct, '.2f'):>5} "
               f"{_fmt(r.get('table_picked')):>5} {_fmt(r.get('table_picked_cam')):>3} "
               f"{_fmt(r.get('normal_err_deg'), '.2f'):>5} {_fmt(r.get('normal_err_cam_deg'), '.2f'):>5} "
               f"{_fmt(r.get('hull_iou'), '.2f'):>5} {_fmt(r.get('given_iou'), '.2f'):>5} {_fmt(ate_cm, '.2f'):>6} "
