@@ -370,16 +370,18 @@ POSE_PAIRS_SPREAD_M = 0.05
 # Once calibrated, later views keep measuring the map against the marker: when this many
 # agree that the map is off by more than REFINE_MIN_CHANGE (and by more than three standard
 # errors of their median), the map is rescaled again and the views start over. On random
-# room 1019 the views after calibration scattered ±1 % around the truth, so twenty (taken on
-# consecutive frames, 0.7 s at 30 fps: the better views may not last) locate the scale
-# within about 0.3-0.5 %; a calibration 2.4 % off (seen there once in two runs of
-# the threaded system) is corrected, one within the noise is left alone. Only views clearly
+# room 1019 the similarity's views after calibration scattered ±1 % around the truth, and
+# twenty located the scale within about 0.3-0.5 %; the depth views (`depth_ray_scale`, every
+# CALIBRATION_EVERY frames: each costs an ECC run for the marker's size, `edge_free`) scatter
+# a tenth of that, so ten (1 s at 30 fps: the better views may not last) suffice. A calibration
+# 2.4 % off (seen on 1019 once in two runs of the threaded system) is corrected, one within the
+# noise is left alone. Only views clearly
 # better than the calibration's count (the marker REFINE_BETTER × larger in the frame): on
 # random room 1001, backing off from the marker after calibrating close to it, the views'
 # estimates slid 8 % as the marker shrank from 125 to 80 px, so a worse view would only
 # undo a good calibration. An anchored map is not refined: its anchors sit exactly on the
 # marker, so its views measure it against itself.
-REFINE_VIEWS = 20
+REFINE_VIEWS = 10
 REFINE_MIN_CHANGE = 0.005
 # The depth views a calibration takes (every CALIBRATION_EVERY frames, once the map has
 # settled): as many as the similarity's; five suffice once the marker has left the view.
@@ -420,6 +422,7 @@ class MarkerScale:
         self.depth_views: list[DepthView] = []  # once the map has settled (see depth_ray_scale)
         self.K = camera_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         self._last_usable: int | None = None  # the last frame whose sighting a calibration could use
+        self._depth_possible = True  # the last depth view tried gave an estimate (or none was tried yet)
         self.scale: float | None = None
         self.scale_paper: float | None = None
         self.anchored_frame: int | None = None
@@ -501,12 +504,15 @@ class MarkerScale:
             return False
         # The settled map, measured along the rays (the better estimate, see depth_ray_scale): while
         # the marker gives such views, the similarity's views wait for them.
-        depth_now = None
+        hold = False
         if r.state == "ok" and usable and not s.ambiguous:
             self._last_usable = i
-            depth_now = self._depth_view(i, s, r)
-            if depth_now is not None and i % CALIBRATION_EVERY == 0:
-                self.depth_views.append(depth_now)
+            if i % CALIBRATION_EVERY == 0:
+                view = self._depth_view(i, s, r)
+                self._depth_possible = view is not None
+                if view is not None:
+                    self.depth_views.append(view)
+            hold = self._depth_possible
         if self.depth_views:
             gone = self._last_usable is None or i - self._last_usable >= CALIBRATION_MARKER_GONE
             slow = i - self.depth_views[0].frame >= CALIBRATION_PATIENCE
@@ -516,7 +522,7 @@ class MarkerScale:
             if not gone:
                 return False
             self.depth_views.clear()  # too few before the marker left: the similarity's views decide
-        elif depth_now is not None:
+        elif hold:
             return False
         if self.views and (len(self.views) >= self.n_views or i - self.views[-1][0] >= CALIBRATION_MARKER_GONE
                            or (len(self.views) >= CALIBRATION_ENOUGH_VIEWS
@@ -528,6 +534,7 @@ class MarkerScale:
 
     def _depth_view(self, i: int, s, r) -> DepthView | None:
         cal = self.calibrator
+        s = self.finder.edge_free(s)  # the size free of the edge's blur (a printed page's margin)
         got = depth_ray_scale(s.H, s.T_CM, r, self.K, cal.width_px, cal.height_px)
         if got is None:
             return None
@@ -555,7 +562,7 @@ class MarkerScale:
         views agree it is off (see REFINE_VIEWS)."""
         s = self.sighting
         usable = (s is not None and r.state == "ok" and s.angle_deg <= ANCHOR_MAX_DEG
-                  and s.size_px >= self._refine_px)
+                  and s.size_px >= self._refine_px and i % CALIBRATION_EVERY == 0)
         if not usable:
             return False
         depth = None if s.ambiguous else self._depth_view(i, s, r)

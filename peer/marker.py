@@ -47,6 +47,9 @@ MIN_MATCHES = 10  # RANSAC inliers before the (strict) ECC verification
 MIN_CORRELATION = 0.65  # ECC correlation of an accepted alignment
 MIN_SIZE_PX = 24.0  # smaller than this the marker is not worth aligning
 ECC_ITERATIONS = 30
+ECC_EDGE_BAND_PX = 2  # frame pixels each side of the outline left out when the size is measured again
+ECC_EDGE_ITERATIONS = 10  # from a converged H
+MAX_EDGE_RESIZE = 0.04  # a larger change is not the edge's blur: H is kept
 OUTLINE_MIN_SCORE = 0.25  # correlation of the marker with a quadrilateral before ECC tries it
 OUTLINE_TRIES = 3
 # A homography a real view of the marker can have through this camera (metric_consistency).
@@ -157,6 +160,7 @@ class MarkerFinder:
         self.matcher.add([self.desc])
         self.matcher.train()
         self._same_place2 = (0.02 * self.width_px) ** 2
+        self._last_gray: np.ndarray | None = None  # the frame of `last`, undistorted
         self.last: MarkerSighting | None = None
         self.best: MarkerSighting | None = None  # the largest frontal-enough sighting so far
         self.best_any: MarkerSighting | None = None  # the largest sighting so far, however oblique
@@ -216,6 +220,7 @@ class MarkerFinder:
     def find(self, image: np.ndarray, detect: bool = True) -> MarkerSighting | None:
         """The marker in this frame: tracked from the last sighting, else (with `detect`) detected."""
         gray = self.undistorted_gray(image)
+        self._last_gray = gray
         sighting = None
         if self.last is not None:
             sighting = self._align(gray, self.last.H, tracked=True)
@@ -374,6 +379,61 @@ class MarkerFinder:
         sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
         return bool(sides.min() > 0.08 * sides.max())
 
+    def _level(self, size: float) -> int:
+        """The template for a marker `size` px big: the finest no finer than it appears in the
+        frame and no larger than TEMPLATE_MAX_PX (ECC costs the template's pixels per iteration)."""
+        for lv, tmpl in enumerate(self._templates):
+            if tmpl.size <= TEMPLATE_MAX_PX and math.sqrt(tmpl.size) <= 1.2 * size:
+                return lv
+        return len(self._templates) - 1
+
+    def edge_free(self, sighting: MarkerSighting) -> MarkerSighting:
+        """The last sighting with its size measured again without the marker's outline.
+
+        The frame's pixels at the marker's edge are blurred into what it lies on: a template
+        whose border is plain (a printed page's white margin) is pulled inwards by them, and the
+        marker comes out smaller than it is (random room 1021's text page: 1.1-2 % at 70-100 px
+        against its true corners, its plane as much too far; room 1009's 1-2.5 %). ECC from its
+        H without a band of `ECC_EDGE_BAND_PX` along the outline finds the size free of that
+        blur (1021: 0.4-1.1 %, 1009: 0.05-0.26 % at 77 px and more; a pattern marker's is the
+        same to 0.1 %), but left to itself it also tilts a small near-frontal marker by several
+        degrees (the outline is what holds its perspective), so only the size is taken: H scaled
+        about the marker's centre. It costs an ECC run (~5-15 ms), so a scale measurement asks
+        for it, not every frame. The sighting itself when it is not the last or ECC fails.
+        """
+        gray = self._last_gray
+        if gray is None or sighting is not self.last:
+            return sighting
+        frame_f = gray.astype(np.float32)
+        H = sighting.H
+        level = self._level(sighting.size_px)
+        tmpl = self._templates[level]
+        sx, sy = self._template_scale[level]
+        S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+        outline = np.round(self._corners(H)).astype(np.int32)
+        mask = np.zeros(frame_f.shape, np.uint8)
+        cv2.fillConvexPoly(mask, outline, 255)
+        cv2.polylines(mask, [outline], True, 0, thickness=2 * ECC_EDGE_BAND_PX + 1)
+        warp = (H @ S).astype(np.float32)
+        warp /= warp[2, 2]
+        try:
+            rho, warp = cv2.findTransformECC(tmpl, frame_f, warp, cv2.MOTION_HOMOGRAPHY,
+                                             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+                                              ECC_EDGE_ITERATIONS, 1e-3), mask, 5)
+        except cv2.error:
+            return sighting
+        if rho < MIN_CORRELATION:
+            return sighting
+        H_free = warp.astype(np.float64) @ np.linalg.inv(S)
+        H_free /= H_free[2, 2]
+        k = math.sqrt(abs(polygon_area(self._corners(H_free))) / max(abs(polygon_area(self._corners(H))), 1e-12))
+        if abs(k - 1.0) > MAX_EDGE_RESIZE:
+            return sighting
+        c = cv2.perspectiveTransform(np.array([[[self.width_px / 2, self.height_px / 2]]], np.float64), H)[0, 0]
+        A = np.array([[k, 0.0, (1 - k) * c[0]], [0.0, k, (1 - k) * c[1]], [0.0, 0.0, 1.0]])
+        resized = self._sighting(A @ H, sighting.correlation, sighting.tracked)
+        return resized if resized is not None else sighting
+
     def _align(self, gray: np.ndarray, H0: np.ndarray, tracked: bool) -> MarkerSighting | None:
         """ECC from H0, coarse to fine; the sighting when it converges and correlates well."""
         if not self._plausible(H0, gray.shape):
@@ -381,11 +441,7 @@ class MarkerFinder:
         size = math.sqrt(abs(polygon_area(self._corners(H0))))
         # ECC costs the template's pixel count per iteration: the finest template level no
         # finer than the marker appears in the frame and no larger than TEMPLATE_MAX_PX.
-        level = len(self._templates) - 1
-        for lv, tmpl in enumerate(self._templates):
-            if tmpl.size <= TEMPLATE_MAX_PX and math.sqrt(tmpl.size) <= 1.2 * size:
-                level = lv
-                break
+        level = self._level(size)
         H = H0.astype(np.float64)
         rho = 0.0
         # A coarse pass on a half-size frame first when the marker is big enough for it (a wider

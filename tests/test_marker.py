@@ -149,3 +149,44 @@ def test_reasons_say_what_to_do(room):
     far, _ = view(seq, 140, 30)
     finder.find(far)
     assert finder.best is not None
+
+
+def _page(rng: np.random.Generator) -> np.ndarray:
+    """A printed page: lines of dark 'words' on white, a white margin all round."""
+    page = np.full((448, 640), 245, np.uint8)
+    for y in range(50, 400, 22):
+        x = 60
+        while x < 560:
+            w = int(rng.integers(15, 60))
+            cv2.rectangle(page, (x, y), (min(x + w, 580), y + 9), int(rng.integers(20, 70)), -1)
+            x += w + int(rng.integers(8, 16))
+    return cv2.cvtColor(page, cv2.COLOR_GRAY2BGR)
+
+
+def test_the_marker_size_of_a_page_with_a_white_margin_is_measured_free_of_the_edge_blur():
+    """A page on a darker table, 90 px big, blurred as a camera blurs it: the frame's pixels at
+    the page's edge mix white with the table and pull ECC's outline inwards (here 2 % small);
+    `edge_free` measures the size without that band (the scale estimates take it), closer to the
+    true size (here 1.2 % small: blur this strong reaches past the band)."""
+    rng = np.random.default_rng(5)
+    page = _page(rng)
+    K = np.array([[550.0, 0, 320], [0, 550, 240], [0, 0, 1]])
+    finder = MarkerFinder(page, 0.2, K)
+    h, w = page.shape[:2]
+    src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    dst = np.float32([[280, 200], [385, 206], [380, 283], [276, 278]])  # ~90 px, a little oblique
+    H_true = cv2.getPerspectiveTransform(src, dst).astype(np.float64)
+    frame = np.full((480, 640), 110, np.uint8)
+    frame[:] = cv2.GaussianBlur(rng.integers(80, 140, (480, 640)).astype(np.uint8), (0, 0), 3)
+    warped = cv2.warpPerspective(cv2.cvtColor(page, cv2.COLOR_BGR2GRAY), H_true, (640, 480), flags=cv2.INTER_AREA)
+    inside = cv2.warpPerspective(np.full((h, w), 255, np.uint8), H_true, (640, 480)) > 127
+    frame[inside] = warped[inside]
+    frame = cv2.GaussianBlur(frame, (0, 0), 1.4)
+    true_size = math.sqrt(abs(cv2.contourArea(dst)))
+    s = finder.find(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))
+    assert s is not None
+    free = finder.edge_free(s)
+    err, err_free = s.size_px / true_size - 1, free.size_px / true_size - 1
+    assert err < -0.01 and abs(err_free) < 0.7 * abs(err), (err, err_free)
+    assert abs(free.angle_deg - s.angle_deg) < 1.0  # only the size changes
+    assert finder.edge_free(free) is free  # not the last sighting: left as it is
