@@ -116,7 +116,7 @@ def slam_room(path: Path, paced: bool) -> dict:
     plane = table.plane
     stamps, poses, states, ms = [], [], [], []
     scaled_at = None
-    map_scale = []  # (frame, rendered depth over the map's metric depth at its tracked keypoints)
+    map_depths = []  # (frame, keypoints, the map's metric depth at them): against rendered depth after the run
     try:
         for i, fr in enumerate(_paced(src, paced)):
             t0 = time.perf_counter()
@@ -131,11 +131,11 @@ def slam_room(path: Path, paced: bool) -> dict:
                 poses = [None if T is None else _scaled(T, factor) for T in poses]
                 T_SC = None if T_SC is None else _scaled(T_SC, factor)
                 table.rescale(factor)
-                map_scale = [(k, v / factor) for k, v in map_scale]
-            if calibration.scale is not None and r.state == "ok" and i % MAP_SCALE_EVERY == 0:
-                got = _map_scale(path, src.rgb[i][1], r, intr, src.depth_factor)
-                if got is not None:
-                    map_scale.append((i, got))
+                map_depths = [(k, uv, z * factor) for k, uv, z in map_depths]
+            if calibration.scale is not None and r.state == "ok" and i % MAP_SCALE_EVERY == 0 and len(r.points_S):
+                T_CS = np.linalg.inv(np.asarray(r.T_SC, float))
+                map_depths.append((i, np.asarray(r.keypoints, float),
+                                   np.asarray(r.points_S, float) @ T_CS[2, :3] + T_CS[2, 3]))
             if calibration.scale is not None and scaled_at is None:
                 scaled_at = i
             stamps.append(fr.t)
@@ -154,8 +154,10 @@ def slam_room(path: Path, paced: bool) -> dict:
     why = calibration.status()
     if why is not None:
         out["reason"] = why[1]
-    if map_scale:
-        ratios = np.array([v for _, v in map_scale])
+    # Read after the run: the depth maps' decoding stays out of the paced frame loop.
+    ratios = [v for k, uv, z in map_depths
+              if (v := _map_scale(path, src.rgb[k][1], uv, z, intr, src.depth_factor)) is not None]
+    if ratios:
         out["map_scale_err"] = float(abs(np.median(ratios) - 1.0))
         out["map_scale_frames"] = len(ratios)
     gt_t, gt = read_groundtruth(path / "groundtruth.txt")
@@ -211,16 +213,15 @@ def slam_room(path: Path, paced: bool) -> dict:
 MAP_SCALE_EVERY = 5
 
 
-def _map_scale(path: Path, rgb_name: str, r, intr, depth_factor: float) -> float | None:
+def _map_scale(path: Path, rgb_name: str, uv: np.ndarray, z: np.ndarray, intr, depth_factor: float) -> float | None:
+    """Rendered depth over the map's depth `z` at the undistorted keypoints `uv` (median ratio)."""
     import cv2
 
     depth = cv2.imread(str(path / "depth" / Path(rgb_name).name), cv2.IMREAD_UNCHANGED)
-    if depth is None or not len(r.points_S):
+    if depth is None:
         return None
     depth = depth.astype(np.float64) / depth_factor
-    T_CS = np.linalg.inv(np.asarray(r.T_SC, float))
-    z = np.asarray(r.points_S, float) @ T_CS[2, :3] + T_CS[2, 3]
-    rays = np.c_[np.asarray(r.keypoints, float), np.ones(len(z))] @ np.linalg.inv(intr.K).T
+    rays = np.c_[uv, np.ones(len(z))] @ np.linalg.inv(intr.K).T
     px, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), intr.K, np.asarray(intr.dist, float))
     px = np.round(px.reshape(-1, 2)).astype(int)
     h, w = depth.shape
@@ -264,6 +265,7 @@ def score_table_seen(plane: PlaneEstimator, t: np.ndarray, T_SC: np.ndarray, gt_
     n_C = np.einsum("nji,j->ni", T_SC[:, :3, :3], n_S)  # R_SC^T n_S
     n_C_true = T_WC[:, 2, :3]  # R_WC^T e_z: the table's normal (world up) in each camera
     cos = np.abs(np.sum(n_C * n_C_true, axis=1))
+    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     dist = np.abs(T_SC[:, :3, 3] @ n_S + d_S)
     dist_true = np.abs(T_WC[:, 2, 3] - scene["table"]["height"])
     # Table picked, as each camera sees it: the plane's centre (its hull's) taken from S into the
@@ -279,9 +281,8 @@ def score_table_seen(plane: PlaneEstimator, t: np.ndarray, T_SC: np.ndarray, gt_
     c_W = np.einsum("nij,nj->ni", T_WC[:, :3, :3], c_C) + T_WC[:, :3, 3]
     table = np.asarray(scene["table"]["corners"], float)[:, :2]
     on = [intersect_convex([table, _square(c[:2], 0.01)])[1] > 0 for c in c_W]
-    ok = (np.asarray(on) & (np.abs(c_W[:, 2] - scene["table"]["height"]) < 0.03)
-          & (np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) < 5.0))
-    return {"normal_err_cam_deg": float(np.median(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))),
+    ok = np.asarray(on) & (np.abs(c_W[:, 2] - scene["table"]["height"]) < 0.03) & (angle < 5.0)
+    return {"normal_err_cam_deg": float(np.median(angle)),
             "table_dist_err_cam_m": float(np.median(np.abs(dist - dist_true))),
             "table_picked_cam": bool(ok.mean() > 0.5), "table_picked_cam_frames": float(ok.mean())}
 

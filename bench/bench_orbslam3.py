@@ -380,9 +380,9 @@ def main() -> int:
 
         from coplanar.shared.sim import random_room
         seeds = list(args.random)
-        args.trajectories = sorted({random_room(s, frames=frames).trajectory for s in seeds})
-        jobs = [(s, random_room(s, frames=frames).trajectory, "random",
-                 lambda s=s: render_random(s, frames, args.cache)) for s in seeds]
+        drawn = {s: random_room(s, frames=frames).trajectory for s in seeds}
+        args.trajectories = sorted(set(drawn.values()))
+        jobs = [(s, drawn[s], "random", lambda s=s: render_random(s, frames, args.cache)) for s in seeds]
     else:
         jobs = [(seed, trajectory, ROOMS.get(seed, "room-a"),
                  lambda seed=seed, trajectory=trajectory: render(args.cache, trajectory, seed, frames))

@@ -216,20 +216,23 @@ class MarkerView:
     def n_points(self) -> int:
         return len(self.q)
 
+    def paper(self, positions=None) -> float | None:
+        """The paper's two-point estimate of this view (positions as in `estimate`), or None."""
+        paper_P = self.paper_P
+        if positions is not None and self.paper_ids is not None:
+            pp, pv = positions(self.paper_ids)
+            paper_P = pp if pv.all() else None
+        return self.calibrator.paper_formula(self.paper_px, paper_P) if paper_P is not None else None
+
     def estimate(self, positions=None) -> ScaleEstimate:
         """The scale of this view; `positions(ids) -> (P (n,3), valid (n,))` gives the map's current
         point positions (None: the positions the frame saw)."""
         cal = self.calibrator
         q, P = self.q, self.P
-        paper_P = self.paper_P
         if positions is not None:
             P, valid = positions(self.point_ids)
             q, P = q[valid], P[valid]
-            if self.paper_ids is not None:
-                pp, pv = positions(self.paper_ids)
-                paper_P = pp if pv.all() else None
-        paper = cal.paper_formula(self.paper_px, paper_P) if paper_P is not None else None
-        est = ScaleEstimate(paper, None, len(q), self.n_matches, self.n_inliers)
+        est = ScaleEstimate(self.paper(positions), None, len(q), self.n_matches, self.n_inliers)
         if len(q) < cal.min_points:
             return est
         scale, used = fit_marker_scale(q, P)
@@ -420,7 +423,6 @@ class MarkerScale:
                                    getattr(intrinsics, "dist", None), (int(intrinsics.width), int(intrinsics.height)))
         self.views: list[tuple[int, MarkerView]] = []
         self.depth_views: list[DepthView] = []  # once the map has settled (see depth_ray_scale)
-        self.K = camera_matrix(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         self._last_usable: int | None = None  # the last frame whose sighting a calibration could use
         self._depth_possible = True  # the last depth view tried gave an estimate (or none was tried yet)
         self.scale: float | None = None
@@ -535,7 +537,7 @@ class MarkerScale:
     def _depth_view(self, i: int, s, r) -> DepthView | None:
         cal = self.calibrator
         s = self.finder.edge_free(s)  # the size free of the edge's blur (a printed page's margin)
-        got = depth_ray_scale(s.H, s.T_CM, r, self.K, cal.width_px, cal.height_px)
+        got = depth_ray_scale(s.H, s.T_CM, r, self.finder.K, cal.width_px, cal.height_px)
         if got is None:
             return None
         scale, agree, on = got
@@ -644,7 +646,7 @@ class MarkerScale:
 
     def _apply_depth(self, system) -> bool:
         views, self.depth_views = self.depth_views, []
-        papers = [e.paper for _, v in self.views if (e := v.estimate(system.point_positions)).paper is not None]
+        papers = [p for _, v in self.views if (p := v.paper(system.point_positions)) is not None]
         self.views.clear()
         self.scale = float(np.median([v.scale for v in views]))
         self.calibrated_px = float(np.median([v.size_px for v in views]))

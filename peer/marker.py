@@ -404,28 +404,15 @@ class MarkerFinder:
         gray = self._last_gray
         if gray is None or sighting is not self.last:
             return sighting
-        frame_f = gray.astype(np.float32)
         H = sighting.H
-        level = self._level(sighting.size_px)
-        tmpl = self._templates[level]
-        sx, sy = self._template_scale[level]
-        S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
         outline = np.round(self._corners(H)).astype(np.int32)
-        mask = np.zeros(frame_f.shape, np.uint8)
+        mask = np.zeros(gray.shape, np.uint8)
         cv2.fillConvexPoly(mask, outline, 255)
         cv2.polylines(mask, [outline], True, 0, thickness=2 * ECC_EDGE_BAND_PX + 1)
-        warp = (H @ S).astype(np.float32)
-        warp /= warp[2, 2]
-        try:
-            rho, warp = cv2.findTransformECC(tmpl, frame_f, warp, cv2.MOTION_HOMOGRAPHY,
-                                             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
-                                              ECC_EDGE_ITERATIONS, 1e-3), mask, 5)
-        except cv2.error:
+        aligned = self._ecc(self._level(sighting.size_px), gray.astype(np.float32), H, ECC_EDGE_ITERATIONS, mask)
+        if aligned is None or aligned[0] < MIN_CORRELATION:
             return sighting
-        if rho < MIN_CORRELATION:
-            return sighting
-        H_free = warp.astype(np.float64) @ np.linalg.inv(S)
-        H_free /= H_free[2, 2]
+        H_free = aligned[1]
         k = math.sqrt(abs(polygon_area(self._corners(H_free))) / max(abs(polygon_area(self._corners(H))), 1e-12))
         if abs(k - 1.0) > MAX_EDGE_RESIZE:
             return sighting
@@ -433,6 +420,24 @@ class MarkerFinder:
         A = np.array([[k, 0.0, (1 - k) * c[0]], [0.0, k, (1 - k) * c[1]], [0.0, 0.0, 1.0]])
         resized = self._sighting(A @ H, sighting.correlation, sighting.tracked)
         return resized if resized is not None else sighting
+
+    def _ecc(self, level: int, img: np.ndarray, H: np.ndarray, iterations: int,
+             mask: np.ndarray | None = None) -> tuple[float, np.ndarray] | None:
+        """ECC of template `level` onto `img` from H (marker pixels → img pixels): (correlation,
+        the refined H), or None when it does not converge."""
+        # Template pixel → marker pixel, pixel centres on pixel centres (OpenCV's resize).
+        sx, sy = self._template_scale[level]
+        S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+        warp = (H @ S).astype(np.float32)
+        warp /= warp[2, 2]
+        try:
+            rho, warp = cv2.findTransformECC(self._templates[level], img, warp, cv2.MOTION_HOMOGRAPHY,
+                                             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 1e-3),
+                                             mask, 5)
+        except cv2.error:
+            return None
+        H = warp.astype(np.float64) @ np.linalg.inv(S)
+        return float(rho), H / H[2, 2]
 
     def _align(self, gray: np.ndarray, H0: np.ndarray, tracked: bool) -> MarkerSighting | None:
         """ECC from H0, coarse to fine; the sighting when it converges and correlates well."""
@@ -451,25 +456,16 @@ class MarkerFinder:
         frame_f = gray.astype(np.float32)
         half = None
         for lv, shrink in passes:
-            tmpl = self._templates[lv]
-            # Template pixel → marker pixel, pixel centres on pixel centres (OpenCV's resize).
-            sx, sy = self._template_scale[lv]
-            S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
             img = frame_f
             D = np.eye(3)
             if shrink == 2:
                 half = cv2.pyrDown(frame_f) if half is None else half
                 img = half
                 D = np.diag([0.5, 0.5, 1.0])
-            warp = (D @ H @ S).astype(np.float32)
-            warp /= warp[2, 2]
-            try:
-                rho, warp = cv2.findTransformECC(tmpl, img, warp, cv2.MOTION_HOMOGRAPHY,
-                                                 (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
-                                                  ECC_ITERATIONS, 1e-3), None, 5)
-            except cv2.error:
+            aligned = self._ecc(lv, img, D @ H, ECC_ITERATIONS)
+            if aligned is None:
                 return None
-            H = np.linalg.inv(D) @ warp.astype(np.float64) @ np.linalg.inv(S)
+            rho, H = aligned[0], np.linalg.inv(D) @ aligned[1]
             H /= H[2, 2]
         if rho < MIN_CORRELATION or not self._plausible(H, gray.shape):
             return None
