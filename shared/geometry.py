@@ -286,6 +286,7 @@ def fit_plane(
     confidence: float = 0.999,
     max_iterations: int = 2000,
     rng=None,
+    normal_near=None,
 ) -> PlaneFit:
     """Fit a plane to (N, 3) ``points`` with RANSAC, then refit it by least squares.
 
@@ -294,8 +295,11 @@ def fit_plane(
     The consensus set is then refit by SVD (normal = singular vector of the smallest singular value
     of the centred inliers, through their centroid) and the inliers recomputed, repeated until the
     inlier set stops changing. ``threshold`` is a point-to-plane distance in the points' units.
-    ``rng`` is a ``np.random.Generator``, a seed, or None (seed 0). Raises ValueError when fewer
-    than 3 non-collinear points are given.
+    ``rng`` is a ``np.random.Generator``, a seed, or None (seed 0). ``normal_near`` = (normal,
+    degrees) keeps only hypotheses whose normal is that close to the given one: when the plane's
+    orientation is known (a marker lies on it), a plane crossing the points at a steep angle must
+    not win on their scatter. Raises ValueError when fewer than 3 non-collinear points are given,
+    or when no hypothesis is near ``normal_near``.
     """
     pts = _array(points, (None, 3), "points")
     if not threshold > 0:
@@ -314,6 +318,10 @@ def fit_plane(
         raise ValueError("the points are collinear (or identical) and do not define a plane")
     scale = float(np.max(np.linalg.norm(q, axis=1)))
     gen = _rng(rng)
+    if normal_near is not None:
+        near_n = np.asarray(normal_near[0], dtype=np.float64)
+        near_n = near_n / np.linalg.norm(near_n)
+        near_cos = math.cos(math.radians(float(normal_near[1])))
 
     # Distances are computed for a whole batch of hypotheses at once: (N, B) floats, kept small.
     batch_cap = int(max(4, min(512, 2_000_000 // n)))
@@ -333,6 +341,8 @@ def fit_plane(
         norms = np.linalg.norm(normals, axis=1)
         # Nearly collinear triples give a normal dominated by rounding: discard them.
         ok = norms > 1e-9 * scale * scale
+        if normal_near is not None:
+            ok &= np.abs(normals @ near_n) >= near_cos * np.where(ok, norms, 1.0)
         if not np.any(ok):
             continue
         normals = normals[ok] / norms[ok, None]
@@ -349,6 +359,8 @@ def fit_plane(
             best_n, best_d = normals[k], float(offsets[k])
             needed = _required_iterations(best_count, n, confidence)
     if best_n is None:
+        if normal_near is not None:
+            raise ValueError(f"no plane within {float(normal_near[1]):g} degrees of the given normal")
         raise ValueError("no three of the points span a plane (all samples were degenerate)")
 
     normal, off = best_n, best_d

@@ -683,3 +683,18 @@ def test_an_edge_an_ulp_long_cuts_nothing_away():
     assert area == pytest.approx(0.003136429568444905, rel=1e-9)
     _, without_the_repeat = g.intersect_convex([np.delete(a, 1, axis=0), b])
     assert area == pytest.approx(without_the_repeat, rel=1e-12)
+
+
+def test_fit_plane_near_a_known_normal_ignores_a_steeper_plane_with_more_support():
+    """A thin noisy slab of table points crossed by a wall: unconstrained, RANSAC takes the wall
+    (more points); told the table's normal to within 8°, it takes the table."""
+    rng = np.random.default_rng(4)
+    table = np.c_[rng.uniform(-0.5, 0.5, 150), rng.normal(0, 0.006, 150), rng.uniform(-0.3, 0.3, 150)]
+    wall = np.c_[rng.uniform(-0.5, 0.5, 400), rng.uniform(-0.03, 0.03, 400), np.full(400, 0.35)]
+    pts = np.vstack([table, wall])
+    assert abs(g.fit_plane(pts, threshold=0.015, rng=0).normal[2]) > 0.99  # the wall
+    fit = g.fit_plane(pts, threshold=0.015, rng=0, normal_near=(np.array([0.0, 1.0, 0.0]), 8.0))
+    assert math.degrees(math.acos(min(1.0, abs(float(fit.normal[1]))))) < 2.0
+    assert fit.inliers[:150].mean() > 0.9
+    with pytest.raises(ValueError, match="within 8 degrees"):
+        g.fit_plane(wall, threshold=0.015, normal_near=(np.array([0.0, 1.0, 0.0]), 8.0))

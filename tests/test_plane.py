@@ -215,3 +215,35 @@ def test_a_farther_plane_seen_for_long_does_not_take_the_table_away():
         est.update(_plane_points(rng, T_FLOOR, (-2.0, 2.0), (-3.0, 0.5), 800), CAMERA)
     assert est.relocks == 0
     np.testing.assert_array_equal(est.T_SP, T0)
+
+
+def test_with_a_marker_the_table_is_its_plane_at_the_height_of_the_maps_points():
+    """Grazing-view map points scatter a few degrees from frame to frame and never agree long
+    enough to lock (report room 2204, 48 metric frames). With a marker, its normal is the
+    table's and the map's points give only the height: one frame locks it, tilted as the marker
+    is, at the points' median height, which a map 1.5 % off in scale puts 1.5 cm from where
+    the marker's metric pose says (issue 15)."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(12)
+    n = T_TABLE[:3, 1]
+    prior = SimpleNamespace(normal=n, offset=-float(n @ CENTRE) - 0.015, centre=CENTRE + 0.015 * n)
+    est = PlaneEstimator(PlaneConfig(threshold=0.015, stable_estimates=4))
+    # Points scattered along the camera's rays (the depth error of a grazing view), and a shelf.
+    pts = _plane_points(rng, T_TABLE, (-0.6, 0.6), (-0.4, 0.4), 120, noise=0.0)
+    rays = (pts - CAMERA) / np.linalg.norm(pts - CAMERA, axis=1, keepdims=True)
+    pts = pts + rays * rng.normal(0.0, 0.012, (len(pts), 1))
+    shelf = _plane_points(rng, T_TABLE @ se3(np.eye(3), np.array([0.0, 0.3, -0.5])), (-0.5, 0.5), (-0.2, 0.2), 300)
+    u = est.update(np.vstack([pts, shelf]), CAMERA, prior=prior)
+    assert u.locked and u.frame_changed and "marker's plane" in est.last_event
+    assert np.degrees(np.arccos(min(1.0, abs(float(est.T_SP[:3, 1] @ n))))) < 1e-6
+    assert abs(n @ (est.T_SP[:3, 3] - CENTRE)) < 0.003  # the points' height, not the prior's 1.5 cm
+    # A better view of the marker turns the plane: a refit follows it (normal from the marker).
+    turned = rotation_about(T_TABLE[:3, 0], np.radians(0.5)) @ n
+    est_prior = SimpleNamespace(normal=turned, offset=-float(turned @ CENTRE), centre=CENTRE)
+    changed = 0
+    for _ in range(6):
+        more = _plane_points(rng, T_TABLE, (-0.6, 0.6), (-0.4, 0.4), 120, noise=0.004)
+        changed += est.update(more, CAMERA, prior=est_prior).frame_changed
+    assert changed >= 1 and "refined" in est.last_event
+    assert np.degrees(np.arccos(min(1.0, abs(float(est.T_SP[:3, 1] @ turned))))) < 1e-6
