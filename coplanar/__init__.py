@@ -15,6 +15,15 @@ docs/ARCHITECTURE.md says which may import which.
 
 import os as _os
 
+# In a source tree the subpackages are its folders beside this one (pyproject.toml's package-dir).
+# An editable install maps `coplanar.peer` & co. to the checkout it was made from, whichever
+# tree `coplanar` itself came from: with another checkout first on the path (a bench's baseline
+# revision, a second clone) its own `coplanar/` was imported with the installed checkout's peer/
+# and shared/, silently. Resolving them beside this file first keeps one tree's code together.
+_tree = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+if all(_os.path.isfile(_os.path.join(_tree, *f)) for f in (("pyproject.toml",), ("peer", "__init__.py"))):
+    __path__.append(_tree)
+
 __version__ = "0.2.0"
 
 # numpy's OpenBLAS starts a thread per core, and between calls its idle threads spin: a
