@@ -40,6 +40,7 @@ import numpy as np
 from coplanar.peer.marker import (
     DETECT_EVERY_CALIBRATED,
     DETECT_EVERY_UNCALIBRATED,
+    PRIOR_FOLLOW_FRAMES,
     PRIOR_GOOD_PX,
     MarkerFinder,
     MarkerPlane,
@@ -430,6 +431,7 @@ class MarkerScale:
         self.anchored_frame: int | None = None
         self.estimates: list[dict] = []  # every estimate measured, with the frame of its view
         self.sighting = None  # this frame's MarkerSighting, or None
+        self._last_T_SC: np.ndarray | None = None  # the last tracked pose (predicts the marker, see _find)
         self.pose_pairs: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, T_SC, T_CM) while in view
         self.plane: MarkerPlane | None = None
         self.first_seen: int | None = None
@@ -463,21 +465,34 @@ class MarkerScale:
             applied = self._collect(i, r, system)
         elif self._refinable:
             applied = self._refine(i, r, system)
+        if r.state == "ok" and r.T_SC is not None:
+            self._last_T_SC = np.asarray(r.T_SC, np.float64).copy()
         if applied:
             self.rescales.append((i, self.scale / (scale_before or 1.0)))
+            if self._last_T_SC is not None:
+                self._last_T_SC[:3, 3] *= self.last_factor  # the map's new units
         if not applied and sighting is not None and r.state == "ok" and system.scale is not None:
             self._update_plane(i, sighting, r)
         return r, applied
 
     def _find(self, system, i: int, image: np.ndarray):
         every = DETECT_EVERY_CALIBRATED if self.scale is not None else DETECT_EVERY_UNCALIBRATED
-        needed = self.scale is None or self.plane is None or self.plane.size_px < PRIOR_GOOD_PX
+        # Followed on every frame until the table's plane comes from a large view, or has not
+        # improved for PRIOR_FOLLOW_FRAMES (a small marker never gets large on an orbit).
+        needed = self.scale is None or self.plane is None or (
+            self.plane.size_px < PRIOR_GOOD_PX and i - self.plane.frame < PRIOR_FOLLOW_FRAMES)
         # While the scale can still be refined, a marker seen big enough to refine it is followed
         # on every frame, so its views come on consecutive frames (see REFINE_VIEWS).
         big = self.sighting is not None and self.sighting.size_px >= self._refine_px
         needed = needed or (self._refinable and big)
         if needed or i % every == 0:
-            self.sighting = self.finder.find(image, detect=i % every == 0 or system.tracker.state == "init")
+            # Fresh detections (tens of ms; a hundred when a far marker fails both ways) only on
+            # every `every`-th frame, initialising or not: in between the marker is tracked, and
+            # once the map is metric its place in the map predicts it.
+            predicted = None
+            if self.plane is not None and self.plane.corners is not None and self._last_T_SC is not None:
+                predicted = self.finder.predict(self.plane.corners, self._last_T_SC)
+            self.sighting = self.finder.find(image, detect=self.finder.detect_due(i, every), predicted=predicted)
         else:
             self.sighting = None
             self.finder.last = None

@@ -62,9 +62,17 @@ TEMPLATE_MAX_PX = 40000  # template pixels (e.g. 230 x 173)
 # the last frame a few): while the scale is unknown, and once it is known (for the table).
 DETECT_EVERY_UNCALIBRATED = 3
 DETECT_EVERY_CALIBRATED = 15
+# After this many fresh detections in a row found nothing (a second of looking, every third
+# frame: the marker is far or out of view), look a third as often. A failed detection costs
+# ~100 ms (features and the outline both tried, room-a's walk-in), three frames' time on a
+# 2-core device; the first sighting comes at most 0.3 s later for it.
+DETECT_BACKOFF_MISSES = 10
+DETECT_BACKOFF_FACTOR = 3
 # Once the scale is known and the table's plane came from a view this large, the marker is
 # followed only now and then.
 PRIOR_GOOD_PX = 140.0
+# ... or once it has not come from a larger view for this many frames (2 s at 30 Hz).
+PRIOR_FOLLOW_FRAMES = 60
 
 
 @dataclass
@@ -165,6 +173,7 @@ class MarkerFinder:
         self.best: MarkerSighting | None = None  # the largest frontal-enough sighting so far
         self.best_any: MarkerSighting | None = None  # the largest sighting so far, however oblique
         self.detections = 0
+        self.misses = 0  # fresh detections in a row that found nothing (see detect_due)
         self.tracked_frames = 0
 
     # -- the marker database ---------------------------------------------------------------
@@ -217,17 +226,25 @@ class MarkerFinder:
             self._make_maps((w, h))
         return cv2.remap(gray, *self._undistort_maps, cv2.INTER_LINEAR)
 
-    def find(self, image: np.ndarray, detect: bool = True) -> MarkerSighting | None:
-        """The marker in this frame: tracked from the last sighting, else (with `detect`) detected."""
+    def find(self, image: np.ndarray, detect: bool = True,
+             predicted: np.ndarray | None = None) -> MarkerSighting | None:
+        """The marker in this frame: tracked from the last sighting, else from the `predicted`
+        homography (`predict`), else (with `detect`) detected."""
         gray = self.undistorted_gray(image)
         self._last_gray = gray
         sighting = None
         if self.last is not None:
             sighting = self._align(gray, self.last.H, tracked=True)
-            if sighting is not None:
-                self.tracked_frames += 1
+        if sighting is None and predicted is not None:
+            sighting = self._align(gray, predicted, tracked=True)
+        if sighting is not None:
+            self.tracked_frames += 1
         if sighting is None and detect:
             sighting = self.detect_in(gray)
+            if sighting is None:
+                self.misses += 1
+        if sighting is not None:
+            self.misses = 0
         self.last = sighting
         if sighting is not None:
             if self.best_any is None or sighting.size_px > self.best_any.size_px:
@@ -235,6 +252,27 @@ class MarkerFinder:
             if sighting.frontal_enough and (self.best is None or sighting.size_px > self.best.size_px):
                 self.best = sighting
         return sighting
+
+    def detect_due(self, frame: int, every: int) -> bool:
+        """Whether frame `frame` gets a fresh detection when it is wanted every `every` frames
+        (less often after DETECT_BACKOFF_MISSES misses in a row)."""
+        if self.misses >= DETECT_BACKOFF_MISSES:
+            every *= DETECT_BACKOFF_FACTOR
+        return frame % every == 0
+
+    def predict(self, corners_S: np.ndarray, T_SC: np.ndarray) -> np.ndarray | None:
+        """The homography the marker has in a camera at T_SC, from its corners in S (the
+        `MarkerPlane`'s): once the map is metric and the marker's place in it known, the SLAM
+        pose says where to look, so ECC starts there instead of a fresh detection (tens of ms).
+        None when a corner is behind the camera."""
+        T_CS = np.linalg.inv(np.asarray(T_SC, np.float64))
+        X = np.asarray(corners_S, np.float64) @ T_CS[:3, :3].T + T_CS[:3, 3]
+        if np.any(X[:, 2] <= 1e-6):
+            return None
+        uv = (X @ self.K.T)[:, :2] / X[:, 2:3]
+        w, h = self.width_px, self.height_px
+        src = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
+        return cv2.getPerspectiveTransform(src, uv.astype(np.float32)).astype(np.float64)
 
     def detect_in(self, gray: np.ndarray) -> MarkerSighting | None:
         """A fresh detection in an undistorted grey frame (no tracking): by features, else by
@@ -359,25 +397,38 @@ class MarkerFinder:
         return cv2.perspectiveTransform(c, H).reshape(-1, 2)
 
     def _plausible(self, H: np.ndarray, shape) -> bool:
-        """A homography a flat printed image can have: convex, same orientation, not absurdly sized."""
+        """A homography a flat printed image can have: convex, same orientation, not absurdly sized.
+
+        On four corners in plain floats: an outline detection asks this of ~150 candidate
+        homographies, and numpy's per-call cost on 4×2 arrays (0.26 ms each) came to a quarter
+        of a failed detection."""
         if not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
             return False
-        c = self._corners(H)
+        (a, b, c), (d, e, f), (g, h_, i) = H.tolist()
+        w, h = float(self.width_px), float(self.height_px)
+        xs, ys, dens = [], [], []
+        for x, y in ((0.0, 0.0), (w, 0.0), (w, h), (0.0, h)):
+            den = g * x + h_ * y + i
+            dens.append(den)
+            inv = 1.0 / den if den != 0.0 else 0.0
+            xs.append((a * x + b * y + c) * inv)
+            ys.append((d * x + e * y + f) * inv)
         # Every corner in front of the camera: the projective denominator keeps its sign.
-        w, h = self.width_px, self.height_px
-        den = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], float) @ H[2]
-        if np.any(den <= 0) and np.any(den >= 0):
+        if any(den <= 0 for den in dens) and any(den >= 0 for den in dens):
             return False
-        e = np.roll(c, -1, axis=0) - c
-        f = np.roll(e, -1, axis=0)
-        cross = e[:, 0] * f[:, 1] - e[:, 1] * f[:, 0]
+        ex = [xs[(k + 1) % 4] - xs[k] for k in range(4)]
+        ey = [ys[(k + 1) % 4] - ys[k] for k in range(4)]
+        cross = [ex[k] * ey[(k + 1) % 4] - ey[k] * ex[(k + 1) % 4] for k in range(4)]
         if not (all(x > 0 for x in cross) or all(x < 0 for x in cross)):
             return False
-        area = abs(polygon_area(c))
+        # Shoelace about the first corner (as shared.geometry.polygon_area).
+        px = [x - xs[0] for x in xs]
+        py = [y - ys[0] for y in ys]
+        area = abs(0.5 * (sum(px[k] * py[k + 1] for k in range(3)) - sum(px[k + 1] * py[k] for k in range(3))))
         if area < MIN_SIZE_PX**2 or area > 4.0 * shape[0] * shape[1]:
             return False
-        sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
-        return bool(sides.min() > 0.08 * sides.max())
+        sides = [math.hypot(ex[k], ey[k]) for k in range(4)]
+        return min(sides) > 0.08 * max(sides)
 
     def _level(self, size: float) -> int:
         """The template for a marker `size` px big: the finest no finer than it appears in the

@@ -103,6 +103,45 @@ def test_tracking_keeps_the_marker_after_a_fresh_detection_fails(room):
     assert fresh.find(view(seq, 55.0, 50.0)[0]) is None
 
 
+def test_a_metric_pose_predicts_the_marker_where_a_fresh_detection_fails(room):
+    """Once the map is metric and the marker's corners are known in it, a frame's pose (here 1 cm
+    and half a degree off, as a SLAM pose may be) says where the marker is: ECC from there finds
+    it at 55 px, where a fresh detection does not, and no detection runs."""
+    from coplanar.shared.geometry import rotation_about
+
+    seq, finder = room
+    image, T = view(seq, 55.0, 50.0)
+    off = T.copy()
+    off[:3, :3] = rotation_about(np.array([0.3, 1.0, 0.2]), math.radians(0.5)) @ T[:3, :3]
+    off[:3, 3] += np.array([0.01, -0.005, 0.004])
+    H = finder.predict(seq.scene.marker_corners, off)
+    finder.last = None
+    detections = finder.detections
+    s = finder.find(image, detect=False, predicted=H)
+    assert s is not None and s.tracked and finder.detections == detections
+    assert np.abs(s.corners - true_corners(seq, T)).max() < 2.0
+    # A pose that puts the marker behind the camera predicts nothing.
+    behind = T.copy()
+    behind[:3, :3] = T[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+    assert finder.predict(seq.scene.marker_corners, behind) is None
+
+
+def test_fresh_detections_back_off_while_they_find_nothing_and_resume_when_seen(room):
+    """Every third frame while the marker is out of view, a third as often after ten misses in a
+    row (a failed detection costs ~100 ms), and back to every third once it is seen again."""
+    from coplanar.peer.marker import DETECT_BACKOFF_FACTOR, DETECT_BACKOFF_MISSES
+
+    seq, _ = room
+    finder = MarkerFinder(seq.scene.marker, seq.spec.marker_width, seq.camera.K)
+    blank = np.full((480, 640, 3), 128, np.uint8)
+    tried = [i for i in range(90) if finder.detect_due(i, 3) and finder.find(blank) is None]
+    assert tried[:DETECT_BACKOFF_MISSES] == list(range(0, 3 * DETECT_BACKOFF_MISSES, 3))
+    later = tried[DETECT_BACKOFF_MISSES:]
+    assert later and all(b - a == 3 * DETECT_BACKOFF_FACTOR for a, b in zip(later, later[1:], strict=False))
+    image, _ = view(seq, 150.0, 30.0)
+    assert finder.find(image) is not None and finder.misses == 0 and finder.detect_due(3, 3)
+
+
 @pytest.fixture(scope="module")
 def close_up(tmp_path_factory):
     """A randomized look-at-the-marker-first room (a seed of the suite's tuning half)."""
