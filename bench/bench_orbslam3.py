@@ -333,7 +333,8 @@ def main() -> int:
                     default=["orbit", "handheld", "walk-in"])
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")),
                     help="bench_slam's render cache (default /tmp/coplanar-sim or $COPLANAR_SIM_CACHE)")
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "orbslam3.json")
+    ap.add_argument("--out", type=Path, help="JSON results (default bench/results/orbslam3.json; with "
+                    "--generalize orbslam3_generalize.json, with --quick orbslam3_quick.json)")
     ap.add_argument("--back-to-back", action="store_true", help="feed frames as fast as they are tracked")
     ap.add_argument("--no-anchor", action="store_true", help="ours without the marker-anchored start")
     ap.add_argument("--orb-features", type=int, default=ORB_FEATURES, help="ORB-SLAM3's nFeatures (default 1000)")
@@ -342,6 +343,10 @@ def main() -> int:
                     help="randomized rooms (shared.sim.random_room) instead of bench_slam's")
     ap.add_argument("--generalize", action="store_true", help="bench_generalize's report half (--random its seeds)")
     args = ap.parse_args()
+    if args.out is None:
+        # Each mode its own file: a --generalize run had overwritten the 9-sequence results.
+        name = "orbslam3_generalize" if args.generalize else "orbslam3_quick" if args.quick else "orbslam3"
+        args.out = ROOT / "bench" / "results" / f"{name}.json"
     if args.orbslam3_child:
         job = json.loads(args.orbslam3_child.read_text())
         Path(args.out).write_text(json.dumps(child(job)))
