@@ -373,7 +373,7 @@ class LocalMapping:
         q, kp = q[keep], kp[keep]
         if len(q) == 0:
             return []
-        d = hamming_pairs(m.desc[pids[idx][q]], kf.desc[kp])
+        d = hamming_pairs(np.take(m.desc, pids[idx][q], axis=0), np.take(kf.desc, kp, axis=0))
         order = np.lexsort((d, q))
         q, kp, d = q[order], kp[order], d[order]
         firsts = np.r_[True, q[1:] != q[:-1]]

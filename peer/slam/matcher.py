@@ -16,11 +16,17 @@ HISTO_LENGTH = 30
 
 
 def hamming_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamming distance between row i of `a` and row i of `b` (uint8 (P,32) each)."""
+    """Hamming distance between row i of `a` and row i of `b` (uint8 (P,32) each).
+
+    Callers gather the rows with np.take(…, axis=0): for uint8 (N,32) rows it is ~7x faster
+    than fancy indexing, and these gathers are hundreds of thousands of rows in local mapping.
+    """
     if len(a) == 0:
         return np.zeros(0, np.int32)
     x = np.ascontiguousarray(a).view(np.uint64) ^ np.ascontiguousarray(b).view(np.uint64)
-    return np.bitwise_count(x).sum(axis=1, dtype=np.int32)
+    c = np.bitwise_count(x)
+    # Four column adds, not .sum(axis=1): a reduction over a 4-wide axis costs 7x as much.
+    return c[:, 0].astype(np.int32) + c[:, 1] + c[:, 2] + c[:, 3]
 
 
 def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -94,7 +100,7 @@ def search_by_projection(
     q, kp = q[keep], kp[keep]
     if len(q) == 0:
         return q, kp, np.zeros(0, np.int32)
-    d = hamming_pairs(mp_desc[q], frame_desc[kp])
+    d = hamming_pairs(np.take(mp_desc, q, axis=0), np.take(frame_desc, kp, axis=0))
     order = np.lexsort((d, q))
     q, kp, d = q[order], kp[order], d[order]
     first = np.r_[True, q[1:] != q[:-1]]

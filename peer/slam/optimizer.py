@@ -142,6 +142,11 @@ def optimize_pose(
     return T, inlier
 
 
+def _rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """a[idx] for an integer index: np.take copies the rows 4-7x faster than fancy indexing."""
+    return np.take(a, idx, axis=0)
+
+
 def _mv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Batched matrix-vector product (N,i,j)·(N,j) → (N,i)."""
     return (A @ v[:, :, None])[:, :, 0]
@@ -252,7 +257,7 @@ def bundle_adjust(
         pose_diag = (6 * np.arange(nf))[:, None] + np.arange(6)[None, :]
 
     def evaluate(R, t, X):
-        Xc = _mv(R[obs_kf], X[obs_pt]) + t[obs_kf]
+        Xc = _mv(_rows(R, obs_kf), _rows(X, obs_pt)) + _rows(t, obs_kf)
         e = project(K, Xc) - obs_uv
         chi2 = obs_inv_sigma2 * np.einsum("ij,ij->i", e, e)
         return Xc, e, chi2
@@ -276,7 +281,7 @@ def bundle_adjust(
         P[:, 0, 2] = -fx * x * iz2
         P[:, 1, 1] = fy * iz
         P[:, 1, 2] = -fy * y * iz2
-        Jl = P @ R[obs_kf]
+        Jl = P @ _rows(R, obs_kf)
         JlT = np.transpose(Jl, (0, 2, 1)) * w[:, None, None]
         Hll = _scatter(obs_pt, JlT @ Jl, n_pt)
         gl = _scatter(obs_pt, (JlT @ e[:, :, None])[:, :, 0], n_pt)
@@ -286,36 +291,37 @@ def bundle_adjust(
         if nf:
             Jp = np.empty((len(fo), 2, 6))
             S3 = np.zeros((len(fo), 3, 3))
-            xc = Xc[fo]
+            xc = _rows(Xc, fo)
+            Pf = _rows(P, fo)
             S3[:, 0, 1], S3[:, 0, 2] = xc[:, 2], -xc[:, 1]
             S3[:, 1, 0], S3[:, 1, 2] = -xc[:, 2], xc[:, 0]
             S3[:, 2, 0], S3[:, 2, 1] = xc[:, 1], -xc[:, 0]
-            Jp[:, :, :3] = P[fo] @ S3  # dXc/dω = −[Xc]× = S3
-            Jp[:, :, 3:] = P[fo]
+            Jp[:, :, :3] = Pf @ S3  # dXc/dω = −[Xc]× = S3
+            Jp[:, :, 3:] = Pf
             wf = w[fo]
             JpT = np.transpose(Jp, (0, 2, 1)) * wf[:, None, None]
             Hpp = _scatter(of[fo], JpT @ Jp, nf)
-            gp = _scatter(of[fo], (JpT @ e[fo][:, :, None])[:, :, 0], nf)
-            Hpl = JpT @ Jl[fo]
+            gp = _scatter(of[fo], (JpT @ _rows(e, fo)[:, :, None])[:, :, 0], nf)
+            Hpl = JpT @ _rows(Jl, fo)
             HplT = np.transpose(Hpl, (0, 2, 1))
         while True:
             Hll_d = Hll + lam * (Hll * eye3) + 1e-9 * eye3
             Hll_inv = _inv3(Hll_d)
             if nf:
                 Hpp_d = Hpp + lam * (Hpp * eye6) + 1e-9 * eye6
-                Y = Hpl @ Hll_inv[pt_fo]
+                Y = Hpl @ _rows(Hll_inv, pt_fo)
                 Sm = np.zeros((6 * nf, 6 * nf))
                 if len(groups):
-                    upper = np.add.reduceat(Y[pa] @ HplT[pb], groups, axis=0)
+                    upper = np.add.reduceat(_rows(Y, pa) @ _rows(HplT, pb), groups, axis=0)
                     Sm[rows6, cols6] = -upper
                     Sm[cols6.transpose(0, 2, 1), rows6.transpose(0, 2, 1)] = -upper.transpose(0, 2, 1)
                 Sm[pose_diag[:, :, None], pose_diag[:, None, :]] += Hpp_d - _scatter(pose_fo, Y @ HplT, nf)
-                b = -gp + _scatter(pose_fo, _mv(Y, gl[pt_fo]), nf)
+                b = -gp + _scatter(pose_fo, _mv(Y, _rows(gl, pt_fo)), nf)
                 try:
                     dp = np.linalg.solve(Sm, b.ravel()).reshape(nf, 6)
                 except np.linalg.LinAlgError:
                     dp = np.zeros((nf, 6))
-                rhs = -gl - _scatter(pt_fo, _mv(HplT, dp[pose_fo]), n_pt)
+                rhs = -gl - _scatter(pt_fo, _mv(HplT, _rows(dp, pose_fo)), n_pt)
             else:
                 dp = np.zeros((0, 6))
                 rhs = -gl
