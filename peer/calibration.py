@@ -40,8 +40,6 @@ import numpy as np
 from coplanar.peer.marker import (
     DETECT_EVERY_CALIBRATED,
     DETECT_EVERY_UNCALIBRATED,
-    PRIOR_FOLLOW_FRAMES,
-    PRIOR_GOOD_PX,
     MarkerFinder,
     MarkerPlane,
 )
@@ -477,10 +475,7 @@ class MarkerScale:
 
     def _find(self, system, i: int, image: np.ndarray):
         every = DETECT_EVERY_CALIBRATED if self.scale is not None else DETECT_EVERY_UNCALIBRATED
-        # Followed on every frame until the table's plane comes from a large view, or has not
-        # improved for PRIOR_FOLLOW_FRAMES (a small marker never gets large on an orbit).
-        needed = self.scale is None or self.plane is None or (
-            self.plane.size_px < PRIOR_GOOD_PX and i - self.plane.frame < PRIOR_FOLLOW_FRAMES)
+        needed = self.scale is None or self.plane is None or self.plane.worth_following(i)
         # While the scale can still be refined, a marker seen big enough to refine it is followed
         # on every frame, so its views come on consecutive frames (see REFINE_VIEWS).
         big = self.sighting is not None and self.sighting.size_px >= self._refine_px
@@ -490,8 +485,8 @@ class MarkerScale:
             # every `every`-th frame, initialising or not: in between the marker is tracked, and
             # once the map is metric its place in the map predicts it.
             predicted = None
-            if self.plane is not None and self.plane.corners is not None and self._last_T_SC is not None:
-                predicted = self.finder.predict(self.plane.corners, self._last_T_SC)
+            if self.plane is not None and self._last_T_SC is not None:
+                predicted = self.plane.homography_in(self.finder, self._last_T_SC)
             self.sighting = self.finder.find(image, detect=self.finder.detect_due(i, every), predicted=predicted)
         else:
             self.sighting = None

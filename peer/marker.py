@@ -105,6 +105,16 @@ class MarkerPlane:
         """A larger view of the marker than the one this plane came from."""
         return sighting.size_px >= self.size_px
 
+    def worth_following(self, frame: int) -> bool:
+        """Whether the marker is still followed on every frame for a better view of this plane:
+        until it came from a large view, or has not improved for PRIOR_FOLLOW_FRAMES (a small
+        marker never gets large on an orbit)."""
+        return self.size_px < PRIOR_GOOD_PX and frame - self.frame < PRIOR_FOLLOW_FRAMES
+
+    def homography_in(self, finder, T_SC: np.ndarray) -> np.ndarray | None:
+        """Where the marker should be in a frame whose (metric) pose is T_SC (`MarkerFinder.predict`)."""
+        return None if self.corners is None else finder.predict(self.corners, T_SC)
+
 
 @dataclass
 class MarkerSighting:

@@ -23,13 +23,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from coplanar.peer.marker import (
-    DETECT_EVERY_CALIBRATED,
-    DETECT_EVERY_UNCALIBRATED,
-    PRIOR_FOLLOW_FRAMES,
-    PRIOR_GOOD_PX,
-    MarkerPlane,
-)
+from coplanar.peer.marker import DETECT_EVERY_CALIBRATED, DETECT_EVERY_UNCALIBRATED, MarkerPlane
 from coplanar.peer.plane import PlaneConfig
 from coplanar.shared.datasets import Intrinsics, read_groundtruth
 from coplanar.shared.errors import UserError
@@ -171,10 +165,10 @@ class GroundTruthTracker:
         T_SC = self.T_SC_all[i]
         self._frames += 1
         prior = self.plane_prior
-        if self.finder is not None and (prior is None or self._frames % DETECT_EVERY_CALIBRATED == 0 or (
-                prior.size_px < PRIOR_GOOD_PX and self._frames - prior.frame < PRIOR_FOLLOW_FRAMES)):
+        if self.finder is not None and (prior is None or self._frames % DETECT_EVERY_CALIBRATED == 0
+                                        or prior.worth_following(self._frames)):
             # The poses are metric: once the marker's place is known, this frame's pose predicts it.
-            predicted = None if prior is None or prior.corners is None else self.finder.predict(prior.corners, T_SC)
+            predicted = None if prior is None else prior.homography_in(self.finder, T_SC)
             s = self.finder.find(frame.image, detect=self.finder.detect_due(self._frames, DETECT_EVERY_UNCALIBRATED),
                                  predicted=predicted)
             if s is not None and (self.plane_prior is None or self.plane_prior.improved_by(s)):
