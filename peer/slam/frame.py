@@ -76,11 +76,14 @@ class OrbExtractor:
         cell = cy * self.cols + cx
         # Round-robin over cells: rank each keypoint within its cell by response, then keep
         # the best ranks first, so sparse cells keep their few features and dense cells give way.
-        order = np.lexsort((-resp, cell))
+        # The responses are FAST scores (ORB_FAST_SCORE above), whole numbers below 256, so a
+        # stable sort of one combined key orders as lexsort((-resp, cell)) would, ties in place.
+        weaker = 1023 - resp.astype(np.int64)
+        order = np.argsort(cell * 1024 + weaker, kind="stable")
         cs = cell[order]
         starts = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
         rank = np.arange(len(cs)) - np.repeat(starts, np.diff(np.r_[starts, len(cs)]))
-        sel = order[np.lexsort((-resp[order], rank))][:n_target]
+        sel = order[np.argsort(rank * 1024 + weaker[order], kind="stable")][:n_target]
         return np.sort(sel)
 
 

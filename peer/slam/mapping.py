@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .map import KeyFrame, Map
-from .matcher import TH_LOW, hamming_pairs, rotation_consistent
+from .matcher import TH_LOW, by_group_then_distance, hamming_pairs, rotation_consistent
 from .optimizer import CHI2_MONO, bundle_adjust
 
 
@@ -270,7 +270,7 @@ class LocalMapping:
         if len(arr) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         arr = arr[arr[:, 2] <= TH_LOW]
-        order = np.lexsort((arr[:, 2], arr[:, 1]))
+        order = by_group_then_distance(arr[:, 1], arr[:, 2])
         arr = arr[order]
         first = np.r_[True, arr[1:, 1] != arr[:-1, 1]] if len(arr) else np.zeros(0, bool)
         arr = arr[first]
@@ -374,7 +374,7 @@ class LocalMapping:
         if len(q) == 0:
             return []
         d = hamming_pairs(np.take(m.desc, pids[idx][q], axis=0), np.take(kf.desc, kp, axis=0))
-        order = np.lexsort((d, q))
+        order = by_group_then_distance(q, d)
         q, kp, d = q[order], kp[order], d[order]
         firsts = np.r_[True, q[1:] != q[:-1]]
         q, kp, d = q[firsts], kp[firsts], d[firsts]

@@ -305,9 +305,13 @@ class Tracker:
             kfs = self.local_keyframes(F)
             if not kfs:
                 return False
-            pids = np.unique(np.concatenate([kf.mp[kf.mp >= 0] for kf in kfs]))
-            pids = pids[~m.bad[pids]]
-            pids = pids[~np.isin(pids, F.mp[F.mp >= 0])]
+            # The local map's points, ascending, as a mask over point ids (np.unique and
+            # np.isin sort what a mask only marks); a keypoint without a point (-1) marks the
+            # spare last slot.
+            local = np.zeros(m.n + 1, bool)
+            local[np.concatenate([kf.mp for kf in kfs])] = True
+            local[F.mp] = False
+            pids = np.flatnonzero(local[: m.n] & ~m.bad[: m.n])
             X = m.pos[pids].copy()
             D = m.desc[pids].copy()
             normal = m.normal[pids].copy()
