@@ -6,8 +6,11 @@ import pytest
 from coplanar.peer.slam.initializer import Initializer
 from coplanar.peer.slam.matcher import (
     KeypointIndex,
+    by_group_then_distance,
+    first_of_runs,
     hamming_matrix,
     hamming_pairs,
+    knn_ratio,
     rotation_consistent,
     search_by_projection,
 )
@@ -183,3 +186,32 @@ def test_guided_search_with_candidates_but_no_good_descriptor_returns_nothing():
     q, kp, d = search_by_projection(KeypointIndex(kps), frame_desc, np.zeros(2, np.int64), np.zeros(2, bool), uv,
                                     np.full(2, 5.0), None, frame_desc.copy())
     assert sorted(zip(q.tolist(), kp.tolist(), strict=True)) == [(0, 0), (1, 1)] and np.all(d == 0)
+
+
+def test_brute_force_matching_with_no_descriptor_under_the_threshold_returns_nothing():
+    """The two-view start and the reference-keyframe step match by brute force; a view that
+    shares nothing with the last one (every nearest descriptor over the threshold) gives no
+    match, not an IndexError from an empty array's first-of-runs mask."""
+    rng = np.random.default_rng(5)
+    a = rng.integers(0, 256, (50, 32), dtype=np.uint8)
+    b = np.bitwise_not(a[:40])  # 256 bits from their twins, ~128 from the rest: over 50
+    i1, i2 = knn_ratio(a, b, ratio=0.9, th=50)
+    assert len(i1) == len(i2) == 0
+    # The same frame against itself: every descriptor matches its twin.
+    i1, i2 = knn_ratio(a, a.copy(), ratio=0.9, th=50)
+    assert np.array_equal(i1, np.arange(50)) and np.array_equal(i2, np.arange(50))
+
+
+def test_sort_and_run_helpers_give_lexsort_and_np_r_results():
+    """The matchers' one-key sort orders as lexsort((distance, group)) does, ties in place,
+    and first_of_runs marks what np.r_[True, a[1:] != a[:-1]] marks."""
+    rng = np.random.default_rng(6)
+    for n in (0, 1, 2, 50, 3000):
+        group = np.sort(rng.integers(0, max(n // 4, 1), n)) if n % 2 else rng.integers(0, 900, n)
+        dist = rng.integers(0, 257, n).astype(np.int32)
+        assert np.array_equal(by_group_then_distance(group, dist), np.lexsort((dist, group)))
+        as_float = by_group_then_distance(group.astype(np.float64), dist.astype(np.float64))
+        assert np.array_equal(as_float, np.lexsort((dist, group)))
+        s = np.sort(group)
+        expected = np.r_[True, s[1:] != s[:-1]] if n else np.zeros(0, bool)
+        assert np.array_equal(first_of_runs(s), expected)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .map import KeyFrame, Map
-from .matcher import TH_LOW, by_group_then_distance, hamming_pairs, rotation_consistent
+from .matcher import TH_LOW, by_group_then_distance, first_of_runs, hamming_pairs, rotation_consistent
 from .optimizer import CHI2_MONO, bundle_adjust
 
 
@@ -272,7 +272,7 @@ class LocalMapping:
         arr = arr[arr[:, 2] <= TH_LOW]
         order = by_group_then_distance(arr[:, 1], arr[:, 2])
         arr = arr[order]
-        first = np.r_[True, arr[1:, 1] != arr[:-1, 1]] if len(arr) else np.zeros(0, bool)
+        first = first_of_runs(arr[:, 1])
         arr = arr[first]
         a = i1[rows[arr[:, 0].astype(np.int64)]]
         b = i2[arr[:, 1].astype(np.int64)]
@@ -376,7 +376,7 @@ class LocalMapping:
         d = hamming_pairs(np.take(m.desc, pids[idx][q], axis=0), np.take(kf.desc, kp, axis=0))
         order = by_group_then_distance(q, d)
         q, kp, d = q[order], kp[order], d[order]
-        firsts = np.r_[True, q[1:] != q[:-1]]
+        firsts = first_of_runs(q)
         q, kp, d = q[firsts], kp[firsts], d[firsts]
         good = d <= TH_LOW
         survivors = []

@@ -37,6 +37,17 @@ def by_group_then_distance(group: np.ndarray, distance: np.ndarray) -> np.ndarra
     return np.argsort(key, kind="stable")
 
 
+def first_of_runs(a: np.ndarray) -> np.ndarray:
+    """True at the first element of each run of equal values in `a` (sorted by it): what
+    np.r_[True, a[1:] != a[:-1]] gives for a non-empty `a` at a fraction of np.r_'s cost,
+    and an empty mask for an empty one."""
+    out = np.empty(len(a), bool)
+    if len(a):
+        out[0] = True
+        np.not_equal(a[1:], a[:-1], out=out[1:])
+    return out
+
+
 def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """All distances (n, m); for the small sets of a map point's observations."""
     x = np.ascontiguousarray(a).view(np.uint64)[:, None, :] ^ np.ascontiguousarray(b).view(np.uint64)[None]
@@ -111,7 +122,7 @@ def search_by_projection(
     d = hamming_pairs(np.take(mp_desc, q, axis=0), np.take(frame_desc, kp, axis=0))
     order = by_group_then_distance(q, d)
     q, kp, d = q[order], kp[order], d[order]
-    first = np.r_[True, q[1:] != q[:-1]]
+    first = first_of_runs(q)
     best_pos = np.flatnonzero(first)
     # Second-best distance per query (a large value where the query has a single candidate).
     second = np.full(len(best_pos), 256, np.int32)
@@ -125,7 +136,7 @@ def search_by_projection(
     # One map point per keypoint: the closest descriptor wins.
     order = by_group_then_distance(kb, db)
     qb, kb, db = qb[order], kb[order], db[order]
-    first = np.r_[True, kb[1:] != kb[:-1]]
+    first = first_of_runs(kb)
     return qb[first], kb[first], db[first]
 
 
@@ -142,6 +153,6 @@ def knn_ratio(desc1: np.ndarray, desc2: np.ndarray, ratio: float, th: int) -> tu
     arr = arr[ok]
     order = by_group_then_distance(arr[:, 1], arr[:, 2])
     arr = arr[order]
-    first = np.r_[True, arr[1:, 1] != arr[:-1, 1]]
+    first = first_of_runs(arr[:, 1])
     arr = arr[first]
     return arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64)

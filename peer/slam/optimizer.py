@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.linalg.lapack import dgesv
 
 CHI2_MONO = 5.991
 HUBER_DELTA = float(np.sqrt(CHI2_MONO))
@@ -119,11 +120,13 @@ def optimize_pose(
             Jw = J * w2[:, None]
             H = Jw.T @ J
             g = Jw.T @ np.concatenate([eu, ev])
-            H[np.diag_indices(6)] += 1e-9
-            try:
-                dx = -np.linalg.solve(H, g)
-            except np.linalg.LinAlgError:
+            H.flat[::7] += 1e-9  # the diagonal
+            # LAPACK's dgesv directly: np.linalg.solve's checks cost 4x the solve of a 6x6
+            # (the same routine, the same result).
+            _lu, _piv, dx, info = dgesv(H, g)
+            if info != 0:  # singular
                 break
+            dx = -dx
             dR = cv2.Rodrigues(dx[:3])[0]
             R = dR @ R
             t = dR @ t + dx[3:]
