@@ -126,7 +126,9 @@ def search_by_projection(
     best_pos = np.flatnonzero(first)
     # Second-best distance per query (a large value where the query has a single candidate).
     second = np.full(len(best_pos), 256, np.int32)
-    has2 = np.r_[(best_pos[1:] - best_pos[:-1]) > 1, (len(q) - best_pos[-1]) > 1]
+    has2 = np.empty(len(best_pos), bool)
+    np.greater(np.diff(best_pos), 1, out=has2[:-1])
+    has2[-1] = len(q) - best_pos[-1] > 1
     second[has2] = d[best_pos[has2] + 1]
     qb, kb, db = q[best_pos], kp[best_pos], d[best_pos]
     ok = (db <= th) & (db < ratio * second)
