@@ -103,6 +103,36 @@ def test_black_frames_are_lost_then_relocalised_into_the_same_map(run):
     assert ev.ate.rmse < 0.01
 
 
+def test_hostile_frames_never_crash_the_tracker(orbit):
+    """Sensor noise (a covered lens in the dark), a flat grey frame, a magnified crop (a sudden
+    zoom) and an upside-down view, at the two-view start and while tracking: each is a state,
+    never an exception, and the real frames are tracked again after them. Noise right after the
+    first frame raised IndexError in the brute-force matching (no descriptor under its
+    threshold), and a peer's tracker with it."""
+    src = open_source(orbit)
+    frames = list(src)
+    first = frames[0].image
+    h, w = first.shape[:2]
+    # Seed 3: no descriptor of it within 50 bits of the first frame's (the nearest is 60).
+    noise = np.random.default_rng(3).integers(0, 256, first.shape, dtype=np.uint8)
+    flat = np.full_like(first, 128)
+
+    def zoomed(i):
+        return cv2.resize(frames[i].image[: h // 8, : w // 8], (w, h))
+
+    hostile = {1: noise, 2: flat, 3: zoomed(3), 4: frames[4].image[::-1].copy(),
+               75: noise, 76: zoomed(76), 77: flat, 78: frames[78].image[::-1].copy(), 79: noise}
+    system = System(src.intrinsics, Settings(threaded_mapping=False))
+    try:
+        states = [system.track(hostile.get(i, fr.image), fr.t).state for i, fr in enumerate(frames)]
+    finally:
+        system.close()
+    assert states[:5] == ["init"] * 5
+    assert "ok" in states[5:60]
+    assert "ok" not in states[75:80], states[75:80]  # no pose from a picture of nothing in the map
+    assert states[-20:] == ["ok"] * 20, states[70:]
+
+
 def test_apply_scale_rescales_map_and_later_poses(orbit):
     src = open_source(orbit)
     frames = list(src)[:61]
