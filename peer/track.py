@@ -7,6 +7,7 @@ and a JSON summary beside it; `--viz` writes a video with the tracked keypoints 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import resource
@@ -211,9 +212,21 @@ def run(args: argparse.Namespace) -> int:
         if not writer.isOpened():
             raise UserError(f"cannot write video {args.viz}; use an .mp4 path in a writable folder")
 
+    broken: list[UserError] = []  # a file the source could not read, mid-way
+
     def frames():
-        for i, fr in enumerate(source.frames(stop)):
+        it = iter(source.frames(stop))
+        for i in itertools.count():
             if args.frames is not None and i >= args.frames:
+                return
+            try:
+                fr = next(it)
+            except StopIteration:
+                return
+            except UserError as exc:
+                # A broken frame file ends the source; the frames before it are tracked and
+                # written, then the error is said, so a long run is not lost to one bad file.
+                broken.append(exc)
                 return
             h, w = fr.image.shape[:2]
             if (w, h) != (intrinsics.width, intrinsics.height):
@@ -231,12 +244,18 @@ def run(args: argparse.Namespace) -> int:
         source.close()
         if writer is not None:
             writer.release()
+    if broken and not result.timestamps:
+        raise broken[0]  # the first frame: nothing tracked, nothing to write
     ts, Ts = result.metric_poses()
     write_tum(out, ts, Ts)
     summary = result.summary()
     summary.update({"dataset": str(dataset), "camera": str(camera), "trajectory": str(out),
-                    "marker": None if calibrator is None else str(args.marker or dataset / "marker.png")})
+                    "marker": None if calibrator is None else str(args.marker or dataset / "marker.png"),
+                    "ended_by": str(broken[0]) if broken else None})
     out.with_suffix(".json").write_text(json.dumps(summary, indent=1))
+    if broken:
+        raise UserError(f"{broken[0]} (the {summary['frames']} frames before it were tracked: {len(ts)} poses "
+                        f"written to {out})")
     s = summary
     if s["anchored_frame"] is not None:
         paper = f"{s['scale_paper']:.4f}" if s["scale_paper"] else "none"

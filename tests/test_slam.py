@@ -352,6 +352,37 @@ def test_track_says_why_it_ended_uncalibrated(orbit, tmp_path, capsys):
     assert "scale not calibrated: waiting for the marker" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("damage", ["broken", "missing"])
+def test_a_broken_frame_mid_way_is_said_after_the_frames_before_it_are_written(orbit, tmp_path, damage):
+    """One unreadable PNG in a long run: the frames before it are tracked and written (trajectory
+    and summary, which says what ended the run), then the one sentence, with what was kept."""
+    ds = small_copy(orbit, tmp_path / "ds", n=60)
+    name = (ds / "rgb.txt").read_text().splitlines()[3 + 40].split()[1]  # frame 40, after the header
+    if damage == "broken":
+        (ds / name).write_bytes(b"\x89PNG truncated")
+    else:
+        (ds / name).unlink()
+    out = tmp_path / "traj.txt"
+    with pytest.raises(UserError) as err:
+        track_cmd.run(parse([str(ds), "--out", str(out), "--inline-mapping"]))
+    t, _T = read_groundtruth(out)
+    summary = json.loads(out.with_suffix(".json").read_text())
+    assert summary["frames"] == 40 and len(t) == round(summary["tracked_fraction"] * 40) > 0
+    assert summary["ended_by"] == f"image {ds / name} is missing or not a readable image; re-export or remove it"
+    assert str(err.value) == f"{summary['ended_by']} (the 40 frames before it were tracked: {len(t)} poses " \
+                             f"written to {out})"
+
+
+def test_a_broken_first_frame_is_its_sentence_and_writes_nothing(orbit, tmp_path):
+    ds = small_copy(orbit, tmp_path / "ds")
+    name = (ds / "rgb.txt").read_text().splitlines()[3].split()[1]
+    (ds / name).write_bytes(b"not a png")
+    out = tmp_path / "traj.txt"
+    with pytest.raises(UserError, match="is missing or not a readable image; re-export or remove it$"):
+        track_cmd.run(parse([str(ds), "--out", str(out)]))
+    assert not out.exists()
+
+
 def test_missing_camera_file_is_a_user_error(orbit, tmp_path):
     with pytest.raises(UserError, match="camera"):
         track_cmd.run(parse([str(orbit), "--camera", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "t.txt")]))
