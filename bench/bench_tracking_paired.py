@@ -1,0 +1,162 @@
+"""The tracking thread's CPU a frame, this checkout's `peer/slam` against an older revision's,
+paired frame by frame in one process (issue 17: a faster frame, same results).
+
+Run to run, this 2-core box moves a frame's time by ±20 % (other tenants, the CPU's clock), far
+more than most changes to the tracker's code. So both versions run here in one process on the
+same frames: REV's `peer/slam` (extracted with `git archive` into a temporary folder and loaded
+as a package of its own) and this checkout's, each frame tracked by both in alternating order,
+mapping inline (deterministic) with its time left out, so each frame gives a ratio of two
+timings taken a few milliseconds apart. Both see no marker (the two-view start), so the
+tracking thread alone is compared. Per frame the two poses and states are compared too: a
+change meant to be the same to the bit shows as "identical"; otherwise the first frame where
+they part is given.
+
+    .venv/bin/python bench/bench_tracking_paired.py --baseline f41f0fb
+    .venv/bin/python bench/bench_tracking_paired.py --baseline HEAD~3 --seeds 2201 --frames 120
+
+The rooms are `bench_generalize`'s (`shared.sim.random_room`), rendered into its cache; the
+default seeds are of its tuning half. Prints a table and writes JSON
+(bench/results/tracking_paired.json by default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import io
+import json
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import coplanar.peer.slam as current_slam  # noqa: E402
+from coplanar.shared.datasets import open_source  # noqa: E402
+
+DEFAULT_SEEDS = (1003, 1009)  # a walk-up and an orbit of the tuning half
+
+
+def extract_baseline(rev: str, into: Path) -> Path:
+    """REV's peer/slam, as files under `into`; one sentence if git cannot give it."""
+    res = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "peer/slam"], capture_output=True)
+    if res.returncode != 0:
+        msg = res.stderr.decode(errors="replace").strip().splitlines()[-1:] or ["git archive failed"]
+        raise SystemExit(f"bench_tracking_paired: cannot read peer/slam at {rev!r} ({msg[0]}); "
+                         f"give a commit of this repository")
+    with tarfile.open(fileobj=io.BytesIO(res.stdout)) as tar:
+        tar.extractall(into, filter="data")
+    return into / "peer" / "slam"
+
+
+def load_package(folder: Path, name: str):
+    spec = importlib.util.spec_from_file_location(name, folder / "__init__.py",
+                                                  submodule_search_locations=[str(folder)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+class Timed:
+    """A System of one package whose track() reports the tracking thread's CPU, mapping excluded."""
+
+    def __init__(self, package, intrinsics):
+        mapping = sys.modules[package.__name__ + ".mapping"]
+        self.in_mapping = 0.0
+        insert = mapping.LocalMapping.insert
+        timed = self
+
+        def timed_insert(self_, *a):
+            c = time.thread_time()
+            try:
+                insert(self_, *a)
+            finally:
+                timed.in_mapping += time.thread_time() - c
+
+        mapping.LocalMapping.insert = timed_insert
+        self.system = package.System(intrinsics, package.Settings(threaded_mapping=False))
+
+    def track(self, image, t):
+        before, c = self.in_mapping, time.thread_time()
+        r = self.system.track(image, t)
+        return r, (time.thread_time() - c) - (self.in_mapping - before)
+
+
+def run_room(baseline, path: Path, frames: int) -> dict:
+    src = open_source(path, with_depth=False)
+    pairs = [Timed(baseline, src.intrinsics), Timed(current_slam, src.intrinsics)]
+    cpu = [[], []]
+    tracked = [0, 0]
+    diverged = None
+    try:
+        for i, fr in zip(range(frames), src, strict=False):
+            got = [None, None]
+            for j in ((0, 1) if i % 2 == 0 else (1, 0)):  # alternate who goes first (caches)
+                got[j], c = pairs[j].track(fr.image, fr.t)
+                cpu[j].append(c * 1000.0)
+            a, b = got
+            tracked[0] += a.state == "ok"
+            tracked[1] += b.state == "ok"
+            same = a.state == b.state and ((a.T_SC is None and b.T_SC is None) or
+                                           (a.T_SC is not None and b.T_SC is not None and
+                                            np.array_equal(a.T_SC, b.T_SC)))
+            if not same and diverged is None:
+                diverged = i
+            if i % 50 == 0:
+                print(f"  {path.name}: frame {i}", file=sys.stderr)
+    finally:
+        for p in pairs:
+            p.system.close()
+        src.close()
+    base, new = np.array(cpu[0]), np.array(cpu[1])
+    ratio = new / np.maximum(base, 1e-6)
+    return {"room": path.name, "frames": len(base), "baseline_cpu_ms_median": float(np.median(base)),
+            "cpu_ms_median": float(np.median(new)), "ratio_median": float(np.median(ratio)),
+            "ratio_q25": float(np.percentile(ratio, 25)), "ratio_q75": float(np.percentile(ratio, 75)),
+            "tracked": tracked[1], "baseline_tracked": tracked[0],
+            "identical": diverged is None, "first_divergence": diverged}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--baseline", required=True, metavar="REV", help="the revision to compare against")
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(DEFAULT_SEEDS), help="random rooms")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "tracking_paired.json")
+    args = ap.parse_args()
+    from bench_generalize import render
+
+    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.baseline], capture_output=True,
+                         text=True).stdout.strip() or args.baseline
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="coplanar-baseline-") as tmp:
+        baseline = load_package(extract_baseline(args.baseline, Path(tmp)), "baseline_slam")
+        for seed in args.seeds:
+            rows.append(run_room(baseline, render(seed, args.frames, args.cache), args.frames))
+    print(f"\nTracking thread CPU a frame, this checkout against {rev}, paired in one process "
+          f"(mapping inline, its time excluded; no marker)")
+    print(f"{'room':22s} {'frames':>6s} {'tracked':>9s} {'before ms':>9s} {'now ms':>7s} {'now/before':>10s} "
+          f"{'IQR':>13s}  same poses")
+    for r in rows:
+        same = "identical" if r["identical"] else f"part at frame {r['first_divergence']}"
+        print(f"{r['room']:22s} {r['frames']:6d} {r['baseline_tracked']:4d}/{r['tracked']:<4d} "
+              f"{r['baseline_cpu_ms_median']:9.2f} {r['cpu_ms_median']:7.2f} "
+              f"{r['ratio_median']:10.3f} {r['ratio_q25']:6.3f}-{r['ratio_q75']:.3f}  {same}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"baseline": rev, "load_average": os.getloadavg(), "rooms": rows}, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
