@@ -62,12 +62,13 @@ def rotation_consistent(angle1: np.ndarray, angle2: np.ndarray) -> np.ndarray:
     bins = np.minimum((rot * HISTO_LENGTH / 360.0).astype(np.int64), HISTO_LENGTH - 1)
     counts = np.bincount(bins, minlength=HISTO_LENGTH)
     order = np.argsort(-counts)
-    keep = [order[0]]
+    keep = np.zeros(HISTO_LENGTH, bool)
+    keep[order[0]] = True
     # ORB-SLAM2 keeps the second and third bins only when they hold at least a tenth of the first.
     for b in order[1:3]:
         if counts[b] > 0.1 * counts[order[0]]:
-            keep.append(b)
-    return np.isin(bins, keep)
+            keep[b] = True
+    return keep[bins]
 
 
 class KeypointIndex:
