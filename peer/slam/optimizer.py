@@ -121,8 +121,9 @@ def optimize_pose(
             H = Jw.T @ J
             g = Jw.T @ np.concatenate([eu, ev])
             H.flat[::7] += 1e-9  # the diagonal
-            # LAPACK's dgesv directly: np.linalg.solve's checks cost 4x the solve of a 6x6
-            # (the same routine, the same result).
+            # LAPACK's dgesv directly: np.linalg.solve's checks cost 4x the solve of a 6x6. It is
+            # the routine np.linalg.solve calls, though from scipy's OpenBLAS rather than numpy's
+            # (the same results on 5000 random systems here).
             _lu, _piv, dx, info = dgesv(H, g)
             if info != 0:  # singular
                 break
