@@ -346,8 +346,12 @@ class Tracker:
             return False
         n_kfs = len(self.map.keyframes)
         max_frames = int(round(self.fps))
-        if F.id - self.last_reloc_frame < max_frames and n_kfs > max_frames:
-            return False
+        # ORB-SLAM2 takes no keyframe for a second after a relocalisation (its pose is the least
+        # sure), once the map has a second's worth of them. Unless the map is about to be lost
+        # (`urgent` below): a camera that loses the picture every second (a hand over the lens,
+        # a flickering source) would otherwise never add a keyframe again, and be lost for good
+        # as soon as it left the part of the room already mapped.
+        after_reloc = F.id - self.last_reloc_frame < max_frames and n_kfs > max_frames
         if n_kfs == 1:
             return self._need_second_keyframe(F)
         with self.map.lock:
@@ -364,6 +368,8 @@ class Tracker:
         c2 = (self.n_inliers < 0.9 * n_ref or (half and self.n_inliers < 0.95 * n_ref)) and self.n_inliers > 15
         # Too few points tracked: a keyframe is needed now even if mapping is busy.
         urgent = self.n_inliers < 0.5 * n_ref and self.n_inliers > 15
+        if after_reloc:
+            return urgent and self.mapper.queue_size() < 2
         return ((c1a or c1b) and c2 and idle) or (urgent and self.mapper.queue_size() < 2)
 
     def _need_second_keyframe(self, F: Frame) -> bool:
