@@ -70,20 +70,20 @@ class Timed:
     """A System of one package whose track() reports the tracking thread's CPU, mapping excluded."""
 
     def __init__(self, package, intrinsics):
-        mapping = sys.modules[package.__name__ + ".mapping"]
         self.in_mapping = 0.0
-        insert = mapping.LocalMapping.insert
-        timed = self
+        self.system = package.System(intrinsics, package.Settings(threaded_mapping=False))
+        # Mapping runs inside the tracker's call to mapper.insert (inline): time it on this
+        # system's own mapper, so nothing of the package's classes is patched.
+        insert = self.system.mapper.insert
 
-        def timed_insert(self_, *a):
+        def timed_insert(*a):
             c = time.thread_time()
             try:
-                insert(self_, *a)
+                insert(*a)
             finally:
-                timed.in_mapping += time.thread_time() - c
+                self.in_mapping += time.thread_time() - c
 
-        mapping.LocalMapping.insert = timed_insert
-        self.system = package.System(intrinsics, package.Settings(threaded_mapping=False))
+        self.system.mapper.insert = timed_insert
 
     def track(self, image, t):
         before, c = self.in_mapping, time.thread_time()

@@ -7,7 +7,6 @@ and a JSON summary beside it; `--viz` writes a video with the tracked keypoints 
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import math
 import resource
@@ -214,19 +213,17 @@ def run(args: argparse.Namespace) -> int:
 
     broken: list[UserError] = []  # a file the source could not read, mid-way
 
+    def readable(source_frames):
+        """The source's frames up to one it cannot read: the frames before it are tracked and
+        written, then the error is said, so a long run is not lost to one bad file."""
+        try:
+            yield from source_frames
+        except UserError as exc:
+            broken.append(exc)
+
     def frames():
-        it = iter(source.frames(stop))
-        for i in itertools.count():
+        for i, fr in enumerate(readable(source.frames(stop))):
             if args.frames is not None and i >= args.frames:
-                return
-            try:
-                fr = next(it)
-            except StopIteration:
-                return
-            except UserError as exc:
-                # A broken frame file ends the source; the frames before it are tracked and
-                # written, then the error is said, so a long run is not lost to one bad file.
-                broken.append(exc)
                 return
             h, w = fr.image.shape[:2]
             if (w, h) != (intrinsics.width, intrinsics.height):

@@ -13,6 +13,8 @@ from operator import attrgetter
 import cv2
 import numpy as np
 
+from .matcher import by_group_then_distance, first_of_runs
+
 # Read off OpenCV's KeyPoint objects by C getters: half the time of a list comprehension each.
 _OCTAVE, _ANGLE, _RESPONSE = attrgetter("octave"), attrgetter("angle"), attrgetter("response")
 
@@ -81,14 +83,14 @@ class OrbExtractor:
         cell = cy * self.cols + cx
         # Round-robin over cells: rank each keypoint within its cell by response, then keep
         # the best ranks first, so sparse cells keep their few features and dense cells give way.
-        # The responses are FAST scores (ORB_FAST_SCORE above), whole numbers below 256, so a
-        # stable sort of one combined key orders as lexsort((-resp, cell)) would, ties in place.
-        weaker = 1023 - resp.astype(np.int64)
-        order = np.argsort(cell * 1024 + weaker, kind="stable")
+        # The responses are FAST scores (ORB_FAST_SCORE above), whole numbers 0-255, so
+        # 255 - resp sorts as -resp does, within the combined-key sort's range.
+        weaker = 255 - resp
+        order = by_group_then_distance(cell, weaker)
         cs = cell[order]
-        starts = np.r_[0, np.flatnonzero(np.diff(cs)) + 1]
+        starts = np.flatnonzero(first_of_runs(cs))
         rank = np.arange(len(cs)) - np.repeat(starts, np.diff(np.r_[starts, len(cs)]))
-        sel = order[np.argsort(rank * 1024 + weaker[order], kind="stable")][:n_target]
+        sel = order[by_group_then_distance(rank, weaker[order])][:n_target]
         return np.sort(sel)
 
 

@@ -13,7 +13,7 @@ from collections import Counter
 
 import numpy as np
 
-from .matcher import KeypointIndex, hamming_pairs
+from .matcher import KeypointIndex, by_group_then_distance, hamming_pairs
 
 
 class KeyFrame:
@@ -293,7 +293,7 @@ class Map:
         # distance (the same order as lexsort((d, a)), in a third of its time).
         median = np.sort(a * 512 + d)[row_start + (k - 1) // 2] & 511
         # Stable, so ties go to the earlier observation, as lexsort((median, rows)) gave.
-        best = np.argsort(rows * 512 + median, kind="stable")
+        best = by_group_then_distance(rows, median)
         first = best[starts[counts > 0]]
         has = np.flatnonzero(counts > 0)
         # Fewer than three observations: no median to speak of, the newest descriptor.

@@ -10,6 +10,8 @@ import cv2
 import numpy as np
 from scipy.linalg.lapack import dgesv
 
+from .matcher import first_of_runs
+
 CHI2_MONO = 5.991
 HUBER_DELTA = float(np.sqrt(CHI2_MONO))
 
@@ -195,7 +197,7 @@ def _same_point_pairs(pt: np.ndarray, pose: np.ndarray, nf: int):
     """
     order = np.argsort(pt, kind="stable")
     ps = pt[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(ps)) + 1]
+    starts = np.flatnonzero(first_of_runs(ps))
     counts = np.diff(np.r_[starts, len(ps)])
     # For a point with k observations: k² ordered pairs (i, j) over its run in `order`.
     rep = np.repeat(counts, counts)
@@ -208,7 +210,7 @@ def _same_point_pairs(pt: np.ndarray, pose: np.ndarray, nf: int):
     block = pose[a] * nf + pose[b]
     by_block = np.argsort(block, kind="stable")
     a, b, block = a[by_block], b[by_block], block[by_block]
-    g = np.r_[0, np.flatnonzero(np.diff(block)) + 1] if len(block) else np.zeros(0, np.int64)
+    g = np.flatnonzero(first_of_runs(block))
     return a, b, g, block[g]
 
 

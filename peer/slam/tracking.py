@@ -368,9 +368,7 @@ class Tracker:
         c2 = (self.n_inliers < 0.9 * n_ref or (half and self.n_inliers < 0.95 * n_ref)) and self.n_inliers > 15
         # Too few points tracked: a keyframe is needed now even if mapping is busy.
         urgent = self.n_inliers < 0.5 * n_ref and self.n_inliers > 15
-        if after_reloc:
-            return urgent and self.mapper.queue_size() < 2
-        return ((c1a or c1b) and c2 and idle) or (urgent and self.mapper.queue_size() < 2)
+        return (not after_reloc and (c1a or c1b) and c2 and idle) or (urgent and self.mapper.queue_size() < 2)
 
     def _need_second_keyframe(self, F: Frame) -> bool:
         """An anchored map has one keyframe, whose points are seen once: a second keyframe, to
