@@ -1,4 +1,4 @@
-"""The tracking thread's CPU a frame, this checkout's `peer/slam` against an older revision's,
+"""A frame's CPU and wall time in tracking, this checkout's `peer/slam` against an older revision's,
 paired frame by frame in one process (issue 17: a faster frame, same results).
 
 Run to run, this 2-core box moves a frame's time by ±20 % (other tenants, the CPU's clock), far
@@ -67,42 +67,49 @@ def load_package(folder: Path, name: str):
 
 
 class Timed:
-    """A System of one package whose track() reports the tracking thread's CPU, mapping excluded."""
+    """A System of one package whose track() reports the frame's CPU (the tracking thread's, and
+    the feature extractor's worker thread's where there is one) and its wall time, mapping excluded."""
 
     def __init__(self, package, intrinsics):
         self.in_mapping = 0.0
+        self.in_mapping_wall = 0.0
         self.system = package.System(intrinsics, package.Settings(threaded_mapping=False))
         # Mapping runs inside the tracker's call to mapper.insert (inline): time it on this
         # system's own mapper, so nothing of the package's classes is patched.
         insert = self.system.mapper.insert
 
         def timed_insert(*a):
-            c = time.thread_time()
+            c, w = time.thread_time(), time.perf_counter()
             try:
                 insert(*a)
             finally:
                 self.in_mapping += time.thread_time() - c
+                self.in_mapping_wall += time.perf_counter() - w
 
         self.system.mapper.insert = timed_insert
 
     def track(self, image, t):
-        before, c = self.in_mapping, time.thread_time()
+        before, before_wall = self.in_mapping, self.in_mapping_wall
+        c, w = time.thread_time(), time.perf_counter()
         r = self.system.track(image, t)
-        return r, (time.thread_time() - c) - (self.in_mapping - before)
+        wall = (time.perf_counter() - w) - (self.in_mapping_wall - before_wall)
+        cpu = (time.thread_time() - c) - (self.in_mapping - before)
+        return r, cpu + getattr(self.system.extractor, "worker_cpu_s", 0.0), wall
 
 
 def run_room(baseline, path: Path, frames: int) -> dict:
     src = open_source(path, with_depth=False)
     pairs = [Timed(baseline, src.intrinsics), Timed(current_slam, src.intrinsics)]
-    cpu = [[], []]
+    cpu, wall = [[], []], [[], []]
     tracked = [0, 0]
     diverged = None
     try:
         for i, fr in zip(range(frames), src, strict=False):
             got = [None, None]
             for j in ((0, 1) if i % 2 == 0 else (1, 0)):  # alternate who goes first (caches)
-                got[j], c = pairs[j].track(fr.image, fr.t)
+                got[j], c, w = pairs[j].track(fr.image, fr.t)
                 cpu[j].append(c * 1000.0)
+                wall[j].append(w * 1000.0)
             a, b = got
             tracked[0] += a.state == "ok"
             tracked[1] += b.state == "ok"
@@ -119,9 +126,14 @@ def run_room(baseline, path: Path, frames: int) -> dict:
         src.close()
     base, new = np.array(cpu[0]), np.array(cpu[1])
     ratio = new / np.maximum(base, 1e-6)
+    base_w, new_w = np.array(wall[0]), np.array(wall[1])
+    ratio_w = new_w / np.maximum(base_w, 1e-6)
     return {"room": path.name, "frames": len(base), "baseline_cpu_ms_median": float(np.median(base)),
             "cpu_ms_median": float(np.median(new)), "ratio_median": float(np.median(ratio)),
             "ratio_q25": float(np.percentile(ratio, 25)), "ratio_q75": float(np.percentile(ratio, 75)),
+            "baseline_wall_ms_median": float(np.median(base_w)), "wall_ms_median": float(np.median(new_w)),
+            "wall_ratio_median": float(np.median(ratio_w)), "wall_ratio_q25": float(np.percentile(ratio_w, 25)),
+            "wall_ratio_q75": float(np.percentile(ratio_w, 75)),
             "tracked": tracked[1], "baseline_tracked": tracked[0],
             "identical": diverged is None, "first_divergence": diverged}
 
@@ -143,15 +155,17 @@ def main() -> int:
         baseline = load_package(extract_baseline(args.baseline, Path(tmp)), "baseline_slam")
         for seed in args.seeds:
             rows.append(run_room(baseline, render(seed, args.frames, args.cache), args.frames))
-    print(f"\nTracking thread CPU a frame, this checkout against {rev}, paired in one process "
-          f"(mapping inline, its time excluded; no marker)")
-    print(f"{'room':22s} {'frames':>6s} {'tracked':>9s} {'before ms':>9s} {'now ms':>7s} {'now/before':>10s} "
-          f"{'IQR':>13s}  same poses")
+    print(f"\nA frame's CPU (all its threads) and wall time, this checkout against {rev}, paired in one "
+          f"process (mapping inline, its time excluded; no marker)")
+    print(f"{'room':22s} {'frames':>6s} {'tracked':>9s} {'CPU before':>10s} {'now':>6s} {'now/before':>10s} "
+          f"{'IQR':>13s} {'wall before':>11s} {'now':>6s} {'now/before':>10s} {'IQR':>13s}  same poses")
     for r in rows:
         same = "identical" if r["identical"] else f"part at frame {r['first_divergence']}"
         print(f"{r['room']:22s} {r['frames']:6d} {r['baseline_tracked']:4d}/{r['tracked']:<4d} "
-              f"{r['baseline_cpu_ms_median']:9.2f} {r['cpu_ms_median']:7.2f} "
-              f"{r['ratio_median']:10.3f} {r['ratio_q25']:6.3f}-{r['ratio_q75']:.3f}  {same}")
+              f"{r['baseline_cpu_ms_median']:10.2f} {r['cpu_ms_median']:6.2f} "
+              f"{r['ratio_median']:10.3f} {r['ratio_q25']:6.3f}-{r['ratio_q75']:.3f} "
+              f"{r['baseline_wall_ms_median']:11.2f} {r['wall_ms_median']:6.2f} "
+              f"{r['wall_ratio_median']:10.3f} {r['wall_ratio_q25']:6.3f}-{r['wall_ratio_q75']:.3f}  {same}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"baseline": rev, "load_average": os.getloadavg(), "rooms": rows}, indent=1))
     print(f"wrote {args.out}")

@@ -7,6 +7,9 @@ gives the same even spread at a fraction of the Python cost.
 
 from __future__ import annotations
 
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from operator import attrgetter
 
@@ -16,7 +19,7 @@ import numpy as np
 from .matcher import by_group_then_distance, first_of_runs
 
 # Read off OpenCV's KeyPoint objects by C getters: half the time of a list comprehension each.
-_OCTAVE, _ANGLE, _RESPONSE = attrgetter("octave"), attrgetter("angle"), attrgetter("response")
+_ANGLE, _RESPONSE = attrgetter("angle"), attrgetter("response")
 
 
 @dataclass
@@ -30,45 +33,95 @@ class ExtractorSettings:
 
 
 class OrbExtractor:
-    """ORB detection on a pyramid with grid bucketing of the responses."""
+    """ORB detection on a pyramid with grid bucketing of the responses.
+
+    The pyramid's levels are extracted by one single-level cv2.ORB each, on two threads (OpenCV
+    releases the GIL while it works; issue 17): the frame's extraction takes 0.6-0.75x the time of
+    one multi-level call on this 2-core box when the other core is free. The output is that call's,
+    to the bit: the same level images (each resized from the one before, INTER_LINEAR_EXACT), the
+    same share of the features per level, the same float32 scale back to level 0
+    (tests/test_slam_extractor.py holds it to one cv2.ORB of `n_levels` levels on textured, blank,
+    low-contrast and odd-sized pictures).
+    """
 
     def __init__(self, settings: ExtractorSettings, width: int, height: int):
         self.s = settings
         self.width, self.height = width, height
-        self.orb = cv2.ORB_create(
-            nfeatures=int(settings.n_features * settings.oversample),
-            scaleFactor=settings.scale_factor,
-            nlevels=settings.n_levels,
-            edgeThreshold=19,
-            fastThreshold=settings.fast_threshold,
-            scoreType=cv2.ORB_FAST_SCORE,
-        )
-        self.orb_low = cv2.ORB_create(
-            nfeatures=int(settings.n_features * settings.oversample),
-            scaleFactor=settings.scale_factor,
-            nlevels=settings.n_levels,
-            edgeThreshold=19,
-            fastThreshold=max(3, settings.fast_threshold // 2),
-            scoreType=cv2.ORB_FAST_SCORE,
-        )
+        n = int(settings.n_features * settings.oversample)
+        # cv2.ORB takes the scale factor as a float: its level scales and sizes are float32's.
+        f = np.float32(settings.scale_factor)
+        self._level_scale = [np.float32(np.float64(f) ** level) for level in range(settings.n_levels)]
+        self._level_size = [(int(np.rint(np.float32(width) / s)), int(np.rint(np.float32(height) / s)))
+                            for s in self._level_scale]
+
+        def per_level(fast_threshold: int) -> list:
+            return [cv2.ORB_create(nfeatures=q, scaleFactor=settings.scale_factor, nlevels=1, edgeThreshold=19,
+                                   fastThreshold=fast_threshold, scoreType=cv2.ORB_FAST_SCORE)
+                    for q in level_quotas(n, settings.scale_factor, settings.n_levels)]
+
+        self.orb = per_level(settings.fast_threshold)
+        # Low-contrast picture: a lower FAST threshold, as ORB-SLAM2's minThFAST does per cell.
+        self.orb_low = per_level(max(3, settings.fast_threshold // 2))
+        # Level 0 and the even levels on the calling thread, the pyramid and the odd levels on the
+        # worker: level 0 needs no pyramid, and takes about as long as building it (1.4 and 0.8 ms),
+        # so both threads start at once and end within ~0.2 ms of each other (per-level times of a
+        # walk-up's frames: 1.4, 1.1, 1.1, 0.65, 0.6, 0.4, 0.35, 0.3 ms).
+        self._here = list(range(0, settings.n_levels, 2))
+        self._there = list(range(1, settings.n_levels, 2))
+        self._worker: ThreadPoolExecutor | None = None
+        self.worker_cpu_s = 0.0  # the worker thread's CPU in the last extract()
         self.scale_factors = settings.scale_factor ** np.arange(settings.n_levels)
         self.level_sigma2 = self.scale_factors**2
         self.inv_level_sigma2 = 1.0 / self.level_sigma2
         self.cols = int(np.ceil(width / settings.cell_px))
         self.rows = int(np.ceil(height / settings.cell_px))
 
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
+    def _pyramid_and_odd_levels(self, orbs: list, images: list, built: threading.Event) -> tuple[list, float]:
+        c = time.thread_time()
+        try:
+            for size in self._level_size[1:]:
+                images.append(cv2.resize(images[-1], size, interpolation=cv2.INTER_LINEAR_EXACT))
+        finally:
+            built.set()
+        out = [orbs[level].detectAndCompute(images[level], None) for level in self._there]
+        return out, time.thread_time() - c
+
+    def _levels(self, orbs: list, gray: np.ndarray) -> list[tuple]:
+        """(keypoints, descriptors) of every level, level 0 first."""
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix="orb-levels")
+        images, built = [gray], threading.Event()
+        there = self._worker.submit(self._pyramid_and_odd_levels, orbs, images, built)
+        here = [orbs[0].detectAndCompute(gray, None)]
+        built.wait()
+        here += [orbs[level].detectAndCompute(images[level], None) for level in self._here[1:]]
+        there_out, cpu = there.result()
+        self.worker_cpu_s += cpu
+        by_level = dict(zip(self._here, here, strict=True)) | dict(zip(self._there, there_out, strict=True))
+        return [by_level[level] for level in range(len(orbs))]
+
     def extract(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return (pixels (N,2) float32, octave (N,), angle deg (N,), response (N,), descriptors (N,32))."""
-        kps, desc = self.orb.detectAndCompute(gray, None)
-        if len(kps) < self.s.n_features // 2:
-            # Low-contrast picture: a lower FAST threshold, as ORB-SLAM2's minThFAST does per cell.
-            kps, desc = self.orb_low.detectAndCompute(gray, None)
-        if desc is None or len(kps) == 0:
+        self.worker_cpu_s = 0.0
+        levels = self._levels(self.orb, gray)
+        if sum(len(k) for k, _ in levels) < self.s.n_features // 2:
+            levels = self._levels(self.orb_low, gray)
+        counts = np.array([len(k) for k, _ in levels])
+        n = int(counts.sum())
+        if n == 0:
             empty = np.zeros((0,), np.float32)
             return np.zeros((0, 2), np.float32), empty.astype(np.int32), empty, empty, np.zeros((0, 32), np.uint8)
-        pts = cv2.KeyPoint.convert(kps).astype(np.float32)
-        n = len(kps)
-        octave = np.fromiter(map(_OCTAVE, kps), np.int32, n)
+        kps = [kp for k, _ in levels for kp in k]
+        desc = np.concatenate([d for k, d in levels if len(k)])
+        # Back to level 0's pixels as cv2.ORB does: a float32 product with the level's scale.
+        scale = np.repeat(np.array(self._level_scale, np.float32), counts)
+        pts = cv2.KeyPoint.convert(kps).astype(np.float32) * scale[:, None]
+        octave = np.repeat(np.arange(len(levels), dtype=np.int32), counts)
         angle = np.fromiter(map(_ANGLE, kps), np.float32, n)
         resp = np.fromiter(map(_RESPONSE, kps), np.float32, n)
         keep = self._bucket(pts, octave, resp)
@@ -114,6 +167,18 @@ class Frame:
         self.outlier = np.zeros(self.n, bool)
         self.T_CW: np.ndarray | None = None
         self.ref_kf = None
+
+
+def level_quotas(n_features: int, scale_factor: float, n_levels: int) -> list[int]:
+    """cv2.ORB's share of `n_features` per pyramid level (a geometric series by 1/scale_factor, the
+    rounding's remainder to the top level), in its float32 arithmetic."""
+    factor = np.float32(1.0 / np.float64(np.float32(scale_factor)))
+    per_scale = np.float32(n_features * (1 - factor) / (1 - np.float32(np.float64(factor) ** n_levels)))
+    quotas = []
+    for _ in range(n_levels - 1):
+        quotas.append(int(np.rint(per_scale)))
+        per_scale = np.float32(per_scale * factor)
+    return quotas + [max(n_features - sum(quotas), 0)]
 
 
 def undistort_pixels(pts: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:

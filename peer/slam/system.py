@@ -26,7 +26,7 @@ class TrackResult:
     descriptors: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))  # (K,32) ORB
     point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (K,) map point ids
     scaled: bool = False
-    cpu_ms: float = 0.0  # CPU time of the calling thread: the frame's cost without waiting for the CPU
+    cpu_ms: float = 0.0  # CPU time of the calling thread and the extractor's worker: the frame's cost without waiting
 
 
 class System:
@@ -84,7 +84,8 @@ class System:
             empty = np.zeros((0, 3))
             result = TrackResult(state, None, empty, np.zeros((0, 2)), 0.0, scaled=self.scale is not None)
         result.ms = (time.perf_counter() - t0) * 1000.0
-        result.cpu_ms = (time.thread_time() - c0) * 1000.0
+        # The extractor's worker thread is this frame's CPU too.
+        result.cpu_ms = (time.thread_time() - c0 + self.extractor.worker_cpu_s) * 1000.0
         return result
 
     def apply_scale(self, s: float) -> None:
@@ -141,6 +142,7 @@ class System:
 
     def close(self) -> None:
         self.mapper.close()
+        self.extractor.close()
 
     def __enter__(self):
         return self
