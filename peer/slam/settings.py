@@ -13,10 +13,11 @@ class Settings:
     # Run local mapping on its own thread (the system's design); False runs it inline after
     # each keyframe, which makes runs reproducible for tests.
     threaded_mapping: bool = True
-    # While the tracker works on a frame (after feature extraction, which runs without the
-    # GIL), local mapping pauses at its checkpoints for at most this long per frame: the
-    # Python of both threads cannot run at once, and tracking must not wait on mapping.
-    # The bound keeps mapping going when frames arrive back to back.
+    # While the tracker works on a frame, local mapping pauses at its checkpoints for at most
+    # this long per frame: the Python of both threads cannot run at once, and tracking must
+    # not wait on mapping. The bound keeps mapping going when frames arrive back to back. The
+    # pause begins before feature extraction: that runs without the GIL but on both cores
+    # (frame.OrbExtractor), and mapping running beside it took one of them.
     mapping_yield_ms: float = 20.0
     init_min_matches: int = 100
     # ORB-SLAM2 uses 1°; a two-view map from less parallax at 2 m is noisy enough that the

@@ -63,10 +63,10 @@ class System:
             raise ValueError(f"image is {w}x{h} but the camera is {self.width}x{self.height}")
         t0 = time.perf_counter()
         c0 = time.thread_time()
-        F = make_frame(self.frame_count, t, image_bgr, self.extractor, self.K, self.dist)
-        self.frame_count += 1
         self.mapper.tracking_begin()
         try:
+            F = make_frame(self.frame_count, t, image_bgr, self.extractor, self.K, self.dist)
+            self.frame_count += 1
             hint = anchor(F) if anchor is not None and self.tracker.state == "init" else None
             self.tracker.process(F, hint)
         finally:
