@@ -67,8 +67,8 @@ def load_package(folder: Path, name: str):
 
 
 class Timed:
-    """A System of one package whose track() reports the frame's CPU (the tracking thread's, and
-    the feature extractor's worker thread's where there is one) and its wall time, mapping excluded."""
+    """A System of one package whose track() reports the frame's CPU (the process's: every thread
+    that worked on it) and its wall time, mapping excluded."""
 
     def __init__(self, package, intrinsics):
         self.in_mapping = 0.0
@@ -79,22 +79,24 @@ class Timed:
         insert = self.system.mapper.insert
 
         def timed_insert(*a):
-            c, w = time.thread_time(), time.perf_counter()
+            c, w = time.process_time(), time.perf_counter()
             try:
                 insert(*a)
             finally:
-                self.in_mapping += time.thread_time() - c
+                self.in_mapping += time.process_time() - c
                 self.in_mapping_wall += time.perf_counter() - w
 
         self.system.mapper.insert = timed_insert
 
     def track(self, image, t):
         before, before_wall = self.in_mapping, self.in_mapping_wall
-        c, w = time.thread_time(), time.perf_counter()
+        # The process's CPU: both systems run here alone (mapping inline), so it is this frame's on
+        # every thread that worked on it (the extractor's worker, OpenCV's own pool), mapping left out.
+        c, w = time.process_time(), time.perf_counter()
         r = self.system.track(image, t)
         wall = (time.perf_counter() - w) - (self.in_mapping_wall - before_wall)
-        cpu = (time.thread_time() - c) - (self.in_mapping - before)
-        return r, cpu + getattr(self.system.extractor, "worker_cpu_s", 0.0), wall
+        cpu = (time.process_time() - c) - (self.in_mapping - before)
+        return r, cpu, wall
 
 
 def run_room(baseline, path: Path, frames: int) -> dict:

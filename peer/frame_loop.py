@@ -58,7 +58,8 @@ class StageClock:
     (what was not charged goes to "other"). Two clock reads a lap: cheap enough to run always. The
     per-frame values are kept only with `keep` (--stats-json), like the pose records. CPU spent on
     other threads of the process (the source's prefetch, Zenoh's, the coordination thread) is not a
-    stage's: `summary()` gives the whole process's CPU per frame beside them.
+    stage's, except a stage's own helper's that it reports (`lap`'s `other_threads_cpu`: the ORB
+    extractor's worker for "track"): `summary()` gives the whole process's CPU per frame beside them.
     """
 
     def __init__(self, keep: bool) -> None:
@@ -75,9 +76,10 @@ class StageClock:
     def start(self) -> None:
         self._c, self._w = time.thread_time(), time.perf_counter()
 
-    def lap(self, stage: str) -> None:
+    def lap(self, stage: str, other_threads_cpu: float = 0.0) -> None:
+        """`other_threads_cpu`: seconds the stage also spent on threads of its own (the tracker's)."""
         c, w = time.thread_time(), time.perf_counter()
-        self._cpu_now[stage] += c - self._c
+        self._cpu_now[stage] += c - self._c + other_threads_cpu
         self._wall_now[stage] += w - self._w
         self._c, self._w = c, w
 
@@ -221,7 +223,7 @@ class FrameLoop:
                     break
                 clock.lap("other")
                 tr = self.tracker.track(frame)  # a rescale of the map reaches the table through _rescaled
-                clock.lap("track")
+                clock.lap("track", tr.helper_cpu_s)
                 if self.reestimate.is_set():
                     self.reestimate.clear()
                     self._reestimate()

@@ -61,6 +61,9 @@ class Tracked:
     T_SC: np.ndarray | None
     points_S: np.ndarray
     pixels: np.ndarray
+    # CPU seconds the tracker spent on this frame on threads of its own (the ORB extractor's worker):
+    # the frame loop's clock sees only its own thread.
+    helper_cpu_s: float = 0.0
 
     @classmethod
     def without_pose(cls, state: TrackState) -> Tracked:
@@ -246,6 +249,11 @@ class SlamTracker:
         """Map points come from the whole frame already."""
 
     def track(self, frame) -> Tracked:
+        tracked = self._track(frame)
+        tracked.helper_cpu_s = self.system.extractor.worker_cpu_s
+        return tracked
+
+    def _track(self, frame) -> Tracked:
         if self.calibration is None:
             res, applied = self.system.track(frame.image, frame.t), False
         else:

@@ -116,3 +116,20 @@ def test_level_quotas_sum_to_the_features_and_match_orbs_counts(frames):
         resp = np.sort([k.response for k in kps if k.octave == level])[::-1]
         assert len(resp) >= quota and np.count_nonzero(resp > resp[quota - 1]) < quota
         assert np.all(resp[quota - 1:] == resp[quota - 1])
+
+
+def test_an_error_on_either_thread_is_raised_and_the_next_frame_is_extracted_as_before(frames):
+    g = frames[0]
+    ex = OrbExtractor(ExtractorSettings(), g.shape[1], g.shape[0])
+    try:
+        want = multi_level(ex, g)
+        # cv2.ORB refuses a float image on this thread and on the worker alike: the error is raised
+        # here, and the worker's task is not left behind to delay the next frame.
+        with pytest.raises(cv2.error):
+            ex.extract(g.astype(np.float64))
+        got = ex.extract(g)
+        assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    finally:
+        ex.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        ex.extract(g)

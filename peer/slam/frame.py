@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from operator import attrgetter
 
@@ -69,6 +69,7 @@ class OrbExtractor:
         self._here = list(range(0, settings.n_levels, 2))
         self._there = list(range(1, settings.n_levels, 2))
         self._worker: ThreadPoolExecutor | None = None
+        self._closed = False
         self.worker_cpu_s = 0.0  # the worker thread's CPU in the last extract()
         self.scale_factors = settings.scale_factor ** np.arange(settings.n_levels)
         self.level_sigma2 = self.scale_factors**2
@@ -77,6 +78,7 @@ class OrbExtractor:
         self.rows = int(np.ceil(height / settings.cell_px))
 
     def close(self) -> None:
+        self._closed = True
         if self._worker is not None:
             self._worker.shutdown(wait=True)
             self._worker = None
@@ -93,13 +95,22 @@ class OrbExtractor:
 
     def _levels(self, orbs: list, gray: np.ndarray) -> list[tuple]:
         """(keypoints, descriptors) of every level, level 0 first."""
+        if self._closed:
+            raise RuntimeError("the ORB extractor was closed")
         if self._worker is None:
             self._worker = ThreadPoolExecutor(1, thread_name_prefix="orb-levels")
         images, built = [gray], threading.Event()
         there = self._worker.submit(self._pyramid_and_odd_levels, orbs, images, built)
-        here = [orbs[0].detectAndCompute(gray, None)]
-        built.wait()
-        here += [orbs[level].detectAndCompute(images[level], None) for level in self._here[1:]]
+        try:
+            here = [orbs[0].detectAndCompute(gray, None)]
+            built.wait()
+            if len(images) < len(orbs):
+                there.result()  # the pyramid was not built: the worker's own error
+            here += [orbs[level].detectAndCompute(images[level], None) for level in self._here[1:]]
+        except BaseException:
+            # Never leave the worker's task running behind an error: the next frame would queue after it.
+            wait([there])
+            raise
         there_out, cpu = there.result()
         self.worker_cpu_s += cpu
         by_level = dict(zip(self._here, here, strict=True)) | dict(zip(self._there, there_out, strict=True))
