@@ -100,16 +100,23 @@ class Timed:
 
 
 def run_room(baseline, path: Path, frames: int) -> dict:
+    # Every frame decoded before the timing starts: the source's prefetch thread decoding the next
+    # ones would be the process's CPU during a frame (~7 ms a frame of PNG decoding here).
     src = open_source(path, with_depth=False)
-    pairs = [Timed(baseline, src.intrinsics), Timed(current_slam, src.intrinsics)]
+    try:
+        intrinsics = src.intrinsics
+        images = [(fr.image, fr.t) for _, fr in zip(range(frames), src, strict=False)]
+    finally:
+        src.close()
+    pairs = [Timed(baseline, intrinsics), Timed(current_slam, intrinsics)]
     cpu, wall = [[], []], [[], []]
     tracked = [0, 0]
     diverged = None
     try:
-        for i, fr in zip(range(frames), src, strict=False):
+        for i, (image, t) in enumerate(images):
             got = [None, None]
             for j in ((0, 1) if i % 2 == 0 else (1, 0)):  # alternate who goes first (caches)
-                got[j], c, w = pairs[j].track(fr.image, fr.t)
+                got[j], c, w = pairs[j].track(image, t)
                 cpu[j].append(c * 1000.0)
                 wall[j].append(w * 1000.0)
             a, b = got
@@ -125,7 +132,6 @@ def run_room(baseline, path: Path, frames: int) -> dict:
     finally:
         for p in pairs:
             p.system.close()
-        src.close()
     base, new = np.array(cpu[0]), np.array(cpu[1])
     ratio = new / np.maximum(base, 1e-6)
     base_w, new_w = np.array(wall[0]), np.array(wall[1])
