@@ -31,6 +31,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from revisions import short_rev, tree_at  # noqa: E402
+
 from coplanar.peer.frame_loop import STAGES  # noqa: E402
 from coplanar.peer.report import PeerReport  # noqa: E402
 from coplanar.shared.net import free_port  # noqa: E402
@@ -158,13 +160,9 @@ def main() -> None:
     results = []
     with tempfile.TemporaryDirectory(prefix="bench-peer-base-") as base:
         if args.baseline is not None:
-            tree = subprocess.run(["git", "archive", args.baseline], cwd=ROOT, check=True, capture_output=True).stdout
-            subprocess.run(["tar", "-x", "-C", base], input=tree, check=True)
-            rev = subprocess.run(["git", "rev-parse", "--short", args.baseline], cwd=ROOT, check=True,
-                                 capture_output=True, text=True).stdout.strip()
-            results.append(measure(Path(base), f"before {rev}", args, room_dirs))
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True).stdout.strip()
+            tree_at(args.baseline, Path(base))
+            results.append(measure(Path(base), f"before {short_rev(args.baseline)}", args, room_dirs))
+        head = short_rev("HEAD")
         dirty = bool(subprocess.run(["git", "status", "--porcelain", "--", "peer", "shared"], cwd=ROOT,
                                     capture_output=True, text=True).stdout.strip())
         results.append(measure(ROOT, f"after {head}{'+' if dirty else ''}", args, room_dirs))

@@ -23,12 +23,9 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import io
 import json
 import os
-import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -39,22 +36,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
+from revisions import short_rev, tree_at  # noqa: E402
+
 import coplanar.peer.slam as current_slam  # noqa: E402
 from coplanar.shared.datasets import open_source  # noqa: E402
 
 DEFAULT_SEEDS = (1003, 1009)  # a walk-up and an orbit of the tuning half
-
-
-def extract_baseline(rev: str, into: Path) -> Path:
-    """REV's peer/slam, as files under `into`; one sentence if git cannot give it."""
-    res = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "peer/slam"], capture_output=True)
-    if res.returncode != 0:
-        msg = res.stderr.decode(errors="replace").strip().splitlines()[-1:] or ["git archive failed"]
-        raise SystemExit(f"bench_tracking_paired: cannot read peer/slam at {rev!r} ({msg[0]}); "
-                         f"give a commit of this repository")
-    with tarfile.open(fileobj=io.BytesIO(res.stdout)) as tar:
-        tar.extractall(into, filter="data")
-    return into / "peer" / "slam"
 
 
 def load_package(folder: Path, name: str):
@@ -156,11 +143,11 @@ def main() -> int:
     args = ap.parse_args()
     from bench_generalize import render
 
-    rev = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", args.baseline], capture_output=True,
-                         text=True).stdout.strip() or args.baseline
+    rev = short_rev(args.baseline)
     rows = []
     with tempfile.TemporaryDirectory(prefix="coplanar-baseline-") as tmp:
-        baseline = load_package(extract_baseline(args.baseline, Path(tmp)), "baseline_slam")
+        tree_at(args.baseline, Path(tmp), "peer/slam")
+        baseline = load_package(Path(tmp) / "peer" / "slam", "baseline_slam")
         for seed in args.seeds:
             rows.append(run_room(baseline, render(seed, args.frames, args.cache), args.frames))
     print(f"\nA frame's CPU (all its threads) and wall time, this checkout against {rev}, paired in one "
