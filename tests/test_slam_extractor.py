@@ -17,19 +17,20 @@ from coplanar.shared.datasets import open_source
 from coplanar.shared.sim import render_room, room_spec
 
 
+def multi_level_orb(s: ExtractorSettings, threshold: int):
+    """One cv2.ORB over the whole pyramid, as the extractor used before its levels were split."""
+    return cv2.ORB_create(nfeatures=int(s.n_features * s.oversample), scaleFactor=s.scale_factor,
+                          nlevels=s.n_levels, edgeThreshold=19, fastThreshold=threshold,
+                          scoreType=cv2.ORB_FAST_SCORE)
+
+
 def multi_level(ex: OrbExtractor, gray: np.ndarray):
     """What the extractor gave before its levels were split: one cv2.ORB over the pyramid, the
     lower threshold when too few, then the same grid bucketing."""
     s = ex.s
-
-    def orb(threshold):
-        return cv2.ORB_create(nfeatures=int(s.n_features * s.oversample), scaleFactor=s.scale_factor,
-                              nlevels=s.n_levels, edgeThreshold=19, fastThreshold=threshold,
-                              scoreType=cv2.ORB_FAST_SCORE)
-
-    kps, desc = orb(s.fast_threshold).detectAndCompute(gray, None)
+    kps, desc = multi_level_orb(s, s.fast_threshold).detectAndCompute(gray, None)
     if len(kps) < s.n_features // 2:
-        kps, desc = orb(max(3, s.fast_threshold // 2)).detectAndCompute(gray, None)
+        kps, desc = multi_level_orb(s, max(3, s.fast_threshold // 2)).detectAndCompute(gray, None)
     if not kps:
         return None
     pts = cv2.KeyPoint.convert(kps).astype(np.float32)
@@ -98,10 +99,7 @@ def test_split_levels_on_low_contrast_blank_and_odd_pictures(frames):
 
 
 def multi_level_kps(ex: OrbExtractor, gray: np.ndarray, threshold: int):
-    s = ex.s
-    return cv2.ORB_create(nfeatures=int(s.n_features * s.oversample), scaleFactor=s.scale_factor,
-                          nlevels=s.n_levels, edgeThreshold=19, fastThreshold=threshold,
-                          scoreType=cv2.ORB_FAST_SCORE).detect(gray, None)
+    return multi_level_orb(ex.s, threshold).detect(gray, None)
 
 
 def test_level_quotas_sum_to_the_features_and_match_orbs_counts(frames):

@@ -50,7 +50,7 @@ class OrbExtractor:
         n = int(settings.n_features * settings.oversample)
         # cv2.ORB takes the scale factor as a float: its level scales and sizes are float32's.
         f = np.float32(settings.scale_factor)
-        self._level_scale = [np.float32(np.float64(f) ** level) for level in range(settings.n_levels)]
+        self._level_scale = np.array([np.float64(f) ** level for level in range(settings.n_levels)], np.float32)
         self._level_size = [(int(np.rint(np.float32(width) / s)), int(np.rint(np.float32(height) / s)))
                             for s in self._level_scale]
 
@@ -63,9 +63,10 @@ class OrbExtractor:
         # Low-contrast picture: a lower FAST threshold, as ORB-SLAM2's minThFAST does per cell.
         self.orb_low = per_level(max(3, settings.fast_threshold // 2))
         # Level 0 and the even levels on the calling thread, the pyramid and the odd levels on the
-        # worker: level 0 needs no pyramid, and takes about as long as building it (1.4 and 0.8 ms),
-        # so both threads start at once and end within ~0.2 ms of each other (per-level times of a
-        # walk-up's frames: 1.4, 1.1, 1.1, 0.65, 0.6, 0.4, 0.35, 0.3 ms).
+        # worker (`_levels` interleaves them back by that parity): level 0 needs no pyramid, and
+        # takes about as long as building it (1.4 and 0.8 ms), so both threads start at once and
+        # end within ~0.2 ms of each other (per-level times of a walk-up's frames: 1.4, 1.1, 1.1,
+        # 0.65, 0.6, 0.4, 0.35, 0.3 ms).
         self._here = list(range(0, settings.n_levels, 2))
         self._there = list(range(1, settings.n_levels, 2))
         self._worker: ThreadPoolExecutor | None = None
@@ -113,8 +114,9 @@ class OrbExtractor:
             raise
         there_out, cpu = there.result()
         self.worker_cpu_s += cpu
-        by_level = dict(zip(self._here, here, strict=True)) | dict(zip(self._there, there_out, strict=True))
-        return [by_level[level] for level in range(len(orbs))]
+        levels: list = [None] * len(orbs)
+        levels[0::2], levels[1::2] = here, there_out
+        return levels
 
     def extract(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return (pixels (N,2) float32, octave (N,), angle deg (N,), response (N,), descriptors (N,32))."""
@@ -130,7 +132,7 @@ class OrbExtractor:
         kps = [kp for k, _ in levels for kp in k]
         desc = np.concatenate([d for k, d in levels if len(k)])
         # Back to level 0's pixels as cv2.ORB does: a float32 product with the level's scale.
-        scale = np.repeat(np.array(self._level_scale, np.float32), counts)
+        scale = np.repeat(self._level_scale, counts)
         pts = cv2.KeyPoint.convert(kps).astype(np.float32) * scale[:, None]
         octave = np.repeat(np.arange(len(levels), dtype=np.int32), counts)
         angle = np.fromiter(map(_ANGLE, kps), np.float32, n)
