@@ -96,8 +96,12 @@ def _paced(src, paced: bool):
         yield fr
 
 
-def slam_room(path: Path, paced: bool) -> dict:
-    """A SLAM peer's view of the room: marker, map, scale and table, as `coplanar peer` does it."""
+def slam_room(path: Path, paced: bool, record: list | None = None) -> dict:
+    """A SLAM peer's view of the room: marker, map, scale and table, as `coplanar peer` does it.
+
+    `record`, when given, receives what the table was fed, in order (`("update", frame, points_S,
+    T_SC, prior)`, `("rescale", factor)`), and at the end `("score", alignment S, scene)`:
+    `bench_table_replay.py` feeds it to the table alone, the same every time."""
     scene = json.loads((path / "scene.json").read_text())
     src = open_source(path, with_depth=False)
     intr = src.intrinsics
@@ -131,6 +135,8 @@ def slam_room(path: Path, paced: bool) -> dict:
                 poses = [None if T is None else _scaled(T, factor) for T in poses]
                 T_SC = None if T_SC is None else _scaled(T_SC, factor)
                 table.rescale(factor)
+                if record is not None:
+                    record.append(("rescale", factor))
                 map_depths = [(k, uv, z * factor) for k, uv, z in map_depths]
             if calibration.scale is not None and r.state == "ok" and i % MAP_SCALE_EVERY == 0 and len(r.points_S):
                 T_CS = np.linalg.inv(np.asarray(r.T_SC, float))
@@ -144,6 +150,9 @@ def slam_room(path: Path, paced: bool) -> dict:
             if r.state == "ok" and system.scale is not None and not applied:
                 table.update(r.points_S, r.T_SC[:3, 3], prior=calibration.plane, image=fr.image, K=intr.K,
                              dist=intr.dist, T_SC=r.T_SC)
+                if record is not None:
+                    record.append(("update", i, r.points_S.copy(), np.asarray(r.T_SC, float).copy(),
+                                   calibration.plane))
     finally:
         system.close()
         src.close()
@@ -181,6 +190,8 @@ def slam_room(path: Path, paced: bool) -> dict:
         out.update(score_table(plane, ev_run.S[:3, :3], ev_run.S[:3, 3], scene))
         out.update(score_table_seen(plane, t[metric], T[metric], gt_t, gt, scene))
         out.update(_given(table, ev_run.S, scene))
+        if record is not None:
+            record.append(("score", ev_run.S, scene))
         return out
     t, T = t[metric], T[metric]
     ev_m = evaluate(gt_t, gt, t, T, align="se3")
@@ -203,6 +214,8 @@ def slam_room(path: Path, paced: bool) -> dict:
     out.update(score_table(plane, ev_m.S[:3, :3], ev_m.S[:3, 3], scene))
     out.update(score_table_seen(plane, t, T, gt_t, gt, scene))
     out.update(_given(table, ev_m.S, scene))
+    if record is not None:
+        record.append(("score", ev_m.S, scene))
     return out
 
 
