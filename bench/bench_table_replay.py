@@ -67,7 +67,7 @@ def record(seed: int, frames: int, cache: Path) -> dict:
     return row
 
 
-def replay(path: Path) -> dict:
+def replay(path: Path, seen: bool = True) -> dict:
     """The recorded room's table, fed again; its scores and what the cameras saw of the table."""
     rec = pickle.loads((path / RECORDING).read_bytes())
     src = open_source(path, with_depth=False)
@@ -92,7 +92,8 @@ def replay(path: Path) -> dict:
             out["hull_iou"] = score_table(table.plane, S[:3, :3], S[:3, 3], scene)["hull_iou"]
     out["table_cpu_ms"] = (time.process_time() - t0) * 1000.0 / max(updates, 1)
     frames = [ev[1] for ev in rec["events"] if ev[0] == "update"]
-    out["seen_iou"] = seen_iou(path, frames[::SEEN_EVERY], intr)
+    if seen:
+        out["seen_iou"] = seen_iou(path, frames[::SEEN_EVERY], intr)
     out["replayed_same"] = all(
         (out.get(k) == v) if isinstance(v, str) or v is None else abs(out.get(k, np.nan) - v) < 1e-9
         for k, v in rec["recorded"].items())
@@ -148,6 +149,7 @@ def main() -> int:
                     help="run these seeds' rooms as a SLAM peer (paced) and record the table's inputs")
     ap.add_argument("--seeds", type=int, nargs="*", help="replay these seeds (default: every recorded room)")
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--no-seen", action="store_true", help="leave out what the cameras saw (the depth maps' decoding)")
     ap.add_argument("--check", action="store_true", help="fail unless each replay is its recorded run's table")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
     ap.add_argument("--out", type=Path, help="JSON results (default bench/results/table_replay.json)")
@@ -170,15 +172,16 @@ def main() -> int:
         path = args.cache / f"random-s{seed}-{args.frames}"
         if not recorded(seed):
             raise SystemExit(f"room {seed} has no recording in {path}; record it first (--record {seed})")
-        r = replay(path)
+        r = replay(path, seen=not args.no_seen)
         scene = json.loads((path / "scene.json").read_text())
         r["true_m2"] = abs(polygon_area(np.asarray(scene["table"]["corners"], float)[:, :2]))
         rows.append(r)
+        seen = r.get("seen_iou", float("nan"))
         print(f"{seed:>5} {str(r.get('given_table')):>9} {r.get('given_iou', 0):5.2f} {r.get('given_m2', 0):5.2f} "
-              f"{r['true_m2']:7.2f} {r['hull_iou']:8.2f} {r['seen_iou']:8.2f} {r['table_cpu_ms']:5.1f} "
+              f"{r['true_m2']:7.2f} {r['hull_iou']:8.2f} {seen:8.2f} {r['table_cpu_ms']:5.1f} "
               f"{'yes' if r['replayed_same'] else 'no':>4}", flush=True)
-    med = {k: float(np.median([r[k] for r in rows if r.get(k) is not None]))
-           for k in ("given_iou", "hull_iou", "seen_iou", "table_cpu_ms")}
+    med = {k: float(np.median(v)) for k in ("given_iou", "hull_iou", "seen_iou", "table_cpu_ms")
+           if (v := [r[k] for r in rows if r.get(k) is not None])}
     print("median: " + ", ".join(f"{k} {v:.3f}" for k, v in med.items()))
     out = args.out or ROOT / "bench" / "results" / "table_replay.json"
     out.parent.mkdir(parents=True, exist_ok=True)
