@@ -322,16 +322,21 @@ def score_table(plane: PlaneEstimator, R_WS: np.ndarray, t_WS: np.ndarray, scene
         hull_P = np.column_stack([plane.hull[:, 0], np.zeros(len(plane.hull)), plane.hull[:, 1]])
         hull_W = hull_P @ T_WP[:3, :3].T + T_WP[:3, 3]
         poly = hull_W[:, :2]
-        _, a_i = intersect_convex([poly, table])  # takes either orientation
-        a_h, a_t = abs(polygon_area(poly)), abs(polygon_area(table))
-        out["hull_iou"] = a_i / max(a_h + a_t - a_i, 1e-12)
-        out["hull_m2"] = a_h
+        out["hull_iou"] = iou(poly, table)
+        out["hull_m2"] = abs(polygon_area(poly))
         centre = hull_W.mean(axis=0)
     else:
         centre = T_WP[:3, 3]
     inside = intersect_convex([table, _square(centre[:2], 0.01)])[1] > 0
     out["table_picked"] = bool(out["normal_err_deg"] < 5.0 and abs(centre[2] - height) < 0.03 and inside)
     return out
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two convex polygons (either orientation)."""
+    _, a_i = intersect_convex([a, b])
+    a_a, a_b = abs(polygon_area(a)), abs(polygon_area(b))
+    return a_i / max(a_a + a_b - a_i, 1e-12)
 
 
 def _square(c: np.ndarray, h: float) -> np.ndarray:

@@ -10,13 +10,17 @@ replay is the run's table to the bit (`--check` says whether it is, against the 
 own scores).
 
     .venv/bin/python bench/bench_table_replay.py --record 1003 1009 1018    # SLAM runs, paced (30 s a room)
-    .venv/bin/python bench/bench_table_replay.py --check                     # replay every recorded room
+    .venv/bin/python bench/bench_table_replay.py --check                     # replay the recorded tuning rooms
+    .venv/bin/python bench/bench_table_replay.py --half report --check       # ... the report half's
     .venv/bin/python bench/bench_table_replay.py --seeds 1018 --out /tmp/t.json
 
 Per room: the table given (its kind, IoU with the true table, m² against the true m²), the points'
-hull IoU, and the part of the true table the cameras saw (`seen_iou`: the convex hull of the true
-table top's points that some metric frame saw, unoccluded, against the whole table): the most a
-hull of the table's own points could reach. The recordings live beside the room's render, in the
+hull IoU, and how much of the true table the cameras saw (`seen`: on a 2 cm grid of the true table
+top, the convex hull of the points some fifth metric frame saw, unoccluded, from its true pose,
+against the hull of all of them, as an IoU: 1.0 when every part was in view): the most a hull of
+the table's own points could reach. A replay removes the table code's run-to-run noise, not the
+recording's: another SLAM run of the room feeds the table other points (the report half's given IoU
+median was 0.91 on one recording and 0.80 on another). The recordings live beside the room's render, in the
 render cache (`table_inputs.pkl`); they are this checkout's SLAM's, so record again after a SLAM
 change. Only rooms that became metric have a table to replay.
 """
@@ -29,6 +33,7 @@ import os
 import pickle
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -37,7 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_generalize import TUNE, _given, render, score_table, slam_room  # noqa: E402
+from bench.bench_generalize import REPORT, SEEN, TUNE, _given, _square, iou, render, score_table, slam_room  # noqa: E402
 from coplanar.peer.slam import SWITCH_INTERVAL_S  # noqa: E402
 from coplanar.peer.table import TableConfig, TableEstimator  # noqa: E402
 from coplanar.peer.trackers import SLAM_PLANE_CONFIG  # noqa: E402
@@ -52,24 +57,45 @@ SEEN_EVERY = 5
 SEEN_DEPTH_TOL_M = 0.02
 
 
+def _render_id(path: Path) -> tuple:
+    """Which render of the room a recording belongs to (its images are read again on replay)."""
+    scene = json.loads((path / "scene.json").read_text())
+    return scene.get("spec_hash"), scene.get("render_version")
+
+
 def record(seed: int, frames: int, cache: Path) -> dict:
     path = render(seed, frames, cache)
     events: list = []
     row = slam_room(path, paced=True, record=events)
     scored = [e for e in events if e[0] == "score"]
     if not scored:
+        # An earlier recording of the room is not this code's run: it goes.
+        (path / RECORDING).unlink(missing_ok=True)
         print(f"  {seed}: not metric ({row.get('reason')}); nothing to replay", file=sys.stderr)
         return row
     with open(path / RECORDING, "wb") as f:
-        pickle.dump({"seed": seed, "frames": frames, "events": events,
+        pickle.dump({"seed": seed, "frames": frames, "render": _render_id(path), "events": events,
                      "recorded": {k: row.get(k) for k in ("given_table", "given_iou", "given_m2", "hull_iou")}},
                     f, protocol=pickle.HIGHEST_PROTOCOL)
     return row
 
 
+def load_recording(path: Path) -> dict:
+    """A room's recording, or one sentence saying why it cannot be replayed."""
+    try:
+        rec = pickle.loads((path / RECORDING).read_bytes())
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
+        raise SystemExit(f"{path / RECORDING} cannot be read ({exc.__class__.__name__}: {exc}); "
+                         f"record the room again (--record SEED)") from None
+    if rec.get("render") != _render_id(path):
+        raise SystemExit(f"{path / RECORDING} was recorded on another render of the room; "
+                         f"record it again (--record {rec.get('seed', 'SEED')})")
+    return rec
+
+
 def replay(path: Path, seen: bool = True) -> dict:
     """The recorded room's table, fed again; its scores and what the cameras saw of the table."""
-    rec = pickle.loads((path / RECORDING).read_bytes())
+    rec = load_recording(path)
     src = open_source(path, with_depth=False)
     intr = src.intrinsics
     names = [name for _, name in src.rgb]
@@ -83,7 +109,8 @@ def replay(path: Path, seen: bool = True) -> dict:
             table.rescale(ev[1])
         elif ev[0] == "update":
             _, i, pts, T_SC, prior = ev
-            image = cv2.imread(str(path / names[i]), cv2.IMREAD_COLOR)
+            # Decoded only for a frame that becomes a view of the mosaic, as the peer's frame loop does.
+            image = partial(cv2.imread, str(path / names[i]), cv2.IMREAD_COLOR)
             table.update(pts, T_SC[:3, 3], prior=prior, image=image, K=intr.K, dist=intr.dist, T_SC=T_SC)
             updates += 1
         else:
@@ -93,16 +120,16 @@ def replay(path: Path, seen: bool = True) -> dict:
     out["table_cpu_ms"] = (time.process_time() - t0) * 1000.0 / max(updates, 1)
     frames = [ev[1] for ev in rec["events"] if ev[0] == "update"]
     if seen:
-        out["seen_iou"] = seen_iou(path, frames[::SEEN_EVERY], intr)
-    out["replayed_same"] = all(
-        (out.get(k) == v) if isinstance(v, str) or v is None else abs(out.get(k, np.nan) - v) < 1e-9
-        for k, v in rec["recorded"].items())
+        out["seen"] = seen_fraction(path, [names[i] for i in frames[::SEEN_EVERY]], intr)
+    # To the bit: the same inputs through the same code give the same floats.
+    out["replayed_same"] = all(out.get(k) == v for k, v in rec["recorded"].items())
     return out
 
 
-def seen_iou(path: Path, frames: list[int], intr) -> float:
-    """The convex hull of the true table top's points seen, unoccluded, from the frames' true poses,
-    against the whole table (IoU): what a hull of the table's own points could cover at most."""
+def seen_fraction(path: Path, rgb_names: list[str], intr) -> float:
+    """How much of the true table top the frames' cameras saw: the convex hull of the table's points
+    (a grid) seen unoccluded from the frames' true poses, against the hull of all of them (IoU; 1.0
+    when every part of the table was in some view). What a hull of the table's own points could cover."""
     scene = json.loads((path / "scene.json").read_text())
     corners = np.asarray(scene["table"]["corners"], float)[:, :2]
     height = float(scene["table"]["height"])
@@ -110,46 +137,63 @@ def seen_iou(path: Path, frames: list[int], intr) -> float:
     gx, gy = np.meshgrid(np.arange(lo[0], hi[0], SEEN_GRID_M) + SEEN_GRID_M / 2,
                          np.arange(lo[1], hi[1], SEEN_GRID_M) + SEEN_GRID_M / 2)
     grid = np.column_stack([gx.ravel(), gy.ravel()])
-    inside = np.array([intersect_convex([corners, _dot(p)])[1] > 0 for p in grid])
-    P_W = np.column_stack([grid[inside], np.full(int(inside.sum()), height)])
-    gt_t, gt = read_groundtruth(path / "groundtruth.txt")
-    src = open_source(path, with_depth=True)
-    seen = np.zeros(len(P_W), bool)
-    by_index = set(frames)
-    for fr in src:
-        if fr.index not in by_index:
-            continue
-        k = int(np.argmin(np.abs(gt_t - fr.t)))
-        T_CW = np.linalg.inv(gt[k])
-        P_C = P_W @ T_CW[:3, :3].T + T_CW[:3, 3]
-        front = P_C[:, 2] > 1e-3
-        px, _ = cv2.projectPoints(P_C[front], np.zeros(3), np.zeros(3), intr.K, np.asarray(intr.dist, float))
-        px = np.round(px.reshape(-1, 2)).astype(int)
-        h, w = fr.depth.shape
-        ok = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
-        idx = np.flatnonzero(front)[ok]
-        z = fr.depth[px[ok, 1], px[ok, 0]]
-        seen[idx[z >= P_C[idx, 2] - SEEN_DEPTH_TOL_M]] = True
+    grid = grid[[intersect_convex([corners, _square(p, 1e-4)])[1] > 0 for p in grid]]
+    P_W = np.column_stack([grid, np.full(len(grid), height)])
+    K, dist = np.asarray(intr.K, float), np.asarray(intr.dist, float)
+    inside_image = _inside_image(intr)
+    src = open_source(path, with_depth=False)
+    stamps = {name: t for t, name in src.rgb}
+    depth_factor = src.depth_factor
     src.close()
+    gt_t, gt = read_groundtruth(path / "groundtruth.txt")
+    seen = np.zeros(len(P_W), bool)
+    for name in rgb_names:
+        depth = cv2.imread(str(path / "depth" / Path(name).name), cv2.IMREAD_UNCHANGED)
+        if depth is None:
+            continue
+        depth = depth.astype(np.float64) / depth_factor
+        T_CW = np.linalg.inv(gt[int(np.argmin(np.abs(gt_t - stamps[name])))])
+        P_C = P_W @ T_CW[:3, :3].T + T_CW[:3, 3]
+        idx = np.flatnonzero(P_C[:, 2] > 1e-3)
+        idx = idx[inside_image(P_C[idx, :2] / P_C[idx, 2:3])]
+        if not len(idx):
+            continue
+        px, _ = cv2.projectPoints(P_C[idx], np.zeros(3), np.zeros(3), K, dist)
+        px = np.round(px.reshape(-1, 2)).astype(int)
+        h, w = depth.shape
+        ok = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        idx, px = idx[ok], px[ok]
+        z = depth[px[:, 1], px[:, 0]]
+        seen[idx[z >= P_C[idx, 2] - SEEN_DEPTH_TOL_M]] = True
     if seen.sum() < 3:
         return 0.0
-    hull = np.asarray(convex_hull(grid[inside][seen]), float)
-    a_i = intersect_convex([hull, corners])[1]
-    a_h, a_t = abs(polygon_area(hull)), abs(polygon_area(corners))
-    return float(a_i / max(a_h + a_t - a_i, 1e-12))
+    return iou(np.asarray(convex_hull(grid[seen]), float), np.asarray(convex_hull(grid), float))
 
 
-def _dot(p: np.ndarray, h: float = 1e-4) -> np.ndarray:
-    return np.array([[p[0] - h, p[1] - h], [p[0] + h, p[1] - h], [p[0] + h, p[1] + h], [p[0] - h, p[1] + h]])
+def _inside_image(intr):
+    """Whether normalised image points (x/z, y/z) lie within the image once distorted: inside the
+    undistorted image border's inscribed box. The distortion model folds points far off the axis
+    back into the image (k1 < 0), where projecting them alone would count them as seen."""
+    w, h = int(intr.width), int(intr.height)
+    t = np.linspace(0.0, 1.0, 33)
+    edges = [np.column_stack([np.zeros_like(t), t * (h - 1)]), np.column_stack([np.full_like(t, w - 1), t * (h - 1)]),
+             np.column_stack([t * (w - 1), np.zeros_like(t)]), np.column_stack([t * (w - 1), np.full_like(t, h - 1)])]
+    K, dist = np.asarray(intr.K, float), np.asarray(intr.dist, float)
+    left, right, top, bottom = (cv2.undistortPoints(e.reshape(-1, 1, 2), K, dist).reshape(-1, 2) for e in edges)
+    x0, x1, y0, y1 = left[:, 0].max(), right[:, 0].min(), top[:, 1].max(), bottom[:, 1].min()
+    return lambda q: (q[:, 0] >= x0) & (q[:, 0] <= x1) & (q[:, 1] >= y0) & (q[:, 1] <= y1)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--record", type=int, nargs="*", metavar="SEED",
                     help="run these seeds' rooms as a SLAM peer (paced) and record the table's inputs")
-    ap.add_argument("--seeds", type=int, nargs="*", help="replay these seeds (default: every recorded room)")
+    ap.add_argument("--seeds", type=int, nargs="*", help="replay these seeds (default: the half's recorded rooms)")
+    ap.add_argument("--half", choices=("tune", "report", "seen", "all"), default="tune",
+                    help="without --seeds or --record, replay this half's recorded rooms (default tune)")
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--no-seen", action="store_true", help="leave out what the cameras saw (the depth maps' decoding)")
+    ap.add_argument("--no-seen", action="store_true",
+                    help="leave out what the cameras saw (the depth maps' decoding)")
     ap.add_argument("--check", action="store_true", help="fail unless each replay is its recorded run's table")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
     ap.add_argument("--out", type=Path, help="JSON results (default bench/results/table_replay.json)")
@@ -158,29 +202,34 @@ def main() -> int:
     for seed in args.record or []:
         print(f"recording {seed} …", file=sys.stderr, flush=True)
         record(seed, args.frames, args.cache)
+
     def recorded(seed: int) -> bool:
         return (args.cache / f"random-s{seed}-{args.frames}" / RECORDING).is_file()
 
-    # After recording, the rooms just recorded (those that became metric); else every recorded room.
-    seeds = args.seeds or [s for s in (args.record or TUNE) if recorded(s)]
+    # After recording, the rooms just recorded (those that became metric); else the half's recorded rooms.
+    half = {"tune": TUNE, "report": REPORT, "seen": SEEN, "all": TUNE + SEEN + REPORT}[args.half]
+    seeds = args.seeds or [s for s in (args.record or half) if recorded(s)]
     if not seeds:
-        raise SystemExit(f"no recorded rooms in {args.cache}; record some first (--record SEED …)")
+        what = "none of them became metric" if args.record else f"none of the {args.half} half's rooms is"
+        raise SystemExit(f"no recorded room to replay in {args.cache} ({what}); record some first (--record SEED …)")
+    missing = [s for s in seeds if not recorded(s)]
+    if missing:
+        raise SystemExit(f"rooms {' '.join(map(str, missing))} have no recording in {args.cache}; record them "
+                         f"first (--record {' '.join(map(str, missing))})")
     rows = []
-    print(f"{'seed':>5} {'given':>9} {'IoU':>5} {'m²':>5} {'true m²':>7} {'hull IoU':>8} {'seen IoU':>8} "
+    print(f"{'seed':>5} {'given':>9} {'IoU':>5} {'m²':>5} {'true m²':>7} {'hull IoU':>8} {'seen':>5} "
           f"{'ms':>5} {'same':>4}")
     for seed in seeds:
         path = args.cache / f"random-s{seed}-{args.frames}"
-        if not recorded(seed):
-            raise SystemExit(f"room {seed} has no recording in {path}; record it first (--record {seed})")
         r = replay(path, seen=not args.no_seen)
         scene = json.loads((path / "scene.json").read_text())
         r["true_m2"] = abs(polygon_area(np.asarray(scene["table"]["corners"], float)[:, :2]))
         rows.append(r)
-        seen = r.get("seen_iou", float("nan"))
+        seen = r.get("seen", float("nan"))
         print(f"{seed:>5} {str(r.get('given_table')):>9} {r.get('given_iou', 0):5.2f} {r.get('given_m2', 0):5.2f} "
-              f"{r['true_m2']:7.2f} {r['hull_iou']:8.2f} {seen:8.2f} {r['table_cpu_ms']:5.1f} "
+              f"{r['true_m2']:7.2f} {r['hull_iou']:8.2f} {seen:5.2f} {r['table_cpu_ms']:5.1f} "
               f"{'yes' if r['replayed_same'] else 'no':>4}", flush=True)
-    med = {k: float(np.median(v)) for k in ("given_iou", "hull_iou", "seen_iou", "table_cpu_ms")
+    med = {k: float(np.median(v)) for k in ("given_iou", "hull_iou", "seen", "table_cpu_ms")
            if (v := [r[k] for r in rows if r.get(k) is not None])}
     print("median: " + ", ".join(f"{k} {v:.3f}" for k, v in med.items()))
     out = args.out or ROOT / "bench" / "results" / "table_replay.json"

@@ -24,9 +24,10 @@ class Settings:
     # scale of a forward walk drifts (walk-in, 600 frames, Sim(3) ATE: room-a 6.9 cm at 1°,
     # 1.2 mm at 2°; room-b 8.3 cm at 2°, 1.6 mm at 3°). Measured again with today's mapping
     # (bench_slam, 9 sequences): 2° tracks 90-98 % of frames instead of 86-97 %, but the
-    # room-b and room-c walk-ins drift to 11.9 and 6.8 cm and scale errors reach 6 %. Why: a 2°
-    # forward start's map has its depths bent (room-b: interquartile 0.83-1.37 of the true depths,
-    # far points too near; 0.97-1.03 at 3°), for ~120 frames, and a global BA does not undo it.
+    # room-b and room-c walk-ins drift to 11.9 and 6.8 cm and scale errors reach 6 % (3-11 % in four
+    # later runs). Why: a 2° forward start's map has its depths bent (room-b: interquartile 0.83-1.37
+    # of the true depths, far points too near; 0.97-1.03 at 3°), for ~120 frames, and a global BA
+    # does not undo it.
     init_min_parallax_deg: float = 3.0
     # Search radius (pixels at level 0) when tracking the last frame with the motion model.
     motion_search_px: float = 15.0
