@@ -322,7 +322,7 @@ def score_table(plane: PlaneEstimator, R_WS: np.ndarray, t_WS: np.ndarray, scene
         hull_P = np.column_stack([plane.hull[:, 0], np.zeros(len(plane.hull)), plane.hull[:, 1]])
         hull_W = hull_P @ T_WP[:3, :3].T + T_WP[:3, 3]
         poly = hull_W[:, :2]
-        out["hull_iou"] = iou(poly, table)
+        out["hull_iou"] = _iou_as_recorded(poly, table)
         out["hull_m2"] = abs(polygon_area(poly))
         centre = hull_W.mean(axis=0)
     else:
@@ -332,8 +332,10 @@ def score_table(plane: PlaneEstimator, R_WS: np.ndarray, t_WS: np.ndarray, scene
     return out
 
 
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """Intersection over union of two convex polygons (either orientation)."""
+def _iou_as_recorded(a: np.ndarray, b: np.ndarray) -> float:
+    """`shared.geometry.convex_iou` of two convex polygons but for the last bits of its areas (these
+    take the shoelace sum in the polygons' own vertex order): the table scores `bench_table_replay`
+    holds replays to, float for float, were recorded with this arithmetic."""
     _, a_i = intersect_convex([a, b])
     a_a, a_b = abs(polygon_area(a)), abs(polygon_area(b))
     return a_i / max(a_a + a_b - a_i, 1e-12)

@@ -42,12 +42,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_generalize import REPORT, SEEN, TUNE, _given, _square, iou, render, score_table, slam_room  # noqa: E402
+from bench.bench_generalize import REPORT, SEEN, TUNE, _given, _square, render, score_table, slam_room  # noqa: E402
 from coplanar.peer.slam import SWITCH_INTERVAL_S  # noqa: E402
 from coplanar.peer.table import TableConfig, TableEstimator  # noqa: E402
 from coplanar.peer.trackers import SLAM_PLANE_CONFIG  # noqa: E402
 from coplanar.shared.datasets import open_source, read_groundtruth  # noqa: E402
-from coplanar.shared.geometry import convex_hull, intersect_convex, polygon_area  # noqa: E402
+from coplanar.shared.geometry import convex_iou, intersect_convex, polygon_area  # noqa: E402
 
 RECORDING = "table_inputs.pkl"
 # The true table top is looked at on a grid of this pitch, in every this many metric frames.
@@ -57,9 +57,8 @@ SEEN_EVERY = 5
 SEEN_DEPTH_TOL_M = 0.02
 
 
-def _render_id(path: Path) -> tuple:
-    """Which render of the room a recording belongs to (its images are read again on replay)."""
-    scene = json.loads((path / "scene.json").read_text())
+def _render_id(scene: dict) -> tuple:
+    """Which render of the room (its scene.json) a recording belongs to: its images are read again on replay."""
     return scene.get("spec_hash"), scene.get("render_version")
 
 
@@ -74,20 +73,21 @@ def record(seed: int, frames: int, cache: Path) -> dict:
         print(f"  {seed}: not metric ({row.get('reason')}); nothing to replay", file=sys.stderr)
         return row
     with open(path / RECORDING, "wb") as f:
-        pickle.dump({"seed": seed, "frames": frames, "render": _render_id(path), "events": events,
+        scene = json.loads((path / "scene.json").read_text())
+        pickle.dump({"seed": seed, "frames": frames, "render": _render_id(scene), "events": events,
                      "recorded": {k: row.get(k) for k in ("given_table", "given_iou", "given_m2", "hull_iou")}},
                     f, protocol=pickle.HIGHEST_PROTOCOL)
     return row
 
 
-def load_recording(path: Path) -> dict:
-    """A room's recording, or one sentence saying why it cannot be replayed."""
+def load_recording(path: Path, scene: dict) -> dict:
+    """A room's recording (for the render `scene` describes), or one sentence saying why it cannot be replayed."""
     try:
         rec = pickle.loads((path / RECORDING).read_bytes())
     except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as exc:
         raise SystemExit(f"{path / RECORDING} cannot be read ({exc.__class__.__name__}: {exc}); "
                          f"record the room again (--record SEED)") from None
-    if rec.get("render") != _render_id(path):
+    if rec.get("render") != _render_id(scene):
         raise SystemExit(f"{path / RECORDING} was recorded on another render of the room; "
                          f"record it again (--record {rec.get('seed', 'SEED')})")
     return rec
@@ -95,13 +95,15 @@ def load_recording(path: Path) -> dict:
 
 def replay(path: Path, seen: bool = True) -> dict:
     """The recorded room's table, fed again; its scores and what the cameras saw of the table."""
-    rec = load_recording(path)
+    scene = json.loads((path / "scene.json").read_text())
+    rec = load_recording(path, scene)
     src = open_source(path, with_depth=False)
-    intr = src.intrinsics
-    names = [name for _, name in src.rgb]
+    intr, rgb, depth_factor = src.intrinsics, list(src.rgb), src.depth_factor
     src.close()
+    names = [name for _, name in rgb]
     table = TableEstimator(SLAM_PLANE_CONFIG, TableConfig())
-    out: dict = {"seed": rec["seed"], "recorded": rec["recorded"]}
+    out: dict = {"seed": rec["seed"], "recorded": rec["recorded"],
+                 "true_m2": abs(polygon_area(np.asarray(scene["table"]["corners"], float)[:, :2]))}
     t0 = time.process_time()
     updates = 0
     for ev in rec["events"]:
@@ -114,23 +116,23 @@ def replay(path: Path, seen: bool = True) -> dict:
             table.update(pts, T_SC[:3, 3], prior=prior, image=image, K=intr.K, dist=intr.dist, T_SC=T_SC)
             updates += 1
         else:
-            _, S, scene = ev
+            S = ev[1]
             out.update(_given(table, S, scene))
             out["hull_iou"] = score_table(table.plane, S[:3, :3], S[:3, 3], scene)["hull_iou"]
     out["table_cpu_ms"] = (time.process_time() - t0) * 1000.0 / max(updates, 1)
     frames = [ev[1] for ev in rec["events"] if ev[0] == "update"]
     if seen:
-        out["seen"] = seen_fraction(path, [names[i] for i in frames[::SEEN_EVERY]], intr)
+        out["seen"] = seen_fraction(path, scene, [rgb[i] for i in frames[::SEEN_EVERY]], intr, depth_factor)
     # To the bit: the same inputs through the same code give the same floats.
     out["replayed_same"] = all(out.get(k) == v for k, v in rec["recorded"].items())
     return out
 
 
-def seen_fraction(path: Path, rgb_names: list[str], intr) -> float:
+def seen_fraction(path: Path, scene: dict, frames: list[tuple[float, str]], intr, depth_factor: float) -> float:
     """How much of the true table top the frames' cameras saw: the convex hull of the table's points
     (a grid) seen unoccluded from the frames' true poses, against the hull of all of them (IoU; 1.0
-    when every part of the table was in some view). What a hull of the table's own points could cover."""
-    scene = json.loads((path / "scene.json").read_text())
+    when every part of the table was in some view). What a hull of the table's own points could cover.
+    `frames`: (time stamp, rgb file) of the frames looked from."""
     corners = np.asarray(scene["table"]["corners"], float)[:, :2]
     height = float(scene["table"]["height"])
     lo, hi = corners.min(axis=0), corners.max(axis=0)
@@ -141,18 +143,14 @@ def seen_fraction(path: Path, rgb_names: list[str], intr) -> float:
     P_W = np.column_stack([grid, np.full(len(grid), height)])
     K, dist = np.asarray(intr.K, float), np.asarray(intr.dist, float)
     inside_image = _inside_image(intr)
-    src = open_source(path, with_depth=False)
-    stamps = {name: t for t, name in src.rgb}
-    depth_factor = src.depth_factor
-    src.close()
     gt_t, gt = read_groundtruth(path / "groundtruth.txt")
     seen = np.zeros(len(P_W), bool)
-    for name in rgb_names:
+    for stamp, name in frames:
         depth = cv2.imread(str(path / "depth" / Path(name).name), cv2.IMREAD_UNCHANGED)
         if depth is None:
             continue
         depth = depth.astype(np.float64) / depth_factor
-        T_CW = np.linalg.inv(gt[int(np.argmin(np.abs(gt_t - stamps[name])))])
+        T_CW = np.linalg.inv(gt[int(np.argmin(np.abs(gt_t - stamp)))])
         P_C = P_W @ T_CW[:3, :3].T + T_CW[:3, 3]
         idx = np.flatnonzero(P_C[:, 2] > 1e-3)
         idx = idx[inside_image(P_C[idx, :2] / P_C[idx, 2:3])]
@@ -167,7 +165,7 @@ def seen_fraction(path: Path, rgb_names: list[str], intr) -> float:
         seen[idx[z >= P_C[idx, 2] - SEEN_DEPTH_TOL_M]] = True
     if seen.sum() < 3:
         return 0.0
-    return iou(np.asarray(convex_hull(grid[seen]), float), np.asarray(convex_hull(grid), float))
+    return convex_iou(grid[seen], grid) or 0.0
 
 
 def _inside_image(intr):
@@ -222,8 +220,6 @@ def main() -> int:
     for seed in seeds:
         path = args.cache / f"random-s{seed}-{args.frames}"
         r = replay(path, seen=not args.no_seen)
-        scene = json.loads((path / "scene.json").read_text())
-        r["true_m2"] = abs(polygon_area(np.asarray(scene["table"]["corners"], float)[:, :2]))
         rows.append(r)
         seen = r.get("seen", float("nan"))
         print(f"{seed:>5} {str(r.get('given_table')):>9} {r.get('given_iou', 0):5.2f} {r.get('given_m2', 0):5.2f} "

@@ -32,6 +32,7 @@ from coplanar.shared.geometry import (
     avatar_in_slam,
     camera_in_shared,
     convex_hull,
+    convex_iou,
     hull_to_shared,
     intersect_convex,
     polygon_area,
@@ -112,16 +113,6 @@ def _angle_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float | None:
-    """Intersection over union of two convex polygons (x, z); None when either is empty."""
-    if len(a) < 3 or len(b) < 3:
-        return None
-    a, b = convex_hull(np.asarray(a, dtype=float)), convex_hull(np.asarray(b, dtype=float))
-    _, inter = intersect_convex([a, b])
-    union = polygon_area(a) + polygon_area(b) - inter
-    return float(inter / union) if union > 0 else None
-
-
 @dataclass
 class PeerEval:
     id: str
@@ -176,7 +167,7 @@ def evaluate_peer(report: PeerReport, truth: RoomTruth, at: float | None = None)
     local = truth.corners_W @ inv[:3, :3].T + inv[:3, 3]
     ev.true_table_xz = local[:, [0, 2]]
     hull = report.plane.hull * s
-    row["hull_iou"] = _iou(hull, ev.true_table_xz)
+    row["hull_iou"] = convex_iou(hull, ev.true_table_xz)
     row["hull_area"] = polygon_area(convex_hull(hull)) if len(hull) >= 3 else 0.0
     row["table_area"] = polygon_area(convex_hull(ev.true_table_xz))
     return ev, row
@@ -205,7 +196,7 @@ def intersection_iou(stats: PeerReport, truth_inter: np.ndarray, at: float | Non
     inter = intersection_at(stats, at)
     if not inter:
         return None
-    return _iou(np.asarray(inter["pts"], dtype=float).reshape(-1, 2), truth_inter)
+    return convex_iou(np.asarray(inter["pts"], dtype=float).reshape(-1, 2), truth_inter)
 
 
 def frame_at(stats: PeerReport, t: float) -> list | None:
@@ -337,7 +328,7 @@ def shared_area_scores(stats: dict[str, PeerReport], evals: dict[str, PeerEval],
     best = best_shared_area(sizes, mode) if len(sizes) == len(stats) else {"seated": None, "any": None}
     smallest = min(d * w for d, w in sizes) if sizes else None
     out = {"area": area, "valid_area": valid, "true_area": float(polygon_area(truth_inter)) if len(truth_inter) >= 3
-           else 0.0, "iou": _iou(pts, truth_inter) if len(pts) >= 3 else None,
+           else 0.0, "iou": convex_iou(pts, truth_inter) if len(pts) >= 3 else None,
            "members": list(inter["members"]) if inter else [], "smallest_table": smallest,
            "best_seated": best["seated"], "best_any": best["any"]}
     for key, den in (("of_smallest", smallest), ("of_best", best["seated"]), ("of_best_any", best["any"])):

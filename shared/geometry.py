@@ -656,6 +656,17 @@ def intersect_convex(polygons: Sequence, rel_tol: float = 1e-11) -> tuple[np.nda
 # coordination (paper, "Coordination Server")
 
 
+def convex_iou(a, b) -> float | None:
+    """Intersection over union of two convex polygons (x, z), either orientation; None when either
+    has fewer than three points or both are degenerate."""
+    if len(a) < 3 or len(b) < 3:
+        return None
+    a, b = convex_hull(np.asarray(a, dtype=float)), convex_hull(np.asarray(b, dtype=float))
+    _, inter = intersect_convex([a, b])
+    union = polygon_area(a) + polygon_area(b) - inter
+    return float(inter / union) if union > 0 else None
+
+
 def seat_angle(seat: int | None, n: int, mode: str) -> float:
     """θ of eq. 6: 2π·seat/n in collaboration mode; 0 in classroom mode or without a seat."""
     if mode not in MODES:
