@@ -52,11 +52,11 @@ def render(cache: Path, trajectory: str, seed: int, frames: int) -> Path:
 
 
 def run_one(path: Path, blackout: tuple[int, int] | None = None, threaded: bool = True, paced: bool = True,
-            anchor: bool = True) -> dict:
+            anchor: bool = True, init_parallax_deg: float = Settings.init_min_parallax_deg) -> dict:
     src = open_source(path)
     intr = src.intrinsics
     calibrator = load_marker(path / "marker.png", marker_width_from_scene(path))
-    system = System(intr, Settings(threaded_mapping=threaded))
+    system = System(intr, Settings(threaded_mapping=threaded, init_min_parallax_deg=init_parallax_deg))
 
     def frames():
         start = t0 = None
@@ -185,6 +185,9 @@ def main() -> int:
                     help="never start the map from the marker (two-view start, then calibration: the old way)")
     ap.add_argument("--inline-mapping", action="store_true",
                     help="local mapping on the tracking thread (reproducible A/B runs; times not comparable)")
+    ap.add_argument("--init-parallax-deg", type=float, default=Settings.init_min_parallax_deg,
+                    help="parallax the two-view start waits for (default %(default)s°; the README's 2° "
+                         "against 3° walk-ins)")
     ap.add_argument("--brief", action="store_true", help="leave out the paper's Tables 1-2 per sequence")
     ap.add_argument("--back-to-back", action="store_true",
                     help="feed each frame as soon as the last is tracked (default: at the camera's rate, as "
@@ -200,13 +203,15 @@ def main() -> int:
         for seed in seeds:
             path = render(args.cache, trajectory, seed, frames)
             print(f"{path.name}", file=sys.stderr)
-            results.append(run_one(path, threaded=threaded, paced=not args.back_to_back, anchor=not args.no_anchor))
+            results.append(run_one(path, threaded=threaded, paced=not args.back_to_back, anchor=not args.no_anchor,
+                                   init_parallax_deg=args.init_parallax_deg))
     start = min(150, frames // 3)
     blackouts = []
     for trajectory in args.blackout_trajectories:
         path = render(args.cache, trajectory, seeds[0], frames)
         print(f"{path.name} with a 1 s blackout at frame {start}", file=sys.stderr)
-        blackouts.append(run_one(path, (start, 30), threaded=threaded, paced=not args.back_to_back))
+        blackouts.append(run_one(path, (start, 30), threaded=threaded, paced=not args.back_to_back,
+                                 init_parallax_deg=args.init_parallax_deg))
 
     print(f"\nlocalization module benchmark: {len(results)} sequences × {frames} frames, "
           f"{'threaded' if threaded else 'inline'} mapping, frames "
@@ -238,7 +243,8 @@ def main() -> int:
     print("targets: all met" if not missed else "targets missed: " + "; ".join(missed))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"frames": frames, "seeds": seeds, "threaded_mapping": threaded,
-                                    "paced": not args.back_to_back, "load_average": load, "targets": TARGETS,
+                                    "init_parallax_deg": args.init_parallax_deg, "paced": not args.back_to_back,
+                                    "load_average": load, "targets": TARGETS,
                                     "aggregate": agg,
                                     "sequences": results, "blackout": blackouts[0] if blackouts else None,
                                     "blackouts": blackouts, "missed": missed}, indent=1))
