@@ -382,7 +382,8 @@ def summarize(rows: list[dict]) -> dict:
     metric_rows = [r for r in rows if r.get("metric_from") is not None]
     calibrated = [r for r in eligible if r["metric_from"] is not None]
     scale = [r["scale_err"] for r in rows if r.get("scale_err") is not None]
-    iou = [r["hull_iou"] for r in rows if r.get("metric_from") is not None]
+    # A metric room that gave no table (too few tracked frames to score one) gave IoU 0.
+    iou = [r.get("hull_iou", 0.0) for r in rows if r.get("metric_from") is not None]
     normal = [r["normal_err_deg"] for r in rows if r.get("normal_err_deg") is not None]
     normal_cam = [r["normal_err_cam_deg"] for r in rows if r.get("normal_err_cam_deg") is not None]
     tracked = [r["tracked"] for r in rows if r["tracked"] is not None]

@@ -52,6 +52,7 @@ ECC_EDGE_ITERATIONS = 10  # from a converged H
 MAX_EDGE_RESIZE = 0.04  # a larger change is not the edge's blur: H is kept
 OUTLINE_MIN_SCORE = 0.25  # correlation of the marker with a quadrilateral before ECC tries it
 OUTLINE_TRIES = 3
+OUTLINE_QUADS = 12  # the largest quadrilaterals scored, of the grey edges (and as many of the colour ones)
 # A homography a real view of the marker can have through this camera (metric_consistency).
 MAX_METRIC_RATIO = 0.06
 MAX_METRIC_SKEW_DEG = 4.0
@@ -133,6 +134,32 @@ class MarkerSighting:
     @property
     def frontal_enough(self) -> bool:
         return self.angle_deg <= 60.0
+
+
+_DILATE = np.ones((3, 3), np.uint8)
+
+
+def _quadrilaterals(contours) -> list[np.ndarray]:
+    """The contours whose convex hull is a quadrilateral (4x2 corners), largest first. The hull
+    first: a mark on the table touching the sheet's edge adds a bump to its outline, not a corner
+    to its hull."""
+    quads = []
+    for c in contours:
+        area = cv2.contourArea(c)
+        if area < MIN_SIZE_PX**2:
+            continue
+        hull = cv2.convexHull(c)
+        approx = cv2.approxPolyDP(hull, 0.04 * cv2.arcLength(hull, True), True)
+        if len(approx) == 4 and cv2.isContourConvex(approx):
+            quads.append((area, approx.reshape(4, 2).astype(np.float64)))
+    quads.sort(key=lambda q: -q[0])
+    return [q for _, q in quads]
+
+
+def _same_quadrilateral(a: np.ndarray, b: np.ndarray, tol_px: float = 2.0) -> bool:
+    """Whether two outlines have the same corners (in any order) to within `tol_px`."""
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    return bool(np.all(d.min(axis=1) <= tol_px))
 
 
 class MarkerFinder:
@@ -228,13 +255,16 @@ class MarkerFinder:
         self._map_size = (w, h)
 
     def undistorted_gray(self, image: np.ndarray) -> np.ndarray:
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        return self.undistorted(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+
+    def undistorted(self, image: np.ndarray) -> np.ndarray:
+        """The frame (grey or colour) in undistorted pixels, as the SLAM keypoints are."""
         if self.dist is None:
-            return gray
-        h, w = gray.shape
+            return image
+        h, w = image.shape[:2]
         if self._map_size != (w, h):
             self._make_maps((w, h))
-        return cv2.remap(gray, *self._undistort_maps, cv2.INTER_LINEAR)
+        return cv2.remap(image, *self._undistort_maps, cv2.INTER_LINEAR)
 
     def find(self, image: np.ndarray, detect: bool = True,
              predicted: np.ndarray | None = None) -> MarkerSighting | None:
@@ -250,7 +280,7 @@ class MarkerFinder:
         if sighting is not None:
             self.tracked_frames += 1
         if sighting is None and detect:
-            sighting = self.detect_in(gray)
+            sighting = self.detect_in(gray, image)
             if sighting is None:
                 self.misses += 1
         if sighting is not None:
@@ -284,12 +314,13 @@ class MarkerFinder:
         src = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float32)
         return cv2.getPerspectiveTransform(src, uv.astype(np.float32)).astype(np.float64)
 
-    def detect_in(self, gray: np.ndarray) -> MarkerSighting | None:
+    def detect_in(self, gray: np.ndarray, image: np.ndarray | None = None) -> MarkerSighting | None:
         """A fresh detection in an undistorted grey frame (no tracking): by features, else by
-        the printed sheet's outline."""
+        the printed sheet's outline (in colour too when `image`, the frame as it came, is)."""
         sighting = self._detect_by_features(gray)
         if sighting is None:
-            sighting = self._detect_by_outline(gray)
+            colour = image if image is not None and image.ndim == 3 else None
+            sighting = self._detect_by_outline(gray, None if colour is None else self.undistorted(colour))
         if sighting is not None:
             self.detections += 1
         return sighting
@@ -313,7 +344,7 @@ class MarkerFinder:
             return None
         return self._align(gray, H, tracked=False)
 
-    def _detect_by_outline(self, gray: np.ndarray) -> MarkerSighting | None:
+    def _detect_by_outline(self, gray: np.ndarray, colour: np.ndarray | None = None) -> MarkerSighting | None:
         """The marker is a printed sheet: a convex quadrilateral of its own brightness on the
         table. A page of small text or a plain logo has too few features that survive being
         seen at 100 px, but its outline does; each quadrilateral (in its four rotations) is
@@ -321,24 +352,30 @@ class MarkerFinder:
         # Outlines two ways: edges (a sheet darker or lighter than the table) and bright blobs
         # at a few levels (a white page on a busy table, whose edges run into the pattern's).
         smooth = cv2.GaussianBlur(gray, (5, 5), 0)
-        edges = cv2.dilate(cv2.Canny(smooth, 40, 120), np.ones((3, 3), np.uint8))
-        contours = list(cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)[0])
+        edges = cv2.Canny(smooth, 40, 120)
+        contours = list(cv2.findContours(cv2.dilate(edges, _DILATE), cv2.RETR_LIST, cv2.CHAIN_APPROX_SIMPLE)[0])
         for q in np.percentile(smooth, (75, 88, 95)):
             _, mask = cv2.threshold(smooth, float(q), 255, cv2.THRESH_BINARY)
-            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _DILATE)
             contours += list(cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0])
-        quads = []
-        for c in contours:
-            area = cv2.contourArea(c)
-            if area < MIN_SIZE_PX**2:
-                continue
-            # The hull first: a mark on the table touching the sheet's edge adds a bump to its
-            # outline, not a corner to its hull.
-            hull = cv2.convexHull(c)
-            approx = cv2.approxPolyDP(hull, 0.04 * cv2.arcLength(hull, True), True)
-            if len(approx) == 4 and cv2.isContourConvex(approx):
-                quads.append((area, approx.reshape(4, 2).astype(np.float64)))
-        quads.sort(key=lambda q: -q[0])
+        quads = _quadrilaterals(contours)[:OUTLINE_QUADS]
+        sighting = self._outline_sighting(gray, quads)
+        if sighting is None and colour is not None:
+            # A sheet as bright as the cloth it lies on has no outline in grey (random room 2309:
+            # a green photograph on a red tablecloth, found by neither path, then by its colour
+            # edges on every fresh try while it was 125 px or more, ECC 0.99). Tried only when the
+            # grey outlines found nothing, so a frame the grey ones find gives what it gave (in one
+            # edge map with them the colour edges crowded them out: tuning room 1016 lost a third).
+            for channel in cv2.split(cv2.GaussianBlur(colour, (5, 5), 0)):
+                edges |= cv2.Canny(channel, 40, 120)
+            more = _quadrilaterals(cv2.findContours(cv2.dilate(edges, _DILATE), cv2.RETR_LIST,
+                                                    cv2.CHAIN_APPROX_SIMPLE)[0])
+            more = [q for q in more if not any(_same_quadrilateral(q, p) for p in quads)]
+            sighting = self._outline_sighting(gray, more[:OUTLINE_QUADS])
+        return sighting
+
+    def _outline_sighting(self, gray: np.ndarray, quads: list[np.ndarray]) -> MarkerSighting | None:
+        """The marker aligned from the best-scoring of these outlines, if ECC agrees strongly."""
         w, h = self.width_px, self.height_px
         src = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
         probe = self._templates[-1] if self._templates[-1].shape[1] >= 32 else self._templates[-2]
@@ -346,7 +383,7 @@ class MarkerFinder:
         sx, sy = w / pw, h / ph
         S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
         scored = []
-        for _, q in quads[:12]:
+        for q in quads:
             # Outlines come in either orientation; the marker's corners go clockwise in the image.
             if polygon_area(q) < 0:
                 q = q[::-1]

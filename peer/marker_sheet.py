@@ -179,7 +179,7 @@ def _finder_trials(image: np.ndarray) -> tuple[int, int]:
         eye = centre + dist * np.array([0.0, math.sin(a), -math.cos(a)])
         T_CB = look_at_target(centre, eye, roll=0.3)
         view = renderer.render(T_CB, blur_sigma=blur, noise_sigma=2.0, rng=rng)
-        sighting = finder.detect_in(cv2.cvtColor(view, cv2.COLOR_BGR2GRAY))
+        sighting = finder.detect_in(cv2.cvtColor(view, cv2.COLOR_BGR2GRAY), view)
         if sighting is None:
             continue
         Xc = corners_m @ T_CB[:3, :3].T + T_CB[:3, 3]

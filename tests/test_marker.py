@@ -229,3 +229,59 @@ def test_the_marker_size_of_a_page_with_a_white_margin_is_measured_free_of_the_e
     assert err < -0.01 and abs(err_free) < 0.7 * abs(err), (err, err_free)
     assert abs(free.angle_deg - s.angle_deg) < 1.0  # only the size changes
     assert finder.edge_free(free) is free  # not the last sighting: left as it is
+
+
+def _isoluminant_desk(marker: np.ndarray):
+    """A desk cloth the marker's own brightness at its border, in another colour (red against a
+    photograph's greens), with white dots on it that draw the frame's features, and the marker
+    in its middle."""
+    gray = cv2.cvtColor(marker, cv2.COLOR_BGR2GRAY).astype(np.float64)
+    rim = np.median(np.r_[gray[:8].ravel(), gray[-8:].ravel(), gray[:, :8].ravel(), gray[:, -8:].ravel()])
+    # BGR (b, b, r) with 0.114 b + 0.587 b + 0.299 r = rim: a red whose grey is the rim's.
+    b = max(0.0, (rim - 0.299 * 235.0) / 0.701)
+    red = np.array([b, b, (rim - 0.701 * b) / 0.299])
+    mh, mw = marker.shape[:2]
+    dh, dw = 3 * mh, 3 * mw
+    desk = np.empty((dh, dw, 3), np.uint8)
+    desk[:] = np.clip(red, 0, 255).astype(np.uint8)
+    step = mw // 3
+    for y in range(step // 2, dh, step):
+        for x in range(step // 2, dw, step):
+            cv2.circle(desk, (x, y), step // 5, (235, 235, 235), -1, cv2.LINE_AA)
+    ox, oy = (dw - mw) // 2, (dh - mh) // 2
+    desk[oy:oy + mh, ox:ox + mw] = marker
+    return desk, ox, oy
+
+
+def test_a_marker_as_bright_as_the_cloth_it_lies_on_is_found_by_its_colour_outline():
+    # Random room 2309: a soft green photograph on a red tablecloth of the same grey, its features
+    # lost among the frame's (no fresh detection by them), its outline gone in grey. The outline
+    # path is the one such a marker relies on: here it finds nothing in grey, and in colour finds
+    # the marker to the pixel, down to 86 px and 50 degrees.
+    from coplanar.shared.sim.planar import PlanarRenderer, PlanarTarget, look_at_target
+    from coplanar.shared.sim.renderer import Camera
+    from coplanar.shared.sim.textures import photo_image
+
+    marker = cv2.GaussianBlur(photo_image(np.random.default_rng(2), 640, 432), (0, 0), 2.0)
+    width_m = 0.27
+    m_per_px = width_m / marker.shape[1]
+    desk, ox, oy = _isoluminant_desk(marker)
+    cam = Camera(640, 480, 480.0, 480.0, 319.5, 239.5)
+    renderer = PlanarRenderer(PlanarTarget(desk, m_per_px, -ox * m_per_px, -oy * m_per_px), cam)
+    h_m = marker.shape[0] * m_per_px
+    centre = np.array([width_m / 2, h_m / 2, 0.0])
+    corners_m = np.array([[0, 0, 0], [width_m, 0, 0], [width_m, h_m, 0], [0, h_m, 0]])
+    finder = MarkerFinder(marker, width_m, cam.K)
+    for dist, tilt in ((0.75, 40.0), (0.85, 30.0), (0.7, 45.0), (1.0, 50.0)):
+        a = math.radians(tilt)
+        T_CB = look_at_target(centre, centre + dist * np.array([0.0, math.sin(a), -math.cos(a)]), roll=0.4)
+        view = renderer.render(T_CB, blur_sigma=0.8, noise_sigma=2.0)
+        gray = cv2.cvtColor(view, cv2.COLOR_BGR2GRAY)
+        assert finder._detect_by_outline(gray) is None  # the premise: no outline in grey
+        s = finder._detect_by_outline(gray, view)
+        assert s is not None, f"not found at {dist} m, {tilt}°"
+        Xc = corners_m @ T_CB[:3, :3].T + T_CB[:3, 3]
+        truth = (Xc @ cam.K.T)[:, :2] / Xc[:, 2:3]
+        assert np.abs(s.corners - truth).max() < 1.5
+        # detect_in hands the colour frame to the outline when the features fail: found either way.
+        assert finder.detect_in(gray, view) is not None
