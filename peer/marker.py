@@ -203,6 +203,12 @@ class MarkerFinder:
         self.matcher = cv2.FlannBasedMatcher(dict(algorithm=6, table_number=8, key_size=14, multi_probe_level=1),
                                              dict(checks=32))
         self.matcher.add([self.desc])
+        # The LSH tables are drawn from OpenCV's random generator of this thread: seeded, a finder
+        # of one marker has the same tables whatever ran before it. Unseeded, one bench process
+        # found random room 1007's marker first on frame 99, 108 or 117 by the rooms run before it
+        # (on the tuning rooms' frames the tables' draw moves the features' detections by ±4 %).
+        # 0 is the state a fresh process starts with: a peer finds what it found before.
+        cv2.setRNGSeed(0)
         self.matcher.train()
         self._same_place2 = (0.02 * self.width_px) ** 2
         self._last_gray: np.ndarray | None = None  # the frame of `last`, undistorted

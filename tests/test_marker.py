@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from coplanar.peer.calibration import MarkerCalibrator, MarkerScale
-from coplanar.peer.marker import MarkerFinder
+from coplanar.peer.marker import MIN_MATCHES, MarkerFinder
 from coplanar.peer.slam import Settings, System
 from coplanar.shared.datasets import open_source, read_groundtruth
 from coplanar.shared.sim import SequenceRenderer, random_room, render_room, room_spec
@@ -285,3 +285,15 @@ def test_a_marker_as_bright_as_the_cloth_it_lies_on_is_found_by_its_colour_outli
         assert np.abs(s.corners - truth).max() < 1.5
         # detect_in hands the colour frame to the outline when the features fail: found either way.
         assert finder.detect_in(gray, view) is not None
+
+
+def test_a_finder_matches_the_same_whatever_ran_before_it(room):
+    # FLANN's LSH tables come from OpenCV's random generator: two finders of one marker, one built
+    # after the generator was drawn from, match a frame's features alike.
+    seq, finder = room
+    image, _ = view(seq, 110, 40)
+    desc = finder.orb.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), None)[1]
+    cv2.randu(np.empty((1000, 1000), np.float32), 0.0, 1.0)
+    other = MarkerFinder(seq.scene.marker, seq.spec.marker_width, seq.camera.K)
+    a, b = finder._match(desc), other._match(desc)
+    assert len(a[0]) >= MIN_MATCHES and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
