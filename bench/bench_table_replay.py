@@ -194,7 +194,9 @@ def main() -> int:
                     help="leave out what the cameras saw (the depth maps' decoding)")
     ap.add_argument("--check", action="store_true", help="fail unless each replay is its recorded run's table")
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
-    ap.add_argument("--out", type=Path, help="JSON results (default bench/results/table_replay.json)")
+    ap.add_argument("--out", type=Path, help="JSON results (default bench/results/table_replay.json for the tuning "
+                                             "half, table_replay_<half>.json for another, table_replay_custom.json "
+                                             "for --seeds or --record)")
     args = ap.parse_args()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     for seed in args.record or []:
@@ -228,7 +230,9 @@ def main() -> int:
     med = {k: float(np.median(v)) for k in ("given_iou", "hull_iou", "seen", "table_cpu_ms")
            if (v := [r[k] for r in rows if r.get(k) is not None])}
     print("median: " + ", ".join(f"{k} {v:.3f}" for k, v in med.items()))
-    out = args.out or ROOT / "bench" / "results" / "table_replay.json"
+    # A replay of a few rooms must not overwrite a half's figures (the README's).
+    name = "custom" if args.seeds or args.record else None if args.half == "tune" else args.half
+    out = args.out or ROOT / "bench" / "results" / (f"table_replay_{name}.json" if name else "table_replay.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"seeds": seeds, "frames": args.frames, "median": med, "rooms": rows}, indent=1,
                               default=float))
