@@ -11,7 +11,7 @@ own scores).
 
     .venv/bin/python bench/bench_table_replay.py --record 1003 1009 1018    # SLAM runs, paced (30 s a room)
     .venv/bin/python bench/bench_table_replay.py --check                     # replay the recorded tuning rooms
-    .venv/bin/python bench/bench_table_replay.py --half seen --check         # ... the earlier report halves' recorded rooms
+    .venv/bin/python bench/bench_table_replay.py --half seen --check         # ... the earlier report halves'
     .venv/bin/python bench/bench_table_replay.py --seeds 1018 --out /tmp/t.json
 
 Per room: the table given (its kind, IoU with the true table, m² against the true m²), the points'
