@@ -42,12 +42,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.bench_generalize import REPORT, SEEN, TUNE, _given, _square, render, score_table, slam_room  # noqa: E402
+from bench.bench_generalize import REPORT, SEEN, TUNE, _given, render, score_table, slam_room  # noqa: E402
 from coplanar.peer.slam import SWITCH_INTERVAL_S  # noqa: E402
 from coplanar.peer.table import TableConfig, TableEstimator  # noqa: E402
 from coplanar.peer.trackers import SLAM_PLANE_CONFIG  # noqa: E402
 from coplanar.shared.datasets import open_source, read_groundtruth  # noqa: E402
-from coplanar.shared.geometry import convex_iou, intersect_convex, polygon_area  # noqa: E402
+from coplanar.shared.geometry import convex_iou, inside_convex, polygon_area  # noqa: E402
 
 RECORDING = "table_inputs.pkl"
 # The true table top is looked at on a grid of this pitch, in every this many metric frames.
@@ -139,7 +139,7 @@ def seen_fraction(path: Path, scene: dict, frames: list[tuple[float, str]], intr
     gx, gy = np.meshgrid(np.arange(lo[0], hi[0], SEEN_GRID_M) + SEEN_GRID_M / 2,
                          np.arange(lo[1], hi[1], SEEN_GRID_M) + SEEN_GRID_M / 2)
     grid = np.column_stack([gx.ravel(), gy.ravel()])
-    grid = grid[[intersect_convex([corners, _square(p, 1e-4)])[1] > 0 for p in grid]]
+    grid = grid[inside_convex(grid, corners, tol=1e-4)]  # a last row or column on the table's edge counts
     P_W = np.column_stack([grid, np.full(len(grid), height)])
     K, dist = np.asarray(intr.K, float), np.asarray(intr.dist, float)
     inside_image = _inside_image(intr)

@@ -325,8 +325,7 @@ class MarkerFinder:
         the printed sheet's outline (in colour too when `image`, the frame as it came, is)."""
         sighting = self._detect_by_features(gray)
         if sighting is None:
-            colour = image if image is not None and image.ndim == 3 else None
-            sighting = self._detect_by_outline(gray, None if colour is None else self.undistorted(colour))
+            sighting = self._detect_by_outline(gray, image if image is not None and image.ndim == 3 else None)
         if sighting is not None:
             self.detections += 1
         return sighting
@@ -350,11 +349,12 @@ class MarkerFinder:
             return None
         return self._align(gray, H, tracked=False)
 
-    def _detect_by_outline(self, gray: np.ndarray, colour: np.ndarray | None = None) -> MarkerSighting | None:
+    def _detect_by_outline(self, gray: np.ndarray, image: np.ndarray | None = None) -> MarkerSighting | None:
         """The marker is a printed sheet: a convex quadrilateral of its own brightness on the
         table. A page of small text or a plain logo has too few features that survive being
         seen at 100 px, but its outline does; each quadrilateral (in its four rotations) is
-        compared with the marker warped onto it, and the best one goes to ECC."""
+        compared with the marker warped onto it, and the best one goes to ECC. `image`: the
+        frame in colour as it came, for the colour edges (undistorted only if they are needed)."""
         # Outlines two ways: edges (a sheet darker or lighter than the table) and bright blobs
         # at a few levels (a white page on a busy table, whose edges run into the pattern's).
         smooth = cv2.GaussianBlur(gray, (5, 5), 0)
@@ -366,13 +366,13 @@ class MarkerFinder:
             contours += list(cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0])
         quads = _quadrilaterals(contours)[:OUTLINE_QUADS]
         sighting = self._outline_sighting(gray, quads)
-        if sighting is None and colour is not None:
+        if sighting is None and image is not None:
             # A sheet as bright as the cloth it lies on has no outline in grey (random room 2309:
             # a green photograph on a red tablecloth, found by neither path, then by its colour
             # edges on every fresh try while it was 125 px or more, ECC 0.99). Tried only when the
             # grey outlines found nothing, so a frame the grey ones find gives what it gave (in one
             # edge map with them the colour edges crowded them out: tuning room 1016 lost a third).
-            for channel in cv2.split(cv2.GaussianBlur(colour, (5, 5), 0)):
+            for channel in cv2.split(cv2.GaussianBlur(self.undistorted(image), (5, 5), 0)):
                 edges |= cv2.Canny(channel, 40, 120)
             more = _quadrilaterals(cv2.findContours(cv2.dilate(edges, _DILATE), cv2.RETR_LIST,
                                                     cv2.CHAIN_APPROX_SIMPLE)[0])

@@ -53,10 +53,12 @@ __all__ = [
     "camera_matrix",
     "compose",
     "convex_hull",
+    "convex_iou",
     "fit_plane",
     "from_pq",
     "hull_from_shared",
     "hull_to_shared",
+    "inside_convex",
     "intersect_convex",
     "inv_se3",
     "plane_pose",
@@ -654,6 +656,11 @@ def intersect_convex(polygons: Sequence, rel_tol: float = 1e-11) -> tuple[np.nda
 
 # ---------------------------------------------------------------------------------------------
 # coordination (paper, "Coordination Server")
+
+
+def inside_convex(pts, polygon, tol: float = 0.0) -> np.ndarray:
+    """Which of the (K, 2) points lie inside the convex hull of `polygon`, or within `tol` of it."""
+    return _inside(np.asarray(pts, dtype=float).reshape(-1, 2), convex_hull(np.asarray(polygon, dtype=float)), tol)
 
 
 def convex_iou(a, b) -> float | None:

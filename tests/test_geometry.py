@@ -698,3 +698,16 @@ def test_fit_plane_near_a_known_normal_ignores_a_steeper_plane_with_more_support
     assert fit.inliers[:150].mean() > 0.9
     with pytest.raises(ValueError, match="within 8 degrees"):
         g.fit_plane(wall, threshold=0.015, normal_near=(np.array([0.0, 1.0, 0.0]), 8.0))
+
+
+def test_inside_convex_agrees_with_shapely_in_either_orientation():
+    rng = np.random.default_rng(4)
+    poly = rng.normal(size=(9, 2))
+    pts = rng.uniform(-2.5, 2.5, size=(400, 2))
+    want = np.array([Polygon(g.convex_hull(poly)).contains(shapely.Point(p)) for p in pts])
+    assert np.array_equal(g.inside_convex(pts, poly), want)
+    assert np.array_equal(g.inside_convex(pts, poly[::-1]), want)
+    # Within a tolerance of the hull: a point just outside an edge counts.
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    assert g.inside_convex([[0.5, -0.01]], square, tol=0.02).tolist() == [True]
+    assert g.inside_convex([[0.5, -0.01]], square).tolist() == [False]
