@@ -87,6 +87,74 @@ def test_initializer_refuses_pure_rotation():
     assert Initializer(K).initialize(observe(np.eye(4), X, rng), observe(T2, X, rng)) is None
 
 
+def _turning_views(seed: int, baseline: float):
+    """A table-top scene 0.4-1.5 m away seen while the camera turns 4° and moves `baseline` metres:
+    what a user holding the camera on a marker does (random room 2409's start had 1.7 cm)."""
+    rng = np.random.default_rng(seed)
+    n = 600
+    X = rng.uniform([-0.6, -0.4, 0.4], [0.6, 0.4, 1.5], (n, 3))
+    T2 = pose([0.01, 0.07, 0.0], baseline * np.array([0.99, -0.1, -0.13]) / np.linalg.norm([0.99, -0.1, -0.13]))
+    ini = Initializer(K, 3.0)  # the tracker's parallax (Settings.init_min_parallax_deg)
+    ini._matches = (observe(np.eye(4), X, rng), observe(T2, X, rng))
+    return ini, T2
+
+
+def _false_motion(T2, turn_deg: float, swing_deg: float):
+    """The true motion with rotation traded for translation: turned by `turn_deg` about the
+    vertical, its baseline swung by `swing_deg` (the error of 2409's homography start)."""
+    R = rodrigues(np.array([0.0, np.radians(turn_deg), 0.0]))[0] @ T2[:3, :3]
+    t = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
+    t = rodrigues(np.array([np.radians(swing_deg), 0.0, 0.0]))[0] @ t
+    return R, t
+
+
+def test_refined_motion_recovers_a_small_baseline_from_a_false_start():
+    from coplanar.peer.slam.initializer import SAMPSON_HUBER_PX, best_rotation, refine_motion
+
+    ini, T2 = _turning_views(11, 0.02)
+    p1, p2 = ini._matches
+    x1 = np.c_[p1, np.ones(len(p1))] @ np.linalg.inv(K).T
+    x2 = np.c_[p2, np.ones(len(p2))] @ np.linalg.inv(K).T
+    t_true = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
+    # From the best pure rotation and a baseline 50° off, the minimum is the true motion.
+    start = rodrigues(np.array([np.radians(50.0), 0.0, 0.0]))[0] @ t_true
+    R, t, _ = refine_motion(best_rotation(x1, x2), start, x1, x2, SAMPSON_HUBER_PX / K[0, 0])
+    assert rot_err_deg(R, T2[:3, :3]) < 0.2
+    assert abs(float(t @ t_true)) > np.cos(np.radians(5.0))
+
+
+@pytest.mark.parametrize("baseline", [0.02, 0.08])
+def test_motion_check_keeps_the_true_motion_and_gives_it_for_a_false_one(baseline):
+    ini, T2 = _turning_views(12, baseline)
+    assert ini.better_motion(T2[:3, :3], T2[:3, 3]) is None
+    assert ini.better_motion(T2[:3, :3], 5.0 * T2[:3, 3]) is None  # the monocular scale is not its business
+    better = ini.better_motion(*_false_motion(T2, 3.0, 60.0))
+    assert better is not None
+    t_true = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
+    assert rot_err_deg(better[0], T2[:3, :3]) < 0.2 and abs(float(better[1] @ t_true)) > np.cos(np.radians(5.0))
+    # Made from that motion, the start has the parallax the views have: at 8 cm enough, at 2 cm not.
+    res = ini.from_motion(*better)
+    if baseline >= 0.05:
+        assert res is not None and res.model == "E" and float(res.t @ t_true) > 0.99
+        assert rot_err_deg(res.R, T2[:3, :3]) < 0.2
+    else:
+        assert res is None
+
+
+def test_motion_check_keeps_a_correct_start_on_a_bare_plane():
+    """A plane's matches fit a family of essential matrices: the check must not refuse the motion the
+    homography and the normal votes chose there (tests/test_slam_init.py runs the whole start)."""
+    rng = np.random.default_rng(3)
+    n = 400
+    X = np.c_[rng.uniform(-1.5, 1.5, (n, 2)), np.full(n, 3.0)] @ rodrigues(np.array([0.4, 0.0, 0.0]))[0].T
+    X[:, 2] += 0.5
+    T2 = pose([0.02, -0.08, 0.01], [-0.25, 0.02, 0.03])
+    ini = Initializer(K)
+    res = ini.initialize(observe(np.eye(4), X, rng), observe(T2, X, rng))
+    assert res is not None and res.model == "H"
+    assert ini.better_motion(res.R, res.t) is None
+
+
 def test_pose_optimisation_rejects_outliers():
     rng = np.random.default_rng(5)
     X = rng.uniform([-1, -1, 2], [1, 1, 4], (300, 3))

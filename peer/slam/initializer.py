@@ -31,7 +31,7 @@ class TwoViewResult:
     t: np.ndarray
     points: np.ndarray  # (N,3) in view-1 coordinates
     match_idx: np.ndarray  # indices into the match arrays of the triangulated points
-    model: str  # "H" or "F"
+    model: str  # "H" or "F"; "E" for a motion the matches favoured over the BA's (Initializer.from_motion)
     parallax_deg: float
 
 
@@ -108,6 +108,101 @@ def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
     return consistent, good_par, X, float(np.degrees(np.arccos(np.clip(cs[idx], -1, 1))))
 
 
+# The motion check (`explains_best`): two motions this far apart are different explanations, and
+# another explanation must cost less than this fraction of the start's to refuse it.
+OTHER_BETTER = 0.6
+DISTINCT_DEG = 1.0
+DISTINCT_BASELINE_DEG = 15.0
+# Huber's threshold of the Sampson error (pixels).
+SAMPSON_HUBER_PX = 1.5
+# Baselines the pure-rotation starts try (t and -t are the same essential matrix: a hemisphere).
+START_BASELINES = np.array([(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1),
+                            (0, 1, 1), (0, 1, -1), (1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1)], float)
+START_BASELINES /= np.linalg.norm(START_BASELINES, axis=1, keepdims=True)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def sampson(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Signed Sampson distances of normalised matches (N,3) to the essential matrix [t]x R."""
+    E = _skew(t) @ R
+    Ex1 = x1 @ E.T
+    Etx2 = x2 @ E
+    num = np.sum(x2 * Ex1, axis=1)
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return num / np.sqrt(np.maximum(den, 1e-30))
+
+
+def _huber(r: np.ndarray, k: float) -> float:
+    a = np.abs(r)
+    return float(np.sum(np.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    # np.cross's axis handling costs ten times the product on two 3-vectors.
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _tangent(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors orthogonal to the unit vector t and to each other."""
+    u = _cross(t, np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    u /= np.linalg.norm(u)
+    return u, _cross(t, u)
+
+
+def refine_motion(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray, k: float,
+                  iterations: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
+    """Levenberg-Marquardt on the robust (Huber) Sampson cost over the 5 degrees of freedom of a
+    relative motion (rotation, baseline direction); returns (R, unit t, cost)."""
+    t = t / np.linalg.norm(t)
+
+    def moved(p):
+        tn = t + p[3] * u + p[4] * v
+        return cv2.Rodrigues(p[:3])[0] @ R, tn / np.linalg.norm(tn)
+
+    cost = _huber(sampson(R, t, x1, x2), k)
+    lam, h = 1e-3, 1e-6
+    for _ in range(iterations):
+        u, v = _tangent(t)
+        r = sampson(R, t, x1, x2)
+        a = np.abs(r)
+        w = np.where(a <= k, 1.0, k / np.maximum(a, 1e-30))
+        J = np.empty((len(r), 5))
+        for j in range(5):
+            step = np.zeros(5)
+            step[j] = h
+            J[:, j] = (sampson(*moved(step), x1, x2) - r) / h
+        A = J.T @ (w[:, None] * J)
+        g = J.T @ (w * r)
+        for _ in range(8):
+            try:
+                dp = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                return R, t, cost
+            Rn, tn = moved(dp)
+            c = _huber(sampson(Rn, tn, x1, x2), k)
+            if c < cost:
+                R, t, lam = Rn, tn, lam * 0.3
+                cost, before = c, cost
+                break
+            lam *= 10.0
+        else:
+            break
+        if before - cost < 1e-5 * before:
+            break
+    return R, t, cost
+
+
+def best_rotation(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """The rotation that best maps the rays of view 1 onto those of view 2 (no translation)."""
+    b1 = x1 / np.linalg.norm(x1, axis=1, keepdims=True)
+    b2 = x2 / np.linalg.norm(x2, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(b2.T @ b1)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
 # Plane normals from fewer degrees of parallax than this are too noisy to vote.
 NORMAL_MIN_PARALLAX_DEG = 1.0
 # Two normals within this angle are the same plane.
@@ -143,6 +238,7 @@ class Initializer:
         # Per earlier frame against the current reference: unit normals (k,3) of its plausible
         # homography hypotheses.
         self._normals: list[np.ndarray] = []
+        self._matches: tuple[np.ndarray, np.ndarray] | None = None  # the last initialize call's (p1, p2)
 
     def reset(self) -> None:
         """Forget the normal history: the caller has moved on to another reference frame."""
@@ -152,6 +248,7 @@ class Initializer:
         K = self.K
         if len(p1) < 8:
             return None
+        self._matches = (p1, p2)
         # Without image motion there is nothing to triangulate (and the solvers degenerate).
         if np.median(np.linalg.norm(p2 - p1, axis=1)) < 1.0:
             return None
@@ -185,13 +282,64 @@ class Initializer:
         out.sort(key=lambda h: -h.n_good)
         return out
 
-    def _accept(self, best: _Hypothesis, inliers, model) -> TwoViewResult | None:
+    def _passes(self, best: _Hypothesis, inliers) -> bool:
         # The winner must also explain almost all inliers (far points counted, as ORB-SLAM2 does).
         min_good = max(int(0.9 * int(inliers.sum())), self.min_triangulated)
-        if best.n_consistent < min_good or best.parallax < self.min_parallax or best.n_good < self.min_triangulated:
+        return best.n_consistent >= min_good and best.parallax >= self.min_parallax and \
+            best.n_good >= self.min_triangulated
+
+    def _accept(self, best: _Hypothesis, inliers, model) -> TwoViewResult | None:
+        if not self._passes(best, inliers):
             return None
         idx = np.flatnonzero(best.good)
         return TwoViewResult(best.R, best.t, best.X[idx], idx, model, best.parallax)
+
+    def better_motion(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """A motion of view 2 that explains the last `initialize` call's matches clearly better than
+        (R, t), as the two-view BA left it, or None when (R, t) is their best explanation (see the
+        module docstring).
+
+        The robust Sampson cost of the last `initialize` call's matches is minimised from (R, t)
+        and from the best pure rotation with each of `START_BASELINES`; False when one of them ends
+        at a motion other than (R, t) (`DISTINCT_DEG` of rotation or `DISTINCT_BASELINE_DEG` of
+        baseline direction apart) whose cost is under `OTHER_BETTER` of the least found at (R, t),
+        that motion (R, unit t) is returned: the BA sits in a false minimum (on 2409's start its
+        motion cost 2-6 times the other's). On a plane the matches fit a family of essential
+        matrices, so motions elsewhere come within noise of the true one's cost; they are no
+        reason to refuse it, hence the margin."""
+        p1, p2 = self._matches
+        Kinv = np.linalg.inv(self.K)
+        x1 = np.c_[p1, np.ones(len(p1))] @ Kinv.T
+        x2 = np.c_[p2, np.ones(len(p2))] @ Kinv.T
+        k = SAMPSON_HUBER_PX / (0.5 * float(self.K[0, 0] + self.K[1, 1]))
+        t = t / max(float(np.linalg.norm(t)), 1e-12)
+        near = _huber(sampson(R, t, x1, x2), k)  # the least cost of the motions at (R, t)
+        far, best = np.inf, None  # ... and of the motions elsewhere
+        R0 = best_rotation(x1, x2)
+        for R_s, t_s in [(R, t)] + [(R0, d) for d in START_BASELINES]:
+            R_o, t_o, cost = refine_motion(R_s, t_s, x1, x2, k)
+            turn = float(np.degrees(np.linalg.norm(cv2.Rodrigues(R_o.T @ R)[0])))
+            swing = float(np.degrees(np.arccos(min(1.0, abs(float(t_o @ t))))))
+            if turn <= DISTINCT_DEG and swing <= DISTINCT_BASELINE_DEG:
+                near = min(near, cost)
+            elif cost < far:
+                far, best = cost, (R_o, t_o)
+        return best if far < OTHER_BETTER * near else None
+
+    def from_motion(self, R: np.ndarray, t: np.ndarray) -> TwoViewResult | None:
+        """The last `initialize` call's matches triangulated for the motion [t]x R (its one
+        physical decomposition), with the usual tests of a start (parallax, points in front)."""
+        p1, p2 = self._matches
+        Kinv = np.linalg.inv(self.K)
+        x1 = np.c_[p1, np.ones(len(p1))] @ Kinv.T
+        x2 = np.c_[p2, np.ones(len(p2))] @ Kinv.T
+        f = 0.5 * float(self.K[0, 0] + self.K[1, 1])
+        inliers = (sampson(R, t, x1, x2) * f) ** 2 < CHI2_2DOF
+        R1, R2, tt = cv2.decomposeEssentialMat(_skew(t) @ R)
+        hyps = self._hypotheses([(R1, tt, None), (R1, -tt, None), (R2, tt, None), (R2, -tt, None)], p1, p2, inliers)
+        if hyps[1].n_good > 0.7 * hyps[0].n_good:
+            return None
+        return self._accept(hyps[0], inliers, "E")
 
     def _from_h(self, H, p1, p2, inliers, planar: bool):
         n, Rs, ts, normals = cv2.decomposeHomographyMat(H, self.K)

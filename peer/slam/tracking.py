@@ -105,7 +105,12 @@ class Tracker:
         res = self.initializer.initialize(ref.kps[i1], F.kps[i2])
         if res is None:
             return
-        self._create_initial_map(ref, F, i1[res.match_idx], i2[res.match_idx], res.R, res.t, res.points)
+        better = self._create_initial_map(ref, F, i1[res.match_idx], i2[res.match_idx], res.R, res.t, res.points)
+        if better is not None:
+            # The BA kept a false motion: once more from the one the matches favour.
+            res = self.initializer.from_motion(*better)
+            if res is not None:
+                self._create_initial_map(ref, F, i1[res.match_idx], i2[res.match_idx], res.R, res.t, res.points)
 
     def _anchor(self, F: Frame, T_CM: np.ndarray, on_marker: np.ndarray, Q_M: np.ndarray) -> bool:
         """The marker-anchored start: a one-keyframe map in metres from a single view.
@@ -147,7 +152,9 @@ class Tracker:
         self.init_ref = F
         self.initializer.reset()
 
-    def _create_initial_map(self, F1, F2, i1, i2, R, t, X) -> None:
+    def _create_initial_map(self, F1, F2, i1, i2, R, t, X):
+        """The two-view map, bundle adjusted; or no map, and then a motion that explains the
+        matches clearly better than where the BA ended (Initializer.better_motion), if there is one."""
         m = self.map
         T2 = np.eye(4)
         T2[:3, :3], T2[:3, 3] = R, t
@@ -165,6 +172,9 @@ class Tracker:
         good &= X2[:, 2] > 0
         if good.sum() < self.s.init_min_matches:
             return
+        better = self.initializer.better_motion(poses[1, :3, :3], poses[1, :3, 3])
+        if better is not None:
+            return better
         median_depth = float(np.median(X[good, 2]))
         if median_depth <= 0:
             return
