@@ -126,10 +126,10 @@ def test_refined_motion_recovers_a_small_baseline_from_a_false_start():
 @pytest.mark.parametrize("baseline", [0.02, 0.08])
 def test_motion_check_keeps_the_true_motion_and_gives_it_for_a_false_one(baseline):
     ini, T2 = _turning_views(12, baseline)
-    assert ini.better_motion(T2[:3, :3], T2[:3, 3]) is None
-    assert ini.better_motion(T2[:3, :3], 5.0 * T2[:3, 3]) is None  # the monocular scale is not its business
-    better = ini.better_motion(*_false_motion(T2, 3.0, 60.0))
-    assert better is not None
+    assert ini.check_motion(T2[:3, :3], T2[:3, 3]) == (True, None)
+    assert ini.check_motion(T2[:3, :3], 5.0 * T2[:3, 3]) == (True, None)  # the monocular scale is not its business
+    held, better = ini.check_motion(*_false_motion(T2, 3.0, 60.0))
+    assert not held and better is not None
     t_true = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
     assert rot_err_deg(better[0], T2[:3, :3]) < 0.2 and abs(float(better[1] @ t_true)) > np.cos(np.radians(5.0))
     # Made from that motion, the start has the parallax the views have: at 8 cm enough, at 2 cm not.
@@ -152,7 +152,7 @@ def test_motion_check_keeps_a_correct_start_on_a_bare_plane():
     ini = Initializer(K)
     res = ini.initialize(observe(np.eye(4), X, rng), observe(T2, X, rng))
     assert res is not None and res.model == "H"
-    assert ini.better_motion(res.R, res.t) is None
+    assert ini.check_motion(res.R, res.t) == (True, None)
 
 
 def test_pose_optimisation_rejects_outliers():

@@ -108,7 +108,7 @@ def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
     return consistent, good_par, X, float(np.degrees(np.arccos(np.clip(cs[idx], -1, 1))))
 
 
-# The motion check (`explains_best`): two motions this far apart are different explanations, and
+# The motion check (`check_motion`): two motions this far apart are different explanations, and
 # another explanation must cost less than this fraction of the start's to refuse it.
 OTHER_BETTER = 0.6
 DISTINCT_DEG = 1.0
@@ -294,37 +294,46 @@ class Initializer:
         idx = np.flatnonzero(best.good)
         return TwoViewResult(best.R, best.t, best.X[idx], idx, model, best.parallax)
 
-    def better_motion(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """A motion of view 2 that explains the last `initialize` call's matches clearly better than
-        (R, t), as the two-view BA left it, or None when (R, t) is their best explanation (see the
-        module docstring).
+    def check_motion(self, R: np.ndarray, t: np.ndarray) -> tuple[bool, tuple[np.ndarray, np.ndarray] | None]:
+        """Whether the motion (R, t) of view 2, as the two-view BA left it, is what the last
+        `initialize` call's matches say (see the module docstring): (True, None) when it is; else
+        (False, a motion (R, unit t) that explains them clearly better, or None: wait for a frame).
 
-        The robust Sampson cost of the last `initialize` call's matches is minimised from (R, t)
-        and from the best pure rotation with each of `START_BASELINES`; False when one of them ends
-        at a motion other than (R, t) (`DISTINCT_DEG` of rotation or `DISTINCT_BASELINE_DEG` of
-        baseline direction apart) whose cost is under `OTHER_BETTER` of the least found at (R, t),
-        that motion (R, unit t) is returned: the BA sits in a false minimum (on 2409's start its
-        motion cost 2-6 times the other's). On a plane the matches fit a family of essential
-        matrices, so motions elsewhere come within noise of the true one's cost; they are no
-        reason to refuse it, hence the margin."""
+        The matches' robust Sampson cost is minimised from (R, t) and from the best pure rotation
+        with each of `START_BASELINES`. Two motions `DISTINCT_DEG` of rotation or
+        `DISTINCT_BASELINE_DEG` of baseline direction apart are different explanations. (R, t) is
+        refused when its own minimisation walks off to another motion (the epipolar cost does not
+        hold the BA's motion: random room 2501's start, on 340 matches of a seated sway, slid 34° of
+        baseline, and the map it made was 75 % off in scale and 58° off in its table), or when
+        another motion costs under `OTHER_BETTER` of the least found at (R, t) (the BA sits in a
+        false minimum: on 2409's start its motion cost 2-6 times the other's), which is then given.
+        On a plane the matches fit a family of essential matrices, so motions elsewhere come
+        within noise of the true one's cost; they are no reason to refuse it, hence the margin."""
         p1, p2 = self._matches
         Kinv = np.linalg.inv(self.K)
         x1 = np.c_[p1, np.ones(len(p1))] @ Kinv.T
         x2 = np.c_[p2, np.ones(len(p2))] @ Kinv.T
         k = SAMPSON_HUBER_PX / (0.5 * float(self.K[0, 0] + self.K[1, 1]))
         t = t / max(float(np.linalg.norm(t)), 1e-12)
+
+        def apart(m):
+            turn = float(np.degrees(np.linalg.norm(cv2.Rodrigues(m[0].T @ R)[0])))
+            swing = float(np.degrees(np.arccos(min(1.0, abs(float(m[1] @ t))))))
+            return turn > DISTINCT_DEG or swing > DISTINCT_BASELINE_DEG
+
         near = _huber(sampson(R, t, x1, x2), k)  # the least cost of the motions at (R, t)
         far, best = np.inf, None  # ... and of the motions elsewhere
+        own = refine_motion(R, t, x1, x2, k)
+        settled = not apart(own)
         R0 = best_rotation(x1, x2)
-        for R_s, t_s in [(R, t)] + [(R0, d) for d in START_BASELINES]:
-            R_o, t_o, cost = refine_motion(R_s, t_s, x1, x2, k)
-            turn = float(np.degrees(np.linalg.norm(cv2.Rodrigues(R_o.T @ R)[0])))
-            swing = float(np.degrees(np.arccos(min(1.0, abs(float(t_o @ t))))))
-            if turn <= DISTINCT_DEG and swing <= DISTINCT_BASELINE_DEG:
-                near = min(near, cost)
-            elif cost < far:
-                far, best = cost, (R_o, t_o)
-        return best if far < OTHER_BETTER * near else None
+        for m in [own] + [refine_motion(R0, d, x1, x2, k) for d in START_BASELINES]:
+            if not apart(m):
+                near = min(near, m[2])
+            elif m[2] < far:
+                far, best = m[2], (m[0], m[1])
+        if far < OTHER_BETTER * near:
+            return False, best
+        return settled, None
 
     def from_motion(self, R: np.ndarray, t: np.ndarray) -> TwoViewResult | None:
         """The last `initialize` call's matches triangulated for the motion [t]x R (its one

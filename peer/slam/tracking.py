@@ -154,7 +154,7 @@ class Tracker:
 
     def _create_initial_map(self, F1, F2, i1, i2, R, t, X):
         """The two-view map, bundle adjusted; or no map, and then a motion that explains the
-        matches clearly better than where the BA ended (Initializer.better_motion), if there is one."""
+        matches clearly better than where the BA ended (Initializer.check_motion), if there is one."""
         m = self.map
         T2 = np.eye(4)
         T2[:3, :3], T2[:3, 3] = R, t
@@ -172,8 +172,8 @@ class Tracker:
         good &= X2[:, 2] > 0
         if good.sum() < self.s.init_min_matches:
             return
-        better = self.initializer.better_motion(poses[1, :3, :3], poses[1, :3, 3])
-        if better is not None:
+        held, better = self.initializer.check_motion(poses[1, :3, :3], poses[1, :3, 3])
+        if not held:
             return better
         median_depth = float(np.median(X[good, 2]))
         if median_depth <= 0:
