@@ -127,7 +127,8 @@ def test_refined_motion_recovers_a_small_baseline_from_a_false_start():
 def test_motion_check_keeps_the_true_motion_and_gives_it_for_a_false_one(baseline):
     ini, T2 = _turning_views(12, baseline)
     assert ini.check_motion(T2[:3, :3], T2[:3, 3]) == (True, None)
-    assert ini.check_motion(T2[:3, :3], 5.0 * T2[:3, 3]) == (True, None)  # the monocular scale is not its business
+    # Neither the monocular scale nor the baseline's sign (the same essential matrix) is its business.
+    assert ini.check_motion(T2[:3, :3], -5.0 * T2[:3, 3]) == (True, None)
     held, better = ini.check_motion(*_false_motion(T2, 3.0, 60.0))
     assert not held and better is not None
     t_true = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
@@ -138,7 +139,18 @@ def test_motion_check_keeps_the_true_motion_and_gives_it_for_a_false_one(baselin
         assert res is not None and res.model == "E" and float(res.t @ t_true) > 0.99
         assert rot_err_deg(res.R, T2[:3, :3]) < 0.2
     else:
-        assert res is None
+        assert res is None  # for its parallax: the initializer's own 1° default takes it
+        lenient = Initializer(K)
+        lenient._matches = ini._matches
+        assert lenient.from_motion(*better) is not None
+
+
+def test_motion_check_refuses_no_baseline_and_needs_matches():
+    ini, T2 = _turning_views(13, 0.02)
+    assert ini.check_motion(T2[:3, :3], np.zeros(3)) == (False, None)
+    ini.reset()  # a new reference frame: the old matches are gone
+    with pytest.raises(RuntimeError, match="initialize call"):
+        ini.check_motion(T2[:3, :3], T2[:3, 3])
 
 
 def test_motion_check_keeps_a_correct_start_on_a_bare_plane():

@@ -12,6 +12,17 @@ has left the view. The two solutions differ in the plane normal, though: the tru
 (in the reference camera) is the same for every later frame, while the false one follows
 the direction of motion. So the initializer remembers the plausible normals of earlier
 frames against the same reference and lets that history break the tie.
+
+A motion that is mostly rotation (a user holding the camera on the marker, turning it a
+little) leaves the winner's decomposition free to trade rotation for translation: on random
+room 2409, with 1.7 cm of true baseline, the homography's best solution was 3° off in rotation
+and 67° off in translation, with a parallax of 3.3° the true motion does not have, and the
+two-view BA kept it. So once the BA has refined a start, its motion is checked against the
+matches' epipolar (Sampson) error (`check_motion`): minimised from that motion and from the
+best pure rotation with a spread of baselines, another motion that explains the matches
+clearly better means the BA sits in a false minimum, and the start is made once more from that
+motion with its own parallax (`from_motion`; on 2409 too little, so it waits for a later frame);
+a BA motion from which the minimisation walks off is not one the matches hold, and waits too.
 """
 
 from __future__ import annotations
@@ -109,12 +120,16 @@ def check_rt(R, t, p1, p2, inliers, K, th2: float = 4.0):
 
 
 # The motion check (`check_motion`): two motions this far apart are different explanations, and
-# another explanation must cost less than this fraction of the start's to refuse it.
+# another explanation must cost less than this fraction of the least cost found near the BA's
+# motion to replace it.
 OTHER_BETTER = 0.6
 DISTINCT_DEG = 1.0
 DISTINCT_BASELINE_DEG = 15.0
-# Huber's threshold of the Sampson error (pixels).
+# Huber's threshold of the Sampson error (pixels): about three standard deviations of keypoint
+# noise at level 0, so the matches the homography or F explains count fully and mismatches little.
 SAMPSON_HUBER_PX = 1.5
+# Fewer matches than this are no basis for the check (a start needs init_min_matches, 100).
+CHECK_MIN_MATCHES = 20
 # Baselines the pure-rotation starts try (t and -t are the same essential matrix: a hemisphere).
 START_BASELINES = np.array([(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1),
                             (0, 1, 1), (0, 1, -1), (1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1)], float)
@@ -156,13 +171,16 @@ def refine_motion(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray, 
                   iterations: int = 30) -> tuple[np.ndarray, np.ndarray, float]:
     """Levenberg-Marquardt on the robust (Huber) Sampson cost over the 5 degrees of freedom of a
     relative motion (rotation, baseline direction); returns (R, unit t, cost)."""
-    t = t / np.linalg.norm(t)
+    norm = float(np.linalg.norm(t))
+    if not np.isfinite(norm) or norm < 1e-12:
+        raise ValueError("refine_motion needs a baseline direction (t is zero or not finite)")
+    t = t / norm
 
     def moved(p):
         tn = t + p[3] * u + p[4] * v
         return cv2.Rodrigues(p[:3])[0] @ R, tn / np.linalg.norm(tn)
 
-    cost = _huber(sampson(R, t, x1, x2), k)
+    cost = before = _huber(sampson(R, t, x1, x2), k)
     lam, h = 1e-3, 1e-6
     for _ in range(iterations):
         u, v = _tangent(t)
@@ -243,12 +261,13 @@ class Initializer:
     def reset(self) -> None:
         """Forget the normal history: the caller has moved on to another reference frame."""
         self._normals.clear()
+        self._matches = None
 
     def initialize(self, p1: np.ndarray, p2: np.ndarray) -> TwoViewResult | None:
         K = self.K
+        self._matches = (p1, p2)
         if len(p1) < 8:
             return None
-        self._matches = (p1, p2)
         # Without image motion there is nothing to triangulate (and the solvers degenerate).
         if np.median(np.linalg.norm(p2 - p1, axis=1)) < 1.0:
             return None
@@ -309,12 +328,17 @@ class Initializer:
         false minimum: on 2409's start its motion cost 2-6 times the other's), which is then given.
         On a plane the matches fit a family of essential matrices, so motions elsewhere come
         within noise of the true one's cost; they are no reason to refuse it, hence the margin."""
-        p1, p2 = self._matches
+        p1, p2 = self._last_matches()
+        norm = float(np.linalg.norm(t))
+        if not np.isfinite(norm) or norm < 1e-9 or not np.all(np.isfinite(R)):
+            return False, None  # no baseline: nothing to triangulate from
+        if len(p1) < CHECK_MIN_MATCHES:
+            return True, None  # too few matches to judge by (a start needs 100)
         Kinv = np.linalg.inv(self.K)
         x1 = np.c_[p1, np.ones(len(p1))] @ Kinv.T
         x2 = np.c_[p2, np.ones(len(p2))] @ Kinv.T
         k = SAMPSON_HUBER_PX / (0.5 * float(self.K[0, 0] + self.K[1, 1]))
-        t = t / max(float(np.linalg.norm(t)), 1e-12)
+        t = t / norm
 
         def apart(m):
             turn = float(np.degrees(np.linalg.norm(cv2.Rodrigues(m[0].T @ R)[0])))
@@ -335,10 +359,15 @@ class Initializer:
             return False, best
         return settled, None
 
+    def _last_matches(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._matches is None:
+            raise RuntimeError("the motion check needs the matches of an initialize call since the last reset")
+        return self._matches
+
     def from_motion(self, R: np.ndarray, t: np.ndarray) -> TwoViewResult | None:
         """The last `initialize` call's matches triangulated for the motion [t]x R (its one
         physical decomposition), with the usual tests of a start (parallax, points in front)."""
-        p1, p2 = self._matches
+        p1, p2 = self._last_matches()
         Kinv = np.linalg.inv(self.K)
         x1 = np.c_[p1, np.ones(len(p1))] @ Kinv.T
         x2 = np.c_[p2, np.ones(len(p2))] @ Kinv.T

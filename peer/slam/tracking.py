@@ -110,6 +110,7 @@ class Tracker:
             # The BA kept a false motion: once more from the one the matches favour.
             res = self.initializer.from_motion(*better)
             if res is not None:
+                # Once: a second refusal (its own better motion) is dropped, and a later frame tries.
                 self._create_initial_map(ref, F, i1[res.match_idx], i2[res.match_idx], res.R, res.t, res.points)
 
     def _anchor(self, F: Frame, T_CM: np.ndarray, on_marker: np.ndarray, Q_M: np.ndarray) -> bool:
@@ -152,7 +153,7 @@ class Tracker:
         self.init_ref = F
         self.initializer.reset()
 
-    def _create_initial_map(self, F1, F2, i1, i2, R, t, X):
+    def _create_initial_map(self, F1, F2, i1, i2, R, t, X) -> tuple[np.ndarray, np.ndarray] | None:
         """The two-view map, bundle adjusted; or no map, and then a motion that explains the
         matches clearly better than where the BA ended (Initializer.check_motion), if there is one."""
         m = self.map
