@@ -95,7 +95,7 @@ def _turning_views(seed: int, baseline: float):
     X = rng.uniform([-0.6, -0.4, 0.4], [0.6, 0.4, 1.5], (n, 3))
     T2 = pose([0.01, 0.07, 0.0], baseline * np.array([0.99, -0.1, -0.13]) / np.linalg.norm([0.99, -0.1, -0.13]))
     ini = Initializer(K, 3.0)  # the tracker's parallax (Settings.init_min_parallax_deg)
-    ini._matches = (observe(np.eye(4), X, rng), observe(T2, X, rng))
+    ini.initialize(observe(np.eye(4), X, rng), observe(T2, X, rng))  # the matches the check looks at
     return ini, T2
 
 
@@ -112,9 +112,7 @@ def test_refined_motion_recovers_a_small_baseline_from_a_false_start():
     from coplanar.peer.slam.initializer import SAMPSON_HUBER_PX, best_rotation, refine_motion
 
     ini, T2 = _turning_views(11, 0.02)
-    p1, p2 = ini._matches
-    x1 = np.c_[p1, np.ones(len(p1))] @ np.linalg.inv(K).T
-    x2 = np.c_[p2, np.ones(len(p2))] @ np.linalg.inv(K).T
+    x1, x2 = ini._last_rays()
     t_true = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
     # From the best pure rotation and a baseline 50° off, the minimum is the true motion.
     start = rodrigues(np.array([np.radians(50.0), 0.0, 0.0]))[0] @ t_true
@@ -141,7 +139,7 @@ def test_motion_check_keeps_the_true_motion_and_gives_it_for_a_false_one(baselin
     else:
         assert res is None  # for its parallax: the initializer's own 1° default takes it
         lenient = Initializer(K)
-        lenient._matches = ini._matches
+        lenient.initialize(*ini._matches)
         assert lenient.from_motion(*better) is not None
 
 

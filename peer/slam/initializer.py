@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .optimizer import skew
+
 CHI2_1DOF = 3.841
 CHI2_2DOF = 5.991
 
@@ -136,13 +138,9 @@ START_BASELINES = np.array([(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 
 START_BASELINES /= np.linalg.norm(START_BASELINES, axis=1, keepdims=True)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def sampson(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Signed Sampson distances of normalised matches (N,3) to the essential matrix [t]x R."""
-    E = _skew(t) @ R
+    E = skew(t) @ R
     Ex1 = x1 @ E.T
     Etx2 = x2 @ E
     num = np.sum(x2 * Ex1, axis=1)
@@ -257,15 +255,16 @@ class Initializer:
         # homography hypotheses.
         self._normals: list[np.ndarray] = []
         self._matches: tuple[np.ndarray, np.ndarray] | None = None  # the last initialize call's (p1, p2)
+        self._rays: tuple[np.ndarray, np.ndarray] | None = None  # ... as normalised rays, once asked for
 
     def reset(self) -> None:
         """Forget the normal history: the caller has moved on to another reference frame."""
         self._normals.clear()
-        self._matches = None
+        self._matches = self._rays = None
 
     def initialize(self, p1: np.ndarray, p2: np.ndarray) -> TwoViewResult | None:
         K = self.K
-        self._matches = (p1, p2)
+        self._matches, self._rays = (p1, p2), None
         if len(p1) < 8:
             return None
         # Without image motion there is nothing to triangulate (and the solvers degenerate).
@@ -301,14 +300,10 @@ class Initializer:
         out.sort(key=lambda h: -h.n_good)
         return out
 
-    def _passes(self, best: _Hypothesis, inliers) -> bool:
+    def _accept(self, best: _Hypothesis, inliers, model) -> TwoViewResult | None:
         # The winner must also explain almost all inliers (far points counted, as ORB-SLAM2 does).
         min_good = max(int(0.9 * int(inliers.sum())), self.min_triangulated)
-        return best.n_consistent >= min_good and best.parallax >= self.min_parallax and \
-            best.n_good >= self.min_triangulated
-
-    def _accept(self, best: _Hypothesis, inliers, model) -> TwoViewResult | None:
-        if not self._passes(best, inliers):
+        if best.n_consistent < min_good or best.parallax < self.min_parallax or best.n_good < self.min_triangulated:
             return None
         idx = np.flatnonzero(best.good)
         return TwoViewResult(best.R, best.t, best.X[idx], idx, model, best.parallax)
@@ -328,16 +323,13 @@ class Initializer:
         false minimum: on 2409's start its motion cost 2-6 times the other's), which is then given.
         On a plane the matches fit a family of essential matrices, so motions elsewhere come
         within noise of the true one's cost; they are no reason to refuse it, hence the margin."""
-        p1, p2 = self._last_matches()
+        x1, x2 = self._last_rays()
         norm = float(np.linalg.norm(t))
         if not np.isfinite(norm) or norm < 1e-9 or not np.all(np.isfinite(R)):
             return False, None  # no baseline: nothing to triangulate from
-        if len(p1) < CHECK_MIN_MATCHES:
+        if len(x1) < CHECK_MIN_MATCHES:
             return True, None  # too few matches to judge by (a start needs 100)
-        Kinv = np.linalg.inv(self.K)
-        x1 = np.c_[p1, np.ones(len(p1))] @ Kinv.T
-        x2 = np.c_[p2, np.ones(len(p2))] @ Kinv.T
-        k = SAMPSON_HUBER_PX / (0.5 * float(self.K[0, 0] + self.K[1, 1]))
+        k = SAMPSON_HUBER_PX / self._focal_px
         t = t / norm
 
         def apart(m):
@@ -359,22 +351,29 @@ class Initializer:
             return False, best
         return settled, None
 
-    def _last_matches(self) -> tuple[np.ndarray, np.ndarray]:
+    @property
+    def _focal_px(self) -> float:
+        """Pixels per unit of normalised image coordinates (the Sampson distances' scale)."""
+        return 0.5 * float(self.K[0, 0] + self.K[1, 1])
+
+    def _last_rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last `initialize` call's matches as normalised rays (N,3) of views 1 and 2,
+        computed once for the check and a start made again from its motion."""
         if self._matches is None:
             raise RuntimeError("the motion check needs the matches of an initialize call since the last reset")
-        return self._matches
+        if self._rays is None:
+            Kinv = np.linalg.inv(self.K)
+            self._rays = tuple(np.c_[p, np.ones(len(p))] @ Kinv.T for p in self._matches)
+        return self._rays
 
     def from_motion(self, R: np.ndarray, t: np.ndarray) -> TwoViewResult | None:
         """The last `initialize` call's matches triangulated for the motion [t]x R (its one
         physical decomposition), with the usual tests of a start (parallax, points in front)."""
-        p1, p2 = self._last_matches()
-        Kinv = np.linalg.inv(self.K)
-        x1 = np.c_[p1, np.ones(len(p1))] @ Kinv.T
-        x2 = np.c_[p2, np.ones(len(p2))] @ Kinv.T
-        f = 0.5 * float(self.K[0, 0] + self.K[1, 1])
-        inliers = (sampson(R, t, x1, x2) * f) ** 2 < CHI2_2DOF
-        R1, R2, tt = cv2.decomposeEssentialMat(_skew(t) @ R)
-        hyps = self._hypotheses([(R1, tt, None), (R1, -tt, None), (R2, tt, None), (R2, -tt, None)], p1, p2, inliers)
+        x1, x2 = self._last_rays()
+        inliers = (sampson(R, t, x1, x2) * self._focal_px) ** 2 < CHI2_2DOF
+        R1, R2, tt = cv2.decomposeEssentialMat(skew(t) @ R)
+        hyps = self._hypotheses([(R1, tt, None), (R1, -tt, None), (R2, tt, None), (R2, -tt, None)], *self._matches,
+                                inliers)
         if hyps[1].n_good > 0.7 * hyps[0].n_good:
             return None
         return self._accept(hyps[0], inliers, "E")
