@@ -231,8 +231,11 @@ def main() -> int:
            if (v := [r[k] for r in rows if r.get(k) is not None])}
     print("median: " + ", ".join(f"{k} {v:.3f}" for k, v in med.items()))
     # A replay of a few rooms must not overwrite a half's figures (the README's).
-    name = "custom" if args.seeds or args.record else None if args.half == "tune" else args.half
-    out = args.out or ROOT / "bench" / "results" / (f"table_replay_{name}.json" if name else "table_replay.json")
+    if args.seeds or args.record:
+        name = "table_replay_custom.json"
+    else:
+        name = "table_replay.json" if args.half == "tune" else f"table_replay_{args.half}.json"
+    out = args.out or ROOT / "bench" / "results" / name
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"seeds": seeds, "frames": args.frames, "median": med, "rooms": rows}, indent=1,
                               default=float))
