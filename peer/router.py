@@ -272,13 +272,38 @@ def run(args: argparse.Namespace) -> int:
               flush=True)
         stop.wait()
     finally:
-        session.close()
-        if counter is not None:
-            counts = counter.snapshot()
-            if counts:
-                print("denials: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), flush=True)
-        if args.stats_json is not None:
-            args.stats_json.write_text(json.dumps({"denials": counter.snapshot() if counter else None,
-                                                   "examples": dict(counter.examples) if counter else None},
-                                                  indent=2) + "\n")
+        if not _close_within(session, CLOSE_WAIT_S):
+            # zenoh's close can hang on a link that closes at the same moment (a CI run: "Unknown
+            # token" from a client just gone, then no exit 10 s after SIGTERM). The router has nothing
+            # left to deliver: the counts are written and the process leaves without it.
+            log.warning("the zenoh session did not close within %.0f s; leaving without it", CLOSE_WAIT_S)
+            _write_stats(counter, args.stats_json)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
+        _write_stats(counter, args.stats_json)
     return 0
+
+
+# How long a stopping router waits for its zenoh session to close.
+CLOSE_WAIT_S = 5.0
+
+
+def _close_within(session, seconds: float) -> bool:
+    """Close the session on a helper thread; whether it finished within `seconds`."""
+    closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
+    closer.start()
+    closer.join(seconds)
+    return not closer.is_alive()
+
+
+def _write_stats(counter, stats_json: Path | None) -> None:
+    """The denial counts on stdout and, with --stats-json, in that file."""
+    if counter is not None:
+        counts = counter.snapshot()
+        if counts:
+            print("denials: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), flush=True)
+    if stats_json is not None:
+        stats_json.write_text(json.dumps({"denials": counter.snapshot() if counter else None,
+                                          "examples": dict(counter.examples) if counter else None},
+                                         indent=2) + "\n")

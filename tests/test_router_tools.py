@@ -195,3 +195,29 @@ def test_record_view_and_replay_through_the_router(keys, tmp_path):
     # Only alice's replay of bob's keys was dropped: the recorder, the viewer, the replayer and the peers
     # themselves had every right they used.
     assert set(denials) == {"alice"}, denials
+
+
+def test_a_stopping_router_does_not_wait_forever_for_its_session():
+    """zenoh's close once hung a CI run's router past SIGTERM; the router closes it on a helper
+    thread with a deadline. A real session closes within it; a close that never returns is left."""
+    import threading
+
+    from coplanar.peer.router import _close_within
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{free_ports(1)[0]}"]))
+    session = zenoh.open(conf)
+    assert _close_within(session, 5.0)
+
+    gate = threading.Event()
+
+    class Stuck:  # a close that does not return (what zenoh's did once)
+        def close(self):
+            gate.wait()
+
+    t0 = time.monotonic()
+    assert not _close_within(Stuck(), 0.2)
+    assert time.monotonic() - t0 < 1.0
+    gate.set()
