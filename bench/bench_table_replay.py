@@ -7,11 +7,12 @@ once (`--record`: every `TableEstimator.update` call's map points, camera pose a
 every rescale, and the run's alignment to the world), and then replayed into the table code of
 this checkout as often as wanted: the frames' images are read again from the room's files, so a
 replay is the run's table to the bit (`--check` says whether it is, against the recorded run's
-own scores).
+own scores: it holds while the table code is the one that recorded).
 
     .venv/bin/python bench/bench_table_replay.py --record 1003 1009 1018    # SLAM runs, paced (30 s a room)
-    .venv/bin/python bench/bench_table_replay.py --check                     # replay the recorded tuning rooms
-    .venv/bin/python bench/bench_table_replay.py --half seen --check         # ... the earlier report halves'
+    .venv/bin/python bench/bench_table_replay.py                             # replay the recorded tuning rooms
+    .venv/bin/python bench/bench_table_replay.py --half seen                 # ... the earlier report halves'
+    .venv/bin/python bench/bench_table_replay.py --half seen --set photo_spread=0 --out /tmp/off.json  # a rule off
     .venv/bin/python bench/bench_table_replay.py --seeds 1018 --out /tmp/t.json
 
 Per room: the table given (its kind, IoU with the true table, m² against the true m²), the points'
@@ -28,6 +29,7 @@ change. Only rooms that became metric have a table to replay.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pickle
@@ -93,7 +95,7 @@ def load_recording(path: Path, scene: dict) -> dict:
     return rec
 
 
-def replay(path: Path, seen: bool = True) -> dict:
+def replay(path: Path, seen: bool = True, config: TableConfig | None = None) -> dict:
     """The recorded room's table, fed again; its scores and what the cameras saw of the table."""
     scene = json.loads((path / "scene.json").read_text())
     rec = load_recording(path, scene)
@@ -101,7 +103,7 @@ def replay(path: Path, seen: bool = True) -> dict:
     intr, rgb, depth_factor = src.intrinsics, list(src.rgb), src.depth_factor
     src.close()
     names = [name for _, name in rgb]
-    table = TableEstimator(SLAM_PLANE_CONFIG, TableConfig())
+    table = TableEstimator(SLAM_PLANE_CONFIG, config or TableConfig())
     out: dict = {"seed": rec["seed"], "recorded": rec["recorded"],
                  "true_m2": abs(polygon_area(np.asarray(scene["table"]["corners"], float)[:, :2]))}
     t0 = time.process_time()
@@ -182,6 +184,21 @@ def _inside_image(intr):
     return lambda q: (q[:, 0] >= x0) & (q[:, 0] <= x1) & (q[:, 1] >= y0) & (q[:, 1] <= y1)
 
 
+def _config(settings: list[str]) -> TableConfig:
+    """TableConfig with `FIELD=VALUE` changes, or one sentence naming the bad one."""
+    fields = {f.name: f.type for f in dataclasses.fields(TableConfig)}
+    changes = {}
+    for item in settings:
+        name, _, value = item.partition("=")
+        if name not in fields or not value:
+            raise SystemExit(f"--set {item!r}: give FIELD=VALUE with a TableConfig field ({', '.join(fields)})")
+        try:
+            changes[name] = type(getattr(TableConfig(), name))(value)
+        except ValueError:
+            raise SystemExit(f"--set {item!r}: {value!r} is not a value for {name}") from None
+    return TableConfig(**changes)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--record", type=int, nargs="*", metavar="SEED",
@@ -197,7 +214,10 @@ def main() -> int:
     ap.add_argument("--out", type=Path, help="JSON results (default bench/results/table_replay.json for the tuning "
                                              "half, table_replay_<half>.json for another, table_replay_custom.json "
                                              "for --seeds or --record)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="replay with this TableConfig field changed (a rule off or tuned: --set photo_spread=0)")
     args = ap.parse_args()
+    config = _config(args.set)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     for seed in args.record or []:
         print(f"recording {seed} …", file=sys.stderr, flush=True)
@@ -221,7 +241,7 @@ def main() -> int:
           f"{'ms':>5} {'same':>4}")
     for seed in seeds:
         path = args.cache / f"random-s{seed}-{args.frames}"
-        r = replay(path, seen=not args.no_seen)
+        r = replay(path, seen=not args.no_seen, config=config)
         rows.append(r)
         seen = r.get("seen", float("nan"))
         print(f"{seed:>5} {str(r.get('given_table')):>9} {r.get('given_iou', 0):5.2f} {r.get('given_m2', 0):5.2f} "

@@ -481,7 +481,8 @@ class PlaneEstimator:
         """Convex hull of the largest connected group of occupied cells (cell means as points)."""
         return self._group_hull(0.0, self.config.link_cells)
 
-    def core_hull(self, min_fraction: float = 0.05, link_cells: int | None = None) -> np.ndarray:
+    def core_hull(self, min_fraction: float = 0.05, link_cells: int | None = None,
+                  drop: np.ndarray | None = None) -> np.ndarray:
         """The hull of the table's well-seen part: cells holding at least `min_fraction` of the median
         cell's points, linked across at most `link_cells` (default: the configured linking), so that a
         few stray points near the plane beside the table (a mistriangulated map point) do not pull it
@@ -490,12 +491,26 @@ class PlaneEstimator:
         The linking must be the configured one: a SLAM map's points are sparse (plane config for
         "slam": 5 cm cells linked across 3), and linked across one cell the largest group of them was
         often only the textured patch around the marker. A rectangle fitted to that (generalization
-        tuning room 1007, walk-up) was 0.31 m² for a 1.28 m² table whose points' hull was 0.85 m²."""
-        return self._group_hull(min_fraction, self.config.link_cells if link_cells is None else link_cells)
+        tuning room 1007, walk-up) was 0.31 m² for a 1.28 m² table whose points' hull was 0.85 m².
 
-    def _group_hull(self, min_fraction: float, link_cells: int) -> np.ndarray:
+        `drop`: flat indices of occupied cells known not to be table (see `occupied_cells`), left out."""
+        return self._group_hull(min_fraction, self.config.link_cells if link_cells is None else link_cells, drop)
+
+    def occupied_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grid's occupied cells: their flat indices and their centres (x, z) in the table frame."""
+        flat = np.flatnonzero(self._sums[:, 2] > 0)
+        ij = np.column_stack([flat // self._size, flat % self._size]) - self._half
+        return flat, (ij + 0.5) * self.config.cell
+
+    def _group_hull(self, min_fraction: float, link_cells: int, drop: np.ndarray | None = None) -> np.ndarray:
         sums = self._sums.reshape(self._size, self._size, 3)
-        if min_fraction > 0.0:
+        if drop is not None and len(drop):
+            # Cells found not to be table (their flat indices) are left out before the grouping, so
+            # that they neither hold hull vertices nor link other cells to the table.
+            sums = sums.copy()
+            sums.reshape(-1, 3)[drop] = 0.0
+            groups = self._label_cells(sums, min_fraction, link_cells)
+        elif min_fraction > 0.0:
             groups = self._label_cells(sums, min_fraction, link_cells)
         else:
             # Which cells are occupied changes far less often than their counts (every frame adds

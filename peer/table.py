@@ -11,7 +11,13 @@ as the paper wants. Centred, aligned rectangles then share min(widths) × min(de
 The rectangle is estimated from a partial view and refined as more of the table is seen, from two
 kinds of evidence, both kept in the locked plane's frame:
 * the table's own points (PlaneEstimator's hull of the map points or depth on the plane): all of
-  it is table, so each side of the rectangle lies at least as far out as the hull;
+  it is table, so each side of the rectangle lies at least as far out as the hull. Not quite all:
+  a SLAM map has points at the table's height beside it (mistriangulated where the table's edge
+  meets the floor behind it; where a chair's back or a wall crosses that height), linked to the
+  table's cells. The mosaic below tells them: warped onto the plane, the views agree where the
+  plane is and disagree where they show something above or below it, so the cells whose views
+  disagree far more than the table's (`photo_spread`) are left out of the hull the rectangle is
+  fitted to;
 * the table's boundary in the image: each view the camera gives (every few frames, when it has
   moved) is warped onto the plane into a top-down mosaic (`PlaneMosaic`). What lies on the plane
   lands on the same cell from every view, so the mosaic's mean is sharp there; whatever is seen
@@ -95,6 +101,8 @@ class TableConfig:
     move: float = 0.005  # a re-estimate moving the origin less than this ...
     turn_deg: float = 1.0  # ... and turning x less than this is no change of the frame
     resize: float = 0.005  # the rectangle's sides are republished when one moves this much
+    photo_spread: float = 2.0  # a plane cell whose views disagree this many times more than the median cell's ...
+    photo_grey: float = 4.0  # ... plus this many grey levels is not table (left out of the points' hull)
 
     def __post_init__(self) -> None:
         if self.frame not in TABLE_FRAMES:
@@ -182,7 +190,8 @@ class PlaneMosaic:
     """Views of the table plane warped top-down onto a grid in the plane frame M and averaged.
 
     Grid axis 0 is M's x, axis 1 its z; cell (i, j) is centred on x = (i + ½)·cell − extent,
-    z = (j + ½)·cell − extent. Per cell: the sum of the colours seen (BGR) and how many views saw it.
+    z = (j + ½)·cell − extent. Per cell: the sum of the colours seen (BGR), the sum of their squared
+    norms (how much the views disagree: `spread`) and how many views saw it.
     """
 
     def __init__(self, T_SM: np.ndarray, cell: float, extent: float, max_range: float, min_view_deg: float) -> None:
@@ -193,6 +202,7 @@ class PlaneMosaic:
         self.min_view = math.radians(min_view_deg)
         self.n = int(round(2 * extent / cell))
         self.sum = np.zeros((self.n, self.n, 3), np.float32)
+        self.sq = np.zeros((self.n, self.n))  # per cell: the sum over views of |colour|² (BGR; float64: it grows large)
         self.count = np.zeros((self.n, self.n), np.float32)
         self.views = 0
         self._undistort: tuple[tuple, np.ndarray, np.ndarray] | None = None
@@ -272,10 +282,34 @@ class PlaneMosaic:
         if not ok.any():
             return False
         box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]))
-        self.sum[box] += warped.astype(np.float32) * ok[..., None]
+        w = warped.astype(np.float32) * ok[..., None]
+        self.sum[box] += w
+        self.sq[box] += np.einsum("ijk,ijk->ij", w, w)
         self.count[box] += ok
         self.views += 1
         return True
+
+    def spread(self, xz: np.ndarray, radius: float, min_count: int) -> np.ndarray:
+        """How much the views disagree around plane points `xz` (M's x, z): the median, over the cells
+        within `radius` (a square) seen in at least `min_count` views, of the colours' standard deviation
+        across those views (grey levels, per channel); NaN where fewer than a fifth of them were seen."""
+        r = max(int(round(radius / self.cell)), 0)
+        centre = np.floor((np.asarray(xz, float).reshape(-1, 2) + self.extent) / self.cell).astype(np.int64)
+        off = np.arange(-r, r + 1)
+        i = np.clip(centre[:, :1, None] + off[None, :, None], 0, self.n - 1)
+        j = np.clip(centre[:, 1:, None] + off[None, None, :], 0, self.n - 1)
+        i, j = np.broadcast_arrays(i, j)
+        cnt = self.count[i, j]
+        mean = self.sum[i, j] / np.maximum(cnt, 1.0)[..., None]
+        var = self.sq[i, j] / np.maximum(cnt, 1.0) - np.einsum("...k,...k->...", mean, mean)
+        std = np.sqrt(np.maximum(var, 0.0) / 3.0).reshape(len(centre), -1)
+        seen = (cnt >= min_count).reshape(len(centre), -1)
+        std[~seen] = np.nan
+        enough = seen.sum(axis=1) >= max(seen.shape[1] // 5, 1)
+        out = np.full(len(centre), np.nan)
+        if enough.any():
+            out[enough] = np.nanmedian(std[enough], axis=1)
+        return out
 
     def mean(self, box: tuple[slice, slice], min_count: int) -> tuple[np.ndarray, np.ndarray]:
         """(mean colour, cells seen in at least `min_count` views) in a box of the grid."""
@@ -861,12 +895,29 @@ class TableEstimator:
         ring = self.config.marker_margin * np.column_stack([np.cos(a), np.sin(a)])
         return (c[:, None, :] + ring[None, :, :]).reshape(-1, 2)
 
+    def _not_table(self, T_SF: np.ndarray) -> np.ndarray | None:
+        """The plane grid's occupied cells that the views say are not on the plane (flat indices), or
+        None: where the mosaic's views disagree far more than they do over the table's cells."""
+        cfg = self.config
+        if self.mosaic is None or cfg.photo_spread <= 0.0:
+            return None
+        flat, centres = self.plane.occupied_cells()
+        if len(flat) < 10:
+            return None
+        spread = self.mosaic.spread(_plane_map(T_SF, self.mosaic.T_SM, centres), self.plane.config.cell / 2,
+                                    cfg.min_count)
+        known = ~np.isnan(spread)
+        if np.count_nonzero(known) < 10:
+            return None
+        ref = float(np.median(spread[known]))
+        return flat[known & (spread > cfg.photo_spread * ref + cfg.photo_grey)]
+
     def _fit(self, cam_S: np.ndarray) -> None:
         cfg = self.config
         self.fits += 1
         T_SF = self.plane.T_SP
         T_SM = T_SF if self.mosaic is None else self.mosaic.T_SM
-        core = self.plane.core_hull()
+        core = self.plane.core_hull(drop=self._not_table(T_SF))
         hull_M = _plane_map(T_SF, T_SM, core if len(core) >= 3 else self.plane.hull)
         marker_M = self._marker_in(T_SM)
         if marker_M is not None:

@@ -14,6 +14,7 @@ from coplanar.peer.table import (
     TableConfig,
     TableEstimator,
     TableRectangle,
+    _plane_map,
     fit_rectangle,
     min_area_rectangle,
 )
@@ -280,3 +281,43 @@ def test_the_edges_frame_counts_a_rectangles_changes_in_its_versions():
         changes += upd.frame_changed
         assert est.frame_version == frame + upd.frame_changed
     assert est.shape == "rectangle" and est.frame_version == changes >= 1
+
+
+def test_points_beside_the_table_at_its_height_are_not_table_where_the_views_disagree():
+    """Map points at the table's height beyond its edge (a SLAM map's mistriangulated points where the
+    table's edge meets the floor behind it, or points where a chair back or a wall crosses the table's
+    height) are not table: seen on the plane, the views disagree there (it is the floor, 0.75 m below,
+    they show), while on the table they agree. Left in, they pull the points' hull, and with it the
+    rectangle's side, out by as far as they reach (seen-half room 2206, 47 cm)."""
+    scene = Scene(size=(1.0, 0.7), yaw_deg=10.0, seed=4)
+    views = seated_views(scene)
+    a = scene.size[0] / 2
+    # A strip of points along the table's +u edge, reaching 5 to 25 cm beyond it, in every frame.
+    def with_strays(P, rng):
+        along = rng.uniform(-0.3, 0.3, 30)
+        out = rng.uniform(0.0, 0.25, 30)
+        xz = scene.centre + np.outer(a + out, scene.u) + np.outer(along, scene.v)
+        return np.vstack([P, np.column_stack([xz[:, 0], rng.normal(0, 0.002, 30), xz[:, 1]])])
+    got = {}
+    for spread in (0.0, TableConfig().photo_spread):
+        rng = np.random.default_rng(4)
+        est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig(photo_spread=spread))
+        for T in views:
+            est.update(with_strays(scene.points(T, rng), rng), T[:3, 3], image=scene.render(T), K=K,
+                       dist=(0.0,) * 5, T_SC=T)
+        got[spread] = est
+    truth = {k: in_frame(e.T_SP, scene.corners()) for k, e in got.items()}
+    without, with_test = got[0.0], got[TableConfig().photo_spread]
+    assert without.shape == with_test.shape == "rectangle"
+    # Without the test the rectangle reaches out over the strays; with it, it is the table.
+    assert abs(polygon_area(without.hull)) > 1.15 * scene.size[0] * scene.size[1]
+    assert iou(with_test.hull, truth[TableConfig().photo_spread]) > 0.93
+    # What the test reads: the views' spread is low on the table and high over the floor beyond it.
+    mosaic, T_SF = with_test.mosaic, with_test.plane.T_SP
+    on = scene.centre + np.outer(np.linspace(-0.3, 0.3, 7), scene.u)
+    off = scene.centre + np.outer(np.full(7, a + 0.15), scene.u) + np.outer(np.linspace(-0.2, 0.2, 7), scene.v)
+    def spread_at(xz_w):
+        return mosaic.spread(_plane_map(T_SF, mosaic.T_SM, in_frame(T_SF, xz_w)), 0.02, 3)
+    s_on, s_off = spread_at(on), spread_at(off)
+    assert np.all(np.isfinite(s_on)) and np.all(np.isfinite(s_off))
+    assert np.median(s_off) > 3 * np.median(s_on)
