@@ -156,6 +156,18 @@ def _quadrilaterals(contours) -> list[np.ndarray]:
     return [q for _, q in quads]
 
 
+def _corner_variants(q: np.ndarray) -> list[np.ndarray]:
+    """The quadrilateral with each corner in turn moved to where the other three make it a
+    parallelogram, those that stay convex."""
+    out = []
+    for k in range(4):
+        v = q.copy()
+        v[k] = q[(k - 1) % 4] + q[(k + 1) % 4] - q[(k + 2) % 4]
+        if cv2.isContourConvex(v.astype(np.float32).reshape(-1, 1, 2)):
+            out.append(v)
+    return out
+
+
 def _same_quadrilateral(a: np.ndarray, b: np.ndarray, tol_px: float = 2.0) -> bool:
     """Whether two outlines have the same corners (in any order) to within `tol_px`."""
     d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
@@ -389,6 +401,19 @@ class MarkerFinder:
         sx, sy = w / pw, h / ph
         S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
         scored = []
+
+        def score(qk: np.ndarray) -> float | None:
+            """The correlation of the frame seen through the marker put on corners `qk`, at the
+            probe template's resolution (None for an implausible homography)."""
+            H = cv2.getPerspectiveTransform(src.astype(np.float32), qk.astype(np.float32))
+            if not self._plausible(H, gray.shape):
+                return None
+            patch = cv2.warpPerspective(gray, H @ S, (pw, ph), flags=cv2.INTER_AREA | cv2.WARP_INVERSE_MAP)
+            c = float(cv2.matchTemplate(patch.astype(np.float32), probe, cv2.TM_CCOEFF_NORMED)[0, 0])
+            if c > OUTLINE_MIN_SCORE:
+                scored.append((c, H))
+            return c
+
         for q in quads:
             # Outlines come in either orientation; the marker's corners go clockwise in the image.
             if polygon_area(q) < 0:
@@ -396,16 +421,18 @@ class MarkerFinder:
             # The outline found may be an inner block of the sheet (the text of a page, a
             # logo's frame): the quadrilateral grown by the usual margins is tried too.
             centre = q.mean(axis=0)
+            best_k, best = 0, -np.inf
             for grow, k in itertools.product((1.0, 1.2, 1.4), range(4)):
-                qk = centre + grow * (np.roll(q, -k, axis=0) - centre)
-                H = cv2.getPerspectiveTransform(src.astype(np.float32), qk.astype(np.float32))
-                if not self._plausible(H, gray.shape):
-                    continue
-                # The frame seen through H, at the probe template's resolution: correlation.
-                patch = cv2.warpPerspective(gray, H @ S, (pw, ph), flags=cv2.INTER_AREA | cv2.WARP_INVERSE_MAP)
-                score = float(cv2.matchTemplate(patch.astype(np.float32), probe, cv2.TM_CCOEFF_NORMED)[0, 0])
-                if score > OUTLINE_MIN_SCORE:
-                    scored.append((score, H))
+                c = score(centre + grow * (np.roll(q, -k, axis=0) - centre))
+                if grow == 1.0 and c is not None and c > best:
+                    best_k, best = k, c
+            # And a sheet's outline may run into something printed beside it (report room 2606: a
+            # photograph's border into the lettering below it, one corner of the hull's
+            # quadrilateral 60 px off): each corner is tried where the other three put it, the
+            # parallelogram's fourth (at 100 px and 40° from frontal, a few px from the truth), in
+            # the turn that fitted the outline best (three corners right are enough to tell it).
+            for v in _corner_variants(q):
+                score(np.roll(v, -best_k, axis=0))
         # ECC decides among the few best (an outline may be the sheet's or an inner block's:
         # ECC from either converges to the sheet when the marker is really there).
         scored.sort(key=lambda x: -x[0])

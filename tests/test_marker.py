@@ -297,3 +297,27 @@ def test_a_finder_matches_the_same_whatever_ran_before_it(room):
     other = MarkerFinder(seq.scene.marker, seq.spec.marker_width, seq.camera.K)
     a, b = finder._match(desc), other._match(desc)
     assert len(a[0]) >= MIN_MATCHES and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_an_outline_that_runs_into_lettering_beside_the_marker_is_still_its_outline(monkeypatch):
+    """Random room 2606: a 0.10 m photograph with a white border, 88 px at 40° from frontal, with
+    bold lettering printed against its lower edge. Its features are too few at that size; its
+    border's contour runs into the lettering, so the hull's quadrilateral has one corner tens of
+    pixels out and ECC does not converge from it. The corner put where the other three make a
+    parallelogram is a few pixels from the truth, and ECC takes it from there."""
+    import coplanar.peer.marker as marker_module
+
+    seq = SequenceRenderer(random_room(2606, frames=300))
+    frame = seq.render(0)
+    finder = MarkerFinder(seq.scene.marker, seq.spec.marker_width, seq.camera.K)
+    gray = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)
+    T_CW = np.linalg.inv(frame.T_wc)
+    Xc = seq.scene.marker_corners @ T_CW[:3, :3].T + T_CW[:3, 3]
+    truth = (Xc @ seq.camera.K.T)[:, :2] / Xc[:, 2:3]
+    s = finder._detect_by_outline(gray, frame.image)
+    assert s is not None and s.correlation >= 0.95
+    assert 80 < s.size_px < 95
+    assert np.abs(s.corners - truth).max() < 1.5
+    # The premise: without the corners moved, no outline of it passes.
+    monkeypatch.setattr(marker_module, "_corner_variants", lambda q: [])
+    assert finder._detect_by_outline(gray, frame.image) is None
