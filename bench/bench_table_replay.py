@@ -186,16 +186,26 @@ def _inside_image(intr):
 
 def _config(settings: list[str]) -> TableConfig:
     """TableConfig with `FIELD=VALUE` changes, or one sentence naming the bad one."""
-    fields = {f.name: f.type for f in dataclasses.fields(TableConfig)}
+    fields = [f.name for f in dataclasses.fields(TableConfig)]
+    defaults = TableConfig()
     changes = {}
     for item in settings:
         name, _, value = item.partition("=")
         if name not in fields or not value:
             raise SystemExit(f"--set {item!r}: give FIELD=VALUE with a TableConfig field ({', '.join(fields)})")
+        if name in changes:
+            raise SystemExit(f"--set {name} given twice; give each field once")
+        kind = type(getattr(defaults, name))
         try:
-            changes[name] = type(getattr(TableConfig(), name))(value)
-        except ValueError:
-            raise SystemExit(f"--set {item!r}: {value!r} is not a value for {name}") from None
+            if kind is bool:
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError("give true or false")
+                changes[name] = value.lower() in ("true", "1")
+            else:
+                changes[name] = kind(value)
+            TableConfig(**{name: changes[name]})  # its own checks (a frame or anchor it does not know)
+        except ValueError as exc:
+            raise SystemExit(f"--set {item!r}: {value!r} is not a value for {name} ({exc})") from None
     return TableConfig(**changes)
 
 
@@ -213,9 +223,10 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=Path(os.environ.get("COPLANAR_SIM_CACHE", "/tmp/coplanar-sim")))
     ap.add_argument("--out", type=Path, help="JSON results (default bench/results/table_replay.json for the tuning "
                                              "half, table_replay_<half>.json for another, table_replay_custom.json "
-                                             "for --seeds or --record)")
+                                             "for --seeds, --record or --set)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="replay with this TableConfig field changed (a rule off or tuned: --set photo_spread=0)")
+                    help="replay with this TableConfig field changed (a rule off or tuned: --set photo_spread=0; "
+                         "the replays then differ from their recordings, so --check fails)")
     args = ap.parse_args()
     config = _config(args.set)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -251,14 +262,14 @@ def main() -> int:
            if (v := [r[k] for r in rows if r.get(k) is not None])}
     print("median: " + ", ".join(f"{k} {v:.3f}" for k, v in med.items()))
     # A replay of a few rooms must not overwrite a half's figures (the README's).
-    if args.seeds or args.record:
+    if args.seeds or args.record or args.set:
         name = "table_replay_custom.json"
     else:
         name = "table_replay.json" if args.half == "tune" else f"table_replay_{args.half}.json"
     out = args.out or ROOT / "bench" / "results" / name
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"seeds": seeds, "frames": args.frames, "median": med, "rooms": rows}, indent=1,
-                              default=float))
+    out.write_text(json.dumps({"seeds": seeds, "frames": args.frames, "set": args.set, "median": med, "rooms": rows},
+                              indent=1, default=float))
     print(f"→ {out}")
     if args.check and not all(r["replayed_same"] for r in rows):
         print("a replay differs from its recorded run", file=sys.stderr)

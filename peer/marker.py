@@ -158,12 +158,14 @@ def _quadrilaterals(contours) -> list[np.ndarray]:
 
 def _corner_variants(q: np.ndarray) -> list[np.ndarray]:
     """The quadrilateral with each corner in turn moved to where the other three make it a
-    parallelogram, those that stay convex."""
+    parallelogram, those that move it more than 2 px and stay convex."""
     out = []
     for k in range(4):
         v = q.copy()
         v[k] = q[(k - 1) % 4] + q[(k + 1) % 4] - q[(k + 2) % 4]
-        if cv2.isContourConvex(v.astype(np.float32).reshape(-1, 1, 2)):
+        # A corner that barely moves gives the outline again (a near-parallelogram's variants all
+        # score as it does and would crowd ECC's few tries).
+        if np.linalg.norm(v[k] - q[k]) > 2.0 and cv2.isContourConvex(v.astype(np.float32).reshape(-1, 1, 2)):
             out.append(v)
     return out
 

@@ -292,9 +292,13 @@ class PlaneMosaic:
     def spread(self, xz: np.ndarray, radius: float, min_count: int) -> np.ndarray:
         """How much the views disagree around plane points `xz` (M's x, z): the median, over the cells
         within `radius` (a square) seen in at least `min_count` views, of the colours' standard deviation
-        across those views (grey levels, per channel); NaN where fewer than a fifth of them were seen."""
-        r = max(int(round(radius / self.cell)), 0)
+        across those views (grey levels, per channel); NaN where fewer than a fifth of them were seen, or
+        off the grid."""
+        # Floored, not rounded: radius / cell is a half-integer for the SLAM grid (2.5), and a
+        # rescale of the map by 0.99 would turn round()'s 5 x 5 square into 7 x 7.
+        r = max(int(radius / self.cell + 1e-6), 0)
         centre = np.floor((np.asarray(xz, float).reshape(-1, 2) + self.extent) / self.cell).astype(np.int64)
+        outside = np.any((centre < 0) | (centre >= self.n), axis=1)
         off = np.arange(-r, r + 1)
         i = np.clip(centre[:, :1, None] + off[None, :, None], 0, self.n - 1)
         j = np.clip(centre[:, 1:, None] + off[None, None, :], 0, self.n - 1)
@@ -305,7 +309,7 @@ class PlaneMosaic:
         std = np.sqrt(np.maximum(var, 0.0) / 3.0).reshape(len(centre), -1)
         seen = (cnt >= min_count).reshape(len(centre), -1)
         std[~seen] = np.nan
-        enough = seen.sum(axis=1) >= max(seen.shape[1] // 5, 1)
+        enough = (seen.sum(axis=1) >= max(seen.shape[1] // 5, 1)) & ~outside  # off the grid: not seen
         out = np.full(len(centre), np.nan)
         if enough.any():
             out[enough] = np.nanmedian(std[enough], axis=1)

@@ -321,3 +321,24 @@ def test_points_beside_the_table_at_its_height_are_not_table_where_the_views_dis
     s_on, s_off = spread_at(on), spread_at(off)
     assert np.all(np.isfinite(s_on)) and np.all(np.isfinite(s_off))
     assert np.median(s_off) > 3 * np.median(s_on)
+
+
+def test_on_a_table_with_nothing_beside_it_the_views_rule_gives_the_same_rectangle():
+    """The rule's cost where there is nothing to tell: a plane cell on the table's edge sees the floor
+    over half its square, so some edge cells are left out of the points' hull (here ~5 % of its area),
+    but the rectangle's sides are the table's edges found in the mosaic, beyond the hull: the same."""
+    scene = Scene(size=(1.0, 0.7), yaw_deg=10.0, seed=4)
+    got = {}
+    for spread in (0.0, TableConfig().photo_spread):
+        rng = np.random.default_rng(4)
+        est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig(photo_spread=spread))
+        for T in seated_views(scene):
+            est.update(scene.points(T, rng), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
+        got[spread] = est
+    without, with_rule = got[0.0], got[TableConfig().photo_spread]
+    assert without.shape == with_rule.shape == "rectangle"
+    a, b = (iou(e.hull, in_frame(e.T_SP, scene.corners())) for e in (without, with_rule))
+    assert a > 0.95 and b > 0.95 and abs(a - b) < 0.01, (a, b)
+    # What it left out of the hull: edge cells only, a few percent of the area.
+    core, kept = with_rule.plane.core_hull(), with_rule.plane.core_hull(drop=with_rule._not_table(with_rule.plane.T_SP))
+    assert 0.9 < abs(polygon_area(kept)) / abs(polygon_area(core)) <= 1.0
