@@ -18,9 +18,10 @@ marker's plane), fed at the camera's rate on the threaded system:
 and, as a second column set, the ground-truth tracker's plane without a marker (rendered
 depth, the no-marker table rule): table picked, normal error.
 
-Seeds 1000–1023 are the tuning half (settings may be chosen looking at them), 2600–2611 the
-report half (never looked at while tuning; 2000–2011, 2200–2211, 2300–2311, 2400–2411 and
-2500–2511, report halves before, were looked at and are `--half seen`). The README's figures are the report half.
+Seeds 1000–1023 are the tuning half (settings may be chosen looking at them), 2700–2711 the
+report half (never looked at while tuning; 2000–2011, 2200–2211, 2300–2311, 2400–2411,
+2500–2511 and 2600–2611, report halves before, were looked at and are `--half seen`). The
+README's figures are the report half.
 
     .venv/bin/python bench/bench_generalize.py                  # report half, 12 rooms × 300 frames
     .venv/bin/python bench/bench_generalize.py --half seen      # the earlier report halves
@@ -64,11 +65,14 @@ from coplanar.shared.sim import random_room, render_room  # noqa: E402
 # then an anchored start on too few points): fixed, and the report moved to 2400-2411. There 2409's
 # two-view start was looked at (its BA kept a false motion: fixed, and the check changed 2401's and
 # 2406's starts too), and fresh seeds 2500-2511, run once, found 2501's start kept by that check
-# (the epipolar cost does not hold its motion: fixed), so the report moved to 2600-2611.
+# (the epipolar cost does not hold its motion: fixed), so the report moved to 2600-2611. Its misses
+# were looked into after its run (tables given too large, 2606's outline run into lettering, 2601's
+# and 2600's markers 80-90 px before the map started, where the anchored start asked 90): fixed, so
+# the report moved to 2700-2711.
 TUNE = tuple(range(1000, 1024))
 SEEN = (tuple(range(2000, 2012)) + tuple(range(2200, 2212)) + tuple(range(2300, 2312)) + tuple(range(2400, 2412))
-        + tuple(range(2500, 2512)))
-REPORT = tuple(range(2600, 2612))
+        + tuple(range(2500, 2512)) + tuple(range(2600, 2612)))
+REPORT = tuple(range(2700, 2712))
 HIGHER_IS_BETTER = {"calibrated", "table_picked", "table_picked_cam", "hull_iou_median", "given_iou_median",
                     "tracked_median", "tracked_min"}
 TARGETS = {"calibrated": 0.95, "scale_err_median": 0.005, "scale_err_max": 0.02,

@@ -360,7 +360,7 @@ CALIBRATION_PATIENCE = 60
 CALIBRATION_ENOUGH_VIEWS = 5
 # The marker-anchored start needs a view in which the marker's metric pose is sure: big
 # enough that a pixel of error is a small fraction of it, not grazing, one pose solution.
-ANCHOR_MIN_PX = 80.0
+ANCHOR_MIN_PX = 90.0
 ANCHOR_MAX_DEG = 60.0
 # A marker with too few map points on it is calibrated from the camera's path instead: its
 # metric pose against tracking, over frames where it is this big, once the camera has moved
