@@ -16,8 +16,8 @@ kinds of evidence, both kept in the locked plane's frame:
   meets the floor behind it; where a chair's back or a wall crosses that height), linked to the
   table's cells. The mosaic below tells them: warped onto the plane, the views agree where the
   plane is and disagree where they show something above or below it, so the cells whose views
-  disagree far more than the table's (`photo_spread`) are left out of the hull the rectangle is
-  fitted to;
+  disagree far more than the table's can be left out of the hull the rectangle is fitted to
+  (`photo_spread`; off by default, see TableConfig);
 * the table's boundary in the image: each view the camera gives (every few frames, when it has
   moved) is warped onto the plane into a top-down mosaic (`PlaneMosaic`). What lies on the plane
   lands on the same cell from every view, so the mosaic's mean is sharp there; whatever is seen
@@ -101,8 +101,14 @@ class TableConfig:
     move: float = 0.005  # a re-estimate moving the origin less than this ...
     turn_deg: float = 1.0  # ... and turning x less than this is no change of the frame
     resize: float = 0.005  # the rectangle's sides are republished when one moves this much
-    photo_spread: float = 2.0  # a plane cell whose views disagree this many times more than the median cell's ...
-    photo_grey: float = 4.0  # ... plus this many grey levels is not table (left out of the points' hull)
+    # A plane cell whose views disagree `photo_spread` times more than the median cell's plus `photo_grey`
+    # grey levels is not table (left out of the points' hull): 2.0 and 4.0 when on. Off by default: on
+    # the replayed generalization rooms it took the given tables' IoU from 0.61 to 0.75 (2600-2611) and
+    # 0.81 to 0.85 (tuning), but it also leaves out the table's own edge cells (they see the floor over
+    # half their square), and in the demo's rooms that moved the rectangles' frames enough to cost the
+    # shared area 10 % (103 % -> 91 % of the best the seats allow). README: "Points beside the table".
+    photo_spread: float = 0.0
+    photo_grey: float = 4.0
 
     def __post_init__(self) -> None:
         if self.frame not in TABLE_FRAMES:

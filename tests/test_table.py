@@ -21,6 +21,9 @@ from coplanar.peer.table import (
 from coplanar.shared.geometry import intersect_convex, polygon_area
 from tests.planar_table import K, Scene, look_at, seated_views
 
+# The views' rule, on (it is off by default: TableConfig).
+PHOTO_ON = 2.0
+
 
 def run(scene, views, rng, config=None, noise=0.0, pose_noise=0.0, with_images=True):
     est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), config or TableConfig())
@@ -299,7 +302,7 @@ def test_points_beside_the_table_at_its_height_are_not_table_where_the_views_dis
         xz = scene.centre + np.outer(a + out, scene.u) + np.outer(along, scene.v)
         return np.vstack([P, np.column_stack([xz[:, 0], rng.normal(0, 0.002, 30), xz[:, 1]])])
     got = {}
-    for spread in (0.0, TableConfig().photo_spread):
+    for spread in (0.0, PHOTO_ON):
         rng = np.random.default_rng(4)
         est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig(photo_spread=spread))
         for T in views:
@@ -307,11 +310,11 @@ def test_points_beside_the_table_at_its_height_are_not_table_where_the_views_dis
                        dist=(0.0,) * 5, T_SC=T)
         got[spread] = est
     truth = {k: in_frame(e.T_SP, scene.corners()) for k, e in got.items()}
-    without, with_test = got[0.0], got[TableConfig().photo_spread]
+    without, with_test = got[0.0], got[PHOTO_ON]
     assert without.shape == with_test.shape == "rectangle"
     # Without the test the rectangle reaches out over the strays; with it, it is the table.
     assert abs(polygon_area(without.hull)) > 1.15 * scene.size[0] * scene.size[1]
-    assert iou(with_test.hull, truth[TableConfig().photo_spread]) > 0.93
+    assert iou(with_test.hull, truth[PHOTO_ON]) > 0.93
     # What the test reads: the views' spread is low on the table and high over the floor beyond it.
     mosaic, T_SF = with_test.mosaic, with_test.plane.T_SP
     on = scene.centre + np.outer(np.linspace(-0.3, 0.3, 7), scene.u)
@@ -329,13 +332,13 @@ def test_on_a_table_with_nothing_beside_it_the_views_rule_gives_the_same_rectang
     but the rectangle's sides are the table's edges found in the mosaic, beyond the hull: the same."""
     scene = Scene(size=(1.0, 0.7), yaw_deg=10.0, seed=4)
     got = {}
-    for spread in (0.0, TableConfig().photo_spread):
+    for spread in (0.0, PHOTO_ON):
         rng = np.random.default_rng(4)
         est = TableEstimator(PlaneConfig(stable_estimates=2, min_points=20), TableConfig(photo_spread=spread))
         for T in seated_views(scene):
             est.update(scene.points(T, rng), T[:3, 3], image=scene.render(T), K=K, dist=(0.0,) * 5, T_SC=T)
         got[spread] = est
-    without, with_rule = got[0.0], got[TableConfig().photo_spread]
+    without, with_rule = got[0.0], got[PHOTO_ON]
     assert without.shape == with_rule.shape == "rectangle"
     a, b = (iou(e.hull, in_frame(e.T_SP, scene.corners())) for e in (without, with_rule))
     assert a > 0.95 and b > 0.95 and abs(a - b) < 0.01, (a, b)
