@@ -195,14 +195,8 @@ def _config(settings: list[str]) -> TableConfig:
             raise SystemExit(f"--set {item!r}: give FIELD=VALUE with a TableConfig field ({', '.join(fields)})")
         if name in changes:
             raise SystemExit(f"--set {name} given twice; give each field once")
-        kind = type(getattr(defaults, name))
         try:
-            if kind is bool:
-                if value.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError("give true or false")
-                changes[name] = value.lower() in ("true", "1")
-            else:
-                changes[name] = kind(value)
+            changes[name] = type(getattr(defaults, name))(value)  # the fields are numbers and strings
             TableConfig(**{name: changes[name]})  # its own checks (a frame or anchor it does not know)
         except ValueError as exc:
             raise SystemExit(f"--set {item!r}: {value!r} is not a value for {name} ({exc})") from None

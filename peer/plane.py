@@ -504,13 +504,13 @@ class PlaneEstimator:
 
     def _group_hull(self, min_fraction: float, link_cells: int, drop: np.ndarray | None = None) -> np.ndarray:
         sums = self._sums.reshape(self._size, self._size, 3)
-        if drop is not None and len(drop):
+        dropping = drop is not None and len(drop) > 0
+        if dropping:
             # Cells found not to be table (their flat indices) are left out before the grouping, so
             # that they neither hold hull vertices nor link other cells to the table.
             sums = sums.copy()
             sums.reshape(-1, 3)[drop] = 0.0
-            groups = self._label_cells(sums, min_fraction, link_cells)
-        elif min_fraction > 0.0:
+        if dropping or min_fraction > 0.0:
             groups = self._label_cells(sums, min_fraction, link_cells)
         else:
             # Which cells are occupied changes far less often than their counts (every frame adds

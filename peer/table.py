@@ -196,11 +196,13 @@ class PlaneMosaic:
     """Views of the table plane warped top-down onto a grid in the plane frame M and averaged.
 
     Grid axis 0 is M's x, axis 1 its z; cell (i, j) is centred on x = (i + ½)·cell − extent,
-    z = (j + ½)·cell − extent. Per cell: the sum of the colours seen (BGR), the sum of their squared
-    norms (how much the views disagree: `spread`) and how many views saw it.
+    z = (j + ½)·cell − extent. Per cell: the sum of the colours seen (BGR), how many views saw it
+    and, with `keep_spread`, the sum of the colours' squared norms (how much the views disagree:
+    `spread`; kept only when asked for: it is ~40 % of a view's cost).
     """
 
-    def __init__(self, T_SM: np.ndarray, cell: float, extent: float, max_range: float, min_view_deg: float) -> None:
+    def __init__(self, T_SM: np.ndarray, cell: float, extent: float, max_range: float, min_view_deg: float,
+                 keep_spread: bool = False) -> None:
         self.T_SM = np.asarray(T_SM, float).copy()
         self.cell = float(cell)
         self.extent = float(extent)
@@ -208,7 +210,8 @@ class PlaneMosaic:
         self.min_view = math.radians(min_view_deg)
         self.n = int(round(2 * extent / cell))
         self.sum = np.zeros((self.n, self.n, 3), np.float32)
-        self.sq = np.zeros((self.n, self.n))  # per cell: the sum over views of |colour|² (BGR; float64: it grows large)
+        # Per cell: the sum over views of |colour|² (BGR; float64: it grows large), or None.
+        self.sq = np.zeros((self.n, self.n)) if keep_spread else None
         self.count = np.zeros((self.n, self.n), np.float32)
         self.views = 0
         self._undistort: tuple[tuple, np.ndarray, np.ndarray] | None = None
@@ -290,7 +293,8 @@ class PlaneMosaic:
         box = (slice(lo[0], hi[0]), slice(lo[1], hi[1]))
         w = warped.astype(np.float32) * ok[..., None]
         self.sum[box] += w
-        self.sq[box] += np.einsum("ijk,ijk->ij", w, w)
+        if self.sq is not None:
+            self.sq[box] += np.einsum("ijk,ijk->ij", w, w)
         self.count[box] += ok
         self.views += 1
         return True
@@ -300,6 +304,8 @@ class PlaneMosaic:
         within `radius` (a square) seen in at least `min_count` views, of the colours' standard deviation
         across those views (grey levels, per channel); NaN where fewer than a fifth of them were seen, or
         off the grid."""
+        if self.sq is None:
+            raise ValueError("this mosaic keeps no spread of its views (made without keep_spread)")
         # Floored, not rounded: radius / cell is a half-integer for the SLAM grid (2.5), and a
         # rescale of the map by 0.99 would turn round()'s 5 x 5 square into 7 x 7.
         r = max(int(radius / self.cell + 1e-6), 0)
@@ -885,7 +891,8 @@ class TableEstimator:
             if self._frames_since_view < cfg.view_every or (moved < cfg.view_move and turned < cfg.view_turn_deg):
                 return False
         if self.mosaic is None:
-            self.mosaic = PlaneMosaic(self.plane.T_SP, cfg.cell, cfg.extent, cfg.max_range, cfg.min_view_deg)
+            self.mosaic = PlaneMosaic(self.plane.T_SP, cfg.cell, cfg.extent, cfg.max_range, cfg.min_view_deg,
+                                      keep_spread=cfg.photo_spread > 0.0)
         if callable(image):
             image = image()
         if not self.mosaic.add(image, np.asarray(K, float), dist, T_SC):

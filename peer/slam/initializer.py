@@ -153,16 +153,13 @@ def _huber(r: np.ndarray, k: float) -> float:
     return float(np.sum(np.where(a <= k, 0.5 * a * a, k * (a - 0.5 * k))))
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # np.cross's axis handling costs ten times the product on two 3-vectors.
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
 def _tangent(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors orthogonal to the unit vector t and to each other."""
-    u = _cross(t, np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    """Two unit vectors orthogonal to the unit vector t and to each other (cross products as skew(t) @:
+    np.cross's axis handling costs ten times the product on two 3-vectors)."""
+    T = skew(t)
+    u = T @ (np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
     u /= np.linalg.norm(u)
-    return u, _cross(t, u)
+    return u, T @ u
 
 
 def refine_motion(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray, k: float,
